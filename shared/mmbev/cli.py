@@ -1,42 +1,49 @@
-"""The `mmbev` command. Each subcommand lives in the module that owns it and registers itself here."""
+"""mmbev: real-time LiDAR + surround-camera BEV detection over Zenoh.
+
+Each subcommand lives in the module that owns it (HELP, add_arguments(parser), run(args) -> exit code); only the
+chosen one is imported, so `mmbev eval` does not pay for torch and a broken optional module breaks only itself.
+"""
 from __future__ import annotations
 
 import argparse
 import importlib
 import sys
 
-# subcommand -> module with `add_arguments(parser)` and `run(args) -> int`
+# subcommand -> (module, one-line help)
 SUBCOMMANDS = {
-    "sim": "mmbev.sim.cli",
-    "export": "mmbev.nuscenes_io.cli_export",
-    "criticality": "mmbev.criticality_cli",
-    "eval": "mmbev.evaluation_cli",
+    "sim": ("mmbev.sim.cli", "run the synthetic world: previews, throughput benchmark"),
+    "export": ("mmbev.nuscenes_io.cli_export", "write a synthetic scene as a nuScenes v1.0 dataset"),
+    "criticality": ("mmbev.criticality_cli", "mandatory / optional fractions of a dataset, with a figure"),
+    "eval": ("mmbev.evaluation_cli", "score detections: nuScenes mAP/NDS and criticality-bucketed recall"),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mmbev", description=__doc__)
-    parser.add_argument("--version", action="store_true", help="print the version and exit")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, module_name in SUBCOMMANDS.items():
-        module = importlib.import_module(module_name)
-        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
-        module.add_arguments(p)
-        p.set_defaults(_module=module)
-    return parser
+def _top_parser() -> argparse.ArgumentParser:
+    lines = "\n".join(f"  {name:<12} {help_}" for name, (_, help_) in SUBCOMMANDS.items())
+    return argparse.ArgumentParser(
+        prog="mmbev", description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+        usage="mmbev [--version] COMMAND [ARGS]", epilog=f"commands:\n{lines}\n\n'mmbev COMMAND --help' for details")
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.version:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        _top_parser().print_help()
+        return 0 if argv else 2
+    if argv[0] == "--version":
         from . import __version__
         print(__version__)
         return 0
-    if not getattr(args, "_module", None):
-        parser.print_help()
+    name = argv[0]
+    if name not in SUBCOMMANDS:
+        _top_parser().print_usage(sys.stderr)
+        print(f"mmbev: unknown command {name!r}; choose from {', '.join(SUBCOMMANDS)}", file=sys.stderr)
         return 2
-    return int(args._module.run(args) or 0)
+    module = importlib.import_module(SUBCOMMANDS[name][0])
+    parser = argparse.ArgumentParser(prog=f"mmbev {name}", description=module.HELP)
+    module.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    return int(module.run(args) or 0)
 
 
 if __name__ == "__main__":
