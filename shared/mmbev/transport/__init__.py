@@ -1,0 +1,10 @@
+"""Zenoh transport of mm-bev.
+
+- topics.py    the topic table (keys, payload types, rates, QoS) — pure
+- messages.py  the wire format (msgpack header + raw arrays) and typed codecs — pure
+- runtime.py   sessions, Node (publishers, subscribers, latest-value queryables, liveliness) — the only zenoh import
+- router.py    the rendezvous router of a one-host (workstation) layout
+- bench.py     one-hop latency benchmark (`python -m mmbev.transport.bench`)
+
+Importing this package does not import zenoh; import `mmbev.transport.runtime` for that.
+"""

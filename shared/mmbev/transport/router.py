@@ -1,0 +1,45 @@
+"""The rendezvous router of the one-host layout: `python -m mmbev.transport.router [--listen tcp/127.0.0.1:PORT]`.
+
+Services are peers (configs/zenoh/workstation.json5) that connect only here; the router's gossip introduces them to
+each other and they then talk peer to peer. The supervisor starts this first; `--config orin` runs the Orin router
+that laptop clients connect to. Runs until SIGTERM/SIGINT, then closes its session.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+
+from .runtime import zenoh_config, _endpoints
+import zenoh
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mmbev.transport.router", description=__doc__)
+    parser.add_argument("--config", default="workstation",
+                        help="zenoh profile or json5 path; for a peer profile the router listens where peers connect")
+    parser.add_argument("--listen", default=None, help="comma-separated endpoints (default: from the profile)")
+    args = parser.parse_args(argv)
+    cfg = zenoh_config(args.config)
+    listen = _endpoints(args.listen)
+    if listen is None:
+        mode = json.loads(cfg.get_json("mode") or '"peer"')
+        # A peer profile names the rendezvous in connect/endpoints: that is where this router must listen.
+        listen = json.loads(cfg.get_json("listen/endpoints" if mode == "router" else "connect/endpoints"))
+    cfg.insert_json5("mode", '"router"')
+    cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    cfg.insert_json5("connect/endpoints", "[]")
+    stop = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.set())
+    with zenoh.open(cfg):
+        print(f"mmbev router listening on {', '.join(listen)}", flush=True)
+        while not stop.wait(0.5):
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

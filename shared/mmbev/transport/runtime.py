@@ -1,0 +1,450 @@
+"""The Zenoh runtime every mm-bev service uses — the ONLY module of the project that imports zenoh.
+
+    with Node("coordinator", robot=cfg.robot) as node:
+        detections = node.subscriber(topics.topic("detections"))
+        plan_out = node.publisher(topics.topic("plan"))        # queryable topic: also answers late joiners
+        while node.ok():
+            det = detections.recv(timeout=0.2)                  # None on timeout; bad messages counted + dropped
+            if det is not None:
+                plan_out.put(make_plan(det, valid=detections.all_checks()))
+
+Threads: zenoh delivers into a RingChannel(1) (latest-only topics) or FifoChannel(depth) (FIFO topics); one reader
+thread per subscriber blocks in the channel's recv() (which releases the GIL), stamps the arrival and hands the raw
+sample to the consumer. Decoding happens in the consumer's recv(), so skipped stale samples cost nothing and no
+Python work ever runs on zenoh's network threads except the microsecond-sized queryable/liveliness callbacks.
+
+Shutdown: SIGTERM/SIGINT set `node.stop_event`; leaving the `with` block undeclares everything and closes the
+session (DESIGN 7: a process with subscribers that exits without session.close() can hang).
+"""
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Callable, Iterable, Optional, Sequence, Union
+
+import zenoh
+
+from . import messages, topics
+from .messages import DecodeError, Encoded
+from .topics import Topic
+
+log = logging.getLogger("mmbev.transport")
+
+ZENOH_CONFIG_DIR = Path(__file__).resolve().parents[3] / "configs" / "zenoh"
+DEFAULT_PROFILE = "workstation"
+ENV_PROFILE = "MMBEV_ZENOH_CONFIG"  # profile name (configs/zenoh/<name>.json5) or a path to a json5 file
+ENV_LISTEN = "MMBEV_ZENOH_LISTEN"  # comma-separated endpoints replacing listen/endpoints
+ENV_CONNECT = "MMBEV_ZENOH_CONNECT"  # comma-separated endpoints replacing connect/endpoints
+
+# DESIGN 7: a busy pure-Python thread delays delivery by the 5 ms default switch interval; 0.5 ms keeps it < 1 ms.
+SWITCH_INTERVAL_S = 0.0005
+
+
+def config_path(profile: Union[str, Path, None] = None) -> Path:
+    profile = profile or os.environ.get(ENV_PROFILE) or DEFAULT_PROFILE
+    path = Path(profile)
+    if path.suffix != ".json5":
+        path = ZENOH_CONFIG_DIR / f"{profile}.json5"
+    if not path.is_file():
+        known = sorted(p.stem for p in ZENOH_CONFIG_DIR.glob("*.json5"))
+        raise FileNotFoundError(f"zenoh config {path} not found; profiles: {known}")
+    return path
+
+
+def _endpoints(value: Union[str, Sequence[str], None]) -> Optional[list]:
+    if value is None:
+        return None
+    items = [e.strip() for e in value.split(",")] if isinstance(value, str) else [str(e).strip() for e in value]
+    items = [e for e in items if e]
+    for e in items:
+        if "/" not in e:
+            raise ValueError(f"zenoh endpoint {e!r} must look like tcp/127.0.0.1:7447")
+    return items
+
+
+def zenoh_config(profile: Union[str, Path, None] = None, *, listen: Union[str, Sequence[str], None] = None,
+                 connect: Union[str, Sequence[str], None] = None, mode: Optional[str] = None,
+                 shared_memory: Optional[bool] = None, overrides: Optional[dict] = None) -> zenoh.Config:
+    """A zenoh Config from configs/zenoh/<profile>.json5, then the environment, then the arguments.
+
+    listen/connect replace the file's endpoint lists (arguments win over MMBEV_ZENOH_LISTEN/_CONNECT);
+    `overrides` maps zenoh config paths ("transport/link/tx/lease") to JSON-able values.
+    """
+    cfg = zenoh.Config.from_file(str(config_path(profile)))
+    listen = _endpoints(listen) if listen is not None else _endpoints(os.environ.get(ENV_LISTEN))
+    connect = _endpoints(connect) if connect is not None else _endpoints(os.environ.get(ENV_CONNECT))
+    if mode is not None:
+        if mode not in ("peer", "router", "client"):
+            raise ValueError(f"zenoh mode must be peer, router or client, got {mode!r}")
+        cfg.insert_json5("mode", json.dumps(mode))
+    if listen is not None:
+        cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect is not None:
+        cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    if shared_memory is not None:
+        cfg.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
+    for key, value in (overrides or {}).items():
+        cfg.insert_json5(key, json.dumps(value))
+    return cfg
+
+
+def open_session(profile: Union[str, Path, None] = None, **kwargs) -> zenoh.Session:
+    """Open a session (use it as a context manager so it is closed). kwargs as in zenoh_config."""
+    return zenoh.open(zenoh_config(profile, **kwargs))
+
+
+_PRIORITY = {name: getattr(zenoh.Priority, name.upper()) for name in topics.PRIORITIES}
+_CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
+
+
+# ------------------------------------------------------------------------------------------------- publish
+
+class TopicPublisher:
+    """Publishes one topic with the table's QoS; a queryable topic also answers `get` with its latest value."""
+
+    def __init__(self, session: zenoh.Session, topic: Topic, robot: str):
+        self.topic = topic
+        self.key = topic.key(robot)
+        self._codec = messages.CODECS[topic.payload]
+        self._latest: Optional[Encoded] = None
+        self._publisher = session.declare_publisher(
+            self.key, congestion_control=_CONGESTION[topic.congestion], priority=_PRIORITY[topic.priority],
+            express=topic.express)
+        # complete=True: this queryable holds the whole key, so a get() need not wait for anyone else.
+        self._queryable = (session.declare_queryable(self.key, self._answer_query, complete=True)
+                           if topic.queryable else None)
+        self.published = 0
+
+    def put(self, obj) -> Encoded:
+        """Encode `obj` with the topic's codec and publish it; returns what was sent."""
+        encoded = self._codec.encode(obj)
+        self.put_encoded(encoded)
+        return encoded
+
+    def put_encoded(self, encoded: Encoded) -> None:
+        self._latest = encoded  # one reference swap: the queryable callback reads it without a lock
+        self._publisher.put(encoded.payload, attachment=encoded.header)
+        self.published += 1
+
+    def _answer_query(self, query: zenoh.Query) -> None:  # runs on a zenoh thread: keep it tiny
+        latest = self._latest
+        if latest is not None:
+            query.reply(self.key, latest.payload, attachment=latest.header)
+
+    def close(self) -> None:
+        if self._queryable is not None:
+            self._queryable.undeclare()
+        self._publisher.undeclare()
+
+
+# ----------------------------------------------------------------------------------------------- subscribe
+
+class TopicSubscriber:
+    """One topic, latest-only or FIFO per the table, with SubMaster-style health.
+
+    - recv(timeout) returns the next decoded message (latest-only: the newest one; older unread ones are skipped
+      and counted in `skipped`) or None on timeout / close. Messages that fail to decode are counted per reason in
+      `decode_errors`, logged once per reason, and dropped.
+    - alive: something arrived within `alive_window_s` (default 5 periods); rate_hz: measured over the last 2 s;
+      freq_ok: measured rate within ±`rate_tolerance` of the table's; valid: the producer's flag on the last
+      message; all_checks(): all three.
+    """
+
+    RATE_WINDOW_S = 2.0
+
+    def __init__(self, session: zenoh.Session, topic: Topic, robot: str, *, queue: Optional[str] = None,
+                 depth: Optional[int] = None, alive_window_s: Optional[float] = None, rate_tolerance: float = 0.35,
+                 condition: Optional[threading.Condition] = None, decoder: Optional[Callable] = None):
+        self.topic = topic
+        self.key = topic.key(robot)
+        self.queue = queue or topic.queue
+        if self.queue not in topics.QUEUES:
+            raise ValueError(f"queue must be one of {topics.QUEUES}, got {self.queue!r}")
+        self.depth = 1 if self.queue == "latest" else int(depth or topic.depth)
+        if self.depth < 1:
+            raise ValueError(f"FIFO depth must be >= 1, got {self.depth}")
+        self.alive_window_s = alive_window_s or (5.0 / topic.rate_hz if topic.rate_hz else float("inf"))
+        self.rate_tolerance = rate_tolerance
+        self._codec = messages.CODECS[topic.payload]
+        # decoder(header, payload) replaces the codec's decode, e.g. a camera consumer decoding JPEG at 1/4 scale.
+        self._decode_fn = decoder or self._codec.decode
+        # A shared condition lets one consumer wait on several subscribers (wait_any).
+        self._cond = condition or threading.Condition()
+        self._pending: collections.deque = collections.deque()
+        self._arrivals: collections.deque = collections.deque(maxlen=int(4 * (topic.rate_hz or 1)) + 8)
+        self._closed = False
+        self.received = 0
+        self.skipped = 0
+        self.decode_errors: collections.Counter = collections.Counter()
+        self.last_header: Optional[dict] = None
+        self.valid = True
+        channel = zenoh.handlers.RingChannel(1) if self.queue == "latest" else zenoh.handlers.FifoChannel(self.depth)
+        self._subscriber = session.declare_subscriber(self.key, channel)
+        self._reader = threading.Thread(target=self._read_loop, name=f"sub:{topic.name}", daemon=True)
+        self._reader.start()
+
+    def _read_loop(self) -> None:
+        handler = self._subscriber.handler
+        while True:
+            try:
+                sample = handler.recv()  # blocks with the GIL released; raises once the subscriber is gone
+            except zenoh.ZError:
+                break
+            now = time.monotonic()
+            with self._cond:
+                if self._closed:
+                    break
+                self._arrivals.append(now)
+                self.received += 1
+                if self.queue == "latest":
+                    self.skipped += len(self._pending)
+                    self._pending.clear()
+                else:
+                    # FIFO: wait for room, so backpressure reaches zenoh's FifoChannel (BLOCK topics rely on it).
+                    while len(self._pending) >= self.depth and not self._closed:
+                        self._cond.wait(0.1)
+                self._pending.append(sample)
+                self._cond.notify_all()
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def _pop(self):
+        if self._pending:
+            sample = self._pending.popleft()
+            self._cond.notify_all()
+            return sample
+        return None
+
+    def poll(self):
+        """The next decoded message if one is waiting, else None (never blocks)."""
+        while True:
+            with self._cond:
+                sample = self._pop()
+            if sample is None:
+                return None
+            decoded = self._decode(sample)
+            if decoded is not None:
+                return decoded
+
+    def recv(self, timeout: Optional[float] = None):
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            with self._cond:
+                while not self._pending and not self._closed:
+                    remaining = None if deadline is None else deadline - time.monotonic()
+                    if remaining is not None and remaining <= 0:
+                        return None
+                    self._cond.wait(remaining if remaining is not None else 0.5)
+                sample = self._pop()
+            if sample is None:
+                return None  # closed
+            decoded = self._decode(sample)
+            if decoded is not None:
+                return decoded
+
+    def _decode(self, sample: zenoh.Sample):
+        attachment = sample.attachment
+        header = attachment.to_bytes() if attachment is not None else b""
+        try:
+            decoded = self._decode_fn(header, sample.payload.to_bytes())
+            self.last_header = messages.decode_header(header)
+        except DecodeError as err:
+            self._count_error(err)
+            return None
+        self.valid = bool(self.last_header["ok"])
+        return decoded
+
+    def _count_error(self, err: DecodeError) -> None:
+        self.decode_errors[err.reason] += 1
+        if self.decode_errors[err.reason] == 1:
+            log.warning("%s: dropped a message (%s): %s — further '%s' errors are only counted",
+                        self.key, err.reason, err.detail, err.reason)
+
+    @property
+    def alive(self) -> bool:
+        with self._cond:
+            last = self._arrivals[-1] if self._arrivals else None
+        return last is not None and time.monotonic() - last <= self.alive_window_s
+
+    @property
+    def rate_hz(self) -> Optional[float]:
+        with self._cond:
+            arrivals = list(self._arrivals)
+        now = time.monotonic()
+        recent = [t for t in arrivals if now - t <= self.RATE_WINDOW_S]
+        if len(recent) < 2 or recent[-1] <= recent[0]:
+            return None
+        return (len(recent) - 1) / (recent[-1] - recent[0])
+
+    @property
+    def freq_ok(self) -> bool:
+        if self.topic.rate_hz is None:
+            return True
+        rate = self.rate_hz
+        return rate is not None and abs(rate - self.topic.rate_hz) <= self.rate_tolerance * self.topic.rate_hz
+
+    def all_checks(self) -> bool:
+        return self.alive and self.freq_ok and self.valid
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._subscriber.undeclare()
+        self._reader.join(timeout=2.0)
+
+
+def wait_any(subscribers: Sequence[TopicSubscriber], timeout: float) -> bool:
+    """Block until one of `subscribers` (created with one shared `condition`) has a message, or timeout."""
+    if not subscribers:
+        raise ValueError("wait_any needs at least one subscriber")
+    cond = subscribers[0]._cond
+    if any(s._cond is not cond for s in subscribers):
+        raise ValueError("wait_any: create the subscribers with the same `condition`")
+    with cond:
+        return cond.wait_for(lambda: any(s._pending or s._closed for s in subscribers), timeout)
+
+
+# ---------------------------------------------------------------------------------------------- liveliness
+
+class AliveWatcher:
+    """The set of services whose liveliness token is up, kept current by a liveliness subscriber."""
+
+    def __init__(self, session: zenoh.Session, robot: str):
+        self.robot = robot
+        self._alive: set = set()
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        # history=True: tokens declared before this subscriber are reported too.
+        self._subscriber = session.liveliness().declare_subscriber(
+            topics.alive_key("*", robot), self._on_change, history=True)
+
+    def _on_change(self, sample: zenoh.Sample) -> None:  # zenoh thread: tiny
+        service = topics.service_of_alive_key(str(sample.key_expr), self.robot)
+        with self._changed:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(service)
+            else:
+                self._alive.discard(service)
+            self._changed.notify_all()
+
+    @property
+    def alive(self) -> frozenset:
+        with self._lock:
+            return frozenset(self._alive)
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        """Wait until predicate(alive_set) holds; e.g. wait_for(lambda s: "sync" not in s, 2.0)."""
+        with self._changed:
+            return self._changed.wait_for(lambda: predicate(frozenset(self._alive)), timeout)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+# ---------------------------------------------------------------------------------------------------- node
+
+class Node:
+    """One service's connection to the mm-bev network: session, liveliness token, signals, its entities."""
+
+    def __init__(self, service: str, *, robot: str = topics.DEFAULT_ROBOT, profile: Union[str, Path, None] = None,
+                 listen=None, connect=None, overrides: Optional[dict] = None, shared_memory: Optional[bool] = None,
+                 handle_signals: bool = True):
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        self.service = service
+        self.robot = robot
+        self.stop_event = threading.Event()
+        self._entities: list = []
+        self._previous_handlers: dict = {}
+        alive_key = topics.alive_key(service, robot)  # validates both names before anything opens
+        self.session = open_session(profile, listen=listen, connect=connect, overrides=overrides,
+                                    shared_memory=shared_memory)
+        self._token = self.session.liveliness().declare_token(alive_key)
+        if handle_signals and threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                self._previous_handlers[signum] = signal.signal(signum, self._on_signal)
+
+    def _on_signal(self, signum, _frame) -> None:
+        if self.stop_event.is_set():  # second signal: the loop did not stop in time
+            raise KeyboardInterrupt
+        log.info("%s: %s received, stopping", self.service, signal.Signals(signum).name)
+        self.stop_event.set()
+
+    def ok(self) -> bool:
+        return not self.stop_event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        """Sleep up to `timeout` s; True when a stop was requested."""
+        return self.stop_event.wait(timeout)
+
+    def publisher(self, topic: Topic) -> TopicPublisher:
+        return self._keep(TopicPublisher(self.session, topic, self.robot))
+
+    def subscriber(self, topic: Topic, **kwargs) -> TopicSubscriber:
+        """kwargs: queue/depth (override the table, e.g. a FIFO for a recorder), alive_window_s,
+        rate_tolerance, condition (shared with other subscribers for wait_any)."""
+        return self._keep(TopicSubscriber(self.session, topic, self.robot, **kwargs))
+
+    def get_latest(self, topic: Topic, timeout: float = 1.0):
+        """Fetch a queryable topic's latest value (late joiners); None when nobody answers within timeout."""
+        if not topic.queryable:
+            raise ValueError(f"topic {topic.name!r} is not queryable")
+        codec = messages.CODECS[topic.payload]
+        best, best_stamp = None, None
+        for reply in self.session.get(topic.key(self.robot), timeout=timeout):
+            sample = reply.ok
+            if sample is None:
+                continue
+            header = sample.attachment.to_bytes() if sample.attachment is not None else b""
+            try:
+                decoded = codec.decode(header, sample.payload.to_bytes())
+                stamp = messages.decode_header(header)["p"]
+            except DecodeError as err:
+                log.warning("%s: latest-value reply dropped (%s): %s", topic.key(self.robot), err.reason, err.detail)
+                continue
+            if best_stamp is None or stamp > best_stamp:
+                best, best_stamp = decoded, stamp
+        return best
+
+    def alive_services(self, timeout: float = 1.0) -> set:
+        """Services whose liveliness token answers a query now (one-shot; use watch_alive() to follow)."""
+        alive = set()
+        for reply in self.session.liveliness().get(topics.alive_key("*", self.robot), timeout=timeout):
+            if reply.ok is not None:
+                alive.add(topics.service_of_alive_key(str(reply.ok.key_expr), self.robot))
+        return alive
+
+    def watch_alive(self) -> AliveWatcher:
+        return self._keep(AliveWatcher(self.session, self.robot))
+
+    def _keep(self, entity):
+        self._entities.append(entity)
+        return entity
+
+    def close(self) -> None:
+        for entity in reversed(self._entities):
+            try:
+                entity.close()
+            except zenoh.ZError as err:  # already gone with a closed session: nothing left to release
+                log.debug("closing %r: %s", entity, err)
+        self._entities.clear()
+        if not self.session.is_closed():
+            self._token.undeclare()
+            self.session.close()
+        for signum, handler in self._previous_handlers.items():
+            signal.signal(signum, handler)
+        self._previous_handlers.clear()
+
+    def __enter__(self) -> "Node":
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.close()

@@ -1,0 +1,152 @@
+"""The topic table: every key expression mm-bev uses, with its payload type, rate and quality of service.
+
+Every service takes its keys from here (`key(topic, robot)`); nothing spells a key expression by hand. Keys live
+under ``mmbev/<robot>/`` so several vehicles share one Zenoh network. The table is data, checked by
+tests/unit/test_topics.py (unique keys, sane rates, a codec for every payload type).
+
+QoS vocabulary (kept as plain strings so this module imports no zenoh; runtime.py maps them):
+- queue "latest": the subscriber keeps a ring of one (newest wins, never blocks the network thread) — sensor
+  streams and everything the freshest-wins scheduler consumes. queue "fifo": a bounded FIFO of `depth` — commands,
+  config updates and anything where every message counts.
+- congestion "drop" for streams (a full link drops instead of stalling the producer), "block" for commands/config.
+- priority: zenoh priority names; the mandatory detections get "real_time", the top one.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+from ..sensors import CAMERAS, LIDAR
+
+ROOT = "mmbev"
+DEFAULT_ROBOT = "ego"
+
+# Every process of the system, in start order (the liveliness tokens and status topics are per service).
+SERVICES: tuple[str, ...] = (
+    "ingest", "sync", "camera_encoder", "lidar_encoder", "fusion_head", "coordinator", "control",
+)
+
+QUEUES = ("latest", "fifo")
+CONGESTION = ("drop", "block")
+PRIORITIES = ("real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low", "background")
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str  # key suffix after mmbev/<robot>/, e.g. "sensor/camera/CAM_FRONT"
+    payload: str  # payload type: a key of messages.CODECS
+    rate_hz: Optional[float]  # expected publish rate; None for event-driven topics (config updates)
+    queryable: bool = False  # the publisher also answers `get` with the latest value (late joiners)
+    queue: str = "latest"  # "latest" (ring of one) | "fifo"
+    depth: int = 1  # FIFO depth; 1 for "latest"
+    congestion: str = "drop"  # "drop" | "block"
+    priority: str = "data"
+    express: bool = False  # skip batching: small, latency-critical messages
+    group: str = ""  # family prefix for wildcard subscriptions ("sensor/camera"); "" when alone
+
+    def key(self, robot: str = DEFAULT_ROBOT) -> str:
+        return f"{ROOT}/{_check_robot(robot)}/{self.name}"
+
+
+def _check_robot(robot: str) -> str:
+    if not robot or any(ch in robot for ch in "/*$?#") or robot != robot.strip():
+        raise ValueError(f"robot id {robot!r} must be a non-empty key chunk without '/', '*', '$', '?', '#'")
+    return robot
+
+
+def _build_table() -> dict[str, Topic]:
+    topics: list[Topic] = []
+    for cam in CAMERAS:
+        topics.append(Topic(f"sensor/camera/{cam}", "camera_frame", 12.0, group="sensor/camera"))
+    topics.append(Topic(f"sensor/lidar/{LIDAR}", "lidar_sweep", 20.0, group="sensor/lidar"))
+    topics += [
+        Topic("sensor/ego", "ego_state", 50.0, priority="data_high", express=True),
+        Topic("truth", "ground_truth", 20.0, priority="data_low"),
+        Topic("bundle", "bundle", 20.0),
+        Topic("feature/camera", "camera_features", 20.0, group="feature"),
+        Topic("feature/lidar", "lidar_features", 20.0, group="feature"),
+        Topic("detections", "detections", 20.0, queryable=True, priority="data_high"),
+        # The mandatory set leaves first and must never wait behind optional work.
+        Topic("detections/mandatory", "detections", 20.0, queryable=True, priority="real_time", express=True),
+        Topic("plan", "plan", 20.0, queryable=True, priority="interactive_high", express=True),
+        Topic("criticality", "criticality", 20.0, queryable=True, priority="interactive_high", express=True),
+        Topic("config", "config", 0.2, queryable=True, queue="fifo", depth=8, congestion="block",
+              priority="interactive_low"),
+        Topic("config/update", "config_update", None, queue="fifo", depth=16, congestion="block",
+              priority="interactive_low"),
+        Topic("calibration", "calibration", 0.2, queryable=True, queue="fifo", depth=4, congestion="block",
+              priority="interactive_low"),
+    ]
+    for service in SERVICES:
+        topics.append(Topic(f"status/{service}", "status", 1.0, queryable=True, priority="background",
+                            group="status"))
+    table = {}
+    for t in topics:
+        if t.name in table:
+            raise ValueError(f"duplicate topic {t.name!r} in the topic table")
+        table[t.name] = t
+    return table
+
+
+TOPICS: dict[str, Topic] = _build_table()
+
+
+def topic(name: str) -> Topic:
+    """The table entry for `name` ("sensor/ego", "detections/mandatory", ...)."""
+    try:
+        return TOPICS[name]
+    except KeyError:
+        raise KeyError(f"unknown topic {name!r}; the table has: {', '.join(TOPICS)}") from None
+
+
+def camera_topic(channel: str) -> Topic:
+    return topic(f"sensor/camera/{channel}")
+
+
+def lidar_topic(channel: str = LIDAR) -> Topic:
+    return topic(f"sensor/lidar/{channel}")
+
+
+def status_topic(service: str) -> Topic:
+    return topic(f"status/{service}")
+
+
+def key(name_or_topic, robot: str = DEFAULT_ROBOT) -> str:
+    t = name_or_topic if isinstance(name_or_topic, Topic) else topic(name_or_topic)
+    return t.key(robot)
+
+
+def group_topics(group: str) -> tuple[Topic, ...]:
+    members = tuple(t for t in TOPICS.values() if t.group == group)
+    if not members:
+        raise KeyError(f"unknown topic group {group!r}")
+    return members
+
+
+def group_key(group: str, robot: str = DEFAULT_ROBOT) -> str:
+    """Wildcard key for a whole family, e.g. every camera: mmbev/ego/sensor/camera/*."""
+    group_topics(group)
+    return f"{ROOT}/{_check_robot(robot)}/{group}/*"
+
+
+def topic_of_key(key_expr: str, robot: str = DEFAULT_ROBOT) -> Topic:
+    """Map a received concrete key back to its table entry (for wildcard subscribers)."""
+    prefix = f"{ROOT}/{_check_robot(robot)}/"
+    if not str(key_expr).startswith(prefix):
+        raise KeyError(f"key {key_expr!r} is not under {prefix!r}")
+    return topic(str(key_expr)[len(prefix):])
+
+
+def alive_key(service: str, robot: str = DEFAULT_ROBOT) -> str:
+    """Liveliness token key of one service; `alive_key("*")` matches all of them."""
+    if service != "*" and service not in SERVICES:
+        raise ValueError(f"unknown service {service!r}; services are {', '.join(SERVICES)}")
+    return f"{ROOT}/{_check_robot(robot)}/alive/{service}"
+
+
+def service_of_alive_key(key_expr: str, robot: str = DEFAULT_ROBOT) -> str:
+    prefix = f"{ROOT}/{_check_robot(robot)}/alive/"
+    key_expr = str(key_expr)
+    if not key_expr.startswith(prefix):
+        raise KeyError(f"key {key_expr!r} is not a liveliness key under {prefix!r}")
+    return key_expr[len(prefix):]

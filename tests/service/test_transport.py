@@ -1,0 +1,202 @@
+"""Real processes on loopback with the workstation layout: a rendezvous router plus peer services.
+
+Each test starts `python -m mmbev.transport.router` on a free port and worker processes (the script below) that
+are peers connecting to it (MMBEV_ZENOH_CONNECT), so parallel runs never share ports. Every wait is bounded.
+"""
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from mmbev.sensors import Box3D
+from mmbev.transport import topics
+from mmbev.transport.messages import Detections
+from mmbev.transport.runtime import Node
+
+REPO = Path(__file__).resolve().parents[2]
+
+WORKER = textwrap.dedent('''
+    import sys, time, numpy as np
+    from mmbev.sensors import Box3D
+    from mmbev.transport import topics
+    from mmbev.transport.messages import Detections
+    from mmbev.transport.runtime import Node
+
+    role, service, count, period = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+    with Node(service) as node:
+        if role == "publish":        # publish `count` numbered detections at `period`, then idle until SIGTERM
+            out = node.publisher(topics.topic("detections"))
+            print("ready", flush=True)
+            for seq in range(count):
+                box = Box3D("car", np.array([seq, 0.0, 0.0]), np.array([1.8, 4.5, 1.6]), 0.0, np.zeros(2))
+                out.put(Detections(stamp_ns=seq, boxes=[box], meta={"seq": seq}))
+                if node.wait(period):
+                    break
+            print("published", count, flush=True)
+            while node.ok():
+                node.wait(0.1)
+        elif role == "receive":      # print the seq of every detections message until SIGTERM
+            sub = node.subscriber(topics.topic("detections"))
+            print("ready", flush=True)
+            while node.ok():
+                det = sub.recv(timeout=0.1)
+                if det is not None:
+                    print("got", det.meta["seq"], flush=True)
+        elif role == "idle":         # only the liveliness token
+            print("ready", flush=True)
+            while node.ok():
+                node.wait(0.1)
+    print("closed", flush=True)
+''')
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Proc:
+    """A subprocess whose stdout lines are collected by a thread, so waits can time out."""
+
+    def __init__(self, args, env):
+        self.popen = subprocess.Popen([sys.executable, *args], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True)
+        self.lines: queue.Queue = queue.Queue()
+        self.seen: list = []
+        threading.Thread(target=self._pump, daemon=True).start()
+
+    def _pump(self):
+        for line in self.popen.stdout:
+            self.lines.put(line.rstrip("\n"))
+
+    def wait_line(self, prefix: str, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                line = self.lines.get(timeout=max(0.01, deadline - time.monotonic()))
+            except queue.Empty:
+                break
+            self.seen.append(line)
+            if line.startswith(prefix):
+                return line
+        raise AssertionError(f"no line starting {prefix!r} within {timeout} s; output so far: {self.seen[-20:]}")
+
+    def drain(self) -> list:
+        while True:
+            try:
+                self.seen.append(self.lines.get_nowait())
+            except queue.Empty:
+                return self.seen
+
+    def stop(self, timeout: float = 5.0) -> int:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+        try:
+            return self.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            self.popen.wait(timeout=5)
+            raise AssertionError(f"process {self.popen.args} ignored SIGTERM for {timeout} s")
+
+
+@pytest.fixture
+def network(tmp_path, monkeypatch):
+    """A router on a free port; yields a function that starts worker processes attached to it."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = dict(os.environ, MMBEV_ZENOH_CONNECT=endpoint, PYTHONUNBUFFERED="1")
+    monkeypatch.setenv("MMBEV_ZENOH_CONNECT", endpoint)  # for Nodes opened inside the test process
+    worker = tmp_path / "worker.py"
+    worker.write_text(WORKER)
+    procs = []
+    router = Proc(["-m", "mmbev.transport.router", "--listen", endpoint], env)
+    procs.append(router)
+    router.wait_line("mmbev router listening", 15)
+
+    def start(role, service, count=0, period=0.0):
+        p = Proc([str(worker), role, service, str(count), str(period)], env)
+        procs.append(p)
+        p.wait_line("ready", 20)
+        return p
+    yield start
+    for p in reversed(procs):
+        if p.popen.poll() is None:
+            p.popen.kill()
+            p.popen.wait(timeout=5)
+
+
+def test_pub_sub_between_processes(network):
+    receiver = network("receive", "fusion_head")
+    network("publish", "coordinator", count=60, period=0.02)
+    seqs = [int(receiver.wait_line("got", 10).split()[1])]
+    while len(seqs) < 10:
+        seqs.append(int(receiver.wait_line("got", 5).split()[1]))
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    assert receiver.stop() == 0
+
+
+def test_late_joiner_gets_latest_value(network):
+    publisher = network("publish", "coordinator", count=3, period=0.01)
+    publisher.wait_line("published", 10)
+    # This test process joins after the last put and asks for the latest value.
+    with Node("control", handle_signals=False) as node:
+        latest = None
+        deadline = time.monotonic() + 10
+        while latest is None and time.monotonic() < deadline:  # discovery through the router takes a moment
+            latest = node.get_latest(topics.topic("detections"), timeout=0.5)
+        assert latest is not None, "no latest-value reply within 10 s"
+        assert latest.meta["seq"] == 2 and latest.boxes[0].class_name == "car"
+    assert publisher.stop() == 0
+
+
+def test_liveliness_shows_killed_process_vanish(network):
+    victim = network("idle", "sync")
+    network("idle", "ingest")
+    with Node("control", handle_signals=False) as node:
+        watcher = node.watch_alive()
+        assert watcher.wait_for(lambda alive: {"sync", "ingest", "control"} <= alive, 10), watcher.alive
+        assert {"sync", "ingest"} <= node.alive_services(timeout=1.0)
+        victim.popen.kill()  # SIGKILL: no chance to undeclare, the transport closing must reveal it
+        victim.popen.wait(timeout=5)
+        assert watcher.wait_for(lambda alive: "sync" not in alive, 5), watcher.alive
+        assert "ingest" in watcher.alive
+
+
+def test_ring_channel_slow_consumer_sees_newest(network):
+    with Node("fusion_head", handle_signals=False) as node:
+        sub = node.subscriber(topics.topic("detections"))  # table: latest-only, ring of one
+        assert sub.queue == "latest"
+        publisher = network("publish", "coordinator", count=40, period=0.01)
+        first = sub.recv(timeout=10)
+        assert first is not None
+        publisher.wait_line("published", 10)  # everything is sent while this consumer sleeps on it
+        time.sleep(0.3)
+        newest = sub.recv(timeout=2)
+        assert newest is not None and newest.meta["seq"] == 39
+        assert newest.meta["seq"] - first.meta["seq"] > 1  # the ones in between were skipped, not queued
+        assert sub.poll() is None  # nothing old is waiting behind it
+        assert sub.received < 40 or sub.skipped > 0
+        assert publisher.stop() == 0
+
+
+def test_sigterm_exits_cleanly_and_fast(network):
+    receiver = network("receive", "lidar_encoder")
+    publisher = network("publish", "coordinator", count=1000, period=0.01)
+    receiver.wait_line("got", 10)
+    for proc in (receiver, publisher):
+        t0 = time.monotonic()
+        assert proc.stop(timeout=5) == 0
+        elapsed = time.monotonic() - t0
+        assert "closed" in proc.drain(), proc.seen[-5:]
+        assert elapsed < 5
