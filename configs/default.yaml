@@ -25,4 +25,17 @@ sim:
   image_width: 1600
   image_height: 900
   cache_dir: .cache/mmbev
+pipeline:
+  mode: async
+  sweeps: 5
+  slop_s: 0.09
+  camera_deadline_s: 0.25
+  image_encoding: jpeg
+  image_reduce: 4
+  bev_range_m: 50.0
+  bev_cell_m: 0.5
+  sync_backlog: 20000
+transport:
+  zenoh_profile: workstation
+  router_port: 7447
 

@@ -15,6 +15,9 @@ SUBCOMMANDS = {
     "export": ("mmbev.nuscenes_io.cli_export", "write a synthetic scene as a nuScenes v1.0 dataset"),
     "criticality": ("mmbev.criticality_cli", "mandatory / optional fractions of a dataset, with a figure"),
     "eval": ("mmbev.evaluation_cli", "score detections: nuScenes mAP/NDS and criticality-bucketed recall"),
+    "up": ("mmbev.up_cli", "start the whole mesh locally, supervised; results and frame records out"),
+    "service": ("mmbev.service_cli", "run one service process"),
+    "status": ("mmbev.status_cli", "list the services alive on the Zenoh network and their counters"),
 }
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Mapping, Optional, Union
+from typing import Any, Literal, Mapping, Optional, Union
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -62,11 +62,33 @@ class SimConfig(_Section):
     cache_dir: str = Field(".cache/mmbev", description="Where the live source keeps rendered exports")
 
 
+class PipelineConfig(_Section):
+    """How frames flow through the mesh (DESIGN sections 1.4 and 2)."""
+    mode: Literal["sync", "async"] = Field(
+        "async", description="sync: FIFO lockstep baseline, nothing skipped; async: freshest-wins single slots")
+    sweeps: int = Field(5, ge=1, le=20, description="LiDAR sweeps per frame (current + compensated past ones)")
+    slop_s: float = Field(0.09, gt=0, le=1.0, description="Camera-to-LiDAR stamp window for a bundle (s)")
+    camera_deadline_s: float = Field(
+        0.25, gt=0, le=30, description="How long fusion waits for a frame's camera features before LiDAR-only (s)")
+    image_encoding: Literal["jpeg", "raw"] = Field("jpeg", description="How camera images travel over Zenoh")
+    image_reduce: Literal[1, 2, 4, 8] = Field(4, description="Camera encoder input scale: 1/N of 1600x900")
+    bev_range_m: float = Field(50.0, gt=5, le=150, description="Half-width of the square BEV window (m)")
+    bev_cell_m: float = Field(0.5, ge=0.1, le=2.0, description="BEV feature cell size (m)")
+    sync_backlog: int = Field(20000, ge=10, le=100000, description="Sync mode: FIFO depth of queued sensor messages")
+
+
+class TransportConfig(_Section):
+    zenoh_profile: str = Field("workstation", description="configs/zenoh/<name>.json5 or a path")
+    router_port: int = Field(7447, ge=1, le=65535, description="Local rendezvous router port (one-host layout)")
+
+
 class Config(_Section):
     robot: str = Field("ego", pattern=r"^[A-Za-z0-9_\-]+$", description="Robot id in key expressions mmbev/<robot>/...")
     criticality: CriticalityConfig = CriticalityConfig()
     eval: EvalConfig = EvalConfig()
     sim: SimConfig = SimConfig()
+    pipeline: PipelineConfig = PipelineConfig()
+    transport: TransportConfig = TransportConfig()
 
 
 class ConfigError(ValueError):
@@ -77,14 +99,19 @@ def _coerce(text: str) -> Any:
     return yaml.safe_load(text) if text.strip() else text
 
 
+# Top-level scalar keys settable as MMBEV_<KEY>; any other MMBEV_ name without "__" belongs to a tool
+# (MMBEV_ZENOH_CONNECT, MMBEV_PROFILE, MMBEV_LOG_LEVEL) and is not config.
+_TOP_LEVEL_ENV = {"robot"}
+
+
 def env_overrides(environ: Mapping[str, str]) -> dict:
-    """MMBEV_<SECTION>__<KEY>=value -> nested dict (values parsed as YAML scalars)."""
+    """MMBEV_<SECTION>__<KEY>=value (and MMBEV_ROBOT) -> nested dict (values parsed as YAML scalars)."""
     out: dict = {}
     for name, value in environ.items():
         if not name.startswith(ENV_PREFIX):
             continue
         path = [p.lower() for p in name[len(ENV_PREFIX):].split("__") if p]
-        if not path:
+        if not path or (len(path) == 1 and path[0] not in _TOP_LEVEL_ENV):
             continue
         node = out
         for p in path[:-1]:
@@ -103,16 +130,33 @@ def deep_merge(base: dict, patch: Mapping) -> dict:
     return merged
 
 
-def load_config(path: Union[str, Path, None] = None, environ: Optional[Mapping[str, str]] = None,
-                overrides: Optional[Mapping] = None) -> Config:
-    """Load YAML (default configs/default.yaml), apply env overrides, validate. Raises ConfigError."""
-    p = Path(path) if path else DEFAULT_CONFIG
+PROFILE_DIR = CONFIG_DIR / "profiles"
+
+
+def _read_yaml(p: Path) -> dict:
     try:
         data = yaml.safe_load(p.read_text()) or {}
     except (OSError, yaml.YAMLError) as e:
         raise ConfigError(f"cannot read config {p}: {e}") from e
     if not isinstance(data, dict):
         raise ConfigError(f"config {p} must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def list_profiles() -> list:
+    return sorted(p.stem for p in PROFILE_DIR.glob("*.yaml"))
+
+
+def load_config(path: Union[str, Path, None] = None, environ: Optional[Mapping[str, str]] = None,
+                overrides: Optional[Mapping] = None, profile: Optional[str] = None) -> Config:
+    """Load YAML (default configs/default.yaml), then the named profile (configs/profiles/NAME.yaml, a partial
+    config merged on top), then env overrides, then `overrides`; validate. Raises ConfigError."""
+    data = _read_yaml(Path(path) if path else DEFAULT_CONFIG)
+    if profile:
+        pf = PROFILE_DIR / f"{profile}.yaml"
+        if not pf.is_file():
+            raise ConfigError(f"unknown profile {profile!r}; profiles: {', '.join(list_profiles()) or 'none'}")
+        data = deep_merge(data, _read_yaml(pf))
     data = deep_merge(data, env_overrides(os.environ if environ is None else environ))
     if overrides:
         data = deep_merge(data, overrides)

@@ -56,20 +56,7 @@ class Rig:
 
 
 def load_rig(path: Union[str, Path, None] = None) -> Rig:
-    data = yaml.safe_load(Path(path or DEFAULT_RIG).read_text())
-    sensors = {}
-    for channel, s in data["sensors"].items():
-        k = s.get("camera_intrinsic")
-        sensors[channel] = SensorCalib(
-            channel=channel,
-            modality=s["modality"],
-            translation=tuple(float(v) for v in s["translation"]),
-            rotation=tuple(float(v) for v in s["rotation"]),
-            intrinsic=np.asarray(k, dtype=float) if k else None,
-            width=int(s.get("width", 0)),
-            height=int(s.get("height", 0)),
-        )
-    return Rig(sensors=sensors, vehicle=data.get("vehicle", "n015"))
+    return rig_from_dict(yaml.safe_load(Path(path or DEFAULT_RIG).read_text()))
 
 
 @dataclass
@@ -145,3 +132,32 @@ class GroundTruth:
 
 
 SensorMessage = Union[LidarSweep, CameraFrame, EgoState, GroundTruth]
+
+
+def rig_to_dict(rig: Rig) -> dict:
+    """Plain-data form of a rig (msgpack / JSON / YAML), the inverse of rig_from_dict."""
+    sensors = {}
+    for ch, s in rig.sensors.items():
+        d = {"modality": s.modality, "translation": list(s.translation), "rotation": list(s.rotation)}
+        if s.intrinsic is not None:
+            d.update(camera_intrinsic=np.asarray(s.intrinsic).tolist(), width=s.width, height=s.height)
+        sensors[ch] = d
+    return {"vehicle": rig.vehicle, "sensors": sensors}
+
+
+def rig_from_dict(data: dict) -> Rig:
+    try:
+        sensors = {}
+        for channel, s in data["sensors"].items():
+            k = s.get("camera_intrinsic")
+            sensors[channel] = SensorCalib(
+                channel=channel, modality=s["modality"],
+                translation=tuple(float(v) for v in s["translation"]),
+                rotation=tuple(float(v) for v in s["rotation"]),
+                intrinsic=np.asarray(k, dtype=float) if k else None,
+                width=int(s.get("width", 0)), height=int(s.get("height", 0)))
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise ValueError(f"malformed rig description: {e!r}") from e
+    if LIDAR not in sensors:
+        raise ValueError(f"rig has no {LIDAR}")
+    return Rig(sensors=sensors, vehicle=str(data.get("vehicle", "")))

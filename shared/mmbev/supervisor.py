@@ -58,7 +58,10 @@ class Supervisor:
                 continue
             code = c.proc.returncode
             c.exit_codes.append(code)
-            if c.restart and c.restarts < c.max_restarts:
+            if code == 0:
+                log.info("%s finished (exit 0)", c.name)  # a clean exit is the process's own decision
+                c.proc = None
+            elif c.restart and c.restarts < c.max_restarts:
                 log.warning("%s exited with %s; restarting (%d/%d)", c.name, code, c.restarts + 1, c.max_restarts)
                 c.restarts += 1
                 time.sleep(self.backoff_s)

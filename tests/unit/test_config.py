@@ -50,3 +50,15 @@ def test_unreadable_config_is_a_clear_error(tmp_path):
         load_config(bad, environ={})
     with pytest.raises(ConfigError, match="cannot read config"):
         load_config(tmp_path / "missing.yaml", environ={})
+
+
+def test_tool_variables_are_not_config():
+    cfg = load_config(environ={"MMBEV_ZENOH_CONNECT": "tcp/127.0.0.1:1", "MMBEV_PROFILE": "dense"})
+    assert cfg.robot == "ego"
+
+
+def test_profile_merges_over_default():
+    cfg = load_config(environ={}, profile="dense")
+    assert cfg.pipeline.mode == "sync" and cfg.pipeline.sweeps == 10
+    with pytest.raises(ConfigError, match="unknown profile"):
+        load_config(environ={}, profile="nope")

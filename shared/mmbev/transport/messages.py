@@ -465,6 +465,16 @@ def decode_detections(header, payload) -> Detections:
     return Detections(stamp_ns=msg.stamp_ns, boxes=boxes, frame_id=msg.frame_id, meta=meta, valid=msg.valid)
 
 
+def boxes_to_arrays(boxes: list) -> tuple[dict, dict]:
+    """Box3D list -> (arrays, string metadata) for a message that carries boxes beside other arrays."""
+    return _boxes_to_arrays(boxes)
+
+
+def boxes_from_message(msg: Message) -> list:
+    """The Box3D list of a message built with boxes_to_arrays; DecodeError when the columns disagree."""
+    return _boxes_from_message(msg)
+
+
 # ------------------------------------------------------------------------------------------------ codecs
 
 @dataclass(frozen=True)

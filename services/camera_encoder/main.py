@@ -1,0 +1,74 @@
+"""camera_encoder: camera BEV features of each bundle — the planned cameras' images decoded at 1/N scale and
+lifted onto the ground plane by inverse perspective mapping (the classical camera branch until the learned view
+transform exists). A camera image that does not decode is counted and left out; the frame goes on."""
+from __future__ import annotations
+
+import logging
+import time
+
+import cv2
+import numpy as np
+
+from mmbev import servicekit
+from mmbev.camera_bev import BevGrid, IpmEncoder
+from mmbev.sensors import rig_from_dict
+from mmbev.transport import messages, topics
+from mmbev.transport.runtime import Node
+
+log = logging.getLogger("mmbev.camera_encoder")
+_READ = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+         8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def add_arguments(p) -> None:
+    servicekit.add_service_arguments(p)
+
+
+def bundle_images(msg, reduce: int, counter) -> dict:
+    images = {}
+    for name, arr in msg.arrays.items():
+        kind, _, ch = name.partition("/")
+        if kind == "jpeg":
+            img = cv2.imdecode(arr, _READ[reduce]) if arr.size else None
+            if img is None:
+                counter.count("bad_image", f"{ch} JPEG of frame {msg.meta.get('frame')} does not decode")
+                continue
+            images[ch] = img
+        elif kind == "image":
+            if arr.ndim != 3 or arr.shape[2] != 3:
+                counter.count("bad_image", f"{ch} raw image has shape {arr.shape}")
+                continue
+            images[ch] = arr[::reduce, ::reduce]
+    return images
+
+
+def main(args) -> int:
+    from services.lidar_encoder.main import bundle_decoder
+    cfg = servicekit.service_config(args)
+    pc = cfg.pipeline
+    counter = servicekit.FrameCounter("camera_encoder")
+    with Node("camera_encoder", robot=cfg.robot) as node:
+        status = servicekit.StatusReporter(node, "camera_encoder")
+        calib = None
+        while node.ok() and calib is None:
+            calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
+        if calib is None:
+            return 0
+        rig = rig_from_dict(calib.meta["rig"])
+        encoder = IpmEncoder(rig, BevGrid(pc.bev_cell_m, pc.bev_range_m), scale=1.0 / pc.image_reduce)
+        queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
+        bundles = node.subscriber(topics.topic("bundle"), decoder=bundle_decoder, **queue)
+        out = node.publisher(topics.topic("feature/camera"))
+        while node.ok():
+            status.maybe_publish(counter.counts, [bundles])
+            b = bundles.recv(timeout=0.5)
+            if b is None:
+                continue
+            t0 = time.perf_counter()
+            images = {ch: img for ch, img in bundle_images(b, pc.image_reduce, counter).items() if ch in rig.sensors}
+            feat = encoder.encode(images).astype(np.float16)
+            meta = servicekit.frame_meta(b.meta, stage_s={"camera_encoder": time.perf_counter() - t0},
+                                         cameras_used=sorted(images))
+            out.put(messages.Message("camera_features", b.stamp_ns, "ego", {"bev": feat}, meta))
+            counter.count("frames")
+    return 0

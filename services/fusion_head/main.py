@@ -1,0 +1,111 @@
+"""fusion_head: joins a frame's LiDAR and camera features and decodes its boxes. When the camera features are
+late past the deadline or absent, it decodes LiDAR-only and marks the frame so. Boxes leave in the global frame
+with tracked velocities and the frame's latency record (per stage and end to end)."""
+from __future__ import annotations
+
+import logging
+import time
+from collections import OrderedDict
+from dataclasses import replace
+
+import numpy as np
+
+from mmbev import servicekit
+from mmbev.camera_bev import BevGrid, IpmEncoder
+from mmbev.geometry import make_transform, quat_to_yaw, wrap_angle
+from mmbev.sensors import rig_from_dict
+from mmbev.tracking import Tracker
+from mmbev.transport import messages, topics
+from mmbev.transport.messages import Detections
+from mmbev.transport.runtime import Node
+
+log = logging.getLogger("mmbev.fusion_head")
+CAMERA_WEIGHT = 0.3  # share of the score that camera evidence (BEV gradient energy in the footprint) may move
+
+
+def add_arguments(p) -> None:
+    servicekit.add_service_arguments(p)
+
+
+def fuse_scores(lidar_scores: np.ndarray, camera_support: np.ndarray) -> np.ndarray:
+    """Camera evidence re-weights LiDAR proposals where a camera covers them; uncovered boxes keep their score."""
+    support = np.clip(np.nan_to_num(camera_support, nan=-1.0) * 4.0, -1.0, 1.0)
+    covered = support >= 0
+    out = lidar_scores.copy()
+    out[covered] = (1 - CAMERA_WEIGHT) * lidar_scores[covered] + CAMERA_WEIGHT * support[covered]
+    return out
+
+
+def to_global(boxes: list, t, q) -> list:
+    pose = make_transform(t, q)
+    yaw0 = quat_to_yaw(q)
+    return [replace(b, center=pose[:3, :3] @ np.asarray(b.center) + pose[:3, 3],
+                    yaw=float(wrap_angle(b.yaw + yaw0))) for b in boxes]
+
+
+def main(args) -> int:
+    cfg = servicekit.service_config(args)
+    pc = cfg.pipeline
+    counter = servicekit.FrameCounter("fusion_head")
+    with Node("fusion_head", robot=cfg.robot) as node:
+        status = servicekit.StatusReporter(node, "fusion_head")
+        calib = None
+        while node.ok() and calib is None:
+            calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
+        if calib is None:
+            return 0
+        support_grid = IpmEncoder(rig_from_dict(calib.meta["rig"]), BevGrid(pc.bev_cell_m, pc.bev_range_m))
+        queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
+        lidar_sub = node.subscriber(topics.topic("feature/lidar"), **queue)
+        cam_sub = node.subscriber(topics.topic("feature/camera"), queue="fifo", depth=16)
+        out = node.publisher(topics.topic("detections"))
+        camera_store: OrderedDict = OrderedDict()
+        tracker = Tracker()
+        while node.ok():
+            status.maybe_publish(counter.counts, [lidar_sub, cam_sub])
+            lf = lidar_sub.recv(timeout=0.5)
+            if lf is None:
+                continue
+            frame = lf.meta.get("frame")
+            t_wait = time.perf_counter()
+            deadline = t_wait + pc.camera_deadline_s
+            # Wait for this frame's camera features until the deadline -- but not once the camera encoder has
+            # answered a newer frame: freshest-wins skipped this one there, and it will never come.
+            while frame not in camera_store and not (camera_store and max(camera_store) > frame):
+                cf = cam_sub.recv(timeout=max(0.0, deadline - time.perf_counter())) if time.perf_counter() < deadline \
+                    else cam_sub.poll()
+                if cf is None:
+                    break
+                camera_store[cf.meta.get("frame", -1)] = cf
+                while len(camera_store) > 32:
+                    camera_store.popitem(last=False)
+            camera_wait = time.perf_counter() - t_wait
+            t0 = time.perf_counter()
+            try:
+                boxes = messages.boxes_from_message(lf)
+            except messages.DecodeError as err:
+                counter.count("bad_lidar_features", str(err))
+                continue
+            cf = camera_store.pop(frame, None)
+            for old_frame in [f for f in camera_store if f < frame]:
+                del camera_store[old_frame]
+            lidar_only = cf is None
+            scores = np.array([b.score for b in boxes], dtype=np.float32)
+            stage = {"camera_wait": camera_wait}
+            if cf is not None and boxes:
+                feat = cf.arrays["bev"].astype(np.float32)
+                support = support_grid.footprint_support(feat, np.array([b.center[:2] for b in boxes]))
+                scores = fuse_scores(scores, support)
+            if cf is not None:
+                stage.update(cf.meta.get("stage_s", {}))
+            boxes = [replace(b, score=float(s)) for b, s in zip(boxes, scores)]
+            boxes = tracker.update(to_global(boxes, lf.meta["t"], lf.meta["q"]), lf.stamp_ns)
+            stage["fusion"] = time.perf_counter() - t0
+            now = time.time_ns()
+            meta = servicekit.frame_meta(lf.meta, stage_s=stage, lidar_only=lidar_only, output_wall_ns=now,
+                                         e2e_latency_s=(now - int(lf.meta["exposure_wall_ns"])) * 1e-9)
+            if lidar_only:
+                counter.count("lidar_only", f"frame {frame}: no camera features within {pc.camera_deadline_s}s")
+            out.put(Detections(lf.stamp_ns, boxes, "global", meta))
+            counter.count("frames")
+    return 0

@@ -1,0 +1,83 @@
+"""ingest: streams a source at real sensor rates and clocks, each sensor on its own topic, ground truth on its own.
+
+Stamps stay the sensors' own (so ego-motion, velocities and sample tokens are the source's); each message also
+carries `exposure_wall_ns`, the wall-clock instant of its exposure on the live timeline, from which every later
+stage measures end-to-end latency.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+from mmbev import servicekit
+from mmbev.sensors import CameraFrame, EgoState, GroundTruth, LidarSweep, rig_to_dict
+from mmbev.sources import open_source
+from mmbev.transport import messages, topics
+from mmbev.transport.runtime import Node
+
+log = logging.getLogger("mmbev.ingest")
+
+
+def add_arguments(p) -> None:
+    servicekit.add_service_arguments(p)
+    p.add_argument("--source", default="sim:urban", help="sim:SCENARIO | nuscenes:DIR")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--duration", type=float, default=0.0, help="seconds of source time; 0 = until the source ends")
+    p.add_argument("--rate", type=float, default=1.0, help="replay speed factor (2 = twice real time)")
+    p.add_argument("--wait-for", default="sync", help="comma-separated services to wait for before streaming")
+
+
+def main(args) -> int:
+    cfg = servicekit.service_config(args)
+    if args.rate <= 0:
+        raise SystemExit(f"--rate must be positive, got {args.rate}")
+    source = open_source(args.source, args.seed, args.duration, cfg.sim.cache_dir)
+    log.info("source %s", source.description)
+    encoding = cfg.pipeline.image_encoding
+    with Node("ingest", robot=cfg.robot) as node:
+        cams = {ch: node.publisher(topics.camera_topic(ch)) for ch in source.reader.rig.cameras}
+        lidar = node.publisher(topics.lidar_topic())
+        ego = node.publisher(topics.topic("sensor/ego"))
+        truth = node.publisher(topics.topic("truth"))
+        calib = node.publisher(topics.topic("calibration"))
+        calib.put(messages.Message("calibration", servicekit.now_ns(), "ego", meta={"rig": rig_to_dict(source.reader.rig)}))
+        wanted = {s for s in args.wait_for.split(",") if s}
+        watcher = node.watch_alive()
+        if wanted and not watcher.wait_for(lambda alive: wanted <= alive, 60.0):
+            log.warning("streaming although %s not alive yet", sorted(wanted - watcher.alive))
+        node.wait(0.5)  # let the subscribers' links settle
+        scenes = [source.scene] if source.scene else source.reader.scenes
+        s0, t0, sent, stopped = None, None, 0, False
+        for scene in scenes:
+            sample_tokens = source.reader.sample_tokens(scene)
+            for msg in source.reader.stream(scene, decode_images=encoding == "raw"):
+                if not node.ok():
+                    stopped = True
+                    break
+                if s0 is None:
+                    s0, t0 = msg.stamp_ns, time.time_ns() + 200_000_000
+                if args.duration > 0 and msg.stamp_ns - s0 > args.duration * 1e9:
+                    stopped = True
+                    break
+                exposure = t0 + int((msg.stamp_ns - s0) / args.rate)
+                delay = (exposure - time.time_ns()) * 1e-9
+                if delay > 0 and node.wait(delay):
+                    stopped = True
+                    break
+                meta = {"exposure_wall_ns": exposure}
+                if isinstance(msg, GroundTruth):
+                    truth.put_encoded(messages.encode_ground_truth(msg, meta))
+                elif isinstance(msg, LidarSweep):
+                    if msg.is_key_frame and msg.sample_index is not None and msg.sample_index < len(sample_tokens):
+                        meta["sample_token"] = sample_tokens[msg.sample_index]
+                    lidar.put_encoded(messages.encode_lidar_sweep(msg, meta))
+                elif isinstance(msg, CameraFrame):
+                    cams[msg.channel].put_encoded(messages.encode_camera_frame(msg, encoding, meta=meta))
+                elif isinstance(msg, EgoState):
+                    ego.put_encoded(messages.encode_ego_state(msg, meta))
+                sent += 1
+            if stopped:
+                break
+        log.info("source finished: %d messages published", sent)
+        node.wait(1.0)  # let the last messages drain before the session closes
+    return 0

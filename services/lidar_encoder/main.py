@@ -1,0 +1,81 @@
+"""lidar_encoder: BEV features of each bundle's points — an occupancy grid of the multi-sweep cloud and the fast
+proposer's boxes from the newest sweep (the detector until the learned model exists, then its fallback)."""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from mmbev import servicekit
+from mmbev.proposer import ProposerParams, propose
+from mmbev.sensors import rig_from_dict
+from mmbev.transport import messages, topics
+from mmbev.transport.runtime import Node
+
+log = logging.getLogger("mmbev.lidar_encoder")
+NEWEST_SWEEP_DT_S = -0.025  # points of the current sweep have dt = 0; older sweeps are 50 ms apart
+
+
+def add_arguments(p) -> None:
+    servicekit.add_service_arguments(p)
+
+
+def bundle_decoder(header, payload):
+    msg = messages.decode_message(header, payload, "bundle")
+    pts = msg.arrays.get("points")
+    if pts is None or pts.ndim != 2 or pts.shape[1] != 5 or pts.dtype != np.float32:
+        raise messages.DecodeError("shape", f"bundle points must be (N, 5) float32, got "
+                                            f"{None if pts is None else (pts.shape, pts.dtype)}")
+    if not np.isfinite(pts).all():
+        raise messages.DecodeError("non_finite", "bundle points hold NaN or inf")
+    for k in ("frame", "exposure_wall_ns", "t", "q"):
+        if k not in msg.meta:
+            raise messages.DecodeError("shape", f"bundle metadata lacks {k!r}")
+    return msg
+
+
+def occupancy(points_ego: np.ndarray, range_m: float, cell_m: float) -> np.ndarray:
+    n = int(round(2 * range_m / cell_m))
+    ij = np.floor((points_ego[:, :2] + range_m) / cell_m).astype(np.int64)
+    ok = (ij >= 0).all(axis=1) & (ij < n).all(axis=1) & (points_ego[:, 2] > 0.25)
+    grid = np.zeros((n, n), dtype=np.uint16)
+    np.add.at(grid, (ij[ok, 0], ij[ok, 1]), 1)
+    return np.minimum(grid, 255).astype(np.uint8)
+
+
+def main(args) -> int:
+    cfg = servicekit.service_config(args)
+    pc = cfg.pipeline
+    counter = servicekit.FrameCounter("lidar_encoder")
+    with Node("lidar_encoder", robot=cfg.robot) as node:
+        status = servicekit.StatusReporter(node, "lidar_encoder")
+        calib = None
+        while node.ok() and calib is None:
+            calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
+        if calib is None:
+            return 0
+        to_ego = rig_from_dict(calib.meta["rig"])["LIDAR_TOP"].sensor_to_ego
+        queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
+        bundles = node.subscriber(topics.topic("bundle"), decoder=bundle_decoder, **queue)
+        out = node.publisher(topics.topic("feature/lidar"))
+        params = ProposerParams(range_m=pc.bev_range_m)
+        while node.ok():
+            status.maybe_publish(counter.counts, [bundles])
+            b = bundles.recv(timeout=0.5)
+            if b is None:
+                continue
+            t0 = time.perf_counter()
+            pts = b.arrays["points"]
+            xyz = pts[:, :3] @ to_ego[:3, :3].T.astype(np.float32) + to_ego[:3, 3].astype(np.float32)
+            newest = xyz[pts[:, 4] > NEWEST_SWEEP_DT_S]
+            boxes = propose(newest, params)
+            occ = occupancy(xyz, pc.bev_range_m, pc.bev_cell_m)
+            arrays, strings = messages.boxes_to_arrays(boxes)
+            arrays["occupancy"] = occ
+            meta = servicekit.frame_meta(b.meta, stage_s={"lidar_encoder": time.perf_counter() - t0},
+                                         lidar_points=int(len(pts)))
+            meta.update(strings)
+            out.put(messages.Message("lidar_features", b.stamp_ns, "ego", arrays, meta))
+            counter.count("frames")
+    return 0

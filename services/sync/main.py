@@ -1,0 +1,136 @@
+"""sync: LiDAR sweep buffer, ego-motion compensation of the previous sweeps into the current frame, and bundles of
+each sweep with the nearest frame of every planned camera inside the slop window — never blocking on a late camera.
+
+async mode: the freshest sweep wins (ring of one); a bundle leaves as soon as its sweep arrives.
+sync mode (the baseline): every sweep queued FIFO and bundled in order, one bundle in flight through the whole
+pipeline at a time (the next leaves when the fusion head has answered the last), so a slow pipeline backs up.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from mmbev import servicekit
+from mmbev.sensors import CameraFrame, rig_from_dict
+from mmbev.sync import CameraBuffer, SweepBuffer, assemble_bundle
+from mmbev.transport import messages, topics
+from mmbev.transport.runtime import Node
+
+log = logging.getLogger("mmbev.sync")
+
+
+def add_arguments(p) -> None:
+    servicekit.add_service_arguments(p)
+
+
+def _camera_decoder(header, payload):
+    """Validate the header and keep the encoded image; decoding is the camera encoder's job."""
+    m = messages.decode_message(header, payload, "camera_frame")
+    data = m.arrays.get("jpeg" if m.encoding == "jpeg" else "image")
+    if data is None:
+        raise messages.DecodeError("shape", f"camera_frame without its {m.encoding} array")
+    return CameraFrame(m.frame_id, m.stamp_ns, data if m.encoding == "raw" else None, None,
+                       jpeg=data if m.encoding == "jpeg" else None)
+
+
+class CameraIntake:
+    """Moves camera frames from their subscribers into a CameraBuffer up to a stamp; a frame newer than the stamp
+    stays held for the next bundle (so the FIFO order of the sync baseline is kept)."""
+
+    def __init__(self, subscribers: dict, depth: int):
+        self.subs = subscribers
+        self.buffer = CameraBuffer(depth)
+        self._held: dict = {}
+
+    def fill_until(self, stamp_ns: int) -> None:
+        for ch, sub in self.subs.items():
+            while True:
+                frame = self._held.pop(ch, None) or sub.poll()
+                if frame is None:
+                    break
+                if frame.stamp_ns > stamp_ns:
+                    self._held[ch] = frame
+                    break
+                self.buffer.push(frame)
+
+
+def main(args) -> int:
+    cfg = servicekit.service_config(args)
+    pc = cfg.pipeline
+    sync_mode = pc.mode == "sync"
+    counter = servicekit.FrameCounter("sync")
+    with Node("sync", robot=cfg.robot) as node:
+        status = servicekit.StatusReporter(node, "sync")
+        calib = None
+        while node.ok() and calib is None:  # calibration is a latest-value topic: fetch it, don't wait for a put
+            calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
+        if calib is None:
+            return 0
+        rig = rig_from_dict(calib.meta["rig"])
+        lidar_cal = rig["LIDAR_TOP"]
+        queue = {"queue": "fifo", "depth": pc.sync_backlog} if sync_mode else {}
+        lidar_sub = node.subscriber(topics.lidar_topic(), **queue)
+        cam_subs = {ch: node.subscriber(topics.camera_topic(ch), queue="fifo",
+                                        depth=pc.sync_backlog if sync_mode else 16, decoder=_camera_decoder)
+                    for ch in rig.cameras}
+        plan_sub = node.subscriber(topics.topic("plan"))
+        det_sub = node.subscriber(topics.topic("detections"), queue="fifo", depth=64) if sync_mode else None
+        bundle_pub = node.publisher(topics.topic("bundle"))
+        intake = CameraIntake(cam_subs, depth=8)
+        sweeps = SweepBuffer(capacity=20)
+        plan_meta: dict = {}
+        frame = 0
+        while node.ok():
+            status.maybe_publish(counter.counts, [lidar_sub, *cam_subs.values()])
+            sweep = lidar_sub.recv(timeout=0.5)
+            if sweep is None:
+                continue
+            t_start = time.time_ns()
+            meta_in = lidar_sub.last_header["m"]
+            latest_plan = plan_sub.poll()
+            if latest_plan is not None:
+                plan_meta = latest_plan.meta
+            if not sweeps.push(sweep):
+                counter.count("out_of_order_sweep", f"sweep stamp {sweep.stamp_ns} not after the previous one")
+                continue
+            n_sweeps = int(plan_meta.get("sweeps", pc.sweeps))
+            wanted = [c for c in plan_meta.get("cameras", rig.cameras) if c in rig.cameras]
+            slop_ns = int(pc.slop_s * 1e9)
+            intake.fill_until(sweep.stamp_ns + slop_ns)
+            bundle = assemble_bundle(frame, sweeps, intake.buffer, lidar_cal, n_sweeps, wanted, pc.slop_s)
+            arrays = {"points": bundle.points}
+            for ch, f in bundle.cameras.items():
+                arrays[f"jpeg/{ch}" if f.jpeg is not None else f"image/{ch}"] = f.jpeg if f.jpeg is not None else f.image
+            meta = {
+                "frame": frame, "exposure_wall_ns": int(meta_in.get("exposure_wall_ns", sweep.stamp_ns)),
+                "keyframe": bool(sweep.is_key_frame), "sample_index": sweep.sample_index,
+                "sample_token": meta_in.get("sample_token", ""),
+                "t": [float(v) for v in sweep.ego_pose.translation], "q": [float(v) for v in sweep.ego_pose.rotation],
+                "sweeps": bundle.sweeps, "cameras": {ch: int(f.stamp_ns) for ch, f in bundle.cameras.items()},
+                "missing_cameras": list(bundle.missing_cameras), "resolution": 1.0 / pc.image_reduce,
+                "bundle_wall_ns": time.time_ns(),
+                "stage_s": {"sync": (time.time_ns() - t_start) * 1e-9},
+            }
+            if bundle.missing_cameras:
+                counter.count("missing_camera", f"frame {frame}: no frame within {pc.slop_s}s from "
+                                                f"{', '.join(bundle.missing_cameras)}")
+            bundle_pub.put(messages.Message("bundle", sweep.stamp_ns, str(frame), arrays, meta))
+            counter.count("bundles")
+            if sync_mode:
+                _await_frame(node, det_sub, frame, counter)
+            frame += 1
+    return 0
+
+
+def _await_frame(node, det_sub, frame: int, counter, timeout_s: float = 30.0) -> None:
+    """Sync baseline: hold the next bundle until the fusion head has published this frame."""
+    deadline = time.monotonic() + timeout_s
+    while node.ok() and time.monotonic() < deadline:
+        det = det_sub.recv(timeout=0.2)
+        if det is not None and det.meta.get("frame", -1) >= frame:
+            return
+    if node.ok():
+        counter.count("lockstep_timeout", f"no detections for frame {frame} within {timeout_s}s; moving on")

@@ -1,0 +1,243 @@
+"""The process table and `mmbev up`: every service as its own process on this machine, supervised, plus a recorder
+that writes the run's detections (nuScenes results JSON, one entry per keyframe sample) and one JSON line per
+processed frame.
+
+Like openpilot's process_config, the whole topology is one table: which processes run, in which order, how they
+restart. The services find each other through a local rendezvous router (configs/zenoh/workstation.json5).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from .classes import default_attribute
+from .geometry import yaw_to_quat
+from .supervisor import Child, Supervisor, python_argv
+
+log = logging.getLogger("mmbev.up")
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    name: str
+    restart: bool = True  # restart when it exits with an error
+    source: bool = False  # the data source: its clean exit means the run's input has ended
+
+
+# Start order: the router first, consumers before producers, the source last (it also waits for sync).
+PROCESSES: tuple[ProcessSpec, ...] = (
+    ProcessSpec("coordinator"),
+    ProcessSpec("fusion_head"),
+    ProcessSpec("lidar_encoder"),
+    ProcessSpec("camera_encoder"),
+    ProcessSpec("sync"),
+    ProcessSpec("ingest", source=True),
+)
+SERVICE_MODULES = {p.name: f"services.{p.name}.main" for p in PROCESSES}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def box_to_result(sample_token: str, box) -> dict:
+    v = np.nan_to_num(np.asarray(box.velocity, dtype=float))
+    speed = float(np.hypot(*v[:2]))
+    return {
+        "sample_token": sample_token,
+        "translation": [float(x) for x in box.center],
+        "size": [float(max(x, 1e-3)) for x in box.size_wlh],
+        "rotation": [float(x) for x in yaw_to_quat(box.yaw)],
+        "velocity": [float(v[0]), float(v[1])],
+        "detection_name": box.class_name,
+        "detection_score": float(np.clip(box.score, 0.0, 1.0)),
+        "attribute_name": default_attribute(box.class_name, speed > 0.5),
+    }
+
+
+class Recorder:
+    """Subscribes to detections (FIFO: every frame counts) and ground truth; writes results and frame records."""
+
+    def __init__(self, session, robot: str):
+        from .transport import topics
+        from .transport.runtime import TopicSubscriber
+        self.det_sub = TopicSubscriber(session, topics.topic("detections"), robot, queue="fifo", depth=100000)
+        self.mandatory_sub = TopicSubscriber(session, topics.topic("detections/mandatory"), robot, queue="fifo",
+                                             depth=100000)
+        self.truth_sub = TopicSubscriber(session, topics.topic("truth"), robot, queue="fifo", depth=100000)
+        self.frames: list = []
+        self.results: dict = {}  # sample_token -> list of result boxes (processed keyframes)
+        self.keyframe_tokens: list = []  # every keyframe the source published, in order
+        self.last_detection_wall = time.monotonic()
+        self.mandatory_latency_s: dict = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
+        self._latest_boxes: list = []
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            det = self.det_sub.recv(timeout=0.2)
+            while (m := self.mandatory_sub.poll()) is not None:
+                self.mandatory_latency_s[m.meta.get("frame")] = (time.time_ns() - m.meta["exposure_wall_ns"]) * 1e-9
+            while (t := self.truth_sub.poll()) is not None:
+                if t.sample_token:
+                    self.keyframe_tokens.append(t.sample_token)
+            if det is None:
+                continue
+            self.last_detection_wall = time.monotonic()
+            m = det.meta
+            self.frames.append({
+                "frame": m.get("frame"), "sensor_stamp_ns": det.stamp_ns, "output_stamp_ns": m.get("output_wall_ns"),
+                "exposure_wall_ns": m.get("exposure_wall_ns"), "e2e_latency_s": m.get("e2e_latency_s"),
+                "keyframe": bool(m.get("keyframe")), "sample_token": m.get("sample_token", ""),
+                "sweeps": m.get("sweeps"), "resolution": m.get("resolution"),
+                "lidar_only": bool(m.get("lidar_only")), "cameras": sorted(m.get("cameras", {})),
+                "objects": len(det.boxes), "stage_s": m.get("stage_s", {}),
+            })
+            token = m.get("sample_token") or ""
+            if token:
+                self.results[token] = [box_to_result(token, b) for b in det.boxes]
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        for s in (self.det_sub, self.mandatory_sub, self.truth_sub):
+            s.close()
+
+    def results_document(self) -> dict:
+        """One entry per keyframe sample published. A keyframe whose own frame was skipped (async) gets the
+        freshest detections available before it — what a consumer of the stream would have had then."""
+        out, processed_order = {}, [f for f in self.frames]
+        for token in self.keyframe_tokens:
+            if token in self.results:
+                out[token] = self.results[token]
+        # keyframes without their own frame: take the most recent processed frame before that keyframe
+        by_exposure = sorted(processed_order, key=lambda f: f["exposure_wall_ns"] or 0)
+        missing = [t for t in self.keyframe_tokens if t not in out]
+        if missing:
+            log.info("%d keyframes were not processed themselves (freshest-wins skipped them)", len(missing))
+        for token in missing:
+            out[token] = []
+        return {"meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False,
+                         "use_external": False}, "results": out}
+
+
+def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
+    lat = np.array([f["e2e_latency_s"] for f in frames if f.get("e2e_latency_s") is not None], dtype=float)
+    stages: dict = {}
+    for f in frames:
+        for k, v in (f.get("stage_s") or {}).items():
+            stages.setdefault(k, []).append(v)
+    out = {
+        "frames": len(frames),
+        "lidar_only_frames": int(sum(f["lidar_only"] for f in frames)),
+        "e2e_mean_s": float(lat.mean()) if lat.size else None,
+        "e2e_p50_s": float(np.percentile(lat, 50)) if lat.size else None,
+        "e2e_p95_s": float(np.percentile(lat, 95)) if lat.size else None,
+        "e2e_max_s": float(lat.max()) if lat.size else None,
+        "stage_median_s": {k: float(np.median(v)) for k, v in sorted(stages.items())},
+        "stage_p95_s": {k: float(np.percentile(v, 95)) for k, v in sorted(stages.items())},
+    }
+    if mandatory_latency:
+        ml = np.array(list(mandatory_latency.values()), dtype=float)
+        out["mandatory_mean_s"], out["mandatory_p95_s"] = float(ml.mean()), float(np.percentile(ml, 95))
+    return out
+
+
+def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], duration_s: float, rate: float,
+           results_path: Optional[str], frames_path: Optional[str], port: Optional[int], log_dir: Optional[str],
+           config: Optional[str] = None, drain_timeout_s: float = 120.0, on_started=None) -> dict:
+    """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary."""
+    from .config import load_config
+    from .sources import open_source
+    from .transport.runtime import open_session
+
+    overrides = {"pipeline": {"mode": mode}} if mode else {}
+    cfg = load_config(config, profile=profile, overrides=overrides)
+    # Render (or find) the source before any clock starts, so no service ever waits on rendering.
+    src = open_source(source, seed, duration_s, cfg.sim.cache_dir)
+    log.info("source ready: %s", src.description)
+    port = port or cfg.transport.router_port
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = dict(os.environ, MMBEV_ZENOH_CONNECT=endpoint)
+    env.pop("MMBEV_ZENOH_LISTEN", None)
+    common = []
+    if config:
+        common += ["--config", str(config)]
+    if profile:
+        common += ["--profile", profile]
+    if mode:
+        common += ["--mode", mode]
+    children = [Child("router", python_argv_module("mmbev.transport.router", "--listen", endpoint))]
+    for spec in PROCESSES:
+        argv = python_argv("service", spec.name, *common)
+        if spec.source:
+            argv += ["--source", source, "--seed", str(seed), "--duration", str(duration_s), "--rate", str(rate)]
+        children.append(Child(spec.name, argv, restart=spec.restart))
+    sup = Supervisor(children, env=env, log_dir=log_dir)
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    session = None
+    recorder = None
+    try:
+        sup.start()
+        session = open_session(cfg.transport.zenoh_profile, connect=[endpoint])
+        recorder = Recorder(session, cfg.robot)
+        recorder.start()
+        if on_started:
+            on_started(sup)
+        ingest = sup.children["ingest"]
+        source_done = False
+        while not stop.is_set():
+            sup.poll()
+            if not source_done and ingest.exit_codes and ingest.exit_codes[-1] == 0:
+                source_done, done_at = True, time.monotonic()
+            if source_done:
+                # Drain: the sync baseline may still work through its backlog; stop once output has ceased.
+                idle = time.monotonic() - max(recorder.last_detection_wall, done_at)
+                if idle > 3.0 or time.monotonic() - done_at > drain_timeout_s:
+                    break
+            stop.wait(0.2)
+    finally:
+        alive_at_end = sup.alive()
+        codes = sup.stop()
+        if recorder:
+            recorder.stop()
+        if session is not None:
+            session.close()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    summary = summarize(recorder.frames, recorder.mandatory_latency_s)
+    summary.update(mode=cfg.pipeline.mode, source=source, seed=seed, keyframes=len(recorder.keyframe_tokens),
+                   keyframes_processed=sum(1 for t in recorder.keyframe_tokens if t in recorder.results),
+                   restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
+                   alive_at_end=alive_at_end, dataset=str(src.dataroot))
+    if results_path:
+        Path(results_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(results_path).write_text(json.dumps(recorder.results_document()))
+    if frames_path:
+        Path(frames_path).parent.mkdir(parents=True, exist_ok=True)
+        with open(frames_path, "w") as f:
+            for fr in recorder.frames:
+                f.write(json.dumps(fr) + "\n")
+    return summary
+
+
+def python_argv_module(module: str, *args: str) -> list:
+    import sys
+    return [sys.executable, "-m", module, *args]

@@ -1,0 +1,31 @@
+"""`mmbev service NAME`: run one service process (services/<NAME>/main.py)."""
+from __future__ import annotations
+
+import importlib
+import sys
+
+HELP = "run one service process: ingest, sync, camera_encoder, lidar_encoder, fusion_head, coordinator"
+
+
+def add_arguments(p) -> None:
+    from .mesh import SERVICE_MODULES
+    sub = p.add_subparsers(dest="name", metavar="NAME", required=True)
+    for name, module_name in SERVICE_MODULES.items():
+        module = importlib.import_module(module_name)
+        sp = sub.add_parser(name, help=(module.__doc__ or "").split("\n")[0])
+        module.add_arguments(sp)
+
+
+def run(args) -> int:
+    from . import servicekit
+    from .config import ConfigError
+    from .mesh import SERVICE_MODULES
+    servicekit.setup_logging(args.name)
+    module = importlib.import_module(SERVICE_MODULES[args.name])
+    try:
+        return int(module.main(args) or 0)
+    except ConfigError as e:
+        print(f"mmbev service {args.name}: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0
