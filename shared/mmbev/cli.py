@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     "eval": ("mmbev.evaluation_cli", "score detections: nuScenes mAP/NDS and criticality-bucketed recall"),
     "up": ("mmbev.up_cli", "start the whole mesh locally, supervised; results and frame records out"),
     "service": ("mmbev.service_cli", "run one service process"),
+    "demo": ("mmbev.demo_cli", "a 30 s synthetic scene through the whole mesh: latency, recall, memory summary"),
     "status": ("mmbev.status_cli", "list the services alive on the Zenoh network and their counters"),
 }
 

@@ -237,8 +237,18 @@ def sample_objects(nusc, sample_token: str, ego_index: EgoPoseIndex,
 # Splits
 # ----------------------------------------------------------------------------------------------------------------
 
-def default_eval_set(version: str) -> str:
-    """The devkit's customary validation split for a version name."""
+def default_eval_set(version: str, dataroot=None) -> str:
+    """The split a dataset names for itself (<version>/splits.json with one split, as mmbev exports write), else
+    the devkit's customary validation split for the version name."""
+    if dataroot is not None:
+        splits_file = Path(dataroot) / version / "splits.json"
+        if splits_file.is_file():
+            try:
+                splits = json.loads(splits_file.read_text())
+            except ValueError as e:
+                raise EvaluationError(f"{splits_file} is not valid JSON: {e}") from None
+            if isinstance(splits, dict) and len(splits) == 1:
+                return next(iter(splits))
     if version.endswith("mini"):
         return "mini_val"
     if version.endswith("trainval"):
@@ -557,7 +567,7 @@ def evaluate(dataroot, results_path, cfg: Config, eval_set: Optional[str] = None
              version: Optional[str] = None) -> dict:
     """Everything `mmbev eval` reports, as a JSON-ready dict. Raises EvaluationError on bad input."""
     nusc = load_nuscenes(dataroot, version)
-    eval_set = eval_set or default_eval_set(nusc.version)
+    eval_set = eval_set or default_eval_set(nusc.version, dataroot)
     split_tokens = split_sample_tokens(nusc, eval_set)
     results_doc = load_results(results_path, {s["token"] for s in nusc.sample}, split_tokens)
     nuscenes_metrics = summarize_detection_metrics(detection_metrics(nusc, results_doc, eval_set, split_tokens))

@@ -203,8 +203,14 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             on_started(sup)
         ingest = sup.children["ingest"]
         source_done = False
+        peak_rss: dict = {}
+        peak_total = 0
         while not stop.is_set():
             sup.poll()
+            rss = sup.rss_bytes()
+            for n, v in rss.items():
+                peak_rss[n] = max(peak_rss.get(n, 0), v)
+            peak_total = max(peak_total, sum(rss.values()))
             if not source_done and ingest.exit_codes and ingest.exit_codes[-1] == 0:
                 source_done, done_at = True, time.monotonic()
             if source_done:
@@ -226,7 +232,9 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     summary.update(mode=cfg.pipeline.mode, source=source, seed=seed, keyframes=len(recorder.keyframe_tokens),
                    keyframes_processed=sum(1 for t in recorder.keyframe_tokens if t in recorder.results),
                    restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
-                   alive_at_end=alive_at_end, dataset=str(src.dataroot))
+                   alive_at_end=alive_at_end, dataset=str(src.dataroot),
+                   peak_rss_mb={n: round(v / 2**20, 1) for n, v in peak_rss.items()},
+                   peak_rss_total_mb=round(peak_total / 2**20, 1))
     if results_path:
         Path(results_path).parent.mkdir(parents=True, exist_ok=True)
         Path(results_path).write_text(json.dumps(recorder.results_document()))

@@ -75,6 +75,22 @@ class Supervisor:
     def alive(self) -> dict:
         return {n: (c.proc is not None and c.proc.poll() is None) for n, c in self.children.items()}
 
+    def rss_bytes(self) -> dict:
+        """Resident memory of each running child now (Linux /proc; 0 where unreadable)."""
+        out = {}
+        for n, c in self.children.items():
+            if c.proc is None or c.proc.poll() is not None:
+                continue
+            try:
+                with open(f"/proc/{c.proc.pid}/status") as f:
+                    for line in f:
+                        if line.startswith("VmRSS:"):
+                            out[n] = int(line.split()[1]) * 1024
+                            break
+            except OSError:
+                out[n] = 0
+        return out
+
     def pid(self, name: str) -> Optional[int]:
         c = self.children[name]
         return c.proc.pid if c.proc is not None else None

@@ -1,0 +1,152 @@
+"""The whole mesh as real processes over real Zenoh on loopback: a short synthetic scene through ingest, sync,
+both encoders, the fusion head and the coordinator, in both scheduling modes, plus failure injection."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from mmbev.mesh import free_port, run_up
+
+SCENE = "sim:urban"
+SEED = 11
+DURATION_S = 3.0
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    # One render for the module; the cache key includes the code version, so a stale world is never replayed.
+    d = os.environ.get("MMBEV_TEST_CACHE") or str(tmp_path_factory.mktemp("cache"))
+    os.environ["MMBEV_SIM__CACHE_DIR"] = d
+    yield d
+    os.environ.pop("MMBEV_SIM__CACHE_DIR", None)
+
+
+def _frames(path):
+    return [json.loads(line) for line in open(path) if line.strip()]
+
+
+def _run(tmp_path, tag, **kw):
+    results, frames = tmp_path / f"{tag}-results.json", tmp_path / f"{tag}-frames.jsonl"
+    summary = run_up(SCENE, SEED, kw.pop("mode", None), kw.pop("profile", None), DURATION_S, kw.pop("rate", 1.0),
+                     str(results), str(frames), free_port(), str(tmp_path / f"{tag}-logs"), **kw)
+    return summary, _frames(frames), json.loads(results.read_text())
+
+
+@pytest.fixture(scope="module")
+def both_modes(cache_dir, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("modes")
+    # Three times real time: the lockstep baseline cannot keep up, so its backlog (and latency) must grow,
+    # while freshest-wins skips stale bundles and keeps latency bounded.
+    sync = _run(tmp, "sync", profile="dense", rate=3.0)
+    asyn = _run(tmp, "async", profile="scheduler-only", rate=3.0)
+    return tmp, sync, asyn
+
+
+def test_every_service_ran_and_detections_carry_latencies(both_modes):
+    _, (s_sum, s_frames, _), (a_sum, a_frames, a_results) = both_modes
+    for summary in (s_sum, a_sum):
+        assert summary["frames"] > 0
+        assert all(v == 0 for v in summary["restarts"].values()), summary["restarts"]
+        alive = {k for k, v in summary["alive_at_end"].items() if v}
+        assert {"router", "sync", "camera_encoder", "lidar_encoder", "fusion_head", "coordinator"} <= alive
+    for f in a_frames + s_frames:
+        assert f["e2e_latency_s"] > 0 and f["output_stamp_ns"] > f["exposure_wall_ns"]
+        assert {"sync", "lidar_encoder", "fusion"} <= set(f["stage_s"])
+    assert sum(1 for f in a_frames if not f["lidar_only"]) > 0, "no frame was fused with camera features"
+    assert a_results["results"], "no keyframe results written"
+
+
+def test_sync_processes_every_bundle_and_async_keeps_latency_bounded(both_modes):
+    _, (s_sum, s_frames, s_results), (a_sum, a_frames, _) = both_modes
+    sweeps = int(DURATION_S * 20)
+    assert abs(s_sum["frames"] - sweeps) <= 1, "sync must process every bundle"
+    assert s_sum["keyframes_processed"] == s_sum["keyframes"] > 0
+    assert [f["frame"] for f in s_frames] == sorted(f["frame"] for f in s_frames)
+    assert a_sum["e2e_p95_s"] < s_sum["e2e_p95_s"]
+    s_lat = np.array([f["e2e_latency_s"] for f in s_frames])
+    a_lat = np.array([f["e2e_latency_s"] for f in a_frames])
+    third_s, third_a = len(s_lat) // 3, max(1, len(a_lat) // 3)
+    assert np.median(s_lat[-third_s:]) > 1.5 * np.median(s_lat[:third_s]), "the sync backlog should grow"
+    assert np.median(a_lat[-third_a:]) < 2.0 * np.median(a_lat[:third_a]) + 0.05, "async latency must not grow"
+
+
+def test_live_results_score_against_the_export(both_modes):
+    from mmbev.config import load_config
+    from mmbev.evaluation import evaluate
+    tmp, (s_sum, _, _), _ = both_modes
+    metrics = evaluate(s_sum["dataset"], tmp / "sync-results.json", load_config())
+    assert metrics["samples"] == s_sum["keyframes"]
+    assert metrics["criticality_recall"]["buckets"]["all"]["objects"] > 0
+    assert metrics["criticality_recall"]["buckets"]["all"]["recall"] > 0.2
+
+
+def test_camera_encoder_killed_then_restarted(cache_dir, tmp_path):
+    events = {}
+
+    def chaos(sup):
+        def run():
+            time.sleep(3.5)
+            events["killed_at"] = time.time_ns()
+            os.kill(sup.pid("camera_encoder"), signal.SIGKILL)
+        threading.Thread(target=run, daemon=True).start()
+
+    summary, frames, _ = _run(tmp_path, "chaos", rate=0.4, on_started=chaos)
+    assert summary["restarts"]["camera_encoder"] == 1
+    after = [f for f in frames if f["exposure_wall_ns"] > events["killed_at"]]
+    before = [f for f in frames if f["exposure_wall_ns"] < events["killed_at"] - 500_000_000]
+    assert before and not any(f["lidar_only"] for f in before[-3:])
+    assert any(f["lidar_only"] for f in after), "detections must continue LiDAR-only while the encoder is down"
+    first_lidar_only = next(i for i, f in enumerate(after) if f["lidar_only"])
+    assert any(not f["lidar_only"] for f in after[first_lidar_only:]), "fusion must resume after the restart"
+
+
+def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
+    from mmbev.transport import messages, topics
+    from mmbev.transport.runtime import open_session
+    injected = {}
+
+    def inject(sup):
+        endpoint = sup.env["MMBEV_ZENOH_CONNECT"]
+
+        def run():
+            time.sleep(3.0)
+            with open_session(connect=[endpoint]) as s:
+                good = messages.encode_message(messages.Message("lidar_sweep", 1, "LIDAR_TOP",
+                                                                {"points": np.zeros((4, 5), np.float32)}))
+                nan_pts = np.full((4, 5), np.nan, np.float32)
+                bad_version = messages.msgpack.unpackb(good.header)
+                bad_version["v"] = 99
+                for name in ["sensor/lidar/LIDAR_TOP", "sensor/camera/CAM_FRONT", "sensor/ego", "bundle",
+                             "feature/lidar", "feature/camera", "detections", "plan"]:
+                    key = topics.key(name)
+                    for _ in range(3):
+                        s.put(key, b"\x00garbage", attachment=b"\xc1\xc1not msgpack")
+                        s.put(key, bytes(good.payload), attachment=messages.msgpack.packb(bad_version))
+                        s.put(key, b"123", attachment=good.header)  # wrong array size
+                    injected[name] = 9
+                nan_sweep = messages.encode_message(messages.Message("lidar_sweep", 2, "LIDAR_TOP",
+                                                                     {"points": nan_pts}, {"channel": "LIDAR_TOP"}))
+                for _ in range(3):
+                    s.put(topics.key("sensor/lidar/LIDAR_TOP"), bytes(nan_sweep.payload), attachment=nan_sweep.header)
+        threading.Thread(target=run, daemon=True).start()
+
+    summary, frames, _ = _run(tmp_path, "inject", rate=0.5, on_started=inject)
+    assert injected, "injection did not run"
+    assert all(v == 0 for v in summary["restarts"].values()), summary["restarts"]
+    assert len(frames) > 0
+    logs = {p.stem: p.read_text() for p in (tmp_path / "inject-logs").glob("*.log")}
+    for service in ("sync", "lidar_encoder", "camera_encoder", "fusion_head", "coordinator"):
+        text = logs[service]
+        lines = [ln for ln in text.splitlines() if "dropped a message" in ln]
+        assert lines, f"{service} logged no dropped message"
+        # logged once per (topic, reason), however many arrived
+        keys = [(ln.split(": dropped")[0].split()[-1], ln.split("(")[1].split(")")[0]) for ln in lines]
+        assert len(keys) == len(set(keys)), f"{service} logged a reason twice: {lines}"
+    assert "non_finite" in logs["sync"]
