@@ -7,6 +7,7 @@ pipeline at a time (the next leaves when the fusion head has answered the last),
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -78,7 +79,10 @@ def main(args) -> int:
                     for ch in rig.cameras}
         plan_sub = node.subscriber(topics.topic("plan"))
         det_sub = node.subscriber(topics.topic("detections"), queue="fifo", depth=64) if sync_mode else None
-        bundle_pub = node.publisher(topics.topic("bundle"))
+        bundle_topic = topics.topic("bundle")
+        if sync_mode:  # the baseline skips nothing: a full link must stall the sender, not drop the bundle
+            bundle_topic = dataclasses.replace(bundle_topic, congestion="block")
+        bundle_pub = node.publisher(bundle_topic)
         intake = CameraIntake(cam_subs, depth=8)
         sweeps = SweepBuffer(capacity=20)
         plan_meta: dict = {}
@@ -125,7 +129,7 @@ def main(args) -> int:
     return 0
 
 
-def _await_frame(node, det_sub, frame: int, counter, timeout_s: float = 30.0) -> None:
+def _await_frame(node, det_sub, frame: int, counter, timeout_s: float = 10.0) -> None:
     """Sync baseline: hold the next bundle until the fusion head has published this frame."""
     deadline = time.monotonic() + timeout_s
     while node.ok() and time.monotonic() < deadline:

@@ -118,6 +118,7 @@ def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
         def run():
             time.sleep(3.0)
             with open_session(connect=[endpoint]) as s:
+                time.sleep(1.5)  # let gossip link this peer to the services (the router does not relay)
                 good = messages.encode_message(messages.Message("lidar_sweep", 1, "LIDAR_TOP",
                                                                 {"points": np.zeros((4, 5), np.float32)}))
                 nan_pts = np.full((4, 5), np.nan, np.float32)

@@ -1,0 +1,193 @@
+"""Train the fusion or LiDAR-only detector on synthetic worlds (training seeds 1000+, never the evaluation seeds).
+
+    python -m mmbev.model.train --model fusion --steps 2000 --out out/train-fusion     (later: mmbev train)
+
+Loss = heatmap focal loss + 0.25 x L1 box regression (+ depth cross-entropy for the fusion model). AdamW, gradient
+clipping, a fixed seed. A checkpoint (model, optimizer, step, sample order, torch and numpy RNG states) is written
+every --save-every steps and at the end, atomically; --resume continues from the newest one and reproduces the
+uninterrupted run step for step. Uses CUDA when present (--device auto).
+
+Where the time goes (2 CPU cores, defaults, measured by bench.py): rendering a sample (~0.3 s for six cameras at
+512x288 and five sweeps) is paid once per sample thanks to the npz cache; a training step at batch 2 is
+dominated by the BEV backbone + head at 128x128 and its backward, then the camera backbone on 12 images.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .bevfusion import BEVFusion, ModelConfig
+from .data import SampleCache, collate, training_specs
+from .targets import depth_loss, detection_loss
+
+HELP = "train the fusion or LiDAR-only detector on synthetic worlds (resumable checkpoints)"
+REGRESSION_WEIGHT = 0.25
+DEPTH_WEIGHT = 1.0
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+def model_config(kind: str, **overrides) -> ModelConfig:
+    if kind not in ("fusion", "lidar"):
+        raise ValueError(f"model must be 'fusion' or 'lidar', got {kind!r}")
+    return ModelConfig(use_camera=(kind == "fusion"), **overrides)
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class Trainer:
+    """One model, one optimizer, a deterministic sample order; step() trains on the next batch."""
+
+    def __init__(self, cfg: ModelConfig, get_sample: Callable[[int], dict], num_samples: int, seed: int = 0,
+                 batch_size: int = 2, lr: float = 2e-3, device: str | torch.device = "cpu", grad_clip: float = 35.0):
+        if num_samples < 1:
+            raise ValueError("need at least one training sample")
+        if batch_size < 1:
+            raise ValueError("batch_size must be >= 1")
+        self.cfg, self.get_sample, self.num_samples = cfg, get_sample, num_samples
+        self.batch_size, self.grad_clip = batch_size, grad_clip
+        self.device = torch.device(device)
+        torch.manual_seed(seed)
+        self.model = BEVFusion(cfg).to(self.device)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=lr, weight_decay=0.01)
+        self.rng = np.random.default_rng(seed)  # the sample order
+        self.step_count = 0
+        self.order = self.rng.permutation(num_samples)
+        self.cursor = 0
+
+    def _next_indices(self) -> list[int]:
+        out = []
+        while len(out) < self.batch_size:
+            if self.cursor >= len(self.order):
+                self.order, self.cursor = self.rng.permutation(self.num_samples), 0
+            out.append(int(self.order[self.cursor]))
+            self.cursor += 1
+        return out
+
+    def losses(self, batch: dict, targets: dict) -> dict:
+        out = self.model(batch)
+        parts = detection_loss(out, targets)
+        total = parts["heatmap"] + REGRESSION_WEIGHT * parts["regression"]
+        if out["depth_logits"] is not None and "depth_bins" in targets:
+            parts["depth"] = depth_loss(out["depth_logits"], targets["depth_bins"])
+            total = total + DEPTH_WEIGHT * parts["depth"]
+        parts["total"] = total
+        return parts
+
+    def step(self) -> dict:
+        self.model.train()
+        batch, targets = collate([self.get_sample(i) for i in self._next_indices()], self.cfg, self.device)
+        parts = self.losses(batch, targets)
+        self.optimizer.zero_grad(set_to_none=True)
+        parts["total"].backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.grad_clip)
+        self.optimizer.step()
+        self.step_count += 1
+        return {k: float(v.detach()) for k, v in parts.items()}
+
+    def state(self) -> dict:
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step_count,
+                "order": self.order.copy(), "cursor": self.cursor, "numpy_rng": self.rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+                "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+                "config": config_to_dict(self.cfg)}
+
+    def save(self, path: Path) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save(self.state(), tmp)
+        tmp.replace(path)  # atomic: an interrupted save keeps the previous checkpoint intact
+
+    def load(self, path: Path) -> None:
+        state = torch.load(Path(path), map_location=self.device, weights_only=False)
+        if state["config"] != config_to_dict(self.cfg):
+            raise ValueError(f"checkpoint {path} was trained with another model config: {state['config']}")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step_count, self.order, self.cursor = int(state["step"]), np.asarray(state["order"]), int(state["cursor"])
+        self.rng.bit_generator.state = state["numpy_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        if state.get("cuda_rng") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
+
+
+def config_to_dict(cfg: ModelConfig) -> dict:
+    d = dataclasses.asdict(cfg)
+    d["grid"] = {"cell_m": cfg.grid.cell_m, "range_m": cfg.grid.range_m}
+    return d
+
+
+def load_model(path: Path, device: str | torch.device = "cpu") -> BEVFusion:
+    """A trained detector from a checkpoint, in eval mode."""
+    from ..camera_bev import BevGrid
+
+    state = torch.load(Path(path), map_location=device, weights_only=False)
+    cfg_dict = dict(state["config"])
+    cfg_dict["grid"] = BevGrid(**cfg_dict["grid"])
+    model = BEVFusion(ModelConfig(**cfg_dict)).to(device)
+    model.load_state_dict(state["model"])
+    return model.eval()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", choices=("fusion", "lidar"), default="fusion")
+    p.add_argument("--scenarios", nargs="+", default=["urban", "highway", "intersection", "parking"])
+    p.add_argument("--seeds", type=int, default=8, help="training worlds per scenario (seeds 1000, 1001, ...)")
+    p.add_argument("--frames-per-scene", type=int, default=20, help="sweeps taken from each world, 0.5 s apart")
+    p.add_argument("--sweeps", type=int, default=5, help="LiDAR sweeps per sample (ego-motion compensated)")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--out", type=Path, default=Path("out/train"))
+    p.add_argument("--cache", type=Path, default=None, help="sample cache folder (default .cache/model-samples)")
+    p.add_argument("--save-every", type=int, default=100)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt when it exists")
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = model_config(args.model)
+    specs = training_specs(args.scenarios, range(1000, 1000 + args.seeds), args.frames_per_scene, args.sweeps)
+    cache = SampleCache(cfg, args.cache)
+    trainer = Trainer(cfg, lambda i: cache.get(specs[i]), len(specs), seed=args.seed, batch_size=args.batch_size,
+                      lr=args.lr, device=pick_device(args.device))
+    ckpt = args.out / CHECKPOINT_NAME
+    if args.resume and ckpt.exists():
+        trainer.load(ckpt)
+        print(f"resumed from {ckpt} at step {trainer.step_count}")
+    bar = tqdm(total=args.steps, initial=trainer.step_count, desc=f"train {args.model}", unit="step")
+    t0 = time.perf_counter()
+    start = trainer.step_count
+    while trainer.step_count < args.steps:
+        parts = trainer.step()
+        bar.update(1)
+        bar.set_postfix({k: f"{v:.3f}" for k, v in parts.items()})
+        if trainer.step_count % args.save_every == 0 or trainer.step_count == args.steps:
+            trainer.save(ckpt)
+    bar.close()
+    done = trainer.step_count - start
+    if done:
+        print(f"{done} steps in {time.perf_counter() - t0:.1f} s; checkpoint {ckpt}")
+    return 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m mmbev.model.train", description=HELP)
+    add_arguments(parser)
+    raise SystemExit(run(parser.parse_args()))
