@@ -2,7 +2,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup test demo bench-sim export-urban criticality clean
+.PHONY: setup test demo up bench-sim bench-transport export-urban criticality clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -13,6 +13,16 @@ setup: $(BIN)/python
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# The main job: a 30 s synthetic scene through the whole six-process mesh, summary in out/demo/.
+demo: setup
+	$(BIN)/mmbev demo --out out/demo
+
+up: setup
+	$(BIN)/mmbev up --source sim:urban --seed 7 --results out/up/results.json --frames out/up/frames.jsonl
+
+bench-transport: setup
+	$(BIN)/python -m mmbev.transport.bench --rounds 50
 
 # How many full sensor sets (one LiDAR sweep + six camera images) the world makes per second, on 1 and 2 cores.
 bench-sim: setup

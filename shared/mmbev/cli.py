@@ -18,6 +18,7 @@ SUBCOMMANDS = {
     "up": ("mmbev.up_cli", "start the whole mesh locally, supervised; results and frame records out"),
     "service": ("mmbev.service_cli", "run one service process"),
     "demo": ("mmbev.demo_cli", "a 30 s synthetic scene through the whole mesh: latency, recall, memory summary"),
+    "train": ("mmbev.model.train", "train the fusion or LiDAR-only detector on synthetic worlds (resumable)"),
     "status": ("mmbev.status_cli", "list the services alive on the Zenoh network and their counters"),
 }
 

@@ -84,7 +84,6 @@ class Recorder:
         self.mandatory_latency_s: dict = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
-        self._latest_boxes: list = []
 
     def start(self) -> None:
         self._thread.start()
@@ -120,19 +119,12 @@ class Recorder:
             s.close()
 
     def results_document(self) -> dict:
-        """One entry per keyframe sample published. A keyframe whose own frame was skipped (async) gets the
-        freshest detections available before it — what a consumer of the stream would have had then."""
-        out, processed_order = {}, [f for f in self.frames]
-        for token in self.keyframe_tokens:
-            if token in self.results:
-                out[token] = self.results[token]
-        # keyframes without their own frame: take the most recent processed frame before that keyframe
-        by_exposure = sorted(processed_order, key=lambda f: f["exposure_wall_ns"] or 0)
-        missing = [t for t in self.keyframe_tokens if t not in out]
+        """One entry per keyframe sample the source published. A keyframe whose own frame was skipped
+        (freshest-wins) has an empty list: nothing was detected for that instant, and the score says so."""
+        out = {t: self.results.get(t, []) for t in self.keyframe_tokens}
+        missing = sum(1 for t in self.keyframe_tokens if t not in self.results)
         if missing:
-            log.info("%d keyframes were not processed themselves (freshest-wins skipped them)", len(missing))
-        for token in missing:
-            out[token] = []
+            log.info("%d of %d keyframes were not processed themselves", missing, len(self.keyframe_tokens))
         return {"meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False,
                          "use_external": False}, "results": out}
 
