@@ -579,3 +579,28 @@ def evaluate(dataroot, results_path, cfg: Config, eval_set: Optional[str] = None
         "results_samples_outside_split": ignored, "detection_config": DETECTION_CONFIG,
         "nuscenes": nuscenes_metrics, "criticality_recall": recall,
     })
+
+
+def ground_truth_results(nusc, sample_tokens) -> dict:
+    """The ground truth written as a detection-results document: the self-check of a dataset and of the scoring.
+    Boxes without LiDAR or radar points are left out, as the devkit drops them from the ground truth (kept, they
+    would count as false positives)."""
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
+    results = {}
+    for token in sample_tokens:
+        boxes = []
+        for ann_token in nusc.get("sample", token)["anns"]:
+            ann = nusc.get("sample_annotation", ann_token)
+            name = category_to_detection_name(ann["category_name"])
+            if name is None or ann["num_lidar_pts"] + ann["num_radar_pts"] == 0:
+                continue
+            velocity = nusc.box_velocity(ann_token)[:2]
+            attribute = nusc.get("attribute", ann["attribute_tokens"][0])["name"] if ann["attribute_tokens"] else ""
+            boxes.append({"sample_token": token, "translation": list(ann["translation"]), "size": list(ann["size"]),
+                          "rotation": list(ann["rotation"]),
+                          "velocity": [0.0, 0.0] if np.isnan(velocity).any() else [float(v) for v in velocity],
+                          "detection_name": name, "detection_score": 1.0, "attribute_name": attribute})
+        results[token] = boxes
+    return {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
+                     "use_external": False}, "results": results}

@@ -14,7 +14,9 @@ HELP = "nuScenes mAP/NDS (devkit) and criticality-bucketed recall of a detection
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True, type=Path, help="nuScenes-format dataroot (ground truth)")
-    parser.add_argument("--results", required=True, type=Path, help="nuScenes detection-results JSON")
+    parser.add_argument("--results", type=Path, help="nuScenes detection-results JSON")
+    parser.add_argument("--write-gt-results", type=Path, metavar="FILE",
+                        help="write the dataset's ground truth as a results file here and score that (self-check)")
     parser.add_argument("--out", type=Path, help="write the metrics (JSON) here")
     parser.add_argument("--eval-set", help="split: a nuScenes split (mini_train, mini_val, val, ...) or one from "
                                            "<version>/splits.json (default: mini_val / val / test by version)")
@@ -52,6 +54,16 @@ def print_report(report: dict) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args.config)
+        if args.write_gt_results:
+            from .evaluation import default_eval_set, ground_truth_results, load_nuscenes, split_sample_tokens
+            nusc = load_nuscenes(args.dataset, args.nusc_version)
+            split = args.eval_set or default_eval_set(nusc.version, args.dataset)
+            args.write_gt_results.parent.mkdir(parents=True, exist_ok=True)
+            args.write_gt_results.write_text(json.dumps(ground_truth_results(nusc, split_sample_tokens(nusc, split))))
+            print(f"wrote the ground truth of split {split} as results: {args.write_gt_results}")
+            args.results = args.results or args.write_gt_results
+        if args.results is None:
+            raise EvaluationError("pass --results FILE (or --write-gt-results FILE for the self-check)")
         report = evaluate(args.dataset, args.results, cfg, eval_set=args.eval_set, version=args.nusc_version)
     except (ConfigError, EvaluationError) as e:
         print(f"mmbev eval: {e}", file=sys.stderr)
