@@ -25,6 +25,8 @@ def add_arguments(p) -> None:
     p.add_argument("--duration", type=float, default=0.0, help="seconds of source time; 0 = until the source ends")
     p.add_argument("--rate", type=float, default=1.0, help="replay speed factor (2 = twice real time)")
     p.add_argument("--wait-for", default="sync", help="comma-separated services to wait for before streaming")
+    p.add_argument("--linger-s", type=float, default=1.0,
+                   help="stay up this long after the source ends (its data stays readable; `mmbev up` stops it)")
 
 
 def main(args) -> int:
@@ -40,6 +42,7 @@ def main(args) -> int:
         ego = node.publisher(topics.topic("sensor/ego"))
         truth = node.publisher(topics.topic("truth"))
         calib = node.publisher(topics.topic("calibration"))
+        status = servicekit.StatusReporter(node, "ingest")
         calib.put(messages.Message("calibration", servicekit.now_ns(), "ego", meta={"rig": rig_to_dict(source.reader.rig)}))
         wanted = {s for s in args.wait_for.split(",") if s}
         watcher = node.watch_alive()
@@ -78,6 +81,9 @@ def main(args) -> int:
                 sent += 1
             if stopped:
                 break
-        log.info("source finished: %d messages published", sent)
-        node.wait(1.0)  # let the last messages drain before the session closes
+        log.info("source finished: %d messages published (%d LiDAR sweeps)", sent, lidar.published)
+        # The end-of-source record: `mmbev up` reads it to know how many frames the pipeline owes.
+        status.maybe_publish({"done": True, "messages": sent,
+                              "lidar_sweeps": lidar.published}, force=True)
+        node.wait(args.linger_s)  # samples still queued downstream may live in this process's shared memory
     return 0

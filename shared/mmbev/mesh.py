@@ -77,6 +77,8 @@ class Recorder:
         self.mandatory_sub = TopicSubscriber(session, topics.topic("detections/mandatory"), robot, queue="fifo",
                                              depth=100000)
         self.truth_sub = TopicSubscriber(session, topics.topic("truth"), robot, queue="fifo", depth=100000)
+        self.source_sub = TopicSubscriber(session, topics.status_topic("ingest"), robot, queue="fifo", depth=64)
+        self.source_end: Optional[dict] = None  # ingest's end-of-source counters, once it has published them
         self.frames: list = []
         self.results: dict = {}  # sample_token -> list of result boxes (processed keyframes)
         self.keyframe_tokens: list = []  # every keyframe the source published, in order
@@ -93,6 +95,10 @@ class Recorder:
             det = self.det_sub.recv(timeout=0.2)
             while (m := self.mandatory_sub.poll()) is not None:
                 self.mandatory_latency_s[m.meta.get("frame")] = (time.time_ns() - m.meta["exposure_wall_ns"]) * 1e-9
+            while (st := self.source_sub.poll()) is not None:
+                counters = st.meta.get("counters", {})
+                if counters.get("done"):
+                    self.source_end = counters
             while (t := self.truth_sub.poll()) is not None:
                 if t.sample_token:
                     self.keyframe_tokens.append(t.sample_token)
@@ -115,7 +121,7 @@ class Recorder:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5)
-        for s in (self.det_sub, self.mandatory_sub, self.truth_sub):
+        for s in (self.det_sub, self.mandatory_sub, self.truth_sub, self.source_sub):
             s.close()
 
     def results_document(self) -> dict:
@@ -153,7 +159,7 @@ def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
 
 def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], duration_s: float, rate: float,
            results_path: Optional[str], frames_path: Optional[str], port: Optional[int], log_dir: Optional[str],
-           config: Optional[str] = None, drain_timeout_s: float = 120.0, on_started=None) -> dict:
+           config: Optional[str] = None, drain_timeout_s: float = 900.0, on_started=None) -> dict:
     """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary."""
     from .config import load_config
     from .sources import open_source
@@ -179,7 +185,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     for spec in PROCESSES:
         argv = python_argv("service", spec.name, *common)
         if spec.source:
-            argv += ["--source", source, "--seed", str(seed), "--duration", str(duration_s), "--rate", str(rate)]
+            argv += ["--source", source, "--seed", str(seed), "--duration", str(duration_s), "--rate", str(rate),
+                     "--linger-s", "86400"]
         children.append(Child(spec.name, argv, restart=spec.restart))
     sup = Supervisor(children, env=env, log_dir=log_dir)
     stop = threading.Event()
@@ -192,7 +199,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         recorder = Recorder(session, cfg.robot)
         recorder.start()
         if on_started:
-            on_started(sup)
+            on_started(sup, recorder)
         ingest = sup.children["ingest"]
         source_done = False
         peak_rss: dict = {}
@@ -203,12 +210,17 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             for n, v in rss.items():
                 peak_rss[n] = max(peak_rss.get(n, 0), v)
             peak_total = max(peak_total, sum(rss.values()))
-            if not source_done and ingest.exit_codes and ingest.exit_codes[-1] == 0:
+            if not source_done and (recorder.source_end is not None or
+                                    (ingest.exit_codes and ingest.exit_codes[-1] == 0)):
                 source_done, done_at = True, time.monotonic()
             if source_done:
-                # Drain: the sync baseline may still work through its backlog; stop once output has ceased.
+                # Drain. The sync baseline owes one frame per sweep and may work through a long backlog: wait for
+                # all of them (or for output to stall). Async owes nothing: stop once output has ceased.
+                owed = (recorder.source_end or {}).get("lidar_sweeps") if cfg.pipeline.mode == "sync" else None
                 idle = time.monotonic() - max(recorder.last_detection_wall, done_at)
-                if idle > 3.0 or time.monotonic() - done_at > drain_timeout_s:
+                if owed is not None and len(recorder.frames) >= owed:
+                    break
+                if idle > (15.0 if owed is not None else 3.0) or time.monotonic() - done_at > drain_timeout_s:
                     break
             stop.wait(0.2)
     finally:

@@ -76,9 +76,9 @@ class StatusReporter:
         self._period = period_s
         self._next = 0.0
 
-    def maybe_publish(self, counters: dict, subscribers=()) -> None:
+    def maybe_publish(self, counters: dict, subscribers=(), force: bool = False) -> None:
         now = time.monotonic()
-        if now < self._next:
+        if now < self._next and not force:
             return
         self._next = now + self._period
         from .transport import messages

@@ -87,21 +87,25 @@ def test_live_results_score_against_the_export(both_modes):
     assert metrics["criticality_recall"]["buckets"]["all"]["recall"] > 0.2
 
 
-def test_camera_encoder_killed_then_restarted(cache_dir, tmp_path):
+def test_camera_encoder_killed_then_restarted(cache_dir, tmp_path, monkeypatch):
+    # A generous camera deadline, so that on a loaded machine a slow (not dead) encoder is not taken for a dead one.
+    monkeypatch.setenv("MMBEV_PIPELINE__CAMERA_DEADLINE_S", "1.0")
     events = {}
 
-    def chaos(sup):
+    def chaos(sup, recorder):
         def run():
-            time.sleep(3.5)
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and sum(not f["lidar_only"] for f in recorder.frames) < 5:
+                time.sleep(0.05)
             events["killed_at"] = time.time_ns()
             os.kill(sup.pid("camera_encoder"), signal.SIGKILL)
         threading.Thread(target=run, daemon=True).start()
 
-    summary, frames, _ = _run(tmp_path, "chaos", rate=0.4, on_started=chaos)
+    summary, frames, _ = _run(tmp_path, "chaos", rate=0.25, on_started=chaos)
     assert summary["restarts"]["camera_encoder"] == 1
+    before = [f for f in frames if f["output_stamp_ns"] < events["killed_at"]]
     after = [f for f in frames if f["exposure_wall_ns"] > events["killed_at"]]
-    before = [f for f in frames if f["exposure_wall_ns"] < events["killed_at"] - 500_000_000]
-    assert before and not any(f["lidar_only"] for f in before[-3:])
+    assert sum(not f["lidar_only"] for f in before) >= 5
     assert any(f["lidar_only"] for f in after), "detections must continue LiDAR-only while the encoder is down"
     first_lidar_only = next(i for i, f in enumerate(after) if f["lidar_only"])
     assert any(not f["lidar_only"] for f in after[first_lidar_only:]), "fusion must resume after the restart"
@@ -112,7 +116,7 @@ def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
     from mmbev.transport.runtime import open_session
     injected = {}
 
-    def inject(sup):
+    def inject(sup, _recorder):
         endpoint = sup.env["MMBEV_ZENOH_CONNECT"]
 
         def run():

@@ -195,7 +195,9 @@ class TopicSubscriber:
         while True:
             try:
                 sample = handler.recv()  # blocks with the GIL released; raises once the subscriber is gone
-            except zenoh.ZError:
+            except zenoh.ZError as err:
+                if not self._closed:
+                    log.warning("%s: subscriber channel ended: %s", self.key, err)
                 break
             now = time.monotonic()
             with self._cond:
