@@ -198,6 +198,12 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         session = open_session(cfg.transport.zenoh_profile, connect=[endpoint])
         recorder = Recorder(session, cfg.robot)
         recorder.start()
+        # Until the control plane exists, the supervisor is the run's config authority: it serves the config it
+        # loaded as a latest-value topic, so a late or restarted process can fetch it.
+        from .transport import messages, topics
+        from .transport.runtime import TopicPublisher
+        config_pub = TopicPublisher(session, topics.topic("config"), cfg.robot)
+        config_pub.put(messages.Message("config", time.time_ns(), "", meta={"version": 1, "config": cfg.model_dump()}))
         if on_started:
             on_started(sup, recorder)
         ingest = sup.children["ingest"]

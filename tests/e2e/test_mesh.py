@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -140,10 +142,22 @@ def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
                                                                      {"points": nan_pts}, {"channel": "LIDAR_TOP"}))
                 for _ in range(3):
                     s.put(topics.key("sensor/lidar/LIDAR_TOP"), bytes(nan_sweep.payload), attachment=nan_sweep.header)
+                # while the mesh runs: every latest-value topic answers a get, and `mmbev status` sees everyone
+                for name in ("config", "calibration", "plan", "detections", "detections/mandatory", "criticality"):
+                    replies = [r for r in s.get(topics.key(name), timeout=2.0) if r.ok is not None]
+                    answered[name] = len(replies)
+            answered["status"] = subprocess.run(
+                [sys.executable, "-m", "mmbev.cli", "status", "--connect", endpoint, "--json"],
+                capture_output=True, text=True, timeout=60).stdout
         threading.Thread(target=run, daemon=True).start()
 
+    answered = {}
     summary, frames, _ = _run(tmp_path, "inject", rate=0.5, on_started=inject)
     assert injected, "injection did not run"
+    for name in ("config", "calibration", "plan", "detections", "detections/mandatory", "criticality"):
+        assert answered.get(name, 0) >= 1, f"no latest value for {name}: {answered}"
+    alive = set(json.loads(answered["status"])["alive"])
+    assert {"ingest", "sync", "camera_encoder", "lidar_encoder", "fusion_head", "coordinator"} <= alive
     assert all(v == 0 for v in summary["restarts"].values()), summary["restarts"]
     assert len(frames) > 0
     logs = {p.stem: p.read_text() for p in (tmp_path / "inject-logs").glob("*.log")}
