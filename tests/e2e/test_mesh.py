@@ -17,7 +17,7 @@ from mmbev.mesh import free_port, run_up
 
 SCENE = "sim:urban"
 SEED = 11
-DURATION_S = 3.0
+DURATION_S = 4.0
 pytestmark = pytest.mark.slow
 
 
@@ -44,10 +44,10 @@ def _run(tmp_path, tag, **kw):
 @pytest.fixture(scope="module")
 def both_modes(cache_dir, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("modes")
-    # Three times real time: the lockstep baseline cannot keep up, so its backlog (and latency) must grow,
+    # Twice real time: the lockstep baseline cannot keep up, so its backlog (and latency) must grow,
     # while freshest-wins skips stale bundles and keeps latency bounded.
-    sync = _run(tmp, "sync", profile="dense", rate=3.0)
-    asyn = _run(tmp, "async", profile="scheduler-only", rate=3.0)
+    sync = _run(tmp, "sync", profile="dense", rate=2.0)
+    asyn = _run(tmp, "async", profile="scheduler-only", rate=2.0)
     return tmp, sync, asyn
 
 
@@ -72,11 +72,18 @@ def test_sync_processes_every_bundle_and_async_keeps_latency_bounded(both_modes)
     assert s_sum["keyframes_processed"] == s_sum["keyframes"] > 0
     assert [f["frame"] for f in s_frames] == sorted(f["frame"] for f in s_frames)
     assert a_sum["e2e_p95_s"] < s_sum["e2e_p95_s"]
-    s_lat = np.array([f["e2e_latency_s"] for f in s_frames])
-    a_lat = np.array([f["e2e_latency_s"] for f in a_frames])
-    third_s, third_a = len(s_lat) // 3, max(1, len(a_lat) // 3)
-    assert np.median(s_lat[-third_s:]) > 1.5 * np.median(s_lat[:third_s]), "the sync backlog should grow"
-    assert np.median(a_lat[-third_a:]) < 2.0 * np.median(a_lat[:third_a]) + 0.05, "async latency must not grow"
+    # Backlog growth is the trend of latency against sensor time: the lockstep baseline falls further behind with
+    # every sweep (slope near 1 - its rate / the input rate); freshest-wins stays flat.
+    slope_s, slope_a = _latency_slope(s_frames), _latency_slope(a_frames)
+    assert len(a_frames) >= 5
+    assert slope_s > 0.3, f"the sync backlog should grow (latency slope {slope_s:.2f} s/s)"
+    assert slope_a < 0.5 * slope_s, f"async latency must not grow like sync's ({slope_a:.2f} vs {slope_s:.2f} s/s)"
+
+
+def _latency_slope(frames) -> float:
+    t = np.array([f["exposure_wall_ns"] for f in frames], dtype=float) * 1e-9
+    lat = np.array([f["e2e_latency_s"] for f in frames])
+    return float(np.polyfit(t - t[0], lat, 1)[0])
 
 
 def test_live_results_score_against_the_export(both_modes):
@@ -133,11 +140,15 @@ def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
                 for name in ["sensor/lidar/LIDAR_TOP", "sensor/camera/CAM_FRONT", "sensor/ego", "bundle",
                              "feature/lidar", "feature/camera", "detections", "plan"]:
                     key = topics.key(name)
-                    for _ in range(3):
+                    # paced, so that a latest-only consumer reads (and rejects) them instead of skipping them all
+                    for _ in range(4):
                         s.put(key, b"\x00garbage", attachment=b"\xc1\xc1not msgpack")
+                        time.sleep(0.02)
                         s.put(key, bytes(good.payload), attachment=messages.msgpack.packb(bad_version))
+                        time.sleep(0.02)
                         s.put(key, b"123", attachment=good.header)  # wrong array size
-                    injected[name] = 9
+                        time.sleep(0.02)
+                    injected[name] = 12
                 nan_sweep = messages.encode_message(messages.Message("lidar_sweep", 2, "LIDAR_TOP",
                                                                      {"points": nan_pts}, {"channel": "LIDAR_TOP"}))
                 for _ in range(3):
@@ -152,7 +163,8 @@ def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
         threading.Thread(target=run, daemon=True).start()
 
     answered = {}
-    summary, frames, _ = _run(tmp_path, "inject", rate=0.5, on_started=inject)
+    # sync mode: sensor inputs are FIFO there, so every injected sweep is decoded (a ring of one may skip it)
+    summary, frames, _ = _run(tmp_path, "inject", mode="sync", rate=0.5, on_started=inject)
     assert injected, "injection did not run"
     for name in ("config", "calibration", "plan", "detections", "detections/mandatory", "criticality"):
         assert answered.get(name, 0) >= 1, f"no latest value for {name}: {answered}"

@@ -9,7 +9,7 @@ from mmbev.config import SimConfig
 from mmbev.geometry import box_corners, points_in_box, project_to_image, transform_points
 from mmbev.sensors import LIDAR
 from mmbev.sim import World
-from mmbev.sim.lidar import ELEVATION_BOTTOM_DEG, ELEVATION_TOP_DEG, MAX_RANGE_M
+from mmbev.sim.lidar import ELEVATION_BOTTOM_DEG, ELEVATION_TOP_DEG, HIT_GROUND, MAX_RANGE_M
 
 
 @pytest.fixture(scope="module")
@@ -64,11 +64,15 @@ def test_points_on_objects_lie_in_their_boxes_and_counts_match(world, sweep):
         assert b.num_lidar_pts == int(points_in_box(p_global, b.center, b.size_wlh, b.yaw).sum())
         assert 0.0 <= b.visibility <= 1.0
         if np.hypot(*b.velocity) < 0.1:
-            # A static object's count is its own hits, plus the odd ground return in the few centimetres between
-            # the cast body and its (snug) annotated box.
+            # A static object's count is its own hits plus ground returns caught in the bottom few centimetres of
+            # its (snug) annotated box -- nothing else.
             i = [x.instance_id for x in boxes].index(b.instance_id)
+            inside = points_in_box(p_global, b.center, b.size_wlh, b.yaw)
             own = int((hit == i).sum())
-            assert own <= b.num_lidar_pts <= own + max(3, 0.05 * own)
+            others = inside & (hit != i)
+            assert own <= b.num_lidar_pts
+            assert (hit[others] == HIT_GROUND).all()
+            assert (p_global[others, 2] - (b.center[2] - b.size_wlh[2] / 2) < 0.15).all()
     assert by_id
 
 

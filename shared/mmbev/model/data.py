@@ -197,3 +197,30 @@ def collate(samples: Sequence[dict], cfg: ModelConfig, device: torch.device | st
         targets["depth_bins"] = depth_bin_targets(depth, cfg.feature_stride, cfg.depth_min_m, cfg.depth_step_m,
                                                   cfg.depth_bins)
     return batch, targets
+
+
+def augment_sample(sample: dict, flip_y: bool, rotation_rad: float) -> dict:
+    """A global BEV augmentation of one sample: optionally mirror y -> -y, then rotate by rotation_rad about the
+    ego z axis. Points, boxes (centre, yaw, velocity) and the cameras' cam_to_ego move together, so the lifted
+    camera geometry stays consistent with the LiDAR and the targets; images and depth are unchanged (they live in
+    the camera frame). Returns a new dict; the input is not modified."""
+    c, s = np.cos(rotation_rad), np.sin(rotation_rad)
+    mirror = np.diag([1.0, -1.0 if flip_y else 1.0, 1.0])
+    a = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ mirror
+    out = dict(sample)
+    pts = sample["points"].copy()
+    pts[:, :3] = (pts[:, :3].astype(np.float64) @ a.T).astype(np.float32)
+    out["points"] = pts
+    boxes = np.asarray(sample["boxes"], dtype=np.float64).reshape(-1, 9).copy()
+    if len(boxes):
+        boxes[:, :3] = boxes[:, :3] @ a.T
+        yaw = -boxes[:, 6] if flip_y else boxes[:, 6]
+        yaw = yaw + rotation_rad
+        boxes[:, 6] = np.arctan2(np.sin(yaw), np.cos(yaw))
+        boxes[:, 7:9] = boxes[:, 7:9] @ a[:2, :2].T  # NaN (unknown) velocities stay NaN
+    out["boxes"] = boxes
+    if "cam_to_ego" in sample:
+        lift = np.eye(4)
+        lift[:3, :3] = a
+        out["cam_to_ego"] = lift @ np.asarray(sample["cam_to_ego"], dtype=np.float64)
+    return out

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import time
 from pathlib import Path
 from typing import Callable
@@ -23,13 +24,16 @@ import numpy as np
 import torch
 
 from .bevfusion import BEVFusion, ModelConfig
-from .data import SampleCache, collate, training_specs
+from .data import SampleCache, augment_sample, collate, training_specs
 from .targets import depth_loss, detection_loss
 
 HELP = "train the fusion or LiDAR-only detector on synthetic worlds (resumable checkpoints)"
 REGRESSION_WEIGHT = 0.25
 DEPTH_WEIGHT = 1.0
 CHECKPOINT_NAME = "checkpoint.pt"
+MAX_ROTATION_RAD = np.pi / 8  # global-rotation augmentation range, +-22.5 degrees
+WARMUP_STEPS = 50
+FINAL_LR_FRACTION = 0.05  # the cosine schedule ends at this fraction of the peak learning rate
 
 
 def model_config(kind: str, **overrides) -> ModelConfig:
@@ -48,7 +52,11 @@ class Trainer:
     """One model, one optimizer, a deterministic sample order; step() trains on the next batch."""
 
     def __init__(self, cfg: ModelConfig, get_sample: Callable[[int], dict], num_samples: int, seed: int = 0,
-                 batch_size: int = 2, lr: float = 2e-3, device: str | torch.device = "cpu", grad_clip: float = 35.0):
+                 batch_size: int = 2, lr: float = 2e-3, device: str | torch.device = "cpu", grad_clip: float = 35.0,
+                 augment: bool = False, total_steps: int | None = None):
+        """augment: random y-mirror and global rotation (augment_sample) per sample. total_steps: when given, the
+        learning rate warms up linearly over WARMUP_STEPS and then follows a cosine down to FINAL_LR_FRACTION at
+        total_steps (constant after); None keeps it constant."""
         if num_samples < 1:
             raise ValueError("need at least one training sample")
         if batch_size < 1:
@@ -59,10 +67,32 @@ class Trainer:
         torch.manual_seed(seed)
         self.model = BEVFusion(cfg).to(self.device)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=lr, weight_decay=0.01)
+        if total_steps is not None and total_steps < 1:
+            raise ValueError("total_steps must be >= 1")
+        self.augment, self.total_steps = augment, total_steps
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
+        self.augment_rng = np.random.default_rng([seed, 1])  # its own stream: augmenting leaves the order alone
         self.rng = np.random.default_rng(seed)  # the sample order
         self.step_count = 0
         self.order = self.rng.permutation(num_samples)
         self.cursor = 0
+
+    def _lr_factor(self, step: int) -> float:
+        if self.total_steps is None:
+            return 1.0
+        warm = min(WARMUP_STEPS, max(1, self.total_steps // 10))
+        if step < warm:
+            return (step + 1) / warm
+        t = min(1.0, (step - warm) / max(1, self.total_steps - warm))
+        return FINAL_LR_FRACTION + (1 - FINAL_LR_FRACTION) * 0.5 * (1 + np.cos(np.pi * t))
+
+    def _sample(self, index: int) -> dict:
+        sample = self.get_sample(index)
+        if not self.augment:
+            return sample
+        flip = bool(self.augment_rng.random() < 0.5)
+        angle = float(self.augment_rng.uniform(-MAX_ROTATION_RAD, MAX_ROTATION_RAD))
+        return augment_sample(sample, flip, angle)
 
     def _next_indices(self) -> list[int]:
         out = []
@@ -85,18 +115,22 @@ class Trainer:
 
     def step(self) -> dict:
         self.model.train()
-        batch, targets = collate([self.get_sample(i) for i in self._next_indices()], self.cfg, self.device)
+        batch, targets = collate([self._sample(i) for i in self._next_indices()], self.cfg, self.device)
         parts = self.losses(batch, targets)
         self.optimizer.zero_grad(set_to_none=True)
         parts["total"].backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.grad_clip)
         self.optimizer.step()
+        self.scheduler.step()
         self.step_count += 1
-        return {k: float(v.detach()) for k, v in parts.items()}
+        out = {k: float(v.detach()) for k, v in parts.items()}
+        out["lr"] = self.optimizer.param_groups[0]["lr"]
+        return out
 
     def state(self) -> dict:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step_count,
                 "order": self.order.copy(), "cursor": self.cursor, "numpy_rng": self.rng.bit_generator.state,
+                "scheduler": self.scheduler.state_dict(), "augment_rng": self.augment_rng.bit_generator.state,
                 "torch_rng": torch.get_rng_state(),
                 "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
                 "config": config_to_dict(self.cfg)}
@@ -116,6 +150,10 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.step_count, self.order, self.cursor = int(state["step"]), np.asarray(state["order"]), int(state["cursor"])
         self.rng.bit_generator.state = state["numpy_rng"]
+        if "scheduler" in state:
+            self.scheduler.load_state_dict(state["scheduler"])
+        if "augment_rng" in state:
+            self.augment_rng.bit_generator.state = state["augment_rng"]
         torch.set_rng_state(state["torch_rng"])
         if state.get("cuda_rng") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["cuda_rng"])
@@ -142,12 +180,16 @@ def load_model(path: Path, device: str | torch.device = "cpu") -> BEVFusion:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", choices=("fusion", "lidar"), default="fusion")
     p.add_argument("--scenarios", nargs="+", default=["urban", "highway", "intersection", "parking"])
-    p.add_argument("--seeds", type=int, default=8, help="training worlds per scenario (seeds 1000, 1001, ...)")
-    p.add_argument("--frames-per-scene", type=int, default=20, help="sweeps taken from each world, 0.5 s apart")
+    p.add_argument("--seeds", type=int, default=10, help="training worlds per scenario (seeds 1000, 1001, ...)")
+    p.add_argument("--frames-per-scene", type=int, default=8, help="sweeps taken from each world")
+    p.add_argument("--sweep-step", type=int, default=20, help="sweeps between two samples of a world (20 = 1 s)")
     p.add_argument("--sweeps", type=int, default=5, help="LiDAR sweeps per sample (ego-motion compensated)")
-    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--steps", type=int, default=2000, help="total steps; also the length of the cosine schedule")
     p.add_argument("--batch-size", type=int, default=2)
-    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
+    p.add_argument("--schedule", choices=("cosine", "constant"), default="cosine")
+    p.add_argument("--no-augment", dest="augment", action="store_false",
+                   help="turn off the random y-mirror and global rotation")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -155,6 +197,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", type=Path, default=None, help="sample cache folder (default .cache/model-samples)")
     p.add_argument("--save-every", type=int, default=100)
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt when it exists")
+    p.add_argument("--max-minutes", type=float, default=0.0,
+                   help="stop (with a checkpoint) after this much wall time; --resume continues later (0: no limit)")
+    p.add_argument("--prepare-only", action="store_true", help="render the sample cache and exit")
+
+
+def _append_log(path: Path, row: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
 
 
 def run(args) -> int:
@@ -163,27 +213,49 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = model_config(args.model)
-    specs = training_specs(args.scenarios, range(1000, 1000 + args.seeds), args.frames_per_scene, args.sweeps)
-    cache = SampleCache(cfg, args.cache)
+    specs = training_specs(args.scenarios, range(1000, 1000 + args.seeds), args.frames_per_scene, args.sweeps,
+                           sweep_step=args.sweep_step)
+    cache = SampleCache(cfg, args.cache, max_worlds=1)
+    if args.prepare_only:
+        t0 = time.perf_counter()
+        for spec in tqdm(specs, desc="render samples", unit="sample"):
+            cache.get(spec)
+        print(f"{len(specs)} samples cached under {cache.root} in {time.perf_counter() - t0:.1f} s")
+        return 0
+    device = pick_device(args.device)
     trainer = Trainer(cfg, lambda i: cache.get(specs[i]), len(specs), seed=args.seed, batch_size=args.batch_size,
-                      lr=args.lr, device=pick_device(args.device))
+                      lr=args.lr, device=device, augment=args.augment,
+                      total_steps=args.steps if args.schedule == "cosine" else None)
     ckpt = args.out / CHECKPOINT_NAME
+    log_path = args.out / "losses.jsonl"
+    args.out.mkdir(parents=True, exist_ok=True)
     if args.resume and ckpt.exists():
         trainer.load(ckpt)
         print(f"resumed from {ckpt} at step {trainer.step_count}")
     bar = tqdm(total=args.steps, initial=trainer.step_count, desc=f"train {args.model}", unit="step")
     t0 = time.perf_counter()
     start = trainer.step_count
+    stopped_early = False
     while trainer.step_count < args.steps:
+        t_step = time.perf_counter()
         parts = trainer.step()
+        parts["step"], parts["seconds"] = trainer.step_count, time.perf_counter() - t_step
+        _append_log(log_path, parts)
         bar.update(1)
-        bar.set_postfix({k: f"{v:.3f}" for k, v in parts.items()})
+        bar.set_postfix({k: f"{v:.3g}" for k, v in parts.items() if k not in ("step", "seconds")})
         if trainer.step_count % args.save_every == 0 or trainer.step_count == args.steps:
             trainer.save(ckpt)
+        if args.max_minutes and time.perf_counter() - t0 > 60 * args.max_minutes:
+            trainer.save(ckpt)
+            stopped_early = trainer.step_count < args.steps
+            break
     bar.close()
     done = trainer.step_count - start
     if done:
-        print(f"{done} steps in {time.perf_counter() - t0:.1f} s; checkpoint {ckpt}")
+        took = time.perf_counter() - t0
+        print(f"{done} steps in {took:.1f} s ({took / done:.2f} s/step on {device}); checkpoint {ckpt}")
+    if stopped_early:
+        print(f"stopped at step {trainer.step_count} of {args.steps} (--max-minutes); --resume continues")
     return 0
 
 

@@ -167,7 +167,8 @@ class World:
                                                  np.pi / N_SECTORS + 0.02)
             rng_t, hit, cos_inc = lidar_model.cast_rays(origin, dirs, solids.center[cand],
                                                         solids.size_wlh[cand], solids.yaw[cand])
-            hit = np.where(hit >= 0, cand[np.maximum(hit, 0)], hit)
+            if len(cand):  # map hits on the candidate subset back to solid indices (none: only ground / misses)
+                hit = np.where(hit >= 0, cand[np.maximum(hit, 0)], hit)
             ok = np.isfinite(rng_t) & (rng_t >= lidar_model.MIN_RANGE_M)
             rng_t, hit, cos_inc, dirs_ok = rng_t[ok], hit[ok], cos_inc[ok], dirs[ok]
             ring = np.tile(self._rings, steps)[ok]
