@@ -1,0 +1,107 @@
+"""The shipped detector weights: export a training checkpoint to a small model-only file, and load it back.
+
+    python -m mmbev.model.weights --kind fusion --checkpoint out/train-fusion/checkpoint.pt   (writes weights/)
+
+A weights file is a plain torch.save dict, loadable with weights_only=True (no pickled code):
+    {"format": WEIGHTS_FORMAT, "kind": "fusion" | "lidar", "config": ModelConfig as a dict (train.config_to_dict),
+     "state_dict": the model's tensors (floating point ones stored as fp16, restored to fp32 on load)}
+Training provenance (command, commit, steps, data, time, losses) sits beside it in <kind>.json and in README.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from ..camera_bev import BevGrid
+from .bevfusion import BEVFusion, ModelConfig
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+WEIGHTS_FORMAT = "mmbev-detector-weights/1"
+KINDS = ("fusion", "lidar")
+MAX_WEIGHTS_BYTES = 8 * 1024 * 1024  # shipped in the repository: keep each file small
+
+
+class WeightsError(ValueError):
+    """A weights file that is missing or cannot be loaded, with what is wrong."""
+
+
+def default_weights_path(kind: str) -> Path:
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    return WEIGHTS_DIR / f"{kind}.pt"
+
+
+def config_from_dict(d: dict) -> ModelConfig:
+    d = dict(d)
+    d["grid"] = BevGrid(**d["grid"])
+    return ModelConfig(**d)
+
+
+def export_weights(checkpoint: Path, kind: str, out_path: Optional[Path] = None, half: bool = True) -> Path:
+    """A training checkpoint (train.Trainer.save) -> a model-only weights file. Returns the path written."""
+    from .train import config_to_dict
+
+    out_path = Path(out_path) if out_path is not None else default_weights_path(kind)
+    state = torch.load(Path(checkpoint), map_location="cpu", weights_only=False)
+    cfg = config_from_dict(state["config"])
+    if cfg.use_camera != (kind == "fusion"):
+        raise WeightsError(f"checkpoint {checkpoint} holds a {'fusion' if cfg.use_camera else 'lidar'} model, "
+                           f"not {kind!r}")
+    tensors = {k: (v.half() if half and v.is_floating_point() else v).contiguous()
+               for k, v in state["model"].items()}
+    doc = {"format": WEIGHTS_FORMAT, "kind": kind, "config": config_to_dict(cfg), "state_dict": tensors}
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_suffix(".tmp")
+    torch.save(doc, tmp)
+    tmp.replace(out_path)
+    size = out_path.stat().st_size
+    if size > MAX_WEIGHTS_BYTES:
+        raise WeightsError(f"{out_path} is {size / 1e6:.1f} MB, over the {MAX_WEIGHTS_BYTES / 1e6:.1f} MB budget")
+    return out_path
+
+
+def load_weights(kind: str, path: Optional[Path] = None, device: str | torch.device = "cpu"
+                 ) -> tuple[BEVFusion, ModelConfig]:
+    """The shipped (or given) detector in eval mode, fp32, on device, with its ModelConfig.
+    kind: "fusion" or "lidar". path: default model/weights/<kind>.pt. Raises WeightsError when the file is
+    missing, of another format, or of the other kind."""
+    path = Path(path) if path is not None else default_weights_path(kind)
+    if not path.is_file():
+        raise WeightsError(f"no {kind} weights at {path}; train with `mmbev train --model {kind}` and export with "
+                           f"`python -m mmbev.model.weights --kind {kind} --checkpoint <checkpoint.pt>`")
+    try:
+        doc = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a truncated or foreign file: say which one
+        raise WeightsError(f"cannot read weights file {path}: {type(e).__name__}: {e}") from e
+    if not isinstance(doc, dict) or doc.get("format") != WEIGHTS_FORMAT:
+        raise WeightsError(f"{path} is not an mmbev weights file (format {WEIGHTS_FORMAT})")
+    if doc["kind"] != kind:
+        raise WeightsError(f"{path} holds {doc['kind']!r} weights, asked for {kind!r}")
+    cfg = config_from_dict(doc["config"])
+    model = BEVFusion(cfg)
+    model.load_state_dict({k: (v.float() if v.is_floating_point() else v) for k, v in doc["state_dict"].items()})
+    return model.to(device).eval(), cfg
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m mmbev.model.weights", description=__doc__.splitlines()[0])
+    p.add_argument("--kind", choices=KINDS, required=True)
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--out", type=Path, default=None, help="default model/weights/<kind>.pt")
+    p.add_argument("--fp32", action="store_true", help="keep fp32 tensors (default: fp16)")
+    p.add_argument("--meta", type=Path, default=None, help="a JSON of provenance to write beside as <kind>.json")
+    args = p.parse_args(argv)
+    out = export_weights(args.checkpoint, args.kind, args.out, half=not args.fp32)
+    if args.meta is not None:
+        meta = json.loads(Path(args.meta).read_text())
+        out.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
