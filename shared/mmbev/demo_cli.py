@@ -98,7 +98,7 @@ def run(args) -> int:
         f"| mandatory-set latency mean / p95 (ms) | {_ms(summary.get('mandatory_mean_s'))} / "
         f"{_ms(summary.get('mandatory_p95_s'))} |",
         f"| nuScenes mAP / NDS | {metrics['nuscenes']['mAP']:.3f} / {metrics['nuscenes']['NDS']:.3f} |",
-        f"| peak RSS, whole mesh (MB) | {summary['peak_rss_total_mb']} |",
+        f"| peak memory of the whole mesh, sum of PSS (MB) | {summary['peak_pss_total_mb']} |",
         "", "| stage | median (ms) | p95 (ms) |", "|---|---|---|",
     ]
     for k, v in summary["stage_median_s"].items():
@@ -107,8 +107,10 @@ def run(args) -> int:
     for bucket, r in recall.items():
         val = "n/a" if r.get("recall") is None else f"{r['recall']:.3f}"
         lines.append(f"| {bucket} | {val} | {r.get('matched')} / {r.get('objects')} |")
-    lines += ["", "| service | peak RSS (MB) |", "|---|---|"]
-    lines += [f"| {n} | {v} |" for n, v in summary["peak_rss_mb"].items()]
+    lines += ["", "| service | peak RSS (MB) | peak PSS (MB) |", "|---|---|---|"]
+    lines += [f"| {n} | {v} | {summary['peak_pss_mb'].get(n, 0)} |" for n, v in summary["peak_rss_mb"].items()]
+    lines += ["", "RSS counts shared pages (Zenoh shared-memory pools, libraries) in every process that maps them; "
+              "PSS divides them among their users, so PSS adds up to what the mesh holds."]
     lines += [""] + [f"![{p}]({p})" for p in plots]
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)

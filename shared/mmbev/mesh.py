@@ -209,13 +209,15 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         ingest = sup.children["ingest"]
         source_done = False
         peak_rss: dict = {}
+        peak_pss: dict = {}
         peak_total = 0
         while not stop.is_set():
             sup.poll()
-            rss = sup.rss_bytes()
-            for n, v in rss.items():
-                peak_rss[n] = max(peak_rss.get(n, 0), v)
-            peak_total = max(peak_total, sum(rss.values()))
+            mem = sup.memory_bytes()
+            for n, (rss, pss) in mem.items():
+                peak_rss[n] = max(peak_rss.get(n, 0), rss)
+                peak_pss[n] = max(peak_pss.get(n, 0), pss)
+            peak_total = max(peak_total, sum(pss for _, pss in mem.values()))
             if not source_done and (recorder.source_end is not None or
                                     (ingest.exit_codes and ingest.exit_codes[-1] == 0)):
                 source_done, done_at = True, time.monotonic()
@@ -244,7 +246,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                    restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
                    alive_at_end=alive_at_end, dataset=str(src.dataroot),
                    peak_rss_mb={n: round(v / 2**20, 1) for n, v in peak_rss.items()},
-                   peak_rss_total_mb=round(peak_total / 2**20, 1))
+                   peak_pss_mb={n: round(v / 2**20, 1) for n, v in peak_pss.items()},
+                   peak_pss_total_mb=round(peak_total / 2**20, 1))
     if results_path:
         Path(results_path).parent.mkdir(parents=True, exist_ok=True)
         Path(results_path).write_text(json.dumps(recorder.results_document()))

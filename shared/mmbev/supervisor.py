@@ -75,21 +75,28 @@ class Supervisor:
     def alive(self) -> dict:
         return {n: (c.proc is not None and c.proc.poll() is None) for n, c in self.children.items()}
 
-    def rss_bytes(self) -> dict:
-        """Resident memory of each running child now (Linux /proc; 0 where unreadable)."""
+    def memory_bytes(self) -> dict:
+        """{child: (rss, pss)} of each running child now (Linux /proc). RSS counts shared pages (the Zenoh
+        shared-memory pools, libraries) in every process that maps them; PSS splits them among their users, so
+        the PSS of all children adds up to the memory the mesh really holds."""
         out = {}
         for n, c in self.children.items():
             if c.proc is None or c.proc.poll() is not None:
                 continue
+            fields = {}
             try:
-                with open(f"/proc/{c.proc.pid}/status") as f:
+                with open(f"/proc/{c.proc.pid}/smaps_rollup") as f:
                     for line in f:
-                        if line.startswith("VmRSS:"):
-                            out[n] = int(line.split()[1]) * 1024
-                            break
+                        key, _, rest = line.partition(":")
+                        if key in ("Rss", "Pss"):
+                            fields[key] = int(rest.split()[0]) * 1024
             except OSError:
-                out[n] = 0
+                pass
+            out[n] = (fields.get("Rss", 0), fields.get("Pss", 0))
         return out
+
+    def rss_bytes(self) -> dict:
+        return {n: rss for n, (rss, _) in self.memory_bytes().items()}
 
     def pid(self, name: str) -> Optional[int]:
         c = self.children[name]

@@ -23,7 +23,7 @@ def test_crashed_child_restarts_clean_exit_does_not_and_stop_terminates():
     sup.poll()
     assert sup.children["crasher"].restarts == 2 and sup.children["crasher"].exit_codes[-1] == 3
     assert sup.children["finisher"].restarts == 0 and sup.children["finisher"].exit_codes == [0]
-    assert sup.alive()["sleeper"] and sup.rss_bytes()["sleeper"] > 0
+    assert sup.alive()["sleeper"] and sup.rss_bytes()["sleeper"] > 0 and sup.memory_bytes()["sleeper"][1] > 0
     t0 = time.monotonic()
     codes = sup.stop(timeout_s=5)
     assert codes["sleeper"] != 0 and time.monotonic() - t0 < 5

@@ -1,0 +1,369 @@
+"""Offline accuracy of the trained detectors on held-out synthetic worlds (evaluation seeds, never trained on).
+
+    python -m mmbev.model.evaluate --seeds 0 1 2 --duration 2.0 --out out/model-eval
+
+For each (scenario, seed) world: its nuScenes export (nuscenes_io.cache.cached_export, `duration` seconds, so a
+keyframe every 0.5 s) gives the sample tokens and the devkit ground truth; the model input of each keyframe is
+rendered from the same world at the keyframe's LiDAR stamp (data.build_sample: six cameras at the network size,
+up to five ego-motion compensated sweeps; the first keyframes of a world have fewer sweeps behind them, as a
+service that just started would). Both models see the same inputs.
+
+Reported per model (fusion and LiDAR-only side by side):
+- recall of the scored ground truth (the ten classes, BEV range <= 50 m, >= 1 LiDAR point in the keyframe sweep),
+  a match = a detection of the same class with its BEV centre within eval.match_distance_m (greedy by score,
+  mmbev.evaluation.match_greedy): all / geometry-critical / safety-critical / mandatory / optional
+  (mmbev.criticality.classify with the ego speed of world.ego_state and the ground truth's object velocities,
+  relative velocity = object - ego, ego axes), per class, per range bucket (0-20, 20-35, 35-50 m), per scenario;
+  and the precision of the detections at the same score threshold;
+- the devkit's mAP / NDS (and its own bucketed recall, a cross-check) from mmbev.evaluation.evaluate on one
+  dataset that merges the worlds' exports, the detections written in the nuScenes results format (global frame:
+  ego-frame boxes moved with the keyframe's LIDAR_TOP ego pose, velocity rotated to global).
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..classes import CLASSES, default_attribute
+from ..config import Config, load_config
+from ..criticality import classify
+from ..geometry import quat_to_rotmat, quat_to_yaw, rotmat_to_quat, yaw_to_quat
+from ..sensors import LIDAR, EgoPose
+from ..tokens import sample_token
+from .bevfusion import BEVFusion, ModelConfig
+from .data import EVAL_SEEDS, SampleSpec, build_sample, collate, lidar_stamps, make_world
+from .targets import decode
+
+SCENARIOS = ("urban", "highway", "intersection", "parking")
+RANGE_BUCKETS_M = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0))
+MOVING_SPEED_MPS = 0.2  # the exporter's threshold for a "moving" attribute
+DEFAULT_EXPORTS = Path(__file__).resolve().parents[3] / "out" / "eval-exports"
+MERGED_TABLES_SKIP = ("splits.json",)
+DEVKIT_SCORE_FLOOR = 0.05
+
+
+# --------------------------------------------------------------------------------------------- running a model
+@torch.no_grad()
+def detect(model: BEVFusion, sample: dict, score_threshold: float = 0.1, top_k: int = 200,
+           device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One sample (data.build_sample layout) -> ego-frame (boxes (M, 9), scores (M,), labels (M,)), best first."""
+    batch, _ = collate([dict(sample, boxes=np.zeros((0, 9)), labels=np.zeros(0, np.int64))], model.cfg, device)
+    out = model(batch)
+    return decode(out, model.cfg.grid, top_k=top_k, score_threshold=score_threshold)[0]
+
+
+def ego_boxes_to_results(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, ego_pose: EgoPose,
+                         token: str) -> list[dict]:
+    """Ego-frame detections -> nuScenes results entries (global frame, velocity rotated to global)."""
+    rot = quat_to_rotmat(ego_pose.rotation)
+    trans = np.asarray(ego_pose.translation, dtype=float)
+    out = []
+    for b, s, lab in zip(boxes, scores, labels):
+        name = CLASSES[int(lab)]
+        center = rot @ b[:3] + trans
+        box_rot = rot @ quat_to_rotmat(yaw_to_quat(float(b[6])))
+        vel = rot[:2, :2] @ np.nan_to_num(b[7:9])
+        moving = float(np.hypot(*vel)) > MOVING_SPEED_MPS
+        out.append({"sample_token": token, "translation": [float(v) for v in center],
+                    "size": [float(v) for v in b[3:6]], "rotation": [float(v) for v in rotmat_to_quat(box_rot)],
+                    "velocity": [float(v) for v in vel], "detection_name": name,
+                    "detection_score": float(s), "attribute_name": default_attribute(name, moving)})
+    return out
+
+
+# ------------------------------------------------------------------------------------------ held-out frames
+def keyframes(world, duration_s: float) -> list[tuple[int, int, int]]:
+    """(sample index k, LiDAR stamp, sweep index in the world's LiDAR schedule) of the world's LiDAR keyframes
+    within duration_s, in time order."""
+    stamps = lidar_stamps(world)
+    t_end = stamps[0] + int(duration_s * 1e9) if stamps else 0
+    out = []
+    for i, t in enumerate(stamps):
+        if t > t_end:
+            break
+        # The world decides which sweeps are keyframes (the nuScenes samples its export writes); ask it.
+        k = world._key_lookup.get((LIDAR, int(t)))
+        if k is not None:
+            out.append((int(k), int(t), i))
+    return out
+
+
+def heldout_frames(scenario: str, seed: int, duration_s: float, cfg: ModelConfig, n_sweeps: int = 5) -> list[dict]:
+    """Every keyframe of one evaluation world as {"token", "sample", "ego_state", ...} (model input + GT)."""
+    if int(seed) not in EVAL_SEEDS:
+        raise ValueError(f"seed {seed} is not an evaluation seed ({EVAL_SEEDS.start}..{EVAL_SEEDS.stop - 1})")
+    world = make_world(scenario, seed, cfg)
+    frames = []
+    for k, stamp, sweep_index in keyframes(world, duration_s):
+        spec = SampleSpec(scenario, int(seed), sweep_index, min(n_sweeps, sweep_index + 1))
+        sample = build_sample(world, spec, cfg)
+        frames.append({"scenario": scenario, "seed": int(seed), "k": k, "token": sample_token(world.scene, k),
+                       "stamp_ns": stamp, "n_sweeps": spec.n_sweeps, "sample": sample,
+                       "ego_state": world.ego_state(stamp)})
+    return frames
+
+
+# -------------------------------------------------------------------------------------------------- scoring
+def frame_ground_truth(frame: dict, cfg: Config) -> dict:
+    """The scored GT of a frame (within eval.max_range_m; the sample already holds only boxes with points) and
+    its criticality."""
+    s = frame["sample"]
+    boxes, labels = np.asarray(s["boxes"], float).reshape(-1, 9), np.asarray(s["labels"], np.int64)
+    rng = np.hypot(boxes[:, 0], boxes[:, 1])
+    keep = rng <= cfg.eval.max_range_m
+    boxes, labels, rng = boxes[keep], labels[keep], rng[keep]
+    ego = frame["ego_state"]
+    yaw = quat_to_yaw(ego.pose.rotation)
+    c, sn = np.cos(-yaw), np.sin(-yaw)
+    ego_vel = np.array([[c, -sn], [sn, c]]) @ np.asarray(ego.velocity, float)[:2]  # ego axes
+    obj_vel = np.nan_to_num(boxes[:, 7:9])  # unknown velocity: treated as standing still
+    names = [CLASSES[i] for i in labels]
+    crit = classify(boxes[:, :2], obj_vel - ego_vel, names, float(ego.speed), cfg.criticality)
+    return {"boxes": boxes, "labels": labels, "names": names, "range_m": rng, "criticality": crit}
+
+
+def _ratio(found: int, total: int) -> Optional[float]:
+    return found / total if total else None
+
+
+def _summary(matched: np.ndarray, mask: np.ndarray) -> dict:
+    total = int(mask.sum())
+    found = int((matched & mask).sum())
+    return {"recall": _ratio(found, total), "matched": found, "objects": total}
+
+
+def score_frames(frames: Sequence[dict], detections: Sequence[tuple], cfg: Config) -> dict:
+    """Recall per bucket / class / range / scenario and precision, over frames with their detections."""
+    from ..evaluation import match_greedy
+
+    rows = {"matched": [], "geometry_critical": [], "safety_critical": [], "range_m": [], "names": [],
+            "scenario": []}
+    tp = n_det = 0
+    for frame, (boxes, scores, labels) in zip(frames, detections):
+        gt = frame_ground_truth(frame, cfg)
+        pred_names = [CLASSES[i] for i in labels]
+        matched = match_greedy(gt["boxes"][:, :2], gt["names"], boxes[:, :2], pred_names, scores,
+                               cfg.eval.match_distance_m)
+        # Precision at the same threshold: a detection is true when it can take an unmatched GT box of its class
+        # within the distance (GT beyond max range or without points counts neither way: those detections are
+        # left out of the count when they lie beyond max range).
+        in_range = np.hypot(boxes[:, 0], boxes[:, 1]) <= cfg.eval.max_range_m
+        n_det += int(in_range.sum())
+        tp += int(matched.sum())
+        rows["matched"].append(matched)
+        rows["geometry_critical"].append(gt["criticality"].geometry_critical)
+        rows["safety_critical"].append(gt["criticality"].safety_critical)
+        rows["range_m"].append(gt["range_m"])
+        rows["names"].extend(gt["names"])
+        rows["scenario"].extend([frame["scenario"]] * len(gt["names"]))
+    matched = np.concatenate(rows["matched"]) if rows["matched"] else np.zeros(0, bool)
+    geo = np.concatenate(rows["geometry_critical"]) if rows["geometry_critical"] else np.zeros(0, bool)
+    saf = np.concatenate(rows["safety_critical"]) if rows["safety_critical"] else np.zeros(0, bool)
+    rng = np.concatenate(rows["range_m"]) if rows["range_m"] else np.zeros(0)
+    names = np.asarray(rows["names"], dtype=object)
+    scen = np.asarray(rows["scenario"], dtype=object)
+    everything = np.ones(len(matched), bool)
+    return {
+        "buckets": {"all": _summary(matched, everything), "geometry_critical": _summary(matched, geo),
+                    "safety_critical": _summary(matched, saf), "mandatory": _summary(matched, geo | saf),
+                    "optional": _summary(matched, ~(geo | saf))},
+        "per_class": {c: _summary(matched, names == c) for c in CLASSES if np.any(names == c)},
+        "per_range": {f"{lo:g}-{hi:g}m": _summary(matched, (rng >= lo) & (rng < hi) if hi < 50 else
+                                                  (rng >= lo) & (rng <= hi)) for lo, hi in RANGE_BUCKETS_M},
+        "per_scenario": {s: _summary(matched, scen == s) for s in SCENARIOS if np.any(scen == s)},
+        "precision": {"detections_within_range": n_det, "true_positives": tp, "precision": _ratio(tp, n_det)},
+        "frames": len(frames),
+    }
+
+
+# --------------------------------------------------------------------------------- devkit on the merged export
+def merge_exports(roots: Sequence[Path], out_root: Path, version: str = "v1.0-mmbev") -> Path:
+    """One nuScenes dataset holding every scene of the given single-scene exports: the tables concatenated
+    (shared rows - category, attribute, visibility, sensor, map - once by token; a map's log list merged),
+    one custom split naming every scene, the velocity sidecars merged, the sensor files symlinked."""
+    out_root = Path(out_root)
+    tables: dict[str, dict] = {}
+    splits: dict[str, list] = {}
+    velocities: dict = {}
+    for root in roots:
+        root = Path(root)
+        for path in sorted((root / version).glob("*.json")):
+            if path.name in MERGED_TABLES_SKIP:
+                for name, scenes in json.loads(path.read_text()).items():
+                    splits.setdefault(name, []).extend(s for s in scenes if s not in splits.get(name, []))
+                continue
+            rows = tables.setdefault(path.stem, {})
+            for row in json.loads(path.read_text()):
+                have = rows.get(row["token"])
+                if have is None:
+                    rows[row["token"]] = row
+                elif path.stem == "map":
+                    have["log_tokens"] = sorted(set(have["log_tokens"]) | set(row["log_tokens"]))
+        sidecar = root / "velocities.json"
+        if sidecar.is_file():
+            velocities.update(json.loads(sidecar.read_text()))
+        for folder in ("samples", "sweeps"):
+            for f in (root / folder).rglob("*"):
+                if f.is_file():
+                    link = out_root / f.relative_to(root)
+                    link.parent.mkdir(parents=True, exist_ok=True)
+                    if not link.exists():
+                        os.symlink(f.resolve(), link)
+    (out_root / version).mkdir(parents=True, exist_ok=True)
+    for name, rows in tables.items():
+        (out_root / version / f"{name}.json").write_text(json.dumps(list(rows.values())))
+    (out_root / version / "splits.json").write_text(json.dumps(splits))
+    if velocities:
+        (out_root / "velocities.json").write_text(json.dumps(velocities))
+    return out_root
+
+
+def devkit_metrics(dataroot: Path, results: dict, use_camera: bool, cfg: Config, out_path: Path) -> dict:
+    from ..evaluation import evaluate
+
+    doc = {"meta": {"use_camera": use_camera, "use_lidar": True, "use_radar": False, "use_map": False,
+                    "use_external": False}, "results": results}
+    out_path.write_text(json.dumps(doc))
+    return evaluate(dataroot, out_path, cfg)
+
+
+# ------------------------------------------------------------------------------------------------- reporting
+def _pct(v) -> str:
+    return "-" if v is None else f"{100 * v:.1f}%"
+
+
+def markdown_report(report: dict) -> str:
+    models = list(report["models"])
+    lines = [f"# Detector evaluation on held-out synthetic worlds", "",
+             f"{report['frames']} keyframes: scenarios {', '.join(report['scenarios'])}, seeds {report['seeds']}, "
+             f"{report['duration_s']:g} s each; score threshold {report['score_threshold']}; match = same class, "
+             f"BEV centre within {report['match_distance_m']} m; GT within {report['max_range_m']} m with >= 1 "
+             "LiDAR point.", ""]
+
+    def table(title, key):
+        keys = list(dict.fromkeys(k for m in models for k in report["models"][m]["recall"][key]))
+        lines.extend([f"## {title}", "", "| | " + " | ".join(f"{m} recall" for m in models) + " | objects |",
+                      "|---|" + "---|" * (len(models) + 1)])
+        for k in keys:
+            cells = [report["models"][m]["recall"][key].get(k, {}) for m in models]
+            n = next((c["objects"] for c in cells if c), 0)
+            lines.append(f"| {k} | " + " | ".join(f"{_pct(c.get('recall'))} ({c.get('matched', 0)})" for c in cells)
+                         + f" | {n} |")
+        lines.append("")
+
+    table("Recall by criticality bucket", "buckets")
+    table("Recall per class", "per_class")
+    table("Recall per range bucket", "per_range")
+    table("Recall per scenario", "per_scenario")
+    lines.extend(["## Precision and devkit metrics", "",
+                  "| | " + " | ".join(models) + " |", "|---|" + "---|" * len(models)])
+    get = lambda m, *path: _dig(report["models"][m], path)
+    for label, path, fmt in (("precision (same threshold)", ("recall", "precision", "precision"), _pct),
+                             ("mAP", ("devkit", "nuscenes", "mAP"), _num), ("NDS", ("devkit", "nuscenes", "NDS"), _num),
+                             ("mATE", ("devkit", "nuscenes", "tp_errors", "mATE"), _num),
+                             ("mASE", ("devkit", "nuscenes", "tp_errors", "mASE"), _num),
+                             ("mAOE", ("devkit", "nuscenes", "tp_errors", "mAOE"), _num),
+                             ("mAVE", ("devkit", "nuscenes", "tp_errors", "mAVE"), _num),
+                             ("devkit-side recall all", ("devkit", "criticality_recall", "buckets", "all", "recall"),
+                              _pct)):
+        lines.append(f"| {label} | " + " | ".join(fmt(get(m, *path)) for m in models) + " |")
+    lines.extend(["", "## Per-class AP (devkit)", "", "| class | " + " | ".join(models) + " |",
+                  "|---|" + "---|" * len(models)])
+    for c in CLASSES:
+        lines.append(f"| {c} | " + " | ".join(_num(get(m, "devkit", "nuscenes", "per_class_ap", c)) for m in models)
+                     + " |")
+    lines.extend(["", f"Time: {report['timing_s']}", ""])
+    return "\n".join(lines)
+
+
+def _num(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def _dig(d, path):
+    for k in path:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def main(argv=None) -> int:
+    from .weights import load_weights
+
+    p = argparse.ArgumentParser(prog="python -m mmbev.model.evaluate", description=__doc__.splitlines()[0])
+    p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="evaluation seeds (0..99)")
+    p.add_argument("--duration", type=float, default=2.0, help="seconds of each world (a keyframe every 0.5 s)")
+    p.add_argument("--models", nargs="+", choices=("fusion", "lidar"), default=["fusion", "lidar"])
+    p.add_argument("--weights-dir", type=Path, default=None, help="default: the shipped model/weights/")
+    p.add_argument("--score-threshold", type=float, default=0.1)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--exports", type=Path, default=DEFAULT_EXPORTS, help="where the worlds' exports are cached")
+    p.add_argument("--out", type=Path, default=Path("out/model-eval"))
+    p.add_argument("--no-devkit", action="store_true", help="skip the exports and the devkit mAP / NDS")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    cfg = load_config()
+    args.out.mkdir(parents=True, exist_ok=True)
+    timing = {}
+    t0 = time.perf_counter()
+    models = {k: load_weights(k, None if args.weights_dir is None else args.weights_dir / f"{k}.pt")[0]
+              for k in args.models}
+    model_cfg = next(iter(models.values())).cfg
+    frames = []
+    for scenario in args.scenarios:
+        for seed in args.seeds:
+            frames.extend(heldout_frames(scenario, seed, args.duration, model_cfg))
+    timing["render_inputs"] = round(time.perf_counter() - t0, 1)
+    dataroot = None
+    if not args.no_devkit:
+        from ..nuscenes_io.cache import cached_export
+
+        t = time.perf_counter()
+        roots = [cached_export(s, seed, args.duration, args.exports) for s in args.scenarios for seed in args.seeds]
+        key = hashlib.sha256("|".join(sorted(str(r.name) for r in roots)).encode()).hexdigest()[:12]
+        dataroot = args.exports / f"merged-{key}"
+        if not dataroot.is_dir():
+            merge_exports(roots, dataroot)
+        timing["exports"] = round(time.perf_counter() - t, 1)
+    report = {"scenarios": args.scenarios, "seeds": args.seeds, "duration_s": args.duration,
+              "frames": len(frames), "score_threshold": args.score_threshold,
+              "match_distance_m": cfg.eval.match_distance_m, "max_range_m": cfg.eval.max_range_m,
+              "sweeps_per_frame": [f["n_sweeps"] for f in frames], "models": {}}
+    for kind, model in models.items():
+        t = time.perf_counter()
+        # One pass, decoded down to DEVKIT_SCORE_FLOOR: the devkit ranks the low-score tail too (mAP integrates
+        # over precision-recall), the recall figures keep the boxes at or above --score-threshold. Greedy NMS
+        # never lets a lower box suppress a higher one, so filtering after it equals decoding at the threshold.
+        ranked = [detect(model, f["sample"], min(DEVKIT_SCORE_FLOOR, args.score_threshold)) for f in frames]
+        timing[f"{kind}_inference"] = round(time.perf_counter() - t, 1)
+        dets = [(b[s >= args.score_threshold], s[s >= args.score_threshold], lab[s >= args.score_threshold])
+                for b, s, lab in ranked]
+        entry = {"recall": score_frames(frames, dets, cfg)}
+        if dataroot is not None:
+            t = time.perf_counter()
+            results = {f["token"]: ego_boxes_to_results(*d, f["ego_state"].pose, f["token"])
+                       for f, d in zip(frames, ranked)}
+            entry["devkit"] = devkit_metrics(dataroot, results, kind == "fusion", cfg, args.out / f"results-{kind}.json")
+            entry["devkit"].get("nuscenes", {}).pop("devkit_summary", None)
+            timing[f"{kind}_devkit"] = round(time.perf_counter() - t, 1)
+        report["models"][kind] = entry
+    report["timing_s"] = timing
+    (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    md = markdown_report(report)
+    (args.out / "report.md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
