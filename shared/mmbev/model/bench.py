@@ -55,12 +55,80 @@ def stage_times(model: BEVFusion, batch: dict, plans: dict, repeats: int) -> dic
     return {c: {s: statistics.median(v) for s, v in st.items()} for c, st in times.items()}
 
 
+@torch.no_grad()
+def lidar_pillar_profile(model: BEVFusion, points: np.ndarray, roi_sets: dict, rho_outs, repeats: int,
+                         seed: int = 0) -> list[dict]:
+    """LiDAR-stage latency against pillar count: for every ROI set x rho_out, the points kept by
+    sparse.roi_point_mask, their pillar count (the encoder's own voxelize), and the median seconds of the
+    pillar encoder alone (voxelize + PFN + scatter) and of the whole LiDAR stage (+ the dense LiDAR BEV block)."""
+    rows = []
+    all_points = torch.from_numpy(points).float()
+    for roi_name, boxes in roi_sets.items():
+        for rho in rho_outs:
+            keep = roi_point_mask(points, boxes, rho, np.random.default_rng(seed), margin_m=1.0)
+            pts = [all_points[torch.from_numpy(keep)]]
+            pillars = int(len(model.pillars.voxelize(pts)[2]))
+            t_enc, t_stage = [], []
+            for r in range(repeats + 1):
+                a, b = [], []
+                _timed(lambda: model.pillars(pts), a)
+                _timed(lambda: model.lidar_bev(model.pillars(pts)), b)
+                if r:  # the first round warms up
+                    t_enc += a
+                    t_stage += b
+            rows.append({"roi": roi_name, "rho_out": rho, "points": int(keep.sum()), "pillars": pillars,
+                         "pillar_encoder_s": statistics.median(t_enc), "lidar_stage_s": statistics.median(t_stage)})
+    return rows
+
+
+def linear_fit(x, y) -> tuple[float, float, float]:
+    """Least-squares line y = a x + b and its R^2."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    a, b = np.polyfit(x, y, 1)
+    ss_res = float(((y - (a * x + b)) ** 2).sum())
+    ss_tot = float(((y - y.mean()) ** 2).sum())
+    return float(a), float(b), (1.0 - ss_res / ss_tot) if ss_tot > 0 else float("nan")
+
+
+def plot_pillar_profile(rows: list[dict], path) -> dict:
+    """Scatter + fitted lines of both timings against pillar count, written to path (PNG). Returns the fits."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.array([r["pillars"] for r in rows], float)
+    fits = {}
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for key, label, color in (("lidar_stage_s", "LiDAR stage (voxelize + PFN + scatter + BEV block)", "C0"),
+                              ("pillar_encoder_s", "pillar encoder only (voxelize + PFN + scatter)", "C1")):
+        y = np.array([r[key] for r in rows], float) * 1000
+        a, b, r2 = linear_fit(x, y)
+        fits[key] = {"ms_per_1000_pillars": 1000 * a, "intercept_ms": b, "r2": r2}
+        ax.scatter(x, y, s=14, color=color, label=f"{label}")
+        xs = np.linspace(0, x.max() * 1.02, 50)
+        ax.plot(xs, a * xs + b, color=color, lw=1, label=f"fit {1000 * a:.2f} ms/1k pillars + {b:.1f} ms, R²={r2:.3f}")
+    ax.set_xlabel("non-empty pillars")
+    ax.set_ylabel("latency (ms, median)")
+    ax.set_title("LiDAR-stage latency vs pillar count (vary ROI set and rho_out)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return fits
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m mmbev.model.bench", description=__doc__.splitlines()[0])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--roi-range", type=float, default=25.0)
     p.add_argument("--train-steps", type=int, default=3)
+    p.add_argument("--weights", choices=("shipped", "random"), default="shipped",
+                   help="time the shipped fusion weights (decode sees real detections) or a fresh model")
+    p.add_argument("--pillar-plot", default="", help="also profile LiDAR latency vs pillar count; PNG path")
+    p.add_argument("--json", default="", help="write every measured number to this JSON file")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -68,7 +136,13 @@ def main(argv=None) -> int:
     spec = training_specs(["urban"], [1000], 1, 5)[0]
     sample = SampleCache(cfg).get(spec)
     batch, _ = collate([sample], cfg)
-    model = BEVFusion(cfg).eval()
+    if args.weights == "shipped":
+        from .weights import load_weights
+
+        model, cfg = load_weights("fusion")
+    else:
+        model = BEVFusion(cfg).eval()
+    record = {"threads": args.threads, "repeats": args.repeats, "weights": args.weights}
 
     boxes = sample["boxes"]
     # The mandatory set's shape: ahead, inside a 30-degree half-angle cone, within --roi-range metres.
@@ -84,6 +158,9 @@ def main(argv=None) -> int:
         print(f"  {name}: crop {plan.shape_hw[1]}x{plan.shape_hw[0]} px of {cfg.image_width}x{cfg.image_height}, "
               f"backbone pixels {plan.area_fraction((cfg.image_height, cfg.image_width)):.2f} of dense")
     res = stage_times(model, batch, plans, args.repeats)
+    record["stage_s"] = res
+    record["backbone_pixel_fraction"] = {n: pl.area_fraction((cfg.image_height, cfg.image_width))
+                                         for n, pl in plans.items()}
     stages = list(res["dense"])
     print(f"\nper-stage median ms over {args.repeats} interleaved repeats, {args.threads} threads")
     print(f"{'stage':<16}" + "".join(f"{c:>16}" for c in res) + "".join(f"{'ratio ' + c:>22}" for c in plans))
@@ -103,6 +180,24 @@ def main(argv=None) -> int:
     print(f"\nvoxel_encoder all points {len(keep)}: {1000 * statistics.median(t_dense):.1f} ms; "
           f"ROI rho_out=0.2 ({keep.sum()} points): {1000 * statistics.median(t_sparse):.1f} ms")
 
+    if args.pillar_plot:
+        all_boxes = sample["boxes"]
+        roi_sets = {"none": all_boxes[:0], "ahead<15m": ahead[np.hypot(ahead[:, 0], ahead[:, 1]) < 15],
+                    f"ahead<{args.roi_range:g}m": ahead,
+                    "all<30m": all_boxes[np.hypot(all_boxes[:, 0], all_boxes[:, 1]) < 30], "all": all_boxes}
+        rows = lidar_pillar_profile(model, sample["points"], roi_sets, (0.0, 0.05, 0.1, 0.2, 0.4, 0.7, 1.0),
+                                    max(3, args.repeats))
+        fits = plot_pillar_profile(rows, args.pillar_plot)
+        record["pillar_profile"] = rows
+        record["pillar_fits"] = fits
+        print(f"\nLiDAR latency vs pillars ({len(rows)} points, {min(r['pillars'] for r in rows)}..{max(r['pillars'] for r in rows)} pillars):")
+        for r in rows:
+            print(f"  {r['roi']:>12} rho_out={r['rho_out']:<4} points={r['points']:>7} pillars={r['pillars']:>6} "
+                  f"encoder={1000 * r['pillar_encoder_s']:6.1f} ms  stage={1000 * r['lidar_stage_s']:6.1f} ms")
+        for k, f in fits.items():
+            print(f"  fit {k}: {f['ms_per_1000_pillars']:.2f} ms per 1000 pillars + {f['intercept_ms']:.1f} ms, "
+                  f"R^2 = {f['r2']:.4f}  -> {args.pillar_plot}")
+
     if args.train_steps:
         samples = [sample, sample]
         for kind in ("fusion", "lidar"):
@@ -111,6 +206,12 @@ def main(argv=None) -> int:
             for _ in range(args.train_steps + 1):
                 _timed(trainer.step, step_times)
             print(f"train step ({kind}, batch 2, cached samples): {statistics.median(step_times[1:]):.2f} s")
+            record[f"train_step_s_{kind}"] = statistics.median(step_times[1:])
+    if args.json:
+        import json
+
+        with open(args.json, "w") as f:
+            json.dump(record, f, indent=1)
     return 0
 
 

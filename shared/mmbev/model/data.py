@@ -192,7 +192,7 @@ def collate(samples: Sequence[dict], cfg: ModelConfig, device: torch.device | st
             batch[k] = torch.from_numpy(np.stack([s[k] for s in samples])).float().to(dev)
     enc = [encode_targets(s["boxes"], s["labels"], cfg.grid) for s in samples]
     targets = {k: torch.from_numpy(np.stack([e[k] for e in enc])).to(dev) for k in enc[0]}
-    if cfg.use_camera:
+    if cfg.use_camera and all("depth" in s for s in samples):  # inference samples (real data) have no depth
         depth = torch.from_numpy(np.stack([s["depth"] for s in samples]).astype(np.float32)).to(dev)
         targets["depth_bins"] = depth_bin_targets(depth, cfg.feature_stride, cfg.depth_min_m, cfg.depth_step_m,
                                                   cfg.depth_bins)

@@ -2,8 +2,8 @@
 
     python -m mmbev.model.evaluate --seeds 0 1 2 --duration 2.0 --out out/model-eval
 
-For each (scenario, seed) world: its nuScenes export (nuscenes_io.cache.cached_export, `duration` seconds, so a
-keyframe every 0.5 s) gives the sample tokens and the devkit ground truth; the model input of each keyframe is
+For each (scenario, seed) world: its nuScenes export (export_for_eval: the writer on world.stream without camera
+files, `duration` seconds, so a keyframe every 0.5 s) gives the sample tokens and the devkit ground truth; the model input of each keyframe is
 rendered from the same world at the keyframe's LiDAR stamp (data.build_sample: six cameras at the network size,
 up to five ego-motion compensated sweeps; the first keyframes of a world have fewer sweeps behind them, as a
 service that just started would). Both models see the same inputs.
@@ -48,6 +48,7 @@ MOVING_SPEED_MPS = 0.2  # the exporter's threshold for a "moving" attribute
 DEFAULT_EXPORTS = Path(__file__).resolve().parents[3] / "out" / "eval-exports"
 MERGED_TABLES_SKIP = ("splits.json",)
 DEVKIT_SCORE_FLOOR = 0.05
+OPERATING_POINTS = (0.1, 0.2, 0.3, 0.4, 0.5)
 
 
 # --------------------------------------------------------------------------------------------- running a model
@@ -96,13 +97,21 @@ def keyframes(world, duration_s: float) -> list[tuple[int, int, int]]:
     return out
 
 
-def heldout_frames(scenario: str, seed: int, duration_s: float, cfg: ModelConfig, n_sweeps: int = 5) -> list[dict]:
-    """Every keyframe of one evaluation world as {"token", "sample", "ego_state", ...} (model input + GT)."""
+def export_sample_tokens(dataroot: Path, version: str = "v1.0-mmbev") -> set:
+    return {row["token"] for row in json.loads((Path(dataroot) / version / "sample.json").read_text())}
+
+
+def heldout_frames(scenario: str, seed: int, duration_s: float, cfg: ModelConfig, n_sweeps: int = 5,
+                   only_tokens: Optional[set] = None) -> list[dict]:
+    """Every keyframe of one evaluation world as {"token", "sample", "ego_state", ...} (model input + GT);
+    with only_tokens, just the keyframes whose sample token is in it (the samples of the world's export)."""
     if int(seed) not in EVAL_SEEDS:
         raise ValueError(f"seed {seed} is not an evaluation seed ({EVAL_SEEDS.start}..{EVAL_SEEDS.stop - 1})")
     world = make_world(scenario, seed, cfg)
     frames = []
     for k, stamp, sweep_index in keyframes(world, duration_s):
+        if only_tokens is not None and sample_token(world.scene, k) not in only_tokens:
+            continue
         spec = SampleSpec(scenario, int(seed), sweep_index, min(n_sweeps, sweep_index + 1))
         sample = build_sample(world, spec, cfg)
         frames.append({"scenario": scenario, "seed": int(seed), "k": k, "token": sample_token(world.scene, k),
@@ -185,6 +194,41 @@ def score_frames(frames: Sequence[dict], detections: Sequence[tuple], cfg: Confi
 
 
 # --------------------------------------------------------------------------------- devkit on the merged export
+def export_for_eval(scenario: str, seed: int, duration_s: float, cache_dir: Path) -> Path:
+    """The world's nuScenes export WITHOUT camera files (the devkit's detection eval reads the samples, ego poses
+    and annotations only; the model's camera input is rendered separately), cached under cache_dir by scenario,
+    seed, duration and the world's code version (nuscenes_io.cache.code_version). Written to a temporary folder
+    and renamed into place. Rendering the cameras at 1600x900 as `mmbev export` does costs ~10x more here."""
+    import shutil
+    import tempfile
+
+    from ..nuscenes_io.cache import code_version
+    from ..nuscenes_io.writer import write_nuscenes
+    from ..sim import World
+
+    cache_dir = Path(cache_dir)
+    final = cache_dir / f"lidaronly-{scenario}-{int(seed)}-{float(duration_s):g}-{code_version(scenario)}"
+    if final.is_dir():
+        return final
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=cache_dir))
+    try:
+        world = World(scenario, seed)
+        write_nuscenes(world.stream(duration_s, cameras=False), world.rig, tmp, scene=world.scene,
+                       description=f"mmbev synthetic scenario {scenario}, seed {seed}, {duration_s:g} s (no cameras)",
+                       overwrite=True)
+        try:
+            os.rename(tmp, final)
+        except OSError:
+            if not final.is_dir():
+                raise
+            shutil.rmtree(tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
 def merge_exports(roots: Sequence[Path], out_root: Path, version: str = "v1.0-mmbev") -> Path:
     """One nuScenes dataset holding every scene of the given single-scene exports: the tables concatenated
     (shared rows - category, attribute, visibility, sensor, map - once by token; a map's log list merged),
@@ -275,6 +319,15 @@ def markdown_report(report: dict) -> str:
                              ("devkit-side recall all", ("devkit", "criticality_recall", "buckets", "all", "recall"),
                               _pct)):
         lines.append(f"| {label} | " + " | ".join(fmt(get(m, *path)) for m in models) + " |")
+    lines.extend(["", "## Score threshold trade-off (recall all / geometry-critical / safety-critical, precision)", "",
+                  "| threshold | " + " | ".join(models) + " |", "|---|" + "---|" * len(models)])
+    for thr in dict.fromkeys(t for m in models for t in report["models"][m].get("operating_points", {})):
+        cells = []
+        for m in models:
+            op = report["models"][m]["operating_points"].get(thr, {})
+            cells.append(f"{_pct(op.get('all'))} / {_pct(op.get('geometry_critical'))} / "
+                         f"{_pct(op.get('safety_critical'))}, P {_pct(op.get('precision'))}")
+        lines.append(f"| {thr} | " + " | ".join(cells) + " |")
     lines.extend(["", "## Per-class AP (devkit)", "", "| class | " + " | ".join(models) + " |",
                   "|---|" + "---|" * len(models)])
     for c in CLASSES:
@@ -319,22 +372,24 @@ def main(argv=None) -> int:
     models = {k: load_weights(k, None if args.weights_dir is None else args.weights_dir / f"{k}.pt")[0]
               for k in args.models}
     model_cfg = next(iter(models.values())).cfg
+    dataroot, roots = None, {}
+    if not args.no_devkit:
+        t = time.perf_counter()
+        roots = {(sc, seed): export_for_eval(sc, seed, args.duration, args.exports)
+                 for sc in args.scenarios for seed in args.seeds}
+        key = hashlib.sha256("|".join(sorted(r.name for r in roots.values())).encode()).hexdigest()[:12]
+        dataroot = args.exports / f"merged-{key}"
+        if not dataroot.is_dir():
+            merge_exports(list(roots.values()), dataroot)
+        timing["exports"] = round(time.perf_counter() - t, 1)
+    t = time.perf_counter()
     frames = []
     for scenario in args.scenarios:
         for seed in args.seeds:
-            frames.extend(heldout_frames(scenario, seed, args.duration, model_cfg))
-    timing["render_inputs"] = round(time.perf_counter() - t0, 1)
-    dataroot = None
-    if not args.no_devkit:
-        from ..nuscenes_io.cache import cached_export
-
-        t = time.perf_counter()
-        roots = [cached_export(s, seed, args.duration, args.exports) for s in args.scenarios for seed in args.seeds]
-        key = hashlib.sha256("|".join(sorted(str(r.name) for r in roots)).encode()).hexdigest()[:12]
-        dataroot = args.exports / f"merged-{key}"
-        if not dataroot.is_dir():
-            merge_exports(roots, dataroot)
-        timing["exports"] = round(time.perf_counter() - t, 1)
+            root = roots.get((scenario, seed))
+            frames.extend(heldout_frames(scenario, seed, args.duration, model_cfg,
+                                         only_tokens=export_sample_tokens(root) if root is not None else None))
+    timing["render_inputs"] = round(time.perf_counter() - t, 1)
     report = {"scenarios": args.scenarios, "seeds": args.seeds, "duration_s": args.duration,
               "frames": len(frames), "score_threshold": args.score_threshold,
               "match_distance_m": cfg.eval.match_distance_m, "max_range_m": cfg.eval.max_range_m,
@@ -348,7 +403,14 @@ def main(argv=None) -> int:
         timing[f"{kind}_inference"] = round(time.perf_counter() - t, 1)
         dets = [(b[s >= args.score_threshold], s[s >= args.score_threshold], lab[s >= args.score_threshold])
                 for b, s, lab in ranked]
-        entry = {"recall": score_frames(frames, dets, cfg)}
+        entry = {"recall": score_frames(frames, dets, cfg), "operating_points": {}}
+        for thr in OPERATING_POINTS:  # the recall / precision trade-off of the same detections
+            at = [(b[sc >= thr], sc[sc >= thr], lab[sc >= thr]) for b, sc, lab in ranked]
+            rep = score_frames(frames, at, cfg)
+            entry["operating_points"][f"{thr:g}"] = {
+                "all": rep["buckets"]["all"]["recall"], "geometry_critical": rep["buckets"]["geometry_critical"]["recall"],
+                "safety_critical": rep["buckets"]["safety_critical"]["recall"],
+                "precision": rep["precision"]["precision"]}
         if dataroot is not None:
             t = time.perf_counter()
             results = {f["token"]: ego_boxes_to_results(*d, f["ego_state"].pose, f["token"])

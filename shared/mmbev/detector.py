@@ -1,0 +1,98 @@
+"""The learned detector split into the mesh's three stages: the LiDAR encoder's BEV features, the camera encoder's
+BEV features, and the fusion head's fuser + BEV backbone + heads + decoding. Each stage takes and returns numpy, so a
+service only moves arrays over Zenoh; features travel as float16.
+
+A missing camera (dropped frame, dead encoder) is handled the way the model sees it: that camera's cells are masked
+out of the lift; with no camera features at all the fusion head decodes with an all-zero camera map (LiDAR-only).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import cv2
+import numpy as np
+import torch
+
+from .sensors import Box3D, Rig
+
+
+class Detector:
+    def __init__(self, kind: str = "fusion", weights: Optional[str] = None, threads: Optional[int] = None):
+        from .model.weights import load_weights
+        if threads:
+            torch.set_num_threads(int(threads))
+        self.kind = kind
+        self.model, self.cfg = load_weights(kind, weights)
+        self.model.eval()
+        self._net_hw = (self.cfg.image_height, self.cfg.image_width)
+
+    @property
+    def uses_camera(self) -> bool:
+        return bool(self.cfg.use_camera)
+
+    # ------------------------------------------------------------------ LiDAR encoder
+    @torch.no_grad()
+    def lidar_features(self, points_ego: np.ndarray) -> np.ndarray:
+        """(N, 5) ego-frame x, y, z, intensity (0..255), dt -> (C, nx, ny) float16 LiDAR BEV features."""
+        pts = torch.from_numpy(np.ascontiguousarray(points_ego, dtype=np.float32))
+        bev = self.model.lidar_bev(self.model.pillars([pts]))
+        return bev[0].numpy().astype(np.float16)
+
+    # ----------------------------------------------------------------- camera encoder
+    @torch.no_grad()
+    def camera_features(self, images: dict, rig: Rig, crop_plan=None) -> np.ndarray:
+        """images: channel -> BGR image of the calibrated view at any scale (e.g. a 1/4 JPEG decode).
+        Cameras not in `images` are masked out. Returns (C, nx, ny) float16 camera BEV features."""
+        if not self.uses_camera:
+            raise ValueError("the LiDAR-only model has no camera branch")
+        h, w = self._net_hw
+        chans = rig.cameras
+        imgs = np.zeros((1, len(chans), 3, h, w), dtype=np.uint8)
+        cam_to_ego = np.zeros((1, len(chans), 4, 4))
+        intrinsic = np.zeros((1, len(chans), 3, 3))
+        transform = np.zeros((1, len(chans), 3, 3))
+        present = np.zeros(len(chans), dtype=bool)
+        for i, ch in enumerate(chans):
+            cal = rig[ch]
+            cam_to_ego[0, i] = cal.sensor_to_ego
+            intrinsic[0, i] = cal.intrinsic
+            s = w / float(cal.width)  # calibrated pixel -> network-input pixel (area resize of pixel centres)
+            transform[0, i] = [[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]]
+            img = images.get(ch)
+            if img is None:
+                continue
+            present[i] = True
+            small = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+            imgs[0, i] = cv2.cvtColor(small, cv2.COLOR_BGR2RGB).transpose(2, 0, 1)
+        m = self.model
+        images_t = torch.from_numpy(imgs)
+        if crop_plan is None:
+            feats, mask = m.camera_dense(images_t)
+        else:
+            feats, mask = m.camera_sparse(images_t, crop_plan)
+        if mask is None:
+            fh, fw = feats.shape[-2:]
+            mask = torch.ones((1, len(chans), fh, fw), dtype=torch.bool)
+        mask = mask & torch.from_numpy(present).view(1, -1, 1, 1)
+        bev, _ = m.view_transform(feats, torch.from_numpy(cam_to_ego).float(), torch.from_numpy(intrinsic).float(),
+                                  torch.from_numpy(transform).float(), mask)
+        return bev[0].numpy().astype(np.float16)
+
+    # -------------------------------------------------------------------- fusion head
+    @torch.no_grad()
+    def decode(self, lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray] = None, score_threshold: float = 0.2,
+               top_k: int = 100) -> list:
+        """BEV features -> boxes (Box3D, ego frame; velocity in ego axes). camera_bev None -> LiDAR-only decode."""
+        from .model.targets import decode, to_box3d
+        m = self.model
+        maps = [torch.from_numpy(np.asarray(lidar_bev, dtype=np.float32))[None]]
+        if self.uses_camera:
+            if camera_bev is None:
+                c = self.cfg.camera_bev_channels
+                camera = torch.zeros((1, c, *maps[0].shape[-2:]))
+            else:
+                camera = torch.from_numpy(np.asarray(camera_bev, dtype=np.float32))[None]
+            maps.insert(0, camera)
+        out = m.head(m.bev_backbone(m.fuser(maps)))
+        boxes, scores, labels = decode(out, self.cfg.grid, top_k=top_k, score_threshold=score_threshold)[0]
+        return to_box3d(boxes, scores, labels)
