@@ -30,6 +30,7 @@ pipeline:
   sweeps: 5
   slop_s: 0.09
   camera_deadline_s: 0.25
+  camera_reuse_s: 0.1
   image_encoding: jpeg
   image_reduce: 4
   bev_range_m: 50.0

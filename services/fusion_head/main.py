@@ -87,6 +87,14 @@ def main(args) -> int:
                 counter.count("bad_lidar_features", str(err))
                 continue
             cf = camera_store.pop(frame, None)
+            camera_age_s = 0.0
+            if cf is None and pc.mode == "async" and camera_store:
+                # Freshest wins on both branches, so the camera encoder may have answered a neighbour of this frame:
+                # fuse the newest such features if they are recent enough, and record how stale they were.
+                newest = camera_store[max(camera_store)]
+                camera_age_s = (lf.stamp_ns - newest.stamp_ns) * 1e-9
+                if abs(camera_age_s) <= pc.camera_reuse_s:
+                    cf = newest
             for old_frame in [f for f in camera_store if f < frame]:
                 del camera_store[old_frame]
             lidar_only = cf is None
@@ -103,6 +111,7 @@ def main(args) -> int:
             stage["fusion"] = time.perf_counter() - t0
             now = time.time_ns()
             meta = servicekit.frame_meta(lf.meta, stage_s=stage, lidar_only=lidar_only, output_wall_ns=now,
+                                         camera_age_s=None if lidar_only else camera_age_s,
                                          e2e_latency_s=(now - int(lf.meta["exposure_wall_ns"])) * 1e-9)
             if lidar_only:
                 counter.count("lidar_only", f"frame {frame}: no camera features within {pc.camera_deadline_s}s")

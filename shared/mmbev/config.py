@@ -70,6 +70,9 @@ class PipelineConfig(_Section):
     slop_s: float = Field(0.09, gt=0, le=1.0, description="Camera-to-LiDAR stamp window for a bundle (s)")
     camera_deadline_s: float = Field(
         0.25, gt=0, le=30, description="How long fusion waits for a frame's camera features before LiDAR-only (s)")
+    camera_reuse_s: float = Field(
+        0.1, ge=0, le=1.0, description="async: fuse the newest camera features up to this much older than the frame "
+                                       "when the frame's own were skipped (0: exact frame only)")
     image_encoding: Literal["jpeg", "raw"] = Field("jpeg", description="How camera images travel over Zenoh")
     image_reduce: Literal[1, 2, 4, 8] = Field(4, description="Camera encoder input scale: 1/N of 1600x900")
     bev_range_m: float = Field(50.0, gt=5, le=150, description="Half-width of the square BEV window (m)")

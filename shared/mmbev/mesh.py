@@ -111,7 +111,8 @@ class Recorder:
                 "exposure_wall_ns": m.get("exposure_wall_ns"), "e2e_latency_s": m.get("e2e_latency_s"),
                 "keyframe": bool(m.get("keyframe")), "sample_token": m.get("sample_token", ""),
                 "sweeps": m.get("sweeps"), "resolution": m.get("resolution"),
-                "lidar_only": bool(m.get("lidar_only")), "cameras": sorted(m.get("cameras", {})),
+                "lidar_only": bool(m.get("lidar_only")), "camera_age_s": m.get("camera_age_s"),
+                "cameras": sorted(m.get("cameras", {})),
                 "objects": len(det.boxes), "stage_s": m.get("stage_s", {}),
             })
             token = m.get("sample_token") or ""

@@ -44,10 +44,11 @@ def _run(tmp_path, tag, **kw):
 @pytest.fixture(scope="module")
 def both_modes(cache_dir, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("modes")
-    # Twice real time: the lockstep baseline cannot keep up, so its backlog (and latency) must grow,
-    # while freshest-wins skips stale bundles and keeps latency bounded.
-    sync = _run(tmp, "sync", profile="dense", rate=2.0)
-    asyn = _run(tmp, "async", profile="scheduler-only", rate=2.0)
+    # Real time: the lockstep dense baseline cannot keep up on a small CPU, so its backlog (and latency) must grow,
+    # while freshest-wins skips stale bundles and keeps latency bounded. (Faster replay starves the 2-core CI
+    # machine so much that the async run has only a handful of frames to fit a trend to.)
+    sync = _run(tmp, "sync", profile="dense", rate=1.0)
+    asyn = _run(tmp, "async", profile="scheduler-only", rate=1.0)
     return tmp, sync, asyn
 
 

@@ -200,6 +200,11 @@ class TopicSubscriber:
                     log.warning("%s: subscriber channel ended: %s", self.key, err)
                 break
             now = time.monotonic()
+            if self.queue == "fifo":
+                # A queued sample may wait long (the sync baseline's backlog); holding it would pin the publisher's
+                # shared-memory buffer, and a drained pool sends later messages over TCP where DROP topics lose
+                # them. One copy out of shared memory now releases the buffer.
+                sample = _materialize(sample)
             with self._cond:
                 if self._closed:
                     break
@@ -252,11 +257,10 @@ class TopicSubscriber:
             if decoded is not None:
                 return decoded
 
-    def _decode(self, sample: zenoh.Sample):
-        attachment = sample.attachment
-        header = attachment.to_bytes() if attachment is not None else b""
+    def _decode(self, sample):
+        header, payload = sample if isinstance(sample, tuple) else _materialize(sample)
         try:
-            decoded = self._decode_fn(header, sample.payload.to_bytes())
+            decoded = self._decode_fn(header, payload)
             self.last_header = messages.decode_header(header)
         except DecodeError as err:
             self._count_error(err)
@@ -302,6 +306,11 @@ class TopicSubscriber:
             self._cond.notify_all()
         self._subscriber.undeclare()
         self._reader.join(timeout=2.0)
+
+
+def _materialize(sample: zenoh.Sample) -> tuple[bytes, bytes]:
+    attachment = sample.attachment
+    return (attachment.to_bytes() if attachment is not None else b""), sample.payload.to_bytes()
 
 
 def wait_any(subscribers: Sequence[TopicSubscriber], timeout: float) -> bool:
