@@ -36,7 +36,13 @@ pipeline:
   bev_range_m: 50.0
   bev_cell_m: 0.5
   sync_backlog: 20000
+detector:
+  kind: learned
+  model: fusion
+  weights_dir: ''
+  threads: 1
+  score_threshold: 0.3
+  top_k: 100
 transport:
   zenoh_profile: workstation
   router_port: 7447
-

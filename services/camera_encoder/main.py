@@ -1,6 +1,8 @@
-"""camera_encoder: camera BEV features of each bundle — the planned cameras' images decoded at 1/N scale and
-lifted onto the ground plane by inverse perspective mapping (the classical camera branch until the learned view
-transform exists). A camera image that does not decode is counted and left out; the frame goes on."""
+"""camera_encoder: camera BEV features of each bundle — the planned cameras' images decoded at 1/N scale, then
+either the learned camera branch (backbone + neck + depth distribution, LSS lift-splat into the BEV grid; default)
+or, with the classical detector, inverse perspective mapping onto the ground plane. A camera image that does not
+decode is counted and left out (its cells are masked out of the lift); the frame goes on. With the LiDAR-only model
+there is nothing to encode and the service idles."""
 from __future__ import annotations
 
 import logging
@@ -47,6 +49,8 @@ def main(args) -> int:
     cfg = servicekit.service_config(args)
     pc = cfg.pipeline
     counter = servicekit.FrameCounter("camera_encoder")
+    # The model loads before the liveliness token is declared: "alive" means ready to work.
+    detector = servicekit.load_detector(cfg, "camera_encoder")
     with Node("camera_encoder", robot=cfg.robot) as node:
         status = servicekit.StatusReporter(node, "camera_encoder")
         calib = None
@@ -55,6 +59,11 @@ def main(args) -> int:
         if calib is None:
             return 0
         rig = rig_from_dict(calib.meta["rig"])
+        if detector is not None and not detector.uses_camera:
+            log.info("camera_encoder: the LiDAR-only model has no camera branch; idle")
+            while node.ok():
+                time.sleep(0.5)
+            return 0
         encoder = IpmEncoder(rig, BevGrid(pc.bev_cell_m, pc.bev_range_m), scale=1.0 / pc.image_reduce)
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
         bundles = node.subscriber(topics.topic("bundle"), decoder=bundle_decoder, **queue)
@@ -66,9 +75,13 @@ def main(args) -> int:
                 continue
             t0 = time.perf_counter()
             images = {ch: img for ch, img in bundle_images(b, pc.image_reduce, counter).items() if ch in rig.sensors}
-            feat = encoder.encode(images).astype(np.float16)
+            if detector is not None:
+                feat = detector.camera_features(images, rig)
+            else:
+                feat = encoder.encode(images).astype(np.float16)
             meta = servicekit.frame_meta(b.meta, stage_s={"camera_encoder": time.perf_counter() - t0},
-                                         cameras_used=sorted(images))
+                                         cameras_used=sorted(images),
+                                         detector="classical" if detector is None else detector.kind)
             out.put(messages.Message("camera_features", b.stamp_ns, "ego", {"bev": feat}, meta))
             counter.count("frames")
     return 0

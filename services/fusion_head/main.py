@@ -1,6 +1,8 @@
-"""fusion_head: joins a frame's LiDAR and camera features and decodes its boxes. When the camera features are
-late past the deadline or absent, it decodes LiDAR-only and marks the frame so. Boxes leave in the global frame
-with tracked velocities and the frame's latency record (per stage and end to end)."""
+"""fusion_head: joins a frame's LiDAR and camera features and decodes its boxes — with the learned detector, the
+conv fuser, BEV backbone and CenterPoint-style heads (top-k, per-class NMS); with the classical one, camera evidence
+re-weighting the proposer's boxes. When the camera features are late past the deadline or absent, it decodes
+LiDAR-only (the fusion model with an empty camera map, which it was trained for) and marks the frame so. Boxes leave
+in the global frame with tracked velocities and the frame's latency record (per stage and end to end)."""
 from __future__ import annotations
 
 import logging
@@ -39,14 +41,33 @@ def fuse_scores(lidar_scores: np.ndarray, camera_support: np.ndarray) -> np.ndar
 def to_global(boxes: list, t, q) -> list:
     pose = make_transform(t, q)
     yaw0 = quat_to_yaw(q)
+    rot2 = pose[:2, :2]
     return [replace(b, center=pose[:3, :3] @ np.asarray(b.center) + pose[:3, 3],
-                    yaw=float(wrap_angle(b.yaw + yaw0))) for b in boxes]
+                    yaw=float(wrap_angle(b.yaw + yaw0)),
+                    velocity=rot2 @ np.asarray(b.velocity, float)[:2]) for b in boxes]
+
+
+def learned_boxes(detector, lf, cf, dc, counter) -> tuple[list, bool]:
+    """The learned decode of one frame: (ego-frame boxes, whether camera features were fused)."""
+    camera = None
+    if cf is not None:
+        camera = cf.arrays.get("bev")
+        want = (detector.cfg.camera_bev_channels, *lf.arrays["bev"].shape[1:])
+        if camera is None or tuple(camera.shape) != want:
+            counter.count("bad_camera_features", f"frame {lf.meta.get('frame')}: camera features "
+                          f"{None if camera is None else camera.shape} are not the learned model's {want}")
+            camera = None
+    if not detector.uses_camera:
+        camera = None
+    return detector.decode(lf.arrays["bev"], camera, dc.score_threshold, dc.top_k), camera is not None
 
 
 def main(args) -> int:
     cfg = servicekit.service_config(args)
     pc = cfg.pipeline
     counter = servicekit.FrameCounter("fusion_head")
+    # The model loads before the liveliness token is declared: "alive" means ready to work.
+    detector = servicekit.load_detector(cfg, "fusion_head")
     with Node("fusion_head", robot=cfg.robot) as node:
         status = servicekit.StatusReporter(node, "fusion_head")
         calib = None
@@ -55,6 +76,8 @@ def main(args) -> int:
         if calib is None:
             return 0
         support_grid = IpmEncoder(rig_from_dict(calib.meta["rig"]), BevGrid(pc.bev_cell_m, pc.bev_range_m))
+        # The LiDAR-only model has no camera features to wait for.
+        camera_deadline_s = 0.0 if detector is not None and not detector.uses_camera else pc.camera_deadline_s
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
         lidar_sub = node.subscriber(topics.topic("feature/lidar"), **queue)
         cam_sub = node.subscriber(topics.topic("feature/camera"), queue="fifo", depth=16)
@@ -68,7 +91,7 @@ def main(args) -> int:
                 continue
             frame = lf.meta.get("frame")
             t_wait = time.perf_counter()
-            deadline = t_wait + pc.camera_deadline_s
+            deadline = t_wait + camera_deadline_s
             # Wait for this frame's camera features until the deadline -- but not once the camera encoder has
             # answered a newer frame: freshest-wins skipped this one there, and it will never come.
             while frame not in camera_store and not (camera_store and max(camera_store) > frame):
@@ -81,11 +104,16 @@ def main(args) -> int:
                     camera_store.popitem(last=False)
             camera_wait = time.perf_counter() - t_wait
             t0 = time.perf_counter()
-            try:
-                boxes = messages.boxes_from_message(lf)
-            except messages.DecodeError as err:
-                counter.count("bad_lidar_features", str(err))
+            learned = "bev" in lf.arrays
+            if learned and detector is None:
+                counter.count("bad_lidar_features", f"frame {frame}: learned LiDAR features but no learned model here")
                 continue
+            if not learned:
+                try:
+                    boxes = messages.boxes_from_message(lf)
+                except messages.DecodeError as err:
+                    counter.count("bad_lidar_features", str(err))
+                    continue
             cf = camera_store.pop(frame, None)
             camera_age_s = 0.0
             if cf is None and pc.mode == "async" and camera_store:
@@ -97,24 +125,28 @@ def main(args) -> int:
                     cf = newest
             for old_frame in [f for f in camera_store if f < frame]:
                 del camera_store[old_frame]
-            lidar_only = cf is None
-            scores = np.array([b.score for b in boxes], dtype=np.float32)
             stage = {"camera_wait": camera_wait}
-            if cf is not None and boxes:
-                feat = cf.arrays["bev"].astype(np.float32)
-                support = support_grid.footprint_support(feat, np.array([b.center[:2] for b in boxes]))
-                scores = fuse_scores(scores, support)
-            if cf is not None:
+            if learned:
+                boxes, fused = learned_boxes(detector, lf, cf, cfg.detector, counter)
+                lidar_only = not fused
+            else:
+                lidar_only = cf is None
+                scores = np.array([b.score for b in boxes], dtype=np.float32)
+                if cf is not None and boxes:
+                    feat = cf.arrays["bev"].astype(np.float32)
+                    support = support_grid.footprint_support(feat, np.array([b.center[:2] for b in boxes]))
+                    scores = fuse_scores(scores, support)
+                boxes = [replace(b, score=float(s)) for b, s in zip(boxes, scores)]
+            if cf is not None and not lidar_only:
                 stage.update(cf.meta.get("stage_s", {}))
-            boxes = [replace(b, score=float(s)) for b, s in zip(boxes, scores)]
             boxes = tracker.update(to_global(boxes, lf.meta["t"], lf.meta["q"]), lf.stamp_ns)
             stage["fusion"] = time.perf_counter() - t0
             now = time.time_ns()
             meta = servicekit.frame_meta(lf.meta, stage_s=stage, lidar_only=lidar_only, output_wall_ns=now,
                                          camera_age_s=None if lidar_only else camera_age_s,
                                          e2e_latency_s=(now - int(lf.meta["exposure_wall_ns"])) * 1e-9)
-            if lidar_only:
-                counter.count("lidar_only", f"frame {frame}: no camera features within {pc.camera_deadline_s}s")
+            if lidar_only and camera_deadline_s > 0:
+                counter.count("lidar_only", f"frame {frame}: no camera features within {camera_deadline_s}s")
             out.put(Detections(lf.stamp_ns, boxes, "global", meta))
             counter.count("frames")
     return 0

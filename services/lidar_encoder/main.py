@@ -1,5 +1,7 @@
-"""lidar_encoder: BEV features of each bundle's points — an occupancy grid of the multi-sweep cloud and the fast
-proposer's boxes from the newest sweep (the detector until the learned model exists, then its fallback)."""
+"""lidar_encoder: BEV features of each bundle's points. With the learned detector (default): the model's LiDAR
+branch — dynamic pillars of the multi-sweep cloud (x, y, z, intensity, dt) scattered to BEV and the 2D LiDAR
+backbone — published as float16 (C, nx, ny). With the classical one (configured, or weights missing): an occupancy
+grid and the fast voxel proposer's boxes from the newest sweep."""
 from __future__ import annotations
 
 import logging
@@ -48,6 +50,8 @@ def main(args) -> int:
     cfg = servicekit.service_config(args)
     pc = cfg.pipeline
     counter = servicekit.FrameCounter("lidar_encoder")
+    # The model loads before the liveliness token is declared: "alive" means ready to work.
+    detector = servicekit.load_detector(cfg, "lidar_encoder")
     with Node("lidar_encoder", robot=cfg.robot) as node:
         status = servicekit.StatusReporter(node, "lidar_encoder")
         calib = None
@@ -68,13 +72,15 @@ def main(args) -> int:
             t0 = time.perf_counter()
             pts = b.arrays["points"]
             xyz = pts[:, :3] @ to_ego[:3, :3].T.astype(np.float32) + to_ego[:3, 3].astype(np.float32)
-            newest = xyz[pts[:, 4] > NEWEST_SWEEP_DT_S]
-            boxes = propose(newest, params)
-            occ = occupancy(xyz, pc.bev_range_m, pc.bev_cell_m)
-            arrays, strings = messages.boxes_to_arrays(boxes)
-            arrays["occupancy"] = occ
+            if detector is not None:
+                arrays, strings = {"bev": detector.lidar_features(np.hstack([xyz, pts[:, 3:5]]))}, {}
+            else:
+                newest = xyz[pts[:, 4] > NEWEST_SWEEP_DT_S]
+                arrays, strings = messages.boxes_to_arrays(propose(newest, params))
+                arrays["occupancy"] = occupancy(xyz, pc.bev_range_m, pc.bev_cell_m)
             meta = servicekit.frame_meta(b.meta, stage_s={"lidar_encoder": time.perf_counter() - t0},
-                                         lidar_points=int(len(pts)))
+                                         lidar_points=int(len(pts)),
+                                         detector="classical" if detector is None else detector.kind)
             meta.update(strings)
             out.put(messages.Message("lidar_features", b.stamp_ns, "ego", arrays, meta))
             counter.count("frames")

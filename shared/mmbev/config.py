@@ -80,6 +80,18 @@ class PipelineConfig(_Section):
     sync_backlog: int = Field(20000, ge=10, le=100000, description="Sync mode: FIFO depth of queued sensor messages")
 
 
+class DetectorConfig(_Section):
+    """Which detector the encoders and the fusion head run (DESIGN section 4)."""
+    kind: Literal["learned", "classical"] = Field(
+        "learned", description="learned: the shipped BEVFusion-style weights; classical: voxel proposer + camera IPM")
+    model: Literal["fusion", "lidar"] = Field(
+        "fusion", description="learned weights: fusion (LiDAR + camera) or the LiDAR-only model (no camera encoder)")
+    weights_dir: str = Field("", description="Folder holding <model>.pt ('' : the weights shipped in the package)")
+    threads: int = Field(1, ge=1, le=64, description="torch CPU threads per model process")
+    score_threshold: float = Field(0.3, ge=0.0, le=1.0, description="Detections below this score are not published")
+    top_k: int = Field(100, ge=1, le=1000, description="At most this many boxes per frame before NMS")
+
+
 class TransportConfig(_Section):
     zenoh_profile: str = Field("workstation", description="configs/zenoh/<name>.json5 or a path")
     router_port: int = Field(7447, ge=1, le=65535, description="Local rendezvous router port (one-host layout)")
@@ -91,6 +103,7 @@ class Config(_Section):
     eval: EvalConfig = EvalConfig()
     sim: SimConfig = SimConfig()
     pipeline: PipelineConfig = PipelineConfig()
+    detector: DetectorConfig = DetectorConfig()
     transport: TransportConfig = TransportConfig()
 
 

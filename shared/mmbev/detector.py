@@ -26,6 +26,19 @@ class Detector:
         self.model.eval()
         self._net_hw = (self.cfg.image_height, self.cfg.image_width)
 
+    def warm_up(self, rig: Optional[Rig] = None) -> None:
+        """One pass of every stage on synthetic input, so the first real frame does not pay torch's first-call
+        allocations (hundreds of ms on a small CPU)."""
+        rng = np.random.default_rng(0)
+        pts = np.hstack([rng.uniform(-40, 40, (2000, 2)), rng.uniform(-1, 2, (2000, 1)),
+                         rng.uniform(0, 255, (2000, 1)), np.zeros((2000, 1))]).astype(np.float32)
+        lidar = self.lidar_features(pts)
+        camera = None
+        if self.uses_camera and rig is not None:
+            h, w = self._net_hw
+            camera = self.camera_features({ch: np.zeros((h, w, 3), np.uint8) for ch in rig.cameras}, rig)
+        self.decode(lidar, camera)
+
     @property
     def uses_camera(self) -> bool:
         return bool(self.cfg.use_camera)

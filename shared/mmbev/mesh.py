@@ -187,7 +187,10 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         argv = python_argv("service", spec.name, *common)
         if spec.source:
             argv += ["--source", source, "--seed", str(seed), "--duration", str(duration_s), "--rate", str(rate),
-                     "--linger-s", "86400"]
+                     "--linger-s", "86400",
+                     # Stream only once every stage is up (the model services load their weights before they
+                     # declare liveliness), so the first seconds of a scene are not lost to start-up.
+                     "--wait-for", ",".join(p.name for p in PROCESSES if not p.source)]
         children.append(Child(spec.name, argv, restart=spec.restart))
     sup = Supervisor(children, env=env, log_dir=log_dir)
     stop = threading.Event()

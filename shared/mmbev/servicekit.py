@@ -87,3 +87,26 @@ class StatusReporter:
                                          "decode_errors": dict(s.decode_errors), "alive": s.alive}
                           for s in subscribers}
         self._pub.put(messages.Message("status", time.time_ns(), self._service, meta=meta))
+
+
+def load_detector(cfg: Config, service: str):
+    """The learned detector this service runs (mmbev.detector.Detector), or None for the classical path: when the
+    config asks for it (detector.kind = classical) or when the weights cannot be loaded, which is logged with the
+    reason — the mesh keeps running on the classical proposer rather than not at all."""
+    dc = cfg.detector
+    if dc.kind == "classical":
+        log.info("%s: classical detector (voxel proposer + camera IPM), as configured", service)
+        return None
+    from .detector import Detector
+    from .model.weights import WeightsError
+    path = os.path.join(dc.weights_dir, f"{dc.model}.pt") if dc.weights_dir else None
+    try:
+        det = Detector(dc.model, path, threads=dc.threads)
+    except (WeightsError, OSError, ValueError, RuntimeError) as err:
+        log.error("%s: cannot load the learned %s detector (%s); falling back to the classical one",
+                  service, dc.model, err)
+        return None
+    from .sensors import load_rig
+    det.warm_up(load_rig() if service == "camera_encoder" else None)
+    log.info("%s: learned %s detector (%s)", service, dc.model, path or "shipped weights")
+    return det

@@ -22,8 +22,12 @@ class _Track:
 
 class Tracker:
     def __init__(self, gate_m: float = 2.5, max_speed_mps: float = 40.0, smoothing: float = 0.5,
-                 max_age_s: float = 1.0):
+                 max_age_s: float = 1.0, measured_weight: float = 0.5):
+        """measured_weight: a detector that regresses velocity (the learned model) gives each box a finite
+        `velocity`; the track velocity is then this blend of the measured one and the position difference, and a
+        new track starts from the measurement. Boxes with NaN velocity (the classical proposer) use differences."""
         self.gate_m = gate_m
+        self.measured_weight = measured_weight
         self.max_speed_mps = max_speed_mps
         self.smoothing = smoothing
         self.max_age_ns = int(max_age_s * 1e9)
@@ -55,13 +59,23 @@ class Tracker:
             if speed > self.max_speed_mps:
                 raw = raw * (self.max_speed_mps / speed)
             v = raw if t.hits == 1 else self.smoothing * raw + (1 - self.smoothing) * t.velocity
+            measured = _measured(boxes[i])
+            if measured is not None:
+                v = self.measured_weight * measured + (1 - self.measured_weight) * v
             t.box, t.stamp_ns, t.velocity, t.hits = boxes[i], stamp_ns, v, t.hits + 1
             out[i] = replace(boxes[i], velocity=v.copy(), instance_id=f"track-{t.track_id}")
         for i, b in enumerate(boxes):
             if out[i] is None:
-                tr = _Track(self._next_id, b, stamp_ns, np.zeros(2))
+                # an unconfirmed object without a measured velocity: zero is the neutral guess for extrapolation
+                measured = _measured(b)
+                v0 = measured if measured is not None else np.zeros(2)
+                tr = _Track(self._next_id, b, stamp_ns, v0)
                 self._next_id += 1
                 self._tracks.append(tr)
-                # an unconfirmed object has unknown velocity; zero is the neutral guess for extrapolation
-                out[i] = replace(b, velocity=np.zeros(2), instance_id=f"track-{tr.track_id}")
+                out[i] = replace(b, velocity=v0.copy(), instance_id=f"track-{tr.track_id}")
         return out
+
+
+def _measured(box: Box3D):
+    v = None if box.velocity is None else np.asarray(box.velocity, float).reshape(-1)[:2]
+    return v if v is not None and len(v) == 2 and np.isfinite(v).all() else None

@@ -349,7 +349,8 @@ class BEVFusion(nn.Module):
     """The fusion detector (cfg.use_camera) or the LiDAR-only detector (same LiDAR branch, same head).
 
     batch: {"points": [(P_b, 5) ego-frame tensors], and with the camera: "images" (B, N, 3, H, W) uint8 RGB
-    or float in 0..1, "cam_to_ego" (B, N, 4, 4), "intrinsic" (B, N, 3, 3), "image_transform" (B, N, 3, 3)}.
+    or float in 0..1, "cam_to_ego" (B, N, 4, 4), "intrinsic" (B, N, 3, 3), "image_transform" (B, N, 3, 3),
+    optionally "camera_keep" (B,): 0 zeroes that sample's camera BEV (camera dropout, the LiDAR-only decode)}.
     forward(batch, crop_plan=None) -> {"heatmap", "offset", "z", "size", "rot", "vel": (B, c, nx, ny),
     "depth_logits": (B, N, D, h, w) or None, "camera_mask": (B, N, h, w) or None}."""
 
@@ -418,6 +419,11 @@ class BEVFusion(nn.Module):
                 feats, camera_mask = self.camera_sparse(images, crop_plan)
             camera, depth_logits = self.view_transform(feats, batch["cam_to_ego"].float(), batch["intrinsic"].float(),
                                                        batch["image_transform"].float(), camera_mask)
+            keep = batch.get("camera_keep")
+            if keep is not None:
+                # Camera dropout (training): a sample whose camera BEV is zeroed teaches the fuser the LiDAR-only
+                # decode the fusion head falls back to when camera features are late or absent.
+                camera = camera * keep.to(camera.dtype).view(-1, 1, 1, 1)
             maps.insert(0, camera)
         out = self.head(self.bev_backbone(self.fuser(maps)))
         out["depth_logits"] = depth_logits

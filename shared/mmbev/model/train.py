@@ -53,10 +53,14 @@ class Trainer:
 
     def __init__(self, cfg: ModelConfig, get_sample: Callable[[int], dict], num_samples: int, seed: int = 0,
                  batch_size: int = 2, lr: float = 2e-3, device: str | torch.device = "cpu", grad_clip: float = 35.0,
-                 augment: bool = False, total_steps: int | None = None):
+                 augment: bool = False, total_steps: int | None = None, camera_dropout: float = 0.0,
+                 min_sweeps: int = 0):
         """augment: random y-mirror and global rotation (augment_sample) per sample. total_steps: when given, the
         learning rate warms up linearly over WARMUP_STEPS and then follows a cosine down to FINAL_LR_FRACTION at
-        total_steps (constant after); None keeps it constant."""
+        total_steps (constant after); None keeps it constant. camera_dropout: the probability that a sample's
+        camera BEV is zeroed (fusion model), so the same weights decode LiDAR-only frames. min_sweeps: when > 0,
+        each sample keeps only its newest k sweeps, k uniform in [min_sweeps, sweeps in the sample], so the model
+        serves every sweep count the coordinator may choose."""
         if num_samples < 1:
             raise ValueError("need at least one training sample")
         if batch_size < 1:
@@ -70,6 +74,10 @@ class Trainer:
         if total_steps is not None and total_steps < 1:
             raise ValueError("total_steps must be >= 1")
         self.augment, self.total_steps = augment, total_steps
+        if not 0.0 <= camera_dropout < 1.0:
+            raise ValueError(f"camera_dropout must be in [0, 1), got {camera_dropout}")
+        self.camera_dropout = camera_dropout if cfg.use_camera else 0.0
+        self.min_sweeps = int(min_sweeps)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.augment_rng = np.random.default_rng([seed, 1])  # its own stream: augmenting leaves the order alone
         self.rng = np.random.default_rng(seed)  # the sample order
@@ -88,6 +96,8 @@ class Trainer:
 
     def _sample(self, index: int) -> dict:
         sample = self.get_sample(index)
+        if self.min_sweeps > 0:
+            sample = keep_newest_sweeps(sample, self.augment_rng, self.min_sweeps)
         if not self.augment:
             return sample
         flip = bool(self.augment_rng.random() < 0.5)
@@ -116,6 +126,9 @@ class Trainer:
     def step(self) -> dict:
         self.model.train()
         batch, targets = collate([self._sample(i) for i in self._next_indices()], self.cfg, self.device)
+        if self.camera_dropout:
+            keep = self.augment_rng.random(len(batch["points"])) >= self.camera_dropout
+            batch["camera_keep"] = torch.from_numpy(keep).to(self.device)
         parts = self.losses(batch, targets)
         self.optimizer.zero_grad(set_to_none=True)
         parts["total"].backward()
@@ -159,6 +172,19 @@ class Trainer:
             torch.cuda.set_rng_state_all(state["cuda_rng"])
 
 
+def keep_newest_sweeps(sample: dict, rng: np.random.Generator, min_sweeps: int) -> dict:
+    """A sample with only its newest k sweeps (k uniform in [min_sweeps, the sample's sweep count]); a sweep is the
+    set of points sharing one dt (0 for the newest, negative for older ones)."""
+    pts = sample["points"]
+    dts = np.unique(pts[:, 4])[::-1]  # newest (0) first
+    if len(dts) <= min_sweeps:
+        return sample
+    k = int(rng.integers(min_sweeps, len(dts) + 1))
+    if k == len(dts):
+        return sample
+    return dict(sample, points=pts[pts[:, 4] >= dts[k - 1]])
+
+
 def config_to_dict(cfg: ModelConfig) -> dict:
     d = dataclasses.asdict(cfg)
     d["grid"] = {"cell_m": cfg.grid.cell_m, "range_m": cfg.grid.range_m}
@@ -183,13 +209,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, default=10, help="training worlds per scenario (seeds 1000, 1001, ...)")
     p.add_argument("--frames-per-scene", type=int, default=8, help="sweeps taken from each world")
     p.add_argument("--sweep-step", type=int, default=20, help="sweeps between two samples of a world (20 = 1 s)")
-    p.add_argument("--sweeps", type=int, default=5, help="LiDAR sweeps per sample (ego-motion compensated)")
+    p.add_argument("--sweeps", type=int, default=10, help="LiDAR sweeps per sample (ego-motion compensated)")
+    p.add_argument("--min-sweeps", type=int, default=2,
+                   help="train on the newest k sweeps, k uniform in [min, --sweeps] (0: always all)")
     p.add_argument("--steps", type=int, default=2000, help="total steps; also the length of the cosine schedule")
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
     p.add_argument("--schedule", choices=("cosine", "constant"), default="cosine")
     p.add_argument("--no-augment", dest="augment", action="store_false",
                    help="turn off the random y-mirror and global rotation")
+    p.add_argument("--camera-dropout", type=float, default=0.2,
+                   help="fusion model: probability of zeroing a sample's camera BEV (trains the LiDAR-only decode)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -225,7 +255,8 @@ def run(args) -> int:
     device = pick_device(args.device)
     trainer = Trainer(cfg, lambda i: cache.get(specs[i]), len(specs), seed=args.seed, batch_size=args.batch_size,
                       lr=args.lr, device=device, augment=args.augment,
-                      total_steps=args.steps if args.schedule == "cosine" else None)
+                      total_steps=args.steps if args.schedule == "cosine" else None,
+                      camera_dropout=args.camera_dropout, min_sweeps=args.min_sweeps)
     ckpt = args.out / CHECKPOINT_NAME
     log_path = args.out / "losses.jsonl"
     args.out.mkdir(parents=True, exist_ok=True)
