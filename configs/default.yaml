@@ -39,4 +39,14 @@ pipeline:
 transport:
   zenoh_profile: workstation
   router_port: 7447
-
+metrics:
+  base_port: 9460
+  bind: 127.0.0.1
+  ports:
+    ingest: null
+    sync: null
+    camera_encoder: null
+    lidar_encoder: null
+    fusion_head: null
+    coordinator: null
+    control: null

@@ -72,5 +72,6 @@ def main(args) -> int:
             plan = {"for_frame": frame + 1, "sweeps": cfg.pipeline.sweeps, "cameras": list(CAMERAS),
                     "resolution": 1.0 / cfg.pipeline.image_reduce, "keyframe": False, "lidar_only": False}
             plan_pub.put(messages.Message("plan", det.stamp_ns, "ego", meta=plan))
+            servicekit.observe_coordinator(record, plan, servicekit.seconds_since(det.meta.get("exposure_wall_ns")))
             counter.count("frames")
     return 0

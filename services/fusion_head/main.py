@@ -116,5 +116,6 @@ def main(args) -> int:
             if lidar_only:
                 counter.count("lidar_only", f"frame {frame}: no camera features within {pc.camera_deadline_s}s")
             out.put(Detections(lf.stamp_ns, boxes, "global", meta))
+            servicekit.observe_frame(meta)
             counter.count("frames")
     return 0

@@ -85,6 +85,25 @@ class TransportConfig(_Section):
     router_port: int = Field(7447, ge=1, le=65535, description="Local rendezvous router port (one-host layout)")
 
 
+class MetricsPortsConfig(_Section):
+    """Explicit /metrics ports per service; null = metrics.base_port + the service's offset, 0 = off."""
+    ingest: Optional[int] = Field(None, ge=0, le=65535)
+    sync: Optional[int] = Field(None, ge=0, le=65535)
+    camera_encoder: Optional[int] = Field(None, ge=0, le=65535)
+    lidar_encoder: Optional[int] = Field(None, ge=0, le=65535)
+    fusion_head: Optional[int] = Field(None, ge=0, le=65535)
+    coordinator: Optional[int] = Field(None, ge=0, le=65535)
+    control: Optional[int] = Field(None, ge=0, le=65535)
+
+
+class MetricsConfig(_Section):
+    """Prometheus /metrics on every process: base_port + the service's offset in the topic table's SERVICES
+    order (ingest 0, sync 1, camera_encoder 2, lidar_encoder 3, fusion_head 4, coordinator 5, control 6)."""
+    base_port: int = Field(9460, ge=0, le=65535, description="First /metrics port; 0 turns metrics off")
+    bind: str = Field("127.0.0.1", description="Address the /metrics servers bind (0.0.0.0 in containers)")
+    ports: MetricsPortsConfig = MetricsPortsConfig()
+
+
 class Config(_Section):
     robot: str = Field("ego", pattern=r"^[A-Za-z0-9_\-]+$", description="Robot id in key expressions mmbev/<robot>/...")
     criticality: CriticalityConfig = CriticalityConfig()
@@ -92,6 +111,7 @@ class Config(_Section):
     sim: SimConfig = SimConfig()
     pipeline: PipelineConfig = PipelineConfig()
     transport: TransportConfig = TransportConfig()
+    metrics: MetricsConfig = MetricsConfig()
 
 
 class ConfigError(ValueError):

@@ -23,6 +23,7 @@ def run(args) -> int:
     servicekit.setup_logging(args.name)
     module = importlib.import_module(SERVICE_MODULES[args.name])
     try:
+        servicekit.start_metrics(args.name, servicekit.service_config(args))
         return int(module.main(args) or 0)
     except ConfigError as e:
         print(f"mmbev service {args.name}: {e}", file=sys.stderr)

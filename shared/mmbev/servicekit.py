@@ -13,6 +13,10 @@ from .config import Config, load_config
 
 log = logging.getLogger("mmbev.service")
 
+# This process's Prometheus metrics (mmbev.metrics.ServiceMetrics), once start_metrics has run; None otherwise, and
+# then every hook below is a no-op (unit tests, offline tools).
+_metrics = None
+
 
 def add_service_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="config YAML (default configs/default.yaml)")
@@ -39,6 +43,11 @@ def now_ns() -> int:
     return time.time_ns()
 
 
+def seconds_since(wall_ns) -> Optional[float]:
+    """Seconds from a wall-clock stamp in ns (e.g. exposure_wall_ns) to now; None when the stamp is missing."""
+    return None if wall_ns is None else (time.time_ns() - int(wall_ns)) * 1e-9
+
+
 def frame_meta(src: dict, **extra) -> dict:
     """Copy the per-frame fields a downstream stage must keep (frame id, stamps, keyframe, sample token, ego pose,
     stage timings so far) and add `extra`; stage timings merge instead of replacing."""
@@ -52,6 +61,39 @@ def frame_meta(src: dict, **extra) -> dict:
     return out
 
 
+def start_metrics(service: str, cfg: Config):
+    """Create this process's metrics and serve /metrics on its configured port (config `metrics`; 0 = off).
+    A port that is taken is logged and metrics stay in-process only: observability never stops a service."""
+    global _metrics
+    from .metrics import ServiceMetrics, metrics_port
+    from .transport.topics import SERVICES
+    _metrics = ServiceMetrics(service)
+    mc = cfg.metrics
+    port = metrics_port(service, mc.base_port, mc.ports.model_dump(), SERVICES)
+    if port:
+        try:
+            _metrics.serve(port, mc.bind)
+            log.info("%s: /metrics on http://%s:%d/metrics", service, mc.bind, port)
+        except OSError as err:
+            log.warning("%s: cannot serve /metrics on %s:%d (%s); metrics off", service, mc.bind, port, err)
+    return _metrics
+
+
+def observe_frame(meta: dict) -> None:
+    """A finished frame's latency record (stage_s, e2e_latency_s, keyframe, sweeps, resolution) into the metrics."""
+    if _metrics is not None:
+        _metrics.observe_frame(meta)
+
+
+def observe_coordinator(record: dict, plan: dict, mandatory_latency_s: Optional[float] = None) -> None:
+    """The coordinator's per-frame outputs: criticality counts, the plan's knobs, the mandatory set's latency."""
+    if _metrics is not None:
+        _metrics.observe_criticality(record)
+        _metrics.observe_plan(plan)
+        if mandatory_latency_s is not None:
+            _metrics.observe_mandatory_latency(mandatory_latency_s)
+
+
 class FrameCounter:
     """Counts per outcome, logs the first of each kind once (bad input is counted and logged once, never fatal)."""
 
@@ -62,6 +104,8 @@ class FrameCounter:
     def count(self, what: str, detail: Optional[str] = None) -> None:
         n = self.counts.get(what, 0) + 1
         self.counts[what] = n
+        if _metrics is not None:
+            _metrics.count(what)
         if n == 1 and detail:
             log.warning("%s: %s: %s (further ones are only counted)", self.name, what, detail)
 
@@ -77,6 +121,8 @@ class StatusReporter:
         self._next = 0.0
 
     def maybe_publish(self, counters: dict, subscribers=(), force: bool = False) -> None:
+        if _metrics is not None:  # the scrape reads these subscribers' own counters
+            _metrics.watch_subscribers(subscribers)
         now = time.monotonic()
         if now < self._next and not force:
             return
