@@ -10,6 +10,7 @@ import numpy as np
 from mmbev import servicekit
 from mmbev.criticality import classify
 from mmbev.geometry import quat_to_rotmat
+from mmbev.live_recall import score_frame
 from mmbev.sensors import CAMERAS
 from mmbev.transport import messages, topics
 from mmbev.transport.messages import Detections
@@ -40,15 +41,20 @@ def main(args) -> int:
         status = servicekit.StatusReporter(node, "coordinator")
         det_sub = node.subscriber(topics.topic("detections"))
         ego_sub = node.subscriber(topics.topic("sensor/ego"))
+        truth_sub = node.subscriber(topics.topic("truth"), queue="fifo", depth=64)  # for live recall metrics
+        truths: dict = {}  # sweep stamp -> GroundTruth (keyframes only)
         mandatory_pub = node.publisher(topics.topic("detections/mandatory"))
         crit_pub = node.publisher(topics.topic("criticality"))
         plan_pub = node.publisher(topics.topic("plan"))
         ego = None
         while node.ok():
-            status.maybe_publish(counter.counts, [det_sub, ego_sub])
+            status.maybe_publish(counter.counts, [det_sub, ego_sub, truth_sub])
             det = det_sub.recv(timeout=0.5)
             e = ego_sub.poll()
             ego = e if e is not None else ego
+            truths.update((t.stamp_ns, t) for t in iter(truth_sub.poll, None))
+            while len(truths) > 64:  # no detections for a while: keep only the newest
+                del truths[min(truths)]
             if det is None:
                 continue
             v_ego = np.asarray(ego.velocity, dtype=float) if ego is not None else np.zeros(3)
@@ -73,5 +79,11 @@ def main(args) -> int:
                     "resolution": 1.0 / cfg.pipeline.image_reduce, "keyframe": False, "lidar_only": False}
             plan_pub.put(messages.Message("plan", det.stamp_ns, "ego", meta=plan))
             servicekit.observe_coordinator(record, plan, servicekit.seconds_since(det.meta.get("exposure_wall_ns")))
+            truth = truths.pop(det.stamp_ns, None)
+            for stamp in [s for s in truths if s < det.stamp_ns]:
+                del truths[stamp]
+            if truth is not None:
+                servicekit.observe_recall(*score_frame(truth.boxes, det.boxes, det.meta["t"], det.meta["q"], v_ego,
+                                                       speed, cfg))
             counter.count("frames")
     return 0

@@ -136,6 +136,9 @@ class ServiceMetrics:
                                      svc + ["bucket"], registry=r)
         self.recall = Gauge(f"{ns}_recall_ratio", "Recall since start per criticality bucket (ground truth present)",
                             svc + ["bucket"], registry=r)
+        # Children that exist from the start export 0 instead of nothing, so rate() and absent-checks work at once.
+        for family in (self.processed, self.keyframes, self.lidar_only):
+            family.labels(service)
         self._subscribers = _SubscriberCollector(service)
         self.registry.register(self._subscribers)
         self._names: dict = {"stage": set(), "event": set()}

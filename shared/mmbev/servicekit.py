@@ -94,6 +94,12 @@ def observe_coordinator(record: dict, plan: dict, mandatory_latency_s: Optional[
             _metrics.observe_mandatory_latency(mandatory_latency_s)
 
 
+def observe_recall(objects: dict, matched: dict) -> None:
+    """One frame scored against ground truth (live_recall.score_frame) into the recall metrics."""
+    if _metrics is not None:
+        _metrics.observe_recall(objects, matched)
+
+
 class FrameCounter:
     """Counts per outcome, logs the first of each kind once (bad input is counted and logged once, never fatal)."""
 
