@@ -190,8 +190,7 @@ class ServiceMetrics:
         if _finite_nonneg(plan.get("resolution")):
             self.resolution.labels(self.service).set(float(plan["resolution"]))
         self.plan_lidar_only.labels(self.service).set(1.0 if plan.get("lidar_only") else 0.0)
-        if plan.get("keyframe"):
-            self.plan_keyframe.labels(self.service).inc()
+        self.plan_keyframe.labels(self.service).inc(1 if plan.get("keyframe") else 0)  # 0 still makes the series
 
     def observe_criticality(self, record: Mapping) -> None:
         """The coordinator's per-frame record: objects, mandatory, geometry and safety counts."""

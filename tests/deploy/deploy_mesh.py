@@ -142,7 +142,3 @@ class PrometheusServer:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-
-
-def cache_dir_for(tmp_path_factory) -> str:
-    return os.environ.get("MMBEV_TEST_CACHE") or str(tmp_path_factory.mktemp("cache"))
