@@ -1,4 +1,5 @@
-# Prometheus scrape config for docker compose (`docker compose --profile monitoring up`).
+# Prometheus scrape config for docker compose (`docker compose --profile monitoring up`). The compose services use
+# host networking (zenoh peers and shared memory, as plain processes), so every target is on 127.0.0.1.
 # One job per mm-bev process, named after it; each process serves /metrics on metrics.base_port + its offset
 # (configs/default.yaml `metrics`: ingest 9460 ... coordinator 9465). The control plane serves /metrics on its
 # own HTTP port (control.port, 8470). tests/deploy/test_prometheus.py runs this file against a real Prometheus
@@ -11,29 +12,29 @@ global:
 scrape_configs:
   - job_name: ingest
     static_configs:
-      - targets: ["ingest:9460"]
+      - targets: ["127.0.0.1:9460"]
         labels: {project: mmbev}
   - job_name: sync
     static_configs:
-      - targets: ["sync:9461"]
+      - targets: ["127.0.0.1:9461"]
         labels: {project: mmbev}
   - job_name: camera_encoder
     static_configs:
-      - targets: ["camera_encoder:9462"]
+      - targets: ["127.0.0.1:9462"]
         labels: {project: mmbev}
   - job_name: lidar_encoder
     static_configs:
-      - targets: ["lidar_encoder:9463"]
+      - targets: ["127.0.0.1:9463"]
         labels: {project: mmbev}
   - job_name: fusion_head
     static_configs:
-      - targets: ["fusion_head:9464"]
+      - targets: ["127.0.0.1:9464"]
         labels: {project: mmbev}
   - job_name: coordinator
     static_configs:
-      - targets: ["coordinator:9465"]
+      - targets: ["127.0.0.1:9465"]
         labels: {project: mmbev}
   - job_name: control
     static_configs:
-      - targets: ["control:8470"]
+      - targets: ["127.0.0.1:8470"]
         labels: {project: mmbev}

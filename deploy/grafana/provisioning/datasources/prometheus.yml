@@ -5,7 +5,7 @@ datasources:
     uid: mmbev-prometheus
     type: prometheus
     access: proxy
-    url: http://prometheus:9090
+    url: http://127.0.0.1:9090  # host networking (docker-compose.yml)
     isDefault: true
     editable: false
     jsonData:

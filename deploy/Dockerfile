@@ -1,0 +1,32 @@
+# mm-bev: one image for every service (docker-compose.yml picks the command). Build from the repository root:
+#   docker build -f deploy/Dockerfile -t mmbev:latest --build-arg GIT_COMMIT="$(git rev-parse --short=12 HEAD)" .
+# Jetson (deploy/docker-compose.jetson.yml): BASE_IMAGE=an L4T PyTorch image, KEEP_BASE_TORCH=1 keeps its CUDA torch.
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+FROM ${BASE_IMAGE}
+
+ARG GIT_COMMIT=unknown
+ARG KEEP_BASE_TORCH=0
+ENV PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    MMBEV_GIT_COMMIT=${GIT_COMMIT} \
+    MMBEV_SIM__CACHE_DIR=/var/cache/mmbev
+
+# The package finds configs/ beside its sources (an editable install keeps the repository layout).
+WORKDIR /opt/mmbev
+COPY pyproject.toml README.md ./
+COPY shared ./shared
+COPY services ./services
+COPY configs ./configs
+COPY deploy/install.sh ./deploy/install.sh
+
+RUN KEEP_BASE_TORCH=${KEEP_BASE_TORCH} sh deploy/install.sh \
+    && useradd --system --uid 10001 --home-dir /var/cache/mmbev --create-home mmbev \
+    && mmbev --help > /dev/null
+
+USER 10001
+VOLUME ["/var/cache/mmbev"]
+# 7447: zenoh rendezvous/router; 9460-9466: /metrics of ingest .. control
+EXPOSE 7447 9460-9466
+ENTRYPOINT ["mmbev"]
+CMD ["--help"]

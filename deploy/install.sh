@@ -1,0 +1,21 @@
+#!/bin/sh
+# Install mm-bev (editable, so configs/ is found beside the sources) into the image.
+# KEEP_BASE_TORCH=1 (Jetson L4T images): keep the base image's CUDA build of torch and install every other pinned
+# dependency; a PyPI torch wheel for aarch64 is a CPU build.
+set -eu
+python3 -m pip install --upgrade pip
+if [ "${KEEP_BASE_TORCH:-0}" = "1" ]; then
+    python3 -c "import torch; print('keeping the base image torch', torch.__version__, 'cuda', torch.cuda.is_available())"
+    python3 -m pip install --no-deps -e .
+    python3 - <<'PY' > /tmp/mmbev-requirements.txt
+import re
+text = open("pyproject.toml").read()
+deps = re.search(r"^dependencies = \[(.*?)^\]", text, re.S | re.M).group(1)
+for name in re.findall(r'"([^"]+)"', deps):
+    if not re.match(r"torch(\W|$)", name):
+        print(name)
+PY
+    python3 -m pip install -r /tmp/mmbev-requirements.txt
+else
+    python3 -m pip install -e .
+fi

@@ -1,0 +1,183 @@
+# mm-bev on one workstation: a zenoh rendezvous router and the seven services from one image (deploy/Dockerfile),
+# Prometheus and Grafana under the `monitoring` profile.
+#
+#   docker compose build
+#   docker compose up -d                                   # router + mesh + control
+#   docker compose --profile monitoring up -d              # ... plus Prometheus (:9090) and Grafana (:3000)
+#   docker compose -f docker-compose.yml -f deploy/docker-compose.cpu.yml up -d     # no NVIDIA GPU on this host
+#   docker compose -f docker-compose.yml -f deploy/docker-compose.jetson.yml up -d  # Jetson Orin
+#
+# Host networking and the host IPC namespace on purpose: the services are zenoh peers that listen on loopback and
+# find each other through the rendezvous at tcp/127.0.0.1:7447 (configs/zenoh/workstation.json5), and same-host
+# shared memory between them needs one /dev/shm (DESIGN section 7) -- exactly as plain `mmbev up` processes.
+# Every config value can be set here as MMBEV_<SECTION>__<KEY> (configs/default.yaml); the /metrics ports are
+# metrics.base_port (9460) + the service's offset, which deploy/prometheus/prometheus.yml scrapes.
+name: mmbev
+
+x-mmbev: &mmbev
+  image: mmbev:${MMBEV_TAG:-latest}
+  build:
+    context: .
+    dockerfile: deploy/Dockerfile
+    args:
+      GIT_COMMIT: ${GIT_COMMIT:-unknown}
+  network_mode: host
+  ipc: host
+  init: true
+  restart: unless-stopped
+  stop_signal: SIGTERM
+  stop_grace_period: 15s
+  volumes:
+    - mmbev-cache:/var/cache/mmbev
+  environment: &mmbev-env
+    MMBEV_ZENOH_CONFIG: ${MMBEV_ZENOH_CONFIG:-workstation}
+    MMBEV_ZENOH_CONNECT: ${MMBEV_ZENOH_CONNECT:-tcp/127.0.0.1:7447}
+    MMBEV_PIPELINE__MODE: ${MMBEV_PIPELINE__MODE:-async}
+    MMBEV_LOG_LEVEL: ${MMBEV_LOG_LEVEL:-INFO}
+  depends_on:
+    router:
+      condition: service_healthy
+
+# The encoders (and the fusion head, which will run the learned detector) get the host's NVIDIA GPUs;
+# deploy/docker-compose.cpu.yml removes the reservation on a host without one.
+x-gpu: &gpu
+  resources:
+    reservations:
+      devices:
+        - driver: nvidia
+          count: all
+          capabilities: [gpu]
+
+services:
+  router:
+    <<: *mmbev
+    entrypoint: ["python3", "-m", "mmbev.transport.router"]
+    # workstation: listen where the peers connect (127.0.0.1:7447); orin: also on the LAN for laptop clients.
+    command: ["--config", "${MMBEV_ROUTER_CONFIG:-workstation}"]
+    depends_on: {}
+    healthcheck:
+      test: ["CMD", "python3", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2).close()"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+      start_period: 10s
+
+  coordinator:
+    <<: *mmbev
+    command: ["service", "coordinator"]
+    healthcheck: &metrics-health
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9465/metrics', timeout=2)"]
+      interval: 10s
+      timeout: 3s
+      retries: 5
+      start_period: 60s
+
+  fusion_head:
+    <<: *mmbev
+    command: ["service", "fusion_head"]
+    deploy: *gpu
+    healthcheck:
+      <<: *metrics-health
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9464/metrics', timeout=2)"]
+
+  lidar_encoder:
+    <<: *mmbev
+    command: ["service", "lidar_encoder"]
+    deploy: *gpu
+    healthcheck:
+      <<: *metrics-health
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9463/metrics', timeout=2)"]
+
+  camera_encoder:
+    <<: *mmbev
+    command: ["service", "camera_encoder"]
+    deploy: *gpu
+    healthcheck:
+      <<: *metrics-health
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9462/metrics', timeout=2)"]
+
+  sync:
+    <<: *mmbev
+    command: ["service", "sync"]
+    healthcheck:
+      <<: *metrics-health
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9461/metrics', timeout=2)"]
+
+  ingest:
+    <<: *mmbev
+    # The source: the synthetic world by default (rendered once into the cache volume), or nuscenes:/data/...
+    command: ["service", "ingest", "--source", "${MMBEV_SOURCE:-sim:urban}", "--seed", "${MMBEV_SEED:-7}",
+              "--linger-s", "86400"]
+    restart: on-failure
+    depends_on:
+      router:
+        condition: service_healthy
+      sync:
+        condition: service_healthy
+    healthcheck:
+      <<: *metrics-health
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9460/metrics', timeout=2)"]
+      start_period: 600s  # the first synthetic render takes minutes
+
+  control:
+    <<: *mmbev
+    # FastAPI control plane (services/control): HTTP and its /metrics on control.port (8470), loopback unless
+    # MMBEV_CONTROL__HOST says otherwise; the write token comes from a file (secret).
+    command: ["service", "control"]
+    environment:
+      <<: *mmbev-env
+      MMBEV_CONTROL__TOKEN_FILE: /run/secrets/mmbev_control_token
+    secrets:
+      - mmbev_control_token
+    healthcheck:
+      <<: *metrics-health
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8470/metrics', timeout=2)"]
+
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    profiles: [monitoring]
+    network_mode: host
+    restart: unless-stopped
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus",
+              "--web.listen-address=127.0.0.1:9090", "--storage.tsdb.retention.time=7d"]
+    volumes:
+      - ./deploy/prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus-data:/prometheus
+    healthcheck:
+      test: ["CMD", "wget", "-qO-", "http://127.0.0.1:9090/-/ready"]
+      interval: 10s
+      timeout: 3s
+      retries: 5
+
+  grafana:
+    image: grafana/grafana:11.1.0
+    profiles: [monitoring]
+    network_mode: host
+    restart: unless-stopped
+    environment:
+      GF_SERVER_HTTP_ADDR: 127.0.0.1
+      GF_SERVER_HTTP_PORT: "3000"
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /var/lib/grafana/dashboards/mmbev-overview.json
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+    depends_on:
+      prometheus:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "wget", "-qO-", "http://127.0.0.1:3000/api/health"]
+      interval: 10s
+      timeout: 3s
+      retries: 5
+
+secrets:
+  mmbev_control_token:
+    file: ${MMBEV_CONTROL_TOKEN_FILE:-./deploy/control-token.example}
+
+volumes:
+  mmbev-cache:
+  prometheus-data:
+  grafana-data:
