@@ -49,4 +49,4 @@ metrics:
     lidar_encoder: null
     fusion_head: null
     coordinator: null
-    control: null
+    control: 0

@@ -26,7 +26,7 @@ RUN KEEP_BASE_TORCH=${KEEP_BASE_TORCH} sh deploy/install.sh \
 
 USER 10001
 VOLUME ["/var/cache/mmbev"]
-# 7447: zenoh rendezvous/router; 9460-9466: /metrics of ingest .. control
-EXPOSE 7447 9460-9466
+# 7447: zenoh rendezvous/router; 9460-9465: /metrics of ingest .. coordinator; 8470: control plane HTTP + /metrics
+EXPOSE 7447 9460-9465 8470
 ENTRYPOINT ["mmbev"]
 CMD ["--help"]

@@ -93,12 +93,14 @@ class MetricsPortsConfig(_Section):
     lidar_encoder: Optional[int] = Field(None, ge=0, le=65535)
     fusion_head: Optional[int] = Field(None, ge=0, le=65535)
     coordinator: Optional[int] = Field(None, ge=0, le=65535)
-    control: Optional[int] = Field(None, ge=0, le=65535)
+    # The control plane serves its /metrics on its own HTTP port (mount servicekit.metrics().registry there).
+    control: Optional[int] = Field(0, ge=0, le=65535)
 
 
 class MetricsConfig(_Section):
     """Prometheus /metrics on every process: base_port + the service's offset in the topic table's SERVICES
-    order (ingest 0, sync 1, camera_encoder 2, lidar_encoder 3, fusion_head 4, coordinator 5, control 6)."""
+    order (ingest 0, sync 1, camera_encoder 2, lidar_encoder 3, fusion_head 4, coordinator 5); the control plane
+    serves them on its own HTTP port instead (ports.control 0)."""
     base_port: int = Field(9460, ge=0, le=65535, description="First /metrics port; 0 turns metrics off")
     bind: str = Field("127.0.0.1", description="Address the /metrics servers bind (0.0.0.0 in containers)")
     ports: MetricsPortsConfig = MetricsPortsConfig()

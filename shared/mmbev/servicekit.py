@@ -79,6 +79,12 @@ def start_metrics(service: str, cfg: Config):
     return _metrics
 
 
+def metrics():
+    """This process's ServiceMetrics (None before start_metrics): e.g. the control plane mounts
+    `prometheus_client.make_asgi_app(registry=servicekit.metrics().registry)` at /metrics on its own port."""
+    return _metrics
+
+
 def observe_frame(meta: dict) -> None:
     """A finished frame's latency record (stage_s, e2e_latency_s, keyframe, sweeps, resolution) into the metrics."""
     if _metrics is not None:

@@ -126,7 +126,8 @@ def test_coordinator_outputs_and_recall():
 def test_ports_from_config_and_environment():
     cfg = load_config(environ={})
     ports = {s: metrics_port(s, cfg.metrics.base_port, cfg.metrics.ports.model_dump(), SERVICES) for s in SERVICES}
-    assert sorted(ports.values()) == list(range(9460, 9460 + len(SERVICES)))
+    assert ports.pop("control") == 0  # served on the control plane's own HTTP port
+    assert sorted(ports.values()) == list(range(9460, 9460 + len(ports)))
     cfg = load_config(environ={"MMBEV_METRICS__BASE_PORT": "0", "MMBEV_METRICS__PORTS__SYNC": "19001"})
     assert metrics_port("sync", cfg.metrics.base_port, cfg.metrics.ports.model_dump(), SERVICES) == 19001
     assert metrics_port("ingest", cfg.metrics.base_port, cfg.metrics.ports.model_dump(), SERVICES) == 0
