@@ -39,4 +39,12 @@ pipeline:
 transport:
   zenoh_profile: workstation
   router_port: 7447
+control:
+  host: 127.0.0.1
+  port: 8470
+  token_file: ''
+  require_if_match: true
+  history_limit: 1000
+  query_timeout_s: 0.5
+  announce_period_s: 5.0
 

@@ -48,7 +48,8 @@ def main(args) -> int:
     pc = cfg.pipeline
     counter = servicekit.FrameCounter("camera_encoder")
     with Node("camera_encoder", robot=cfg.robot) as node:
-        status = servicekit.StatusReporter(node, "camera_encoder")
+        live = servicekit.LiveConfig.attach(node, cfg)  # no live values here yet; reports the config version
+        status = servicekit.StatusReporter(node, "camera_encoder", live=live)
         calib = None
         while node.ok() and calib is None:
             calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
@@ -64,6 +65,7 @@ def main(args) -> int:
             b = bundles.recv(timeout=0.5)
             if b is None:
                 continue
+            live.poll()
             t0 = time.perf_counter()
             images = {ch: img for ch, img in bundle_images(b, pc.image_reduce, counter).items() if ch in rig.sensors}
             feat = encoder.encode(images).astype(np.float16)

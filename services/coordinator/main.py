@@ -37,7 +37,8 @@ def main(args) -> int:
     cfg = servicekit.service_config(args)
     counter = servicekit.FrameCounter("coordinator")
     with Node("coordinator", robot=cfg.robot) as node:
-        status = servicekit.StatusReporter(node, "coordinator")
+        live = servicekit.LiveConfig.attach(node, cfg)
+        status = servicekit.StatusReporter(node, "coordinator", live=live)
         det_sub = node.subscriber(topics.topic("detections"))
         ego_sub = node.subscriber(topics.topic("sensor/ego"))
         mandatory_pub = node.publisher(topics.topic("detections/mandatory"))
@@ -51,6 +52,7 @@ def main(args) -> int:
             ego = e if e is not None else ego
             if det is None:
                 continue
+            cfg = live.poll()  # thresholds as of this frame (the control plane may have changed them)
             v_ego = np.asarray(ego.velocity, dtype=float) if ego is not None else np.zeros(3)
             speed = float(ego.speed) if ego is not None else 0.0
             frame = det.meta.get("frame", -1)
@@ -66,6 +68,7 @@ def main(args) -> int:
                 mandatory, record = [], {"frame": frame, "objects": 0, "mandatory": 0, "geometry": 0, "safety": 0,
                                          "mandatory_ids": [], "min_ttc_s": None}
             record["ego_speed_mps"] = speed
+            record["config_version"] = live.version
             mandatory_pub.put(Detections(det.stamp_ns, mandatory, "global",
                                          servicekit.frame_meta(det.meta, mandatory=True)))
             crit_pub.put(messages.Message("criticality", det.stamp_ns, "global", meta=record))

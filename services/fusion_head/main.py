@@ -48,7 +48,8 @@ def main(args) -> int:
     pc = cfg.pipeline
     counter = servicekit.FrameCounter("fusion_head")
     with Node("fusion_head", robot=cfg.robot) as node:
-        status = servicekit.StatusReporter(node, "fusion_head")
+        live = servicekit.LiveConfig.attach(node, cfg)
+        status = servicekit.StatusReporter(node, "fusion_head", live=live)
         calib = None
         while node.ok() and calib is None:
             calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
@@ -67,6 +68,7 @@ def main(args) -> int:
             if lf is None:
                 continue
             frame = lf.meta.get("frame")
+            pc = live.poll().pipeline  # camera deadline and reuse window as of this frame
             t_wait = time.perf_counter()
             deadline = t_wait + pc.camera_deadline_s
             # Wait for this frame's camera features until the deadline -- but not once the camera encoder has

@@ -42,7 +42,8 @@ def main(args) -> int:
         ego = node.publisher(topics.topic("sensor/ego"))
         truth = node.publisher(topics.topic("truth"))
         calib = node.publisher(topics.topic("calibration"))
-        status = servicekit.StatusReporter(node, "ingest")
+        live = servicekit.LiveConfig.attach(node, cfg)  # start-only values; reports the config version
+        status = servicekit.StatusReporter(node, "ingest", live=live)
         calib.put(messages.Message("calibration", servicekit.now_ns(), "ego", meta={"rig": rig_to_dict(source.reader.rig)}))
         wanted = {s for s in args.wait_for.split(",") if s}
         watcher = node.watch_alive()

@@ -49,7 +49,8 @@ def main(args) -> int:
     pc = cfg.pipeline
     counter = servicekit.FrameCounter("lidar_encoder")
     with Node("lidar_encoder", robot=cfg.robot) as node:
-        status = servicekit.StatusReporter(node, "lidar_encoder")
+        live = servicekit.LiveConfig.attach(node, cfg)  # no live values here yet; reports the config version
+        status = servicekit.StatusReporter(node, "lidar_encoder", live=live)
         calib = None
         while node.ok() and calib is None:
             calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
@@ -65,6 +66,7 @@ def main(args) -> int:
             b = bundles.recv(timeout=0.5)
             if b is None:
                 continue
+            live.poll()
             t0 = time.perf_counter()
             pts = b.arrays["points"]
             xyz = pts[:, :3] @ to_ego[:3, :3].T.astype(np.float32) + to_ego[:3, 3].astype(np.float32)

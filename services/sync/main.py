@@ -64,7 +64,8 @@ def main(args) -> int:
     sync_mode = pc.mode == "sync"
     counter = servicekit.FrameCounter("sync")
     with Node("sync", robot=cfg.robot) as node:
-        status = servicekit.StatusReporter(node, "sync")
+        live = servicekit.LiveConfig.attach(node, cfg)
+        status = servicekit.StatusReporter(node, "sync", live=live)
         calib = None
         while node.ok() and calib is None:  # calibration is a latest-value topic: fetch it, don't wait for a put
             calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
@@ -93,6 +94,7 @@ def main(args) -> int:
             if sweep is None:
                 continue
             t_start = time.time_ns()
+            pc = live.poll().pipeline  # slop and sweeps as of this frame
             meta_in = lidar_sub.last_header["m"]
             latest_plan = plan_sub.poll()
             if latest_plan is not None:

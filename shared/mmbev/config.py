@@ -18,6 +18,16 @@ DEFAULT_CONFIG = CONFIG_DIR / "default.yaml"
 ENV_PREFIX = "MMBEV_"
 
 
+# Schema flags (JSON Schema extensions, visible in GET /v1/config/schema):
+# - LIVE ("x-live"): the running services read this value every loop, so a change over the control plane takes
+#   effect at the next frame; every other value is read once at process start (a change is stored and announced
+#   but needs a restart of the processes that use it).
+# - READ_ONLY ("readOnly"): identity, transport and control-plane settings; fixed for a run (YAML / env only),
+#   refused by PATCH /v1/config.
+LIVE = {"x-live": True}
+READ_ONLY = {"readOnly": True}
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
@@ -66,13 +76,17 @@ class PipelineConfig(_Section):
     """How frames flow through the mesh (DESIGN sections 1.4 and 2)."""
     mode: Literal["sync", "async"] = Field(
         "async", description="sync: FIFO lockstep baseline, nothing skipped; async: freshest-wins single slots")
-    sweeps: int = Field(5, ge=1, le=20, description="LiDAR sweeps per frame (current + compensated past ones)")
-    slop_s: float = Field(0.09, gt=0, le=1.0, description="Camera-to-LiDAR stamp window for a bundle (s)")
+    sweeps: int = Field(5, ge=1, le=20, description="LiDAR sweeps per frame (current + compensated past ones)",
+                        json_schema_extra=LIVE)
+    slop_s: float = Field(0.09, gt=0, le=1.0, description="Camera-to-LiDAR stamp window for a bundle (s)",
+                          json_schema_extra=LIVE)
     camera_deadline_s: float = Field(
-        0.25, gt=0, le=30, description="How long fusion waits for a frame's camera features before LiDAR-only (s)")
+        0.25, gt=0, le=30, description="How long fusion waits for a frame's camera features before LiDAR-only (s)",
+        json_schema_extra=LIVE)
     camera_reuse_s: float = Field(
         0.1, ge=0, le=1.0, description="async: fuse the newest camera features up to this much older than the frame "
-                                       "when the frame's own were skipped (0: exact frame only)")
+                                       "when the frame's own were skipped (0: exact frame only)",
+        json_schema_extra=LIVE)
     image_encoding: Literal["jpeg", "raw"] = Field("jpeg", description="How camera images travel over Zenoh")
     image_reduce: Literal[1, 2, 4, 8] = Field(4, description="Camera encoder input scale: 1/N of 1600x900")
     bev_range_m: float = Field(50.0, gt=5, le=150, description="Half-width of the square BEV window (m)")
@@ -85,13 +99,49 @@ class TransportConfig(_Section):
     router_port: int = Field(7447, ge=1, le=65535, description="Local rendezvous router port (one-host layout)")
 
 
+class ControlConfig(_Section):
+    """The control plane (services/control): HTTP on localhost unless configured, bearer token for writes."""
+    host: str = Field("127.0.0.1", min_length=1, max_length=255,
+                      description="HTTP bind address; 127.0.0.1 keeps it on this machine")
+    port: int = Field(8470, ge=1, le=65535, description="HTTP port of the control plane")
+    token_file: str = Field("", max_length=4096,
+                            description="File holding the bearer token for writes (first line); empty: the "
+                                        "MMBEV_CONTROL_TOKEN secret variable; neither: writes are refused")
+    require_if_match: bool = Field(True, description="PATCH / rollback need If-Match: <version> (or *); 428 without")
+    history_limit: int = Field(1000, ge=10, le=100000, description="Config versions kept for history and rollback")
+    query_timeout_s: float = Field(0.5, gt=0, le=10, description="Timeout of the Zenoh gets behind GET /v1/* (s)")
+    announce_period_s: float = Field(5.0, gt=0, le=60, description="Re-publish the current config this often (s)")
+
+
 class Config(_Section):
-    robot: str = Field("ego", pattern=r"^[A-Za-z0-9_\-]+$", description="Robot id in key expressions mmbev/<robot>/...")
-    criticality: CriticalityConfig = CriticalityConfig()
+    robot: str = Field("ego", pattern=r"^[A-Za-z0-9_\-]+$", description="Robot id in key expressions mmbev/<robot>/...",
+                       json_schema_extra=READ_ONLY)
+    criticality: CriticalityConfig = Field(CriticalityConfig(), json_schema_extra=LIVE)
     eval: EvalConfig = EvalConfig()
     sim: SimConfig = SimConfig()
     pipeline: PipelineConfig = PipelineConfig()
-    transport: TransportConfig = TransportConfig()
+    transport: TransportConfig = Field(TransportConfig(), json_schema_extra=READ_ONLY)
+    control: ControlConfig = Field(ControlConfig(), json_schema_extra=READ_ONLY)
+
+
+def flagged_paths(flag: str, model: type = None, prefix: str = "") -> frozenset:
+    """Dotted paths of the fields (or whole sections) whose schema carries `flag` ("x-live", "readOnly")."""
+    model = model or Config
+    out = set()
+    for name, info in model.model_fields.items():
+        path = f"{prefix}{name}"
+        extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+        if extra.get(flag):
+            out.add(path)
+        elif isinstance(info.annotation, type) and issubclass(info.annotation, BaseModel):
+            out |= flagged_paths(flag, info.annotation, path + ".")
+    return frozenset(out)
+
+
+def path_flagged(path: str, paths: frozenset) -> bool:
+    """True when `path` or a section above it is in `paths`."""
+    parts = path.split(".")
+    return any(".".join(parts[:i]) in paths for i in range(1, len(parts) + 1))
 
 
 class ConfigError(ValueError):

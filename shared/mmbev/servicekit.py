@@ -4,12 +4,16 @@ per-frame metadata that rides along with a frame from sync to the fusion head. N
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import os
 import time
 from typing import Optional
 
-from .config import Config, load_config
+from pydantic import ValidationError
+
+from . import __version__
+from .config import Config, flagged_paths, format_validation_error, load_config
 
 log = logging.getLogger("mmbev.service")
 
@@ -66,15 +70,111 @@ class FrameCounter:
             log.warning("%s: %s: %s (further ones are only counted)", self.name, what, detail)
 
 
-class StatusReporter:
-    """Publishes a service's counters on status/<service> about once a second (queryable: `mmbev status`)."""
+def _live_merge(base: dict, incoming: dict, live: frozenset, prefix: str = "") -> dict:
+    """`base` with the values of `incoming` at the live paths (and everything below them)."""
+    out = dict(base)
+    for k, v in base.items():
+        path = f"{prefix}{k}"
+        if path in live:
+            out[k] = incoming.get(k, v)
+        elif isinstance(v, dict) and isinstance(incoming.get(k), dict):
+            out[k] = _live_merge(v, incoming[k], live, path + ".")
+    return out
 
-    def __init__(self, node, service: str, period_s: float = 1.0):
+
+class LiveConfig:
+    """The config a running service reads every loop: the control plane's changes applied without a restart.
+
+        live = LiveConfig.attach(node, cfg)        # subscribes to config/update, fetches the current version
+        while node.ok():
+            cfg = live.poll()                      # one Config for this whole iteration: swapped, never mutated
+
+    Only the schema's live values (flag "x-live": criticality thresholds, sweeps, slop, camera deadline/reuse)
+    are taken from an update; everything else keeps the value the process started with, because the service
+    built its subscribers, grids and encoders from it. So `config` is always what the service really runs with.
+    An update that is malformed, invalid for the schema, for another robot, or older than the one applied is
+    rejected: counted per reason in `rejected` and logged, and the current config stays.
+    """
+
+    LIVE = flagged_paths("x-live")
+
+    def __init__(self, cfg: Config, updates=None, service: str = ""):
+        self.config = cfg
+        self.version: Optional[int] = None  # the control plane's version applied last (None: the startup config)
+        self.store: Optional[str] = None
+        self.applied = 0
+        self.rejected: collections.Counter = collections.Counter()
+        self._updates = updates  # anything with poll() -> Message | None (a TopicSubscriber)
+        self._service = service or "service"
+
+    @classmethod
+    def attach(cls, node, cfg: Config, fetch_timeout_s: float = 0.5) -> "LiveConfig":
+        """Subscribe to config/update first (so nothing is missed), then fetch the current version (latest value
+        of `config`, answered by the control plane) so a restarted service starts with it."""
+        from .transport import topics
+        # Each update carries the whole config, so only the newest matters: a ring of one (never backs up into
+        # zenoh, even in a process that polls rarely) instead of the table's FIFO.
+        live = cls(cfg, node.subscriber(topics.topic("config/update"), queue="latest"), node.service)
+        current = node.get_latest(topics.topic("config"), timeout=fetch_timeout_s)
+        if current is not None:
+            live.offer(current.meta)
+        return live
+
+    def poll(self) -> Config:
+        """Apply every update that has arrived; returns the config to use now."""
+        if self._updates is not None:
+            while (msg := self._updates.poll()) is not None:
+                self.offer(msg.meta)
+        return self.config
+
+    def offer(self, meta) -> bool:
+        """Validate and apply one announcement {"version", "store", "config"}; False when rejected."""
+        if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict) \
+                or not isinstance(meta.get("version"), int) or isinstance(meta.get("version"), bool):
+            return self._reject("malformed", f"not a versioned config: {str(meta)[:120]}")
+        version, store = meta["version"], meta.get("store")
+        if store == self.store and self.version is not None and version <= self.version:
+            return self._reject("stale", f"version {version} is not newer than {self.version}") if \
+                version < self.version else True
+        try:
+            incoming = Config.model_validate(meta["config"])
+        except ValidationError as err:
+            return self._reject("invalid", f"version {version}: {format_validation_error(err)}")
+        if incoming.robot != self.config.robot:
+            return self._reject("robot_mismatch", f"version {version} is for robot {incoming.robot!r}")
+        merged = _live_merge(self.config.model_dump(), incoming.model_dump(), self.LIVE)
+        try:
+            new = Config.model_validate(merged)
+        except ValidationError as err:  # e.g. a live value that contradicts a start-only one
+            return self._reject("invalid", f"version {version}: {format_validation_error(err)}")
+        if new != self.config:
+            log.info("%s: config version %s applied", self._service, version)
+        self.config, self.version, self.store = new, version, store  # one reference swap
+        self.applied += 1
+        return True
+
+    def _reject(self, reason: str, detail: str) -> bool:
+        self.rejected[reason] += 1
+        log.warning("%s: config update rejected (%s): %s", self._service, reason, detail)
+        return False
+
+    def status(self) -> dict:
+        return {"version": self.version, "store": self.store, "applied": self.applied,
+                "rejected": dict(self.rejected)}
+
+
+class StatusReporter:
+    """Publishes a service's counters on status/<service> about once a second (queryable: `mmbev status`),
+    with the software version, the config version it runs (when given its LiveConfig) and the last frame each
+    input delivered."""
+
+    def __init__(self, node, service: str, period_s: float = 1.0, live: Optional[LiveConfig] = None):
         from .transport import topics
         self._pub = node.publisher(topics.status_topic(service))
         self._service = service
         self._period = period_s
         self._next = 0.0
+        self._live = live
 
     def maybe_publish(self, counters: dict, subscribers=(), force: bool = False) -> None:
         now = time.monotonic()
@@ -82,8 +182,17 @@ class StatusReporter:
             return
         self._next = now + self._period
         from .transport import messages
-        meta = {"service": self._service, "pid": os.getpid(), "counters": dict(counters)}
+        meta = {"service": self._service, "pid": os.getpid(), "version": __version__, "counters": dict(counters)}
+        if self._live is not None:
+            meta["config"] = self._live.status()
         meta["inputs"] = {s.topic.name: {"received": s.received, "skipped": s.skipped,
-                                         "decode_errors": dict(s.decode_errors), "alive": s.alive}
+                                         "decode_errors": dict(s.decode_errors), "alive": s.alive,
+                                         "last_frame": _last_frame(s)}
                           for s in subscribers}
         self._pub.put(messages.Message("status", time.time_ns(), self._service, meta=meta))
+
+
+def _last_frame(sub) -> Optional[int]:
+    header = sub.last_header or {}
+    frame = (header.get("m") or {}).get("frame")
+    return frame if isinstance(frame, int) else None
