@@ -19,6 +19,7 @@ One store holds every version of the run's Config (the one pydantic schema in co
 from __future__ import annotations
 
 import copy
+import datetime
 import threading
 import time
 import uuid
@@ -133,7 +134,9 @@ class Version:
 
     def summary(self) -> dict:
         """The history entry (no config body)."""
-        out = {"version": self.version, "at": self.at, "actor": self.actor, "kind": self.kind,
+        out = {"version": self.version, "at": self.at,
+               "at_utc": datetime.datetime.fromtimestamp(self.at, datetime.timezone.utc).isoformat(),
+               "actor": self.actor, "kind": self.kind,
                "changes": [dict(c) for c in self.changes], "restart_required": list(self.restart_required)}
         if self.rollback_of is not None:
             out["rollback_to"] = self.rollback_of

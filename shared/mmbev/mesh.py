@@ -36,6 +36,7 @@ class ProcessSpec:
 
 # Start order: the router first, consumers before producers, the source last (it also waits for sync).
 PROCESSES: tuple[ProcessSpec, ...] = (
+    ProcessSpec("control"),  # first: the config owner, so the services find the current version at start
     ProcessSpec("coordinator"),
     ProcessSpec("fusion_head"),
     ProcessSpec("lidar_encoder"),
@@ -175,6 +176,12 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     endpoint = f"tcp/127.0.0.1:{port}"
     env = dict(os.environ, MMBEV_ZENOH_CONNECT=endpoint)
     env.pop("MMBEV_ZENOH_LISTEN", None)
+    control_port = cfg.control.port
+    if not port_free(cfg.control.host, control_port):  # e.g. a second run on this machine
+        control_port = free_port()
+        log.warning("control port %d is in use: this run's control plane listens on %s:%d",
+                    cfg.control.port, cfg.control.host, control_port)
+        env["MMBEV_CONTROL__PORT"] = str(control_port)
     common = []
     if config:
         common += ["--config", str(config)]
@@ -194,17 +201,15 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     session = None
     recorder = None
+    config_owner = None
     try:
         sup.start()
         session = open_session(cfg.transport.zenoh_profile, connect=[endpoint])
         recorder = Recorder(session, cfg.robot)
         recorder.start()
-        # Until the control plane exists, the supervisor is the run's config authority: it serves the config it
-        # loaded as a latest-value topic, so a late or restarted process can fetch it.
-        from .transport import messages, topics
-        from .transport.runtime import TopicPublisher
-        config_pub = TopicPublisher(session, topics.topic("config"), cfg.robot)
-        config_pub.put(messages.Message("config", time.time_ns(), "", meta={"version": 1, "config": cfg.model_dump()}))
+        # The control plane owns the run's config; until it is alive (and whenever it is not), the supervisor
+        # answers the config as a latest value: the one it loaded, then the last version the control plane announced.
+        config_owner = ConfigFallback(session, cfg)
         if on_started:
             on_started(sup, recorder)
         ingest = sup.children["ingest"]
@@ -214,6 +219,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         peak_total = 0
         while not stop.is_set():
             sup.poll()
+            config_owner.poll()
             mem = sup.memory_bytes()
             for n, (rss, pss) in mem.items():
                 peak_rss[n] = max(peak_rss.get(n, 0), rss)
@@ -237,6 +243,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         codes = sup.stop()
         if recorder:
             recorder.stop()
+        if config_owner:
+            config_owner.close()
         if session is not None:
             session.close()
         for s, h in previous.items():
@@ -246,6 +254,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                    keyframes_processed=sum(1 for t in recorder.keyframe_tokens if t in recorder.results),
                    restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
                    alive_at_end=alive_at_end, dataset=str(src.dataroot),
+                   control_url=f"http://{cfg.control.host}:{control_port}",
                    peak_rss_mb={n: round(v / 2**20, 1) for n, v in peak_rss.items()},
                    peak_pss_mb={n: round(v / 2**20, 1) for n, v in peak_pss.items()},
                    peak_pss_total_mb=round(peak_total / 2**20, 1))
@@ -258,6 +267,53 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             for fr in recorder.frames:
                 f.write(json.dumps(fr) + "\n")
     return summary
+
+
+def port_free(host: str, port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+class ConfigFallback:
+    """The supervisor's share of config ownership: serve the config as a latest value only while no control plane
+    holds its liveliness token, so exactly one answers. It follows config/update, so after a control-plane crash a
+    restarted service still gets the last announced version, not the startup one."""
+
+    def __init__(self, session, cfg):
+        from .transport import messages, topics
+        from .transport.runtime import AliveWatcher, TopicSubscriber
+        self._session, self._robot = session, cfg.robot
+        self._messages, self._topics = messages, topics
+        self._watcher = AliveWatcher(session, cfg.robot)
+        self._updates = TopicSubscriber(session, topics.topic("config/update"), cfg.robot, queue="latest")
+        self._meta = {"version": 1, "store": None, "config": cfg.model_dump(mode="json")}
+        self._pub = None
+        self.handovers = 0
+        self.poll()
+
+    def poll(self) -> None:
+        from .transport.runtime import TopicPublisher
+        update = self._updates.poll()
+        if update is not None:
+            self._meta = update.meta
+        control_alive = "control" in self._watcher.alive
+        if control_alive and self._pub is not None:
+            self._pub.close()
+            self._pub = None
+            self.handovers += 1
+        elif not control_alive and self._pub is None:
+            self._pub = TopicPublisher(self._session, self._topics.topic("config"), self._robot)
+            self._pub.put(self._messages.Message("config", time.time_ns(), "", meta=self._meta))
+
+    def close(self) -> None:
+        if self._pub is not None:
+            self._pub.close()
+        self._updates.close()
+        self._watcher.close()
 
 
 def python_argv_module(module: str, *args: str) -> list:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-HELP = "run one service process: ingest, sync, camera_encoder, lidar_encoder, fusion_head, coordinator"
+HELP = "run one service process: control, ingest, sync, camera_encoder, lidar_encoder, fusion_head, coordinator"
 
 
 def add_arguments(p) -> None:
