@@ -17,8 +17,6 @@ from mmbev.config_store import ConfigStore, Version
 from mmbev.transport import messages, topics
 from mmbev.transport.runtime import Node
 
-from .app import create_app, jsonable, load_token
-
 log = logging.getLogger("mmbev.control")
 
 
@@ -59,6 +57,7 @@ class ZenohMesh:
 
 
 def main(args) -> int:
+    from .app import create_app, jsonable, load_token  # FastAPI only in this process, not in every `mmbev service`
     cfg = servicekit.service_config(args)
     cc = cfg.control
     token = load_token(cc.token_file, os.environ)  # a bad token file is a ConfigError: exit 2 with the reason

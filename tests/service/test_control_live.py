@@ -172,3 +172,53 @@ def test_ttc_patch_changes_the_mandatory_set_at_the_next_frame(mesh):
             {"path": "criticality.tau_motorized_s", "old": 2.5, "new": 1.0}]
         assert client.get("/v1/criticality/latest").json()["frame"] >= 3
     assert control.stop() == 0
+
+
+def _config_replies(session, timeout: float = 2.0) -> list:
+    from mmbev.transport import messages
+    out = []
+    for reply in session.get(topics.key("config"), timeout=timeout):
+        if reply.ok is not None:
+            s = reply.ok
+            out.append(messages.decode_message(s.attachment.to_bytes(), s.payload.to_bytes(), "config").meta)
+    return out
+
+
+def test_one_config_owner_the_control_plane_when_it_runs(mesh):
+    """mmbev up's supervisor answers the config query only while no control plane is alive, and afterwards
+    with the last version the control plane announced."""
+    from mmbev.config import load_config
+    from mmbev.mesh import ConfigFallback
+    from mmbev.transport.runtime import open_session
+    start, url = mesh
+    with open_session(connect=[os.environ["MMBEV_ZENOH_CONNECT"]]) as session:
+        fallback = ConfigFallback(session, load_config(environ={}))
+        try:
+            replies = _config_replies(session)
+            assert [(r["version"], r["store"]) for r in replies] == [(1, None)]
+            control = start("-m", "mmbev.cli", "service", "control")
+            with httpx.Client(base_url=url, timeout=10.0) as client:
+                _wait_http(client)
+                deadline = time.monotonic() + 20
+                while fallback.handovers == 0 and time.monotonic() < deadline:
+                    fallback.poll()
+                    time.sleep(0.1)
+                assert fallback.handovers == 1
+                r = client.patch("/v1/config", json={"criticality": {"d_min_m": 15.0}},
+                                 headers={"Authorization": f"Bearer {TOKEN}", "If-Match": "1"})
+                assert r.status_code == 200, r.text
+                store = r.json()["store"]
+                replies = _config_replies(session)
+                assert [(x["version"], x["store"]) for x in replies] == [(2, store)]  # the control plane alone
+            assert control.stop() == 0
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline:
+                fallback.poll()
+                replies = _config_replies(session, timeout=0.5)
+                if replies and replies[0].get("store") == store:
+                    break
+                time.sleep(0.1)
+            assert [(x["version"], x["store"]) for x in replies] == [(2, store)]  # kept, not the startup one
+            assert replies[0]["config"]["criticality"]["d_min_m"] == 15.0
+        finally:
+            fallback.close()
