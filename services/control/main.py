@@ -107,6 +107,10 @@ def main(args) -> int:
                 next_announce = time.monotonic() + cc.announce_period_s
                 with pub_lock:  # the last announced version: never older than what a commit just put
                     config_pub.put(messages.Message("config", time.time_ns(), "", meta=announced["meta"]))
+        failed = node.ok() and not http.is_alive()
         server.should_exit = True
         http.join(timeout=5.0)
+    if failed:  # the HTTP server died under a running node: exit non-zero so the supervisor restarts us
+        log.error("the HTTP server stopped unexpectedly")
+        return 1
     return 0
