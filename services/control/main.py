@@ -100,9 +100,11 @@ def main(args) -> int:
             return 0
         log.info("control plane on http://%s:%d (OpenAPI at /docs), config version %d", cc.host, cc.port,
                  store.current.version)
+        status = servicekit.StatusReporter(node, "control")
         next_announce = time.monotonic() + cc.announce_period_s
         while node.ok() and http.is_alive():
             node.wait(0.2)
+            status.maybe_publish({"config_version": store.current.version, "store": store.store_id})
             if time.monotonic() >= next_announce:  # the latest value stays fresh for `get` and rate checks
                 next_announce = time.monotonic() + cc.announce_period_s
                 with pub_lock:  # the last announced version: never older than what a commit just put
