@@ -4,6 +4,7 @@ schemathesis fuzz of the whole OpenAPI document asserting no server error."""
 from __future__ import annotations
 
 import warnings
+import zlib
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -245,7 +246,7 @@ api_schema = schemathesis.openapi.from_asgi("/openapi.json", create_app(_fuzz_st
           suppress_health_check=list(HealthCheck))
 def test_fuzz_no_server_errors(case):
     headers = {**(case.headers or {})}
-    if case.method in ("PATCH", "POST") and hash(repr(case.body)) % 3:
+    if case.method in ("PATCH", "POST") and zlib.crc32(repr(case.body).encode()) % 3:
         headers.update(AUTH)  # most writes authorized, so the fuzzer reaches validation, not only 401
         headers.setdefault("If-Match", "*")
     response = case.call(headers=headers)
