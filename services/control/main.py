@@ -13,7 +13,7 @@ import threading
 import time
 
 from mmbev import servicekit
-from mmbev.config_store import ConfigStore, Version
+from mmbev.config_store import ConfigStore, Version, restore_config
 from mmbev.transport import messages, topics
 from mmbev.transport.runtime import Node
 
@@ -65,9 +65,19 @@ def main(args) -> int:
         log.warning("no write token (control.token_file or MMBEV_CONTROL_TOKEN): the config is read-only over HTTP")
     if cc.host not in ("127.0.0.1", "localhost", "::1"):
         log.warning("control plane listens on %s: reachable from other hosts", cc.host)
-    store = ConfigStore(cfg, limit=cc.history_limit)
     import uvicorn
     with Node("control", robot=cfg.robot) as node:
+        # After a restart, carry on with what the services run now (while no control plane is alive, `mmbev up`'s
+        # supervisor answers with the last announced version) instead of reverting them to the startup values.
+        previous = node.get_latest(topics.topic("config"), timeout=cc.query_timeout_s)
+        restored = restore_config(cfg, previous.meta if previous is not None else None)
+        if restored is not None:
+            log.info("restored the config of store %s version %s", previous.meta["store"], previous.meta["version"])
+            store = ConfigStore(restored, limit=cc.history_limit,
+                                actor=f"restored from store {previous.meta['store']} "
+                                      f"version {previous.meta['version']}")
+        else:
+            store = ConfigStore(cfg, limit=cc.history_limit)
         config_pub = node.publisher(topics.topic("config"))
         update_pub = node.publisher(topics.topic("config/update"))
 

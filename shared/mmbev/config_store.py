@@ -116,6 +116,22 @@ def validation_errors(err: ValidationError) -> list:
     return out
 
 
+def restore_config(startup: Config, announced: Any) -> Optional[Config]:
+    """The config to start a new store with after a control-plane restart: the values another store announced
+    last (what the services run now), with this run's read-only values. None when `announced` is not a valid
+    announcement of a control-plane store (the supervisor's startup config has no store)."""
+    if not isinstance(announced, dict) or not announced.get("store") or not isinstance(announced.get("config"), dict):
+        return None
+    candidate = copy.deepcopy(announced["config"])
+    current = startup.model_dump(mode="json")
+    for path in READ_ONLY_PATHS:
+        _set_path(candidate, path, _get_path(current, path))
+    try:
+        return Config.model_validate(candidate, strict=True)
+    except ValidationError:
+        return None
+
+
 # ---------------------------------------------------------------------------------------------- versions
 
 @dataclass(frozen=True)

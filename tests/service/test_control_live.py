@@ -220,5 +220,14 @@ def test_one_config_owner_the_control_plane_when_it_runs(mesh):
                 time.sleep(0.1)
             assert [(x["version"], x["store"]) for x in replies] == [(2, store)]  # kept, not the startup one
             assert replies[0]["config"]["criticality"]["d_min_m"] == 15.0
+            # A restarted control plane carries on with those values (a new store, so old ETags are stale).
+            start("-m", "mmbev.cli", "service", "control")
+            with httpx.Client(base_url=url, timeout=10.0) as client:
+                again = _wait_http(client)
+                assert again["store"] != store and again["config"]["criticality"]["d_min_m"] == 15.0
+                assert client.get("/v1/config/history").json()["history"][0]["actor"].startswith("restored")
+                r = client.patch("/v1/config", json={"criticality": {"d_min_m": 16.0}},
+                                 headers={"Authorization": f"Bearer {TOKEN}", "If-Match": f'"2-{store}"'})
+                assert r.status_code == 412
         finally:
             fallback.close()

@@ -5,7 +5,7 @@ import pytest
 
 from mmbev.config import Config, flagged_paths
 from mmbev.config_store import (BadPrecondition, ConfigStore, InvalidPatch, StaleVersion, UnknownVersion,
-                                changed_paths, merge_patch)
+                                changed_paths, merge_patch, restore_config)
 from mmbev.servicekit import LiveConfig
 from mmbev.transport.messages import Message
 
@@ -239,3 +239,14 @@ def test_live_config_rejects_bad_updates_and_keeps_running():
     cfg = live.poll()
     assert dict(live.rejected) == {"malformed": 1, "invalid": 1, "robot_mismatch": 1, "stale": 1}
     assert cfg == Config() and live.version == 1 and live.store == "s2"  # a new control-plane run is accepted
+
+
+def test_restore_config_keeps_this_runs_read_only_values():
+    announced = Config(criticality={"d_min_m": 15.0}, control={"port": 1234}).model_dump(mode="json")
+    startup = Config(control={"port": 9999})
+    cfg = restore_config(startup, {"version": 4, "store": "old", "config": announced})
+    assert cfg.criticality.d_min_m == 15.0 and cfg.control.port == 9999
+    assert restore_config(startup, {"version": 1, "store": None, "config": announced}) is None  # supervisor's
+    assert restore_config(startup, None) is None
+    bad = dict(announced, criticality={"d_min_m": -1})
+    assert restore_config(startup, {"version": 2, "store": "old", "config": bad}) is None
