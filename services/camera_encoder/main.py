@@ -52,7 +52,8 @@ def main(args) -> int:
     # The model loads before the liveliness token is declared: "alive" means ready to work.
     detector = servicekit.load_detector(cfg, "camera_encoder")
     with Node("camera_encoder", robot=cfg.robot) as node:
-        status = servicekit.StatusReporter(node, "camera_encoder")
+        live = servicekit.LiveConfig.attach(node, cfg)  # no live values here yet; reports the config version
+        status = servicekit.StatusReporter(node, "camera_encoder", live=live)
         calib = None
         while node.ok() and calib is None:
             calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
@@ -73,6 +74,7 @@ def main(args) -> int:
             b = bundles.recv(timeout=0.5)
             if b is None:
                 continue
+            live.poll()
             t0 = time.perf_counter()
             images = {ch: img for ch, img in bundle_images(b, pc.image_reduce, counter).items() if ch in rig.sensors}
             if detector is not None:
