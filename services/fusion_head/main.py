@@ -77,8 +77,7 @@ def main(args) -> int:
         if calib is None:
             return 0
         support_grid = IpmEncoder(rig_from_dict(calib.meta["rig"]), BevGrid(pc.bev_cell_m, pc.bev_range_m))
-        # The LiDAR-only model has no camera features to wait for.
-        camera_deadline_s = 0.0 if detector is not None and not detector.uses_camera else pc.camera_deadline_s
+        lidar_model = detector is not None and not detector.uses_camera  # no camera features to wait for
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
         lidar_sub = node.subscriber(topics.topic("feature/lidar"), **queue)
         cam_sub = node.subscriber(topics.topic("feature/camera"), queue="fifo", depth=16)
@@ -92,6 +91,7 @@ def main(args) -> int:
                 continue
             frame = lf.meta.get("frame")
             pc = live.poll().pipeline  # camera deadline and reuse window as of this frame
+            camera_deadline_s = 0.0 if lidar_model else pc.camera_deadline_s
             t_wait = time.perf_counter()
             deadline = t_wait + camera_deadline_s
             # Wait for this frame's camera features until the deadline -- but not once the camera encoder has

@@ -133,7 +133,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     cfg = model_config("fusion")
-    spec = training_specs(["urban"], [1000], 1, 5)[0]
+    spec = training_specs(["urban"], [1000], 1, 10)[0]
     sample = SampleCache(cfg).get(spec)
     batch, _ = collate([sample], cfg)
     if args.weights == "shipped":
@@ -152,7 +152,7 @@ def main(argv=None) -> int:
                            (cfg.image_height, cfg.image_width), margin_px=4)
     plans = {"roi_crop": plan_camera_crops(rois, (cfg.image_height, cfg.image_width), cfg.feature_stride, 1),
              "roi_crop_half": plan_camera_crops(rois, (cfg.image_height, cfg.image_width), cfg.feature_stride, 2)}
-    print(f"frame: {len(sample['points'])} points (5 sweeps), {len(boxes)} boxes, {len(ahead)} ROI boxes, "
+    print(f"frame: {len(sample['points'])} points (10 sweeps), {len(boxes)} boxes, {len(ahead)} ROI boxes, "
           f"cameras with ROI: {sum(r is not None for r in rois)}/6")
     for name, plan in plans.items():
         print(f"  {name}: crop {plan.shape_hw[1]}x{plan.shape_hw[0]} px of {cfg.image_width}x{cfg.image_height}, "

@@ -5,7 +5,7 @@
 For each (scenario, seed) world: its nuScenes export (export_for_eval: the writer on world.stream without camera
 files, `duration` seconds, so a keyframe every 0.5 s) gives the sample tokens and the devkit ground truth; the model input of each keyframe is
 rendered from the same world at the keyframe's LiDAR stamp (data.build_sample: six cameras at the network size,
-up to five ego-motion compensated sweeps; the first keyframes of a world have fewer sweeps behind them, as a
+up to --sweeps (default 10) ego-motion compensated sweeps; the first keyframes of a world have fewer sweeps behind them, as a
 service that just started would). Both models see the same inputs.
 
 Reported per model (fusion and LiDAR-only side by side):
@@ -359,6 +359,7 @@ def main(argv=None) -> int:
     p.add_argument("--models", nargs="+", choices=("fusion", "lidar"), default=["fusion", "lidar"])
     p.add_argument("--weights-dir", type=Path, default=None, help="default: the shipped model/weights/")
     p.add_argument("--score-threshold", type=float, default=0.1)
+    p.add_argument("--sweeps", type=int, default=10, help="LiDAR sweeps per frame (fewer on a world's first frames)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--exports", type=Path, default=DEFAULT_EXPORTS, help="where the worlds' exports are cached")
     p.add_argument("--out", type=Path, default=Path("out/model-eval"))
@@ -388,6 +389,7 @@ def main(argv=None) -> int:
         for seed in args.seeds:
             root = roots.get((scenario, seed))
             frames.extend(heldout_frames(scenario, seed, args.duration, model_cfg,
+                                         n_sweeps=args.sweeps,
                                          only_tokens=export_sample_tokens(root) if root is not None else None))
     timing["render_inputs"] = round(time.perf_counter() - t, 1)
     report = {"scenarios": args.scenarios, "seeds": args.seeds, "duration_s": args.duration,

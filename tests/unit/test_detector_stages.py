@@ -1,0 +1,96 @@
+"""The learned detector as the mesh runs it: three stages (LiDAR encoder, camera encoder, fusion head) that move
+only numpy arrays, must decode exactly what the one-piece model decodes; the fusion head's glue around it."""
+import numpy as np
+import pytest
+import torch
+
+from mmbev.classes import CLASSES
+from mmbev.detector import Detector
+from mmbev.geometry import yaw_to_quat
+from mmbev.model.targets import decode
+from mmbev.sensors import Box3D, load_rig
+from mmbev.servicekit import FrameCounter
+from mmbev.tracking import Tracker
+from mmbev.transport.messages import Message
+from services.fusion_head.main import learned_boxes, to_global
+
+
+@pytest.fixture(scope="module")
+def fusion():
+    torch.set_num_threads(2)
+    return Detector("fusion")
+
+
+def _points(n=6000, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.hstack([rng.uniform(-45, 45, (n, 2)), rng.uniform(-1.5, 2.5, (n, 1)), rng.uniform(0, 255, (n, 1)),
+                      -0.05 * rng.integers(0, 5, (n, 1))]).astype(np.float32)
+
+
+def _images(det, rig, seed=0):
+    rng = np.random.default_rng(seed)
+    h, w = det.cfg.image_height, det.cfg.image_width
+    return {ch: rng.integers(0, 255, (h, w, 3), dtype=np.uint8) for ch in rig.cameras}
+
+
+def test_stages_decode_what_the_whole_model_decodes(fusion):
+    rig = load_rig()
+    pts, images = _points(), _images(fusion, rig)
+    lidar = fusion.lidar_features(pts)
+    camera = fusion.camera_features(images, rig)
+    assert lidar.dtype == np.float16 and camera.dtype == np.float16
+    assert lidar.shape[1:] == camera.shape[1:] == (fusion.cfg.grid.size, fusion.cfg.grid.size)
+    staged = fusion.decode(lidar, camera, score_threshold=0.0, top_k=50)
+    # the one-piece forward on the same input (images converted the way the camera stage does)
+    cams = rig.cameras
+    imgs = torch.from_numpy(np.stack([images[c][..., ::-1].transpose(2, 0, 1) for c in cams])[None].copy())
+    s = fusion.cfg.image_width / 1600.0
+    tf = torch.tensor([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]]).float().expand(1, len(cams), 3, 3)
+    batch = {"points": [torch.from_numpy(pts)], "images": imgs, "image_transform": tf,
+             "cam_to_ego": torch.tensor(np.stack([rig[c].sensor_to_ego for c in cams])[None]).float(),
+             "intrinsic": torch.tensor(np.stack([rig[c].intrinsic for c in cams])[None]).float()}
+    with torch.no_grad():
+        boxes, scores, labels = decode(fusion.model(batch), fusion.cfg.grid, top_k=50, score_threshold=0.0)[0]
+    assert len(staged) == len(boxes) > 0
+    # float16 features on the wire: the same boxes, scores within the rounding of the features
+    assert np.allclose([b.score for b in staged], scores, atol=2e-2)
+    # and each staged box is one the whole model found (ties in score may swap places under fp16)
+    whole = [(CLASSES[int(k)], b[:2]) for b, k in zip(boxes, labels)]
+    for box in staged[:20]:
+        assert any(c == box.class_name and np.linalg.norm(xy - box.center[:2]) < 0.2 for c, xy in whole)
+
+
+def test_missing_cameras_are_masked_and_no_camera_decodes_lidar_only(fusion):
+    rig = load_rig()
+    pts = _points(seed=1)
+    lidar = fusion.lidar_features(pts)
+    none = fusion.camera_features({}, rig)
+    assert not none.any(), "no camera -> an empty camera map"
+    part = fusion.camera_features({"CAM_FRONT": _images(fusion, rig)["CAM_FRONT"]}, rig)
+    assert part.any()
+    ego_front = part[:, part.shape[1] // 2:, :]  # +x half of the grid (x is the first BEV axis)
+    ego_back = part[:, :part.shape[1] // 2, :]
+    assert np.abs(ego_front).sum() > np.abs(ego_back).sum(), "CAM_FRONT lifts onto the front of the grid"
+    assert isinstance(fusion.decode(lidar, None), list)
+
+
+def test_fusion_head_refuses_foreign_camera_features_and_counts_them(fusion):
+    lidar = fusion.lidar_features(_points(seed=2))
+    lf = Message("lidar_features", 1, "ego", {"bev": lidar}, {"frame": 7})
+    bad = Message("camera_features", 1, "ego", {"bev": np.zeros((3, 8, 8), np.float16)}, {"frame": 7})
+    counter = FrameCounter("test")
+    boxes, fused = learned_boxes(fusion, lf, bad, fusion.cfg and type("DC", (), {"score_threshold": 0.2,
+                                                                                 "top_k": 20})(), counter)
+    assert not fused and counter.counts["bad_camera_features"] == 1
+
+
+def test_to_global_rotates_velocity_and_tracker_keeps_measured_velocity():
+    box = Box3D("car", np.array([10.0, 0.0, 0.8]), np.array([2, 4, 1.6]), 0.0, np.array([3.0, 0.0]))
+    (g,) = to_global([box], [0.0, 0.0, 0.0], yaw_to_quat(np.pi / 2))
+    assert np.allclose(g.velocity, [0.0, 3.0])
+    tracker = Tracker()
+    (first,) = tracker.update([g], 0)
+    assert np.allclose(first.velocity, [0.0, 3.0]), "a new track starts from the measured velocity"
+    nan = Box3D("car", np.array([0.0, 10.0, 0.8]), np.array([2, 4, 1.6]), 0.0, np.array([np.nan, np.nan]))
+    (second,) = Tracker().update([nan], 0)
+    assert np.allclose(second.velocity, 0.0), "without a measurement a new track starts at rest"
