@@ -36,6 +36,50 @@ pipeline:
   bev_range_m: 50.0
   bev_cell_m: 0.5
   sync_backlog: 20000
+  roi: false
+  adaptive: false
+  lowres: 'off'
+  mandatory_first: true
+roi:
+  lidar_margin_m: 1.0
+  camera_margin_px: 16.0
+  max_extrapolation_s: 2.0
+  near_plane_m: 0.1
+  max_optional_rois: 32
+  max_lidar_area_m2: 2000.0
+  camera_area_fraction: 0.5
+planner:
+  budget_ms: 600.0
+  sweeps_max: 10
+  sweeps_min: 5
+  slow_speed_mps: 3.0
+  fast_speed_mps: 10.0
+  sparse_objects: 10
+  dense_objects: 30
+  resolution_levels:
+  - 1.0
+  - 0.5
+  slow_sparse_resolution: 0.5
+  grow_headroom: 0.1
+  rho_out: 0.25
+  points_per_sweep: 34000.0
+  forgetting: 0.9
+  min_samples: 3
+  outlier_factor: 4.0
+  flat_work_rel: 0.02
+keyframe:
+  policy: interval
+  interval: 5
+  roi_change_threshold: 0.5
+  k_min: 1
+  k_max: 10
+  speed_for_k_min_mps: 20.0
+  shift_for_k_min: 0.5
+sync_group:
+  slop_max_s: 0.09
+  slop_min_s: 0.025
+  max_displacement_m: 0.5
+  ttc_fraction: 0.05
 detector:
   kind: learned
   model: fusion

@@ -2,7 +2,12 @@
 either the learned camera branch (backbone + neck + depth distribution, LSS lift-splat into the BEV grid; default)
 or, with the classical detector, inverse perspective mapping onto the ground plane. A camera image that does not
 decode is counted and left out (its cells are masked out of the lift); the frame goes on. With the LiDAR-only model
-there is nothing to encode and the service idles."""
+there is nothing to encode and the service idles.
+
+Sparse ROI path (the bundle's plan, mmbev.coordination.camera_crops): on an ROI frame only the ROI cameras are in
+the bundle; each camera's ROI union is cropped to one shared shape (half resolution when the plan's scale asks and
+no crop holds a mandatory ROI) and run as one backbone batch (Detector.camera_features(..., crop_plan)); keyframes and
+full-frame plans take the dense path. A LiDAR-only plan, or an ROI frame with no camera ROI, encodes nothing."""
 from __future__ import annotations
 
 import logging
@@ -12,6 +17,7 @@ import cv2
 import numpy as np
 
 from mmbev import servicekit
+from mmbev.coordination import camera_crops, is_roi_frame
 from mmbev.camera_bev import BevGrid, IpmEncoder
 from mmbev.sensors import rig_from_dict
 from mmbev.transport import messages, topics
@@ -74,13 +80,31 @@ def main(args) -> int:
             if b is None:
                 continue
             t0 = time.perf_counter()
+            plan = b.meta.get("plan")
+            if plan and (plan.get("lidar_only") or not plan.get("cameras")):
+                counter.count("skipped_by_plan")
+                continue
             images = {ch: img for ch, img in bundle_images(b, pc.image_reduce, counter).items() if ch in rig.sensors}
-            if detector is not None:
+            crops = None
+            if detector is not None and is_roi_frame(plan):
+                try:
+                    crops = camera_crops(plan, rig, list(images), (detector.cfg.image_height, detector.cfg.image_width),
+                                         detector.cfg.feature_stride)
+                except (ValueError, TypeError, KeyError) as err:
+                    counter.count("bad_plan", f"frame {b.meta.get('frame')}: {err}; dense pass")
+            if detector is not None and crops is not None:
+                feat = detector.camera_features({ch: images[ch] for ch in crops.rig.cameras}, crops.rig,
+                                                crop_plan=crops.crop_plan)
+                crop_info = {"crop_hw": list(crops.crop_plan.shape_hw), "crop_downsample": crops.downsample,
+                             "camera_pixels_fraction": crops.pixels_fraction}
+            elif detector is not None:
                 feat = detector.camera_features(images, rig)
+                crop_info = {"camera_pixels_fraction": len(images) / max(len(rig.cameras), 1)}
             else:
                 feat = encoder.encode(images).astype(np.float16)
+                crop_info = {}
             meta = servicekit.frame_meta(b.meta, stage_s={"camera_encoder": time.perf_counter() - t0},
-                                         cameras_used=sorted(images),
+                                         cameras_used=sorted(images), **crop_info,
                                          detector="classical" if detector is None else detector.kind)
             out.put(messages.Message("camera_features", b.stamp_ns, "ego", {"bev": feat}, meta))
             counter.count("frames")

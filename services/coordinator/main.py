@@ -1,6 +1,8 @@
-"""coordinator: keeps the last detections with their velocities, computes their criticality against the ego's
-motion, publishes the mandatory objects on their own topic, the criticality record, and the next frame's plan
-(all latest-value queryable)."""
+"""coordinator: keeps the last detections with their velocities (mmbev.coordination.CoordinatorCore's ObjectCache),
+computes their criticality against the ego's motion, feeds the stage latencies measured in each frame's meta to the
+budget planner, decides keyframes, and publishes the criticality record and the next frame's plan (ROIs ranked by
+criticality, sweeps, resolution, cameras, LiDAR-only, slop window; latest-value queryable). The mandatory
+detections themselves leave from the fusion head, as soon as they are decoded."""
 from __future__ import annotations
 
 import logging
@@ -8,12 +10,12 @@ import logging
 import numpy as np
 
 from mmbev import servicekit
+from mmbev.coordination import CoordinatorCore, pose_matrix, predict_pose
 from mmbev.criticality import classify
 from mmbev.geometry import quat_to_rotmat
 from mmbev.live_recall import score_frame
-from mmbev.sensors import CAMERAS
+from mmbev.sensors import rig_from_dict
 from mmbev.transport import messages, topics
-from mmbev.transport.messages import Detections
 from mmbev.transport.runtime import Node
 
 log = logging.getLogger("mmbev.coordinator")
@@ -34,6 +36,23 @@ def ego_frame_motion(boxes: list, t, q, ego_velocity_global: np.ndarray):
     return p[:, :2], v_rel[:, :2]
 
 
+def next_frame_target(det, ego, period_ns: int, mode: str):
+    """(stamp, ego pose, ego velocity) the next frame's plan is for. Lockstep (sync) mode: the next sweep after
+    this frame. Freshest-wins: the sweep after the newest ego state (the frame sync bundles next is the newest).
+    The pose is extrapolated at the ego's velocity and yaw rate from the newest known pose."""
+    pose = pose_matrix(det.meta["t"], det.meta["q"])
+    if ego is None:
+        return det.stamp_ns + period_ns, pose, np.zeros(3)
+    v = np.asarray(ego.velocity, dtype=float)
+    if mode == "sync" or ego.stamp_ns <= det.stamp_ns:
+        target = det.stamp_ns + period_ns
+        base, base_stamp = pose, det.stamp_ns
+    else:
+        target = ego.stamp_ns + period_ns // 2
+        base, base_stamp = pose_matrix(ego.pose.translation, ego.pose.rotation), ego.stamp_ns
+    return target, predict_pose(base, v, float(ego.yaw_rate), (target - base_stamp) * 1e-9), v
+
+
 def main(args) -> int:
     cfg = servicekit.service_config(args)
     counter = servicekit.FrameCounter("coordinator")
@@ -43,7 +62,13 @@ def main(args) -> int:
         ego_sub = node.subscriber(topics.topic("sensor/ego"))
         truth_sub = node.subscriber(topics.topic("truth"), queue="fifo", depth=64)  # for live recall metrics
         truths: dict = {}  # sweep stamp -> GroundTruth (keyframes only)
-        mandatory_pub = node.publisher(topics.topic("detections/mandatory"))
+        calib = None
+        while node.ok() and calib is None:  # the rig: camera ROIs are projected through its calibration
+            calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
+        if calib is None:
+            return 0
+        core = CoordinatorCore(cfg, rig_from_dict(calib.meta["rig"]))
+        period_ns = int(1e9 / cfg.sim.lidar_hz)
         crit_pub = node.publisher(topics.topic("criticality"))
         plan_pub = node.publisher(topics.topic("plan"))
         ego = None
@@ -72,13 +97,23 @@ def main(args) -> int:
                 mandatory, record = [], {"frame": frame, "objects": 0, "mandatory": 0, "geometry": 0, "safety": 0,
                                          "mandatory_ids": [], "min_ttc_s": None}
             record["ego_speed_mps"] = speed
-            mandatory_pub.put(Detections(det.stamp_ns, mandatory, "global",
-                                         servicekit.frame_meta(det.meta, mandatory=True)))
             crit_pub.put(messages.Message("criticality", det.stamp_ns, "global", meta=record))
-            plan = {"for_frame": frame + 1, "sweeps": cfg.pipeline.sweeps, "cameras": list(CAMERAS),
-                    "resolution": 1.0 / cfg.pipeline.image_reduce, "keyframe": False, "lidar_only": False}
-            plan_pub.put(messages.Message("plan", det.stamp_ns, "ego", meta=plan))
-            servicekit.observe_coordinator(record, plan, servicekit.seconds_since(det.meta.get("exposure_wall_ns")))
+            try:
+                core.observe(det.meta)
+                core.update_cache(det.boxes, det.stamp_ns)
+                step = core.plan(*next_frame_target(det, ego, period_ns, cfg.pipeline.mode), speed,
+                                 source_frame=frame)
+            except ValueError as err:  # a malformed frame record or box: counted, logged once, no plan from it
+                counter.count("bad_detections", f"frame {frame}: {err}")
+                continue
+            plan_pub.put(messages.Message("plan", det.stamp_ns, "ego", meta=step.meta))
+            if step.plan.frame < 20:  # the first plans' reasons, for the log
+                log.info("plan %d (from frame %s): keyframe=%s full=%s sweeps=%d scale=%g lidar_only=%s; %s",
+                         step.plan.frame, frame, step.plan.keyframe, step.plan.full_frame, step.plan.sweeps,
+                         step.plan.resolution_scale, step.plan.lidar_only, step.plan.reasons)
+            counter.count("keyframe_plans" if step.plan.keyframe else
+                          "full_frame_plans" if step.plan.full_frame else "roi_plans")
+            servicekit.observe_coordinator(record, step.meta, det.meta.get("mandatory_latency_s"))
             truth = truths.pop(det.stamp_ns, None)
             for stamp in [s for s in truths if s < det.stamp_ns]:
                 del truths[stamp]

@@ -2,7 +2,13 @@
 conv fuser, BEV backbone and CenterPoint-style heads (top-k, per-class NMS); with the classical one, camera evidence
 re-weighting the proposer's boxes. When the camera features are late past the deadline or absent, it decodes
 LiDAR-only (the fusion model with an empty camera map, which it was trained for) and marks the frame so. Boxes leave
-in the global frame with tracked velocities and the frame's latency record (per stage and end to end)."""
+in the global frame with tracked velocities and the frame's latency record (per stage and end to end).
+
+Mandatory first (pipeline.mandatory_first): right after the decode, before tracking and the full-frame output, the
+frame's mandatory set (boxes inside a mandatory LiDAR ROI of the frame's plan, or mandatory by criticality now:
+mmbev.coordination.mandatory_mask) leaves on detections/mandatory at Zenoh's top priority; its latency from sensor
+exposure is mandatory_latency_s in both messages' meta, beside e2e_latency_s. A plan that runs no camera (LiDAR-only,
+or an ROI frame without camera ROIs) is not waited for."""
 from __future__ import annotations
 
 import logging
@@ -13,6 +19,7 @@ from dataclasses import replace
 import numpy as np
 
 from mmbev import servicekit
+from mmbev.coordination import mandatory_mask, plan_record
 from mmbev.camera_bev import BevGrid, IpmEncoder
 from mmbev.geometry import make_transform, quat_to_yaw, wrap_angle
 from mmbev.sensors import rig_from_dict
@@ -82,6 +89,7 @@ def main(args) -> int:
         lidar_sub = node.subscriber(topics.topic("feature/lidar"), **queue)
         cam_sub = node.subscriber(topics.topic("feature/camera"), queue="fifo", depth=16)
         out = node.publisher(topics.topic("detections"))
+        mandatory_out = node.publisher(topics.topic("detections/mandatory"))
         camera_store: OrderedDict = OrderedDict()
         tracker = Tracker()
         while node.ok():
@@ -90,8 +98,10 @@ def main(args) -> int:
             if lf is None:
                 continue
             frame = lf.meta.get("frame")
+            plan = lf.meta.get("plan")
+            no_camera_planned = bool(plan) and (plan.get("lidar_only") or not plan.get("cameras"))
             t_wait = time.perf_counter()
-            deadline = t_wait + camera_deadline_s
+            deadline = t_wait + (0.0 if no_camera_planned else camera_deadline_s)
             # Wait for this frame's camera features until the deadline -- but not once the camera encoder has
             # answered a newer frame: freshest-wins skipped this one there, and it will never come.
             while frame not in camera_store and not (camera_store and max(camera_store) > frame):
@@ -126,6 +136,7 @@ def main(args) -> int:
             for old_frame in [f for f in camera_store if f < frame]:
                 del camera_store[old_frame]
             stage = {"camera_wait": camera_wait}
+            extra_cam: dict = {}
             if learned:
                 boxes, fused = learned_boxes(detector, lf, cf, cfg.detector, counter)
                 lidar_only = not fused
@@ -139,13 +150,37 @@ def main(args) -> int:
                 boxes = [replace(b, score=float(s)) for b, s in zip(boxes, scores)]
             if cf is not None and not lidar_only:
                 stage.update(cf.meta.get("stage_s", {}))
+                for k in ("crop_hw", "crop_downsample", "camera_pixels_fraction", "cameras_used"):
+                    if k in cf.meta:
+                        extra_cam[k] = cf.meta[k]
+            mandatory_latency_s = None
+            if pc.mandatory_first:
+                try:
+                    mand = mandatory_mask(boxes, plan, cfg.criticality)
+                except (ValueError, TypeError) as err:
+                    counter.count("bad_plan", f"frame {frame}: {err}")
+                    mand = np.zeros(len(boxes), dtype=bool)
+                mand_boxes = to_global([b for b, m in zip(boxes, mand) if m], lf.meta["t"], lf.meta["q"])
+                now = time.time_ns()
+                mandatory_latency_s = (now - int(lf.meta["exposure_wall_ns"])) * 1e-9
+                mand_meta = servicekit.frame_meta(
+                    lf.meta, mandatory=True, output_wall_ns=now, mandatory_latency_s=mandatory_latency_s,
+                    lidar_only=lidar_only, stage_s={"fusion_mandatory": time.perf_counter() - t0}, **plan_record(plan))
+                mand_meta.pop("plan", None)
+                mandatory_out.put(Detections(lf.stamp_ns, mand_boxes, "global", mand_meta))
             boxes = tracker.update(to_global(boxes, lf.meta["t"], lf.meta["q"]), lf.stamp_ns)
             stage["fusion"] = time.perf_counter() - t0
             now = time.time_ns()
             meta = servicekit.frame_meta(lf.meta, stage_s=stage, lidar_only=lidar_only, output_wall_ns=now,
                                          camera_age_s=None if lidar_only else camera_age_s,
-                                         e2e_latency_s=(now - int(lf.meta["exposure_wall_ns"])) * 1e-9)
-            if lidar_only and camera_deadline_s > 0:
+                                         e2e_latency_s=(now - int(lf.meta["exposure_wall_ns"])) * 1e-9,
+                                         mandatory_latency_s=mandatory_latency_s,
+                                         lidar_points=lf.meta.get("lidar_points"),
+                                         lidar_points_kept=lf.meta.get("lidar_points_kept"),
+                                         roi_point_fraction=lf.meta.get("roi_point_fraction"),
+                                         **plan_record(plan), **extra_cam)
+            meta.pop("plan", None)  # the record keeps the plan's summary, not its ROI lists
+            if lidar_only and camera_deadline_s > 0 and not no_camera_planned:
                 counter.count("lidar_only", f"frame {frame}: no camera features within {camera_deadline_s}s")
             out.put(Detections(lf.stamp_ns, boxes, "global", meta))
             servicekit.observe_frame(meta)

@@ -1,7 +1,11 @@
 """lidar_encoder: BEV features of each bundle's points. With the learned detector (default): the model's LiDAR
 branch — dynamic pillars of the multi-sweep cloud (x, y, z, intensity, dt) scattered to BEV and the 2D LiDAR
 backbone — published as float16 (C, nx, ny). With the classical one (configured, or weights missing): an occupancy
-grid and the fast voxel proposer's boxes from the newest sweep."""
+grid and the fast voxel proposer's boxes from the newest sweep.
+
+ROI-aware voxelization (the bundle's plan, mmbev.coordination.lidar_keep_mask): on an ROI frame the points inside
+the LiDAR ROIs are kept (the mandatory ones among them always), the others with probability rho_out, before
+pillarisation; a keyframe or full-frame plan keeps every point. The draw is seeded by the frame number."""
 from __future__ import annotations
 
 import logging
@@ -10,6 +14,7 @@ import time
 import numpy as np
 
 from mmbev import servicekit
+from mmbev.coordination import lidar_keep_mask
 from mmbev.proposer import ProposerParams, propose
 from mmbev.sensors import rig_from_dict
 from mmbev.transport import messages, topics
@@ -72,6 +77,14 @@ def main(args) -> int:
             t0 = time.perf_counter()
             pts = b.arrays["points"]
             xyz = pts[:, :3] @ to_ego[:3, :3].T.astype(np.float32) + to_ego[:3, 3].astype(np.float32)
+            try:
+                keep, roi_fraction = lidar_keep_mask(xyz, b.meta.get("plan"),
+                                                     np.random.default_rng(int(b.meta["frame"])))
+            except (ValueError, TypeError) as err:  # a malformed plan: counted once-logged, the frame runs dense
+                counter.count("bad_plan", f"frame {b.meta['frame']}: {err}")
+                keep, roi_fraction = np.ones(len(pts), dtype=bool), None
+            if not keep.all():
+                xyz, pts = xyz[keep], pts[keep]
             if detector is not None:
                 arrays, strings = {"bev": detector.lidar_features(np.hstack([xyz, pts[:, 3:5]]))}, {}
             else:
@@ -79,7 +92,8 @@ def main(args) -> int:
                 arrays, strings = messages.boxes_to_arrays(propose(newest, params))
                 arrays["occupancy"] = occupancy(xyz, pc.bev_range_m, pc.bev_cell_m)
             meta = servicekit.frame_meta(b.meta, stage_s={"lidar_encoder": time.perf_counter() - t0},
-                                         lidar_points=int(len(pts)),
+                                         lidar_points=int(len(keep)), lidar_points_kept=int(len(pts)),
+                                         roi_point_fraction=roi_fraction,
                                          detector="classical" if detector is None else detector.kind)
             meta.update(strings)
             out.put(messages.Message("lidar_features", b.stamp_ns, "ego", arrays, meta))

@@ -1,6 +1,11 @@
 """sync: LiDAR sweep buffer, ego-motion compensation of the previous sweeps into the current frame, and bundles of
 each sweep with the nearest frame of every planned camera inside the slop window — never blocking on a late camera.
 
+The coordinator's latest plan decides the bundle: its sweep count, its cameras (ROI cameras only on ROI frames, all
+on keyframes), its slop window (from ego speed and minimum TTC, when pipeline.roi is on). The plan rides in the
+bundle meta ("plan"), its LiDAR ROIs moved into the bundle's own ego frame. A keyframe plan is never skipped: when
+several plans arrived since the last bundle, a pending keyframe plan goes first.
+
 async mode: the freshest sweep wins (ring of one); a bundle leaves as soon as its sweep arrives.
 sync mode (the baseline): every sweep queued FIFO and bundled in order, one bundle in flight through the whole
 pipeline at a time (the next leaves when the fusion head has answered the last), so a slow pipeline backs up.
@@ -15,6 +20,7 @@ import time
 import numpy as np
 
 from mmbev import servicekit
+from mmbev.coordination import parse_plan, plan_for_bundle, pose_matrix
 from mmbev.sensors import CameraFrame, rig_from_dict
 from mmbev.sync import CameraBuffer, SweepBuffer, assemble_bundle
 from mmbev.transport import messages, topics
@@ -77,7 +83,7 @@ def main(args) -> int:
         cam_subs = {ch: node.subscriber(topics.camera_topic(ch), queue="fifo",
                                         depth=pc.sync_backlog if sync_mode else 16, decoder=_camera_decoder)
                     for ch in rig.cameras}
-        plan_sub = node.subscriber(topics.topic("plan"))
+        plan_sub = node.subscriber(topics.topic("plan"), queue="fifo", depth=16)
         det_sub = node.subscriber(topics.topic("detections"), queue="fifo", depth=64) if sync_mode else None
         bundle_topic = topics.topic("bundle")
         if sync_mode:  # the baseline skips nothing: a full link must stall the sender, not drop the bundle
@@ -86,6 +92,7 @@ def main(args) -> int:
         intake = CameraIntake(cam_subs, depth=8)
         sweeps = SweepBuffer(capacity=20)
         plan_meta: dict = {}
+        pending_key: dict = {}  # a keyframe plan not yet applied
         frame = 0
         while node.ok():
             status.maybe_publish(counter.counts, [lidar_sub, *cam_subs.values()])
@@ -94,17 +101,24 @@ def main(args) -> int:
                 continue
             t_start = time.time_ns()
             meta_in = lidar_sub.last_header["m"]
-            latest_plan = plan_sub.poll()
-            if latest_plan is not None:
-                plan_meta = latest_plan.meta
+            for p in iter(plan_sub.poll, None):
+                if not _valid_plan(p.meta, counter):
+                    continue
+                plan_meta = p.meta
+                if p.meta.get("keyframe"):
+                    pending_key = p.meta
+            use_plan = pending_key or plan_meta
+            pending_key = {}
             if not sweeps.push(sweep):
                 counter.count("out_of_order_sweep", f"sweep stamp {sweep.stamp_ns} not after the previous one")
                 continue
-            n_sweeps = int(plan_meta.get("sweeps", pc.sweeps))
-            wanted = [c for c in plan_meta.get("cameras", rig.cameras) if c in rig.cameras]
-            slop_ns = int(pc.slop_s * 1e9)
+            n_sweeps = int(use_plan.get("sweeps", pc.sweeps))
+            wanted = [c for c in use_plan.get("cameras", rig.cameras) if c in rig.cameras]
+            slop_s = float(use_plan.get("slop_s", pc.slop_s)) if pc.roi and use_plan else pc.slop_s
+            slop_ns = int(slop_s * 1e9)
             intake.fill_until(sweep.stamp_ns + slop_ns)
-            bundle = assemble_bundle(frame, sweeps, intake.buffer, lidar_cal, n_sweeps, wanted, pc.slop_s)
+            bundle = assemble_bundle(frame, sweeps, intake.buffer, lidar_cal, n_sweeps, wanted, slop_s)
+            bundle_plan = plan_for_bundle(use_plan, pose_matrix(sweep.ego_pose.translation, sweep.ego_pose.rotation))
             arrays = {"points": bundle.points}
             for ch, f in bundle.cameras.items():
                 arrays[f"jpeg/{ch}" if f.jpeg is not None else f"image/{ch}"] = f.jpeg if f.jpeg is not None else f.image
@@ -114,19 +128,50 @@ def main(args) -> int:
                 "sample_token": meta_in.get("sample_token", ""),
                 "t": [float(v) for v in sweep.ego_pose.translation], "q": [float(v) for v in sweep.ego_pose.rotation],
                 "sweeps": bundle.sweeps, "cameras": {ch: int(f.stamp_ns) for ch, f in bundle.cameras.items()},
-                "missing_cameras": list(bundle.missing_cameras), "resolution": 1.0 / pc.image_reduce,
+                "missing_cameras": list(bundle.missing_cameras),
+                "resolution": float((bundle_plan or {}).get("resolution_scale", 1.0)) / pc.image_reduce,
+                "plan": bundle_plan, "slop_s": slop_s,
                 "bundle_wall_ns": time.time_ns(),
                 "stage_s": {"sync": (time.time_ns() - t_start) * 1e-9},
             }
             if bundle.missing_cameras:
-                counter.count("missing_camera", f"frame {frame}: no frame within {pc.slop_s}s from "
+                counter.count("missing_camera", f"frame {frame}: no frame within {slop_s}s from "
                                                 f"{', '.join(bundle.missing_cameras)}")
             bundle_pub.put(messages.Message("bundle", sweep.stamp_ns, str(frame), arrays, meta))
             counter.count("bundles")
             if sync_mode:
                 _await_frame(node, det_sub, frame, counter)
+                if pc.roi:  # lockstep: the next bundle runs under the plan made from this frame's detections
+                    plan_meta, pending_key = _await_plan(node, plan_sub, frame, plan_meta, counter)
             frame += 1
     return 0
+
+
+def _valid_plan(meta, counter) -> bool:
+    """A plan is used only when it parses (planner.Plan.from_dict's checks); a bad one is counted and dropped."""
+    try:
+        parse_plan(meta)
+        return bool(meta)
+    except ValueError as err:
+        counter.count("bad_plan", str(err))
+        return False
+
+
+def _await_plan(node, plan_sub, frame: int, plan_meta: dict, counter, timeout_s: float = 2.0):
+    """Sync baseline with ROIs: wait (briefly) for the plan the coordinator makes from frame's detections."""
+    deadline = time.monotonic() + timeout_s
+    pending = {}
+    while node.ok() and time.monotonic() < deadline:
+        p = plan_sub.recv(timeout=0.1)
+        if p is None or not _valid_plan(p.meta, counter):
+            continue
+        plan_meta = p.meta
+        if p.meta.get("keyframe"):
+            pending = p.meta
+        if int(p.meta.get("source_frame", -1)) >= frame:
+            return plan_meta, pending
+    counter.count("plan_timeout", f"no plan from frame {frame} within {timeout_s}s; the latest one is used")
+    return plan_meta, pending
 
 
 def _await_frame(node, det_sub, frame: int, counter, timeout_s: float = 10.0) -> None:

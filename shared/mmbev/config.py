@@ -78,6 +78,123 @@ class PipelineConfig(_Section):
     bev_range_m: float = Field(50.0, gt=5, le=150, description="Half-width of the square BEV window (m)")
     bev_cell_m: float = Field(0.5, ge=0.1, le=2.0, description="BEV feature cell size (m)")
     sync_backlog: int = Field(20000, ge=10, le=100000, description="Sync mode: FIFO depth of queued sensor messages")
+    # --- MM-BEV switches (DESIGN section 1): which mechanisms a configuration runs. Every profile in
+    # configs/profiles/ is a combination of these, the scheduler mode above and detector.model.
+    roi: bool = Field(
+        False, description="Temporal ROIs: between keyframes a frame runs only where the coordinator's ROIs are "
+                           "(LiDAR points outside kept with planner.rho_out, camera crops of the ROI cameras); "
+                           "off: every frame is a full-frame pass")
+    adaptive: bool = Field(
+        False, description="Latency-aware budget: the coordinator picks sweeps / resolution / LiDAR-only from the "
+                           "stage latencies it measures against planner.budget_ms (off: pipeline.sweeps, fixed "
+                           "resolution, never LiDAR-only)")
+    lowres: Literal["off", "adaptive", "always"] = Field(
+        "off", description="Optional camera crops at planner.resolution_levels[-1]: off never; adaptive when the "
+                           "context (slow and sparse) or the budget asks; always on every ROI frame. Mandatory "
+                           "crops stay at full resolution; keyframes are always dense")
+    mandatory_first: bool = Field(
+        True, description="fusion_head publishes the mandatory detections on detections/mandatory (top priority) "
+                          "before the full-frame output")
+
+
+class RoiConfig(_Section):
+    """Temporal-ROI selector (mmbev.roi.RoiParams): margins, extrapolation limit, optional-ROI budgets."""
+    lidar_margin_m: float = Field(1.0, ge=0, le=10, description="r: BEV padding of each LiDAR ROI on every side (m)")
+    camera_margin_px: float = Field(16.0, ge=0, le=200, description="eps: padding of each projected camera ROI (px)")
+    max_extrapolation_s: float = Field(
+        2.0, gt=0, le=10, description="A detection cache older than this is stale: full-frame pass (s); above the "
+                                      "e2e latency of the slowest machine the mesh runs on")
+    near_plane_m: float = Field(0.1, gt=0, le=5, description="Camera near plane for clipping projected hulls (m)")
+    max_optional_rois: int = Field(32, ge=0, le=1000, description="Optional objects kept at most (mandatory ones not counted)")
+    max_lidar_area_m2: float = Field(2000.0, ge=0, le=1e5, description="Summed LiDAR ROI area optional ROIs may fill (m^2)")
+    camera_area_fraction: float = Field(0.5, ge=0, le=1, description="Per camera, the image share optional ROIs may fill")
+
+    def params(self):
+        from .roi import RoiParams
+        return RoiParams(**self.model_dump())
+
+
+class PlannerConfig(_Section):
+    """The coordinator's budget planner (mmbev.planner.PlannerParams) and its latency model."""
+    budget_ms: float = Field(600.0, gt=0, le=10000, description="Per-frame latency budget, critical path max(LiDAR, camera) + fusion (ms)")
+    sweeps_max: int = Field(10, ge=1, le=20, description="Sweeps on a fast, sparse scene")
+    sweeps_min: int = Field(5, ge=1, le=20, description="Sweeps on a slow or dense scene; the floor budget shedding goes down to")
+    slow_speed_mps: float = Field(3.0, ge=0, lt=80, description="At or below: slow ego (m/s)")
+    fast_speed_mps: float = Field(10.0, gt=0, le=80, description="At or above: fast ego (m/s)")
+    sparse_objects: int = Field(10, ge=0, lt=10000, description="At or below this many cached objects: sparse scene")
+    dense_objects: int = Field(30, ge=1, le=10000, description="At or above this many cached objects: dense scene")
+    resolution_levels: list[float] = Field([1.0, 0.5], min_length=1, max_length=4,
+                                           description="Image scales, full first, the order the budget steps down")
+    slow_sparse_resolution: float = Field(0.5, gt=0, le=1, description="Preferred scale on slow, sparse scenes (one of resolution_levels)")
+    grow_headroom: float = Field(0.1, ge=0, le=0.9, description="Raising a knob needs predicted <= (1 - this) x budget")
+    rho_out: float = Field(0.25, ge=0, le=1, description="Keep-probability of LiDAR points outside the ROIs on ROI frames")
+    points_per_sweep: float = Field(34000.0, gt=0, le=1e7, description="LiDAR work per sweep until measured (points)")
+    forgetting: float = Field(0.9, ge=0.5, le=0.999, description="Latency model: weight old samples keep per new one")
+    min_samples: int = Field(3, ge=1, le=100, description="Latency model: samples before a stage predicts")
+    outlier_factor: float = Field(4.0, ge=1, le=100, description="Latency model: residuals clipped at this many mean absolute residuals")
+    flat_work_rel: float = Field(0.02, gt=0, le=1, description="Latency model: work spread under which time scales in proportion")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.sweeps_min > self.sweeps_max:
+            raise ValueError("sweeps_min must not exceed sweeps_max")
+        if self.slow_speed_mps >= self.fast_speed_mps:
+            raise ValueError("slow_speed_mps must be below fast_speed_mps")
+        if self.sparse_objects >= self.dense_objects:
+            raise ValueError("sparse_objects must be below dense_objects")
+        lv = self.resolution_levels
+        if any(not 0 < s <= 1 for s in lv) or any(a <= b for a, b in zip(lv, lv[1:])):
+            raise ValueError("resolution_levels must be in (0, 1] and strictly decreasing")
+        if self.slow_sparse_resolution not in lv:
+            raise ValueError("slow_sparse_resolution must be one of resolution_levels")
+        return self
+
+    def latency_params(self):
+        from .planner import LatencyModelParams
+        return LatencyModelParams(forgetting=self.forgetting, min_samples=self.min_samples,
+                                  outlier_factor=self.outlier_factor, flat_work_rel=self.flat_work_rel)
+
+
+class KeyframeConfig(_Section):
+    """Keyframes (full-scene passes): mmbev.planner.KeyframeParams."""
+    policy: Literal["interval", "roi_change", "speed_cluster"] = Field(
+        "interval", description="interval: every K frames; roi_change: also when Delta ROI_L / Delta ROI_C exceeds "
+                                "the threshold; speed_cluster: K in [k_min, k_max] from ego speed and BEV cluster shift")
+    interval: int = Field(5, ge=1, le=100, description="Frames between keyframes (the backstop of roi_change)")
+    roi_change_threshold: float = Field(0.5, gt=0, le=1, description="Delta ROI (1 - IoU) above this: keyframe")
+    k_min: int = Field(1, ge=1, le=100, description="speed_cluster: shortest interval")
+    k_max: int = Field(10, ge=1, le=100, description="speed_cluster: longest interval")
+    speed_for_k_min_mps: float = Field(20.0, gt=0, le=80, description="speed_cluster: speed at which K = k_min (m/s)")
+    shift_for_k_min: float = Field(0.5, gt=0, le=1, description="speed_cluster: cluster change at which K = k_min")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.k_min > self.k_max:
+            raise ValueError("k_min must not exceed k_max")
+        return self
+
+    def params(self):
+        from .planner import KeyframeParams
+        return KeyframeParams(**self.model_dump())
+
+
+class SyncGroupConfig(_Section):
+    """ROI-guided sync groups: the camera-to-LiDAR slop window from ego speed and minimum TTC
+    (mmbev.planner.SyncParams). Used when pipeline.roi is on; otherwise pipeline.slop_s."""
+    slop_max_s: float = Field(0.09, gt=0, le=1, description="Widest window: slow ego, no close TTC (s)")
+    slop_min_s: float = Field(0.025, gt=0, le=1, description="Narrowest window: fast ego / imminent TTC (s)")
+    max_displacement_m: float = Field(0.5, gt=0, le=10, description="Ego travel allowed inside the window (m)")
+    ttc_fraction: float = Field(0.05, gt=0, le=1, description="Window at most this share of the smallest TTC")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.slop_min_s > self.slop_max_s:
+            raise ValueError("slop_min_s must not exceed slop_max_s")
+        return self
+
+    def params(self):
+        from .planner import SyncParams
+        return SyncParams(**self.model_dump())
 
 
 class DetectorConfig(_Section):
@@ -124,6 +241,10 @@ class Config(_Section):
     eval: EvalConfig = EvalConfig()
     sim: SimConfig = SimConfig()
     pipeline: PipelineConfig = PipelineConfig()
+    roi: RoiConfig = RoiConfig()
+    planner: PlannerConfig = PlannerConfig()
+    keyframe: KeyframeConfig = KeyframeConfig()
+    sync_group: SyncGroupConfig = SyncGroupConfig()
     detector: DetectorConfig = DetectorConfig()
     transport: TransportConfig = TransportConfig()
     metrics: MetricsConfig = MetricsConfig()

@@ -84,6 +84,7 @@ class Recorder:
         self.keyframe_tokens: list = []  # every keyframe the source published, in order
         self.last_detection_wall = time.monotonic()
         self.mandatory_latency_s: dict = {}
+        self.mandatory_arrival_ns: dict = {}  # frame -> wall ns the mandatory set arrived here
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
 
@@ -94,7 +95,12 @@ class Recorder:
         while not self._stop.is_set():
             det = self.det_sub.recv(timeout=0.2)
             while (m := self.mandatory_sub.poll()) is not None:
-                self.mandatory_latency_s[m.meta.get("frame")] = (time.time_ns() - m.meta["exposure_wall_ns"]) * 1e-9
+                # the fusion head's own stamp when it has one (the publish instant), else the arrival here
+                lat = m.meta.get("mandatory_latency_s")
+                if lat is None:
+                    lat = (time.time_ns() - m.meta["exposure_wall_ns"]) * 1e-9
+                self.mandatory_latency_s[m.meta.get("frame")] = float(lat)
+                self.mandatory_arrival_ns[m.meta.get("frame")] = time.time_ns()
             while (st := self.source_sub.poll()) is not None:
                 counters = st.meta.get("counters", {})
                 if counters.get("done"):
@@ -114,6 +120,16 @@ class Recorder:
                 "lidar_only": bool(m.get("lidar_only")), "camera_age_s": m.get("camera_age_s"),
                 "cameras": sorted(m.get("cameras", {})),
                 "objects": len(det.boxes), "stage_s": m.get("stage_s", {}),
+                "arrival_wall_ns": time.time_ns(),
+                "mandatory_latency_s": m.get("mandatory_latency_s"),
+                "mandatory_arrival_wall_ns": self.mandatory_arrival_ns.get(m.get("frame")),
+                # the coordinator's plan the frame ran under (mmbev.coordination.plan_record)
+                "plan_id": m.get("plan_id"), "plan_keyframe": bool(m.get("plan_keyframe")),
+                "plan_full_frame": bool(m.get("plan_full_frame", True)),
+                "lidar_roi_count": m.get("lidar_roi_count", 0), "mandatory_roi_count": m.get("mandatory_roi_count", 0),
+                "camera_roi_count": m.get("camera_roi_count", 0), "roi_cameras": m.get("roi_cameras", []),
+                "lidar_points": m.get("lidar_points"), "lidar_points_kept": m.get("lidar_points_kept"),
+                "camera_pixels_fraction": m.get("camera_pixels_fraction"), "slop_s": m.get("slop_s"),
             })
             token = m.get("sample_token") or ""
             if token:
@@ -145,6 +161,8 @@ def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
     out = {
         "frames": len(frames),
         "lidar_only_frames": int(sum(f["lidar_only"] for f in frames)),
+        "roi_frames": int(sum(not f.get("plan_full_frame", True) for f in frames)),
+        "plan_keyframes": int(sum(bool(f.get("plan_keyframe")) for f in frames)),
         "e2e_mean_s": float(lat.mean()) if lat.size else None,
         "e2e_p50_s": float(np.percentile(lat, 50)) if lat.size else None,
         "e2e_p95_s": float(np.percentile(lat, 95)) if lat.size else None,

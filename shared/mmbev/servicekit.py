@@ -52,7 +52,7 @@ def frame_meta(src: dict, **extra) -> dict:
     """Copy the per-frame fields a downstream stage must keep (frame id, stamps, keyframe, sample token, ego pose,
     stage timings so far) and add `extra`; stage timings merge instead of replacing."""
     keep = ("frame", "exposure_wall_ns", "keyframe", "sample_index", "sample_token", "t", "q", "sweeps",
-            "resolution", "cameras", "missing_cameras", "stage_s", "bundle_wall_ns")
+            "resolution", "cameras", "missing_cameras", "stage_s", "bundle_wall_ns", "plan", "slop_s")
     out = {k: src[k] for k in keep if k in src}
     stage = dict(out.get("stage_s", {}))
     stage.update(extra.pop("stage_s", {}))
