@@ -85,6 +85,8 @@ class Recorder:
         self.last_detection_wall = time.monotonic()
         self.mandatory_latency_s: dict = {}
         self.mandatory_arrival_ns: dict = {}  # frame -> wall ns the mandatory set arrived here
+        self.mandatory_output_ns: dict = {}  # frame -> wall ns the fusion head published the mandatory set
+        self.mandatory_counts: dict = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
 
@@ -101,6 +103,8 @@ class Recorder:
                     lat = (time.time_ns() - m.meta["exposure_wall_ns"]) * 1e-9
                 self.mandatory_latency_s[m.meta.get("frame")] = float(lat)
                 self.mandatory_arrival_ns[m.meta.get("frame")] = time.time_ns()
+                self.mandatory_output_ns[m.meta.get("frame")] = m.meta.get("output_wall_ns")
+                self.mandatory_counts[m.meta.get("frame")] = len(m.boxes)
             while (st := self.source_sub.poll()) is not None:
                 counters = st.meta.get("counters", {})
                 if counters.get("done"):
@@ -123,6 +127,8 @@ class Recorder:
                 "arrival_wall_ns": time.time_ns(),
                 "mandatory_latency_s": m.get("mandatory_latency_s"),
                 "mandatory_arrival_wall_ns": self.mandatory_arrival_ns.get(m.get("frame")),
+                "mandatory_output_wall_ns": self.mandatory_output_ns.get(m.get("frame")),
+                "mandatory_objects": self.mandatory_counts.get(m.get("frame")),
                 # the coordinator's plan the frame ran under (mmbev.coordination.plan_record)
                 "plan_id": m.get("plan_id"), "plan_keyframe": bool(m.get("plan_keyframe")),
                 "plan_full_frame": bool(m.get("plan_full_frame", True)),

@@ -1,0 +1,333 @@
+"""`mmbev bench --out DIR`: all nine configurations side by side on the same held-out synthetic scenes, one run.
+
+(a) Offline, per frame, through the same Detector stages the services run (lidar_features, camera_features with the
+    plan's crop plan, decode) and the same coordination core (mmbev.coordination.CoordinatorCore: cache of tracked
+    detections, keyframes, ROIs, budget planner fed with the stage times it measures). Every configuration sees the
+    same rendered frames (evaluation seeds 0..99 only; 10 compensated sweeps rendered once, each plan takes its
+    newest k). Per-frame inference latency = lidar + camera + decode on one thread (the encoders run in parallel in
+    the mesh; both sums are reported), split keyframe vs ROI frame, per stage; recall per criticality bucket
+    (mmbev.evaluation.match_greedy, criticality.classify on the ground truth: all / geometry-critical /
+    safety-critical / optional), on every processed frame.
+(b) The end-to-end mesh (mmbev.mesh.run_up): dense sync vs scheduler-only vs mmbev on one short scene: frames per
+    scene, e2e mean / p95, the mandatory-set latency.
+Writes report.md, bench.json (headline keys at the top level) and PNG figures. Speed only as ratios of runs made
+side by side in this one invocation.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+HELP = "all nine configurations side by side: per-frame latency and recall by criticality, e2e mesh table"
+log = logging.getLogger("mmbev.bench")
+PROFILES = ("dense", "scheduler-only", "roi", "roi-lowres", "roi-adapt-lowres", "mmbev", "mmbev-lowres", "lidar",
+            "lidar-mmbev")
+ROI_FUSION = ("roi", "roi-lowres", "roi-adapt-lowres", "mmbev", "mmbev-lowres")
+MESH_PROFILES = ("dense", "scheduler-only", "mmbev")
+BUCKETS = ("all", "geometry_critical", "safety_critical", "optional")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--out", required=True, help="output folder (report.md, bench.json, *.png)")
+    p.add_argument("--quick", action="store_true", help="one scene, a few frames, no mesh run (tests)")
+    p.add_argument("--scenes", default="urban:3,intersection:5,highway:7,parking:9",
+                   help="scenario:seed list (evaluation seeds 0..99)")
+    p.add_argument("--frames", type=int, default=16, help="frames per scene (offline part)")
+    p.add_argument("--step", type=int, default=2, help="LiDAR sweeps between processed frames (2: 10 Hz)")
+    p.add_argument("--mesh", choices=("on", "off"), default=None, help="run the e2e mesh table (default: on, off "
+                                                                       "with --quick)")
+    p.add_argument("--mesh-scene", default="urban:11")
+    p.add_argument("--mesh-duration", type=float, default=4.0)
+    p.add_argument("--profiles", default=",".join(PROFILES))
+
+
+# ------------------------------------------------------------------------------------------------ offline
+def render_frames(scenario: str, seed: int, n_frames: int, step: int, mcfg):
+    from .model.data import EVAL_SEEDS, SampleSpec, build_sample, lidar_stamps, make_world
+    if int(seed) not in EVAL_SEEDS:
+        raise ValueError(f"seed {seed} is not an evaluation seed (0..99): the bench never runs on training scenes")
+    world = make_world(scenario, seed, mcfg)
+    stamps = lidar_stamps(world)
+    frames = []
+    for i in range(9, min(len(stamps), 9 + n_frames * step), step):
+        s = build_sample(world, SampleSpec(scenario, int(seed), i, 10), mcfg)
+        frames.append({"scenario": scenario, "seed": int(seed), "stamp_ns": int(stamps[i]), "sample": s,
+                       "ego_state": world.ego_state(int(stamps[i]))})
+    return world.rig, frames
+
+
+def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
+    """One configuration over one scene's frames: per-frame records (timings, plan, matches per bucket)."""
+    from .config import load_config
+    from .coordination import CoordinatorCore, camera_crops, lidar_keep_mask, pose_matrix, select_sweeps
+    from .evaluation import match_greedy
+    from .model.evaluate import frame_ground_truth
+    from services.fusion_head.main import to_global
+    from .tracking import Tracker
+
+    cfg = load_config(profile=profile, environ={})
+    det = detectors[cfg.detector.model]
+    core = CoordinatorCore(cfg, rig)
+    tracker = Tracker()
+    net_hw = (det.cfg.image_height, det.cfg.image_width)
+    out = []
+    for k, fr in enumerate(frames):
+        s, ego = fr["sample"], fr["ego_state"]
+        pose = pose_matrix(ego.pose.translation, ego.pose.rotation)
+        step = core.plan(fr["stamp_ns"], pose, ego.velocity, float(ego.speed), source_frame=k - 1)
+        plan = step.meta
+        pts = select_sweeps(s["points"], step.plan.sweeps)
+        keep, roi_frac = lidar_keep_mask(pts, plan, np.random.default_rng(k))
+        t0 = time.perf_counter()
+        lidar = det.lidar_features(pts[keep])
+        t1 = time.perf_counter()
+        camera, cam_frac = None, 0.0
+        if det.uses_camera and not step.plan.lidar_only and step.plan.cameras:
+            images = {ch: s["images"][i][:, :, ::-1] for i, ch in enumerate(rig.cameras) if ch in step.plan.cameras}
+            crops = camera_crops(plan, rig, list(images), net_hw, det.cfg.feature_stride) \
+                if not step.plan.full_frame else None
+            if crops is not None:
+                camera = det.camera_features({c: images[c] for c in crops.rig.cameras}, crops.rig,
+                                             crop_plan=crops.crop_plan)
+                cam_frac = crops.pixels_fraction
+            else:
+                camera = det.camera_features(images, rig)
+                cam_frac = len(images) / len(rig.cameras)
+        t2 = time.perf_counter()
+        boxes = det.decode(lidar, camera, cfg.detector.score_threshold, cfg.detector.top_k)
+        t3 = time.perf_counter()
+        tracked = tracker.update(to_global(boxes, ego.pose.translation, ego.pose.rotation), fr["stamp_ns"])
+        stage_s = {"lidar_encoder": t1 - t0, "fusion": t3 - t2}
+        if camera is not None:
+            stage_s["camera_encoder"] = t2 - t1
+        core.observe({"plan_id": plan["plan_id"], "sweeps": step.plan.sweeps, "lidar_points": int(len(pts)),
+                      "roi_point_fraction": roi_frac, "stage_s": stage_s, "lidar_only": camera is None})
+        core.update_cache(tracked, fr["stamp_ns"])
+        gt = frame_ground_truth(fr, cfg)
+        pred_xy = np.array([b.center[:2] for b in boxes], dtype=float).reshape(-1, 2)
+        matched = match_greedy(gt["boxes"][:, :2], gt["names"], pred_xy, [b.class_name for b in boxes],
+                               np.array([b.score for b in boxes], dtype=float), cfg.eval.match_distance_m)
+        crit = gt["criticality"]
+        masks = {"all": np.ones(len(matched), bool), "geometry_critical": crit.geometry_critical,
+                 "safety_critical": crit.safety_critical, "optional": ~crit.mandatory}
+        out.append({
+            "profile": profile, "scene": f"{fr['scenario']}:{fr['seed']}", "frame": k,
+            "kind": "keyframe" if step.plan.keyframe else ("full" if step.plan.full_frame else "roi"),
+            "sweeps": step.plan.sweeps, "resolution": step.plan.resolution_scale, "lidar_only": camera is None,
+            "lidar_ms": (t1 - t0) * 1e3, "camera_ms": (t2 - t1) * 1e3, "decode_ms": (t3 - t2) * 1e3,
+            "total_ms": (t3 - t0) * 1e3, "critical_path_ms": (max(t1 - t0, t2 - t1) + (t3 - t2)) * 1e3,
+            "points_kept": int(keep.sum()), "points": int(len(pts)), "camera_pixels_fraction": cam_frac,
+            "lidar_rois": len(step.plan.lidar_rois), "mandatory_rois": int(sum(step.plan.lidar_roi_mandatory)),
+            "matched": {b: [int(matched[masks[b]].sum()), int(masks[b].sum())] for b in BUCKETS},
+        })
+    return out
+
+
+def aggregate(records: list) -> dict:
+    out = {}
+    for prof in dict.fromkeys(r["profile"] for r in records):
+        rs = [r for r in records if r["profile"] == prof]
+        rec = {}
+        for b in BUCKETS:
+            m = sum(r["matched"][b][0] for r in rs)
+            n = sum(r["matched"][b][1] for r in rs)
+            rec[b] = {"recall": m / n if n else None, "matched": m, "objects": n}
+        kinds = {}
+        for kind in ("keyframe", "full", "roi"):
+            ks = [r for r in rs if r["kind"] == kind]
+            if ks:
+                kinds[kind] = {"frames": len(ks), **{f"{k}_mean": float(np.mean([r[k] for r in ks]))
+                                                     for k in ("total_ms", "critical_path_ms", "lidar_ms",
+                                                               "camera_ms", "decode_ms")}}
+        out[prof] = {"frames": len(rs), "recall": rec, "by_kind": kinds,
+                     "total_ms_mean": float(np.mean([r["total_ms"] for r in rs])),
+                     "total_ms_p95": float(np.percentile([r["total_ms"] for r in rs], 95)),
+                     "critical_path_ms_mean": float(np.mean([r["critical_path_ms"] for r in rs])),
+                     "stage_ms_mean": {k: float(np.mean([r[k] for r in rs])) for k in ("lidar_ms", "camera_ms",
+                                                                                        "decode_ms")},
+                     "lidar_only_frames": int(sum(r["lidar_only"] for r in rs)),
+                     "sweeps_mean": float(np.mean([r["sweeps"] for r in rs]))}
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ mesh
+def run_mesh(out: Path, scene: str, duration_s: float, profiles=MESH_PROFILES) -> dict:
+    from .mesh import free_port, run_up
+    scenario, seed = scene.split(":")
+    table = {}
+    for prof in profiles:
+        frames_path = out / f"mesh-{prof}-frames.jsonl"
+        summary = run_up(f"sim:{scenario}", int(seed), None, prof, duration_s, 1.0, str(out / f"mesh-{prof}.json"),
+                         str(frames_path), free_port(), str(out / f"mesh-{prof}-logs"))
+        frames = [json.loads(line) for line in open(frames_path) if line.strip()]
+        mand = [f["mandatory_latency_s"] for f in frames if f.get("mandatory_latency_s") is not None]
+        table[prof] = {"frames": summary["frames"], "e2e_mean_s": summary["e2e_mean_s"],
+                       "e2e_p95_s": summary["e2e_p95_s"], "roi_frames": summary.get("roi_frames"),
+                       "lidar_only_frames": summary["lidar_only_frames"],
+                       "mandatory_mean_s": float(np.mean(mand)) if mand else None,
+                       "mandatory_p95_s": float(np.percentile(mand, 95)) if mand else None,
+                       "scene_s": duration_s, "restarts": summary["restarts"]}
+    return table
+
+
+# ------------------------------------------------------------------------------------------------ report
+def headlines(agg: dict, mesh: dict) -> dict:
+    h = {}
+    dense = agg.get("dense")
+    mm = agg.get("mmbev")
+    if dense and mm and "roi" in mm["by_kind"]:
+        h["roi_frame_speedup"] = dense["total_ms_mean"] / mm["by_kind"]["roi"]["total_ms_mean"]
+    geo = [agg[p]["recall"]["geometry_critical"]["recall"] for p in ROI_FUSION + ("lidar-mmbev",)
+           if p in agg and agg[p]["recall"]["geometry_critical"]["recall"] is not None]
+    h["geom_recall_min"] = min(geo) if geo else None
+    if dense and dense["recall"]["safety_critical"]["recall"] is not None:
+        base = dense["recall"]["safety_critical"]["recall"]
+        drops = [(base - agg[p]["recall"]["safety_critical"]["recall"]) * 100 for p in ROI_FUSION if p in agg]
+        h["safety_drop_pp"] = max(drops) if drops else None
+    if mesh.get("dense") and mesh.get("mmbev") and mesh["mmbev"]["e2e_mean_s"]:
+        d, m = mesh["dense"], mesh["mmbev"]
+        h["e2e_mean_speedup"] = d["e2e_mean_s"] / m["e2e_mean_s"]
+        h["e2e_p95_speedup"] = d["e2e_p95_s"] / m["e2e_p95_s"]
+        h["frames_ratio"] = m["frames"] / max(d["frames"], 1)
+        if m["mandatory_mean_s"]:
+            h["mandatory_latency_fraction"] = m["mandatory_mean_s"] / m["e2e_mean_s"]
+    for k in ("roi_frame_speedup", "e2e_mean_speedup", "e2e_p95_speedup", "frames_ratio", "geom_recall_min",
+              "safety_drop_pp", "mandatory_latency_fraction"):
+        h.setdefault(k, None)
+    return h
+
+
+def _f(v, fmt="{:.1f}"):
+    return "–" if v is None else fmt.format(v)
+
+
+def markdown(h: dict, agg: dict, mesh: dict, args_desc: str) -> str:
+    lines = ["# mmbev bench", "", args_desc, "", "## Headline (ratios from this one run)", ""]
+    for k, v in h.items():
+        lines.append(f"- `{k}`: {_f(v, '{:.3f}')}")
+    lines += ["", "## 1. Accuracy vs per-frame inference latency", "",
+              "| config | frames | mean ms | p95 ms | crit. path ms | recall all | geometry | safety | optional |"
+              " LiDAR-only | sweeps |", "|" + "---|" * 11]
+    for p, a in agg.items():
+        r = a["recall"]
+        lines.append(f"| {p} | {a['frames']} | {a['total_ms_mean']:.0f} | {a['total_ms_p95']:.0f} | "
+                     f"{a['critical_path_ms_mean']:.0f} | " + " | ".join(_f(r[b]["recall"] and 100 * r[b]["recall"])
+                                                                          + f" ({r[b]['matched']}/{r[b]['objects']})"
+                                                                          for b in BUCKETS)
+                     + f" | {a['lidar_only_frames']} | {a['sweeps_mean']:.1f} |")
+    lines += ["", "## 2. Latency split: keyframe vs ROI frame, per stage (ms, mean)", "",
+              "| config | kind | frames | total | LiDAR | camera | decode |", "|" + "---|" * 7]
+    for p, a in agg.items():
+        for kind, kd in a["by_kind"].items():
+            lines.append(f"| {p} | {kind} | {kd['frames']} | {kd['total_ms_mean']:.0f} | {kd['lidar_ms_mean']:.0f} | "
+                         f"{kd['camera_ms_mean']:.0f} | {kd['decode_ms_mean']:.0f} |")
+    if mesh:
+        lines += ["", "## 3. End-to-end mesh (run_up, real Zenoh, six processes)", "",
+                  "| config | frames / scene | e2e mean ms | e2e p95 ms | mandatory mean ms | ROI frames | LiDAR-only |",
+                  "|" + "---|" * 7]
+        for p, m in mesh.items():
+            lines.append(f"| {p} | {m['frames']} | {_f(m['e2e_mean_s'] and m['e2e_mean_s'] * 1e3, '{:.0f}')} | "
+                         f"{_f(m['e2e_p95_s'] and m['e2e_p95_s'] * 1e3, '{:.0f}')} | "
+                         f"{_f(m['mandatory_mean_s'] and m['mandatory_mean_s'] * 1e3, '{:.0f}')} | "
+                         f"{m['roi_frames']} | {m['lidar_only_frames']} |")
+    lines += ["", "Figures: accuracy_vs_latency.png, latency_split.png, e2e_table.png, tradeoff.png, mandatory.png", ""]
+    return "\n".join(lines)
+
+
+def figures(out: Path, agg: dict, mesh: dict) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = list(agg)
+    lat = [agg[p]["total_ms_mean"] for p in names]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for b, mk in zip(("all", "geometry_critical", "safety_critical"), "os^"):
+        ax.scatter(lat, [100 * (agg[p]["recall"][b]["recall"] or 0) for p in names], marker=mk, label=b)
+    for p, x in zip(names, lat):
+        ax.annotate(p, (x, 100 * (agg[p]["recall"]["all"]["recall"] or 0)), fontsize=7)
+    ax.set_xlabel("per-frame inference latency (ms, mean)"), ax.set_ylabel("recall (%)"), ax.legend()
+    fig.tight_layout(), fig.savefig(out / "accuracy_vs_latency.png", dpi=110), plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    xs, labels, bottoms = [], [], []
+    i = 0
+    for p in names:
+        for kind, kd in agg[p]["by_kind"].items():
+            b = 0.0
+            for stage, c in (("lidar_ms_mean", "tab:blue"), ("camera_ms_mean", "tab:orange"),
+                             ("decode_ms_mean", "tab:green")):
+                ax.bar(i, kd[stage], bottom=b, color=c, label=stage if i == 0 else None)
+                b += kd[stage]
+            labels.append(f"{p}\n{kind}")
+            i += 1
+    ax.set_xticks(range(len(labels)), labels, rotation=70, fontsize=6), ax.set_ylabel("ms"), ax.legend()
+    fig.tight_layout(), fig.savefig(out / "latency_split.png", dpi=110), plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    if mesh:
+        mp = list(mesh)
+        x = np.arange(len(mp))
+        ax.bar(x - 0.2, [(mesh[p]["e2e_mean_s"] or 0) * 1e3 for p in mp], 0.4, label="e2e mean")
+        ax.bar(x + 0.2, [(mesh[p]["e2e_p95_s"] or 0) * 1e3 for p in mp], 0.4, label="e2e p95")
+        for xi, p in zip(x, mp):
+            ax.annotate(f"{mesh[p]['frames']} frames", (xi, 0), fontsize=7, ha="center")
+        ax.set_xticks(x, mp), ax.set_ylabel("ms"), ax.legend()
+    fig.tight_layout(), fig.savefig(out / "e2e_table.png", dpi=110), plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.plot(lat, [100 * (agg[p]["recall"]["all"]["recall"] or 0) for p in names], "o")
+    for p, x in zip(names, lat):
+        ax.annotate(p, (x, 100 * (agg[p]["recall"]["all"]["recall"] or 0)), fontsize=7)
+    ax.set_xlabel("mean per-frame latency (ms)"), ax.set_ylabel("all-object recall (%)")
+    fig.tight_layout(), fig.savefig(out / "tradeoff.png", dpi=110), plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    if mesh:
+        mp = list(mesh)
+        x = np.arange(len(mp))
+        ax.bar(x - 0.2, [(mesh[p]["mandatory_mean_s"] or 0) * 1e3 for p in mp], 0.4, label="mandatory set")
+        ax.bar(x + 0.2, [(mesh[p]["e2e_mean_s"] or 0) * 1e3 for p in mp], 0.4, label="full frame")
+        ax.set_xticks(x, mp), ax.set_ylabel("ms from exposure (mean)"), ax.legend()
+    fig.tight_layout(), fig.savefig(out / "mandatory.png", dpi=110), plt.close(fig)
+
+
+def run(args) -> int:
+    import torch
+    from .detector import Detector
+    from .model.bevfusion import ModelConfig
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scenes = [s.split(":") for s in args.scenes.split(",") if s]
+    n_frames = args.frames
+    if args.quick:
+        scenes, n_frames = scenes[:1], min(n_frames, 6)
+    profiles = [p for p in args.profiles.split(",") if p]
+    detectors = {"fusion": Detector("fusion", threads=1), "lidar": Detector("lidar", threads=1)}
+    records = []
+    for scenario, seed in scenes:
+        rig, frames = render_frames(scenario, int(seed), n_frames, args.step, ModelConfig())
+        for d in detectors.values():
+            d.warm_up(rig)
+        for p in profiles:
+            t = time.time()
+            records += run_config(p, rig, frames, detectors)
+            log.info("%s:%s %s: %d frames in %.1f s", scenario, seed, p, len(frames), time.time() - t)
+    agg = aggregate(records)
+    mesh_on = args.mesh == "on" or (args.mesh is None and not args.quick)
+    mesh = run_mesh(out, args.mesh_scene, args.mesh_duration) if mesh_on else {}
+    h = headlines(agg, mesh)
+    desc = (f"Scenes {args.scenes if not args.quick else '/'.join(scenes[0])} (evaluation seeds), {n_frames} frames "
+            f"each every {args.step} sweeps; mesh: {args.mesh_scene if mesh_on else 'not run'}. Latency: one torch "
+            "thread, lidar + camera + decode in sequence (`crit. path` = max(lidar, camera) + decode, as in the mesh)."
+            " Keyframe = a full pass the coordinator scheduled; full = a full pass with ROIs off.")
+    (out / "bench.json").write_text(json.dumps({**h, "offline": agg, "mesh": mesh, "frames": records}, indent=1,
+                                               default=float))
+    (out / "report.md").write_text(markdown(h, agg, mesh, desc))
+    figures(out, agg, mesh)
+    print(json.dumps(h, indent=1))
+    return 0

@@ -1,0 +1,60 @@
+"""The mmbev profile through the whole mesh over real Zenoh (short scene): the coordinator's plans reach every
+stage, ROI frames run between keyframes (fewer LiDAR points, camera crops of the ROI cameras only), and the mandatory
+set of each frame is published before that frame's full output."""
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from mmbev.mesh import free_port, run_up
+
+SCENE, SEED, DURATION_S = "sim:urban", 11, 4.0
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def mmbev_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("mmbev")
+    env = {"MMBEV_SIM__CACHE_DIR": os.environ.get("MMBEV_TEST_CACHE") or str(tmp / "cache"),
+           # a budget this shared CI machine can hold, so the run shows ROI frames rather than LiDAR-only ones
+           "MMBEV_PLANNER__BUDGET_MS": "5000"}
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        frames_path = tmp / "frames.jsonl"
+        summary = run_up(SCENE, SEED, None, "mmbev", DURATION_S, 0.5, str(tmp / "results.json"), str(frames_path),
+                         free_port(), str(tmp / "logs"))
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return summary, [json.loads(line) for line in open(frames_path) if line.strip()]
+
+
+def test_plans_flow_and_roi_frames_happen(mmbev_run):
+    summary, frames = mmbev_run
+    assert all(v == 0 for v in summary["restarts"].values()), summary["restarts"]
+    planned = [f for f in frames if f["plan_id"] is not None]
+    assert planned, "no frame ran under a coordinator plan"
+    assert any(f["plan_keyframe"] for f in planned), "no keyframe plan"
+    roi = [f for f in planned if not f["plan_full_frame"]]
+    assert roi, "no ROI frame"
+    for f in roi:
+        assert f["lidar_points_kept"] < f["lidar_points"]  # points outside the ROIs thinned by rho_out
+        assert len(f["roi_cameras"]) < 6 or f["camera_roi_count"] > 0
+    for f in planned:
+        if f["plan_full_frame"]:
+            assert f["lidar_points_kept"] == f["lidar_points"]
+
+
+def test_mandatory_set_is_published_before_the_full_frame(mmbev_run):
+    _, frames = mmbev_run
+    with_mand = [f for f in frames if f.get("mandatory_output_wall_ns")]
+    assert len(with_mand) >= 0.8 * len(frames)
+    for f in with_mand:
+        assert f["mandatory_output_wall_ns"] <= f["output_stamp_ns"]
+        assert 0 < f["mandatory_latency_s"] <= f["e2e_latency_s"]
