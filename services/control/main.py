@@ -97,6 +97,9 @@ def main(args) -> int:
         store.add_listener(announce)
         announce(store.current, store.store_id)
         app = create_app(store, ZenohMesh(node, cc.query_timeout_s), token, cc.require_if_match)
+        if servicekit.metrics() is not None:  # Prometheus scrapes the control plane on its own HTTP port
+            from prometheus_client import make_asgi_app
+            app.mount("/metrics", make_asgi_app(registry=servicekit.metrics().registry))
         server = uvicorn.Server(uvicorn.Config(app, host=cc.host, port=cc.port, log_level="warning",
                                                access_log=False, lifespan="off"))
         http = threading.Thread(target=server.run, name="http", daemon=True)

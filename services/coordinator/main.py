@@ -6,6 +6,7 @@ detections themselves leave from the fusion head, as soon as they are decoded.""
 from __future__ import annotations
 
 import logging
+import time
 
 import numpy as np
 
@@ -63,12 +64,9 @@ def main(args) -> int:
         ego_sub = node.subscriber(topics.topic("sensor/ego"))
         truth_sub = node.subscriber(topics.topic("truth"), queue="fifo", depth=64)  # for live recall metrics
         truths: dict = {}  # sweep stamp -> GroundTruth (keyframes only)
-        calib = None
-        while node.ok() and calib is None:  # the rig: camera ROIs are projected through its calibration
-            calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
-        if calib is None:
-            return 0
-        core = CoordinatorCore(cfg, rig_from_dict(calib.meta["rig"]))
+        # The rig: camera ROIs are projected through its calibration. Criticality needs none, so it is published
+        # from the first frame on; plans start once the calibration is known (asked again every second).
+        core, next_calib_try = None, 0.0
         period_ns = int(1e9 / cfg.sim.lidar_hz)
         crit_pub = node.publisher(topics.topic("criticality"))
         plan_pub = node.publisher(topics.topic("plan"))
@@ -101,6 +99,14 @@ def main(args) -> int:
             record["ego_speed_mps"] = speed
             record["config_version"] = live.version
             crit_pub.put(messages.Message("criticality", det.stamp_ns, "global", meta=record))
+            if core is None and time.monotonic() >= next_calib_try:
+                calib = node.get_latest(topics.topic("calibration"), timeout=0.5)
+                next_calib_try = time.monotonic() + 1.0
+                if calib is not None:
+                    core = CoordinatorCore(cfg, rig_from_dict(calib.meta["rig"]))
+            if core is None:
+                counter.count("no_calibration", f"frame {frame}: no calibration yet, so no plan from it")
+                continue
             try:
                 core.observe(det.meta)
                 core.update_cache(det.boxes, det.stamp_ns)

@@ -20,7 +20,7 @@ from mmbev.supervisor import Child, Supervisor, python_argv
 
 REPO = Path(__file__).resolve().parents[2]
 SCENE, SEED, DURATION_S = "sim:urban", 11, 4.0  # as tests/e2e/test_mesh.py: one render serves both
-MESH_SERVICES = [p.name for p in PROCESSES]
+MESH_SERVICES = [p.name for p in PROCESSES if p.name != "control"]  # the pipeline; control is tested apart
 
 
 def free_ports(n: int) -> list:
