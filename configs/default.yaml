@@ -35,11 +35,14 @@ pipeline:
   image_reduce: 4
   bev_range_m: 50.0
   bev_cell_m: 0.5
+  pace: true
+  pace_timeout_s: 2.0
   sync_backlog: 20000
   roi: false
   adaptive: false
   lowres: 'off'
   mandatory_first: true
+  sparse_decode: true
 roi:
   lidar_margin_m: 1.0
   camera_margin_px: 16.0

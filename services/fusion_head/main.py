@@ -19,7 +19,7 @@ from dataclasses import replace
 import numpy as np
 
 from mmbev import servicekit
-from mmbev.coordination import mandatory_mask, plan_record
+from mmbev.coordination import plan_windows, mandatory_mask, plan_record
 from mmbev.camera_bev import BevGrid, IpmEncoder
 from mmbev.geometry import make_transform, quat_to_yaw, wrap_angle
 from mmbev.sensors import rig_from_dict
@@ -54,19 +54,46 @@ def to_global(boxes: list, t, q) -> list:
                     velocity=rot2 @ np.asarray(b.velocity, float)[:2]) for b in boxes]
 
 
-def learned_boxes(detector, lf, cf, dc, counter) -> tuple[list, bool]:
-    """The learned decode of one frame: (ego-frame boxes, whether camera features were fused)."""
-    camera = None
-    if cf is not None:
-        camera = cf.arrays.get("bev")
-        want = (detector.cfg.camera_bev_channels, *lf.arrays["bev"].shape[1:])
-        if camera is None or tuple(camera.shape) != want:
-            counter.count("bad_camera_features", f"frame {lf.meta.get('frame')}: camera features "
-                          f"{None if camera is None else camera.shape} are not the learned model's {want}")
-            camera = None
-    if not detector.uses_camera:
-        camera = None
-    return detector.decode(lf.arrays["bev"], camera, dc.score_threshold, dc.top_k), camera is not None
+def learned_camera(detector, lf, cf, counter):
+    """The frame's camera BEV map for the learned decode, or None (LiDAR-only): absent, or not this model's shape."""
+    if cf is None or not detector.uses_camera:
+        return None
+    camera = cf.arrays.get("bev")
+    want = (detector.cfg.camera_bev_channels, *lf.arrays["bev"].shape[1:])
+    if camera is None or tuple(camera.shape) != want:
+        counter.count("bad_camera_features", f"frame {lf.meta.get('frame')}: camera features "
+                      f"{None if camera is None else camera.shape} are not the learned model's {want}")
+        return None
+    return camera
+
+
+def learned_boxes(detector, lf, cf, dc, counter, windows=None) -> tuple[list, bool, float]:
+    """The learned decode of one frame: (ego-frame boxes, whether camera features were fused, fraction of the BEV
+    grid decoded). windows: BEV cell windows for a sparse decode (ROI frames), None for the dense one."""
+    camera = learned_camera(detector, lf, cf, counter)
+    if windows:
+        boxes, fraction = detector.decode_windows(lf.arrays["bev"], camera, windows, dc.score_threshold, dc.top_k)
+    else:
+        boxes, fraction = detector.decode(lf.arrays["bev"], camera, dc.score_threshold, dc.top_k), 1.0
+    return boxes, camera is not None, fraction
+
+
+def publish_mandatory(pub, boxes, lf, plan, cfg, counter, t0, lidar_only) -> float:
+    """Publish the mandatory subset of `boxes` (ego frame) at once; returns its latency from sensor exposure."""
+    try:
+        mand = mandatory_mask(boxes, plan, cfg.criticality)
+    except (ValueError, TypeError) as err:
+        counter.count("bad_plan", f"frame {lf.meta.get('frame')}: {err}")
+        mand = np.zeros(len(boxes), dtype=bool)
+    mand_boxes = to_global([b for b, m in zip(boxes, mand) if m], lf.meta["t"], lf.meta["q"])
+    now = time.time_ns()
+    latency_s = (now - int(lf.meta["exposure_wall_ns"])) * 1e-9
+    meta = servicekit.frame_meta(lf.meta, mandatory=True, output_wall_ns=now, mandatory_latency_s=latency_s,
+                                 lidar_only=lidar_only, stage_s={"fusion_mandatory": time.perf_counter() - t0},
+                                 **plan_record(plan))
+    meta.pop("plan", None)
+    pub.put(Detections(lf.stamp_ns, mand_boxes, "global", meta))
+    return latency_s
 
 
 def main(args) -> int:
@@ -139,8 +166,20 @@ def main(args) -> int:
                 del camera_store[old_frame]
             stage = {"camera_wait": camera_wait}
             extra_cam: dict = {}
+            mandatory_latency_s = None
+            mandatory_sent = False
+            decode_fraction = 1.0
             if learned:
-                boxes, fused = learned_boxes(detector, lf, cf, cfg.detector, counter)
+                grid = detector.cfg.grid
+                mwin = plan_windows(plan, grid, mandatory_only=True) if pc.mandatory_first else None
+                if mwin:
+                    # Mandatory first: decode only the mandatory ROIs' windows and publish that set before the rest
+                    mboxes, fused, _ = learned_boxes(detector, lf, cf, cfg.detector, counter, windows=mwin)
+                    mandatory_latency_s = publish_mandatory(mandatory_out, mboxes, lf, plan, cfg, counter, t0,
+                                                            lidar_only=not fused)
+                    mandatory_sent = True
+                wins = plan_windows(plan, grid) if pc.roi and pc.sparse_decode else None
+                boxes, fused, decode_fraction = learned_boxes(detector, lf, cf, cfg.detector, counter, windows=wins)
                 lidar_only = not fused
             else:
                 lidar_only = cf is None
@@ -155,21 +194,8 @@ def main(args) -> int:
                 for k in ("crop_hw", "crop_downsample", "camera_pixels_fraction", "cameras_used"):
                     if k in cf.meta:
                         extra_cam[k] = cf.meta[k]
-            mandatory_latency_s = None
-            if pc.mandatory_first:
-                try:
-                    mand = mandatory_mask(boxes, plan, cfg.criticality)
-                except (ValueError, TypeError) as err:
-                    counter.count("bad_plan", f"frame {frame}: {err}")
-                    mand = np.zeros(len(boxes), dtype=bool)
-                mand_boxes = to_global([b for b, m in zip(boxes, mand) if m], lf.meta["t"], lf.meta["q"])
-                now = time.time_ns()
-                mandatory_latency_s = (now - int(lf.meta["exposure_wall_ns"])) * 1e-9
-                mand_meta = servicekit.frame_meta(
-                    lf.meta, mandatory=True, output_wall_ns=now, mandatory_latency_s=mandatory_latency_s,
-                    lidar_only=lidar_only, stage_s={"fusion_mandatory": time.perf_counter() - t0}, **plan_record(plan))
-                mand_meta.pop("plan", None)
-                mandatory_out.put(Detections(lf.stamp_ns, mand_boxes, "global", mand_meta))
+            if pc.mandatory_first and not mandatory_sent:  # no mandatory ROI to decode first: from the frame
+                mandatory_latency_s = publish_mandatory(mandatory_out, boxes, lf, plan, cfg, counter, t0, lidar_only)
             boxes = tracker.update(to_global(boxes, lf.meta["t"], lf.meta["q"]), lf.stamp_ns)
             stage["fusion"] = time.perf_counter() - t0
             now = time.time_ns()
@@ -180,6 +206,7 @@ def main(args) -> int:
                                          lidar_points=lf.meta.get("lidar_points"),
                                          lidar_points_kept=lf.meta.get("lidar_points_kept"),
                                          roi_point_fraction=lf.meta.get("roi_point_fraction"),
+                                         decode_fraction=decode_fraction,
                                          **plan_record(plan), **extra_cam)
             meta.pop("plan", None)  # the record keeps the plan's summary, not its ROI lists
             if lidar_only and camera_deadline_s > 0 and not no_camera_planned:

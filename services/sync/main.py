@@ -64,6 +64,49 @@ class CameraIntake:
                 self.buffer.push(frame)
 
 
+class Pacer:
+    """Freshest-wins at the source (async mode): after a bundle goes out, later sweeps only refill the sweep
+    buffer until both encoders have published that bundle's features; then the next bundle is built from the newest
+    sweep. Without it each encoder grabs the newest bundle it sees, the faster one works on frames the slower one
+    skips, and the fusion head gets features of different frames (wasted work, LiDAR-only frames). The camera is
+    awaited only while its encoder is publishing (a LiDAR-only model or a dead encoder must not stall the LiDAR);
+    pace_timeout_s bounds the wait for either."""
+
+    CAMERA_ACTIVE_S = 3.0
+
+    def __init__(self, node):
+        header_only = lambda h, p: messages.decode_header(h)  # noqa: E731 -- the frame id is all that is needed
+        self._lidar = node.subscriber(topics.topic("feature/lidar"), decoder=header_only)
+        self._camera = node.subscriber(topics.topic("feature/camera"), decoder=header_only)
+        self.frame = None
+        self._since = 0.0
+        self._lidar_done = self._camera_done = True
+        self._camera_seen = -1e9
+
+    def _drain(self) -> None:
+        for h in iter(self._lidar.poll, None):
+            if self.frame is not None and int(h.get("m", {}).get("frame", -1)) >= self.frame:
+                self._lidar_done = True
+        for h in iter(self._camera.poll, None):
+            self._camera_seen = time.monotonic()
+            if self.frame is not None and int(h.get("m", {}).get("frame", -1)) >= self.frame:
+                self._camera_done = True
+
+    def sent(self, frame: int, camera_planned: bool) -> None:
+        self._drain()
+        self.frame, self._since = frame, time.monotonic()
+        self._lidar_done = False
+        self._camera_done = not (camera_planned and time.monotonic() - self._camera_seen < self.CAMERA_ACTIVE_S)
+
+    def ready(self, timeout_s: float) -> bool:
+        self._drain()
+        if self.frame is None or (self._lidar_done and self._camera_done) \
+                or time.monotonic() - self._since > timeout_s:
+            self.frame = None
+            return True
+        return False
+
+
 def main(args) -> int:
     cfg = servicekit.service_config(args)
     pc = cfg.pipeline
@@ -94,6 +137,7 @@ def main(args) -> int:
         sweeps = SweepBuffer(capacity=20)
         plan_meta: dict = {}
         pending_key: dict = {}  # a keyframe plan not yet applied
+        pacer = Pacer(node) if not sync_mode else None
         frame = 0
         while node.ok():
             status.maybe_publish(counter.counts, [lidar_sub, *cam_subs.values()])
@@ -113,6 +157,12 @@ def main(args) -> int:
             pending_key = {}
             if not sweeps.push(sweep):
                 counter.count("out_of_order_sweep", f"sweep stamp {sweep.stamp_ns} not after the previous one")
+                continue
+            if pacer is not None and pc.pace and not pacer.ready(pc.pace_timeout_s):
+                if use_plan.get("keyframe"):  # a keyframe plan waits for the next bundle that goes out
+                    pending_key = use_plan
+                counter.count("paced_sweeps", "async: sweeps arriving while both encoders are busy only refill the "
+                                              "sweep buffer (freshest-wins at the source)")
                 continue
             n_sweeps = int(use_plan.get("sweeps", pc.sweeps))
             wanted = [c for c in use_plan.get("cameras", rig.cameras) if c in rig.cameras]
@@ -141,6 +191,8 @@ def main(args) -> int:
                                                 f"{', '.join(bundle.missing_cameras)}")
             bundle_pub.put(messages.Message("bundle", sweep.stamp_ns, str(frame), arrays, meta))
             counter.count("bundles")
+            if pacer is not None:
+                pacer.sent(frame, camera_planned=bool(bundle.cameras) and not (bundle_plan or {}).get("lidar_only"))
             if sync_mode:
                 _await_frame(node, det_sub, frame, counter)
                 if pc.roi:  # lockstep: the next bundle runs under the plan made from this frame's detections

@@ -63,7 +63,8 @@ def render_frames(scenario: str, seed: int, n_frames: int, step: int, mcfg):
 def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
     """One configuration over one scene's frames: per-frame records (timings, plan, matches per bucket)."""
     from .config import load_config
-    from .coordination import CoordinatorCore, camera_crops, lidar_keep_mask, pose_matrix, select_sweeps
+    from .coordination import (CoordinatorCore, camera_crops, lidar_keep_mask, plan_windows, pose_matrix,
+                               select_sweeps)
     from .evaluation import match_greedy
     from .model.evaluate import frame_ground_truth
     from services.fusion_head.main import to_global
@@ -98,7 +99,16 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
                 camera = det.camera_features(images, rig)
                 cam_frac = len(images) / len(rig.cameras)
         t2 = time.perf_counter()
-        boxes = det.decode(lidar, camera, cfg.detector.score_threshold, cfg.detector.top_k)
+        thr, top_k = cfg.detector.score_threshold, cfg.detector.top_k
+        mwin = plan_windows(plan, det.cfg.grid, mandatory_only=True) if cfg.pipeline.mandatory_first else None
+        if mwin:  # mandatory first: the mandatory ROIs' windows decode before the rest (as fusion_head does)
+            det.decode_windows(lidar, camera, mwin, thr, top_k)
+        t_mand = time.perf_counter()
+        wins = plan_windows(plan, det.cfg.grid) if cfg.pipeline.roi and cfg.pipeline.sparse_decode else None
+        if wins:
+            boxes, decode_fraction = det.decode_windows(lidar, camera, wins, thr, top_k)
+        else:
+            boxes, decode_fraction = det.decode(lidar, camera, thr, top_k), 1.0
         t3 = time.perf_counter()
         tracked = tracker.update(to_global(boxes, ego.pose.translation, ego.pose.rotation), fr["stamp_ns"])
         stage_s = {"lidar_encoder": t1 - t0, "fusion": t3 - t2}
@@ -120,6 +130,10 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
             "sweeps": step.plan.sweeps, "resolution": step.plan.resolution_scale, "lidar_only": camera is None,
             "lidar_ms": (t1 - t0) * 1e3, "camera_ms": (t2 - t1) * 1e3, "decode_ms": (t3 - t2) * 1e3,
             "total_ms": (t3 - t0) * 1e3, "critical_path_ms": (max(t1 - t0, t2 - t1) + (t3 - t2)) * 1e3,
+            # the mandatory set is out after the encoders + the mandatory windows' decode when the plan has
+            # mandatory ROIs, else with the whole frame
+            "mandatory_path_ms": (max(t1 - t0, t2 - t1) + ((t_mand - t2) if mwin else (t3 - t2))) * 1e3,
+            "mandatory_decode_ms": (t_mand - t2) * 1e3, "decode_fraction": decode_fraction,
             "points_kept": int(keep.sum()), "points": int(len(pts)), "camera_pixels_fraction": cam_frac,
             "lidar_rois": len(step.plan.lidar_rois), "mandatory_rois": int(sum(step.plan.lidar_roi_mandatory)),
             "matched": {b: [int(matched[masks[b]].sum()), int(masks[b].sum())] for b in BUCKETS},
@@ -142,11 +156,13 @@ def aggregate(records: list) -> dict:
             if ks:
                 kinds[kind] = {"frames": len(ks), **{f"{k}_mean": float(np.mean([r[k] for r in ks]))
                                                      for k in ("total_ms", "critical_path_ms", "lidar_ms",
-                                                               "camera_ms", "decode_ms")}}
+                                                               "camera_ms", "decode_ms", "mandatory_path_ms",
+                                                               "decode_fraction")}}
         out[prof] = {"frames": len(rs), "recall": rec, "by_kind": kinds,
                      "total_ms_mean": float(np.mean([r["total_ms"] for r in rs])),
                      "total_ms_p95": float(np.percentile([r["total_ms"] for r in rs], 95)),
                      "critical_path_ms_mean": float(np.mean([r["critical_path_ms"] for r in rs])),
+                     "mandatory_path_ms_mean": float(np.mean([r["mandatory_path_ms"] for r in rs])),
                      "stage_ms_mean": {k: float(np.mean([r[k] for r in rs])) for k in ("lidar_ms", "camera_ms",
                                                                                         "decode_ms")},
                      "lidar_only_frames": int(sum(r["lidar_only"] for r in rs)),

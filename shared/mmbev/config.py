@@ -91,6 +91,12 @@ class PipelineConfig(_Section):
     image_reduce: Literal[1, 2, 4, 8] = Field(4, description="Camera encoder input scale: 1/N of 1600x900")
     bev_range_m: float = Field(50.0, gt=5, le=150, description="Half-width of the square BEV window (m)")
     bev_cell_m: float = Field(0.5, ge=0.1, le=2.0, description="BEV feature cell size (m)")
+    pace: bool = Field(
+        True, description="async: sync sends the next bundle only once both encoders have answered the previous "
+                          "one (or pace_timeout_s passed), built from the freshest sweep, so the two encoders always "
+                          "work on the same frame; off: every sweep's bundle goes out and each encoder takes the "
+                          "newest it sees")
+    pace_timeout_s: float = Field(2.0, gt=0, le=30, description="async pacing: stop waiting for an encoder after (s)")
     sync_backlog: int = Field(20000, ge=10, le=100000, description="Sync mode: FIFO depth of queued sensor messages")
     # --- MM-BEV switches (DESIGN section 1): which mechanisms a configuration runs. Every profile in
     # configs/profiles/ is a combination of these, the scheduler mode above and detector.model.
@@ -108,7 +114,11 @@ class PipelineConfig(_Section):
                            "crops stay at full resolution; keyframes are always dense")
     mandatory_first: bool = Field(
         True, description="fusion_head publishes the mandatory detections on detections/mandatory (top priority) "
-                          "before the full-frame output")
+                          "before the full-frame output; with the learned detector it first decodes only the "
+                          "mandatory ROIs' BEV windows, so the mandatory set does not wait for the full decode")
+    sparse_decode: bool = Field(
+        True, description="With roi on, an ROI frame runs the fuser, BEV backbone and heads only on the BEV "
+                          "windows of its LiDAR ROIs (plus the heads' receptive field); off: a dense decode")
 
 
 class RoiConfig(_Section):

@@ -28,7 +28,7 @@ from .criticality import classify
 from .geometry import invert_transform, make_transform, quat_to_yaw, rotmat_to_quat
 from .planner import BudgetPlanner, KeyframeScheduler, LatencyModel, Plan, PlannerParams
 from .roi import (ObjectCache, RoiSet, bev_footprints, camera_roi_change, full_frame_rois, lidar_roi_change,
-                  points_in_lidar_rois, select_rois, transform_lidar_rois)
+                  points_in_lidar_rois, roi_windows, select_rois, transform_lidar_rois)
 from .sensors import Rig
 
 SWEEP_PERIOD_S = 0.05  # 20 Hz LiDAR: sweeps are this far apart in the dt column
@@ -329,3 +329,19 @@ def plan_record(plan: Optional[Mapping]) -> dict:
             "mandatory_roi_count": int(plan.get("mandatory_roi_count", 0)),
             "camera_roi_count": int(plan.get("camera_roi_count", 0)),
             "roi_cameras": list(plan.get("cameras") or [])}
+
+
+def plan_windows(plan: Optional[Mapping], grid, mandatory_only: bool = False) -> Optional[list]:
+    """BEV cell windows (mmbev.detector.roi_windows) of the plan's LiDAR ROIs (only the mandatory ones with
+    mandatory_only), or None when the frame has nothing to window: no plan, a keyframe / full-frame pass (unless
+    mandatory_only), no such ROIs."""
+    from .detector import HEAD_MARGIN_CELLS
+    if not plan:
+        return None
+    rois = np.asarray(plan.get("lidar_rois") or [], dtype=float).reshape(-1, 5)
+    if mandatory_only:
+        mand = np.asarray(plan.get("lidar_roi_mandatory") or [], dtype=bool)
+        rois = rois[mand] if len(mand) == len(rois) else rois[:0]
+    elif plan.get("full_frame", True) or plan.get("keyframe"):
+        return None
+    return roi_windows(rois, grid, merge_gap_cells=2 * HEAD_MARGIN_CELLS) if len(rois) else None

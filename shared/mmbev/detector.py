@@ -15,6 +15,20 @@ import torch
 
 from .sensors import Box3D, Rig
 
+# Receptive-field radius of fuser + BEV backbone + head in BEV cells (3x3 fuser 1, stage 1 2, the stride-2 stage
+# 2 x (1 + 2), the transposed conv 1, head 2: 12), rounded up: a window decoded with this margin around its cells
+# gives those cells the dense decode's values.
+HEAD_MARGIN_CELLS = 14
+SPARSE_DECODE_MAX_FRACTION = 0.6  # windows covering more of the grid than this decode densely (cheaper)
+
+
+def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1) -> list:
+    """The decode windows of BEV ROIs for this model (mmbev.roi.roi_windows with its receptive-field margin)."""
+    from .roi import roi_windows as windows
+    return windows(rois, grid, pad_cells=pad_cells, merge_gap_cells=2 * HEAD_MARGIN_CELLS)
+
+
+
 
 class Detector:
     def __init__(self, kind: str = "fusion", weights: Optional[str] = None, threads: Optional[int] = None):
@@ -92,20 +106,62 @@ class Detector:
         return bev[0].numpy().astype(np.float16)
 
     # -------------------------------------------------------------------- fusion head
+    def _maps(self, lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray]) -> list:
+        maps = [torch.from_numpy(np.asarray(lidar_bev, dtype=np.float32))[None]]
+        if self.uses_camera:
+            if camera_bev is None:
+                camera = torch.zeros((1, self.cfg.camera_bev_channels, *maps[0].shape[-2:]))
+            else:
+                camera = torch.from_numpy(np.asarray(camera_bev, dtype=np.float32))[None]
+            maps.insert(0, camera)
+        return maps
+
+    @torch.no_grad()
+    def decode_windows(self, lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray], windows: list,
+                       score_threshold: float = 0.2, top_k: int = 100) -> tuple[list, float]:
+        """Sparse decode: the fuser, BEV backbone and heads run only on the cell windows (ix0, ix1, iy0, iy1) of
+        roi_windows, each with HEAD_MARGIN_CELLS of context; everything outside them reads as background. Returns
+        (boxes, fraction of the grid's cells computed). Windows covering most of the grid decode densely."""
+        from .model.targets import decode, to_box3d
+        n = self.cfg.grid.size
+        spans = []
+        for x0, x1, y0, y1 in windows:
+            ex0, ey0 = max(0, x0 - HEAD_MARGIN_CELLS) & ~1, max(0, y0 - HEAD_MARGIN_CELLS) & ~1  # even: stride 2
+            ex1, ey1 = min(n, (x1 + HEAD_MARGIN_CELLS + 1) & ~1), min(n, (y1 + HEAD_MARGIN_CELLS + 1) & ~1)
+            spans.append((x0, x1, y0, y1, ex0, ex1, ey0, ey1))
+        computed = sum((e[5] - e[4]) * (e[7] - e[6]) for e in spans) / float(n * n)
+        if computed > SPARSE_DECODE_MAX_FRACTION:
+            return self.decode(lidar_bev, camera_bev, score_threshold, top_k), 1.0
+        m = self.model
+        maps = self._maps(lidar_bev, camera_bev)
+        out = None
+        for x0, x1, y0, y1, ex0, ex1, ey0, ey1 in spans:
+            part = m.head(m.bev_backbone(m.fuser([t[:, :, ex0:ex1, ey0:ey1] for t in maps])))
+            if out is None:  # background everywhere the windows do not reach
+                out = {k: torch.zeros((1, v.shape[1], n, n)) for k, v in part.items()}
+                out["heatmap"].fill_(-30.0)
+            # paste one ring of context cells beyond the window too, so peak finding (3x3 max) at the window's
+            # edge sees its real neighbours; boxes are then kept only inside the windows themselves
+            px0, px1, py0, py1 = max(ex0, x0 - 1), min(ex1, x1 + 1), max(ey0, y0 - 1), min(ey1, y1 + 1)
+            for k, v in part.items():
+                out[k][:, :, px0:px1, py0:py1] = v[:, :, px0 - ex0:px1 - ex0, py0 - ey0:py1 - ey0]
+        if out is None:
+            return [], 0.0
+        boxes, scores, labels = decode(out, self.cfg.grid, top_k=top_k, score_threshold=score_threshold)[0]
+        if len(boxes):
+            ij = self.cfg.grid.to_cell(boxes[:, :2])
+            keep = np.zeros(len(boxes), dtype=bool)
+            for x0, x1, y0, y1 in windows:
+                keep |= (ij[:, 0] >= x0) & (ij[:, 0] < x1) & (ij[:, 1] >= y0) & (ij[:, 1] < y1)
+            boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
+        return to_box3d(boxes, scores, labels), computed
+
     @torch.no_grad()
     def decode(self, lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray] = None, score_threshold: float = 0.2,
                top_k: int = 100) -> list:
         """BEV features -> boxes (Box3D, ego frame; velocity in ego axes). camera_bev None -> LiDAR-only decode."""
         from .model.targets import decode, to_box3d
         m = self.model
-        maps = [torch.from_numpy(np.asarray(lidar_bev, dtype=np.float32))[None]]
-        if self.uses_camera:
-            if camera_bev is None:
-                c = self.cfg.camera_bev_channels
-                camera = torch.zeros((1, c, *maps[0].shape[-2:]))
-            else:
-                camera = torch.from_numpy(np.asarray(camera_bev, dtype=np.float32))[None]
-            maps.insert(0, camera)
-        out = m.head(m.bev_backbone(m.fuser(maps)))
+        out = m.head(m.bev_backbone(m.fuser(self._maps(lidar_bev, camera_bev))))
         boxes, scores, labels = decode(out, self.cfg.grid, top_k=top_k, score_threshold=score_threshold)[0]
         return to_box3d(boxes, scores, labels)

@@ -490,3 +490,36 @@ def bev_footprints(cache: ObjectCache, ego_to_global) -> np.ndarray:
     centers = transform_points(g2e, cache.centers)
     yaws = cache.yaws - _yaw_of(np.asarray(ego_to_global, dtype=float))
     return np.column_stack([centers[:, :2], cache.sizes_wlh[:, 1], cache.sizes_wlh[:, 0], yaws]).reshape(-1, 5)
+
+
+def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1, merge_gap_cells: int = 28) -> list:
+    """BEV ROIs (M, 5: cx, cy, length, width, yaw; ego frame) -> disjoint cell windows (ix0, ix1, iy0, iy1) covering
+    them (axis-aligned bounds of each rotated rectangle plus pad_cells), windows closer than merge_gap_cells (where
+    the decode margins around them would overlap) merged, clipped to the grid. Empty when there are no ROIs.
+    `grid` is any object with `size` and `to_cell(xy)` (camera_bev.BevGrid).""" 
+    rois = np.asarray(rois, dtype=float).reshape(-1, 5)
+    n = grid.size
+    wins = []
+    for cx, cy, length, width, yaw in rois:
+        c, s_ = abs(np.cos(yaw)), abs(np.sin(yaw))
+        ex, ey = 0.5 * (length * c + width * s_), 0.5 * (length * s_ + width * c)
+        x0, y0 = grid.to_cell(np.array([cx - ex, cy - ey])) - pad_cells
+        x1, y1 = grid.to_cell(np.array([cx + ex, cy + ey])) + 1 + pad_cells
+        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(n, x1), min(n, y1)
+        if x1 > x0 and y1 > y0:
+            wins.append([int(x0), int(x1), int(y0), int(y1)])
+    m = merge_gap_cells
+    merged = True
+    while merged:  # windows whose margins would overlap are cheaper decoded as one
+        merged = False
+        for i in range(len(wins)):
+            for j in range(i + 1, len(wins)):
+                a, b = wins[i], wins[j]
+                if a[0] < b[1] + m and b[0] < a[1] + m and a[2] < b[3] + m and b[2] < a[3] + m:
+                    wins[i] = [min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])]
+                    del wins[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return [tuple(w) for w in wins]

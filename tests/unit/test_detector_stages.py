@@ -79,9 +79,9 @@ def test_fusion_head_refuses_foreign_camera_features_and_counts_them(fusion):
     lf = Message("lidar_features", 1, "ego", {"bev": lidar}, {"frame": 7})
     bad = Message("camera_features", 1, "ego", {"bev": np.zeros((3, 8, 8), np.float16)}, {"frame": 7})
     counter = FrameCounter("test")
-    boxes, fused = learned_boxes(fusion, lf, bad, fusion.cfg and type("DC", (), {"score_threshold": 0.2,
-                                                                                 "top_k": 20})(), counter)
-    assert not fused and counter.counts["bad_camera_features"] == 1
+    dc = type("DC", (), {"score_threshold": 0.2, "top_k": 20})()
+    boxes, fused, fraction = learned_boxes(fusion, lf, bad, dc, counter)
+    assert not fused and fraction == 1.0 and counter.counts["bad_camera_features"] == 1
 
 
 def test_to_global_rotates_velocity_and_tracker_keeps_measured_velocity():
@@ -94,3 +94,33 @@ def test_to_global_rotates_velocity_and_tracker_keeps_measured_velocity():
     nan = Box3D("car", np.array([0.0, 10.0, 0.8]), np.array([2, 4, 1.6]), 0.0, np.array([np.nan, np.nan]))
     (second,) = Tracker().update([nan], 0)
     assert np.allclose(second.velocity, 0.0), "without a measurement a new track starts at rest"
+
+
+def test_windowed_decode_matches_the_dense_decode_inside_its_windows(fusion):
+    from mmbev.detector import roi_windows
+    rng = np.random.default_rng(3)
+    # points clustered like objects, so the heads produce peaks
+    centers = rng.uniform(-40, 40, (25, 2))
+    pts = np.vstack([np.hstack([c + rng.normal(0, 0.8, (150, 2)), rng.uniform(0, 1.8, (150, 1)),
+                                rng.uniform(0, 255, (150, 1)), np.zeros((150, 1))]) for c in centers])
+    lidar = fusion.lidar_features(pts.astype(np.float32))
+    dense = fusion.decode(lidar, None, score_threshold=0.1, top_k=200)
+    rois = np.array([[centers[0, 0], centers[0, 1], 8.0, 6.0, 0.3], [centers[1, 0], centers[1, 1], 5.0, 5.0, 0.0]])
+    wins = roi_windows(rois, fusion.cfg.grid)
+    assert wins
+    sparse, fraction = fusion.decode_windows(lidar, None, wins, score_threshold=0.1, top_k=200)
+    assert 0 < fraction < 1.0
+    grid = fusion.cfg.grid
+
+    def inside(b):
+        ix, iy = grid.to_cell(np.asarray(b.center[:2]))
+        return any(x0 <= ix < x1 and y0 <= iy < y1 for x0, x1, y0, y1 in wins)
+    want = sorted((b.class_name, round(b.score, 3)) for b in dense if inside(b))
+    got = sorted((b.class_name, round(b.score, 3)) for b in sparse)
+    assert all(inside(b) for b in sparse)
+    assert len(got) == len(want) and all(g[0] == w[0] and abs(g[1] - w[1]) < 2e-3 for g, w in zip(got, want))
+    # nothing to decode -> nothing out; windows over most of the grid -> the dense decode
+    assert fusion.decode_windows(lidar, None, [], 0.1, 200) == ([], 0.0)
+    n = grid.size
+    full, frac = fusion.decode_windows(lidar, None, [(0, n, 0, n)], 0.1, 200)
+    assert frac == 1.0 and len(full) == len(dense)
