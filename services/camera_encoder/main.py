@@ -19,7 +19,6 @@ import numpy as np
 from mmbev import servicekit
 from mmbev.coordination import camera_crops, is_roi_frame
 from mmbev.camera_bev import BevGrid, IpmEncoder
-from mmbev.sensors import rig_from_dict
 from mmbev.transport import messages, topics
 from mmbev.transport.runtime import Node
 
@@ -60,12 +59,9 @@ def main(args) -> int:
     with Node("camera_encoder", robot=cfg.robot) as node:
         live = servicekit.LiveConfig.attach(node, cfg)  # no live values here yet; reports the config version
         status = servicekit.StatusReporter(node, "camera_encoder", live=live)
-        calib = None
-        while node.ok() and calib is None:
-            calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
-        if calib is None:
+        rig = servicekit.wait_for_rig(node)
+        if rig is None:
             return 0
-        rig = rig_from_dict(calib.meta["rig"])
         if detector is not None and not detector.uses_camera:
             log.info("camera_encoder: the LiDAR-only model has no camera branch; idle")
             while node.ok():

@@ -22,7 +22,6 @@ from mmbev import servicekit
 from mmbev.coordination import plan_windows, mandatory_mask, plan_record
 from mmbev.camera_bev import BevGrid, IpmEncoder
 from mmbev.geometry import make_transform, quat_to_yaw, wrap_angle
-from mmbev.sensors import rig_from_dict
 from mmbev.tracking import Tracker
 from mmbev.transport import messages, topics
 from mmbev.transport.messages import Detections
@@ -105,12 +104,10 @@ def main(args) -> int:
     with Node("fusion_head", robot=cfg.robot) as node:
         live = servicekit.LiveConfig.attach(node, cfg)
         status = servicekit.StatusReporter(node, "fusion_head", live=live)
-        calib = None
-        while node.ok() and calib is None:
-            calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
-        if calib is None:
+        rig = servicekit.wait_for_rig(node)
+        if rig is None:
             return 0
-        support_grid = IpmEncoder(rig_from_dict(calib.meta["rig"]), BevGrid(pc.bev_cell_m, pc.bev_range_m))
+        support_grid = IpmEncoder(rig, BevGrid(pc.bev_cell_m, pc.bev_range_m))
         lidar_model = detector is not None and not detector.uses_camera  # no camera features to wait for
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
         lidar_sub = node.subscriber(topics.topic("feature/lidar"), **queue)

@@ -16,7 +16,6 @@ import numpy as np
 from mmbev import servicekit
 from mmbev.coordination import lidar_keep_mask
 from mmbev.proposer import ProposerParams, propose
-from mmbev.sensors import rig_from_dict
 from mmbev.transport import messages, topics
 from mmbev.transport.runtime import Node
 
@@ -60,12 +59,10 @@ def main(args) -> int:
     with Node("lidar_encoder", robot=cfg.robot) as node:
         live = servicekit.LiveConfig.attach(node, cfg)  # no live values here yet; reports the config version
         status = servicekit.StatusReporter(node, "lidar_encoder", live=live)
-        calib = None
-        while node.ok() and calib is None:
-            calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
-        if calib is None:
+        rig = servicekit.wait_for_rig(node)
+        if rig is None:
             return 0
-        to_ego = rig_from_dict(calib.meta["rig"])["LIDAR_TOP"].sensor_to_ego
+        to_ego = rig["LIDAR_TOP"].sensor_to_ego
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
         bundles = node.subscriber(topics.topic("bundle"), decoder=bundle_decoder, **queue)
         out = node.publisher(topics.topic("feature/lidar"))

@@ -14,14 +14,12 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import threading
 import time
 
-import numpy as np
 
 from mmbev import servicekit
 from mmbev.coordination import parse_plan, plan_for_bundle, pose_matrix
-from mmbev.sensors import CameraFrame, rig_from_dict
+from mmbev.sensors import CameraFrame
 from mmbev.sync import CameraBuffer, SweepBuffer, assemble_bundle
 from mmbev.transport import messages, topics
 from mmbev.transport.runtime import Node
@@ -115,12 +113,9 @@ def main(args) -> int:
     with Node("sync", robot=cfg.robot) as node:
         live = servicekit.LiveConfig.attach(node, cfg)
         status = servicekit.StatusReporter(node, "sync", live=live)
-        calib = None
-        while node.ok() and calib is None:  # calibration is a latest-value topic: fetch it, don't wait for a put
-            calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
-        if calib is None:
+        rig = servicekit.wait_for_rig(node)
+        if rig is None:
             return 0
-        rig = rig_from_dict(calib.meta["rig"])
         lidar_cal = rig["LIDAR_TOP"]
         queue = {"queue": "fifo", "depth": pc.sync_backlog} if sync_mode else {}
         lidar_sub = node.subscriber(topics.lidar_topic(), **queue)

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import torch
 
-from .sensors import Box3D, Rig
+from .sensors import Rig
 
 # Receptive-field radius of fuser + BEV backbone + head in BEV cells (3x3 fuser 1, stage 1 2, the stride-2 stage
 # 2 x (1 + 2), the transposed conv 1, head 2: 12), rounded up: a window decoded with this margin around its cells

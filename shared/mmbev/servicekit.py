@@ -277,3 +277,15 @@ def _last_frame(sub) -> Optional[int]:
     header = sub.last_header or {}
     frame = (header.get("m") or {}).get("frame")
     return frame if isinstance(frame, int) else None
+
+
+def wait_for_rig(node):
+    """The sensor rig from the calibration topic's latest value (asked again every second until a source answers),
+    or None when the node is stopped first."""
+    from .sensors import rig_from_dict
+    from .transport import topics
+    while node.ok():
+        calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
+        if calib is not None:
+            return rig_from_dict(calib.meta["rig"])
+    return None

@@ -91,28 +91,33 @@ def linear_fit(x, y) -> tuple[float, float, float]:
 
 
 def plot_pillar_profile(rows: list[dict], path) -> dict:
-    """Scatter + fitted lines of both timings against pillar count, written to path (PNG). Returns the fits."""
+    """Scatter + fitted lines of both timings against the non-empty pillar count (left) and against the number of
+    points voxelized (right; dynamic voxelization has no per-pillar point cap, so its work is per point), written to
+    path (PNG). Returns the fits, keyed "<timing>_vs_<pillars|points>"."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    x = np.array([r["pillars"] for r in rows], float)
     fits = {}
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for key, label, color in (("lidar_stage_s", "LiDAR stage (voxelize + PFN + scatter + BEV block)", "C0"),
-                              ("pillar_encoder_s", "pillar encoder only (voxelize + PFN + scatter)", "C1")):
-        y = np.array([r[key] for r in rows], float) * 1000
-        a, b, r2 = linear_fit(x, y)
-        fits[key] = {"ms_per_1000_pillars": 1000 * a, "intercept_ms": b, "r2": r2}
-        ax.scatter(x, y, s=14, color=color, label=f"{label}")
-        xs = np.linspace(0, x.max() * 1.02, 50)
-        ax.plot(xs, a * xs + b, color=color, lw=1, label=f"fit {1000 * a:.2f} ms/1k pillars + {b:.1f} ms, R²={r2:.3f}")
-    ax.set_xlabel("non-empty pillars")
-    ax.set_ylabel("latency (ms, median)")
-    ax.set_title("LiDAR-stage latency vs pillar count (vary ROI set and rho_out)")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for ax, xkey, xlabel, unit in ((axes[0], "pillars", "non-empty pillars", 1000),
+                                   (axes[1], "points", "points voxelized (ROI-kept)", 100000)):
+        x = np.array([r[xkey] for r in rows], float)
+        for key, label, color in (("lidar_stage_s", "LiDAR stage (voxelize + PFN + scatter + BEV block)", "C0"),
+                                  ("pillar_encoder_s", "pillar encoder only (voxelize + PFN + scatter)", "C1")):
+            y = np.array([r[key] for r in rows], float) * 1000
+            a, b, r2 = linear_fit(x, y)
+            fits[f"{key}_vs_{xkey}"] = {f"ms_per_{unit}_{xkey}": unit * a, "intercept_ms": b, "r2": r2}
+            ax.scatter(x, y, s=14, color=color, label=label)
+            xs = np.linspace(0, x.max() * 1.02, 50)
+            ax.plot(xs, a * xs + b, color=color, lw=1,
+                    label=f"fit {unit * a:.2f} ms per {unit:g} {xkey} + {b:.1f} ms, R²={r2:.3f}")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("latency (ms, median)")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.suptitle("LiDAR-stage latency (vary the ROI set and rho_out)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -195,8 +200,8 @@ def main(argv=None) -> int:
             print(f"  {r['roi']:>12} rho_out={r['rho_out']:<4} points={r['points']:>7} pillars={r['pillars']:>6} "
                   f"encoder={1000 * r['pillar_encoder_s']:6.1f} ms  stage={1000 * r['lidar_stage_s']:6.1f} ms")
         for k, f in fits.items():
-            print(f"  fit {k}: {f['ms_per_1000_pillars']:.2f} ms per 1000 pillars + {f['intercept_ms']:.1f} ms, "
-                  f"R^2 = {f['r2']:.4f}  -> {args.pillar_plot}")
+            slope = next((f"{v:.2f} {n.replace('_', ' ')}" for n, v in f.items() if n.startswith("ms_per")), "")
+            print(f"  fit {k}: {slope} + {f['intercept_ms']:.1f} ms, R^2 = {f['r2']:.4f}  -> {args.pillar_plot}")
 
     if args.train_steps:
         samples = [sample, sample]
