@@ -88,7 +88,7 @@ detector:
   model: fusion
   weights_dir: ''
   threads: 1
-  score_threshold: 0.3
+  score_threshold: 0.2
   top_k: 100
 transport:
   zenoh_profile: workstation

@@ -229,7 +229,9 @@ class DetectorConfig(_Section):
         "fusion", description="learned weights: fusion (LiDAR + camera) or the LiDAR-only model (no camera encoder)")
     weights_dir: str = Field("", description="Folder holding <model>.pt ('' : the weights shipped in the package)")
     threads: int = Field(1, ge=1, le=64, description="torch CPU threads per model process")
-    score_threshold: float = Field(0.3, ge=0.0, le=1.0, description="Detections below this score are not published")
+    score_threshold: float = Field(
+        0.2, ge=0.0, le=1.0, description="Detections below this score are not published (held-out synthetic: 0.2 gives "
+                                          "recall 92.8% at precision 58.6%; 0.1: 96.3% at 26.3%)")
     top_k: int = Field(100, ge=1, le=1000, description="At most this many boxes per frame before NMS")
 
 
