@@ -36,7 +36,7 @@ pipeline:
   bev_range_m: 50.0
   bev_cell_m: 0.5
   pace: true
-  pace_timeout_s: 2.0
+  pace_timeout_s: 1.0
   sync_backlog: 20000
   roi: false
   adaptive: false

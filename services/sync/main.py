@@ -63,43 +63,51 @@ class CameraIntake:
 
 
 class Pacer:
-    """Freshest-wins at the source (async mode): after a bundle goes out, later sweeps only refill the sweep
-    buffer until both encoders have published that bundle's features; then the next bundle is built from the newest
-    sweep. Without it each encoder grabs the newest bundle it sees, the faster one works on frames the slower one
-    skips, and the fusion head gets features of different frames (wasted work, LiDAR-only frames). The camera is
-    awaited only while its encoder is publishing (a LiDAR-only model or a dead encoder must not stall the LiDAR);
-    pace_timeout_s bounds the wait for either."""
+    """Freshest-wins at the source (async mode): after bundle N goes out, later sweeps only refill the sweep buffer
+    until both encoders have published N's features and the fusion head has published frame N-1 (at most one frame
+    in the encoders and one in the fusion head); then the next bundle is built from the newest sweep. Without it
+    each stage grabs the newest input it sees: the faster encoder works on frames the slower one skips, the fusion
+    head gets features of different frames and skips encoder output it has no time for (wasted work, LiDAR-only
+    frames). A stage is awaited only once it has answered at all (the first bundles may go out before every
+    subscriber is up), the camera only while its encoder is publishing (a LiDAR-only model or a dead encoder must
+    not stall the LiDAR), and pace_timeout_s bounds every wait."""
 
-    CAMERA_ACTIVE_S = 3.0
+    ACTIVE_S = 3.0
 
     def __init__(self, node):
         header_only = lambda h, p: messages.decode_header(h)  # noqa: E731 -- the frame id is all that is needed
-        self._lidar = node.subscriber(topics.topic("feature/lidar"), decoder=header_only)
-        self._camera = node.subscriber(topics.topic("feature/camera"), decoder=header_only)
+        self._subs = {name: node.subscriber(topics.topic(key), decoder=header_only)
+                      for name, key in (("lidar", "feature/lidar"), ("camera", "feature/camera"),
+                                        ("fusion", "detections"))}
+        self._last = {name: -1 for name in self._subs}  # newest frame each stage answered
+        self._seen = {name: -1e9 for name in self._subs}  # when
         self.frame = None
         self._since = 0.0
-        self._lidar_done = self._camera_done = True
-        self._camera_seen = -1e9
+        self._need_camera = False
 
     def _drain(self) -> None:
-        for h in iter(self._lidar.poll, None):
-            if self.frame is not None and int(h.get("m", {}).get("frame", -1)) >= self.frame:
-                self._lidar_done = True
-        for h in iter(self._camera.poll, None):
-            self._camera_seen = time.monotonic()
-            if self.frame is not None and int(h.get("m", {}).get("frame", -1)) >= self.frame:
-                self._camera_done = True
+        for name, sub in self._subs.items():
+            for h in iter(sub.poll, None):
+                self._seen[name] = time.monotonic()
+                self._last[name] = max(self._last[name], int(h.get("m", {}).get("frame", -1)))
+
+    def _active(self, name: str) -> bool:
+        return time.monotonic() - self._seen[name] < self.ACTIVE_S
 
     def sent(self, frame: int, camera_planned: bool) -> None:
         self._drain()
         self.frame, self._since = frame, time.monotonic()
-        self._lidar_done = False
-        self._camera_done = not (camera_planned and time.monotonic() - self._camera_seen < self.CAMERA_ACTIVE_S)
+        self._need_camera = camera_planned
 
     def ready(self, timeout_s: float) -> bool:
+        if self.frame is None:
+            return True
         self._drain()
-        if self.frame is None or (self._lidar_done and self._camera_done) \
-                or time.monotonic() - self._since > timeout_s:
+        f = self.frame
+        done = ((self._last["lidar"] >= f or not self._active("lidar"))
+                and (self._last["camera"] >= f or not self._need_camera or not self._active("camera"))
+                and (self._last["fusion"] >= f - 1 or not self._active("fusion")))
+        if done or time.monotonic() - self._since > timeout_s:
             self.frame = None
             return True
         return False

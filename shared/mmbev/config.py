@@ -92,11 +92,11 @@ class PipelineConfig(_Section):
     bev_range_m: float = Field(50.0, gt=5, le=150, description="Half-width of the square BEV window (m)")
     bev_cell_m: float = Field(0.5, ge=0.1, le=2.0, description="BEV feature cell size (m)")
     pace: bool = Field(
-        True, description="async: sync sends the next bundle only once both encoders have answered the previous "
-                          "one (or pace_timeout_s passed), built from the freshest sweep, so the two encoders always "
-                          "work on the same frame; off: every sweep's bundle goes out and each encoder takes the "
-                          "newest it sees")
-    pace_timeout_s: float = Field(2.0, gt=0, le=30, description="async pacing: stop waiting for an encoder after (s)")
+        True, description="async: sync sends the next bundle, built from the freshest sweep, only once both encoders "
+                          "have answered the previous one and the fusion head the one before (or pace_timeout_s "
+                          "passed), so the stages overlap on consecutive frames and no stage works on a frame another "
+                          "skips; off: every sweep's bundle goes out and each stage takes the newest it sees")
+    pace_timeout_s: float = Field(1.0, gt=0, le=30, description="async pacing: stop waiting for a stage after (s)")
     sync_backlog: int = Field(20000, ge=10, le=100000, description="Sync mode: FIFO depth of queued sensor messages")
     # --- MM-BEV switches (DESIGN section 1): which mechanisms a configuration runs. Every profile in
     # configs/profiles/ is a combination of these, the scheduler mode above and detector.model.
