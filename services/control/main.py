@@ -69,7 +69,15 @@ def main(args) -> int:
     with Node("control", robot=cfg.robot) as node:
         # After a restart, carry on with what the services run now (while no control plane is alive, `mmbev up`'s
         # supervisor answers with the last announced version) instead of reverting them to the startup values.
-        previous = node.get_latest(topics.topic("config"), timeout=cc.query_timeout_s)
+        # The last announced config, from whoever answers now (mmbev up's supervisor keeps it). A session that has
+        # just opened may not reach that queryable yet: ask for a couple of seconds before starting fresh.
+        previous, deadline = None, time.monotonic() + 2.0
+        while previous is None and node.ok():
+            previous = node.get_latest(topics.topic("config"), timeout=cc.query_timeout_s)
+            if previous is None and time.monotonic() >= deadline:
+                break
+            if previous is None:
+                time.sleep(0.2)
         restored = restore_config(cfg, previous.meta if previous is not None else None)
         if restored is not None:
             log.info("restored the config of store %s version %s", previous.meta["store"], previous.meta["version"])

@@ -164,16 +164,24 @@ class LiveConfig:
         self._service = service or "service"
 
     @classmethod
-    def attach(cls, node, cfg: Config, fetch_timeout_s: float = 0.5) -> "LiveConfig":
+    def attach(cls, node, cfg: Config, fetch_timeout_s: float = 0.5, fetch_window_s: float = 2.0) -> "LiveConfig":
         """Subscribe to config/update first (so nothing is missed), then fetch the current version (latest value
-        of `config`, answered by the control plane) so a restarted service starts with it."""
+        of `config`, answered by the control plane) so a restarted service starts with it. A session that has
+        just opened may not reach the answering queryable yet, so the fetch is retried for fetch_window_s (the
+        periodic announcement catches a service up later in any case)."""
         from .transport import topics
         # Each update carries the whole config, so only the newest matters: a ring of one (never backs up into
         # zenoh, even in a process that polls rarely) instead of the table's FIFO.
         live = cls(cfg, node.subscriber(topics.topic("config/update"), queue="latest"), node.service)
-        current = node.get_latest(topics.topic("config"), timeout=fetch_timeout_s)
-        if current is not None:
-            live.offer(current.meta)
+        deadline = time.monotonic() + fetch_window_s
+        while True:
+            current = node.get_latest(topics.topic("config"), timeout=fetch_timeout_s)
+            if current is not None:
+                live.offer(current.meta)
+                break
+            if time.monotonic() >= deadline or not node.ok():
+                break
+            time.sleep(0.2)
         return live
 
     def poll(self) -> Config:

@@ -187,7 +187,7 @@ def test_ring_channel_slow_consumer_sees_newest(network):
         assert newest.meta["seq"] - first.meta["seq"] > 1  # the ones in between were skipped, not queued
         assert sub.poll() is None  # nothing old is waiting behind it
         assert sub.received < 40 or sub.skipped > 0
-        assert publisher.stop() == 0
+        assert publisher.stop(timeout=15) == 0  # shutdown speed is test_sigterm_exits_cleanly_and_fast's subject
 
 
 def test_sigterm_exits_cleanly_and_fast(network):
