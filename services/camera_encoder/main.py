@@ -56,7 +56,7 @@ def main(args) -> int:
     counter = servicekit.FrameCounter("camera_encoder")
     # The model loads before the liveliness token is declared: "alive" means ready to work.
     detector = servicekit.load_detector(cfg, "camera_encoder")
-    with Node("camera_encoder", robot=cfg.robot) as node:
+    with Node("camera_encoder", robot=cfg.robot, announce=False) as node:
         live = servicekit.LiveConfig.attach(node, cfg)  # no live values here yet; reports the config version
         status = servicekit.StatusReporter(node, "camera_encoder", live=live)
         rig = servicekit.wait_for_rig(node)
@@ -64,6 +64,7 @@ def main(args) -> int:
             return 0
         if detector is not None and not detector.uses_camera:
             log.info("camera_encoder: the LiDAR-only model has no camera branch; idle")
+            node.announce()
             while node.ok():
                 time.sleep(0.5)
             return 0
@@ -71,6 +72,7 @@ def main(args) -> int:
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
         bundles = node.subscriber(topics.topic("bundle"), decoder=bundle_decoder, **queue)
         out = node.publisher(topics.topic("feature/camera"))
+        node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         while node.ok():
             status.maybe_publish(counter.counts, [bundles])
             b = bundles.recv(timeout=0.5)

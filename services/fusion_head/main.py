@@ -101,7 +101,7 @@ def main(args) -> int:
     counter = servicekit.FrameCounter("fusion_head")
     # The model loads before the liveliness token is declared: "alive" means ready to work.
     detector = servicekit.load_detector(cfg, "fusion_head")
-    with Node("fusion_head", robot=cfg.robot) as node:
+    with Node("fusion_head", robot=cfg.robot, announce=False) as node:
         live = servicekit.LiveConfig.attach(node, cfg)
         status = servicekit.StatusReporter(node, "fusion_head", live=live)
         rig = servicekit.wait_for_rig(node)
@@ -114,6 +114,7 @@ def main(args) -> int:
         cam_sub = node.subscriber(topics.topic("feature/camera"), queue="fifo", depth=16)
         out = node.publisher(topics.topic("detections"))
         mandatory_out = node.publisher(topics.topic("detections/mandatory"))
+        node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         camera_store: OrderedDict = OrderedDict()
         tracker = Tracker()
         while node.ok():

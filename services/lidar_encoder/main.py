@@ -56,7 +56,7 @@ def main(args) -> int:
     counter = servicekit.FrameCounter("lidar_encoder")
     # The model loads before the liveliness token is declared: "alive" means ready to work.
     detector = servicekit.load_detector(cfg, "lidar_encoder")
-    with Node("lidar_encoder", robot=cfg.robot) as node:
+    with Node("lidar_encoder", robot=cfg.robot, announce=False) as node:
         live = servicekit.LiveConfig.attach(node, cfg)  # no live values here yet; reports the config version
         status = servicekit.StatusReporter(node, "lidar_encoder", live=live)
         rig = servicekit.wait_for_rig(node)
@@ -66,6 +66,7 @@ def main(args) -> int:
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
         bundles = node.subscriber(topics.topic("bundle"), decoder=bundle_decoder, **queue)
         out = node.publisher(topics.topic("feature/lidar"))
+        node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         params = ProposerParams(range_m=pc.bev_range_m)
         while node.ok():
             status.maybe_publish(counter.counts, [bundles])

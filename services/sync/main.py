@@ -118,7 +118,7 @@ def main(args) -> int:
     pc = cfg.pipeline
     sync_mode = pc.mode == "sync"
     counter = servicekit.FrameCounter("sync")
-    with Node("sync", robot=cfg.robot) as node:
+    with Node("sync", robot=cfg.robot, announce=False) as node:
         live = servicekit.LiveConfig.attach(node, cfg)
         status = servicekit.StatusReporter(node, "sync", live=live)
         rig = servicekit.wait_for_rig(node)
@@ -141,6 +141,7 @@ def main(args) -> int:
         plan_meta: dict = {}
         pending_key: dict = {}  # a keyframe plan not yet applied
         pacer = Pacer(node) if not sync_mode else None
+        node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         frame = 0
         while node.ok():
             status.maybe_publish(counter.counts, [lidar_sub, *cam_subs.values()])

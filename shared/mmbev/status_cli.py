@@ -16,15 +16,20 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from .config import load_config
     from .transport import topics
-    from .transport.runtime import open_session, Node
+    from .transport.runtime import open_session
     cfg = load_config()
     connect = args.connect or f"tcp/127.0.0.1:{cfg.transport.router_port}"
     from .transport import messages
     with open_session(cfg.transport.zenoh_profile, connect=[connect]) as session:
-        alive = set()
-        for reply in session.liveliness().get(topics.alive_key("*", args.robot), timeout=args.timeout):
-            if reply.ok is not None:
-                alive.add(topics.service_of_alive_key(str(reply.ok.key_expr), args.robot))
+        import time
+        alive, deadline = set(), time.monotonic() + 3.0
+        while True:  # a session that has just opened may not see the tokens at once: ask again briefly
+            for reply in session.liveliness().get(topics.alive_key("*", args.robot), timeout=args.timeout):
+                if reply.ok is not None:
+                    alive.add(topics.service_of_alive_key(str(reply.ok.key_expr), args.robot))
+            if alive or time.monotonic() >= deadline:
+                break
+            time.sleep(0.2)
         status = {}
         for service in sorted(alive):
             t = topics.status_topic(service)

@@ -368,7 +368,9 @@ class Node:
 
     def __init__(self, service: str, *, robot: str = topics.DEFAULT_ROBOT, profile: Union[str, Path, None] = None,
                  listen=None, connect=None, overrides: Optional[dict] = None, shared_memory: Optional[bool] = None,
-                 handle_signals: bool = True):
+                 handle_signals: bool = True, announce: bool = True):
+        """announce=False: the liveliness token waits for announce(), so a service can say "alive" only once its
+        subscribers are declared (a source that streams as soon as it sees the token then loses nothing)."""
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.service = service
         self.robot = robot
@@ -378,10 +380,18 @@ class Node:
         alive_key = topics.alive_key(service, robot)  # validates both names before anything opens
         self.session = open_session(profile, listen=listen, connect=connect, overrides=overrides,
                                     shared_memory=shared_memory)
-        self._token = self.session.liveliness().declare_token(alive_key)
+        self._alive_key = alive_key
+        self._token = None
+        if announce:
+            self.announce()
         if handle_signals and threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGTERM, signal.SIGINT):
                 self._previous_handlers[signum] = signal.signal(signum, self._on_signal)
+
+    def announce(self) -> None:
+        """Declare this service's liveliness token (once)."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(self._alive_key)
 
     def _on_signal(self, signum, _frame) -> None:
         if self.stop_event.is_set():  # second signal: the loop did not stop in time
@@ -448,7 +458,8 @@ class Node:
                 log.debug("closing %r: %s", entity, err)
         self._entities.clear()
         if not self.session.is_closed():
-            self._token.undeclare()
+            if self._token is not None:
+                self._token.undeclare()
             self.session.close()
         for signum, handler in self._previous_handlers.items():
             signal.signal(signum, handler)
