@@ -8,14 +8,7 @@ The test process plays the fusion head: it publishes one detections frame at a t
 from __future__ import annotations
 
 import os
-import queue
-import signal
-import socket
-import subprocess
-import sys
-import threading
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
@@ -24,50 +17,11 @@ import pytest
 from mmbev.sensors import Box3D
 from mmbev.transport import topics
 from mmbev.transport.messages import Detections
+from mmbev.mesh import free_port
 from mmbev.transport.runtime import Node
+from service_procs import Proc
 
-REPO = Path(__file__).resolve().parents[2]
 TOKEN = "service-test-token-0123456789"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Proc:
-    def __init__(self, args, env):
-        self.popen = subprocess.Popen([sys.executable, *args], cwd=REPO, env=env, stdout=subprocess.PIPE,
-                                      stderr=subprocess.STDOUT, text=True)
-        self.lines: queue.Queue = queue.Queue()
-        self.seen: list = []
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self):
-        for line in self.popen.stdout:
-            self.lines.put(line.rstrip("\n"))
-
-    def wait_line(self, text: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            try:
-                line = self.lines.get(timeout=max(0.01, deadline - time.monotonic()))
-            except queue.Empty:
-                break
-            self.seen.append(line)
-            if text in line:
-                return line
-        raise AssertionError(f"no line with {text!r} within {timeout} s; output: {self.seen[-20:]}")
-
-    def stop(self, timeout: float = 10.0) -> int:
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
-        try:
-            return self.popen.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.popen.kill()
-            return self.popen.wait(timeout=5)
 
 
 @pytest.fixture
@@ -91,7 +45,7 @@ def mesh(tmp_path, monkeypatch):
     start("-m", "mmbev.transport.router", "--listen", endpoint, wait_for="mmbev router listening")
     yield start, f"http://127.0.0.1:{http_port}"
     for p in reversed(procs):
-        p.stop()
+        p.stop(strict=False)
 
 
 def _frame(frame: int) -> Detections:

@@ -6,24 +6,18 @@ are peers connecting to it (MMBEV_ZENOH_CONNECT), so parallel runs never share p
 from __future__ import annotations
 
 import os
-import queue
-import signal
-import socket
-import subprocess
-import sys
 import textwrap
-import threading
 import time
-from pathlib import Path
 
 import pytest
 
 from mmbev.sensors import Box3D
 from mmbev.transport import topics
+from mmbev.mesh import free_port
 from mmbev.transport.messages import Detections
 from mmbev.transport.runtime import Node
+from service_procs import Proc
 
-REPO = Path(__file__).resolve().parents[2]
 
 WORKER = textwrap.dedent('''
     import sys, time, numpy as np
@@ -58,56 +52,6 @@ WORKER = textwrap.dedent('''
                 node.wait(0.1)
     print("closed", flush=True)
 ''')
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Proc:
-    """A subprocess whose stdout lines are collected by a thread, so waits can time out."""
-
-    def __init__(self, args, env):
-        self.popen = subprocess.Popen([sys.executable, *args], cwd=REPO, env=env, stdout=subprocess.PIPE,
-                                      stderr=subprocess.STDOUT, text=True)
-        self.lines: queue.Queue = queue.Queue()
-        self.seen: list = []
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self):
-        for line in self.popen.stdout:
-            self.lines.put(line.rstrip("\n"))
-
-    def wait_line(self, prefix: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            try:
-                line = self.lines.get(timeout=max(0.01, deadline - time.monotonic()))
-            except queue.Empty:
-                break
-            self.seen.append(line)
-            if line.startswith(prefix):
-                return line
-        raise AssertionError(f"no line starting {prefix!r} within {timeout} s; output so far: {self.seen[-20:]}")
-
-    def drain(self) -> list:
-        while True:
-            try:
-                self.seen.append(self.lines.get_nowait())
-            except queue.Empty:
-                return self.seen
-
-    def stop(self, timeout: float = 5.0) -> int:
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
-        try:
-            return self.popen.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.popen.kill()
-            self.popen.wait(timeout=5)
-            raise AssertionError(f"process {self.popen.args} ignored SIGTERM for {timeout} s")
 
 
 @pytest.fixture

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from mmbev.classes import CLASSES
+from mmbev.config import DetectorConfig
 from mmbev.detector import Detector
 from mmbev.geometry import yaw_to_quat
 from mmbev.model.targets import decode
@@ -79,8 +80,7 @@ def test_fusion_head_refuses_foreign_camera_features_and_counts_them(fusion):
     lf = Message("lidar_features", 1, "ego", {"bev": lidar}, {"frame": 7})
     bad = Message("camera_features", 1, "ego", {"bev": np.zeros((3, 8, 8), np.float16)}, {"frame": 7})
     counter = FrameCounter("test")
-    dc = type("DC", (), {"score_threshold": 0.2, "top_k": 20})()
-    boxes, fused, fraction = learned_boxes(fusion, lf, bad, dc, counter)
+    boxes, fused, fraction = learned_boxes(fusion, lf, bad, DetectorConfig(), counter)
     assert not fused and fraction == 1.0 and counter.counts["bad_camera_features"] == 1
 
 
