@@ -22,14 +22,22 @@ def run(args) -> int:
     from .transport import messages
     with open_session(cfg.transport.zenoh_profile, connect=[connect]) as session:
         import time
-        alive, deadline = set(), time.monotonic() + 3.0
-        while True:  # a session that has just opened may not see the tokens at once: ask again briefly
+        from .transport.runtime import AliveWatcher
+        # Tokens both ways: a liveliness subscriber with history (what ingest waits on) and a liveliness get. A
+        # session that has just opened may not see every token at once, so collect until the set stops growing.
+        watcher = AliveWatcher(session, args.robot)
+        alive, deadline, last_change = set(), time.monotonic() + 3.0, time.monotonic()
+        while time.monotonic() < deadline:
+            before = len(alive)
             for reply in session.liveliness().get(topics.alive_key("*", args.robot), timeout=args.timeout):
                 if reply.ok is not None:
                     alive.add(topics.service_of_alive_key(str(reply.ok.key_expr), args.robot))
-            if alive or time.monotonic() >= deadline:
+            alive |= set(watcher.alive)
+            if len(alive) != before:
+                last_change = time.monotonic()
+            elif alive and time.monotonic() - last_change >= 0.5:
                 break
-            time.sleep(0.2)
+            time.sleep(0.1)
         status = {}
         for service in sorted(alive):
             t = topics.status_topic(service)
