@@ -436,12 +436,16 @@ class Node:
         return best
 
     def alive_services(self, timeout: float = 1.0) -> set:
-        """Services whose liveliness token answers a query now (one-shot; use watch_alive() to follow)."""
-        alive = set()
-        for reply in self.session.liveliness().get(topics.alive_key("*", self.robot), timeout=timeout):
-            if reply.ok is not None:
-                alive.add(topics.service_of_alive_key(str(reply.ok.key_expr), self.robot))
-        return alive
+        """Services whose liveliness token answers a query now (use watch_alive() to follow). Under load a get can
+        come back empty although tokens exist, so an empty answer is asked again (for up to 2 s)."""
+        alive, deadline = set(), time.monotonic() + 2.0
+        while True:
+            for reply in self.session.liveliness().get(topics.alive_key("*", self.robot), timeout=timeout):
+                if reply.ok is not None:
+                    alive.add(topics.service_of_alive_key(str(reply.ok.key_expr), self.robot))
+            if alive or time.monotonic() >= deadline:
+                return alive
+            time.sleep(0.1)
 
     def watch_alive(self) -> AliveWatcher:
         return self._keep(AliveWatcher(self.session, self.robot))
