@@ -14,6 +14,7 @@ criticality:
 eval:
   match_distance_m: 2.0
   max_range_m: 50.0
+  carry_max_age_s: 0.5
 sim:
   lidar_hz: 20.0
   camera_hz: 12.0
@@ -51,6 +52,8 @@ roi:
   max_optional_rois: 32
   max_lidar_area_m2: 2000.0
   camera_area_fraction: 0.5
+  cone_rois: true
+  cone_margin_m: 2.0
 planner:
   budget_ms: 600.0
   sweeps_max: 10

@@ -20,7 +20,6 @@ from mmbev import servicekit
 from mmbev.coordination import camera_crops, is_roi_frame
 from mmbev.camera_bev import BevGrid, IpmEncoder
 from mmbev.transport import messages, topics
-from mmbev.transport.runtime import Node
 
 log = logging.getLogger("mmbev.camera_encoder")
 _READ = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
@@ -51,17 +50,11 @@ def bundle_images(msg, reduce: int, counter) -> dict:
 
 def main(args) -> int:
     from services.lidar_encoder.main import bundle_decoder
-    cfg = servicekit.service_config(args)
-    pc = cfg.pipeline
-    counter = servicekit.FrameCounter("camera_encoder")
-    # The model loads before the liveliness token is declared: "alive" means ready to work.
-    detector = servicekit.load_detector(cfg, "camera_encoder")
-    with Node("camera_encoder", robot=cfg.robot, announce=False) as node:
-        live = servicekit.LiveConfig.attach(node, cfg)  # no live values here yet; reports the config version
-        status = servicekit.StatusReporter(node, "camera_encoder", live=live)
-        rig = servicekit.wait_for_rig(node)
+    with servicekit.pipeline_stage("camera_encoder", args, model=True) as st:
+        cfg, counter, detector, node, live, status, rig = st
         if rig is None:
             return 0
+        pc = cfg.pipeline
         if detector is not None and not detector.uses_camera:
             log.info("camera_encoder: the LiDAR-only model has no camera branch; idle")
             node.announce()

@@ -19,13 +19,12 @@ from dataclasses import replace
 import numpy as np
 
 from mmbev import servicekit
-from mmbev.coordination import plan_windows, mandatory_mask, plan_record
+from mmbev.coordination import mandatory_mask, plan_record
 from mmbev.camera_bev import BevGrid, IpmEncoder
 from mmbev.geometry import make_transform, quat_to_yaw, wrap_angle
 from mmbev.tracking import Tracker
 from mmbev.transport import messages, topics
 from mmbev.transport.messages import Detections
-from mmbev.transport.runtime import Node
 
 log = logging.getLogger("mmbev.fusion_head")
 CAMERA_WEIGHT = 0.3  # share of the score that camera evidence (BEV gradient energy in the footprint) may move
@@ -66,15 +65,12 @@ def learned_camera(detector, lf, cf, counter):
     return camera
 
 
-def learned_boxes(detector, lf, cf, dc, counter, windows=None) -> tuple[list, bool, float]:
-    """The learned decode of one frame: (ego-frame boxes, whether camera features were fused, fraction of the BEV
-    grid decoded). windows: BEV cell windows for a sparse decode (ROI frames), None for the dense one."""
+def learned_decoder(detector, lf, cf, counter):
+    """A staged sparse decoder over one frame's features (detector.SparseDecoder) and whether camera features were
+    fused (False: LiDAR-only)."""
+    from mmbev.detector import SparseDecoder
     camera = learned_camera(detector, lf, cf, counter)
-    if windows:
-        boxes, fraction = detector.decode_windows(lf.arrays["bev"], camera, windows, dc.score_threshold, dc.top_k)
-    else:
-        boxes, fraction = detector.decode(lf.arrays["bev"], camera, dc.score_threshold, dc.top_k), 1.0
-    return boxes, camera is not None, fraction
+    return SparseDecoder(detector, lf.arrays["bev"], camera), camera is not None
 
 
 def publish_mandatory(pub, boxes, lf, plan, cfg, counter, t0, lidar_only) -> float:
@@ -96,18 +92,12 @@ def publish_mandatory(pub, boxes, lf, plan, cfg, counter, t0, lidar_only) -> flo
 
 
 def main(args) -> int:
-    cfg = servicekit.service_config(args)
-    pc = cfg.pipeline
-    counter = servicekit.FrameCounter("fusion_head")
-    # The model loads before the liveliness token is declared: "alive" means ready to work.
-    detector = servicekit.load_detector(cfg, "fusion_head")
-    with Node("fusion_head", robot=cfg.robot, announce=False) as node:
-        live = servicekit.LiveConfig.attach(node, cfg)
-        status = servicekit.StatusReporter(node, "fusion_head", live=live)
-        rig = servicekit.wait_for_rig(node)
+    with servicekit.pipeline_stage("fusion_head", args, model=True) as st:
+        cfg, counter, detector, node, live, status, rig = st
         if rig is None:
             return 0
-        support_grid = IpmEncoder(rig, BevGrid(pc.bev_cell_m, pc.bev_range_m))
+        pc = cfg.pipeline
+        support_grid = None  # the classical path's IPM support grid, built the first time that path runs
         lidar_model = detector is not None and not detector.uses_camera  # no camera features to wait for
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
         lidar_sub = node.subscriber(topics.topic("feature/lidar"), **queue)
@@ -168,21 +158,25 @@ def main(args) -> int:
             mandatory_sent = False
             decode_fraction = 1.0
             if learned:
-                grid = detector.cfg.grid
-                mwin = plan_windows(plan, grid, mandatory_only=True) if pc.mandatory_first else None
-                if mwin:
-                    # Mandatory first: decode only the mandatory ROIs' windows and publish that set before the rest
-                    mboxes, fused, _ = learned_boxes(detector, lf, cf, cfg.detector, counter, windows=mwin)
-                    mandatory_latency_s = publish_mandatory(mandatory_out, mboxes, lf, plan, cfg, counter, t0,
-                                                            lidar_only=not fused)
-                    mandatory_sent = True
-                wins = plan_windows(plan, grid) if pc.roi and pc.sparse_decode else None
-                boxes, fused, decode_fraction = learned_boxes(detector, lf, cf, cfg.detector, counter, windows=wins)
+                from mmbev.detector import decode_plan
+                dec, fused = learned_decoder(detector, lf, cf, counter)
                 lidar_only = not fused
+                mandatory: dict = {}
+
+                def send_mandatory(mboxes):  # mandatory first: out before the optional windows decode
+                    mandatory["latency_s"] = publish_mandatory(mandatory_out, mboxes, lf, plan, cfg, counter, t0,
+                                                               lidar_only=lidar_only)
+
+                boxes = decode_plan(dec, plan, pc, cfg.detector.score_threshold, cfg.detector.top_k, send_mandatory)
+                decode_fraction = dec.fraction
+                mandatory_sent = "latency_s" in mandatory
+                mandatory_latency_s = mandatory.get("latency_s")
             else:
                 lidar_only = cf is None
                 scores = np.array([b.score for b in boxes], dtype=np.float32)
                 if cf is not None and boxes:
+                    if support_grid is None:
+                        support_grid = IpmEncoder(rig, BevGrid(pc.bev_cell_m, pc.bev_range_m))
                     feat = cf.arrays["bev"].astype(np.float32)
                     support = support_grid.footprint_support(feat, np.array([b.center[:2] for b in boxes]))
                     scores = fuse_scores(scores, support)

@@ -17,7 +17,6 @@ from mmbev import servicekit
 from mmbev.coordination import lidar_keep_mask
 from mmbev.proposer import ProposerParams, propose
 from mmbev.transport import messages, topics
-from mmbev.transport.runtime import Node
 
 log = logging.getLogger("mmbev.lidar_encoder")
 NEWEST_SWEEP_DT_S = -0.025  # points of the current sweep have dt = 0; older sweeps are 50 ms apart
@@ -51,17 +50,11 @@ def occupancy(points_ego: np.ndarray, range_m: float, cell_m: float) -> np.ndarr
 
 
 def main(args) -> int:
-    cfg = servicekit.service_config(args)
-    pc = cfg.pipeline
-    counter = servicekit.FrameCounter("lidar_encoder")
-    # The model loads before the liveliness token is declared: "alive" means ready to work.
-    detector = servicekit.load_detector(cfg, "lidar_encoder")
-    with Node("lidar_encoder", robot=cfg.robot, announce=False) as node:
-        live = servicekit.LiveConfig.attach(node, cfg)  # no live values here yet; reports the config version
-        status = servicekit.StatusReporter(node, "lidar_encoder", live=live)
-        rig = servicekit.wait_for_rig(node)
+    with servicekit.pipeline_stage("lidar_encoder", args, model=True) as st:
+        cfg, counter, detector, node, live, status, rig = st
         if rig is None:
             return 0
+        pc = cfg.pipeline
         to_ego = rig["LIDAR_TOP"].sensor_to_ego
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
         bundles = node.subscriber(topics.topic("bundle"), decoder=bundle_decoder, **queue)

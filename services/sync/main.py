@@ -22,7 +22,6 @@ from mmbev.coordination import parse_plan, plan_for_bundle, pose_matrix
 from mmbev.sensors import CameraFrame
 from mmbev.sync import CameraBuffer, SweepBuffer, assemble_bundle
 from mmbev.transport import messages, topics
-from mmbev.transport.runtime import Node
 
 log = logging.getLogger("mmbev.sync")
 
@@ -114,16 +113,12 @@ class Pacer:
 
 
 def main(args) -> int:
-    cfg = servicekit.service_config(args)
-    pc = cfg.pipeline
-    sync_mode = pc.mode == "sync"
-    counter = servicekit.FrameCounter("sync")
-    with Node("sync", robot=cfg.robot, announce=False) as node:
-        live = servicekit.LiveConfig.attach(node, cfg)
-        status = servicekit.StatusReporter(node, "sync", live=live)
-        rig = servicekit.wait_for_rig(node)
+    with servicekit.pipeline_stage("sync", args) as st:
+        cfg, counter, _, node, live, status, rig = st
         if rig is None:
             return 0
+        pc = cfg.pipeline
+        sync_mode = pc.mode == "sync"
         lidar_cal = rig["LIDAR_TOP"]
         queue = {"queue": "fifo", "depth": pc.sync_backlog} if sync_mode else {}
         lidar_sub = node.subscriber(topics.lidar_topic(), **queue)

@@ -29,13 +29,38 @@ PROFILES = ("dense", "scheduler-only", "roi", "roi-lowres", "roi-adapt-lowres", 
 ROI_FUSION = ("roi", "roi-lowres", "roi-adapt-lowres", "mmbev", "mmbev-lowres")
 MESH_PROFILES = ("dense", "scheduler-only", "mmbev")
 BUCKETS = ("all", "geometry_critical", "safety_critical", "optional")
+# The four scenes from their start, plus two windows of the crossing scene where pedestrians step out and a car
+# cuts in: the only place safety-critical objects are frequent enough to compare configurations on them.
+DEFAULT_SCENES = "urban:3,intersection:5,highway:7,parking:9,crossing:1@20,crossing:2@130"
+FIRST_SWEEP = 9  # the first sweep with 10 sweeps of history
+
+
+def parse_scenes(text: str) -> list:
+    """'urban:3,crossing:2@130' -> [("urban", 3, 9), ("crossing", 2, 130)]."""
+    out = []
+    for item in (s.strip() for s in text.split(",")):
+        if not item:
+            continue
+        head, _, first = item.partition("@")
+        scenario, _, seed = head.partition(":")
+        try:
+            seed_i, first_i = int(seed), int(first) if first else FIRST_SWEEP
+        except ValueError:
+            raise ValueError(f"scene {item!r}: expected scenario:seed[@first_sweep] with integers") from None
+        if not scenario or first_i < FIRST_SWEEP:
+            raise ValueError(f"scene {item!r}: needs a scenario name and first_sweep >= {FIRST_SWEEP}")
+        out.append((scenario, seed_i, first_i))
+    if not out:
+        raise ValueError("no scenes given")
+    return out
 
 
 def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output folder (report.md, bench.json, *.png)")
     p.add_argument("--quick", action="store_true", help="one scene, a few frames, no mesh run (tests)")
-    p.add_argument("--scenes", default="urban:3,intersection:5,highway:7,parking:9",
-                   help="scenario:seed list (evaluation seeds 0..99)")
+    p.add_argument("--scenes", default=DEFAULT_SCENES,
+                   help="scenario:seed[@first_sweep] list (evaluation seeds 0..99); first_sweep (default 9, the "
+                        "first with 10 sweeps of history) picks the window, e.g. where a scene's conflicts happen")
     p.add_argument("--frames", type=int, default=16, help="frames per scene (offline part)")
     p.add_argument("--step", type=int, default=2, help="LiDAR sweeps between processed frames (2: 10 Hz)")
     p.add_argument("--mesh", choices=("on", "off"), default=None, help="run the e2e mesh table (default: on, off "
@@ -46,14 +71,14 @@ def add_arguments(p) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ offline
-def render_frames(scenario: str, seed: int, n_frames: int, step: int, mcfg):
+def render_frames(scenario: str, seed: int, n_frames: int, step: int, mcfg, first: int = FIRST_SWEEP):
     from .model.data import EVAL_SEEDS, SampleSpec, build_sample, lidar_stamps, make_world
     if int(seed) not in EVAL_SEEDS:
         raise ValueError(f"seed {seed} is not an evaluation seed (0..99): the bench never runs on training scenes")
     world = make_world(scenario, seed, mcfg)
     stamps = lidar_stamps(world)
     frames = []
-    for i in range(9, min(len(stamps), 9 + n_frames * step), step):
+    for i in range(first, min(len(stamps), first + n_frames * step), step):
         s = build_sample(world, SampleSpec(scenario, int(seed), i, 10), mcfg)
         frames.append({"scenario": scenario, "seed": int(seed), "stamp_ns": int(stamps[i]), "sample": s,
                        "ego_state": world.ego_state(int(stamps[i]))})
@@ -63,8 +88,9 @@ def render_frames(scenario: str, seed: int, n_frames: int, step: int, mcfg):
 def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
     """One configuration over one scene's frames: per-frame records (timings, plan, matches per bucket)."""
     from .config import load_config
-    from .coordination import (CoordinatorCore, camera_crops, lidar_keep_mask, plan_windows, pose_matrix,
-                               select_sweeps)
+    from .detector import SparseDecoder, decode_plan
+    from .coordination import (CoordinatorCore, camera_crops, fast_points_in_rois, is_roi_frame, lidar_keep_mask,
+                               pose_matrix, select_sweeps)
     from .evaluation import match_greedy
     from .model.evaluate import frame_ground_truth
     from services.fusion_head.main import to_global
@@ -99,17 +125,14 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
                 camera = det.camera_features(images, rig)
                 cam_frac = len(images) / len(rig.cameras)
         t2 = time.perf_counter()
-        thr, top_k = cfg.detector.score_threshold, cfg.detector.top_k
-        mwin = plan_windows(plan, det.cfg.grid, mandatory_only=True) if cfg.pipeline.mandatory_first else None
-        if mwin:  # mandatory first: the mandatory ROIs' windows decode before the rest (as fusion_head does)
-            det.decode_windows(lidar, camera, mwin, thr, top_k)
-        t_mand = time.perf_counter()
-        wins = plan_windows(plan, det.cfg.grid) if cfg.pipeline.roi and cfg.pipeline.sparse_decode else None
-        if wins:
-            boxes, decode_fraction = det.decode_windows(lidar, camera, wins, thr, top_k)
-        else:
-            boxes, decode_fraction = det.decode(lidar, camera, thr, top_k), 1.0
+        # the decode as fusion_head runs it: mandatory windows first, then the rest into the same map
+        dec = SparseDecoder(det, lidar, camera)
+        mand_at = []
+        boxes = decode_plan(dec, plan, cfg.pipeline, cfg.detector.score_threshold, cfg.detector.top_k,
+                            lambda _: mand_at.append(time.perf_counter()))
+        decode_fraction = dec.fraction
         t3 = time.perf_counter()
+        t_mand, mwin = (mand_at[0], True) if mand_at else (t3, False)
         tracked = tracker.update(to_global(boxes, ego.pose.translation, ego.pose.rotation), fr["stamp_ns"])
         stage_s = {"lidar_encoder": t1 - t0, "fusion": t3 - t2}
         if camera is not None:
@@ -121,11 +144,18 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
         pred_xy = np.array([b.center[:2] for b in boxes], dtype=float).reshape(-1, 2)
         matched = match_greedy(gt["boxes"][:, :2], gt["names"], pred_xy, [b.class_name for b in boxes],
                                np.array([b.score for b in boxes], dtype=float), cfg.eval.match_distance_m)
+        # class-agnostic too: for the mandatory set, an obstacle found under the wrong class is still found
+        matched_any = match_greedy(gt["boxes"][:, :2], ["object"] * len(gt["names"]), pred_xy,
+                                   ["object"] * len(boxes), np.array([b.score for b in boxes], dtype=float),
+                                   cfg.eval.match_distance_m)
         crit = gt["criticality"]
+        # the selector's own guarantee, apart from the detector: is the object inside the frame's LiDAR ROIs?
+        in_rois = (fast_points_in_rois(gt["boxes"][:, :2], np.asarray(plan.get("lidar_rois") or [], float)
+                                       .reshape(-1, 5)) if is_roi_frame(plan) else np.ones(len(matched), bool))
         masks = {"all": np.ones(len(matched), bool), "geometry_critical": crit.geometry_critical,
                  "safety_critical": crit.safety_critical, "optional": ~crit.mandatory}
         out.append({
-            "profile": profile, "scene": f"{fr['scenario']}:{fr['seed']}", "frame": k,
+            "profile": profile, "scene": fr["scene"], "frame": k,
             "kind": "keyframe" if step.plan.keyframe else ("full" if step.plan.full_frame else "roi"),
             "sweeps": step.plan.sweeps, "resolution": step.plan.resolution_scale, "lidar_only": camera is None,
             "lidar_ms": (t1 - t0) * 1e3, "camera_ms": (t2 - t1) * 1e3, "decode_ms": (t3 - t2) * 1e3,
@@ -137,6 +167,8 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
             "points_kept": int(keep.sum()), "points": int(len(pts)), "camera_pixels_fraction": cam_frac,
             "lidar_rois": len(step.plan.lidar_rois), "mandatory_rois": int(sum(step.plan.lidar_roi_mandatory)),
             "matched": {b: [int(matched[masks[b]].sum()), int(masks[b].sum())] for b in BUCKETS},
+            "matched_any_class": {b: int(matched_any[masks[b]].sum()) for b in BUCKETS},
+            "in_rois": {b: int(in_rois[masks[b]].sum()) for b in BUCKETS},
         })
     return out
 
@@ -149,7 +181,11 @@ def aggregate(records: list) -> dict:
         for b in BUCKETS:
             m = sum(r["matched"][b][0] for r in rs)
             n = sum(r["matched"][b][1] for r in rs)
-            rec[b] = {"recall": m / n if n else None, "matched": m, "objects": n}
+            m_any = sum(r["matched_any_class"][b] for r in rs)
+            in_rois = sum(r["in_rois"][b] for r in rs)
+            rec[b] = {"recall": m / n if n else None, "matched": m, "objects": n,
+                      "recall_any_class": m_any / n if n else None, "matched_any_class": m_any,
+                      "roi_coverage": in_rois / n if n else None, "in_rois": in_rois}
         kinds = {}
         for kind in ("keyframe", "full", "roi"):
             ks = [r for r in rs if r["kind"] == kind]
@@ -204,6 +240,18 @@ def headlines(agg: dict, mesh: dict) -> dict:
         base = dense["recall"]["safety_critical"]["recall"]
         drops = [(base - agg[p]["recall"]["safety_critical"]["recall"]) * 100 for p in ROI_FUSION if p in agg]
         h["safety_drop_pp"] = max(drops) if drops else None
+    # the same two with class-agnostic matching, and the selector's coverage of the mandatory objects
+    geo_any = [agg[p]["recall"]["geometry_critical"]["recall_any_class"] for p in ROI_FUSION + ("lidar-mmbev",)
+               if p in agg and agg[p]["recall"]["geometry_critical"]["recall_any_class"] is not None]
+    h["geom_recall_min_any_class"] = min(geo_any) if geo_any else None
+    if dense and dense["recall"]["safety_critical"]["recall_any_class"] is not None:
+        base = dense["recall"]["safety_critical"]["recall_any_class"]
+        drops = [(base - agg[p]["recall"]["safety_critical"]["recall_any_class"]) * 100 for p in ROI_FUSION
+                 if p in agg]
+        h["safety_drop_pp_any_class"] = max(drops) if drops else None
+    cov = [agg[p]["recall"][b]["roi_coverage"] for p in ROI_FUSION + ("lidar-mmbev",) if p in agg
+           for b in ("geometry_critical", "safety_critical") if agg[p]["recall"][b]["roi_coverage"] is not None]
+    h["mandatory_roi_coverage_min"] = min(cov) if cov else None
     if mesh.get("dense") and mesh.get("mmbev") and mesh["mmbev"]["e2e_mean_s"]:
         d, m = mesh["dense"], mesh["mmbev"]
         h["e2e_mean_speedup"] = d["e2e_mean_s"] / m["e2e_mean_s"]
@@ -212,7 +260,8 @@ def headlines(agg: dict, mesh: dict) -> dict:
         if m["mandatory_mean_s"]:
             h["mandatory_latency_fraction"] = m["mandatory_mean_s"] / m["e2e_mean_s"]
     for k in ("roi_frame_speedup", "e2e_mean_speedup", "e2e_p95_speedup", "frames_ratio", "geom_recall_min",
-              "safety_drop_pp", "mandatory_latency_fraction"):
+              "safety_drop_pp", "mandatory_latency_fraction", "geom_recall_min_any_class", "safety_drop_pp_any_class",
+              "mandatory_roi_coverage_min"):
         h.setdefault(k, None)
     return h
 
@@ -235,6 +284,17 @@ def markdown(h: dict, agg: dict, mesh: dict, args_desc: str) -> str:
                                                                           + f" ({r[b]['matched']}/{r[b]['objects']})"
                                                                           for b in BUCKETS)
                      + f" | {a['lidar_only_frames']} | {a['sweeps_mean']:.1f} |")
+    lines += ["", "Mandatory objects three ways: matched with the right class (the table above), matched as any "
+              "object (an obstacle found under the wrong class is still found), and inside the frame's LiDAR ROIs "
+              "(the selector's own guarantee, apart from the detector; full-frame passes cover everything).", "",
+              "| config | geometry: class / any / in ROIs | safety: class / any / in ROIs |", "|---|---|---|"]
+    for p, a in agg.items():
+        cells = []
+        for b in ("geometry_critical", "safety_critical"):
+            r = a["recall"][b]
+            cells.append(" / ".join(_f(v if v is None else 100 * v) for v in
+                                    (r["recall"], r["recall_any_class"], r["roi_coverage"])) + f" (n={r['objects']})")
+        lines.append(f"| {p} | " + " | ".join(cells) + " |")
     lines += ["", "## 2. Latency split: keyframe vs ROI frame, per stage (ms, mean)", "",
               "| config | kind | frames | total | LiDAR | camera | decode |", "|" + "---|" * 7]
     for p, a in agg.items():
@@ -269,8 +329,7 @@ def figures(out: Path, agg: dict, mesh: dict) -> None:
     fig.tight_layout(), fig.savefig(out / "accuracy_vs_latency.png", dpi=110), plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(9, 4.5))
-    xs, labels, bottoms = [], [], []
-    i = 0
+    labels, i = [], 0
     for p in names:
         for kind, kd in agg[p]["by_kind"].items():
             b = 0.0
@@ -283,32 +342,34 @@ def figures(out: Path, agg: dict, mesh: dict) -> None:
     ax.set_xticks(range(len(labels)), labels, rotation=70, fontsize=6), ax.set_ylabel("ms"), ax.legend()
     fig.tight_layout(), fig.savefig(out / "latency_split.png", dpi=110), plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    if mesh:
-        mp = list(mesh)
-        x = np.arange(len(mp))
-        ax.bar(x - 0.2, [(mesh[p]["e2e_mean_s"] or 0) * 1e3 for p in mp], 0.4, label="e2e mean")
-        ax.bar(x + 0.2, [(mesh[p]["e2e_p95_s"] or 0) * 1e3 for p in mp], 0.4, label="e2e p95")
-        for xi, p in zip(x, mp):
-            ax.annotate(f"{mesh[p]['frames']} frames", (xi, 0), fontsize=7, ha="center")
-        ax.set_xticks(x, mp), ax.set_ylabel("ms"), ax.legend()
-    fig.tight_layout(), fig.savefig(out / "e2e_table.png", dpi=110), plt.close(fig)
+    _mesh_bars(plt, out / "e2e_table.png", mesh, ("e2e_mean_s", "e2e mean"), ("e2e_p95_s", "e2e p95"), "ms",
+               frames=True)
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.plot(lat, [100 * (agg[p]["recall"]["all"]["recall"] or 0) for p in names], "o")
+    for b, mk in (("all", "o"), ("optional", "v")):
+        ax.plot(lat, [100 * (agg[p]["recall"][b]["recall"] or 0) for p in names], mk, label=b)
     for p, x in zip(names, lat):
         ax.annotate(p, (x, 100 * (agg[p]["recall"]["all"]["recall"] or 0)), fontsize=7)
-    ax.set_xlabel("mean per-frame latency (ms)"), ax.set_ylabel("all-object recall (%)")
+    ax.set_xlabel("mean per-frame latency (ms)"), ax.set_ylabel("recall (%)"), ax.legend()
     fig.tight_layout(), fig.savefig(out / "tradeoff.png", dpi=110), plt.close(fig)
 
+    _mesh_bars(plt, out / "mandatory.png", mesh, ("mandatory_mean_s", "mandatory set"),
+               ("e2e_mean_s", "full frame"), "ms from exposure (mean)")
+
+
+def _mesh_bars(plt, path: Path, mesh: dict, left: tuple, right: tuple, ylabel: str, frames: bool = False) -> None:
+    """Two bars per mesh configuration (mesh-table keys in seconds, drawn in ms)."""
     fig, ax = plt.subplots(figsize=(7, 4))
     if mesh:
         mp = list(mesh)
         x = np.arange(len(mp))
-        ax.bar(x - 0.2, [(mesh[p]["mandatory_mean_s"] or 0) * 1e3 for p in mp], 0.4, label="mandatory set")
-        ax.bar(x + 0.2, [(mesh[p]["e2e_mean_s"] or 0) * 1e3 for p in mp], 0.4, label="full frame")
-        ax.set_xticks(x, mp), ax.set_ylabel("ms from exposure (mean)"), ax.legend()
-    fig.tight_layout(), fig.savefig(out / "mandatory.png", dpi=110), plt.close(fig)
+        for dx, (key, label) in ((-0.2, left), (0.2, right)):
+            ax.bar(x + dx, [(mesh[p][key] or 0) * 1e3 for p in mp], 0.4, label=label)
+        if frames:
+            for xi, p in zip(x, mp):
+                ax.annotate(f"{mesh[p]['frames']} frames", (xi, 0), fontsize=7, ha="center")
+        ax.set_xticks(x, mp), ax.set_ylabel(ylabel), ax.legend()
+    fig.tight_layout(), fig.savefig(path, dpi=110), plt.close(fig)
 
 
 def run(args) -> int:
@@ -318,26 +379,28 @@ def run(args) -> int:
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    scenes = [s.split(":") for s in args.scenes.split(",") if s]
+    scenes = parse_scenes(args.scenes)
     n_frames = args.frames
     if args.quick:
         scenes, n_frames = scenes[:1], min(n_frames, 6)
     profiles = [p for p in args.profiles.split(",") if p]
     detectors = {"fusion": Detector("fusion", threads=1), "lidar": Detector("lidar", threads=1)}
     records = []
-    for scenario, seed in scenes:
-        rig, frames = render_frames(scenario, int(seed), n_frames, args.step, ModelConfig())
+    for scenario, seed, first in scenes:
+        rig, frames = render_frames(scenario, seed, n_frames, args.step, ModelConfig(), first)
+        for fr in frames:
+            fr["scene"] = f"{scenario}:{seed}@{first}"
         for d in detectors.values():
             d.warm_up(rig)
         for p in profiles:
             t = time.time()
             records += run_config(p, rig, frames, detectors)
-            log.info("%s:%s %s: %d frames in %.1f s", scenario, seed, p, len(frames), time.time() - t)
+            log.info("%s:%s@%s %s: %d frames in %.1f s", scenario, seed, first, p, len(frames), time.time() - t)
     agg = aggregate(records)
     mesh_on = args.mesh == "on" or (args.mesh is None and not args.quick)
     mesh = run_mesh(out, args.mesh_scene, args.mesh_duration) if mesh_on else {}
     h = headlines(agg, mesh)
-    desc = (f"Scenes {args.scenes if not args.quick else '/'.join(scenes[0])} (evaluation seeds), {n_frames} frames "
+    desc = (f"Scenes {args.scenes if not args.quick else '%s:%s@%s' % scenes[0]} (evaluation seeds), {n_frames} frames "
             f"each every {args.step} sweeps; mesh: {args.mesh_scene if mesh_on else 'not run'}. Latency: one torch "
             "thread, lidar + camera + decode in sequence (`crit. path` = max(lidar, camera) + decode, as in the mesh)."
             " Keyframe = a full pass the coordinator scheduled; full = a full pass with ROIs off.")

@@ -56,6 +56,9 @@ class CriticalityConfig(_Section):
 class EvalConfig(_Section):
     match_distance_m: float = Field(2.0, gt=0, le=10, description="Centre distance for a recall match (m)")
     max_range_m: float = Field(50.0, gt=0, le=200, description="Boxes beyond this BEV range are not scored by bucketed recall (m)")
+    carry_max_age_s: float = Field(0.5, ge=0, le=5, description="A keyframe whose own frame was skipped is scored from "
+                                   "the latest processed frame at most this much older, moved by v*dt (s); 0: only "
+                                   "frames processed themselves")
 
 
 class SimConfig(_Section):
@@ -132,6 +135,9 @@ class RoiConfig(_Section):
     max_optional_rois: int = Field(32, ge=0, le=1000, description="Optional objects kept at most (mandatory ones not counted)")
     max_lidar_area_m2: float = Field(2000.0, ge=0, le=1e5, description="Summed LiDAR ROI area optional ROIs may fill (m^2)")
     camera_area_fraction: float = Field(0.5, ge=0, le=1, description="Per camera, the image share optional ROIs may fill")
+    cone_rois: bool = Field(True, description="Cover the braking cone itself with mandatory LiDAR ROIs, so an object "
+                                              "entering it is decoded before any cache or keyframe knows of it")
+    cone_margin_m: float = Field(2.0, ge=0, le=10, description="Padding of the braking-cone ROIs (m)")
 
     def params(self):
         from .roi import RoiParams

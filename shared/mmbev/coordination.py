@@ -331,17 +331,22 @@ def plan_record(plan: Optional[Mapping]) -> dict:
             "roi_cameras": list(plan.get("cameras") or [])}
 
 
-def plan_windows(plan: Optional[Mapping], grid, mandatory_only: bool = False) -> Optional[list]:
-    """BEV cell windows (mmbev.detector.roi_windows) of the plan's LiDAR ROIs (only the mandatory ones with
-    mandatory_only), or None when the frame has nothing to window: no plan, a keyframe / full-frame pass (unless
-    mandatory_only), no such ROIs."""
-    from .detector import HEAD_MARGIN_CELLS
+def plan_windows(plan: Optional[Mapping], grid, context_cells: int, which: str = "all") -> Optional[list]:
+    """BEV cell windows (mmbev.roi.roi_windows) of the plan's LiDAR ROIs, or None when there is nothing to window.
+    which: "all" (ROI frames only: None on a keyframe / full-frame pass), "mandatory" (any frame that has
+    mandatory ROIs: they decode first), "optional" (ROI frames: the ROIs the mandatory stage did not decode).
+    context_cells: the decoder's receptive-field margin (Detector.context_cells); windows closer than twice it
+    merge, since their context would overlap anyway."""
+    if which not in ("all", "mandatory", "optional"):
+        raise ValueError(f"which must be all, mandatory or optional, got {which!r}")
     if not plan:
         return None
     rois = np.asarray(plan.get("lidar_rois") or [], dtype=float).reshape(-1, 5)
-    if mandatory_only:
-        mand = np.asarray(plan.get("lidar_roi_mandatory") or [], dtype=bool)
-        rois = rois[mand] if len(mand) == len(rois) else rois[:0]
-    elif plan.get("full_frame", True) or plan.get("keyframe"):
+    if which != "mandatory" and (plan.get("full_frame", True) or plan.get("keyframe")):
         return None
-    return roi_windows(rois, grid, merge_gap_cells=2 * HEAD_MARGIN_CELLS) if len(rois) else None
+    if which != "all":
+        mand = np.asarray(plan.get("lidar_roi_mandatory") or [], dtype=bool)
+        if len(mand) != len(rois):
+            mand = np.zeros(len(rois), dtype=bool)
+        rois = rois[mand] if which == "mandatory" else rois[~mand]
+    return roi_windows(rois, grid, merge_gap_cells=2 * int(context_cells)) if len(rois) else None

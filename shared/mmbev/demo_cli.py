@@ -93,6 +93,9 @@ def run(args) -> int:
         f"| frames processed | {summary['frames']} of {int(round(args.duration * 20))} sweeps |",
         f"| LiDAR-only frames | {summary['lidar_only_frames']} |",
         f"| keyframes processed | {summary['keyframes_processed']} of {summary['keyframes']} |",
+        f"| keyframes scored from their own frame / carried from an earlier one (v*dt, <= {cfg.eval.carry_max_age_s:g}"
+        f" s) / empty | {summary['keyframe_coverage']['own']} / {summary['keyframe_coverage']['carried']} / "
+        f"{summary['keyframe_coverage']['none']} |",
         f"| end-to-end latency mean / p50 / p95 (ms) | {_ms(summary['e2e_mean_s'])} / {_ms(summary['e2e_p50_s'])} / "
         f"{_ms(summary['e2e_p95_s'])} |",
         f"| mandatory-set latency mean / p95 (ms) | {_ms(summary.get('mandatory_mean_s'))} / "

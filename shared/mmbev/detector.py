@@ -31,6 +31,8 @@ def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1) -> list:
 
 
 class Detector:
+    context_cells = HEAD_MARGIN_CELLS  # the decode context a window needs (coordination.plan_windows)
+
     def __init__(self, kind: str = "fusion", weights: Optional[str] = None, threads: Optional[int] = None):
         from .model.weights import load_weights
         if threads:
@@ -116,45 +118,13 @@ class Detector:
             maps.insert(0, camera)
         return maps
 
-    @torch.no_grad()
     def decode_windows(self, lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray], windows: list,
                        score_threshold: float = 0.2, top_k: int = 100) -> tuple[list, float]:
-        """Sparse decode: the fuser, BEV backbone and heads run only on the cell windows (ix0, ix1, iy0, iy1) of
-        roi_windows, each with HEAD_MARGIN_CELLS of context; everything outside them reads as background. Returns
-        (boxes, fraction of the grid's cells computed). Windows covering most of the grid decode densely."""
-        from .model.targets import decode, to_box3d
-        n = self.cfg.grid.size
-        spans = []
-        for x0, x1, y0, y1 in windows:
-            ex0, ey0 = max(0, x0 - HEAD_MARGIN_CELLS) & ~1, max(0, y0 - HEAD_MARGIN_CELLS) & ~1  # even: stride 2
-            ex1, ey1 = min(n, (x1 + HEAD_MARGIN_CELLS + 1) & ~1), min(n, (y1 + HEAD_MARGIN_CELLS + 1) & ~1)
-            spans.append((x0, x1, y0, y1, ex0, ex1, ey0, ey1))
-        computed = sum((e[5] - e[4]) * (e[7] - e[6]) for e in spans) / float(n * n)
-        if computed > SPARSE_DECODE_MAX_FRACTION:
-            return self.decode(lidar_bev, camera_bev, score_threshold, top_k), 1.0
-        m = self.model
-        maps = self._maps(lidar_bev, camera_bev)
-        out = None
-        for x0, x1, y0, y1, ex0, ex1, ey0, ey1 in spans:
-            part = m.head(m.bev_backbone(m.fuser([t[:, :, ex0:ex1, ey0:ey1] for t in maps])))
-            if out is None:  # background everywhere the windows do not reach
-                out = {k: torch.zeros((1, v.shape[1], n, n)) for k, v in part.items()}
-                out["heatmap"].fill_(-30.0)
-            # paste one ring of context cells beyond the window too, so peak finding (3x3 max) at the window's
-            # edge sees its real neighbours; boxes are then kept only inside the windows themselves
-            px0, px1, py0, py1 = max(ex0, x0 - 1), min(ex1, x1 + 1), max(ey0, y0 - 1), min(ey1, y1 + 1)
-            for k, v in part.items():
-                out[k][:, :, px0:px1, py0:py1] = v[:, :, px0 - ex0:px1 - ex0, py0 - ey0:py1 - ey0]
-        if out is None:
-            return [], 0.0
-        boxes, scores, labels = decode(out, self.cfg.grid, top_k=top_k, score_threshold=score_threshold)[0]
-        if len(boxes):
-            ij = self.cfg.grid.to_cell(boxes[:, :2])
-            keep = np.zeros(len(boxes), dtype=bool)
-            for x0, x1, y0, y1 in windows:
-                keep |= (ij[:, 0] >= x0) & (ij[:, 0] < x1) & (ij[:, 1] >= y0) & (ij[:, 1] < y1)
-            boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
-        return to_box3d(boxes, scores, labels), computed
+        """Sparse decode of the cell windows (ix0, ix1, iy0, iy1) of roi_windows in one go: (boxes, fraction of
+        the grid's cells computed). See SparseDecoder for the staged form (mandatory windows first)."""
+        dec = SparseDecoder(self, lidar_bev, camera_bev)
+        dec.add(windows)
+        return dec.boxes(score_threshold, top_k), dec.fraction
 
     @torch.no_grad()
     def decode(self, lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray] = None, score_threshold: float = 0.2,
@@ -165,3 +135,102 @@ class Detector:
         out = m.head(m.bev_backbone(m.fuser(self._maps(lidar_bev, camera_bev))))
         boxes, scores, labels = decode(out, self.cfg.grid, top_k=top_k, score_threshold=score_threshold)[0]
         return to_box3d(boxes, scores, labels)
+
+
+class SparseDecoder:
+    """One frame's sparse decode, in stages. add(windows) runs the fuser, BEV backbone and heads on those cell
+    windows (ix0, ix1, iy0, iy1) only, each with HEAD_MARGIN_CELLS of context, into one output map shared by every
+    stage (background everywhere no window reached); boxes() decodes what has been added so far, keeping the boxes
+    inside the windows. Mandatory first is add(mandatory windows), boxes(), add(the other windows), boxes(): no
+    cell is computed twice except where windows of the two stages overlap. When the windows added would cover more
+    than SPARSE_DECODE_MAX_FRACTION of the grid, or add_dense() is called, the whole grid is decoded once (cheaper)
+    and every later stage reuses it."""
+
+    def __init__(self, detector: "Detector", lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray]):
+        self.det = detector
+        self.n = detector.cfg.grid.size
+        self.maps = detector._maps(lidar_bev, camera_bev)
+        self.out: Optional[dict] = None
+        self.windows: list = []
+        self.cells = 0
+        self.dense = False
+
+    @property
+    def fraction(self) -> float:
+        """Share of the grid's cells computed so far (1.0 once decoded densely)."""
+        return 1.0 if self.dense else self.cells / float(self.n * self.n)
+
+    def _span(self, w) -> tuple:
+        x0, x1, y0, y1 = w
+        n = self.n
+        ex0, ey0 = max(0, x0 - HEAD_MARGIN_CELLS) & ~1, max(0, y0 - HEAD_MARGIN_CELLS) & ~1  # even: stride 2
+        ex1, ey1 = min(n, (x1 + HEAD_MARGIN_CELLS + 1) & ~1), min(n, (y1 + HEAD_MARGIN_CELLS + 1) & ~1)
+        return ex0, ex1, ey0, ey1
+
+    @torch.no_grad()
+    def add_dense(self) -> None:
+        if not self.dense:
+            m = self.det.model
+            self.out = m.head(m.bev_backbone(m.fuser(self.maps)))
+            self.dense = True
+
+    @torch.no_grad()
+    def add(self, windows: list) -> None:
+        windows = [tuple(int(v) for v in w) for w in windows]
+        self.windows += windows
+        if self.dense or not windows:
+            return
+        spans = [self._span(w) for w in windows]
+        cells = sum((ex1 - ex0) * (ey1 - ey0) for ex0, ex1, ey0, ey1 in spans)
+        if (self.cells + cells) / float(self.n * self.n) > SPARSE_DECODE_MAX_FRACTION:
+            self.add_dense()
+            return
+        m = self.det.model
+        for (x0, x1, y0, y1), (ex0, ex1, ey0, ey1) in zip(windows, spans):
+            part = m.head(m.bev_backbone(m.fuser([t[:, :, ex0:ex1, ey0:ey1] for t in self.maps])))
+            if self.out is None:  # background everywhere the windows do not reach
+                self.out = {k: torch.zeros((1, v.shape[1], self.n, self.n)) for k, v in part.items()}
+                self.out["heatmap"].fill_(-30.0)
+            # paste one ring of context cells beyond the window too, so peak finding (3x3 max) at the window's
+            # edge sees its real neighbours; boxes are then kept only inside the windows themselves
+            px0, px1, py0, py1 = max(ex0, x0 - 1), min(ex1, x1 + 1), max(ey0, y0 - 1), min(ey1, y1 + 1)
+            for k, v in part.items():
+                self.out[k][:, :, px0:px1, py0:py1] = v[:, :, px0 - ex0:px1 - ex0, py0 - ey0:py1 - ey0]
+        self.cells += cells
+
+    @torch.no_grad()
+    def boxes(self, score_threshold: float = 0.2, top_k: int = 100) -> list:
+        """Boxes (Box3D, ego frame) of everything added so far: inside the windows, or anywhere once dense."""
+        from .model.targets import decode, to_box3d
+        if self.out is None:
+            return []
+        grid = self.det.cfg.grid
+        boxes, scores, labels = decode(self.out, grid, top_k=top_k, score_threshold=score_threshold)[0]
+        if len(boxes) and not self.dense:
+            ij = grid.to_cell(boxes[:, :2])
+            keep = np.zeros(len(boxes), dtype=bool)
+            for x0, x1, y0, y1 in self.windows:
+                keep |= (ij[:, 0] >= x0) & (ij[:, 0] < x1) & (ij[:, 1] >= y0) & (ij[:, 1] < y1)
+            boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
+        return to_box3d(boxes, scores, labels)
+
+
+def decode_plan(dec: SparseDecoder, plan, pipeline, score_threshold: float, top_k: int, on_mandatory=None) -> list:
+    """Decode one frame the way its plan says, as the fusion head does. With pipeline.mandatory_first and mandatory
+    ROIs, their windows decode first and on_mandatory(boxes) gets that set before anything else runs; then an ROI
+    frame with pipeline.sparse_decode adds the other ROIs' windows, and any other frame decodes the whole grid.
+    Returns the frame's boxes (ego frame); dec.fraction tells how much of the grid was computed."""
+    from .coordination import plan_windows
+    grid, ctx = dec.det.cfg.grid, dec.det.context_cells
+    mwin = plan_windows(plan, grid, ctx, "mandatory") if pipeline.mandatory_first else None
+    if mwin:
+        dec.add(mwin)
+        if on_mandatory is not None:
+            on_mandatory(dec.boxes(score_threshold, top_k))
+    if pipeline.roi and pipeline.sparse_decode and plan_windows(plan, grid, ctx, "all"):
+        dec.add(plan_windows(plan, grid, ctx, "optional") or [])
+        if not mwin:
+            dec.add(plan_windows(plan, grid, ctx, "mandatory") or [])
+    else:
+        dec.add_dense()
+    return dec.boxes(score_threshold, top_k)

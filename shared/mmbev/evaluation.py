@@ -581,10 +581,10 @@ def evaluate(dataroot, results_path, cfg: Config, eval_set: Optional[str] = None
     })
 
 
-def ground_truth_results(nusc, sample_tokens) -> dict:
+def ground_truth_results(nusc, sample_tokens, keep=None, score: float = 1.0) -> dict:
     """The ground truth written as a detection-results document: the self-check of a dataset and of the scoring.
     Boxes without LiDAR or radar points are left out, as the devkit drops them from the ground truth (kept, they
-    would count as false positives)."""
+    would count as false positives); keep(annotation) -> bool leaves out more (tests drop chosen objects)."""
     from nuscenes.eval.detection.utils import category_to_detection_name
 
     results = {}
@@ -593,14 +593,65 @@ def ground_truth_results(nusc, sample_tokens) -> dict:
         for ann_token in nusc.get("sample", token)["anns"]:
             ann = nusc.get("sample_annotation", ann_token)
             name = category_to_detection_name(ann["category_name"])
-            if name is None or ann["num_lidar_pts"] + ann["num_radar_pts"] == 0:
+            if name is None or ann["num_lidar_pts"] + ann["num_radar_pts"] == 0 or (keep and not keep(ann)):
                 continue
             velocity = nusc.box_velocity(ann_token)[:2]
             attribute = nusc.get("attribute", ann["attribute_tokens"][0])["name"] if ann["attribute_tokens"] else ""
             boxes.append({"sample_token": token, "translation": list(ann["translation"]), "size": list(ann["size"]),
                           "rotation": list(ann["rotation"]),
                           "velocity": [0.0, 0.0] if np.isnan(velocity).any() else [float(v) for v in velocity],
-                          "detection_name": name, "detection_score": 1.0, "attribute_name": attribute})
+                          "detection_name": name, "detection_score": float(score), "attribute_name": attribute})
         results[token] = boxes
     return {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
                      "use_external": False}, "results": results}
+
+
+# ------------------------------------------------------------------------------------------------ async scoring
+@dataclass(frozen=True)
+class KeyframeCoverage:
+    """How each keyframe of a run got its detections (keyframe_detections)."""
+    own: int  # the keyframe's own frame was processed
+    carried: int  # scored from the latest processed frame before it, moved by v * dt
+    none: int  # nothing processed within max_age_s before it: scored as empty
+
+    def as_dict(self) -> dict:
+        return {"own": self.own, "carried": self.carried, "none": self.none}
+
+
+def carry_boxes(boxes: Sequence, dt_s: float) -> list:
+    """Boxes (global frame) moved to dt_s later along their velocity (unknown velocity: standing still)."""
+    from dataclasses import replace
+    out = []
+    for b in boxes:
+        v = np.nan_to_num(np.asarray(b.velocity, dtype=float)[:2])
+        c = np.asarray(b.center, dtype=float).copy()
+        c[:2] += v * dt_s
+        out.append(replace(b, center=c))
+    return out
+
+
+def keyframe_detections(keyframes: Sequence[tuple], processed: Sequence[tuple], max_age_s: float
+                        ) -> tuple[dict, KeyframeCoverage]:
+    """What the system knew at each keyframe instant, for scoring a run where freshest-wins skips frames.
+
+    keyframes: (sample_token, stamp_ns) the source published. processed: (stamp_ns, sample_token, boxes) per frame
+    the detector output, boxes in the global frame. A keyframe whose own frame was processed keeps those boxes;
+    otherwise the latest processed frame stamped at or before it (never a later one: the system could not have
+    known it yet) and at most max_age_s older is carried forward by v * dt; otherwise the keyframe scores empty.
+    Returns {sample_token: boxes} and the counts of each case."""
+    if not (np.isfinite(max_age_s) and max_age_s >= 0):
+        raise ValueError(f"max_age_s must be a finite number >= 0, got {max_age_s!r}")
+    own = {tok: boxes for _, tok, boxes in processed if tok}
+    frames = sorted(((int(s), boxes) for s, _, boxes in processed), key=lambda f: f[0])
+    stamps = np.array([s for s, _ in frames], dtype=np.int64)
+    out, n_own, n_carried, n_none = {}, 0, 0, 0
+    for tok, stamp in keyframes:
+        if tok in own:
+            out[tok], n_own = own[tok], n_own + 1
+            continue
+        i = int(np.searchsorted(stamps, int(stamp), side="right")) - 1
+        if i >= 0 and (int(stamp) - stamps[i]) * 1e-9 <= max_age_s:
+            out[tok], n_carried = carry_boxes(frames[i][1], (int(stamp) - stamps[i]) * 1e-9), n_carried + 1
+        else:
+            out[tok], n_none = [], n_none + 1
+    return out, KeyframeCoverage(n_own, n_carried, n_none)

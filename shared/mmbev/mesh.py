@@ -81,8 +81,8 @@ class Recorder:
         self.source_sub = TopicSubscriber(session, topics.status_topic("ingest"), robot, queue="fifo", depth=64)
         self.source_end: Optional[dict] = None  # ingest's end-of-source counters, once it has published them
         self.frames: list = []
-        self.results: dict = {}  # sample_token -> list of result boxes (processed keyframes)
-        self.keyframe_tokens: list = []  # every keyframe the source published, in order
+        self.processed: list = []  # (sensor stamp ns, sample token or "", global boxes) per processed frame
+        self.keyframes: list = []  # (sample token, stamp ns) of every keyframe the source published, in order
         self.last_detection_wall = time.monotonic()
         self.mandatory_latency_s: dict = {}
         self.mandatory_arrival_ns: dict = {}  # frame -> wall ns the mandatory set arrived here
@@ -112,7 +112,7 @@ class Recorder:
                     self.source_end = counters
             while (t := self.truth_sub.poll()) is not None:
                 if t.sample_token:
-                    self.keyframe_tokens.append(t.sample_token)
+                    self.keyframes.append((t.sample_token, int(t.stamp_ns)))
             if det is None:
                 continue
             self.last_detection_wall = time.monotonic()
@@ -139,9 +139,7 @@ class Recorder:
                 "camera_pixels_fraction": m.get("camera_pixels_fraction"), "slop_s": m.get("slop_s"),
                 "decode_fraction": m.get("decode_fraction"),
             })
-            token = m.get("sample_token") or ""
-            if token:
-                self.results[token] = [box_to_result(token, b) for b in det.boxes]
+            self.processed.append((int(det.stamp_ns), m.get("sample_token") or "", list(det.boxes)))
 
     def stop(self) -> None:
         self._stop.set()
@@ -149,15 +147,23 @@ class Recorder:
         for s in (self.det_sub, self.mandatory_sub, self.truth_sub, self.source_sub):
             s.close()
 
-    def results_document(self) -> dict:
-        """One entry per keyframe sample the source published. A keyframe whose own frame was skipped
-        (freshest-wins) has an empty list: nothing was detected for that instant, and the score says so."""
-        out = {t: self.results.get(t, []) for t in self.keyframe_tokens}
-        missing = sum(1 for t in self.keyframe_tokens if t not in self.results)
-        if missing:
-            log.info("%d of %d keyframes were not processed themselves", missing, len(self.keyframe_tokens))
-        return {"meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False,
-                         "use_external": False}, "results": out}
+    @property
+    def keyframe_tokens(self) -> list:
+        return [t for t, _ in self.keyframes]
+
+    def results_document(self, carry_max_age_s: float) -> tuple[dict, dict]:
+        """The nuScenes results document, one entry per keyframe sample the source published, and how each was
+        covered (evaluation.keyframe_detections). A keyframe whose own frame freshest-wins skipped is scored from
+        what the system knew then: the latest processed frame at most carry_max_age_s older, moved by v * dt;
+        with none, an empty list, and the score says so."""
+        from .evaluation import keyframe_detections
+        boxes, coverage = keyframe_detections(self.keyframes, self.processed, carry_max_age_s)
+        if coverage.own < len(self.keyframes):
+            log.info("keyframes: %d processed themselves, %d carried from an earlier frame, %d with nothing",
+                     coverage.own, coverage.carried, coverage.none)
+        out = {t: [box_to_result(t, b) for b in bs] for t, bs in boxes.items()}
+        return ({"meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False,
+                          "use_external": False}, "results": out}, coverage.as_dict())
 
 
 def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
@@ -279,16 +285,18 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             signal.signal(s, h)
     summary = summarize(recorder.frames, recorder.mandatory_latency_s)
     summary.update(mode=cfg.pipeline.mode, source=source, seed=seed, keyframes=len(recorder.keyframe_tokens),
-                   keyframes_processed=sum(1 for t in recorder.keyframe_tokens if t in recorder.results),
+                   keyframes_processed=len(set(recorder.keyframe_tokens) & {t for _, t, _ in recorder.processed}),
                    restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
                    alive_at_end=alive_at_end, dataset=str(src.dataroot),
                    control_url=f"http://{cfg.control.host}:{control_port}",
                    peak_rss_mb={n: round(v / 2**20, 1) for n, v in peak_rss.items()},
                    peak_pss_mb={n: round(v / 2**20, 1) for n, v in peak_pss.items()},
                    peak_pss_total_mb=round(peak_total / 2**20, 1))
+    document, coverage = recorder.results_document(cfg.eval.carry_max_age_s)
+    summary["keyframe_coverage"] = coverage
     if results_path:
         Path(results_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(results_path).write_text(json.dumps(recorder.results_document()))
+        Path(results_path).write_text(json.dumps(document))
     if frames_path:
         Path(frames_path).parent.mkdir(parents=True, exist_ok=True)
         with open(frames_path, "w") as f:

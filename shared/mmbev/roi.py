@@ -47,6 +47,8 @@ class RoiParams:
     max_optional_rois: int = 32  # optional objects kept at most (mandatory ones not counted), [0, 1000]
     max_lidar_area_m2: float = 2000.0  # summed LiDAR ROI area optional ROIs may fill up to (m^2), [0, 1e5]
     camera_area_fraction: float = 0.5  # per camera, optional ROIs may fill ROI union up to this image share, [0, 1]
+    cone_rois: bool = True  # cover the braking cone itself with mandatory LiDAR ROIs (objects not in the cache too)
+    cone_margin_m: float = 2.0  # padding of the cone ROIs (m): the points of an object centred on the edge, [0, 10]
 
     def __post_init__(self):
         checks = {
@@ -58,6 +60,7 @@ class RoiParams:
             and 0 <= self.max_optional_rois <= 1000,
             "max_lidar_area_m2": 0 <= self.max_lidar_area_m2 <= 1e5,
             "camera_area_fraction": 0 <= self.camera_area_fraction <= 1,
+            "cone_margin_m": 0 <= self.cone_margin_m <= 10,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -271,7 +274,7 @@ def rect_union_area(rects) -> float:
 @dataclass(frozen=True)
 class LidarRoi:
     box: tuple  # (cx, cy, length, width, yaw), target ego frame
-    object_index: int  # row in the cache
+    object_index: int  # row in the cache; -1: a braking-cone ROI (braking_cone_rois)
     rank: int  # 0 = most critical
     mandatory: bool
     shrunk: bool = False  # optional ROI whose margin was removed to hold the area budget
@@ -322,6 +325,27 @@ class RoiSet:
         if self.criticality is None or len(self.criticality) == 0:
             return float("inf")
         return float(np.min(self.criticality.ttc_s))
+
+
+def braking_cone_rois(ego_speed_mps: float, cfg: CriticalityConfig, margin_m: float, pieces: int = 3) -> np.ndarray:
+    """(pieces, 5) LiDAR ROI rows (cx, cy, length, width, yaw) that cover the braking cone of
+    mmbev.criticality.geometry_critical (x >= 0, ||p|| <= d_max(v), |atan(y/x)| <= theta(v)), each padded by
+    margin_m. The cone is cut into equal slices along x; each slice's half-width is the cone's widest point in it.
+    Whatever enters the cone is then inside a mandatory ROI, held in the cache or not."""
+    from .criticality import braking_range_m, cone_half_angle_rad
+    d, theta = braking_range_m(ego_speed_mps, cfg), cone_half_angle_rad(ego_speed_mps, cfg)
+    edges = np.linspace(0.0, d, pieces + 1)
+    x_widest = d * np.cos(theta)  # where the straight edge meets the arc: the cone's widest point, d sin(theta)
+    rows = []
+    for x0, x1 in zip(edges[:-1], edges[1:]):
+        if x1 <= x_widest:
+            half = x1 * np.tan(theta)
+        elif x0 >= x_widest:
+            half = np.sqrt(max(d * d - x0 * x0, 0.0))
+        else:
+            half = d * np.sin(theta)
+        rows.append([(x0 + x1) / 2, 0.0, (x1 - x0) + 2 * margin_m, 2 * (half + margin_m), 0.0])
+    return np.asarray(rows, dtype=float)
 
 
 def rank_objects(criticality: Criticality, distances_m: np.ndarray) -> np.ndarray:
@@ -384,6 +408,10 @@ def select_rois(cache: ObjectCache, ego_to_global, target_stamp_ns: int, ego_vel
         if area_used + area_tight <= params.max_lidar_area_m2:
             lidar.append(LidarRoi(tuple(float(v) for v in tight_rois[i]), int(i), rank_of[int(i)], False, True))
             area_used += area_tight
+
+    if params.cone_rois:  # the cone itself, last in rank: mandatory, never shed, index -1 (no cached object)
+        for row in braking_cone_rois(speed, criticality_cfg, params.cone_margin_m):
+            lidar.append(LidarRoi(tuple(float(v) for v in row), -1, len(order), True))
 
     cameras = {}
     corners = [swept_corners(objs.centers_now[i], objs.centers_next[i], objs.sizes_wlh[i], objs.yaws[i])

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import logging
 import os
 import time
-from typing import Optional
+from dataclasses import dataclass
+from typing import Any, Optional
 
 from pydantic import ValidationError
 
@@ -297,3 +299,34 @@ def wait_for_rig(node):
         if calib is not None:
             return rig_from_dict(calib.meta["rig"])
     return None
+
+
+@dataclass
+class Stage:
+    """What a pipeline stage starts with (pipeline_stage)."""
+    cfg: Config
+    counter: FrameCounter
+    detector: Any  # mmbev.detector.Detector, or None on the classical path / for stages without a model
+    node: Any  # mmbev.transport.runtime.Node, not yet announced
+    live: LiveConfig
+    status: StatusReporter
+    rig: Any  # mmbev.sensors.Rig, or None when the node was stopped before calibration arrived
+
+    def __iter__(self):  # cfg, counter, detector, node, live, status, rig = stage
+        return iter((self.cfg, self.counter, self.detector, self.node, self.live, self.status, self.rig))
+
+
+@contextlib.contextmanager
+def pipeline_stage(name: str, args, model: bool = False):
+    """The start every pipeline stage (sync, the encoders, the fusion head) shares: its config, a frame counter, the
+    learned model when it runs one (loaded before liveliness is declared: "alive" means ready to work), the Node
+    with its live config and status reporter, and the rig from the calibration topic. The stage subscribes, then
+    calls node.announce(), so that ingest (which waits for every stage) streams only once all are listening."""
+    from .transport.runtime import Node
+    cfg = service_config(args)
+    counter = FrameCounter(name)
+    detector = load_detector(cfg, name) if model else None
+    with Node(name, robot=cfg.robot, announce=False) as node:
+        live = LiveConfig.attach(node, cfg)
+        status = StatusReporter(node, name, live=live)
+        yield Stage(cfg, counter, detector, node, live, status, wait_for_rig(node))

@@ -56,7 +56,9 @@ def test_empty_cache_is_a_full_frame_keyframe_then_roi_frames_until_the_interval
     # a keyframe every `interval` plans
     assert sum(keyframes) == 2 and keyframes.index(True) == interval - 1
     roi = kinds[0]
-    assert roi.rho_out == core.cfg.planner.rho_out and len(roi.lidar_rois) == 2
+    # the two objects' ROIs, then the braking cone's three slices (mandatory, roi.cone_rois)
+    assert roi.rho_out == core.cfg.planner.rho_out and len(roi.lidar_rois) == 2 + 3
+    assert roi.lidar_roi_mandatory[2:] == [True] * 3
     assert set(roi.cameras) < set(RIG.cameras)  # only the cameras that hold an ROI are in the sync group
 
 
@@ -75,7 +77,7 @@ def test_a_mandatory_object_is_never_outside_the_rois_even_with_no_optional_budg
     far = box("car", -40.0, 30.0)  # behind, far: optional
     s = step(core, 1, [ahead, far])
     assert not s.plan.full_frame
-    assert s.plan.lidar_roi_mandatory == [True]
+    assert s.plan.lidar_roi_mandatory == [True] * (1 + 3)  # the object, then the braking cone's slices
     # the extrapolated object (its points at the next frame) is inside the mandatory ROI, and its points are kept
     dt = 1 / 20
     pts = np.array([[12.0 - 2.0 * dt + dx, 0.5 + dy, 0.5, 10, 0] for dx in (-2, 0, 2) for dy in (-0.8, 0, 0.8)],
@@ -84,6 +86,24 @@ def test_a_mandatory_object_is_never_outside_the_rois_even_with_no_optional_budg
     assert keep.all()
     # and its camera ROI survives the zero pixel budget
     assert any(any(m) for m in s.plan.camera_roi_mandatory.values())
+
+
+def test_new_object_entering_the_braking_cone_is_inside_the_rois_at_once():
+    core = core_for()
+    step(core, 0, [])
+    known = [box("car", -25.0, 10.0, 8.0)]
+    newcomer = np.array([[6.0 + dx, -2.0 + dy, 0.5, 10, 0] for dx in np.linspace(-1, 1, 5)
+                         for dy in np.linspace(-0.8, 0.8, 5)], dtype=np.float32)  # in the cone, no cache entry
+    for f in range(1, 4):
+        s = step(core, f, known)
+        assert not s.plan.full_frame
+        keep, _ = lidar_keep_mask(newcomer, dict(s.meta, rho_out=0.0), np.random.default_rng(f))
+        assert keep.all()
+    off = core_for(roi={"cone_rois": False})
+    step(off, 0, [])
+    s = step(off, 1, known)
+    keep, _ = lidar_keep_mask(newcomer, dict(s.meta, rho_out=0.0), np.random.default_rng(0))
+    assert not keep.any()  # without the cone ROIs only the next keyframe would catch it
 
 
 def test_new_object_outside_the_rois_is_caught_by_the_next_keyframe():

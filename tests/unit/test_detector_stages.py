@@ -13,7 +13,7 @@ from mmbev.sensors import Box3D, load_rig
 from mmbev.servicekit import FrameCounter
 from mmbev.tracking import Tracker
 from mmbev.transport.messages import Message
-from services.fusion_head.main import learned_boxes, to_global
+from services.fusion_head.main import learned_decoder, to_global
 
 
 @pytest.fixture(scope="module")
@@ -80,8 +80,11 @@ def test_fusion_head_refuses_foreign_camera_features_and_counts_them(fusion):
     lf = Message("lidar_features", 1, "ego", {"bev": lidar}, {"frame": 7})
     bad = Message("camera_features", 1, "ego", {"bev": np.zeros((3, 8, 8), np.float16)}, {"frame": 7})
     counter = FrameCounter("test")
-    boxes, fused, fraction = learned_boxes(fusion, lf, bad, DetectorConfig(), counter)
-    assert not fused and fraction == 1.0 and counter.counts["bad_camera_features"] == 1
+    dec, fused = learned_decoder(fusion, lf, bad, counter)
+    dc = DetectorConfig()
+    dec.add_dense()
+    assert isinstance(dec.boxes(dc.score_threshold, dc.top_k), list)
+    assert not fused and dec.fraction == 1.0 and counter.counts["bad_camera_features"] == 1
 
 
 def test_to_global_rotates_velocity_and_tracker_keeps_measured_velocity():
@@ -124,3 +127,32 @@ def test_windowed_decode_matches_the_dense_decode_inside_its_windows(fusion):
     n = grid.size
     full, frac = fusion.decode_windows(lidar, None, [(0, n, 0, n)], 0.1, 200)
     assert frac == 1.0 and len(full) == len(dense)
+
+
+def test_staged_decode_computes_each_window_once_and_matches_one_pass(fusion):
+    """Mandatory first: the mandatory windows, then the others into the same output map, give what one pass over
+    all windows gives, and the cells computed add up instead of being computed twice."""
+    from mmbev.detector import SparseDecoder, roi_windows
+    rng = np.random.default_rng(5)
+    centers = rng.uniform(-35, 35, (20, 2))
+    pts = np.vstack([np.hstack([c + rng.normal(0, 0.8, (150, 2)), rng.uniform(0, 1.8, (150, 1)),
+                                rng.uniform(0, 255, (150, 1)), np.zeros((150, 1))]) for c in centers])
+    lidar = fusion.lidar_features(pts.astype(np.float32))
+    grid = fusion.cfg.grid
+    mand = roi_windows(np.array([[centers[0, 0], centers[0, 1], 6.0, 6.0, 0.0]]), grid)
+    rest = roi_windows(np.array([[-centers[0, 0], -centers[0, 1], 6.0, 6.0, 0.0]]), grid)
+    one, one_frac = fusion.decode_windows(lidar, None, mand + rest, 0.1, 200)
+    staged = SparseDecoder(fusion, lidar, None)
+    staged.add(mand)
+    first = staged.boxes(0.1, 200)
+    first_frac = staged.fraction
+    staged.add(rest)
+    both = staged.boxes(0.1, 200)
+    assert 0 < first_frac < staged.fraction == pytest.approx(one_frac)
+    key = sorted((b.class_name, round(float(b.center[0]), 2), round(float(b.center[1]), 2)) for b in both)
+    assert key == sorted((b.class_name, round(float(b.center[0]), 2), round(float(b.center[1]), 2)) for b in one)
+    assert {(b.class_name, round(b.score, 4)) for b in first} <= {(b.class_name, round(b.score, 4)) for b in both}
+    dense = SparseDecoder(fusion, lidar, None)
+    dense.add(mand)
+    dense.add_dense()  # a keyframe after its mandatory stage: the whole grid, once
+    assert dense.fraction == 1.0 and len(dense.boxes(0.1, 200)) == len(fusion.decode(lidar, None, 0.1, 200))

@@ -13,7 +13,7 @@ import pytest
 from mmbev import criticality_cli, evaluation_cli
 from mmbev.config import load_config
 from mmbev.evaluation import (EgoPoseIndex, EvaluationError, detect_version, evaluate,
-                              fit_velocity, load_nuscenes, load_results, load_velocity_sidecar, match_greedy,
+                              fit_velocity, ground_truth_results, load_nuscenes, load_results, load_velocity_sidecar, match_greedy,
                               sample_objects, split_sample_tokens)
 from mmbev.geometry import points_in_box, yaw_to_quat
 
@@ -135,26 +135,10 @@ def build_synthetic_dataset(root: Path) -> dict:
     return {"sample_tokens": sample_tokens, "ann_buckets": ann_buckets, "ego_velocity": ego_vel}
 
 
-def gt_as_results(nusc, sample_tokens, keep=lambda ann: True) -> dict:
+def gt_as_results(nusc, sample_tokens, keep=None) -> dict:
     """The ground truth written as a detection-results document (boxes with points only, as the devkit scores)."""
-    from nuscenes.eval.detection.utils import category_to_detection_name
-
-    results = {}
-    for token in sample_tokens:
-        boxes = []
-        for ann_token in nusc.get("sample", token)["anns"]:
-            ann = nusc.get("sample_annotation", ann_token)
-            name = category_to_detection_name(ann["category_name"])
-            if name is None or ann["num_lidar_pts"] + ann["num_radar_pts"] == 0 or not keep(ann):
-                continue
-            velocity = nusc.box_velocity(ann_token)[:2]
-            attribute = nusc.get("attribute", ann["attribute_tokens"][0])["name"] if ann["attribute_tokens"] else ""
-            boxes.append({"sample_token": token, "translation": ann["translation"], "size": ann["size"],
-                          "rotation": ann["rotation"],
-                          "velocity": [0.0, 0.0] if np.isnan(velocity).any() else velocity.tolist(),
-                          "detection_name": name, "detection_score": 0.5, "attribute_name": attribute})
-        results[token] = boxes
-    return {"meta": dict(META), "results": results}
+    doc = ground_truth_results(nusc, sample_tokens, keep=keep, score=0.5)
+    return {"meta": dict(META), "results": doc["results"]}
 
 
 @pytest.fixture(scope="module")
@@ -397,3 +381,28 @@ def test_real_sample_ground_truth_as_results(real_sample, tmp_path):
     assert report["criticality_recall"]["buckets"]["all"]["recall"] == 1.0
     with pytest.raises(EvaluationError, match="none of this dataset's scenes"):
         evaluate(root, results, CFG, eval_set="mini_val")
+
+
+def _moving_box(x, vx):
+    from mmbev.sensors import Box3D
+    return Box3D("car", np.array([x, 0.0, 1.0]), np.array([1.9, 4.5, 1.6]), 0.0, np.array([vx, 0.0]), score=0.9)
+
+
+def test_skipped_keyframes_are_scored_from_the_latest_earlier_frame_moved_by_velocity():
+    from mmbev.evaluation import keyframe_detections
+    s = 1_000_000_000
+    processed = [(1 * s, "kf1", [_moving_box(10.0, 5.0)]),  # keyframe processed itself
+                 (int(1.9 * s), "", [_moving_box(20.0, 5.0)])]  # a non-keyframe frame
+    keyframes = [("kf1", 1 * s), ("kf2", 2 * s), ("kf3", 3 * s), ("kf0", int(0.5 * s))]
+    boxes, cov = keyframe_detections(keyframes, processed, max_age_s=0.5)
+    assert boxes["kf1"][0].center[0] == 10.0  # its own frame, untouched
+    # kf2: carried from the 1.9 s frame, 0.1 s at 5 m/s
+    assert boxes["kf2"][0].center[0] == pytest.approx(20.5)
+    assert processed[1][2][0].center[0] == 20.0  # the input is not modified
+    assert boxes["kf3"] == []  # 1.1 s after the last frame: older than max_age_s
+    assert boxes["kf0"] == []  # only later frames exist: the system could not have known them yet
+    assert cov.as_dict() == {"own": 1, "carried": 1, "none": 2}
+    _, cov0 = keyframe_detections(keyframes, processed, max_age_s=0.0)
+    assert cov0.as_dict() == {"own": 1, "carried": 0, "none": 3}
+    with pytest.raises(ValueError, match="max_age_s"):
+        keyframe_detections(keyframes, processed, max_age_s=float("nan"))

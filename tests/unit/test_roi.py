@@ -44,7 +44,8 @@ def test_target_before_cache_is_refused():
 def test_lidar_roi_covers_box_and_its_extrapolation_with_margin():
     # a car moving 10 m/s along +x, extrapolated 0.5 s: b spans x in [17.75, 22.25], b+v dt [22.75, 27.25]
     cache = ObjectCache.from_boxes([box("car", 20, 5, vx=10.0)], 0)
-    rois = select_rois(cache, pose(), int(0.5e9), [0, 0, 0], RIG, CRIT, RoiParams(lidar_margin_m=1.0))
+    rois = select_rois(cache, pose(), int(0.5e9), [0, 0, 0], RIG, CRIT, RoiParams(lidar_margin_m=1.0,
+                                                                                   cone_rois=False))
     (cx, cy, length, width, yaw), = rois.lidar_boxes()
     assert (cx, cy, yaw) == pytest.approx((22.5, 5.0, 0.0))
     assert length == pytest.approx(4.5 + 5.0 + 2.0) and width == pytest.approx(1.9 + 2.0)
@@ -187,15 +188,17 @@ def test_mandatory_objects_are_always_inside_the_rois_even_with_tiny_budgets():
 def test_optional_rois_shrink_then_drop_under_the_budgets():
     boxes = [box("car", 20 + 8 * k, 10, size=(2.0, 4.0, 1.5)) for k in range(6)]  # all optional (not in cone)
     cache = ObjectCache.from_boxes(boxes, 0)
-    loose = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT, RoiParams(lidar_margin_m=1.0))
+    loose = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT, RoiParams(lidar_margin_m=1.0,
+                                                                                   cone_rois=False))
     assert len(loose.lidar) == 6 and not any(r.shrunk for r in loose.lidar)
     full_area = 6.0 * 4.0  # (4 + 2) x (2 + 2) per padded ROI
     # room for two padded ROIs and one tight one (8 m^2)
     tight = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT,
-                        RoiParams(lidar_margin_m=1.0, max_lidar_area_m2=2 * full_area + 8.5))
+                        RoiParams(lidar_margin_m=1.0, max_lidar_area_m2=2 * full_area + 8.5, cone_rois=False))
     assert [r.shrunk for r in tight.lidar] == [False, False, True]
     assert [r.rank for r in tight.lidar] == [0, 1, 2]  # the most critical kept first
-    counted = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT, RoiParams(max_optional_rois=2))
+    counted = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT, RoiParams(max_optional_rois=2,
+                                                                                     cone_rois=False))
     assert len(counted.lidar) == 2 and len(counted.dropped) == 4
     # a per-camera pixel budget bounds the ROI union of every camera
     frac = 0.002
@@ -250,3 +253,32 @@ def test_bad_cache_is_refused():
         ObjectCache(0, np.zeros((2, 3)), np.ones((1, 3)), np.zeros(1), np.zeros((1, 2)), ("car",))
     with pytest.raises(ValueError, match="out of bounds"):
         RoiParams(camera_area_fraction=2.0)
+
+
+@pytest.mark.parametrize("speed", [0.0, 8.0, 14.0, 27.0])
+def test_braking_cone_rois_cover_the_whole_cone_and_stay_near_it(speed):
+    """Every point the criticality module calls geometry-critical lies in a cone ROI; the ROIs reach no further
+    than the cone plus the margin."""
+    from mmbev.criticality import braking_range_m, geometry_critical
+    from mmbev.roi import braking_cone_rois, points_in_lidar_rois
+    rois = braking_cone_rois(speed, CRIT, margin_m=2.0)
+    g = np.stack(np.meshgrid(np.linspace(-5, 80, 341), np.linspace(-40, 40, 321)), -1).reshape(-1, 2)
+    in_cone = geometry_critical(g, speed, CRIT)
+    assert in_cone.any()
+    inside = points_in_lidar_rois(g, rois)
+    assert inside[in_cone].all()
+    d = braking_range_m(speed, CRIT)
+    assert g[inside, 0].max() <= d + 2.0 + 0.25 and g[inside, 0].min() >= -2.0 - 0.25
+    assert all(r[2] * r[3] > 0 for r in rois)
+
+
+def test_the_cone_rois_are_mandatory_and_catch_an_object_no_cache_knows():
+    from mmbev.roi import points_in_lidar_rois
+    cache = ObjectCache.from_boxes([box("car", -30, 20)], 0)  # one far optional object behind
+    rois = select_rois(cache, pose(), int(0.1e9), [8, 0, 0], RIG, CRIT, RoiParams(max_lidar_area_m2=0.0))
+    cone = [r for r in rois.lidar if r.object_index == -1]
+    assert cone and all(r.mandatory for r in cone)
+    newcomer = np.array([[7.0, 2.0], [4.0, -3.0]])  # just stepped into the cone, not in the cache
+    assert points_in_lidar_rois(newcomer, rois.lidar_boxes(mandatory_only=True)).all()
+    off = select_rois(cache, pose(), int(0.1e9), [8, 0, 0], RIG, CRIT, RoiParams(cone_rois=False))
+    assert not any(r.object_index == -1 for r in off.lidar)

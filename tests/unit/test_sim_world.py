@@ -26,9 +26,9 @@ def _footprint(b, margin=0.0):
     return Polygon(c)
 
 
-def test_the_four_scenarios_ship_and_validate():
+def test_the_scenarios_ship_and_validate():
     names = list_scenarios()
-    assert {"urban", "highway", "intersection", "parking"} <= set(names)
+    assert {"urban", "highway", "intersection", "parking", "crossing"} <= set(names)
     for name in names:
         assert load_scenario(name).name == name
 
@@ -56,7 +56,7 @@ def test_all_ten_classes_appear_across_scenarios_with_plausible_sizes():
     assert seen == set(CLASSES)
 
 
-@pytest.mark.parametrize("name", ["urban", "highway", "intersection", "parking"])
+@pytest.mark.parametrize("name", ["urban", "highway", "intersection", "parking", "crossing"])
 @pytest.mark.parametrize("seed", [0, 11])
 def test_any_seed_starts_without_overlaps(name, seed):
     world = World(name, seed, sim=SMALL)
@@ -166,3 +166,25 @@ def test_stream_keyframes_and_tokens():
             closest = min(frames, key=lambda x: abs(x.stamp_ns - sweep.stamp_ns))
             assert closest is f
     assert world.boxes_at(world.start_ns)[0].instance_id == tokens.make_token(world.scene, "instance", 0)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_crossing_scene_puts_safety_critical_objects_in_front_of_the_ego(seed):
+    """The scene built for short time-to-collision: pedestrians stepping out and the close cut-in make objects
+    safety-critical (mmbev.criticality) at some instants, which the other scenes rarely do."""
+    from mmbev.config import CriticalityConfig
+    from mmbev.criticality import classify
+    from mmbev.geometry import quat_to_yaw
+    world = World("crossing", seed, sim=SMALL)
+    cfg = CriticalityConfig()
+    seen = set()
+    for t in range(world.start_ns, world.start_ns + int(15e9), int(2e8)):
+        ego = world.ego_state(t)
+        yaw = quat_to_yaw(ego.pose.rotation)
+        rot = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]])  # global -> ego
+        boxes = world.boxes_at(t)
+        pos = (np.array([b.center[:2] for b in boxes]) - ego.pose.translation[:2]) @ rot.T
+        vel = (np.array([b.velocity[:2] for b in boxes]) - np.asarray(ego.velocity[:2])) @ rot.T
+        crit = classify(pos, vel, [b.class_name for b in boxes], float(ego.speed), cfg)
+        seen |= {boxes[i].class_name for i in np.flatnonzero(crit.safety_critical)}
+    assert seen, "no safety-critical object in 15 s of the crossing scene"

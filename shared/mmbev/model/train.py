@@ -155,6 +155,17 @@ class Trainer:
         torch.save(self.state(), tmp)
         tmp.replace(path)  # atomic: an interrupted save keeps the previous checkpoint intact
 
+    def init_model(self, path: Path) -> None:
+        """The model's weights from a shipped weights file or a training checkpoint (same model config); the
+        optimizer, schedule and sample order stay fresh (fine-tuning)."""
+        state = torch.load(Path(path), map_location=self.device, weights_only=False)  # checkpoints hold rng states
+        tensors = state.get("state_dict", state.get("model"))
+        if tensors is None or "config" not in state:
+            raise ValueError(f"{path} is neither a weights file nor a training checkpoint")
+        if state["config"] != config_to_dict(self.cfg):
+            raise ValueError(f"{path} holds another model config: {state['config']}")
+        self.model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in tensors.items()})
+
     def load(self, path: Path) -> None:
         state = torch.load(Path(path), map_location=self.device, weights_only=False)
         if state["config"] != config_to_dict(self.cfg):
@@ -227,6 +238,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", type=Path, default=None, help="sample cache folder (default .cache/model-samples)")
     p.add_argument("--save-every", type=int, default=100)
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt when it exists")
+    p.add_argument("--init-from", type=Path, default=None,
+                   help="fine-tune: start the model from these weights (a shipped weights file or a training "
+                        "checkpoint) with a fresh optimizer and schedule; ignored when --resume finds a checkpoint")
     p.add_argument("--max-minutes", type=float, default=0.0,
                    help="stop (with a checkpoint) after this much wall time; --resume continues later (0: no limit)")
     p.add_argument("--prepare-only", action="store_true", help="render the sample cache and exit")
@@ -263,6 +277,9 @@ def run(args) -> int:
     if args.resume and ckpt.exists():
         trainer.load(ckpt)
         print(f"resumed from {ckpt} at step {trainer.step_count}")
+    elif args.init_from is not None:
+        trainer.init_model(args.init_from)
+        print(f"fine-tuning from {args.init_from}")
     bar = tqdm(total=args.steps, initial=trainer.step_count, desc=f"train {args.model}", unit="step")
     t0 = time.perf_counter()
     start = trainer.step_count
