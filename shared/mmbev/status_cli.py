@@ -16,28 +16,12 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from .config import load_config
     from .transport import topics
-    from .transport.runtime import open_session
+    from .transport.runtime import collect_alive, open_session
     cfg = load_config()
     connect = args.connect or f"tcp/127.0.0.1:{cfg.transport.router_port}"
     from .transport import messages
     with open_session(cfg.transport.zenoh_profile, connect=[connect]) as session:
-        import time
-        from .transport.runtime import AliveWatcher
-        # Tokens both ways: a liveliness subscriber with history (what ingest waits on) and a liveliness get. A
-        # session that has just opened may not see every token at once, so collect until the set stops growing.
-        watcher = AliveWatcher(session, args.robot)
-        alive, deadline, last_change = set(), time.monotonic() + 3.0, time.monotonic()
-        while time.monotonic() < deadline:
-            before = len(alive)
-            for reply in session.liveliness().get(topics.alive_key("*", args.robot), timeout=args.timeout):
-                if reply.ok is not None:
-                    alive.add(topics.service_of_alive_key(str(reply.ok.key_expr), args.robot))
-            alive |= set(watcher.alive)
-            if len(alive) != before:
-                last_change = time.monotonic()
-            elif alive and time.monotonic() - last_change >= 0.5:
-                break
-            time.sleep(0.1)
+        alive = collect_alive(session, args.robot, timeout=args.timeout)
         status = {}
         for service in sorted(alive):
             t = topics.status_topic(service)

@@ -3,7 +3,6 @@ when the source ends), free ports, HTTP JSON, and a real Prometheus server on lo
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import socket
 import subprocess

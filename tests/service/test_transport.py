@@ -11,10 +11,8 @@ import time
 
 import pytest
 
-from mmbev.sensors import Box3D
 from mmbev.transport import topics
 from mmbev.mesh import free_port
-from mmbev.transport.messages import Detections
 from mmbev.transport.runtime import Node
 from service_procs import Proc
 

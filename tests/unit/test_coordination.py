@@ -7,7 +7,7 @@ import pytest
 from mmbev.config import load_config
 from mmbev.coordination import (CoordinatorCore, camera_crops, effective_planner_params, lidar_keep_mask,
                                 mandatory_mask, plan_for_bundle, pose_tq, predict_pose, select_sweeps)
-from mmbev.geometry import make_transform, yaw_to_quat
+from mmbev.geometry import make_transform
 from mmbev.planner import Plan
 from mmbev.sensors import Box3D, load_rig
 

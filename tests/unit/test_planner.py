@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from mmbev.config import CriticalityConfig
-from mmbev.geometry import make_transform, yaw_to_quat
 from mmbev.planner import (BudgetPlanner, KeyframeParams, KeyframeScheduler, LatencyModel, LatencyModelParams,
                            Plan, PlannerParams, StageLatencyModel, SyncParams, slop_window_s, speed_cluster_interval,
                            sync_cameras)

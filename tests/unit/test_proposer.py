@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 
-from mmbev.geometry import box_corners
 from mmbev.proposer import ProposerParams, classify_by_size, propose
 
 

@@ -286,7 +286,7 @@ def _pct(v) -> str:
 
 def markdown_report(report: dict) -> str:
     models = list(report["models"])
-    lines = [f"# Detector evaluation on held-out synthetic worlds", "",
+    lines = ["# Detector evaluation on held-out synthetic worlds", "",
              f"{report['frames']} keyframes: scenarios {', '.join(report['scenarios'])}, seeds {report['seeds']}, "
              f"{report['duration_s']:g} s each; score threshold {report['score_threshold']}; match = same class, "
              f"BEV centre within {report['match_distance_m']} m; GT within {report['max_range_m']} m with >= 1 "
@@ -369,7 +369,6 @@ def main(argv=None) -> int:
     cfg = load_config()
     args.out.mkdir(parents=True, exist_ok=True)
     timing = {}
-    t0 = time.perf_counter()
     models = {k: load_weights(k, None if args.weights_dir is None else args.weights_dir / f"{k}.pt")[0]
               for k in args.models}
     model_cfg = next(iter(models.values())).cfg

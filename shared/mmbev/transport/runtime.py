@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Callable, Iterable, Optional, Sequence, Union
+from typing import Callable, Optional, Sequence, Union
 
 import zenoh
 
@@ -361,6 +361,32 @@ class AliveWatcher:
         self._subscriber.undeclare()
 
 
+def collect_alive(session: zenoh.Session, robot: str, timeout: float = 1.0, settle_s: float = 0.5,
+                  max_wait_s: float = 3.0) -> set:
+    """The services whose liveliness token is up, asked both ways: a liveliness subscriber with history (what
+    ingest waits on) and liveliness gets. A session that has just opened, or a loaded machine, may not see every
+    token at once and a get can even come back empty, so this collects until the set has not grown for settle_s
+    (and is not empty), or for max_wait_s at most."""
+    watcher = AliveWatcher(session, robot)
+    try:
+        alive: set = set()
+        start = last_change = time.monotonic()
+        while time.monotonic() - start < max_wait_s:
+            before = len(alive)
+            for reply in session.liveliness().get(topics.alive_key("*", robot), timeout=timeout):
+                if reply.ok is not None:
+                    alive.add(topics.service_of_alive_key(str(reply.ok.key_expr), robot))
+            alive |= set(watcher.alive)
+            if len(alive) != before:
+                last_change = time.monotonic()
+            elif alive and time.monotonic() - last_change >= settle_s:
+                break
+            time.sleep(0.1)
+        return alive
+    finally:
+        watcher.close()
+
+
 # ---------------------------------------------------------------------------------------------------- node
 
 class Node:
@@ -436,16 +462,8 @@ class Node:
         return best
 
     def alive_services(self, timeout: float = 1.0) -> set:
-        """Services whose liveliness token answers a query now (use watch_alive() to follow). Under load a get can
-        come back empty although tokens exist, so an empty answer is asked again (for up to 2 s)."""
-        alive, deadline = set(), time.monotonic() + 2.0
-        while True:
-            for reply in self.session.liveliness().get(topics.alive_key("*", self.robot), timeout=timeout):
-                if reply.ok is not None:
-                    alive.add(topics.service_of_alive_key(str(reply.ok.key_expr), self.robot))
-            if alive or time.monotonic() >= deadline:
-                return alive
-            time.sleep(0.1)
+        """Services whose liveliness token is up now (collect_alive; use watch_alive() to follow changes)."""
+        return collect_alive(self.session, self.robot, timeout=timeout)
 
     def watch_alive(self) -> AliveWatcher:
         return self._keep(AliveWatcher(self.session, self.robot))
