@@ -84,7 +84,7 @@ def main(args) -> int:
                 break
         log.info("source finished: %d messages published (%d LiDAR sweeps)", sent, lidar.published)
         # The end-of-source record: `mmbev up` reads it to know how many frames the pipeline owes.
-        status.maybe_publish({"done": True, "messages": sent,
-                              "lidar_sweeps": lidar.published}, force=True)
+        status.maybe_publish({"done": True, "messages": sent, "lidar_sweeps": lidar.published,
+                              "end_wall_ns": time.time_ns()}, force=True)
         node.wait(args.linger_s)  # samples still queued downstream may live in this process's shared memory
     return 0

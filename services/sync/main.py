@@ -188,12 +188,19 @@ def main(args) -> int:
             if bundle.missing_cameras:
                 counter.count("missing_camera", f"frame {frame}: no frame within {slop_s}s from "
                                                 f"{', '.join(bundle.missing_cameras)}")
-            bundle_pub.put(messages.Message("bundle", sweep.stamp_ns, str(frame), arrays, meta))
+            bundle_msg = messages.Message("bundle", sweep.stamp_ns, str(frame), arrays, meta)
+            bundle_pub.put(bundle_msg)
             counter.count("bundles")
             if pacer is not None:
                 pacer.sent(frame, camera_planned=bool(bundle.cameras) and not (bundle_plan or {}).get("lidar_only"))
             if sync_mode:
-                _await_frame(node, det_sub, frame, counter)
+                # At start-up a peer link to an encoder may come up just after the first put, which is then lost:
+                # the first bundle is sent again if nothing has come back after a few seconds.
+                def resend(msg=bundle_msg):
+                    bundle_pub.put(msg)
+                    counter.count("bundle_resent", "lockstep: no detections for the first bundle yet; sent again")
+
+                _await_frame(node, det_sub, frame, counter, resend=resend if frame == 0 else None)
                 if pc.roi:  # lockstep: the next bundle runs under the plan made from this frame's detections
                     plan_meta, pending_key = _await_plan(node, plan_sub, frame, plan_meta, counter)
             frame += 1
@@ -227,10 +234,16 @@ def _await_plan(node, plan_sub, frame: int, plan_meta: dict, counter, timeout_s:
     return plan_meta, pending
 
 
-def _await_frame(node, det_sub, frame: int, counter, timeout_s: float = 10.0) -> None:
-    """Sync baseline: hold the next bundle until the fusion head has published this frame."""
-    deadline = time.monotonic() + timeout_s
+def _await_frame(node, det_sub, frame: int, counter, timeout_s: float = 10.0, resend=None,
+                 resend_after_s: float = 3.0) -> None:
+    """Sync baseline: hold the next bundle until the fusion head has published this frame. resend: called once
+    when nothing has come back after resend_after_s."""
+    start = time.monotonic()
+    deadline = start + timeout_s
     while node.ok() and time.monotonic() < deadline:
+        if resend is not None and time.monotonic() - start > resend_after_s:
+            resend()
+            resend = None
         det = det_sub.recv(timeout=0.2)
         if det is not None and det.meta.get("frame", -1) >= frame:
             return

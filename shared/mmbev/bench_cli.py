@@ -217,7 +217,8 @@ def run_mesh(out: Path, scene: str, duration_s: float, profiles=MESH_PROFILES) -
                          str(frames_path), free_port(), str(out / f"mesh-{prof}-logs"))
         frames = [json.loads(line) for line in open(frames_path) if line.strip()]
         mand = [f["mandatory_latency_s"] for f in frames if f.get("mandatory_latency_s") is not None]
-        table[prof] = {"frames": summary["frames"], "e2e_mean_s": summary["e2e_mean_s"],
+        table[prof] = {"frames": summary["frames"], "frames_live": summary.get("frames_live"),
+                       "e2e_mean_s": summary["e2e_mean_s"],
                        "e2e_p95_s": summary["e2e_p95_s"], "roi_frames": summary.get("roi_frames"),
                        "lidar_only_frames": summary["lidar_only_frames"],
                        "mandatory_mean_s": float(np.mean(mand)) if mand else None,
@@ -256,12 +257,16 @@ def headlines(agg: dict, mesh: dict) -> dict:
         d, m = mesh["dense"], mesh["mmbev"]
         h["e2e_mean_speedup"] = d["e2e_mean_s"] / m["e2e_mean_s"]
         h["e2e_p95_speedup"] = d["e2e_p95_s"] / m["e2e_p95_s"]
-        h["frames_ratio"] = m["frames"] / max(d["frames"], 1)
+        # frames out while the scene plays (the paper's frames per scene: a late frame is no use to a planner);
+        # frames_ratio_all counts every frame eventually out, which the lockstep baseline wins by queueing
+        if m.get("frames_live") is not None and d.get("frames_live"):
+            h["frames_ratio"] = m["frames_live"] / d["frames_live"]
+        h["frames_ratio_all"] = m["frames"] / max(d["frames"], 1)
         if m["mandatory_mean_s"]:
             h["mandatory_latency_fraction"] = m["mandatory_mean_s"] / m["e2e_mean_s"]
     for k in ("roi_frame_speedup", "e2e_mean_speedup", "e2e_p95_speedup", "frames_ratio", "geom_recall_min",
               "safety_drop_pp", "mandatory_latency_fraction", "geom_recall_min_any_class", "safety_drop_pp_any_class",
-              "mandatory_roi_coverage_min"):
+              "mandatory_roi_coverage_min", "frames_ratio_all"):
         h.setdefault(k, None)
     return h
 
@@ -303,10 +308,11 @@ def markdown(h: dict, agg: dict, mesh: dict, args_desc: str) -> str:
                          f"{kd['camera_ms_mean']:.0f} | {kd['decode_ms_mean']:.0f} |")
     if mesh:
         lines += ["", "## 3. End-to-end mesh (run_up, real Zenoh, six processes)", "",
-                  "| config | frames / scene | e2e mean ms | e2e p95 ms | mandatory mean ms | ROI frames | LiDAR-only |",
-                  "|" + "---|" * 7]
+                  "| config | frames / scene | out while the scene plays | e2e mean ms | e2e p95 ms | mandatory mean ms "
+                  "| ROI frames | LiDAR-only |", "|" + "---|" * 8]
         for p, m in mesh.items():
-            lines.append(f"| {p} | {m['frames']} | {_f(m['e2e_mean_s'] and m['e2e_mean_s'] * 1e3, '{:.0f}')} | "
+            lines.append(f"| {p} | {m['frames']} | {_f(m.get('frames_live'), '{:d}')} | "
+                         f"{_f(m['e2e_mean_s'] and m['e2e_mean_s'] * 1e3, '{:.0f}')} | "
                          f"{_f(m['e2e_p95_s'] and m['e2e_p95_s'] * 1e3, '{:.0f}')} | "
                          f"{_f(m['mandatory_mean_s'] and m['mandatory_mean_s'] * 1e3, '{:.0f}')} | "
                          f"{m['roi_frames']} | {m['lidar_only_frames']} |")

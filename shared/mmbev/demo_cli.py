@@ -91,6 +91,7 @@ def run(args) -> int:
         "",
         "| measure | value |", "|---|---|",
         f"| frames processed | {summary['frames']} of {int(round(args.duration * 20))} sweeps |",
+        f"| frames out while the scene played | {summary.get('frames_live')} |",
         f"| LiDAR-only frames | {summary['lidar_only_frames']} |",
         f"| keyframes processed | {summary['keyframes_processed']} of {summary['keyframes']} |",
         f"| keyframes scored from their own frame / carried from an earlier one (v*dt, <= {cfg.eval.carry_max_age_s:g}"

@@ -284,6 +284,10 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         for s, h in previous.items():
             signal.signal(s, h)
     summary = summarize(recorder.frames, recorder.mandatory_latency_s)
+    end_wall = (recorder.source_end or {}).get("end_wall_ns")
+    # frames out while the scene was still playing: what a consumer gets live, not after the drive is over
+    summary["frames_live"] = (sum(1 for f in recorder.frames if f["arrival_wall_ns"] <= end_wall)
+                              if isinstance(end_wall, int) else None)
     summary.update(mode=cfg.pipeline.mode, source=source, seed=seed, keyframes=len(recorder.keyframe_tokens),
                    keyframes_processed=len(set(recorder.keyframe_tokens) & {t for _, t, _ in recorder.processed}),
                    restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,

@@ -78,6 +78,9 @@ def test_sync_processes_every_bundle_and_async_keeps_latency_bounded(both_modes)
     slope_s, slope_a = _latency_slope(s_frames), _latency_slope(a_frames)
     assert len(a_frames) >= 5
     assert slope_s > 0.3, f"the sync backlog should grow (latency slope {slope_s:.2f} s/s)"
+    # with that backlog, part of the sync run comes out only after the scene has ended; async keeps up
+    assert s_sum["frames_live"] < s_sum["frames"]
+    assert 0 < a_sum["frames_live"] <= a_sum["frames"]
     assert slope_a < 0.5 * slope_s, f"async latency must not grow like sync's ({slope_a:.2f} vs {slope_s:.2f} s/s)"
 
 

@@ -1,6 +1,7 @@
 """The mmbev profile through the whole mesh over real Zenoh (short scene): the coordinator's plans reach every
-stage, ROI frames run between keyframes (fewer LiDAR points, camera crops of the ROI cameras only), and the mandatory
-set of each frame is published before that frame's full output."""
+stage, ROI frames run between keyframes (fewer LiDAR points, camera crops of the ROI cameras only, the braking cone
+as mandatory ROIs), and the mandatory set of each frame is published before that frame's full
+output."""
 from __future__ import annotations
 
 import json
@@ -46,6 +47,8 @@ def test_plans_flow_and_roi_frames_happen(mmbev_run):
     for f in roi:
         assert f["lidar_points_kept"] < f["lidar_points"]  # points outside the ROIs thinned by rho_out
         assert len(f["roi_cameras"]) < 6 or f["camera_roi_count"] > 0
+        # the braking cone rides along as mandatory ROIs on every ROI frame (roi.cone_rois), decoded first
+        assert f["mandatory_roi_count"] >= 3
     for f in planned:
         if f["plan_full_frame"]:
             assert f["lidar_points_kept"] == f["lidar_points"]
