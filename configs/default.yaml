@@ -92,6 +92,7 @@ detector:
   weights_dir: ''
   threads: 1
   score_threshold: 0.2
+  mandatory_score_threshold: 0.1
   top_k: 100
 transport:
   zenoh_profile: workstation

@@ -167,7 +167,7 @@ def main(args) -> int:
                     mandatory["latency_s"] = publish_mandatory(mandatory_out, mboxes, lf, plan, cfg, counter, t0,
                                                                lidar_only=lidar_only)
 
-                boxes = decode_plan(dec, plan, pc, cfg.detector.score_threshold, cfg.detector.top_k, send_mandatory)
+                boxes = decode_plan(dec, plan, pc, cfg.detector, cfg.criticality, send_mandatory)
                 decode_fraction = dec.fraction
                 mandatory_sent = "latency_s" in mandatory
                 mandatory_latency_s = mandatory.get("latency_s")

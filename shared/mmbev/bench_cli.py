@@ -128,7 +128,7 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
         # the decode as fusion_head runs it: mandatory windows first, then the rest into the same map
         dec = SparseDecoder(det, lidar, camera)
         mand_at = []
-        boxes = decode_plan(dec, plan, cfg.pipeline, cfg.detector.score_threshold, cfg.detector.top_k,
+        boxes = decode_plan(dec, plan, cfg.pipeline, cfg.detector, cfg.criticality,
                             lambda _: mand_at.append(time.perf_counter()))
         decode_fraction = dec.fraction
         t3 = time.perf_counter()
@@ -264,9 +264,14 @@ def headlines(agg: dict, mesh: dict) -> dict:
         h["frames_ratio_all"] = m["frames"] / max(d["frames"], 1)
         if m["mandatory_mean_s"]:
             h["mandatory_latency_fraction"] = m["mandatory_mean_s"] / m["e2e_mean_s"]
+        so = mesh.get("scheduler-only")
+        if so and so["e2e_mean_s"]:  # the ROI mechanisms alone, both sides freshest-wins
+            h["e2e_mean_speedup_vs_scheduler_only"] = so["e2e_mean_s"] / m["e2e_mean_s"]
+            h["e2e_p95_speedup_vs_scheduler_only"] = so["e2e_p95_s"] / m["e2e_p95_s"]
     for k in ("roi_frame_speedup", "e2e_mean_speedup", "e2e_p95_speedup", "frames_ratio", "geom_recall_min",
               "safety_drop_pp", "mandatory_latency_fraction", "geom_recall_min_any_class", "safety_drop_pp_any_class",
-              "mandatory_roi_coverage_min", "frames_ratio_all"):
+              "mandatory_roi_coverage_min", "frames_ratio_all", "e2e_mean_speedup_vs_scheduler_only",
+              "e2e_p95_speedup_vs_scheduler_only"):
         h.setdefault(k, None)
     return h
 

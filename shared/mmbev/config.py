@@ -238,6 +238,10 @@ class DetectorConfig(_Section):
     score_threshold: float = Field(
         0.2, ge=0.0, le=1.0, description="Detections below this score are not published (held-out synthetic: 0.2 gives "
                                           "recall 92.8% at precision 58.6%; 0.1: 96.3% at 26.3%)")
+    mandatory_score_threshold: float = Field(
+        0.1, ge=0.0, le=1.0, description="Inside the mandatory ROIs and for boxes mandatory by criticality, this lower "
+                                         "threshold applies (a miss in the braking cone costs more than a false "
+                                         "alarm); at or above score_threshold: no difference")
     top_k: int = Field(100, ge=1, le=1000, description="At most this many boxes per frame before NMS")
 
 

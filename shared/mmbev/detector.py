@@ -215,22 +215,33 @@ class SparseDecoder:
         return to_box3d(boxes, scores, labels)
 
 
-def decode_plan(dec: SparseDecoder, plan, pipeline, score_threshold: float, top_k: int, on_mandatory=None) -> list:
+def decode_plan(dec: SparseDecoder, plan, pipeline, detector_cfg, criticality_cfg, on_mandatory=None) -> list:
     """Decode one frame the way its plan says, as the fusion head does. With pipeline.mandatory_first and mandatory
     ROIs, their windows decode first and on_mandatory(boxes) gets that set before anything else runs; then an ROI
     frame with pipeline.sparse_decode adds the other ROIs' windows, and any other frame decodes the whole grid.
-    Returns the frame's boxes (ego frame); dec.fraction tells how much of the grid was computed."""
-    from .coordination import plan_windows
-    grid, ctx = dec.det.cfg.grid, dec.det.context_cells
+    Boxes pass detector_cfg.score_threshold, or the lower mandatory_score_threshold when they are mandatory
+    (coordination.mandatory_mask: inside a mandatory ROI, or by criticality). Returns the frame's boxes (ego
+    frame); dec.fraction tells how much of the grid was computed."""
+    from .coordination import mandatory_mask, plan_windows
+    thr = detector_cfg.score_threshold
+    low = min(detector_cfg.mandatory_score_threshold, thr)
+
+    def passing(boxes):
+        if low >= thr or all(b.score >= thr for b in boxes):
+            return boxes
+        mand = mandatory_mask(boxes, plan, criticality_cfg)
+        return [b for b, m in zip(boxes, mand) if b.score >= thr or m]
+
+    grid, ctx, top_k = dec.det.cfg.grid, dec.det.context_cells, detector_cfg.top_k
     mwin = plan_windows(plan, grid, ctx, "mandatory") if pipeline.mandatory_first else None
     if mwin:
         dec.add(mwin)
         if on_mandatory is not None:
-            on_mandatory(dec.boxes(score_threshold, top_k))
+            on_mandatory(passing(dec.boxes(low, top_k)))
     if pipeline.roi and pipeline.sparse_decode and plan_windows(plan, grid, ctx, "all"):
         dec.add(plan_windows(plan, grid, ctx, "optional") or [])
         if not mwin:
             dec.add(plan_windows(plan, grid, ctx, "mandatory") or [])
     else:
         dec.add_dense()
-    return dec.boxes(score_threshold, top_k)
+    return passing(dec.boxes(low, top_k))

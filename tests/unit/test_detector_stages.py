@@ -156,3 +156,35 @@ def test_staged_decode_computes_each_window_once_and_matches_one_pass(fusion):
     dense.add(mand)
     dense.add_dense()  # a keyframe after its mandatory stage: the whole grid, once
     assert dense.fraction == 1.0 and len(dense.boxes(0.1, 200)) == len(fusion.decode(lidar, None, 0.1, 200))
+
+
+def test_decode_plan_keeps_low_scores_only_where_they_are_mandatory(fusion):
+    """detector.mandatory_score_threshold: inside a mandatory ROI a box needs only the lower threshold, elsewhere
+    the normal one; the mandatory set goes out first (on_mandatory) and is part of the frame's boxes."""
+    from mmbev.config import CriticalityConfig, DetectorConfig, PipelineConfig
+    from mmbev.coordination import mandatory_mask
+    from mmbev.detector import SparseDecoder, decode_plan
+    rng = np.random.default_rng(7)
+    centers = rng.uniform(-35, 35, (25, 2))
+    pts = np.vstack([np.hstack([c + rng.normal(0, 0.8, (150, 2)), rng.uniform(0, 1.8, (150, 1)),
+                                rng.uniform(0, 255, (150, 1)), np.zeros((150, 1))]) for c in centers])
+    lidar = fusion.lidar_features(pts.astype(np.float32))
+    every = fusion.decode(lidar, None, score_threshold=0.0, top_k=300)
+    scores = np.sort([b.score for b in every])[::-1]
+    high, low = float(scores[5]), float(scores[min(60, len(scores) - 1)])  # a strict and a loose threshold
+    weak = next(b for b in every if low <= b.score < high)  # a box only the loose threshold passes
+    roi = [float(weak.center[0]), float(weak.center[1]), 6.0, 6.0, 0.0]
+    far = [-float(weak.center[0]), -float(weak.center[1]), 6.0, 6.0, 0.0]
+    plan = {"full_frame": False, "keyframe": False, "lidar_rois": [roi, far], "lidar_roi_mandatory": [True, False]}
+    pipe = PipelineConfig(mode="async", roi=True, sparse_decode=True, mandatory_first=True)
+    crit = CriticalityConfig()
+    first = []
+    boxes = decode_plan(SparseDecoder(fusion, lidar, None), plan, pipe,
+                        DetectorConfig(score_threshold=high, mandatory_score_threshold=low), crit, first.append)
+    assert first, "the mandatory stage ran"
+    mand = mandatory_mask(boxes, plan, crit)
+    assert all(b.score >= high or m for b, m in zip(boxes, mand))
+    assert any(m and b.score < high for b, m in zip(boxes, mand)), "a low-score box in the mandatory ROI is kept"
+    strict = decode_plan(SparseDecoder(fusion, lidar, None), plan, pipe,
+                         DetectorConfig(score_threshold=high, mandatory_score_threshold=high), crit)
+    assert all(b.score >= high for b in strict) and len(strict) < len(boxes)

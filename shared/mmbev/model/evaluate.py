@@ -42,7 +42,7 @@ from .bevfusion import BEVFusion, ModelConfig
 from .data import EVAL_SEEDS, SampleSpec, build_sample, collate, lidar_stamps, make_world
 from .targets import decode
 
-SCENARIOS = ("urban", "highway", "intersection", "parking")
+SCENARIOS = ("urban", "highway", "intersection", "parking", "crossing")  # crossing: never in training
 RANGE_BUCKETS_M = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0))
 MOVING_SPEED_MPS = 0.2  # the exporter's threshold for a "moving" attribute
 DEFAULT_EXPORTS = Path(__file__).resolve().parents[3] / "out" / "eval-exports"
