@@ -44,6 +44,7 @@ pipeline:
   lowres: 'off'
   mandatory_first: true
   sparse_decode: true
+  decode_context_cells: 8
 roi:
   lidar_margin_m: 1.0
   camera_margin_px: 16.0

@@ -65,12 +65,12 @@ def learned_camera(detector, lf, cf, counter):
     return camera
 
 
-def learned_decoder(detector, lf, cf, counter):
+def learned_decoder(detector, lf, cf, counter, context_cells: int):
     """A staged sparse decoder over one frame's features (detector.SparseDecoder) and whether camera features were
     fused (False: LiDAR-only)."""
     from mmbev.detector import SparseDecoder
     camera = learned_camera(detector, lf, cf, counter)
-    return SparseDecoder(detector, lf.arrays["bev"], camera), camera is not None
+    return SparseDecoder(detector, lf.arrays["bev"], camera, context_cells), camera is not None
 
 
 def publish_mandatory(pub, boxes, lf, plan, cfg, counter, t0, lidar_only) -> float:
@@ -159,7 +159,7 @@ def main(args) -> int:
             decode_fraction = 1.0
             if learned:
                 from mmbev.detector import decode_plan
-                dec, fused = learned_decoder(detector, lf, cf, counter)
+                dec, fused = learned_decoder(detector, lf, cf, counter, pc.decode_context_cells)
                 lidar_only = not fused
                 mandatory: dict = {}
 

@@ -126,7 +126,7 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
                 cam_frac = len(images) / len(rig.cameras)
         t2 = time.perf_counter()
         # the decode as fusion_head runs it: mandatory windows first, then the rest into the same map
-        dec = SparseDecoder(det, lidar, camera)
+        dec = SparseDecoder(det, lidar, camera, cfg.pipeline.decode_context_cells)
         mand_at = []
         boxes = decode_plan(dec, plan, cfg.pipeline, cfg.detector, cfg.criticality,
                             lambda _: mand_at.append(time.perf_counter()))

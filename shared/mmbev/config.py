@@ -122,6 +122,11 @@ class PipelineConfig(_Section):
     sparse_decode: bool = Field(
         True, description="With roi on, an ROI frame runs the fuser, BEV backbone and heads only on the BEV "
                           "windows of its LiDAR ROIs (plus the heads' receptive field); off: a dense decode")
+    decode_context_cells: int = Field(
+        8, ge=0, le=32, description="BEV cells of context decoded around each window. 14 (the receptive field, "
+                                    "rounded up) reproduces the dense decode inside the windows exactly; fewer is "
+                                    "cheaper and approximate near the window edges (bench: 8 halves the ROI-frame "
+                                    "decode for about 1% of all-object recall and no geometry-critical object)")
 
 
 class RoiConfig(_Section):
@@ -236,8 +241,9 @@ class DetectorConfig(_Section):
     weights_dir: str = Field("", description="Folder holding <model>.pt ('' : the weights shipped in the package)")
     threads: int = Field(1, ge=1, le=64, description="torch CPU threads per model process")
     score_threshold: float = Field(
-        0.2, ge=0.0, le=1.0, description="Detections below this score are not published (held-out synthetic: 0.2 gives "
-                                          "recall 92.8% at precision 58.6%; 0.1: 96.3% at 26.3%)")
+        0.2, ge=0.0, le=1.0, description="Detections below this score are not published (shipped fusion weights, "
+                                          "held-out synthetic worlds: 0.2 gives recall 96.6% at precision 69.8%; "
+                                          "0.1: 98.4% at 39.2%)")
     mandatory_score_threshold: float = Field(
         0.1, ge=0.0, le=1.0, description="Inside the mandatory ROIs and for boxes mandatory by criticality, this lower "
                                          "threshold applies (a miss in the braking cone costs more than a false "

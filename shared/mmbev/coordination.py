@@ -335,7 +335,7 @@ def plan_windows(plan: Optional[Mapping], grid, context_cells: int, which: str =
     """BEV cell windows (mmbev.roi.roi_windows) of the plan's LiDAR ROIs, or None when there is nothing to window.
     which: "all" (ROI frames only: None on a keyframe / full-frame pass), "mandatory" (any frame that has
     mandatory ROIs: they decode first), "optional" (ROI frames: the ROIs the mandatory stage did not decode).
-    context_cells: the decoder's receptive-field margin (Detector.context_cells); windows closer than twice it
+    context_cells: the decode context around each window (SparseDecoder.context_cells); windows closer than twice it
     merge, since their context would overlap anyway."""
     if which not in ("all", "mandatory", "optional"):
         raise ValueError(f"which must be all, mandatory or optional, got {which!r}")

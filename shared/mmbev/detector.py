@@ -31,8 +31,6 @@ def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1) -> list:
 
 
 class Detector:
-    context_cells = HEAD_MARGIN_CELLS  # the decode context a window needs (coordination.plan_windows)
-
     def __init__(self, kind: str = "fusion", weights: Optional[str] = None, threads: Optional[int] = None):
         from .model.weights import load_weights
         if threads:
@@ -139,15 +137,19 @@ class Detector:
 
 class SparseDecoder:
     """One frame's sparse decode, in stages. add(windows) runs the fuser, BEV backbone and heads on those cell
-    windows (ix0, ix1, iy0, iy1) only, each with HEAD_MARGIN_CELLS of context, into one output map shared by every
+    windows (ix0, ix1, iy0, iy1) only, each with context_cells of context, into one output map shared by every
     stage (background everywhere no window reached); boxes() decodes what has been added so far, keeping the boxes
     inside the windows. Mandatory first is add(mandatory windows), boxes(), add(the other windows), boxes(): no
     cell is computed twice except where windows of the two stages overlap. When the windows added would cover more
     than SPARSE_DECODE_MAX_FRACTION of the grid, or add_dense() is called, the whole grid is decoded once (cheaper)
     and every later stage reuses it."""
 
-    def __init__(self, detector: "Detector", lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray]):
+    def __init__(self, detector: "Detector", lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray],
+                 context_cells: int = HEAD_MARGIN_CELLS):
+        """context_cells: the context decoded around each window (HEAD_MARGIN_CELLS: exactly the dense values
+        inside the windows; fewer: cheaper, approximate near the edges; config pipeline.decode_context_cells)."""
         self.det = detector
+        self.context_cells = int(context_cells)
         self.n = detector.cfg.grid.size
         self.maps = detector._maps(lidar_bev, camera_bev)
         self.out: Optional[dict] = None
@@ -163,8 +165,9 @@ class SparseDecoder:
     def _span(self, w) -> tuple:
         x0, x1, y0, y1 = w
         n = self.n
-        ex0, ey0 = max(0, x0 - HEAD_MARGIN_CELLS) & ~1, max(0, y0 - HEAD_MARGIN_CELLS) & ~1  # even: stride 2
-        ex1, ey1 = min(n, (x1 + HEAD_MARGIN_CELLS + 1) & ~1), min(n, (y1 + HEAD_MARGIN_CELLS + 1) & ~1)
+        m = self.context_cells
+        ex0, ey0 = max(0, x0 - m) & ~1, max(0, y0 - m) & ~1  # even: the backbone's stride 2
+        ex1, ey1 = min(n, (x1 + m + 1) & ~1), min(n, (y1 + m + 1) & ~1)
         return ex0, ex1, ey0, ey1
 
     @torch.no_grad()
@@ -232,7 +235,7 @@ def decode_plan(dec: SparseDecoder, plan, pipeline, detector_cfg, criticality_cf
         mand = mandatory_mask(boxes, plan, criticality_cfg)
         return [b for b, m in zip(boxes, mand) if b.score >= thr or m]
 
-    grid, ctx, top_k = dec.det.cfg.grid, dec.det.context_cells, detector_cfg.top_k
+    grid, ctx, top_k = dec.det.cfg.grid, dec.context_cells, detector_cfg.top_k
     mwin = plan_windows(plan, grid, ctx, "mandatory") if pipeline.mandatory_first else None
     if mwin:
         dec.add(mwin)

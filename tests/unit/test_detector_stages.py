@@ -80,7 +80,7 @@ def test_fusion_head_refuses_foreign_camera_features_and_counts_them(fusion):
     lf = Message("lidar_features", 1, "ego", {"bev": lidar}, {"frame": 7})
     bad = Message("camera_features", 1, "ego", {"bev": np.zeros((3, 8, 8), np.float16)}, {"frame": 7})
     counter = FrameCounter("test")
-    dec, fused = learned_decoder(fusion, lf, bad, counter)
+    dec, fused = learned_decoder(fusion, lf, bad, counter, context_cells=8)
     dc = DetectorConfig()
     dec.add_dense()
     assert isinstance(dec.boxes(dc.score_threshold, dc.top_k), list)
@@ -152,6 +152,9 @@ def test_staged_decode_computes_each_window_once_and_matches_one_pass(fusion):
     key = sorted((b.class_name, round(float(b.center[0]), 2), round(float(b.center[1]), 2)) for b in both)
     assert key == sorted((b.class_name, round(float(b.center[0]), 2), round(float(b.center[1]), 2)) for b in one)
     assert {(b.class_name, round(b.score, 4)) for b in first} <= {(b.class_name, round(b.score, 4)) for b in both}
+    short = SparseDecoder(fusion, lidar, None, context_cells=8)  # pipeline.decode_context_cells: cheaper
+    short.add(mand + rest)
+    assert 0 < short.fraction < one_frac
     dense = SparseDecoder(fusion, lidar, None)
     dense.add(mand)
     dense.add_dense()  # a keyframe after its mandatory stage: the whole grid, once
