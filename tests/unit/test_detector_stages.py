@@ -28,6 +28,16 @@ def _points(n=6000, seed=0):
                       -0.05 * rng.integers(0, 5, (n, 1))]).astype(np.float32)
 
 
+def _clustered(fusion, seed: int, half_range: float, n: int = 25):
+    """LiDAR features of points clustered like objects (150 points, 0.8 m spread each), so the heads produce
+    peaks; returns the cluster centres and the features."""
+    rng = np.random.default_rng(seed)
+    centers = rng.uniform(-half_range, half_range, (n, 2))
+    pts = np.vstack([np.hstack([c + rng.normal(0, 0.8, (150, 2)), rng.uniform(0, 1.8, (150, 1)),
+                                rng.uniform(0, 255, (150, 1)), np.zeros((150, 1))]) for c in centers])
+    return centers, fusion.lidar_features(pts.astype(np.float32))
+
+
 def _images(det, rig, seed=0):
     rng = np.random.default_rng(seed)
     h, w = det.cfg.image_height, det.cfg.image_width
@@ -101,12 +111,7 @@ def test_to_global_rotates_velocity_and_tracker_keeps_measured_velocity():
 
 def test_windowed_decode_matches_the_dense_decode_inside_its_windows(fusion):
     from mmbev.detector import roi_windows
-    rng = np.random.default_rng(3)
-    # points clustered like objects, so the heads produce peaks
-    centers = rng.uniform(-40, 40, (25, 2))
-    pts = np.vstack([np.hstack([c + rng.normal(0, 0.8, (150, 2)), rng.uniform(0, 1.8, (150, 1)),
-                                rng.uniform(0, 255, (150, 1)), np.zeros((150, 1))]) for c in centers])
-    lidar = fusion.lidar_features(pts.astype(np.float32))
+    centers, lidar = _clustered(fusion, seed=3, half_range=40)
     dense = fusion.decode(lidar, None, score_threshold=0.1, top_k=200)
     rois = np.array([[centers[0, 0], centers[0, 1], 8.0, 6.0, 0.3], [centers[1, 0], centers[1, 1], 5.0, 5.0, 0.0]])
     wins = roi_windows(rois, fusion.cfg.grid)
@@ -133,11 +138,7 @@ def test_staged_decode_computes_each_window_once_and_matches_one_pass(fusion):
     """Mandatory first: the mandatory windows, then the others into the same output map, give what one pass over
     all windows gives, and the cells computed add up instead of being computed twice."""
     from mmbev.detector import SparseDecoder, roi_windows
-    rng = np.random.default_rng(5)
-    centers = rng.uniform(-35, 35, (20, 2))
-    pts = np.vstack([np.hstack([c + rng.normal(0, 0.8, (150, 2)), rng.uniform(0, 1.8, (150, 1)),
-                                rng.uniform(0, 255, (150, 1)), np.zeros((150, 1))]) for c in centers])
-    lidar = fusion.lidar_features(pts.astype(np.float32))
+    centers, lidar = _clustered(fusion, seed=5, half_range=35, n=20)
     grid = fusion.cfg.grid
     mand = roi_windows(np.array([[centers[0, 0], centers[0, 1], 6.0, 6.0, 0.0]]), grid)
     rest = roi_windows(np.array([[-centers[0, 0], -centers[0, 1], 6.0, 6.0, 0.0]]), grid)
@@ -167,11 +168,7 @@ def test_decode_plan_keeps_low_scores_only_where_they_are_mandatory(fusion):
     from mmbev.config import CriticalityConfig, DetectorConfig, PipelineConfig
     from mmbev.coordination import mandatory_mask
     from mmbev.detector import SparseDecoder, decode_plan
-    rng = np.random.default_rng(7)
-    centers = rng.uniform(-35, 35, (25, 2))
-    pts = np.vstack([np.hstack([c + rng.normal(0, 0.8, (150, 2)), rng.uniform(0, 1.8, (150, 1)),
-                                rng.uniform(0, 255, (150, 1)), np.zeros((150, 1))]) for c in centers])
-    lidar = fusion.lidar_features(pts.astype(np.float32))
+    centers, lidar = _clustered(fusion, seed=7, half_range=35)
     every = fusion.decode(lidar, None, score_threshold=0.0, top_k=300)
     scores = np.sort([b.score for b in every])[::-1]
     high, low = float(scores[5]), float(scores[min(60, len(scores) - 1)])  # a strict and a loose threshold
