@@ -122,13 +122,16 @@ def gaussian_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float
     return -(pos_loss.sum() + neg_loss.sum()) / pos.sum().clamp(min=1.0)
 
 
-def detection_loss(out: dict, targets: dict) -> dict:
-    """targets: the encode_targets dicts stacked as tensors (B, ...). Returns {"heatmap", "regression"}."""
+def detection_loss(out: dict, targets: dict, velocity_weight: float = 0.2) -> dict:
+    """targets: the encode_targets dicts stacked as tensors (B, ...). Returns {"heatmap", "regression"}.
+    velocity_weight: the L1 weight of the two velocity channels (REGRESSION_WEIGHTS' 0.2 by default)."""
     heat = gaussian_focal_loss(out["heatmap"], targets["heatmap"])
     pred = gather_regression(out)
     index = targets["index"]
     picked = torch.gather(pred, 1, index[..., None].expand(-1, -1, REGRESSION_WIDTH))
-    weight = targets["mask"].float()[..., None] * REGRESSION_WEIGHTS.to(pred.device)
+    code = REGRESSION_WEIGHTS.clone()
+    code[8:] = float(velocity_weight)
+    weight = targets["mask"].float()[..., None] * code.to(pred.device)
     weight = torch.cat([weight[..., :8], weight[..., 8:] * targets["vel_mask"].float()[..., None]], dim=-1)
     reg = (F.l1_loss(picked, targets["regression"], reduction="none") * weight).sum()
     reg = reg / targets["mask"].float().sum().clamp(min=1.0)

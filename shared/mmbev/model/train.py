@@ -54,7 +54,7 @@ class Trainer:
     def __init__(self, cfg: ModelConfig, get_sample: Callable[[int], dict], num_samples: int, seed: int = 0,
                  batch_size: int = 2, lr: float = 2e-3, device: str | torch.device = "cpu", grad_clip: float = 35.0,
                  augment: bool = False, total_steps: int | None = None, camera_dropout: float = 0.0,
-                 min_sweeps: int = 0):
+                 min_sweeps: int = 0, velocity_weight: float = 0.2):
         """augment: random y-mirror and global rotation (augment_sample) per sample. total_steps: when given, the
         learning rate warms up linearly over WARMUP_STEPS and then follows a cosine down to FINAL_LR_FRACTION at
         total_steps (constant after); None keeps it constant. camera_dropout: the probability that a sample's
@@ -78,6 +78,9 @@ class Trainer:
             raise ValueError(f"camera_dropout must be in [0, 1), got {camera_dropout}")
         self.camera_dropout = camera_dropout if cfg.use_camera else 0.0
         self.min_sweeps = int(min_sweeps)
+        if not 0.0 <= velocity_weight <= 10.0:
+            raise ValueError(f"velocity_weight must be in [0, 10], got {velocity_weight}")
+        self.velocity_weight = float(velocity_weight)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.augment_rng = np.random.default_rng([seed, 1])  # its own stream: augmenting leaves the order alone
         self.rng = np.random.default_rng(seed)  # the sample order
@@ -115,7 +118,7 @@ class Trainer:
 
     def losses(self, batch: dict, targets: dict) -> dict:
         out = self.model(batch)
-        parts = detection_loss(out, targets)
+        parts = detection_loss(out, targets, self.velocity_weight)
         total = parts["heatmap"] + REGRESSION_WEIGHT * parts["regression"]
         if out["depth_logits"] is not None and "depth_bins" in targets:
             parts["depth"] = depth_loss(out["depth_logits"], targets["depth_bins"])
@@ -231,6 +234,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="turn off the random y-mirror and global rotation")
     p.add_argument("--camera-dropout", type=float, default=0.2,
                    help="fusion model: probability of zeroing a sample's camera BEV (trains the LiDAR-only decode)")
+    p.add_argument("--velocity-weight", type=float, default=0.2,
+                   help="L1 weight of the velocity channels (CenterPoint's 0.2)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -270,7 +275,8 @@ def run(args) -> int:
     trainer = Trainer(cfg, lambda i: cache.get(specs[i]), len(specs), seed=args.seed, batch_size=args.batch_size,
                       lr=args.lr, device=device, augment=args.augment,
                       total_steps=args.steps if args.schedule == "cosine" else None,
-                      camera_dropout=args.camera_dropout, min_sweeps=args.min_sweeps)
+                      camera_dropout=args.camera_dropout, min_sweeps=args.min_sweeps,
+                      velocity_weight=args.velocity_weight)
     ckpt = args.out / CHECKPOINT_NAME
     log_path = args.out / "losses.jsonl"
     args.out.mkdir(parents=True, exist_ok=True)
