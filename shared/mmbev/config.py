@@ -241,9 +241,9 @@ class DetectorConfig(_Section):
     weights_dir: str = Field("", description="Folder holding <model>.pt ('' : the weights shipped in the package)")
     threads: int = Field(1, ge=1, le=64, description="torch CPU threads per model process")
     score_threshold: float = Field(
-        0.2, ge=0.0, le=1.0, description="Detections below this score are not published (shipped fusion weights, "
-                                          "held-out synthetic worlds: 0.2 gives recall 96.6% at precision 69.8%; "
-                                          "0.1: 98.4% at 39.2%)")
+        0.2, ge=0.0, le=1.0, description="Detections below this score are not published (held-out synthetic worlds: "
+                                          "the shipped fusion weights give recall 98.1% at precision 46.5% at 0.1; "
+                                          "the weights before their last fine-tune gave 96.6% at 69.8% at 0.2)")
     mandatory_score_threshold: float = Field(
         0.1, ge=0.0, le=1.0, description="Inside the mandatory ROIs and for boxes mandatory by criticality, this lower "
                                          "threshold applies (a miss in the braking cone costs more than a false "
