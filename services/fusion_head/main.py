@@ -96,6 +96,8 @@ def main(args) -> int:
         cfg, counter, detector, node, live, status, rig = st
         if rig is None:
             return 0
+        if detector is not None:  # torch only where the learned model runs
+            from mmbev.detector import decode_plan
         pc = cfg.pipeline
         support_grid = None  # the classical path's IPM support grid, built the first time that path runs
         lidar_model = detector is not None and not detector.uses_camera  # no camera features to wait for
@@ -154,23 +156,19 @@ def main(args) -> int:
                 del camera_store[old_frame]
             stage = {"camera_wait": camera_wait}
             extra_cam: dict = {}
-            mandatory_latency_s = None
-            mandatory_sent = False
+            mandatory_latency_s = None  # set once the mandatory set is out
             decode_fraction = 1.0
             if learned:
-                from mmbev.detector import decode_plan
                 dec, fused = learned_decoder(detector, lf, cf, counter, pc.decode_context_cells)
                 lidar_only = not fused
-                mandatory: dict = {}
 
                 def send_mandatory(mboxes):  # mandatory first: out before the optional windows decode
-                    mandatory["latency_s"] = publish_mandatory(mandatory_out, mboxes, lf, plan, cfg, counter, t0,
-                                                               lidar_only=lidar_only)
+                    nonlocal mandatory_latency_s
+                    mandatory_latency_s = publish_mandatory(mandatory_out, mboxes, lf, plan, cfg, counter, t0,
+                                                            lidar_only=lidar_only)
 
                 boxes = decode_plan(dec, plan, pc, cfg.detector, cfg.criticality, send_mandatory)
                 decode_fraction = dec.fraction
-                mandatory_sent = "latency_s" in mandatory
-                mandatory_latency_s = mandatory.get("latency_s")
             else:
                 lidar_only = cf is None
                 scores = np.array([b.score for b in boxes], dtype=np.float32)
@@ -186,7 +184,7 @@ def main(args) -> int:
                 for k in ("crop_hw", "crop_downsample", "camera_pixels_fraction", "cameras_used"):
                     if k in cf.meta:
                         extra_cam[k] = cf.meta[k]
-            if pc.mandatory_first and not mandatory_sent:  # no mandatory ROI to decode first: from the frame
+            if pc.mandatory_first and mandatory_latency_s is None:  # no mandatory ROI decoded first: from the frame
                 mandatory_latency_s = publish_mandatory(mandatory_out, boxes, lf, plan, cfg, counter, t0, lidar_only)
             boxes = tracker.update(to_global(boxes, lf.meta["t"], lf.meta["q"]), lf.stamp_ns)
             stage["fusion"] = time.perf_counter() - t0

@@ -132,7 +132,7 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
                             lambda _: mand_at.append(time.perf_counter()))
         decode_fraction = dec.fraction
         t3 = time.perf_counter()
-        t_mand, mwin = (mand_at[0], True) if mand_at else (t3, False)
+        t_mand = mand_at[0] if mand_at else t3  # without mandatory ROIs the set is out with the whole frame
         tracked = tracker.update(to_global(boxes, ego.pose.translation, ego.pose.rotation), fr["stamp_ns"])
         stage_s = {"lidar_encoder": t1 - t0, "fusion": t3 - t2}
         if camera is not None:
@@ -162,7 +162,7 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
             "total_ms": (t3 - t0) * 1e3, "critical_path_ms": (max(t1 - t0, t2 - t1) + (t3 - t2)) * 1e3,
             # the mandatory set is out after the encoders + the mandatory windows' decode when the plan has
             # mandatory ROIs, else with the whole frame
-            "mandatory_path_ms": (max(t1 - t0, t2 - t1) + ((t_mand - t2) if mwin else (t3 - t2))) * 1e3,
+            "mandatory_path_ms": (max(t1 - t0, t2 - t1) + (t_mand - t2)) * 1e3,
             "mandatory_decode_ms": (t_mand - t2) * 1e3, "decode_fraction": decode_fraction,
             "points_kept": int(keep.sum()), "points": int(len(pts)), "camera_pixels_fraction": cam_frac,
             "lidar_rois": len(step.plan.lidar_rois), "mandatory_rois": int(sum(step.plan.lidar_roi_mandatory)),

@@ -221,6 +221,11 @@ def is_roi_frame(plan: Optional[Mapping]) -> bool:
     return bool(plan) and not plan.get("full_frame", True)
 
 
+def windowed_frame(plan: Optional[Mapping]) -> bool:
+    """An ROI frame (not a keyframe or full-frame pass) with LiDAR ROIs: its decode can run on their windows."""
+    return is_roi_frame(plan) and not plan.get("keyframe") and bool(plan.get("lidar_rois"))
+
+
 # ------------------------------------------------------------------------------------------------ LiDAR side
 def lidar_keep_mask(points_ego: np.ndarray, plan: Optional[Mapping], rng: np.random.Generator) -> tuple:
     """(keep mask, fraction of points inside the ROIs). Full-frame plan or none: everything. ROI frame: points
@@ -339,11 +344,9 @@ def plan_windows(plan: Optional[Mapping], grid, context_cells: int, which: str =
     merge, since their context would overlap anyway."""
     if which not in ("all", "mandatory", "optional"):
         raise ValueError(f"which must be all, mandatory or optional, got {which!r}")
-    if not plan:
+    if not plan or (which != "mandatory" and not windowed_frame(plan)):
         return None
     rois = np.asarray(plan.get("lidar_rois") or [], dtype=float).reshape(-1, 5)
-    if which != "mandatory" and (plan.get("full_frame", True) or plan.get("keyframe")):
-        return None
     if which != "all":
         mand = np.asarray(plan.get("lidar_roi_mandatory") or [], dtype=bool)
         if len(mand) != len(rois):

@@ -225,7 +225,7 @@ def decode_plan(dec: SparseDecoder, plan, pipeline, detector_cfg, criticality_cf
     Boxes pass detector_cfg.score_threshold, or the lower mandatory_score_threshold when they are mandatory
     (coordination.mandatory_mask: inside a mandatory ROI, or by criticality). Returns the frame's boxes (ego
     frame); dec.fraction tells how much of the grid was computed."""
-    from .coordination import mandatory_mask, plan_windows
+    from .coordination import mandatory_mask, plan_windows, windowed_frame
     thr = detector_cfg.score_threshold
     low = min(detector_cfg.mandatory_score_threshold, thr)
 
@@ -241,10 +241,9 @@ def decode_plan(dec: SparseDecoder, plan, pipeline, detector_cfg, criticality_cf
         dec.add(mwin)
         if on_mandatory is not None:
             on_mandatory(passing(dec.boxes(low, top_k)))
-    if pipeline.roi and pipeline.sparse_decode and plan_windows(plan, grid, ctx, "all"):
-        dec.add(plan_windows(plan, grid, ctx, "optional") or [])
-        if not mwin:
-            dec.add(plan_windows(plan, grid, ctx, "mandatory") or [])
+    if pipeline.roi and pipeline.sparse_decode and windowed_frame(plan):
+        # the mandatory windows are in already when they went first
+        dec.add(plan_windows(plan, grid, ctx, "optional" if mwin else "all") or [])
     else:
         dec.add_dense()
     return passing(dec.boxes(low, top_k))

@@ -17,7 +17,7 @@ import json
 import math
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
@@ -620,7 +620,6 @@ class KeyframeCoverage:
 
 def carry_boxes(boxes: Sequence, dt_s: float) -> list:
     """Boxes (global frame) moved to dt_s later along their velocity (unknown velocity: standing still)."""
-    from dataclasses import replace
     out = []
     for b in boxes:
         v = np.nan_to_num(np.asarray(b.velocity, dtype=float)[:2])

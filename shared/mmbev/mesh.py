@@ -147,10 +147,6 @@ class Recorder:
         for s in (self.det_sub, self.mandatory_sub, self.truth_sub, self.source_sub):
             s.close()
 
-    @property
-    def keyframe_tokens(self) -> list:
-        return [t for t, _ in self.keyframes]
-
     def results_document(self, carry_max_age_s: float) -> tuple[dict, dict]:
         """The nuScenes results document, one entry per keyframe sample the source published, and how each was
         covered (evaluation.keyframe_detections). A keyframe whose own frame freshest-wins skipped is scored from
@@ -288,16 +284,15 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     # frames out while the scene was still playing: what a consumer gets live, not after the drive is over
     summary["frames_live"] = (sum(1 for f in recorder.frames if f["arrival_wall_ns"] <= end_wall)
                               if isinstance(end_wall, int) else None)
-    summary.update(mode=cfg.pipeline.mode, source=source, seed=seed, keyframes=len(recorder.keyframe_tokens),
-                   keyframes_processed=len(set(recorder.keyframe_tokens) & {t for _, t, _ in recorder.processed}),
+    document, coverage = recorder.results_document(cfg.eval.carry_max_age_s)
+    summary.update(mode=cfg.pipeline.mode, source=source, seed=seed, keyframes=len(recorder.keyframes),
+                   keyframes_processed=coverage["own"], keyframe_coverage=coverage,
                    restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
                    alive_at_end=alive_at_end, dataset=str(src.dataroot),
                    control_url=f"http://{cfg.control.host}:{control_port}",
                    peak_rss_mb={n: round(v / 2**20, 1) for n, v in peak_rss.items()},
                    peak_pss_mb={n: round(v / 2**20, 1) for n, v in peak_pss.items()},
                    peak_pss_total_mb=round(peak_total / 2**20, 1))
-    document, coverage = recorder.results_document(cfg.eval.carry_max_age_s)
-    summary["keyframe_coverage"] = coverage
     if results_path:
         Path(results_path).parent.mkdir(parents=True, exist_ok=True)
         Path(results_path).write_text(json.dumps(document))
