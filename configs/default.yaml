@@ -70,6 +70,7 @@ planner:
   grow_headroom: 0.1
   rho_out: 0.25
   points_per_sweep: 34000.0
+  max_smear_m: 1.0
   forgetting: 0.9
   min_samples: 3
   outlier_factor: 4.0

@@ -169,7 +169,24 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
             "matched": {b: [int(matched[masks[b]].sum()), int(masks[b].sum())] for b in BUCKETS},
             "matched_any_class": {b: int(matched_any[masks[b]].sum()) for b in BUCKETS},
             "in_rois": {b: int(in_rois[masks[b]].sum()) for b in BUCKETS},
+            "mandatory_misses": _misses(gt, crit.mandatory & ~matched, boxes, pred_xy),
         })
+    return out
+
+
+def _misses(gt: dict, missed: np.ndarray, boxes: list, pred_xy: np.ndarray) -> list:
+    """Each missed mandatory object with the nearest box the frame output (class, score, distance): a wrong
+    class at the right place reads differently from nothing there."""
+    out = []
+    for j in np.flatnonzero(missed):
+        g = gt["boxes"][j]
+        rec = {"class": gt["names"][j], "xy": [round(float(g[0]), 1), round(float(g[1]), 1)],
+               "speed_mps": round(float(np.hypot(*np.nan_to_num(g[7:9]))), 1), "nearest": None}
+        if len(pred_xy):
+            d = np.hypot(*(pred_xy - g[:2]).T)
+            i = int(np.argmin(d))
+            rec["nearest"] = [boxes[i].class_name, round(float(boxes[i].score), 2), round(float(d[i]), 1)]
+        out.append(rec)
     return out
 
 

@@ -164,6 +164,7 @@ class PlannerConfig(_Section):
     grow_headroom: float = Field(0.1, ge=0, le=0.9, description="Raising a knob needs predicted <= (1 - this) x budget")
     rho_out: float = Field(0.25, ge=0, le=1, description="Keep-probability of LiDAR points outside the ROIs on ROI frames")
     points_per_sweep: float = Field(34000.0, gt=0, le=1e7, description="LiDAR work per sweep until measured (points)")
+    max_smear_m: float = Field(1.0, ge=0, le=50, description="ROI configurations: cap the sweeps so the fastest mover (cache, at least the ego's speed) streaks at most this far over them (m); 0: no cap")
     forgetting: float = Field(0.9, ge=0.5, le=0.999, description="Latency model: weight old samples keep per new one")
     min_samples: int = Field(3, ge=1, le=100, description="Latency model: samples before a stage predicts")
     outlier_factor: float = Field(4.0, ge=1, le=100, description="Latency model: residuals clipped at this many mean absolute residuals")

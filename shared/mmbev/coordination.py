@@ -26,12 +26,11 @@ import numpy as np
 
 from .criticality import classify
 from .geometry import invert_transform, make_transform, quat_to_yaw, rotmat_to_quat
-from .planner import BudgetPlanner, KeyframeScheduler, LatencyModel, Plan, PlannerParams
+from .planner import SWEEP_PERIOD_S, BudgetPlanner, KeyframeScheduler, LatencyModel, Plan, PlannerParams
 from .roi import (ObjectCache, RoiSet, bev_footprints, camera_roi_change, full_frame_rois, lidar_roi_change,
                   points_in_lidar_rois, roi_windows, select_rois, transform_lidar_rois)
 from .sensors import Rig
 
-SWEEP_PERIOD_S = 0.05  # 20 Hz LiDAR: sweeps are this far apart in the dt column
 
 
 def effective_planner_params(cfg) -> PlannerParams:
@@ -50,7 +49,17 @@ def effective_planner_params(cfg) -> PlannerParams:
                          fast_speed_mps=pl.fast_speed_mps, sparse_objects=pl.sparse_objects,
                          dense_objects=pl.dense_objects, resolution_levels=levels,
                          slow_sparse_resolution=slow_sparse, grow_headroom=pl.grow_headroom, rho_out=pl.rho_out,
-                         points_per_sweep=pl.points_per_sweep)
+                         points_per_sweep=pl.points_per_sweep,
+                         # the cap needs the movers' speeds, which only the temporal-ROI cache knows; the dense and
+                         # scheduler-only baselines keep BEVFusion's fixed sweep count
+                         max_smear_m=pl.max_smear_m if pc.roi else 0.0)
+
+
+def mover_speed(cache: ObjectCache, ego_speed_mps: float) -> float:
+    """The speed the motion-smear cap plans for: the fastest cached detection (global frame), and at least the
+    ego's own, since traffic the cache has not caught yet (a miss, a car just in range) moves with the road."""
+    fastest = float(np.hypot(*cache.velocities.T).max()) if len(cache) else 0.0
+    return max(fastest, float(ego_speed_mps))
 
 
 def pose_matrix(t, q) -> np.ndarray:
@@ -165,7 +174,8 @@ class CoordinatorCore:
                           "camera": _camera_boxes(rois), "cache": self.cache}
         plan = self.planner.plan(pid, rois, keyframe=keyframe, ego_speed_mps=speed, n_objects=len(self.cache),
                                  points_per_sweep=self.points_per_sweep,
-                                 roi_point_fraction=None if rois.full_frame else self.roi_point_fraction)
+                                 roi_point_fraction=None if rois.full_frame else self.roi_point_fraction,
+                                 mover_speed_mps=mover_speed(self.cache, speed) if cfg.pipeline.roi else None)
         if plan.full_frame:
             # Full passes run the dense camera path at full resolution whatever the ROI-frame resolution is.
             plan.resolution_scale = 1.0
@@ -340,8 +350,8 @@ def plan_windows(plan: Optional[Mapping], grid, context_cells: int, which: str =
     """BEV cell windows (mmbev.roi.roi_windows) of the plan's LiDAR ROIs, or None when there is nothing to window.
     which: "all" (ROI frames only: None on a keyframe / full-frame pass), "mandatory" (any frame that has
     mandatory ROIs: they decode first), "optional" (ROI frames: the ROIs the mandatory stage did not decode).
-    context_cells: the decode context around each window (SparseDecoder.context_cells); windows closer than twice it
-    merge, since their context would overlap anyway."""
+    context_cells: the decode context around each window (SparseDecoder.context_cells); windows merge where one
+    span costs no more than two."""
     if which not in ("all", "mandatory", "optional"):
         raise ValueError(f"which must be all, mandatory or optional, got {which!r}")
     if not plan or (which != "mandatory" and not windowed_frame(plan)):
@@ -352,4 +362,4 @@ def plan_windows(plan: Optional[Mapping], grid, context_cells: int, which: str =
         if len(mand) != len(rois):
             mand = np.zeros(len(rois), dtype=bool)
         rois = rois[mand] if which == "mandatory" else rois[~mand]
-    return roi_windows(rois, grid, merge_gap_cells=2 * int(context_cells)) if len(rois) else None
+    return roi_windows(rois, grid, context_cells=int(context_cells)) if len(rois) else None

@@ -19,13 +19,16 @@ from .sensors import Rig
 # 2 x (1 + 2), the transposed conv 1, head 2: 12), rounded up: a window decoded with this margin around its cells
 # gives those cells the dense decode's values.
 HEAD_MARGIN_CELLS = 14
+# The detection head's own receptive radius (two 3x3 convs on each branch): a head output is exact given the
+# backbone features this many cells around it.
+HEAD_RADIUS_CELLS = 2
 SPARSE_DECODE_MAX_FRACTION = 0.6  # windows covering more of the grid than this decode densely (cheaper)
 
 
 def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1) -> list:
     """The decode windows of BEV ROIs for this model (mmbev.roi.roi_windows with its receptive-field margin)."""
     from .roi import roi_windows as windows
-    return windows(rois, grid, pad_cells=pad_cells, merge_gap_cells=2 * HEAD_MARGIN_CELLS)
+    return windows(rois, grid, pad_cells=pad_cells, context_cells=HEAD_MARGIN_CELLS)
 
 
 
@@ -189,16 +192,21 @@ class SparseDecoder:
             self.add_dense()
             return
         m = self.det.model
+        r = HEAD_RADIUS_CELLS
         for (x0, x1, y0, y1), (ex0, ex1, ey0, ey1) in zip(windows, spans):
-            part = m.head(m.bev_backbone(m.fuser([t[:, :, ex0:ex1, ey0:ey1] for t in self.maps])))
-            if self.out is None:  # background everywhere the windows do not reach
-                self.out = {k: torch.zeros((1, v.shape[1], self.n, self.n)) for k, v in part.items()}
-                self.out["heatmap"].fill_(-30.0)
+            feats = m.bev_backbone(m.fuser([t[:, :, ex0:ex1, ey0:ey1] for t in self.maps]))
             # paste one ring of context cells beyond the window too, so peak finding (3x3 max) at the window's
             # edge sees its real neighbours; boxes are then kept only inside the windows themselves
             px0, px1, py0, py1 = max(ex0, x0 - 1), min(ex1, x1 + 1), max(ey0, y0 - 1), min(ey1, y1 + 1)
+            # the head only where it is pasted, plus its own receptive radius: the context cells feed the
+            # backbone, but their head outputs would be thrown away (the head is ~40% of the decode per cell)
+            hx0, hx1, hy0, hy1 = max(ex0, px0 - r), min(ex1, px1 + r), max(ey0, py0 - r), min(ey1, py1 + r)
+            part = m.head(feats[:, :, hx0 - ex0:hx1 - ex0, hy0 - ey0:hy1 - ey0])
+            if self.out is None:  # background everywhere the windows do not reach
+                self.out = {k: torch.zeros((1, v.shape[1], self.n, self.n)) for k, v in part.items()}
+                self.out["heatmap"].fill_(-30.0)
             for k, v in part.items():
-                self.out[k][:, :, px0:px1, py0:py1] = v[:, :, px0 - ex0:px1 - ex0, py0 - ey0:py1 - ey0]
+                self.out[k][:, :, px0:px1, py0:py1] = v[:, :, px0 - hx0:px1 - hx0, py0 - hy0:py1 - hy0]
         self.cells += cells
 
     @torch.no_grad()

@@ -8,7 +8,11 @@
   recent samples share one work value the slope is unidentifiable and the model scales the mean time in proportion
   to the work.
 - BudgetPlanner: per-frame budget. The context picks the preferred knobs (sweeps: sweeps_max when fast, sweeps_min
-  when slow or dense; resolution: full, or slow_sparse_resolution when slow and sparse). When the predicted frame
+  when slow or dense; resolution: full, or slow_sparse_resolution when slow and sparse). The motion-smear cap bounds
+  the sweeps from above: ego-motion compensation aligns the static world, but a mover at v smears over
+  v x (sweeps - 1) x SWEEP_PERIOD_S, so sweeps <= 1 + floor(max_smear_m / (v x SWEEP_PERIOD_S)) for the fastest
+  mover the caller knows of (it outranks the budget's floor: a 30 m/s car over ten sweeps is a 13.5 m streak, which
+  the detector's ~11 m receptive field reads as a trailer). When the predicted frame
   time, max(LiDAR, camera) + fusion (the two encoders run in parallel), is over budget it sheds in this order:
   1. sweeps, one at a time down to sweeps_min; 2. resolution, down the levels; 3. optional camera ROIs (mandatory
   crops only); 4. LiDAR-only. After a resolution cut freed more time than needed, sweeps grow back into the slack.
@@ -28,6 +32,8 @@ from typing import Mapping, Optional
 import numpy as np
 
 from .roi import RoiSet, rect_union_area
+
+SWEEP_PERIOD_S = 0.05  # 20 Hz LiDAR: consecutive sweeps of a compensated cloud are this far apart in its dt column
 
 STAGES: tuple[str, ...] = ("lidar", "camera", "fusion")
 
@@ -352,6 +358,7 @@ class PlannerParams:
     grow_headroom: float = 0.1  # raising a knob needs predicted <= (1 - this) * budget, [0, 0.9]
     rho_out: float = 0.25  # keep-probability of points outside the LiDAR ROIs on ROI frames, [0, 1]
     points_per_sweep: float = 34000.0  # LiDAR work when the caller has not measured it, (0, 1e7]
+    max_smear_m: float = 0.0  # the longest streak a mover may leave over the sweeps (m), 0 = no cap, [0, 50]
 
     def __post_init__(self):
         levels = tuple(self.resolution_levels)
@@ -369,6 +376,7 @@ class PlannerParams:
             "grow_headroom": 0 <= self.grow_headroom <= 0.9,
             "rho_out": 0 <= self.rho_out <= 1,
             "points_per_sweep": 0 < self.points_per_sweep <= 1e7,
+            "max_smear_m": 0 <= self.max_smear_m <= 50,
         })
 
 
@@ -405,6 +413,18 @@ class BudgetPlanner:
         return sweeps, (f"context: {ego_speed_mps:.1f} m/s, {n_objects} objects -> {sweeps} sweeps "
                         f"({p.sweeps_max} fast, {p.sweeps_min} slow/dense)")
 
+    def smear_cap(self, mover_speed_mps: Optional[float]) -> tuple[Optional[int], str]:
+        """The most sweeps that keep a mover at this speed (m/s) within max_smear_m; None when uncapped."""
+        p = self.params
+        if p.max_smear_m <= 0 or mover_speed_mps is None or not mover_speed_mps > 0:
+            return None, ""
+        cap = 1 + int(math.floor(p.max_smear_m / (float(mover_speed_mps) * SWEEP_PERIOD_S) + 1e-9))
+        if cap >= p.sweeps_max:
+            return None, ""
+        cap = max(cap, 1)
+        return cap, (f"motion smear: the fastest mover ({mover_speed_mps:.1f} m/s) streaks <= {p.max_smear_m:g} m "
+                     f"over {cap} sweep{'s' if cap > 1 else ''}")
+
     def preferred_level(self, ego_speed_mps: float, n_objects: int) -> tuple[int, str]:
         p = self.params
         if ego_speed_mps <= p.slow_speed_mps and n_objects <= p.sparse_objects:
@@ -433,7 +453,8 @@ class BudgetPlanner:
     # ---- the plan
     def plan(self, frame: int, rois: RoiSet, *, keyframe: bool, ego_speed_mps: float,
              n_objects: Optional[int] = None, points_per_sweep: Optional[float] = None,
-             roi_point_fraction: Optional[float] = None) -> Plan:
+             roi_point_fraction: Optional[float] = None, mover_speed_mps: Optional[float] = None) -> Plan:
+        """mover_speed_mps: the fastest mover's speed (m/s, global frame) for the motion-smear cap; None: no cap."""
         p = self.params
         speed = float(ego_speed_mps)
         if not math.isfinite(speed) or speed < 0:
@@ -445,16 +466,23 @@ class BudgetPlanner:
             raise ValueError(f"points_per_sweep must be positive, got {points_per_sweep!r}")
         n = len(rois.criticality) if n_objects is None and rois.criticality is not None else int(n_objects or 0)
         full_frame = bool(keyframe or rois.full_frame)
+        if mover_speed_mps is not None and not (math.isfinite(mover_speed_mps) and mover_speed_mps >= 0):
+            raise ValueError(f"mover speed must be finite and non-negative, got {mover_speed_mps!r}")
         pref_sweeps, why_sweeps = self.preferred_sweeps(speed, n)
+        floor = p.sweeps_min
+        cap, why_cap = self.smear_cap(mover_speed_mps)
+        if cap is not None and cap < pref_sweeps:
+            pref_sweeps, floor = cap, min(floor, cap)
+            why_sweeps = f"{why_sweeps}; {why_cap}"
         pref_level, why_res = self.preferred_level(speed, n)
         levels = range(pref_level, len(p.resolution_levels))
 
         # Every configuration in shedding order, least shed first.
-        ladder = [_Knobs(s, pref_level, True, False) for s in range(pref_sweeps, p.sweeps_min - 1, -1)]
-        ladder += [_Knobs(p.sweeps_min, lv, True, False) for lv in levels if lv != pref_level]
+        ladder = [_Knobs(s, pref_level, True, False) for s in range(pref_sweeps, floor - 1, -1)]
+        ladder += [_Knobs(floor, lv, True, False) for lv in levels if lv != pref_level]
         if not full_frame and any(not r.mandatory for rs in rois.cameras.values() for r in rs):
-            ladder.append(_Knobs(p.sweeps_min, levels[-1], False, False))
-        ladder.append(_Knobs(p.sweeps_min, levels[-1], ladder[-1].optional_cameras, True))
+            ladder.append(_Knobs(floor, levels[-1], False, False))
+        ladder.append(_Knobs(floor, levels[-1], ladder[-1].optional_cameras, True))
 
         def predicted(k: _Knobs) -> Optional[float]:
             return self.latency.frame_ms(self.work(rois, k, full_frame, pps, roi_point_fraction), k.lidar_only)
@@ -494,7 +522,7 @@ class BudgetPlanner:
             f"{why_sweeps}; shed to {chosen.sweeps} to hold the budget")
         scale = p.resolution_levels[chosen.level]
         reasons["resolution"] = f"{why_res}: {scale:g}" if chosen.level == pref_level else (
-            f"{why_res}; shed to {scale:g} after sweeps reached {p.sweeps_min}")
+            f"{why_res}; shed to {scale:g} after sweeps reached {floor}")
         if full_frame:
             reasons["cameras"] = "keyframe: all cameras, full frame" if keyframe else f"full frame: {rois.reason}"
         elif not chosen.optional_cameras and not chosen.lidar_only:

@@ -520,11 +520,18 @@ def bev_footprints(cache: ObjectCache, ego_to_global) -> np.ndarray:
     return np.column_stack([centers[:, :2], cache.sizes_wlh[:, 1], cache.sizes_wlh[:, 0], yaws]).reshape(-1, 5)
 
 
-def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1, merge_gap_cells: int = 28) -> list:
-    """BEV ROIs (M, 5: cx, cy, length, width, yaw; ego frame) -> disjoint cell windows (ix0, ix1, iy0, iy1) covering
-    them (axis-aligned bounds of each rotated rectangle plus pad_cells), windows closer than merge_gap_cells (where
-    the decode margins around them would overlap) merged, clipped to the grid. Empty when there are no ROIs.
-    `grid` is any object with `size` and `to_cell(xy)` (camera_bev.BevGrid).""" 
+# What one more decode window costs beyond its cells (the per-call overhead of the convolutions), in cells: about a
+# millisecond on a CPU core, where a cell costs ~7 us
+WINDOW_OVERHEAD_CELLS = 128
+
+
+def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1, context_cells: int = 14) -> list:
+    """BEV ROIs (M, 5: cx, cy, length, width, yaw; ego frame) -> cell windows (ix0, ix1, iy0, iy1) covering them
+    (axis-aligned bounds of each rotated rectangle plus pad_cells), clipped to the grid. Empty when there are no
+    ROIs. Each window is decoded with context_cells of context around it, so what a window costs is the area of
+    that span, plus WINDOW_OVERHEAD_CELLS; two windows merge into their bounding window whenever its span costs no
+    more than their two (overlapping contexts, neighbours in a row), the biggest saving first. `grid` is any object with `size` and
+    `to_cell(xy)` (camera_bev.BevGrid)."""
     rois = np.asarray(rois, dtype=float).reshape(-1, 5)
     n = grid.size
     wins = []
@@ -536,18 +543,23 @@ def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1, merge_gap_cells: int
         x0, y0, x1, y1 = max(0, x0), max(0, y0), min(n, x1), min(n, y1)
         if x1 > x0 and y1 > y0:
             wins.append([int(x0), int(x1), int(y0), int(y1)])
-    m = merge_gap_cells
-    merged = True
-    while merged:  # windows whose margins would overlap are cheaper decoded as one
-        merged = False
-        for i in range(len(wins)):
-            for j in range(i + 1, len(wins)):
-                a, b = wins[i], wins[j]
-                if a[0] < b[1] + m and b[0] < a[1] + m and a[2] < b[3] + m and b[2] < a[3] + m:
-                    wins[i] = [min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])]
-                    del wins[j]
-                    merged = True
-                    break
-            if merged:
-                break
-    return [tuple(w) for w in wins]
+    if len(wins) < 2:
+        return [tuple(w) for w in wins]
+    w = np.array(wins, dtype=np.int64)
+    m = int(context_cells)
+
+    def span_area(a):  # a: (..., 4) windows -> the cells their decode computes
+        return ((np.minimum(n, a[..., 1] + m) - np.maximum(0, a[..., 0] - m))
+                * (np.minimum(n, a[..., 3] + m) - np.maximum(0, a[..., 2] - m)))
+    while len(w) > 1:
+        merged = np.stack([np.minimum.outer(w[:, 0], w[:, 0]), np.maximum.outer(w[:, 1], w[:, 1]),
+                           np.minimum.outer(w[:, 2], w[:, 2]), np.maximum.outer(w[:, 3], w[:, 3])], axis=-1)
+        own = span_area(w)
+        saving = own[:, None] + own[None, :] + WINDOW_OVERHEAD_CELLS - span_area(merged)
+        np.fill_diagonal(saving, -1)
+        i, j = np.unravel_index(int(np.argmax(saving)), saving.shape)
+        if saving[i, j] < 0:
+            break
+        w[i] = merged[i, j]
+        w = np.delete(w, j, axis=0)
+    return [tuple(int(v) for v in r) for r in w]

@@ -137,7 +137,8 @@ def test_roi_change_trigger_fires_a_keyframe_when_an_object_appears():
 
 def _settled_roi_plan(budget):
     """The ROI-frame plan after 15 frames of measured times (LiDAR time grows with its points, as measured)."""
-    core = core_for(planner={"budget_ms": budget, "slow_speed_mps": 0.5, "fast_speed_mps": 5.0, "sparse_objects": 4})
+    core = core_for(planner={"budget_ms": budget, "slow_speed_mps": 0.5, "fast_speed_mps": 5.0, "sparse_objects": 4,
+                             "max_smear_m": 0.0})  # the budget's order alone; the smear cap has its own test
     s = step(core, 0, [])
     boxes = [box("car", 30.0, 0.0), box("car", -30.0, 10.0), box("car", 20.0, -12.0),
              box("pedestrian", 8.0, 2.0, vx=-1.0)]
@@ -181,11 +182,34 @@ def test_non_adaptive_never_sheds_and_lowres_switch_shapes_the_levels():
     assert effective_planner_params(cfg("roi")).resolution_levels == (1.0,)
     assert effective_planner_params(cfg("roi-lowres")).resolution_levels == (0.5,)
     assert effective_planner_params(cfg("mmbev")).resolution_levels == (1.0, 0.5)
-    core = core_for("roi")
-    s = step(core, 0, [])
-    for f in range(1, 8):
-        s = step(core, f, [box("car", 15.0, 0.0)], meta=ran(s, 5000, 5000, 5000))
-        assert s.plan.sweeps == 10 and not s.plan.lidar_only
+    for smear, sweeps in ((0.0, 10), (1.0, 3)):  # 8 m/s ego: the motion-smear cap allows 1 + 1 m / 0.4 m sweeps
+        core = core_for("roi", planner={"max_smear_m": smear})
+        s = step(core, 0, [])
+        for f in range(1, 8):
+            s = step(core, f, [box("car", 15.0, 0.0)], meta=ran(s, 4000, 4000, 4000))
+            assert s.plan.sweeps == sweeps and not s.plan.lidar_only
+
+
+def test_motion_smear_caps_the_sweeps_from_the_fastest_cached_mover_or_the_ego_speed():
+    # a 30 m/s car in the cache: one sweep (a second would streak it 1.5 m > 1 m), even though the budget is
+    # loose and sweeps_min is 5; the reason says why
+    core = core_for("mmbev", planner={"max_smear_m": 1.0, "budget_ms": 5000})
+    step(core, 0, [])
+    s = step(core, 1, [box("car", 30.0, -4.0, vx=30.0)], ego_v=(2.0, 0.0))
+    assert s.plan.sweeps == 1 and "motion smear" in s.plan.reasons["sweeps"], s.plan.reasons
+    # nothing fast cached, the ego at 27 m/s: traffic moves with the road, so the ego's speed counts
+    core = core_for("mmbev", planner={"max_smear_m": 1.5, "budget_ms": 5000})
+    assert step(core, 0, [], ego_v=(27.0, 0.0)).plan.sweeps == 2
+    # a slow scene keeps the context's preference (no cap when 10 sweeps would streak less than the limit)
+    core = core_for("mmbev", planner={"max_smear_m": 1.0, "budget_ms": 5000})
+    step(core, 0, [])
+    s = step(core, 1, [box("car", 20.0, 3.0, vx=1.0)], ego_v=(1.0, 0.0))
+    assert s.plan.sweeps == core.planner.params.sweeps_min and "motion smear" not in s.plan.reasons["sweeps"]
+    # the dense and scheduler-only baselines have no cache to know movers by: BEVFusion's fixed 10 sweeps
+    for profile in ("dense", "scheduler-only"):
+        core = core_for(profile, planner={"max_smear_m": 1.0})
+        assert effective_planner_params(core.cfg).max_smear_m == 0.0
+        assert step(core, 0, [], ego_v=(27.0, 0.0)).plan.sweeps == 10
 
 
 def test_plan_round_trips_and_bundle_correction_moves_rois_into_the_actual_frame():

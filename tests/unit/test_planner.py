@@ -356,3 +356,17 @@ def test_planner_params_are_validated():
         PlannerParams(slow_sparse_resolution=0.3)
     with pytest.raises(ValueError):
         BudgetPlanner().plan(0, scene_rois(), keyframe=False, ego_speed_mps=-1.0)
+
+
+def test_smear_cap_is_one_plus_the_sweeps_a_mover_takes_to_streak_the_limit():
+    from mmbev.planner import SWEEP_PERIOD_S
+    planner = BudgetPlanner(PlannerParams(max_smear_m=1.0))
+    assert SWEEP_PERIOD_S == 0.05
+    assert planner.smear_cap(10.0)[0] == 3  # 0.5 m per sweep: 2 more sweeps fit in 1 m
+    assert planner.smear_cap(30.0)[0] == 1
+    assert planner.smear_cap(20.0)[0] == 2  # exactly 1 m over two sweeps is within the limit
+    assert planner.smear_cap(1.0)[0] is None  # ten sweeps streak 0.45 m: no cap
+    assert planner.smear_cap(0.0)[0] is None and planner.smear_cap(None)[0] is None
+    assert BudgetPlanner(PlannerParams()).smear_cap(30.0)[0] is None  # max_smear_m 0: off
+    with pytest.raises(ValueError, match="max_smear_m"):
+        PlannerParams(max_smear_m=-1.0)
