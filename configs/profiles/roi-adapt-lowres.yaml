@@ -1,5 +1,5 @@
 # ROI + Adapt + LowRes: as roi-lowres, and the latency-aware budget planner: sweeps from ego speed and density
-# (10 -> 5), LiDAR-only as the last resort, from the stage latencies the coordinator measures.
+# (10 -> 5) under the motion-smear cap (planner.max_smear_m), LiDAR-only as the last resort, from the stage latencies the coordinator measures.
 # Toggles: scheduler sync; ROI on; adaptive sweeps/budget; low-res optional crops always; interval keyframes;
 # fusion model.
 pipeline:

@@ -1,7 +1,7 @@
 # ROI + LowRes: as roi, and the optional camera crops always at the reduced resolution (planner.resolution_levels'
 # last level; a frame whose crops hold a mandatory ROI stays at full resolution).
-# Toggles: scheduler sync; ROI on; fixed 10 sweeps; low-res optional crops always; no budget planner; interval
-# keyframes; fusion model.
+# Toggles: scheduler sync; ROI on; 10 sweeps under the motion-smear cap; low-res optional crops always; no budget
+# planner; interval keyframes; fusion model.
 pipeline:
   mode: sync
   sweeps: 10

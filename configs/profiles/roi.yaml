@@ -1,8 +1,8 @@
 # Temporal ROIs only: between keyframes (every keyframe.interval frames) a frame runs where the previous
 # detections, extrapolated by v*dt, say objects are: LiDAR points in the ROIs (outside ones with planner.rho_out),
 # camera crops of the ROI cameras only, at full resolution.
-# Toggles: scheduler sync (lockstep, like the dense baseline it is measured against); ROI on; fixed 10 sweeps;
-# full resolution; no budget planner; interval keyframes; fusion model.
+# Toggles: scheduler sync (lockstep, like the dense baseline it is measured against); ROI on; 10 sweeps, fewer where
+# the cache's fastest mover would streak more than planner.max_smear_m; full resolution; no budget planner; interval keyframes; fusion model.
 pipeline:
   mode: sync
   sweeps: 10

@@ -67,6 +67,8 @@ def add_arguments(p) -> None:
                                                                        "with --quick)")
     p.add_argument("--mesh-scene", default="urban:11")
     p.add_argument("--mesh-duration", type=float, default=4.0)
+    p.add_argument("--mesh-repeats", type=int, default=3,
+                   help="runs of each mesh configuration, interleaved; the table shows their medians")
     p.add_argument("--profiles", default=",".join(PROFILES))
 
 
@@ -224,24 +226,43 @@ def aggregate(records: list) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------ mesh
-def run_mesh(out: Path, scene: str, duration_s: float, profiles=MESH_PROFILES) -> dict:
+MESH_KEYS = ("frames", "frames_live", "e2e_mean_s", "e2e_p95_s", "roi_frames", "lidar_only_frames", "mandatory_mean_s",
+             "mandatory_p95_s", "restarts")
+
+
+def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profiles=MESH_PROFILES) -> dict:
+    """Each profile's mesh run `repeats` times, the profiles interleaved (dense, scheduler-only, mmbev, dense, ...)
+    so a slow spell of the machine hits them alike. Per profile: the median of each figure over the runs, and the
+    runs themselves under "runs"."""
     from .mesh import free_port, run_up
     scenario, seed = scene.split(":")
-    table = {}
-    for prof in profiles:
-        frames_path = out / f"mesh-{prof}-frames.jsonl"
-        summary = run_up(f"sim:{scenario}", int(seed), None, prof, duration_s, 1.0, str(out / f"mesh-{prof}.json"),
-                         str(frames_path), free_port(), str(out / f"mesh-{prof}-logs"))
-        frames = [json.loads(line) for line in open(frames_path) if line.strip()]
-        mand = [f["mandatory_latency_s"] for f in frames if f.get("mandatory_latency_s") is not None]
-        table[prof] = {"frames": summary["frames"], "frames_live": summary.get("frames_live"),
-                       "e2e_mean_s": summary["e2e_mean_s"],
-                       "e2e_p95_s": summary["e2e_p95_s"], "roi_frames": summary.get("roi_frames"),
-                       "lidar_only_frames": summary["lidar_only_frames"],
-                       "mandatory_mean_s": float(np.mean(mand)) if mand else None,
-                       "mandatory_p95_s": float(np.percentile(mand, 95)) if mand else None,
-                       "scene_s": duration_s, "restarts": summary["restarts"]}
-    return table
+    runs = {prof: [] for prof in profiles}
+    for r in range(int(repeats)):
+        for prof in profiles:
+            stem = out / f"mesh-{prof}-{r}"
+            frames_path = Path(f"{stem}-frames.jsonl")
+            summary = run_up(f"sim:{scenario}", int(seed), None, prof, duration_s, 1.0, f"{stem}.json",
+                             str(frames_path), free_port(), f"{stem}-logs")
+            frames = [json.loads(line) for line in open(frames_path) if line.strip()]
+            mand = [f["mandatory_latency_s"] for f in frames if f.get("mandatory_latency_s") is not None]
+            runs[prof].append({"frames": summary["frames"], "frames_live": summary.get("frames_live"),
+                               "e2e_mean_s": summary["e2e_mean_s"], "e2e_p95_s": summary["e2e_p95_s"],
+                               "roi_frames": summary.get("roi_frames"),
+                               "lidar_only_frames": summary["lidar_only_frames"],
+                               "mandatory_mean_s": float(np.mean(mand)) if mand else None,
+                               "mandatory_p95_s": float(np.percentile(mand, 95)) if mand else None,
+                               "restarts": summary["restarts"]})
+            log.info("mesh %s run %d/%d: %s", prof, r + 1, repeats, runs[prof][-1])
+    return {prof: {**{k: _median(x.get(k) for x in rs) for k in MESH_KEYS}, "scene_s": duration_s,
+                   "repeats": len(rs), "runs": rs} for prof, rs in runs.items()}
+
+
+def _median(values):
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return None
+    m = float(np.median(vals))
+    return int(round(m)) if all(isinstance(v, int) for v in vals) else m
 
 
 # ------------------------------------------------------------------------------------------------ report
@@ -329,7 +350,10 @@ def markdown(h: dict, agg: dict, mesh: dict, args_desc: str) -> str:
             lines.append(f"| {p} | {kind} | {kd['frames']} | {kd['total_ms_mean']:.0f} | {kd['lidar_ms_mean']:.0f} | "
                          f"{kd['camera_ms_mean']:.0f} | {kd['decode_ms_mean']:.0f} |")
     if mesh:
+        reps = next(iter(mesh.values())).get("repeats", 1)
         lines += ["", "## 3. End-to-end mesh (run_up, real Zenoh, six processes)", "",
+                  f"Medians over {reps} interleaved run{'s' if reps > 1 else ''} of each configuration; every run "
+                  "is in bench.json under mesh.<config>.runs.", "",
                   "| config | frames / scene | out while the scene plays | e2e mean ms | e2e p95 ms | mandatory mean ms "
                   "| ROI frames | LiDAR-only |", "|" + "---|" * 8]
         for p, m in mesh.items():
@@ -425,11 +449,14 @@ def run(args) -> int:
             records += run_config(p, rig, frames, detectors)
             log.info("%s:%s@%s %s: %d frames in %.1f s", scenario, seed, first, p, len(frames), time.time() - t)
     agg = aggregate(records)
+    if args.mesh_repeats < 1:
+        raise SystemExit("--mesh-repeats must be at least 1")
     mesh_on = args.mesh == "on" or (args.mesh is None and not args.quick)
-    mesh = run_mesh(out, args.mesh_scene, args.mesh_duration) if mesh_on else {}
+    mesh = run_mesh(out, args.mesh_scene, args.mesh_duration, args.mesh_repeats) if mesh_on else {}
     h = headlines(agg, mesh)
+    mesh_desc = f"{args.mesh_scene}, {args.mesh_repeats} run(s) each" if mesh_on else "not run"
     desc = (f"Scenes {args.scenes if not args.quick else '%s:%s@%s' % scenes[0]} (evaluation seeds), {n_frames} frames "
-            f"each every {args.step} sweeps; mesh: {args.mesh_scene if mesh_on else 'not run'}. Latency: one torch "
+            f"each every {args.step} sweeps; mesh: {mesh_desc}. Latency: one torch "
             "thread, lidar + camera + decode in sequence (`crit. path` = max(lidar, camera) + decode, as in the mesh)."
             " Keyframe = a full pass the coordinator scheduled; full = a full pass with ROIs off.")
     (out / "bench.json").write_text(json.dumps({**h, "offline": agg, "mesh": mesh, "frames": records}, indent=1,

@@ -22,7 +22,10 @@ HEAD_MARGIN_CELLS = 14
 # The detection head's own receptive radius (two 3x3 convs on each branch): a head output is exact given the
 # backbone features this many cells around it.
 HEAD_RADIUS_CELLS = 2
-SPARSE_DECODE_MAX_FRACTION = 0.6  # windows covering more of the grid than this decode densely (cheaper)
+# Windows covering more of the grid than this decode densely instead. With the head run only where it is pasted, a
+# windowed decode costs about its cell fraction of the dense one (measured on the bench's ROI frames, one thread:
+# 0.45 of the cells -> 52 of 117 ms, 0.73 -> 81 of 113 ms), so only near-total cover is cheaper dense.
+SPARSE_DECODE_MAX_FRACTION = 0.9
 
 
 def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1) -> list:

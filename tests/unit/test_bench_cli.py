@@ -43,3 +43,28 @@ def test_quick_bench_writes_report_json_and_figures(tmp_path):
     assert "| mmbev |" in report and "in ROIs" in report
     for png in ("accuracy_vs_latency.png", "latency_split.png", "tradeoff.png"):
         assert (tmp_path / png).stat().st_size > 1000
+
+
+def test_mesh_table_takes_the_median_of_its_runs_and_keeps_each_run(monkeypatch, tmp_path):
+    """--mesh-repeats: the table's figures are medians over the interleaved runs (a loaded 2-core machine varies
+    from run to run), every run stays in the JSON, and the runs alternate between configurations."""
+    import mmbev.mesh as mesh_mod
+    calls = []
+    e2e = {"dense": [9.0, 30.0, 12.0], "mmbev": [0.5, 0.4, 2.0]}
+
+    def fake_run_up(source, seed, mode, profile, duration_s, rate, results, frames_path, port, log_dir):
+        k = sum(1 for c in calls if c == profile)
+        calls.append(profile)
+        with open(frames_path, "w") as f:
+            f.write(json.dumps({"mandatory_latency_s": e2e[profile][k] / 2}) + "\n")
+        return {"frames": 10 + k, "frames_live": 5 + k, "e2e_mean_s": e2e[profile][k], "e2e_p95_s": 2 * e2e[profile][k],
+                "roi_frames": k, "lidar_only_frames": 0, "restarts": 0}
+    monkeypatch.setattr(mesh_mod, "run_up", fake_run_up)
+    table = bench_cli.run_mesh(tmp_path, "urban:11", 4.0, repeats=3, profiles=("dense", "mmbev"))
+    assert calls == ["dense", "mmbev"] * 3
+    assert table["dense"]["e2e_mean_s"] == 12.0 and table["mmbev"]["e2e_mean_s"] == 0.5
+    assert table["dense"]["frames"] == 11 and isinstance(table["dense"]["frames"], int)
+    assert table["mmbev"]["mandatory_mean_s"] == 0.25 and table["mmbev"]["repeats"] == 3
+    assert [r["e2e_mean_s"] for r in table["dense"]["runs"]] == e2e["dense"]
+    h = bench_cli.headlines({}, table)
+    assert h["e2e_mean_speedup"] == pytest.approx(24.0) and h["frames_ratio"] == pytest.approx(1.0)

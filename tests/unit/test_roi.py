@@ -282,3 +282,32 @@ def test_the_cone_rois_are_mandatory_and_catch_an_object_no_cache_knows():
     assert points_in_lidar_rois(newcomer, rois.lidar_boxes(mandatory_only=True)).all()
     off = select_rois(cache, pose(), int(0.1e9), [8, 0, 0], RIG, CRIT, RoiParams(cone_rois=False))
     assert not any(r.object_index == -1 for r in off.lidar)
+
+
+def test_decode_windows_cover_every_roi_and_merge_only_where_one_span_costs_no_more_than_two():
+    from mmbev.camera_bev import BevGrid
+    from mmbev.roi import WINDOW_OVERHEAD_CELLS, roi_windows
+    grid = BevGrid(cell_m=0.8, range_m=51.2)
+    ctx = 8
+
+    def span(w):
+        n = grid.size
+        return (min(n, w[1] + ctx) - max(0, w[0] - ctx)) * (min(n, w[3] + ctx) - max(0, w[2] - ctx))
+    # two cars nose to tail: their contexts overlap, one window is cheaper
+    near = np.array([[10.0, 0.0, 4.5, 1.9, 0.0], [16.0, 0.0, 4.5, 1.9, 0.0]])
+    (w,) = roi_windows(near, grid, context_cells=ctx)
+    # two cars on a diagonal 30 m apart: their bounding window would decode the empty square between them
+    far = np.array([[-20.0, -20.0, 4.5, 1.9, 0.0], [5.0, 5.0, 4.5, 1.9, 0.0]])
+    ws = roi_windows(far, grid, context_cells=ctx)
+    assert len(ws) == 2
+    merged = (min(ws[0][0], ws[1][0]), max(ws[0][1], ws[1][1]), min(ws[0][2], ws[1][2]), max(ws[0][3], ws[1][3]))
+    assert span(merged) > span(ws[0]) + span(ws[1]) + WINDOW_OVERHEAD_CELLS
+    # every ROI's cells lie inside some window, whatever merged
+    rng = np.random.default_rng(0)
+    rois = np.column_stack([rng.uniform(-45, 45, (30, 2)), rng.uniform(1, 6, 30), rng.uniform(0.5, 3, 30),
+                            rng.uniform(-np.pi, np.pi, 30)])
+    wins = roi_windows(rois, grid, context_cells=ctx)
+    for cx, cy, *_ in rois:
+        ix, iy = grid.to_cell(np.array([cx, cy]))
+        assert any(x0 <= ix < x1 and y0 <= iy < y1 for x0, x1, y0, y1 in wins)
+    assert roi_windows(np.zeros((0, 5)), grid) == []
