@@ -251,7 +251,8 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
                                "lidar_only_frames": summary["lidar_only_frames"],
                                "mandatory_mean_s": float(np.mean(mand)) if mand else None,
                                "mandatory_p95_s": float(np.percentile(mand, 95)) if mand else None,
-                               "restarts": summary["restarts"]})
+                               # run_up counts restarts per service; the table wants how many happened
+                               "restarts": int(sum(dict(summary["restarts"]).values()))})
             log.info("mesh %s run %d/%d: %s", prof, r + 1, repeats, runs[prof][-1])
     return {prof: {**{k: _median(x.get(k) for x in rs) for k in MESH_KEYS}, "scene_s": duration_s,
                    "repeats": len(rs), "runs": rs} for prof, rs in runs.items()}
@@ -452,6 +453,9 @@ def run(args) -> int:
     if args.mesh_repeats < 1:
         raise SystemExit("--mesh-repeats must be at least 1")
     mesh_on = args.mesh == "on" or (args.mesh is None and not args.quick)
+    if mesh_on:  # the offline part took minutes: keep it even if a mesh run fails
+        (out / "bench.json").write_text(json.dumps({**headlines(agg, {}), "offline": agg, "mesh": {},
+                                                    "frames": records}, indent=1, default=float))
     mesh = run_mesh(out, args.mesh_scene, args.mesh_duration, args.mesh_repeats) if mesh_on else {}
     h = headlines(agg, mesh)
     mesh_desc = f"{args.mesh_scene}, {args.mesh_repeats} run(s) each" if mesh_on else "not run"

@@ -58,7 +58,7 @@ def test_mesh_table_takes_the_median_of_its_runs_and_keeps_each_run(monkeypatch,
         with open(frames_path, "w") as f:
             f.write(json.dumps({"mandatory_latency_s": e2e[profile][k] / 2}) + "\n")
         return {"frames": 10 + k, "frames_live": 5 + k, "e2e_mean_s": e2e[profile][k], "e2e_p95_s": 2 * e2e[profile][k],
-                "roi_frames": k, "lidar_only_frames": 0, "restarts": 0}
+                "roi_frames": k, "lidar_only_frames": 0, "restarts": {"sync": 0, "fusion_head": k}}
     monkeypatch.setattr(mesh_mod, "run_up", fake_run_up)
     table = bench_cli.run_mesh(tmp_path, "urban:11", 4.0, repeats=3, profiles=("dense", "mmbev"))
     assert calls == ["dense", "mmbev"] * 3
@@ -66,5 +66,6 @@ def test_mesh_table_takes_the_median_of_its_runs_and_keeps_each_run(monkeypatch,
     assert table["dense"]["frames"] == 11 and isinstance(table["dense"]["frames"], int)
     assert table["mmbev"]["mandatory_mean_s"] == 0.25 and table["mmbev"]["repeats"] == 3
     assert [r["e2e_mean_s"] for r in table["dense"]["runs"]] == e2e["dense"]
+    assert table["dense"]["restarts"] == 1 and [r["restarts"] for r in table["dense"]["runs"]] == [0, 1, 2]
     h = bench_cli.headlines({}, table)
     assert h["e2e_mean_speedup"] == pytest.approx(24.0) and h["frames_ratio"] == pytest.approx(1.0)
