@@ -27,8 +27,8 @@ import numpy as np
 from .criticality import classify
 from .geometry import invert_transform, make_transform, quat_to_yaw, rotmat_to_quat
 from .planner import SWEEP_PERIOD_S, BudgetPlanner, KeyframeScheduler, LatencyModel, Plan, PlannerParams
-from .roi import (ObjectCache, RoiSet, bev_footprints, camera_roi_change, full_frame_rois, lidar_roi_change,
-                  points_in_lidar_rois, roi_windows, select_rois, transform_lidar_rois)
+from .roi import (ObjectCache, RoiSet, bev_footprints, braking_cone_rois, camera_roi_change, full_frame_rois,
+                  lidar_roi_change, points_in_lidar_rois, roi_windows, select_rois, transform_lidar_rois)
 from .sensors import Rig
 
 
@@ -193,6 +193,9 @@ class CoordinatorCore:
             "target_t": t, "target_q": q, "ego_velocity": [float(v) for v in v_ego], "ego_speed_mps": speed,
             "min_ttc_s": None if not math.isfinite(rois.min_ttc_s) else float(rois.min_ttc_s),
             "roi_enabled": bool(cfg.pipeline.roi), "cached_objects": len(self.cache),
+            # the padded braking cone is a mandatory region on every frame (coordination.mandatory_mask), in every
+            # configuration alike, so the mandatory score threshold applies there before any cache exists
+            "cone_margin_m": float(self.roi_params.cone_margin_m) if self.roi_params.cone_rois else None,
             "lidar_roi_count": len(plan.lidar_rois), "mandatory_roi_count": int(sum(plan.lidar_roi_mandatory)),
             "camera_roi_count": int(sum(len(v) for v in plan.camera_rois.values())) if not plan.full_frame else 0,
             # the metrics' names for the knobs
@@ -312,7 +315,9 @@ def camera_crops(plan: Mapping, rig: Rig, cameras_present: Sequence[str], net_hw
 # ------------------------------------------------------------------------------------------------ fusion side
 def mandatory_mask(boxes_ego: Sequence, plan: Optional[Mapping], criticality_cfg) -> np.ndarray:
     """Which decoded boxes (ego frame, velocity in ego axes) form the mandatory set: centre inside a mandatory LiDAR
-    ROI of the plan, or mandatory by criticality now (ego motion from the plan; none: standing still)."""
+    ROI of the plan, inside the braking cone padded by the plan's cone_margin_m (on every frame, full passes and a
+    cold start included, when roi.cone_rois is on), or mandatory by criticality now (ego motion from the plan;
+    none: standing still)."""
     n = len(boxes_ego)
     if n == 0:
         return np.zeros(0, dtype=bool)
@@ -325,6 +330,9 @@ def mandatory_mask(boxes_ego: Sequence, plan: Optional[Mapping], criticality_cfg
             out |= points_in_lidar_rois(centers, rois[mand])
     v_ego_global = np.asarray((plan or {}).get("ego_velocity") or [0.0, 0.0], dtype=float)[:2]
     speed = float((plan or {}).get("ego_speed_mps") or 0.0)
+    margin = (plan or {}).get("cone_margin_m")
+    if margin is not None:  # a box the detector places in the cone, whatever criticality its own velocity gives it
+        out |= points_in_lidar_rois(centers, braking_cone_rois(speed, criticality_cfg, float(margin)))
     yaw = quat_to_yaw((plan or {}).get("target_q") or [1, 0, 0, 0])
     c, s = math.cos(yaw), math.sin(yaw)
     v_ego = np.array([c * v_ego_global[0] + s * v_ego_global[1], -s * v_ego_global[0] + c * v_ego_global[1]])

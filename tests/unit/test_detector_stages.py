@@ -188,3 +188,19 @@ def test_decode_plan_keeps_low_scores_only_where_they_are_mandatory(fusion):
     strict = decode_plan(SparseDecoder(fusion, lidar, None), plan, pipe,
                          DetectorConfig(score_threshold=high, mandatory_score_threshold=high), crit)
     assert all(b.score >= high for b in strict) and len(strict) < len(boxes)
+    # a cold-start full pass (no ROIs yet): the braking cone padded by cone_margin_m makes a box mandatory, so a
+    # detection placed just outside the cone's edge (a pedestrian found 1 m off, beside a car) still gets the low
+    # threshold; without the plan's cone margin only criticality counts
+    from mmbev.criticality import braking_range_m, cone_half_angle_rad
+    speed = 12.0
+    d, theta = braking_range_m(speed, crit), cone_half_angle_rad(speed, crit)
+    cold = {"full_frame": True, "keyframe": True, "lidar_rois": [], "lidar_roi_mandatory": [],
+            "ego_speed_mps": speed, "ego_velocity": [speed, 0.0], "cone_margin_m": 2.0}
+    x = d / 2
+    edge = type(weak)("pedestrian", np.array([x, x * np.tan(theta) + 1.0, 0.9]), np.array([0.7, 0.7, 1.8]), 0.0,
+                      np.array([speed, 0.0]), score=weak.score)  # moving with the ego: no closing speed
+    assert not mandatory_mask([edge], {**cold, "cone_margin_m": None}, crit)[0]
+    assert mandatory_mask([edge], cold, crit)[0]
+    behind = type(weak)("pedestrian", np.array([-30.0, 0.0, 0.9]), np.array([0.7, 0.7, 1.8]), 0.0,
+                        np.array([0.0, 0.0]), score=weak.score)
+    assert not mandatory_mask([behind], cold, crit)[0]
