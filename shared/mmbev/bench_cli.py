@@ -429,6 +429,8 @@ def run(args) -> int:
     import torch
     from .detector import Detector
     from .model.bevfusion import ModelConfig
+    if args.mesh_repeats < 1:  # refused before minutes of offline work, not after
+        raise SystemExit("--mesh-repeats must be at least 1")
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -450,21 +452,22 @@ def run(args) -> int:
             records += run_config(p, rig, frames, detectors)
             log.info("%s:%s@%s %s: %d frames in %.1f s", scenario, seed, first, p, len(frames), time.time() - t)
     agg = aggregate(records)
-    if args.mesh_repeats < 1:
-        raise SystemExit("--mesh-repeats must be at least 1")
+
+    def write_json(mesh: dict) -> dict:
+        h = headlines(agg, mesh)
+        (out / "bench.json").write_text(json.dumps({**h, "offline": agg, "mesh": mesh, "frames": records},
+                                                   indent=1, default=float))
+        return h
     mesh_on = args.mesh == "on" or (args.mesh is None and not args.quick)
     if mesh_on:  # the offline part took minutes: keep it even if a mesh run fails
-        (out / "bench.json").write_text(json.dumps({**headlines(agg, {}), "offline": agg, "mesh": {},
-                                                    "frames": records}, indent=1, default=float))
+        write_json({})
     mesh = run_mesh(out, args.mesh_scene, args.mesh_duration, args.mesh_repeats) if mesh_on else {}
-    h = headlines(agg, mesh)
+    h = write_json(mesh)
     mesh_desc = f"{args.mesh_scene}, {args.mesh_repeats} run(s) each" if mesh_on else "not run"
     desc = (f"Scenes {args.scenes if not args.quick else '%s:%s@%s' % scenes[0]} (evaluation seeds), {n_frames} frames "
             f"each every {args.step} sweeps; mesh: {mesh_desc}. Latency: one torch "
             "thread, lidar + camera + decode in sequence (`crit. path` = max(lidar, camera) + decode, as in the mesh)."
             " Keyframe = a full pass the coordinator scheduled; full = a full pass with ROIs off.")
-    (out / "bench.json").write_text(json.dumps({**h, "offline": agg, "mesh": mesh, "frames": records}, indent=1,
-                                               default=float))
     (out / "report.md").write_text(markdown(h, agg, mesh, desc))
     figures(out, agg, mesh)
     print(json.dumps(h, indent=1))

@@ -421,7 +421,6 @@ class BudgetPlanner:
         cap = 1 + int(math.floor(p.max_smear_m / (float(mover_speed_mps) * SWEEP_PERIOD_S) + 1e-9))
         if cap >= p.sweeps_max:
             return None, ""
-        cap = max(cap, 1)
         return cap, (f"motion smear: the fastest mover ({mover_speed_mps:.1f} m/s) streaks <= {p.max_smear_m:g} m "
                      f"over {cap} sweep{'s' if cap > 1 else ''}")
 

@@ -530,8 +530,8 @@ def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1, context_cells: int =
     (axis-aligned bounds of each rotated rectangle plus pad_cells), clipped to the grid. Empty when there are no
     ROIs. Each window is decoded with context_cells of context around it, so what a window costs is the area of
     that span, plus WINDOW_OVERHEAD_CELLS; two windows merge into their bounding window whenever its span costs no
-    more than their two (overlapping contexts, neighbours in a row), the biggest saving first. `grid` is any object with `size` and
-    `to_cell(xy)` (camera_bev.BevGrid)."""
+    more than their two (overlapping contexts, neighbours in a row), the biggest saving first. `grid` is any object
+    with `size` and `to_cell(xy)` (camera_bev.BevGrid)."""
     rois = np.asarray(rois, dtype=float).reshape(-1, 5)
     n = grid.size
     wins = []
