@@ -129,11 +129,17 @@ def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
     from mmbev.transport.runtime import open_session
     injected = {}
 
-    def inject(sup, _recorder):
+    def inject(sup, recorder):
         endpoint = sup.env["MMBEV_ZENOH_CONNECT"]
 
         def run():
-            time.sleep(3.0)
+            # Inject once the mesh is streaming (a frame has come out): before that a stage may still be loading
+            # its model and not yet subscribed, and what it never received it cannot count. On a loaded 2-core
+            # machine that takes seconds, and a lost start-up message can hold the lockstep baseline's first
+            # frame a few more.
+            deadline = time.monotonic() + 90.0
+            while not recorder.frames and time.monotonic() < deadline:
+                time.sleep(0.1)
             with open_session(connect=[endpoint]) as s:
                 time.sleep(1.5)  # let gossip link this peer to the services (the router does not relay)
                 good = messages.encode_message(messages.Message("lidar_sweep", 1, "LIDAR_TOP",
@@ -157,18 +163,25 @@ def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
                                                                      {"points": nan_pts}, {"channel": "LIDAR_TOP"}))
                 for _ in range(3):
                     s.put(topics.key("sensor/lidar/LIDAR_TOP"), bytes(nan_sweep.payload), attachment=nan_sweep.header)
-                # while the mesh runs: every latest-value topic answers a get, and `mmbev status` sees everyone
+                # while the mesh runs: every latest-value topic answers a get (asked a few times, since a reply
+                # can miss a short get window under load), and `mmbev status` sees everyone
                 for name in ("config", "calibration", "plan", "detections", "detections/mandatory", "criticality"):
-                    replies = [r for r in s.get(topics.key(name), timeout=2.0) if r.ok is not None]
-                    answered[name] = len(replies)
+                    for _ in range(3):
+                        replies = [r for r in s.get(topics.key(name), timeout=2.0) if r.ok is not None]
+                        answered[name] = len(replies)
+                        if replies:
+                            break
             answered["status"] = subprocess.run(
                 [sys.executable, "-m", "mmbev.cli", "status", "--connect", endpoint, "--json"],
                 capture_output=True, text=True, timeout=60).stdout
-        threading.Thread(target=run, daemon=True).start()
+        threads.append(threading.Thread(target=run, daemon=True))
+        threads[-1].start()
 
-    answered = {}
+    answered, threads = {}, []
     # sync mode: sensor inputs are FIFO there, so every injected sweep is decoded (a ring of one may skip it)
     summary, frames, _ = _run(tmp_path, "inject", mode="sync", rate=0.5, on_started=inject)
+    for t in threads:
+        t.join(timeout=5.0)
     assert injected, "injection did not run"
     for name in ("config", "calibration", "plan", "detections", "detections/mandatory", "criticality"):
         assert answered.get(name, 0) >= 1, f"no latest value for {name}: {answered}"
