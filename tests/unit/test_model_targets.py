@@ -105,3 +105,48 @@ def test_depth_bin_targets_take_the_nearest_valid_depth_per_cell():
     assert bins.shape == (1, 1, 2, 4)
     assert bins[0, 0, 0, 0] == 2  # floor((4 - 1) / 1.5)
     assert bins[0, 0, 1, 2] == -1 and bins[0, 0, 0, 1] == -1
+
+
+def test_centre_offsets_around_a_long_box_point_back_to_its_centre():
+    trailer = np.array([[20.3, -3.7, 1.9, 2.9, 12.5, 3.8, 0.0, 20.0, 0.0]])
+    lab = np.array([CLASS_INDEX["trailer"]])
+    plain = encode_targets(trailer, lab, GRID)
+    assert "aux_index" not in plain  # CenterPoint's targets by default
+    t = encode_targets(trailer, lab, GRID, offset_radius=3)
+    used = t["aux_weight"] > 0
+    n = GRID.size
+    fx, fy = (trailer[0, :2] + GRID.range_m) / GRID.cell_m
+    cells = t["aux_index"][used]
+    jx, jy = cells // n, cells % n
+    # the disc of radius 3 (half the length reaches past it) within the footprint grown by a cell, +-2.8 cells
+    # across: 29 cells minus the centre and the two lateral tips
+    assert used.sum() == 26
+    assert t["index"][0] not in set(cells.tolist())
+    np.testing.assert_allclose(jx + t["aux_offset"][used, 0], fx, atol=1e-5)
+    np.testing.assert_allclose(jy + t["aux_offset"][used, 1], fy, atol=1e-5)
+    assert (t["aux_weight"][used] < 1).all()
+    # a small box keeps its Gaussian radius: a pedestrian (radius 1) gets at most its 4 neighbours
+    ped = encode_targets(BOXES[2:3], LABELS[2:3], GRID, offset_radius=3)
+    assert 1 <= (ped["aux_weight"] > 0).sum() <= 4
+
+    # a heatmap peak two cells behind the centre, with the offset trained there, decodes onto the centre
+    out = _perfect_head(t)
+    ix, iy = int(fx), int(fy)
+    peak = (ix - 2) * n + iy
+    k = int(np.flatnonzero(t["aux_index"] == peak)[0])
+    out["heatmap"][:] = -10.0
+    out["heatmap"][0, lab[0], ix - 2, iy] = 5.0
+    for key in REGRESSION_KEYS[1:]:  # z, size, rot, vel as at the centre
+        out[key][0, :, ix - 2, iy] = out[key][0, :, ix, iy]
+    out["offset"][0, :, ix - 2, iy] = torch.from_numpy(t["aux_offset"][k])
+    (boxes, _, _), = decode(out, GRID)
+    assert np.hypot(*(boxes[0, :2] - trailer[0, :2])) < 1e-4
+
+    # the loss: zero for offsets equal to the targets, positive otherwise
+    stacked = {key: torch.from_numpy(v[None]) for key, v in t.items()}
+    perfect = _perfect_head(t)
+    off = perfect["offset"].view(1, 2, -1)
+    off[0, :, torch.from_numpy(cells)] = torch.from_numpy(t["aux_offset"][used].T.copy())
+    assert float(detection_loss(perfect, stacked)["offset_aux"]) < 1e-6
+    perfect["offset"].view(1, 2, -1)[0, :, torch.from_numpy(cells)] += 1.0
+    assert float(detection_loss(perfect, stacked)["offset_aux"]) > 0.5

@@ -78,3 +78,40 @@ def test_resume_gives_the_same_next_loss_as_an_uninterrupted_run(samples, tmp_pa
     other = dataclasses.replace(TINY, bev_channels=8)
     with pytest.raises(ValueError, match="another model config"):
         Trainer(other, lambda i: data[i], len(data)).load(tmp_path / "ckpt.pt")
+
+
+def test_class_balanced_weights_give_every_class_about_the_same_share():
+    from mmbev.model.train import class_balanced_weights
+    # 8 samples of cars only, 2 with a car and a trailer (class 4), 1 empty
+    labels = [[0, 0]] * 8 + [[0, 4]] * 2 + [[]]
+    w = class_balanced_weights(labels, 10)
+    assert w.shape == (11,)
+    p = w / w.sum()
+    share = {c: sum(p[i] for i, lab in enumerate(labels) if c in lab) for c in (0, 4)}
+    assert share[4] > 0.4, "the rare class should draw about as many batches as the common one"
+    assert w[8] > w[0] and w[10] == pytest.approx(w[0])  # a trailer sample outweighs a car-only one
+    with pytest.raises(ValueError):
+        class_balanced_weights([[12]], 10)
+
+
+def test_weighted_sample_order_follows_the_weights(samples):
+    data, _, _ = samples
+    weights = np.zeros(len(data))
+    weights[1] = 1.0  # all mass on one sample
+    t = Trainer(TINY, lambda i: data[i], len(data), seed=0, batch_size=1, sample_weights=weights)
+    assert set(t.order.tolist()) == {1}
+    with pytest.raises(ValueError):
+        Trainer(TINY, lambda i: data[i], len(data), sample_weights=[1.0])
+    with pytest.raises(ValueError):
+        Trainer(TINY, lambda i: data[i], len(data), sample_weights=np.zeros(len(data)))
+
+
+def test_offset_radius_adds_the_centre_offset_loss_around_each_centre(samples):
+    data, _, _ = samples
+    plain = Trainer(TINY, lambda i: data[i], len(data), seed=0, batch_size=1)
+    assert "offset_aux" not in plain.step()
+    t = Trainer(TINY, lambda i: data[i], len(data), seed=0, batch_size=1, offset_radius=2)
+    parts = t.step()
+    assert parts["offset_aux"] > 0 and np.isfinite(parts["total"])
+    with pytest.raises(ValueError):
+        Trainer(TINY, lambda i: data[i], len(data), offset_radius=9)

@@ -29,6 +29,8 @@ NMS_RADIUS_M = {
     "barrier": 0.8, "motorcycle": 0.8, "bicycle": 0.8, "pedestrian": 0.4, "traffic_cone": 0.4,
 }
 # L1 weight per regression channel (CenterPoint's nuScenes code weights: velocity counts a fifth).
+# Room for the centre-offset targets around the centres (encode_targets' offset_radius): 40 objects at radius 3.
+AUX_OFFSET_CELLS = 1536
 REGRESSION_WEIGHTS = torch.tensor([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2])
 
 
@@ -74,10 +76,18 @@ def draw_gaussian(heatmap: np.ndarray, ix: int, iy: int, radius: int) -> None:
 
 
 def encode_targets(boxes: np.ndarray, labels: np.ndarray, grid: BevGrid, max_objects: int = 256,
-                   min_radius: int = 1, min_overlap: float = 0.1) -> dict:
+                   min_radius: int = 1, min_overlap: float = 0.1, offset_radius: int = 0,
+                   max_offset_cells: int = AUX_OFFSET_CELLS) -> dict:
     """Ego-frame boxes (M, 9) + labels (M,) -> {"heatmap": (C, n, n), "index": (K,), "mask": (K,),
     "regression": (K, 10), "vel_mask": (K,)} numpy arrays, K = max_objects. Boxes whose centre falls outside the
-    grid are skipped; two boxes in one cell keep the first."""
+    grid are skipped; two boxes in one cell keep the first.
+
+    offset_radius > 0 adds centre-offset targets around each centre (keys "aux_index", "aux_offset" (K2, 2),
+    "aux_weight" (K2,), K2 = max_offset_cells): every cell of the box's footprint (grown by one cell) within
+    min(offset_radius, max(its Gaussian radius, half its length)) cells of the centre cell, other than a centre
+    cell, regresses the offset from itself to the true centre (which may then lie cells away), weighted by a
+    Gaussian of its distance. The decode reads the offset at the heatmap peak,
+    so a peak a few cells off the centre (a long vehicle seen only from one end) still places the box on it."""
     b, lab = _check_boxes(boxes, labels)
     n = grid.size
     heatmap = np.zeros((len(CLASSES), n, n), dtype=np.float32)
@@ -87,6 +97,7 @@ def encode_targets(boxes: np.ndarray, labels: np.ndarray, grid: BevGrid, max_obj
     regression = np.zeros((max_objects, REGRESSION_WIDTH), dtype=np.float32)
     taken = set()
     k = 0
+    aux = []  # (cell, dx, dy, weight) candidates, filtered against the centre cells at the end
     for box, cls in zip(b, lab):
         fx, fy = (box[0] + grid.range_m) / grid.cell_m, (box[1] + grid.range_m) / grid.cell_m
         ix, iy = int(np.floor(fx)), int(np.floor(fy))
@@ -94,6 +105,20 @@ def encode_targets(boxes: np.ndarray, labels: np.ndarray, grid: BevGrid, max_obj
             continue
         radius = max(min_radius, int(gaussian_radius(box[4] / grid.cell_m, box[3] / grid.cell_m, min_overlap)))
         draw_gaussian(heatmap[cls], ix, iy, radius)
+        # along a long box the disc reaches past the Gaussian radius, up to half its length, but only over cells
+        # of its own footprint (grown by a cell): there the evidence is the object's
+        half_l, half_w = 0.5 * box[4] / grid.cell_m + 1.0, 0.5 * box[3] / grid.cell_m + 1.0
+        r_aux = min(int(offset_radius), max(radius, int(half_l - 1.0)))
+        if r_aux > 0:
+            sigma = (2 * r_aux + 1) / 6.0
+            c, sn = np.cos(box[6]), np.sin(box[6])
+            for jx in range(max(0, ix - r_aux), min(n, ix + r_aux + 1)):
+                for jy in range(max(0, iy - r_aux), min(n, iy + r_aux + 1)):
+                    d2 = (jx - ix) ** 2 + (jy - iy) ** 2
+                    ux, uy = jx + 0.5 - fx, jy + 0.5 - fy  # cell centre relative to the box centre, in cells
+                    along, across = ux * c + uy * sn, -ux * sn + uy * c
+                    if 0 < d2 <= r_aux * r_aux and abs(along) <= half_l and abs(across) <= half_w:
+                        aux.append((jx * n + jy, fx - jx, fy - jy, float(np.exp(-d2 / (2 * sigma * sigma)))))
         cell = ix * n + iy
         if cell in taken or k >= max_objects:
             continue
@@ -104,7 +129,21 @@ def encode_targets(boxes: np.ndarray, labels: np.ndarray, grid: BevGrid, max_obj
         regression[k] = [fx - ix, fy - iy, box[2], *np.log(box[3:6]), np.sin(box[6]), np.cos(box[6]),
                          *(vel if vel_mask[k] else (0.0, 0.0))]
         k += 1
-    return {"heatmap": heatmap, "index": index, "mask": mask, "regression": regression, "vel_mask": vel_mask}
+    out = {"heatmap": heatmap, "index": index, "mask": mask, "regression": regression, "vel_mask": vel_mask}
+    if offset_radius > 0:
+        aux_index = np.zeros(max_offset_cells, dtype=np.int64)
+        aux_offset = np.zeros((max_offset_cells, 2), dtype=np.float32)
+        aux_weight = np.zeros(max_offset_cells, dtype=np.float32)
+        seen = set(taken)  # a centre cell keeps its own object's target; a shared neighbour goes to the first box
+        j = 0
+        for cell, dx, dy, w in aux:
+            if cell in seen or j >= max_offset_cells:
+                continue
+            seen.add(cell)
+            aux_index[j], aux_offset[j], aux_weight[j] = cell, (dx, dy), w
+            j += 1
+        out.update(aux_index=aux_index, aux_offset=aux_offset, aux_weight=aux_weight)
+    return out
 
 
 def gather_regression(out: dict) -> torch.Tensor:
@@ -135,7 +174,13 @@ def detection_loss(out: dict, targets: dict, velocity_weight: float = 0.2) -> di
     weight = torch.cat([weight[..., :8], weight[..., 8:] * targets["vel_mask"].float()[..., None]], dim=-1)
     reg = (F.l1_loss(picked, targets["regression"], reduction="none") * weight).sum()
     reg = reg / targets["mask"].float().sum().clamp(min=1.0)
-    return {"heatmap": heat, "regression": reg}
+    parts = {"heatmap": heat, "regression": reg}
+    if "aux_index" in targets:  # centre offsets from the cells around each centre (encode_targets' offset_radius)
+        off = torch.gather(pred[..., :2], 1, targets["aux_index"][..., None].expand(-1, -1, 2))
+        w = targets["aux_weight"].float()[..., None]
+        parts["offset_aux"] = ((off - targets["aux_offset"]).abs() * w).sum() / targets["mask"].float().sum().clamp(
+            min=1.0)
+    return parts
 
 
 def depth_bin_targets(depth: torch.Tensor, stride: int, depth_min_m: float, depth_step_m: float,

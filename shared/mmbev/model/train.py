@@ -2,7 +2,8 @@
 
     python -m mmbev.model.train --model fusion --steps 2000 --out out/train-fusion     (later: mmbev train)
 
-Loss = heatmap focal loss + 0.25 x L1 box regression (+ depth cross-entropy for the fusion model). AdamW, gradient
+Loss = heatmap focal loss + 0.25 x L1 box regression (+ 0.25 x L1 of the centre offsets from the cells around each
+centre with --offset-radius; + depth cross-entropy for the fusion model). AdamW, gradient
 clipping, a fixed seed. A checkpoint (model, optimizer, step, sample order, torch and numpy RNG states) is written
 every --save-every steps and at the end, atomically; --resume continues from the newest one and reproduces the
 uninterrupted run step for step. Uses CUDA when present (--device auto).
@@ -23,6 +24,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ..classes import CLASSES
 from .bevfusion import BEVFusion, ModelConfig
 from .data import SampleCache, augment_sample, collate, training_specs
 from .targets import depth_loss, detection_loss
@@ -54,13 +56,16 @@ class Trainer:
     def __init__(self, cfg: ModelConfig, get_sample: Callable[[int], dict], num_samples: int, seed: int = 0,
                  batch_size: int = 2, lr: float = 2e-3, device: str | torch.device = "cpu", grad_clip: float = 35.0,
                  augment: bool = False, total_steps: int | None = None, camera_dropout: float = 0.0,
-                 min_sweeps: int = 0, velocity_weight: float = 0.2):
+                 min_sweeps: int = 0, velocity_weight: float = 0.2, sample_weights=None, offset_radius: int = 0):
         """augment: random y-mirror and global rotation (augment_sample) per sample. total_steps: when given, the
         learning rate warms up linearly over WARMUP_STEPS and then follows a cosine down to FINAL_LR_FRACTION at
         total_steps (constant after); None keeps it constant. camera_dropout: the probability that a sample's
         camera BEV is zeroed (fusion model), so the same weights decode LiDAR-only frames. min_sweeps: when > 0,
         each sample keeps only its newest k sweeps, k uniform in [min_sweeps, sweeps in the sample], so the model
-        serves every sweep count the coordinator may choose."""
+        serves every sweep count the coordinator may choose. sample_weights: when given (one non-negative weight
+        per sample, e.g. class_balanced_weights), each epoch draws num_samples indices with replacement in
+        proportion to them instead of a permutation. offset_radius: also train the centre offset from the cells
+        within this many cells of each centre (encode_targets), 0: the centre cell only."""
         if num_samples < 1:
             raise ValueError("need at least one training sample")
         if batch_size < 1:
@@ -81,12 +86,26 @@ class Trainer:
         if not 0.0 <= velocity_weight <= 10.0:
             raise ValueError(f"velocity_weight must be in [0, 10], got {velocity_weight}")
         self.velocity_weight = float(velocity_weight)
+        if not 0 <= int(offset_radius) <= 4:
+            raise ValueError(f"offset_radius must be in [0, 4] cells, got {offset_radius}")
+        self.offset_radius = int(offset_radius)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.augment_rng = np.random.default_rng([seed, 1])  # its own stream: augmenting leaves the order alone
         self.rng = np.random.default_rng(seed)  # the sample order
         self.step_count = 0
-        self.order = self.rng.permutation(num_samples)
+        self.sample_p = None
+        if sample_weights is not None:
+            w = np.asarray(sample_weights, dtype=float).reshape(-1)
+            if len(w) != num_samples or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+                raise ValueError(f"sample_weights must be {num_samples} finite non-negative weights, not all 0")
+            self.sample_p = w / w.sum()
+        self.order = self._epoch_order()
         self.cursor = 0
+
+    def _epoch_order(self) -> np.ndarray:
+        if self.sample_p is None:
+            return self.rng.permutation(self.num_samples)
+        return self.rng.choice(self.num_samples, size=self.num_samples, replace=True, p=self.sample_p)
 
     def _lr_factor(self, step: int) -> float:
         if self.total_steps is None:
@@ -111,7 +130,7 @@ class Trainer:
         out = []
         while len(out) < self.batch_size:
             if self.cursor >= len(self.order):
-                self.order, self.cursor = self.rng.permutation(self.num_samples), 0
+                self.order, self.cursor = self._epoch_order(), 0
             out.append(int(self.order[self.cursor]))
             self.cursor += 1
         return out
@@ -120,6 +139,8 @@ class Trainer:
         out = self.model(batch)
         parts = detection_loss(out, targets, self.velocity_weight)
         total = parts["heatmap"] + REGRESSION_WEIGHT * parts["regression"]
+        if "offset_aux" in parts:
+            total = total + REGRESSION_WEIGHT * parts["offset_aux"]
         if out["depth_logits"] is not None and "depth_bins" in targets:
             parts["depth"] = depth_loss(out["depth_logits"], targets["depth_bins"])
             total = total + DEPTH_WEIGHT * parts["depth"]
@@ -128,7 +149,8 @@ class Trainer:
 
     def step(self) -> dict:
         self.model.train()
-        batch, targets = collate([self._sample(i) for i in self._next_indices()], self.cfg, self.device)
+        batch, targets = collate([self._sample(i) for i in self._next_indices()], self.cfg, self.device,
+                                 offset_radius=self.offset_radius)
         if self.camera_dropout:
             keep = self.augment_rng.random(len(batch["points"])) >= self.camera_dropout
             batch["camera_keep"] = torch.from_numpy(keep).to(self.device)
@@ -186,6 +208,23 @@ class Trainer:
             torch.cuda.set_rng_state_all(state["cuda_rng"])
 
 
+def class_balanced_weights(labels_per_sample, num_classes: int) -> np.ndarray:
+    """Sampling weights in the spirit of CBGS (Zhu et al. 2019, "Class-balanced grouping and sampling"): a
+    sample's weight is the sum, over the classes it holds, of 1 / (the number of samples holding that class), so
+    every class present in the data draws about the same share of the batches; a sample with no labelled object
+    weighs as much as one holding only the most common class. Rare classes (trailers, buses, construction vehicles
+    on a few highway worlds) are then seen as often as cars, instead of a few times an epoch."""
+    present = [np.unique(np.asarray(lab, dtype=np.int64).reshape(-1)) for lab in labels_per_sample]
+    for p in present:
+        if len(p) and (p.min() < 0 or p.max() >= num_classes):
+            raise ValueError(f"labels must index the {num_classes} classes, got {p.min()}..{p.max()}")
+    counts = np.zeros(num_classes, dtype=float)
+    for p in present:
+        counts[p] += 1
+    floor = 1.0 / counts.max() if counts.max() > 0 else 1.0
+    return np.array([float(sum(1.0 / counts[c] for c in p)) if len(p) else floor for p in present])
+
+
 def keep_newest_sweeps(sample: dict, rng: np.random.Generator, min_sweeps: int) -> dict:
     """A sample with only its newest k sweeps (k uniform in [min_sweeps, the sample's sweep count]); a sweep is the
     set of points sharing one dt (0 for the newest, negative for older ones)."""
@@ -236,6 +275,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="fusion model: probability of zeroing a sample's camera BEV (trains the LiDAR-only decode)")
     p.add_argument("--velocity-weight", type=float, default=0.2,
                    help="L1 weight of the velocity channels (CenterPoint's 0.2)")
+    p.add_argument("--balance-classes", action="store_true",
+                   help="draw samples in proportion to class_balanced_weights (CBGS-style) instead of uniformly")
+    p.add_argument("--offset-radius", type=int, default=0,
+                   help="also regress the centre offset from the cells within this many cells of each centre "
+                        "(0: the centre cell only, CenterPoint's targets)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -272,11 +316,16 @@ def run(args) -> int:
         print(f"{len(specs)} samples cached under {cache.root} in {time.perf_counter() - t0:.1f} s")
         return 0
     device = pick_device(args.device)
+    weights = None
+    if args.balance_classes:
+        weights = class_balanced_weights([cache.get(sp)["labels"] for sp in specs], len(CLASSES))
+        print(f"class-balanced sampling: weights {weights.min():.3g}..{weights.max():.3g} over {len(specs)} samples")
     trainer = Trainer(cfg, lambda i: cache.get(specs[i]), len(specs), seed=args.seed, batch_size=args.batch_size,
                       lr=args.lr, device=device, augment=args.augment,
                       total_steps=args.steps if args.schedule == "cosine" else None,
                       camera_dropout=args.camera_dropout, min_sweeps=args.min_sweeps,
-                      velocity_weight=args.velocity_weight)
+                      velocity_weight=args.velocity_weight, sample_weights=weights,
+                      offset_radius=args.offset_radius)
     ckpt = args.out / CHECKPOINT_NAME
     log_path = args.out / "losses.jsonl"
     args.out.mkdir(parents=True, exist_ok=True)
