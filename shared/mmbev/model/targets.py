@@ -28,9 +28,10 @@ NMS_RADIUS_M = {
     "car": 2.0, "truck": 3.0, "construction_vehicle": 3.0, "bus": 4.0, "trailer": 4.0,
     "barrier": 0.8, "motorcycle": 0.8, "bicycle": 0.8, "pedestrian": 0.4, "traffic_cone": 0.4,
 }
-# L1 weight per regression channel (CenterPoint's nuScenes code weights: velocity counts a fifth).
-# Room for the centre-offset targets around the centres (encode_targets' offset_radius): 40 objects at radius 3.
+# Room for the centre-offset targets around the centres (encode_targets' offset_radius): the most crowded cached
+# training sample sampled (45 objects) needs 471 at radius 4; beyond the room, the later cells are left out.
 AUX_OFFSET_CELLS = 1536
+# L1 weight per regression channel (CenterPoint's nuScenes code weights: velocity counts a fifth).
 REGRESSION_WEIGHTS = torch.tensor([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2])
 
 
@@ -86,8 +87,8 @@ def encode_targets(boxes: np.ndarray, labels: np.ndarray, grid: BevGrid, max_obj
     "aux_weight" (K2,), K2 = max_offset_cells): every cell of the box's footprint (grown by one cell) within
     min(offset_radius, max(its Gaussian radius, half its length)) cells of the centre cell, other than a centre
     cell, regresses the offset from itself to the true centre (which may then lie cells away), weighted by a
-    Gaussian of its distance. The decode reads the offset at the heatmap peak,
-    so a peak a few cells off the centre (a long vehicle seen only from one end) still places the box on it."""
+    Gaussian of its distance. The decode reads the offset at the heatmap peak, so a peak a few cells off the
+    centre (a long vehicle seen only from one end) still places the box on it."""
     b, lab = _check_boxes(boxes, labels)
     n = grid.size
     heatmap = np.zeros((len(CLASSES), n, n), dtype=np.float32)
