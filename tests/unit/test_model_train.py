@@ -95,7 +95,10 @@ def test_class_balanced_weights_give_every_class_about_the_same_share():
 
 
 def test_weighted_sample_order_follows_the_weights(samples):
-    data, _, _ = samples
+    data, cache, specs = samples
+    # the weights' labels are read from the cache alone, and are the samples' own
+    for sample, spec in zip(data, specs):
+        np.testing.assert_array_equal(cache.labels(spec), sample["labels"])
     weights = np.zeros(len(data))
     weights[1] = 1.0  # all mass on one sample
     t = Trainer(TINY, lambda i: data[i], len(data), seed=0, batch_size=1, sample_weights=weights)

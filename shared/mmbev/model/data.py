@@ -168,6 +168,15 @@ class SampleCache:
         name = f"sweep{spec.sweep_index:05d}-s{spec.n_sweeps}-{self.cfg.image_width}x{self.cfg.image_height}.npz"
         return self.root / f"{spec.scenario}-{spec.seed}" / name
 
+    def labels(self, spec: SampleSpec) -> np.ndarray:
+        """A sample's class labels, read alone from its cached file (no points or images decompressed)."""
+        check_training_seed(spec.seed)
+        p = self.path(spec)
+        if p.exists():
+            with np.load(p) as z:
+                return z["labels"]
+        return self.get(spec)["labels"]
+
     def get(self, spec: SampleSpec) -> dict:
         check_training_seed(spec.seed)
         p = self.path(spec)

@@ -76,6 +76,31 @@ def draw_gaussian(heatmap: np.ndarray, ix: int, iy: int, radius: int) -> None:
     np.maximum(heatmap[x0:x1, y0:y1], patch, out=heatmap[x0:x1, y0:y1])
 
 
+def _offset_cells(box, fx: float, fy: float, ix: int, iy: int, radius: int, offset_radius: int,
+                  grid: BevGrid) -> list:
+    """encode_targets' centre-offset cells of one box: (cell, dx, dy, weight) for each cell other than the centre
+    one within r = min(offset_radius, max(radius, half the box length)) cells of the centre cell and inside the
+    box's footprint grown by a cell (along a long box the disc reaches past the Gaussian radius, but only where the
+    evidence is the object's)."""
+    n = grid.size
+    half_l, half_w = 0.5 * box[4] / grid.cell_m, 0.5 * box[3] / grid.cell_m
+    r = min(offset_radius, max(radius, int(half_l)))
+    if r <= 0:
+        return []
+    jx, jy = np.meshgrid(np.arange(max(0, ix - r), min(n, ix + r + 1)),
+                         np.arange(max(0, iy - r), min(n, iy + r + 1)), indexing="ij")
+    jx, jy = jx.ravel(), jy.ravel()
+    d2 = (jx - ix) ** 2 + (jy - iy) ** 2
+    ux, uy = jx + 0.5 - fx, jy + 0.5 - fy  # cell centre relative to the box centre, in cells
+    c, sn = np.cos(box[6]), np.sin(box[6])
+    keep = ((d2 > 0) & (d2 <= r * r) & (np.abs(ux * c + uy * sn) <= half_l + 1.0)
+            & (np.abs(-ux * sn + uy * c) <= half_w + 1.0))
+    sigma = (2 * r + 1) / 6.0
+    w = np.exp(-d2[keep] / (2 * sigma * sigma))
+    return list(zip((jx[keep] * n + jy[keep]).tolist(), (fx - jx[keep]).tolist(), (fy - jy[keep]).tolist(),
+                    w.tolist()))
+
+
 def encode_targets(boxes: np.ndarray, labels: np.ndarray, grid: BevGrid, max_objects: int = 256,
                    min_radius: int = 1, min_overlap: float = 0.1, offset_radius: int = 0,
                    max_offset_cells: int = AUX_OFFSET_CELLS) -> dict:
@@ -106,20 +131,8 @@ def encode_targets(boxes: np.ndarray, labels: np.ndarray, grid: BevGrid, max_obj
             continue
         radius = max(min_radius, int(gaussian_radius(box[4] / grid.cell_m, box[3] / grid.cell_m, min_overlap)))
         draw_gaussian(heatmap[cls], ix, iy, radius)
-        # along a long box the disc reaches past the Gaussian radius, up to half its length, but only over cells
-        # of its own footprint (grown by a cell): there the evidence is the object's
-        half_l, half_w = 0.5 * box[4] / grid.cell_m + 1.0, 0.5 * box[3] / grid.cell_m + 1.0
-        r_aux = min(int(offset_radius), max(radius, int(half_l - 1.0)))
-        if r_aux > 0:
-            sigma = (2 * r_aux + 1) / 6.0
-            c, sn = np.cos(box[6]), np.sin(box[6])
-            for jx in range(max(0, ix - r_aux), min(n, ix + r_aux + 1)):
-                for jy in range(max(0, iy - r_aux), min(n, iy + r_aux + 1)):
-                    d2 = (jx - ix) ** 2 + (jy - iy) ** 2
-                    ux, uy = jx + 0.5 - fx, jy + 0.5 - fy  # cell centre relative to the box centre, in cells
-                    along, across = ux * c + uy * sn, -ux * sn + uy * c
-                    if 0 < d2 <= r_aux * r_aux and abs(along) <= half_l and abs(across) <= half_w:
-                        aux.append((jx * n + jy, fx - jx, fy - jy, float(np.exp(-d2 / (2 * sigma * sigma)))))
+        if offset_radius > 0:
+            aux.extend(_offset_cells(box, fx, fy, ix, iy, radius, int(offset_radius), grid))
         cell = ix * n + iy
         if cell in taken or k >= max_objects:
             continue

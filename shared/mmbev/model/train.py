@@ -318,7 +318,7 @@ def run(args) -> int:
     device = pick_device(args.device)
     weights = None
     if args.balance_classes:
-        weights = class_balanced_weights([cache.get(sp)["labels"] for sp in specs], len(CLASSES))
+        weights = class_balanced_weights([cache.labels(sp) for sp in specs], len(CLASSES))
         print(f"class-balanced sampling: weights {weights.min():.3g}..{weights.max():.3g} over {len(specs)} samples")
     trainer = Trainer(cfg, lambda i: cache.get(specs[i]), len(specs), seed=args.seed, batch_size=args.batch_size,
                       lr=args.lr, device=device, augment=args.augment,
