@@ -72,6 +72,14 @@ services:
       retries: 5
       start_period: 60s
 
+  # The mandatory lane runs on the CPU beside the GPU stages: a small window of the LiDAR-only model per sweep.
+  mandatory_lane:
+    <<: *mmbev
+    command: ["service", "mandatory_lane"]
+    healthcheck:
+      <<: *metrics-health
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9466/metrics', timeout=2)"]
+
   fusion_head:
     <<: *mmbev
     command: ["service", "fusion_head"]

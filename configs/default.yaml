@@ -15,6 +15,7 @@ eval:
   match_distance_m: 2.0
   max_range_m: 50.0
   carry_max_age_s: 0.5
+  live_max_age_s: 2.0
 sim:
   lidar_hz: 20.0
   camera_hz: 12.0
@@ -28,7 +29,7 @@ sim:
   cache_dir: .cache/mmbev
 pipeline:
   mode: async
-  sweeps: 5
+  sweeps: 10
   slop_s: 0.09
   camera_deadline_s: 0.25
   camera_reuse_s: 0.1
@@ -39,9 +40,9 @@ pipeline:
   pace: true
   pace_timeout_s: 1.0
   sync_backlog: 20000
-  roi: false
-  adaptive: false
-  lowres: 'off'
+  roi: true          # MM-BEV is the default: temporal ROIs, the budget planner, adaptive resolution
+  adaptive: true
+  lowres: adaptive
   mandatory_first: true
   sparse_decode: true
   decode_context_cells: 8
@@ -88,6 +89,12 @@ sync_group:
   slop_min_s: 0.025
   max_displacement_m: 0.5
   ttc_fraction: 0.05
+lane:
+  enabled: true
+  rate_hz: 10.0
+  model: lidar
+  context_cells: 6
+  optional_nice: 10
 detector:
   kind: learned
   model: fusion
@@ -109,6 +116,7 @@ metrics:
     lidar_encoder: null
     fusion_head: null
     coordinator: null
+    mandatory_lane: null
     control: 0
 control:
   host: 127.0.0.1

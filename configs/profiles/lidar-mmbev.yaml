@@ -12,3 +12,5 @@ keyframe:
   policy: interval  # roi_change is selectable; with few objects at a low frame rate it fires on most frames
 detector:
   model: lidar
+lane:
+  enabled: true  # the mandatory lane: braking cone + mandatory objects at sensor rate, beside the full frame

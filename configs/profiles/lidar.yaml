@@ -8,3 +8,5 @@ pipeline:
   lowres: "off"
 detector:
   model: lidar
+lane:
+  enabled: false  # a baseline / ablation: no mandatory lane (the fusion head publishes mandatory-first)

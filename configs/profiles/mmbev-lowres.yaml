@@ -9,3 +9,5 @@ pipeline:
   mandatory_first: true
 keyframe:
   policy: interval  # roi_change is selectable; with few objects at a low frame rate it fires on most frames
+lane:
+  enabled: true  # the mandatory lane: braking cone + mandatory objects at sensor rate, beside the full frame

@@ -11,3 +11,5 @@ pipeline:
   lowres: always
 keyframe:
   policy: interval
+lane:
+  enabled: false  # a baseline / ablation: no mandatory lane (the fusion head publishes mandatory-first)

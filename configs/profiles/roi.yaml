@@ -12,3 +12,5 @@ pipeline:
   lowres: "off"
 keyframe:
   policy: interval
+lane:
+  enabled: false  # a baseline / ablation: no mandatory lane (the fusion head publishes mandatory-first)

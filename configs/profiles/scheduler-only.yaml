@@ -6,3 +6,5 @@ pipeline:
   roi: false
   adaptive: false
   lowres: "off"
+lane:
+  enabled: false  # a baseline / ablation: no mandatory lane (the fusion head publishes mandatory-first)

@@ -71,6 +71,7 @@ def main(args) -> int:
             b = bundles.recv(timeout=0.5)
             if b is None:
                 continue
+            walls = servicekit.stage_walls(bundles, time.time_ns())
             live.poll()
             t0 = time.perf_counter()
             plan = b.meta.get("plan")
@@ -99,6 +100,8 @@ def main(args) -> int:
             meta = servicekit.frame_meta(b.meta, stage_s={"camera_encoder": time.perf_counter() - t0},
                                          cameras_used=sorted(images), **crop_info,
                                          detector="classical" if detector is None else detector.kind)
+            walls[2] = time.time_ns()
+            meta["walls"]["camera_encoder"] = walls
             out.put(messages.Message("camera_features", b.stamp_ns, "ego", {"bev": feat}, meta))
             counter.count("frames")
     return 0

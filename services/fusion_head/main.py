@@ -4,7 +4,7 @@ re-weighting the proposer's boxes. When the camera features are late past the de
 LiDAR-only (the fusion model with an empty camera map, which it was trained for) and marks the frame so. Boxes leave
 in the global frame with tracked velocities and the frame's latency record (per stage and end to end).
 
-Mandatory first (pipeline.mandatory_first): right after the decode, before tracking and the full-frame output, the
+Mandatory first (pipeline.mandatory_first, when the mandatory lane is off): right after the decode, before tracking and the full-frame output, the
 frame's mandatory set (boxes inside a mandatory LiDAR ROI of the frame's plan, or mandatory by criticality now:
 mmbev.coordination.mandatory_mask) leaves on detections/mandatory at Zenoh's top priority; its latency from sensor
 exposure is mandatory_latency_s in both messages' meta, beside e2e_latency_s. A plan that runs no camera (LiDAR-only,
@@ -21,7 +21,7 @@ import numpy as np
 from mmbev import servicekit
 from mmbev.coordination import mandatory_mask, plan_record
 from mmbev.camera_bev import BevGrid, IpmEncoder
-from mmbev.geometry import make_transform, quat_to_yaw, wrap_angle
+from mmbev.geometry import boxes_to_global
 from mmbev.tracking import Tracker
 from mmbev.transport import messages, topics
 from mmbev.transport.messages import Detections
@@ -43,13 +43,7 @@ def fuse_scores(lidar_scores: np.ndarray, camera_support: np.ndarray) -> np.ndar
     return out
 
 
-def to_global(boxes: list, t, q) -> list:
-    pose = make_transform(t, q)
-    yaw0 = quat_to_yaw(q)
-    rot2 = pose[:2, :2]
-    return [replace(b, center=pose[:3, :3] @ np.asarray(b.center) + pose[:3, 3],
-                    yaw=float(wrap_angle(b.yaw + yaw0)),
-                    velocity=rot2 @ np.asarray(b.velocity, float)[:2]) for b in boxes]
+to_global = boxes_to_global  # the one ego -> global move (mmbev.geometry)
 
 
 def learned_camera(detector, lf, cf, counter):
@@ -101,11 +95,15 @@ def main(args) -> int:
         pc = cfg.pipeline
         support_grid = None  # the classical path's IPM support grid, built the first time that path runs
         lidar_model = detector is not None and not detector.uses_camera  # no camera features to wait for
+        # The mandatory lane publishes detections/mandatory at sensor rate; with it on, this stage sends full frames
+        # only (one publisher per topic, so the newest mandatory message is always the freshest one).
+        lane_on = cfg.lane.enabled and cfg.detector.kind == "learned"
+        mandatory_first = pc.mandatory_first and not lane_on
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
         lidar_sub = node.subscriber(topics.topic("feature/lidar"), **queue)
         cam_sub = node.subscriber(topics.topic("feature/camera"), queue="fifo", depth=16)
         out = node.publisher(topics.topic("detections"))
-        mandatory_out = node.publisher(topics.topic("detections/mandatory"))
+        mandatory_out = None if lane_on else node.publisher(topics.topic("detections/mandatory"))
         node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         camera_store: OrderedDict = OrderedDict()
         tracker = Tracker()
@@ -114,6 +112,7 @@ def main(args) -> int:
             lf = lidar_sub.recv(timeout=0.5)
             if lf is None:
                 continue
+            walls = servicekit.stage_walls(lidar_sub, time.time_ns())
             frame = lf.meta.get("frame")
             pc = live.poll().pipeline  # camera deadline and reuse window as of this frame
             camera_deadline_s = 0.0 if lidar_model else pc.camera_deadline_s
@@ -167,7 +166,8 @@ def main(args) -> int:
                     mandatory_latency_s = publish_mandatory(mandatory_out, mboxes, lf, plan, cfg, counter, t0,
                                                             lidar_only=lidar_only)
 
-                boxes = decode_plan(dec, plan, pc, cfg.detector, cfg.criticality, send_mandatory)
+                boxes = decode_plan(dec, plan, pc, cfg.detector, cfg.criticality,
+                                    send_mandatory if mandatory_first else None)
                 decode_fraction = dec.fraction
             else:
                 lidar_only = cf is None
@@ -184,7 +184,7 @@ def main(args) -> int:
                 for k in ("crop_hw", "crop_downsample", "camera_pixels_fraction", "cameras_used"):
                     if k in cf.meta:
                         extra_cam[k] = cf.meta[k]
-            if pc.mandatory_first and mandatory_latency_s is None:  # no mandatory ROI decoded first: from the frame
+            if mandatory_first and mandatory_latency_s is None:  # no mandatory ROI decoded first: from the frame
                 mandatory_latency_s = publish_mandatory(mandatory_out, boxes, lf, plan, cfg, counter, t0, lidar_only)
             boxes = tracker.update(to_global(boxes, lf.meta["t"], lf.meta["q"]), lf.stamp_ns)
             stage["fusion"] = time.perf_counter() - t0
@@ -199,6 +199,10 @@ def main(args) -> int:
                                          decode_fraction=decode_fraction,
                                          **plan_record(plan), **extra_cam)
             meta.pop("plan", None)  # the record keeps the plan's summary, not its ROI lists
+            walls[2] = now
+            meta["walls"]["fusion_head"] = walls
+            if cf is not None and not lidar_only and "camera_encoder" in cf.meta.get("walls", {}):
+                meta["walls"]["camera_encoder"] = cf.meta["walls"]["camera_encoder"]
             if lidar_only and camera_deadline_s > 0 and not no_camera_planned:
                 counter.count("lidar_only", f"frame {frame}: no camera features within {camera_deadline_s}s")
             out.put(Detections(lf.stamp_ns, boxes, "global", meta))

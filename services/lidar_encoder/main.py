@@ -66,6 +66,7 @@ def main(args) -> int:
             b = bundles.recv(timeout=0.5)
             if b is None:
                 continue
+            walls = servicekit.stage_walls(bundles, time.time_ns())
             live.poll()
             t0 = time.perf_counter()
             pts = b.arrays["points"]
@@ -89,6 +90,8 @@ def main(args) -> int:
                                          roi_point_fraction=roi_fraction,
                                          detector="classical" if detector is None else detector.kind)
             meta.update(strings)
+            walls[2] = time.time_ns()
+            meta["walls"]["lidar_encoder"] = walls
             out.put(messages.Message("lidar_features", b.stamp_ns, "ego", arrays, meta))
             counter.count("frames")
     return 0

@@ -6,7 +6,9 @@ on keyframes), its slop window (from ego speed and minimum TTC, when pipeline.ro
 bundle meta ("plan"), its LiDAR ROIs moved into the bundle's own ego frame. A keyframe plan is never skipped: when
 several plans arrived since the last bundle, a pending keyframe plan goes first.
 
-async mode: the freshest sweep wins (ring of one); a bundle leaves as soon as its sweep arrives.
+async mode: the freshest sweep wins (ring of one); a bundle leaves as soon as its sweep arrives (paced, see Pacer).
+lockstep mode (the live dense baseline, the paper's synchronous pipeline): one frame in the whole pipeline at a time,
+and whenever the fusion head has answered it, the next bundle is built from the newest sweep (stale ones skipped).
 sync mode (the baseline): every sweep queued FIFO and bundled in order, one bundle in flight through the whole
 pipeline at a time (the next leaves when the fusion head has answered the last), so a slow pipeline backs up.
 """
@@ -24,6 +26,7 @@ from mmbev.sync import CameraBuffer, SweepBuffer, assemble_bundle
 from mmbev.transport import messages, topics
 
 log = logging.getLogger("mmbev.sync")
+LOCKSTEP_TIMEOUT_S = 5.0  # lockstep: a frame the fusion head never answers (lost, crashed stage) releases the next
 
 
 def add_arguments(p) -> None:
@@ -73,7 +76,10 @@ class Pacer:
 
     ACTIVE_S = 3.0
 
-    def __init__(self, node):
+    def __init__(self, node, strict: bool = False):
+        """strict (lockstep mode): the next bundle waits for the fusion head to answer this one, not the one before
+        (one frame in the whole pipeline at a time)."""
+        self.strict = strict
         header_only = lambda h, p: messages.decode_header(h)  # noqa: E731 -- the frame id is all that is needed
         self._subs = {name: node.subscriber(topics.topic(key), decoder=header_only)
                       for name, key in (("lidar", "feature/lidar"), ("camera", "feature/camera"),
@@ -105,7 +111,7 @@ class Pacer:
         f = self.frame
         done = ((self._last["lidar"] >= f or not self._active("lidar"))
                 and (self._last["camera"] >= f or not self._need_camera or not self._active("camera"))
-                and (self._last["fusion"] >= f - 1 or not self._active("fusion")))
+                and (self._last["fusion"] >= f - (0 if self.strict else 1) or not self._active("fusion")))
         if done or time.monotonic() - self._since > timeout_s:
             self.frame = None
             return True
@@ -135,7 +141,8 @@ def main(args) -> int:
         sweeps = SweepBuffer(capacity=20)
         plan_meta: dict = {}
         pending_key: dict = {}  # a keyframe plan not yet applied
-        pacer = Pacer(node) if not sync_mode else None
+        lockstep = pc.mode == "lockstep"
+        pacer = Pacer(node, strict=lockstep) if not sync_mode else None
         node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         frame = 0
         while node.ok():
@@ -144,6 +151,7 @@ def main(args) -> int:
             if sweep is None:
                 continue
             t_start = time.time_ns()
+            walls = servicekit.stage_walls(lidar_sub, t_start)
             pc = live.poll().pipeline  # slop and sweeps as of this frame
             meta_in = lidar_sub.last_header["m"]
             for p in iter(plan_sub.poll, None):
@@ -157,7 +165,8 @@ def main(args) -> int:
             if not sweeps.push(sweep):
                 counter.count("out_of_order_sweep", f"sweep stamp {sweep.stamp_ns} not after the previous one")
                 continue
-            if pacer is not None and pc.pace and not pacer.ready(pc.pace_timeout_s):
+            pace_timeout_s = max(pc.pace_timeout_s, LOCKSTEP_TIMEOUT_S) if lockstep else pc.pace_timeout_s
+            if pacer is not None and (pc.pace or lockstep) and not pacer.ready(pace_timeout_s):
                 if use_plan.get("keyframe"):  # a keyframe plan waits for the next bundle that goes out
                     pending_key = use_plan
                 counter.count("paced_sweeps", "async: sweeps arriving while both encoders are busy only refill the "
@@ -185,6 +194,8 @@ def main(args) -> int:
                 "bundle_wall_ns": time.time_ns(),
                 "stage_s": {"sync": (time.time_ns() - t_start) * 1e-9},
             }
+            walls[2] = meta["bundle_wall_ns"]
+            meta["walls"] = {"sync": walls}
             if bundle.missing_cameras:
                 counter.count("missing_camera", f"frame {frame}: no frame within {slop_s}s from "
                                                 f"{', '.join(bundle.missing_cameras)}")

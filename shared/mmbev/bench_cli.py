@@ -19,6 +19,7 @@ import json
 import logging
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -27,10 +28,12 @@ log = logging.getLogger("mmbev.bench")
 PROFILES = ("dense", "scheduler-only", "roi", "roi-lowres", "roi-adapt-lowres", "mmbev", "mmbev-lowres", "lidar",
             "lidar-mmbev")
 ROI_FUSION = ("roi", "roi-lowres", "roi-adapt-lowres", "mmbev", "mmbev-lowres")
-MESH_PROFILES = ("dense", "scheduler-only", "mmbev")
+MESH_PROFILES = ("dense", "scheduler-only", "mmbev", "lidar-mmbev")
 BUCKETS = ("all", "geometry_critical", "safety_critical", "optional")
 # The four scenes from their start, plus two windows of the crossing scene where pedestrians step out and a car
 # cuts in: the only place safety-critical objects are frequent enough to compare configurations on them.
+BREAKDOWN_SEGMENTS = tuple(f"{s}.{p}" for s in ("sync", "lidar_encoder", "fusion_head")
+                           for p in ("transport", "queue", "compute"))
 DEFAULT_SCENES = "urban:3,intersection:5,highway:7,parking:9,crossing:1@20,crossing:2@130"
 FIRST_SWEEP = 9  # the first sweep with 10 sweeps of history
 
@@ -65,8 +68,11 @@ def add_arguments(p) -> None:
     p.add_argument("--step", type=int, default=2, help="LiDAR sweeps between processed frames (2: 10 Hz)")
     p.add_argument("--mesh", choices=("on", "off"), default=None, help="run the e2e mesh table (default: on, off "
                                                                        "with --quick)")
-    p.add_argument("--mesh-scene", default="urban:11")
-    p.add_argument("--mesh-duration", type=float, default=4.0)
+    p.add_argument("--mesh-scenes", default=DEFAULT_MESH_SCENES,
+                   help="live mesh scenes, scenario:seed[:duration_s] (rendered once into the cache)")
+    p.add_argument("--mesh-duration", type=float, default=20.0, help="duration of a mesh scene that gives none (s)")
+    p.add_argument("--mesh-only", action="store_true", help="only the live mesh part (no offline configurations)")
+    p.add_argument("--mesh-profiles", default=None, help=f"mesh configurations (default {','.join(MESH_PROFILES)})")
     p.add_argument("--mesh-repeats", type=int, default=3,
                    help="runs of each mesh configuration, interleaved; the table shows their medians")
     p.add_argument("--profiles", default=",".join(PROFILES))
@@ -95,7 +101,7 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
                                pose_matrix, select_sweeps)
     from .evaluation import match_greedy
     from .model.evaluate import frame_ground_truth
-    from services.fusion_head.main import to_global
+    from .geometry import boxes_to_global as to_global
     from .tracking import Tracker
 
     cfg = load_config(profile=profile, environ={})
@@ -227,35 +233,103 @@ def aggregate(records: list) -> dict:
 
 # ------------------------------------------------------------------------------------------------ mesh
 MESH_KEYS = ("frames", "frames_live", "e2e_mean_s", "e2e_p95_s", "roi_frames", "lidar_only_frames", "mandatory_mean_s",
-             "mandatory_p95_s", "restarts")
+             "mandatory_p95_s", "restarts", "lane_frames", "lane_rate_hz", "lane_latency_mean_s",
+             "lane_latency_p50_s", "lane_latency_p95_s", "full_rate_hz", "stalls")
+DEFAULT_MESH_SCENES = "urban:7:30,crossing:2:20,highway:7:20"
+
+
+def parse_mesh_scenes(text: str, default_duration_s: float) -> list:
+    """'urban:7:30,crossing:2' -> [("urban", 7, 30.0), ("crossing", 2, default_duration_s)]."""
+    out = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        parts = item.split(":")
+        try:
+            scenario, seed = parts[0], int(parts[1])
+            duration = float(parts[2]) if len(parts) > 2 else float(default_duration_s)
+        except (IndexError, ValueError):
+            raise ValueError(f"mesh scene {item!r}: expected scenario:seed[:duration_s]") from None
+        if not scenario or duration <= 0 or len(parts) > 3:
+            raise ValueError(f"mesh scene {item!r}: expected scenario:seed[:duration_s] with a positive duration")
+        out.append((scenario, seed, duration))
+    if not out:
+        raise ValueError("no mesh scenes given")
+    return out
+
+
+def _live_recall(summary: dict, results_path: str) -> dict:
+    """The live results (what the mesh had published at each keyframe instant) scored by bucket."""
+    from .config import load_config
+    from .evaluation import EvaluationError, evaluate
+    try:
+        metrics = evaluate(summary["dataset"], results_path, load_config())
+    except (EvaluationError, ValueError, KeyError, OSError) as err:
+        log.warning("live scoring of %s failed: %s", results_path, err)
+        return {}
+    buckets = metrics["criticality_recall"]["buckets"]
+    out = {b: {"matched": buckets[b].get("matched"), "objects": buckets[b].get("objects")} for b in BUCKETS
+           if b in buckets}
+    out["mAP"], out["mAVE"] = metrics["nuscenes"].get("mAP"), metrics["nuscenes"].get("mAVE")
+    return out
 
 
 def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profiles=MESH_PROFILES) -> dict:
-    """Each profile's mesh run `repeats` times, the profiles interleaved (dense, scheduler-only, mmbev, dense, ...)
-    so a slow spell of the machine hits them alike. Per profile: the median of each figure over the runs, and the
-    runs themselves under "runs"."""
+    """Each profile's mesh run on each scene `repeats` times, the profiles interleaved (dense, scheduler-only,
+    mmbev, lidar-mmbev, dense, ...) so a slow spell of the machine hits them alike. Every run is scored live (the
+    newest publications at each keyframe instant, evaluation.live_detections). Per profile: the median of each
+    figure over its runs, recall pooled over them by bucket, and the runs themselves under "runs"."""
     from .mesh import free_port, run_up
-    scenario, seed = scene.split(":")
+    scenes = parse_mesh_scenes(scene, duration_s)
     runs = {prof: [] for prof in profiles}
-    for r in range(int(repeats)):
-        for prof in profiles:
-            stem = out / f"mesh-{prof}-{r}"
-            frames_path = Path(f"{stem}-frames.jsonl")
-            summary = run_up(f"sim:{scenario}", int(seed), None, prof, duration_s, 1.0, f"{stem}.json",
-                             str(frames_path), free_port(), f"{stem}-logs")
-            frames = [json.loads(line) for line in open(frames_path) if line.strip()]
-            mand = [f["mandatory_latency_s"] for f in frames if f.get("mandatory_latency_s") is not None]
-            runs[prof].append({"frames": summary["frames"], "frames_live": summary.get("frames_live"),
-                               "e2e_mean_s": summary["e2e_mean_s"], "e2e_p95_s": summary["e2e_p95_s"],
-                               "roi_frames": summary.get("roi_frames"),
-                               "lidar_only_frames": summary["lidar_only_frames"],
-                               "mandatory_mean_s": float(np.mean(mand)) if mand else None,
-                               "mandatory_p95_s": float(np.percentile(mand, 95)) if mand else None,
-                               # run_up counts restarts per service; the table wants how many happened
-                               "restarts": int(sum(dict(summary["restarts"]).values()))})
-            log.info("mesh %s run %d/%d: %s", prof, r + 1, repeats, runs[prof][-1])
-    return {prof: {**{k: _median(x.get(k) for x in rs) for k in MESH_KEYS}, "scene_s": duration_s,
-                   "repeats": len(rs), "runs": rs} for prof, rs in runs.items()}
+    for scenario, seed, dur in scenes:
+        for r in range(int(repeats)):
+            for prof in profiles:
+                stem = out / f"mesh-{scenario}-{seed}-{prof}-{r}"
+                frames_path = Path(f"{stem}-frames.jsonl")
+                summary = run_up(f"sim:{scenario}", int(seed), None, prof, dur, 1.0, f"{stem}.json",
+                                 str(frames_path), free_port(), f"{stem}-logs")
+                frames = [json.loads(line) for line in open(frames_path) if line.strip()]
+                mand = [f["mandatory_latency_s"] for f in frames if f.get("mandatory_latency_s") is not None]
+                run = {k: summary.get(k) for k in MESH_KEYS}
+                run.update(scene=f"{scenario}:{seed}:{dur:g}", repeat=r,
+                           # run_up counts restarts per service; the table wants how many happened
+                           restarts=int(sum(dict(summary.get("restarts", {})).values())),
+                           stalls=len(summary.get("stalls", [])),
+                           full_rate_hz=(summary.get("frames_live") or 0) / dur,
+                           breakdown={k: v["mean_s"] for k, v in (summary.get("breakdown") or {}).items()},
+                           live_recall=_live_recall(summary, f"{stem}.json") if "dataset" in summary else {})
+                if summary.get("lane_frames"):  # the lane is the mandatory set's publisher
+                    run["mandatory_mean_s"] = summary.get("lane_latency_mean_s")
+                    run["mandatory_p95_s"] = summary.get("lane_latency_p95_s")
+                else:  # mandatory-first out of each full frame
+                    run["mandatory_mean_s"] = float(np.mean(mand)) if mand else None
+                    run["mandatory_p95_s"] = float(np.percentile(mand, 95)) if mand else None
+                runs[prof].append(run)
+                log.info("mesh %s %s:%s run %d/%d: %s", prof, scenario, seed, r + 1, repeats,
+                         {k: run[k] for k in ("frames_live", "e2e_mean_s", "e2e_p95_s", "lane_rate_hz")})
+    table = {}
+    for prof, rs in runs.items():
+        recall = {}
+        for b in BUCKETS:
+            m = sum((x.get("live_recall") or {}).get(b, {}).get("matched") or 0 for x in rs)
+            n = sum((x.get("live_recall") or {}).get(b, {}).get("objects") or 0 for x in rs)
+            recall[b] = {"matched": m, "objects": n, "recall": m / n if n else None}
+        segs = sorted({k for x in rs for k in x.get("breakdown", {})})
+        table[prof] = {**{k: _median(x.get(k) for x in rs) for k in MESH_KEYS}, "scene_s": duration_s,
+                       "scenes": [f"{a}:{b}:{c:g}" for a, b, c in scenes], "repeats": int(repeats),
+                       "live_recall": recall,
+                       "breakdown": {k: _median(x.get("breakdown", {}).get(k) for x in rs) for k in segs},
+                       "runs": rs}
+    return table
+
+
+def paired_ratio(mesh: dict, base: str, other: str, key: str) -> Optional[float]:
+    """Median over the side-by-side runs (same scene, same repeat) of base[key] / other[key]."""
+    b = {(x.get("scene"), x.get("repeat")): x.get(key) for x in mesh.get(base, {}).get("runs", [])}
+    ratios = [b[(x.get("scene"), x.get("repeat"))] / x[key] for x in mesh.get(other, {}).get("runs", [])
+              if x.get(key) and b.get((x.get("scene"), x.get("repeat")))]
+    return float(np.median(ratios)) if ratios else None
 
 
 def _median(values):
@@ -307,10 +381,26 @@ def headlines(agg: dict, mesh: dict) -> dict:
         if so and so["e2e_mean_s"]:  # the ROI mechanisms alone, both sides freshest-wins
             h["e2e_mean_speedup_vs_scheduler_only"] = so["e2e_mean_s"] / m["e2e_mean_s"]
             h["e2e_p95_speedup_vs_scheduler_only"] = so["e2e_p95_s"] / m["e2e_p95_s"]
+            # the same as medians of the per-run ratios (same scene, same repeat: measured side by side)
+            h["e2e_mean_speedup_vs_scheduler_only_paired"] = paired_ratio(mesh, "scheduler-only", "mmbev",
+                                                                          "e2e_mean_s")
+            h["e2e_p95_speedup_vs_scheduler_only_paired"] = paired_ratio(mesh, "scheduler-only", "mmbev",
+                                                                         "e2e_p95_s")
+            h["frames_live_ratio_vs_scheduler_only"] = paired_ratio(mesh, "mmbev", "scheduler-only", "frames_live")
+        h["lane_rate_hz"], h["lane_latency_p95_s"] = m.get("lane_rate_hz"), m.get("lane_latency_p95_s")
+        for bucket in ("all", "geometry_critical", "safety_critical"):
+            h[f"live_recall_{bucket}_mmbev"] = (m.get("live_recall") or {}).get(bucket, {}).get("recall")
+        if so and (so.get("live_recall") or {}).get("all", {}).get("recall") is not None and \
+                h["live_recall_all_mmbev"] is not None:
+            h["live_recall_all_drop_pp_vs_scheduler_only"] = 100 * (so["live_recall"]["all"]["recall"]
+                                                                    - h["live_recall_all_mmbev"])
     for k in ("roi_frame_speedup", "e2e_mean_speedup", "e2e_p95_speedup", "frames_ratio", "geom_recall_min",
               "safety_drop_pp", "mandatory_latency_fraction", "geom_recall_min_any_class", "safety_drop_pp_any_class",
               "mandatory_roi_coverage_min", "frames_ratio_all", "e2e_mean_speedup_vs_scheduler_only",
-              "e2e_p95_speedup_vs_scheduler_only"):
+              "e2e_p95_speedup_vs_scheduler_only", "e2e_mean_speedup_vs_scheduler_only_paired",
+              "e2e_p95_speedup_vs_scheduler_only_paired", "frames_live_ratio_vs_scheduler_only", "lane_rate_hz",
+              "lane_latency_p95_s", "live_recall_all_mmbev", "live_recall_geometry_critical_mmbev",
+              "live_recall_safety_critical_mmbev", "live_recall_all_drop_pp_vs_scheduler_only"):
         h.setdefault(k, None)
     return h
 
@@ -351,19 +441,36 @@ def markdown(h: dict, agg: dict, mesh: dict, args_desc: str) -> str:
             lines.append(f"| {p} | {kind} | {kd['frames']} | {kd['total_ms_mean']:.0f} | {kd['lidar_ms_mean']:.0f} | "
                          f"{kd['camera_ms_mean']:.0f} | {kd['decode_ms_mean']:.0f} |")
     if mesh:
-        reps = next(iter(mesh.values())).get("repeats", 1)
-        lines += ["", "## 3. End-to-end mesh (run_up, real Zenoh, six processes)", "",
-                  f"Medians over {reps} interleaved run{'s' if reps > 1 else ''} of each configuration; every run "
-                  "is in bench.json under mesh.<config>.runs.", "",
-                  "| config | frames / scene | out while the scene plays | e2e mean ms | e2e p95 ms | mandatory mean ms "
-                  "| ROI frames | LiDAR-only |", "|" + "---|" * 8]
+        first = next(iter(mesh.values()))
+        reps = first.get("repeats", 1)
+        lines += ["", "## 3. The live mesh (run_up, real Zenoh, every service its own process): what counts", "",
+                  f"Scenes {', '.join(first.get('scenes', []))}; {reps} interleaved run{'s' if reps > 1 else ''} of "
+                  "each configuration per scene; figures are medians over the runs, recall is pooled over them. "
+                  "Recall is live: at every keyframe instant, the newest mandatory set and full frame published by "
+                  "then, moved by v*dt. Every run is in bench.json under mesh.<config>.runs.", "",
+                  "| config | full frames out while playing | full-frame rate Hz | e2e mean ms | e2e p95 ms | "
+                  "mandatory out: rate Hz | mandatory mean ms | mandatory p95 ms | live recall all | geometry | "
+                  "safety | LiDAR-only | stalls |", "|" + "---|" * 13]
         for p, m in mesh.items():
-            lines.append(f"| {p} | {m['frames']} | {_f(m.get('frames_live'), '{:d}')} | "
+            rec = m.get("live_recall") or {}
+            cells = [_f((rec.get(b) or {}).get("recall") and 100 * rec[b]["recall"])
+                     + f" ({(rec.get(b) or {}).get('matched')}/{(rec.get(b) or {}).get('objects')})"
+                     for b in ("all", "geometry_critical", "safety_critical")]
+            lines.append(f"| {p} | {_f(m.get('frames_live'), '{:d}')} | {_f(m.get('full_rate_hz'), '{:.2f}')} | "
                          f"{_f(m['e2e_mean_s'] and m['e2e_mean_s'] * 1e3, '{:.0f}')} | "
                          f"{_f(m['e2e_p95_s'] and m['e2e_p95_s'] * 1e3, '{:.0f}')} | "
+                         f"{_f(m.get('lane_rate_hz'), '{:.1f}') if m.get('lane_frames') else 'per frame'} | "
                          f"{_f(m['mandatory_mean_s'] and m['mandatory_mean_s'] * 1e3, '{:.0f}')} | "
-                         f"{m['roi_frames']} | {m['lidar_only_frames']} |")
-    lines += ["", "Figures: accuracy_vs_latency.png, latency_split.png, e2e_table.png, tradeoff.png, mandatory.png", ""]
+                         f"{_f(m.get('mandatory_p95_s') and m['mandatory_p95_s'] * 1e3, '{:.0f}')} | "
+                         + " | ".join(cells) + f" | {m['lidar_only_frames']} | {m.get('stalls')} |")
+        lines += ["", "Where a full frame's time goes (mean ms per segment, median over runs; breakdown.png):", "",
+                  "| config | " + " | ".join(BREAKDOWN_SEGMENTS) + " |", "|" + "---|" * (len(BREAKDOWN_SEGMENTS) + 1)]
+        for p, m in mesh.items():
+            bd = m.get("breakdown") or {}
+            lines.append(f"| {p} | " + " | ".join(_f(bd.get(k) and bd[k] * 1e3, "{:.0f}") for k in
+                                                   BREAKDOWN_SEGMENTS) + " |")
+    lines += ["", "Figures: accuracy_vs_latency.png, latency_split.png, e2e_table.png, tradeoff.png, mandatory.png, "
+              "breakdown.png", ""]
     return "\n".join(lines)
 
 
@@ -408,6 +515,28 @@ def figures(out: Path, agg: dict, mesh: dict) -> None:
 
     _mesh_bars(plt, out / "mandatory.png", mesh, ("mandatory_mean_s", "mandatory set"),
                ("e2e_mean_s", "full frame"), "ms from exposure (mean)")
+    breakdown_figure(plt, out / "breakdown.png", mesh)
+
+
+def breakdown_figure(plt, path: Path, mesh: dict) -> None:
+    """Stacked bars, one per mesh configuration: a full frame's mean latency split into transport, queueing and
+    compute per stage along the critical path (mmbev.latency)."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    names = [p for p in mesh if mesh[p].get("breakdown")]
+    colors = {"transport": "tab:gray", "queue": "tab:orange", "compute": "tab:blue"}
+    for i, p in enumerate(names):
+        bottom = 0.0
+        for k in BREAKDOWN_SEGMENTS:
+            v = (mesh[p]["breakdown"].get(k) or 0.0) * 1e3
+            ax.bar(i, v, bottom=bottom, color=colors[k.split(".")[1]], edgecolor="white", linewidth=0.5)
+            if v > 40:
+                ax.annotate(k.replace(".", "\n"), (i, bottom + v / 2), ha="center", va="center", fontsize=6)
+            bottom += v
+    for kind, c in colors.items():
+        ax.bar(0, 0, color=c, label=kind)
+    ax.set_xticks(range(len(names)), names), ax.set_ylabel("ms from sensor exposure (mean)"), ax.legend()
+    ax.set_title("where a full frame's time goes")
+    fig.tight_layout(), fig.savefig(path, dpi=110), plt.close(fig)
 
 
 def _mesh_bars(plt, path: Path, mesh: dict, left: tuple, right: tuple, ylabel: str, frames: bool = False) -> None:
@@ -439,9 +568,12 @@ def run(args) -> int:
     if args.quick:
         scenes, n_frames = scenes[:1], min(n_frames, 6)
     profiles = [p for p in args.profiles.split(",") if p]
-    detectors = {"fusion": Detector("fusion", threads=1), "lidar": Detector("lidar", threads=1)}
+    mesh_profiles = [p for p in (args.mesh_profiles or ",".join(MESH_PROFILES)).split(",") if p]
+    parse_mesh_scenes(args.mesh_scenes, args.mesh_duration)  # refused before minutes of offline work, not after
+    detectors = {} if args.mesh_only else {"fusion": Detector("fusion", threads=1),
+                                           "lidar": Detector("lidar", threads=1)}
     records = []
-    for scenario, seed, first in scenes:
+    for scenario, seed, first in ([] if args.mesh_only else scenes):
         rig, frames = render_frames(scenario, seed, n_frames, args.step, ModelConfig(), first)
         for fr in frames:
             fr["scene"] = f"{scenario}:{seed}@{first}"
@@ -458,12 +590,12 @@ def run(args) -> int:
         (out / "bench.json").write_text(json.dumps({**h, "offline": agg, "mesh": mesh, "frames": records},
                                                    indent=1, default=float))
         return h
-    mesh_on = args.mesh == "on" or (args.mesh is None and not args.quick)
+    mesh_on = args.mesh_only or args.mesh == "on" or (args.mesh is None and not args.quick)
     if mesh_on:  # the offline part took minutes: keep it even if a mesh run fails
         write_json({})
-    mesh = run_mesh(out, args.mesh_scene, args.mesh_duration, args.mesh_repeats) if mesh_on else {}
+    mesh = run_mesh(out, args.mesh_scenes, args.mesh_duration, args.mesh_repeats, mesh_profiles) if mesh_on else {}
     h = write_json(mesh)
-    mesh_desc = f"{args.mesh_scene}, {args.mesh_repeats} run(s) each" if mesh_on else "not run"
+    mesh_desc = f"{args.mesh_scenes}, {args.mesh_repeats} run(s) each" if mesh_on else "not run"
     desc = (f"Scenes {args.scenes if not args.quick else '%s:%s@%s' % scenes[0]} (evaluation seeds), {n_frames} frames "
             f"each every {args.step} sweeps; mesh: {mesh_desc}. Latency: one torch "
             "thread, lidar + camera + decode in sequence (`crit. path` = max(lidar, camera) + decode, as in the mesh)."

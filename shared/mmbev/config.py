@@ -59,6 +59,9 @@ class EvalConfig(_Section):
     carry_max_age_s: float = Field(0.5, ge=0, le=5, description="A keyframe whose own frame was skipped is scored from "
                                    "the latest processed frame at most this much older, moved by v*dt (s); 0: only "
                                    "frames processed themselves")
+    live_max_age_s: float = Field(2.0, gt=0, le=10, description="Live scoring: at a keyframe instant, the newest full "
+                                  "frame and mandatory set published by then are used when at most this much older "
+                                  "than the keyframe (a planner drops older ones too) (s)")
 
 
 class SimConfig(_Section):
@@ -77,9 +80,12 @@ class SimConfig(_Section):
 
 class PipelineConfig(_Section):
     """How frames flow through the mesh (DESIGN sections 1.4 and 2)."""
-    mode: Literal["sync", "async"] = Field(
-        "async", description="sync: FIFO lockstep baseline, nothing skipped; async: freshest-wins single slots")
-    sweeps: int = Field(5, ge=1, le=20, description="LiDAR sweeps per frame (current + compensated past ones)",
+    mode: Literal["sync", "lockstep", "async"] = Field(
+        "async", description="sync: every bundle through every stage in order, nothing skipped (offline accuracy of a "
+                             "replay); lockstep: one frame in the pipeline at a time, the next built from the newest "
+                             "sweep once it is out (the live synchronous baseline); async: freshest-wins single "
+                             "slots, stages overlapping")
+    sweeps: int = Field(10, ge=1, le=20, description="LiDAR sweeps per frame (current + compensated past ones)",
                         json_schema_extra=LIVE)
     slop_s: float = Field(0.09, gt=0, le=1.0, description="Camera-to-LiDAR stamp window for a bundle (s)",
                           json_schema_extra=LIVE)
@@ -104,15 +110,15 @@ class PipelineConfig(_Section):
     # --- MM-BEV switches (DESIGN section 1): which mechanisms a configuration runs. Every profile in
     # configs/profiles/ is a combination of these, the scheduler mode above and detector.model.
     roi: bool = Field(
-        False, description="Temporal ROIs: between keyframes a frame runs only where the coordinator's ROIs are "
+        True, description="Temporal ROIs: between keyframes a frame runs only where the coordinator's ROIs are "
                            "(LiDAR points outside kept with planner.rho_out, camera crops of the ROI cameras); "
                            "off: every frame is a full-frame pass")
     adaptive: bool = Field(
-        False, description="Latency-aware budget: the coordinator picks sweeps / resolution / LiDAR-only from the "
+        True, description="Latency-aware budget: the coordinator picks sweeps / resolution / LiDAR-only from the "
                            "stage latencies it measures against planner.budget_ms (off: pipeline.sweeps, fixed "
                            "resolution, never LiDAR-only)")
     lowres: Literal["off", "adaptive", "always"] = Field(
-        "off", description="Optional camera crops at planner.resolution_levels[-1]: off never; adaptive when the "
+        "adaptive", description="Optional camera crops at planner.resolution_levels[-1]: off never; adaptive when the "
                            "context (slow and sparse) or the budget asks; always on every ROI frame. Mandatory "
                            "crops stay at full resolution; keyframes are always dense")
     mandatory_first: bool = Field(
@@ -233,6 +239,23 @@ class SyncGroupConfig(_Section):
         return SyncParams(**self.model_dump())
 
 
+class LaneConfig(_Section):
+    """The mandatory lane (services/mandatory_lane, mmbev.mandatory_lane): the braking cone and the objects
+    mandatory now, decoded from the newest LiDAR sweep alone at sensor rate, beside the full frame."""
+    enabled: bool = Field(
+        True, description="Run the lane: detections/mandatory comes from it at rate_hz (the fusion head then "
+                          "publishes full frames only); off: the fusion head publishes each frame's mandatory set "
+                          "first (pipeline.mandatory_first), at the full-frame rate")
+    rate_hz: float = Field(10.0, gt=0, le=50, description="Sweeps decoded per second at most (freshest wins; the "
+                                                          "LiDAR gives 20)")
+    model: Literal["lidar"] = Field("lidar", description="Weights the lane runs (the LiDAR-only model: no camera to wait for)")
+    context_cells: int = Field(6, ge=0, le=32, description="BEV cells of context decoded around the lane's windows")
+    optional_nice: int = Field(
+        10, ge=0, le=19, description="With the lane on, the optional stages (camera_encoder, lidar_encoder, "
+                                     "fusion_head) run at this nice level, so the lane (nice 0) preempts them on a "
+                                     "busy CPU; 0: same priority")
+
+
 class DetectorConfig(_Section):
     """Which detector the encoders and the fusion head run (DESIGN section 4)."""
     kind: Literal["learned", "classical"] = Field(
@@ -265,13 +288,15 @@ class MetricsPortsConfig(_Section):
     lidar_encoder: Optional[int] = Field(None, ge=0, le=65535)
     fusion_head: Optional[int] = Field(None, ge=0, le=65535)
     coordinator: Optional[int] = Field(None, ge=0, le=65535)
+    mandatory_lane: Optional[int] = Field(None, ge=0, le=65535)
     # The control plane serves its /metrics on its own HTTP port (mount servicekit.metrics().registry there).
     control: Optional[int] = Field(0, ge=0, le=65535)
 
 
 class MetricsConfig(_Section):
     """Prometheus /metrics on every process: base_port + the service's offset in the topic table's SERVICES
-    order (ingest 0, sync 1, camera_encoder 2, lidar_encoder 3, fusion_head 4, coordinator 5); the control plane
+    order (ingest 0, sync 1, camera_encoder 2, lidar_encoder 3, fusion_head 4, coordinator 5, mandatory_lane 6); the
+    control plane
     serves them on its own HTTP port instead (ports.control 0)."""
     base_port: int = Field(9460, ge=0, le=65535, description="First /metrics port; 0 turns metrics off")
     bind: str = Field("127.0.0.1", description="Address the /metrics servers bind (0.0.0.0 in containers)")
@@ -303,6 +328,7 @@ class Config(_Section):
     planner: PlannerConfig = PlannerConfig()
     keyframe: KeyframeConfig = KeyframeConfig()
     sync_group: SyncGroupConfig = SyncGroupConfig()
+    lane: LaneConfig = LaneConfig()
     detector: DetectorConfig = DetectorConfig()
     transport: TransportConfig = Field(TransportConfig(), json_schema_extra=READ_ONLY)
     metrics: MetricsConfig = Field(MetricsConfig(), json_schema_extra=READ_ONLY)

@@ -16,10 +16,34 @@ def add_arguments(p) -> None:
     p.add_argument("--scenario", default="urban")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--duration", type=float, default=30.0)
-    p.add_argument("--mode", choices=("sync", "async"), default="async")
+    p.add_argument("--mode", choices=("sync", "lockstep", "async"), default=None,
+                   help="override the profile's scheduler (default: the config's, async)")
     p.add_argument("--profile", default=None)
     p.add_argument("--out", default="out/demo", help="folder for summary.md, summary.json and the plots")
     p.add_argument("--port", type=int, default=None)
+    p.add_argument("--min-frame-rate", type=float, default=0.5,
+                   help="exit non-zero when fewer full frames per second of scene came out while it played (an idle "
+                        "2-core CPU gives 2-4)")
+    p.add_argument("--min-lane-rate", type=float, default=5.0,
+                   help="exit non-zero when the mandatory lane published at a lower rate (Hz; it runs at lane.rate_hz)")
+
+
+def health_problems(summary: dict, duration_s: float, min_frame_rate: float, min_lane_rate: float) -> list:
+    """Why a run is not what the machine gives (DESIGN: no silent stall): too few frames, a slow lane, a stall."""
+    problems = []
+    live = summary.get("frames_live")
+    live = summary.get("frames", 0) if live is None else live
+    if live < min_frame_rate * duration_s:
+        problems.append(f"only {live} full frames came out while the {duration_s:g} s scene played "
+                        f"(< {min_frame_rate:g}/s): the mesh stalled or the machine is overloaded")
+    if summary.get("lane_enabled"):
+        rate = summary.get("lane_rate_hz") or 0.0
+        if rate < min_lane_rate:
+            problems.append(f"the mandatory lane published at {rate:.1f} Hz (< {min_lane_rate:g} Hz)")
+    for st in summary.get("stalls", []):
+        problems.append(f"{st['service']} stalled at +{st['at_s']} s ({st['reason']})"
+                        + ("; restarted" if st.get("restarted") else "; not restarted"))
+    return problems
 
 
 def _plots(frames: list, out: Path) -> list:
@@ -68,6 +92,14 @@ def _ms(v):
     return "n/a" if v is None else f"{v * 1e3:.1f}"
 
 
+def _hz(v):
+    return "n/a" if v is None else f"{v:.1f} Hz"
+
+
+def _num(v):
+    return "n/a" if v is None else f"{v:.2f}"
+
+
 def run(args) -> int:
     from .config import ConfigError, load_config
     from .evaluation import EvaluationError, evaluate
@@ -86,11 +118,25 @@ def run(args) -> int:
     frames = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines() if line.strip()]
     plots = _plots(frames, out)
     recall = metrics["criticality_recall"]["buckets"]
+    lc = summary.get("live_coverage") or {}
+    problems = health_problems(summary, args.duration, args.min_frame_rate, args.min_lane_rate)
     lines = [
-        f"# mm-bev demo: {args.scenario} seed {args.seed}, {args.duration:g} s, mode {summary['mode']}",
+        f"# mm-bev demo: {args.scenario} seed {args.seed}, {args.duration:g} s, profile {args.profile or 'default (mmbev)'}, "
+        f"mode {summary['mode']}",
+        "",
+        "Recall is scored " + ("live: at every keyframe instant, the newest mandatory set and full frame the mesh had "
+                               "published by then, moved by v*dt (what a planner has)." if summary.get("scoring") == "live"
+                               else "per frame: each keyframe from its own frame (sync mode, no time pressure)."),
         "",
         "| measure | value |", "|---|---|",
-        f"| frames processed | {summary['frames']} of {int(round(args.duration * 20))} sweeps |",
+        f"| mandatory lane: outputs / rate | {summary.get('lane_frames', 0)} / "
+        f"{_hz(summary.get('lane_rate_hz'))} |",
+        f"| mandatory lane: sensor exposure -> publish mean / p50 / p95 (ms) | "
+        f"{_ms(summary.get('lane_latency_mean_s'))} / {_ms(summary.get('lane_latency_p50_s'))} / "
+        f"{_ms(summary.get('lane_latency_p95_s'))} |",
+        f"| mandatory lane: gap between outputs p95 / max (ms) | {_ms(summary.get('lane_gap_p95_s'))} / "
+        f"{_ms(summary.get('lane_gap_max_s'))} |",
+        f"| full frames processed | {summary['frames']} of {int(round(args.duration * 20))} sweeps |",
         f"| frames out while the scene played | {summary.get('frames_live')} |",
         f"| LiDAR-only frames | {summary['lidar_only_frames']} |",
         f"| keyframes processed | {summary['keyframes_processed']} of {summary['keyframes']} |",
@@ -101,12 +147,27 @@ def run(args) -> int:
         f"{_ms(summary['e2e_p95_s'])} |",
         f"| mandatory-set latency mean / p95 (ms) | {_ms(summary.get('mandatory_mean_s'))} / "
         f"{_ms(summary.get('mandatory_p95_s'))} |",
-        f"| nuScenes mAP / NDS | {metrics['nuscenes']['mAP']:.3f} / {metrics['nuscenes']['NDS']:.3f} |",
+        f"| live scoring: keyframes without a full frame / without a mandatory set (<= "
+        f"{cfg.eval.live_max_age_s:g} s old) | {lc.get('without_full')} / {lc.get('without_mandatory')} of "
+        f"{lc.get('keyframes')} |",
+        f"| live scoring: age of the full frame / mandatory set used, mean (ms) | "
+        f"{_ms((lc.get('full_age') or {}).get('mean_s'))} / {_ms((lc.get('mandatory_age') or {}).get('mean_s'))} |",
+        f"| nuScenes mAP / NDS / mAVE (m/s) | {metrics['nuscenes']['mAP']:.3f} / {metrics['nuscenes']['NDS']:.3f} / "
+        f"{_num(metrics['nuscenes'].get('mAVE'))} |",
+        f"| stalls detected | {len(summary.get('stalls', []))} |",
         f"| peak memory of the whole mesh, sum of PSS (MB) | {summary['peak_pss_total_mb']} |",
         "", "| stage | median (ms) | p95 (ms) |", "|---|---|---|",
     ]
     for k, v in summary["stage_median_s"].items():
         lines.append(f"| {k} | {v * 1e3:.1f} | {summary['stage_p95_s'][k] * 1e3:.1f} |")
+    if summary.get("breakdown"):
+        lines += ["", "Where a full frame's time goes (sensor exposure -> published; the critical path adds up to "
+                  "the e2e latency):", "", "| segment | mean (ms) | p95 (ms) |", "|---|---|---|"]
+        lines += [f"| {k} | {v['mean_s'] * 1e3:.1f} | {v['p95_s'] * 1e3:.1f} |" for k, v in summary["breakdown"].items()]
+    if summary.get("lane_stage_median_s"):
+        lines += ["", "| mandatory lane stage | median (ms) | p95 (ms) |", "|---|---|---|"]
+        lines += [f"| {k} | {v * 1e3:.1f} | {summary['lane_stage_p95_s'][k] * 1e3:.1f} |"
+                  for k, v in summary["lane_stage_median_s"].items()]
     lines += ["", "| recall bucket | recall | matched / total |", "|---|---|---|"]
     for bucket, r in recall.items():
         val = "n/a" if r.get("recall") is None else f"{r['recall']:.3f}"
@@ -116,9 +177,15 @@ def run(args) -> int:
     lines += ["", "RSS counts shared pages (Zenoh shared-memory pools, libraries) in every process that maps them; "
               "PSS divides them among their users, so PSS adds up to what the mesh holds."]
     lines += [""] + [f"![{p}]({p})" for p in plots]
+    if problems:
+        lines += ["", "## Problems", ""] + [f"- {p}" for p in problems]
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
-    (out / "summary.json").write_text(json.dumps({"run": summary, "metrics": metrics}, indent=2, default=str))
+    (out / "summary.json").write_text(json.dumps({"run": summary, "metrics": metrics, "problems": problems},
+                                                 indent=2, default=str))
     print(text)
     print(f"wrote {out}/summary.md, summary.json, {', '.join(plots)}")
+    if problems:
+        print("mmbev demo: this run is not what the machine gives: " + "; ".join(problems), file=sys.stderr)
+        return 3
     return 0

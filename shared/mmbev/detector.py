@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import torch
 
+from .camera_bev import BevGrid
 from .sensors import Rig
 
 # Receptive-field radius of fuser + BEV backbone + head in BEV cells (3x3 fuser 1, stage 1 2, the stride-2 stage
@@ -34,6 +35,14 @@ def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1) -> list:
     return windows(rois, grid, pad_cells=pad_cells, context_cells=HEAD_MARGIN_CELLS)
 
 
+def window_span(window, grid_size: int, context_cells: int) -> tuple:
+    """The cells a window (ix0, ix1, iy0, iy1) is decoded over: the window plus context_cells on every side,
+    clipped to the grid, with even starts and ends (the BEV backbone's stride 2)."""
+    x0, x1, y0, y1 = window
+    n, m = int(grid_size), int(context_cells)
+    ex0, ey0 = max(0, x0 - m) & ~1, max(0, y0 - m) & ~1
+    ex1, ey1 = min(n, (x1 + m + 1) & ~1), min(n, (y1 + m + 1) & ~1)
+    return ex0, ex1, ey0, ey1
 
 
 class Detector:
@@ -70,6 +79,26 @@ class Detector:
         pts = torch.from_numpy(np.ascontiguousarray(points_ego, dtype=np.float32))
         bev = self.model.lidar_bev(self.model.pillars([pts]))
         return bev[0].numpy().astype(np.float16)
+
+    @torch.no_grad()
+    def lidar_features_spans(self, points_ego: np.ndarray, spans: list) -> np.ndarray:
+        """The LiDAR branch on cell spans (ex0, ex1, iy0, iy1) only (the mandatory lane): the points whose BEV cell
+        lies in a span are pillarised, and the LiDAR BEV block runs on each span; everywhere else the map is zero.
+        Returns (C, nx, ny) float32, for SparseDecoder over windows whose spans (window_span) these are: inside
+        them it matches lidar_features up to the spans' edges (points beyond a span do not reach it)."""
+        g = self.cfg.grid
+        n = g.size
+        pts = np.ascontiguousarray(points_ego, dtype=np.float32)
+        ix = np.floor((pts[:, 0] + g.range_m) / g.cell_m)
+        iy = np.floor((pts[:, 1] + g.range_m) / g.cell_m)
+        keep = np.zeros(len(pts), dtype=bool)
+        for x0, x1, y0, y1 in spans:
+            keep |= (ix >= x0) & (ix < x1) & (iy >= y0) & (iy < y1)
+        pillars = self.model.pillars([torch.from_numpy(pts[keep])])
+        out = torch.zeros((self.cfg.lidar_channels, n, n))
+        for x0, x1, y0, y1 in spans:
+            out[:, x0:x1, y0:y1] = self.model.lidar_bev(pillars[:, :, x0:x1, y0:y1])[0]
+        return out.numpy()
 
     # ----------------------------------------------------------------- camera encoder
     @torch.no_grad()
@@ -169,12 +198,7 @@ class SparseDecoder:
         return 1.0 if self.dense else self.cells / float(self.n * self.n)
 
     def _span(self, w) -> tuple:
-        x0, x1, y0, y1 = w
-        n = self.n
-        m = self.context_cells
-        ex0, ey0 = max(0, x0 - m) & ~1, max(0, y0 - m) & ~1  # even: the backbone's stride 2
-        ex1, ey1 = min(n, (x1 + m + 1) & ~1), min(n, (y1 + m + 1) & ~1)
-        return ex0, ex1, ey0, ey1
+        return window_span(w, self.n, self.context_cells)
 
     @torch.no_grad()
     def add_dense(self) -> None:
@@ -212,6 +236,27 @@ class SparseDecoder:
                 self.out[k][:, :, px0:px1, py0:py1] = v[:, :, px0 - hx0:px1 - hx0, py0 - hy0:py1 - hy0]
         self.cells += cells
 
+    def _decode_windows(self, grid, top_k: int, score_threshold: float):
+        """decode() over the square crop of the output that holds every window (peak finding and top-k over the
+        windows' region, not the whole grid: the same peaks, since the background outside scores nothing)."""
+        from .model.targets import decode
+        n = self.n
+        x0 = max(0, min(w[0] for w in self.windows) - 2)
+        x1 = min(n, max(w[1] for w in self.windows) + 2)
+        y0 = max(0, min(w[2] for w in self.windows) - 2)
+        y1 = min(n, max(w[3] for w in self.windows) + 2)
+        side = max(x1 - x0, y1 - y0)
+        sx, sy = _square_crop(x0, x1, side, n), _square_crop(y0, y1, side, n)
+        crop = {k: v[:, :, sx:sx + side, sy:sy + side] for k, v in self.out.items()}
+        # decode maps cell (ix, iy) to ix * cell - range: a crop starting at (sx, sy) is a grid whose range is
+        # shifted by sx cells in x; y is shifted back by (sy - sx) cells after
+        local = BevGrid(cell_m=grid.cell_m, range_m=grid.range_m - sx * grid.cell_m)
+        boxes, scores, labels = decode(crop, local, top_k=top_k, score_threshold=score_threshold)[0]
+        if len(boxes):
+            boxes = boxes.copy()
+            boxes[:, 1] += (sy - sx) * grid.cell_m
+        return boxes, scores, labels
+
     @torch.no_grad()
     def boxes(self, score_threshold: float = 0.2, top_k: int = 100) -> list:
         """Boxes (Box3D, ego frame) of everything added so far: inside the windows, or anywhere once dense."""
@@ -219,7 +264,10 @@ class SparseDecoder:
         if self.out is None:
             return []
         grid = self.det.cfg.grid
-        boxes, scores, labels = decode(self.out, grid, top_k=top_k, score_threshold=score_threshold)[0]
+        if self.dense:
+            boxes, scores, labels = decode(self.out, grid, top_k=top_k, score_threshold=score_threshold)[0]
+        else:
+            boxes, scores, labels = self._decode_windows(grid, top_k, score_threshold)
         if len(boxes) and not self.dense:
             ij = grid.to_cell(boxes[:, :2])
             keep = np.zeros(len(boxes), dtype=bool)
@@ -227,6 +275,11 @@ class SparseDecoder:
                 keep |= (ij[:, 0] >= x0) & (ij[:, 0] < x1) & (ij[:, 1] >= y0) & (ij[:, 1] < y1)
             boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
         return to_box3d(boxes, scores, labels)
+
+
+def _square_crop(lo: int, hi: int, side: int, n: int) -> int:
+    """Start of a side-long crop of [0, n) that holds [lo, hi)."""
+    return int(min(max(0, lo - (side - (hi - lo)) // 2), n - side))
 
 
 def decode_plan(dec: SparseDecoder, plan, pipeline, detector_cfg, criticality_cfg, on_mandatory=None) -> list:

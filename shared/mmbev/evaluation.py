@@ -654,3 +654,73 @@ def keyframe_detections(keyframes: Sequence[tuple], processed: Sequence[tuple], 
         else:
             out[tok], n_none = [], n_none + 1
     return out, KeyframeCoverage(n_own, n_carried, n_none)
+
+
+# ------------------------------------------------------------------------------------------------ live scoring
+@dataclass(frozen=True)
+class Publication:
+    """One output of the running mesh: the sensor stamp it is of, the wall instant it was published, its boxes
+    (global frame, tracked velocities)."""
+    stamp_ns: int
+    output_wall_ns: int
+    boxes: tuple
+
+
+def _newest_published(pubs: Sequence[Publication], walls: np.ndarray, instant_wall_ns: int, stamp_ns: int,
+                      max_age_s: float) -> Optional[Publication]:
+    """The publication with the newest sensor stamp among those out by instant_wall_ns, stamped at or before
+    stamp_ns and at most max_age_s older; None without one."""
+    n = int(np.searchsorted(walls, int(instant_wall_ns), side="right"))
+    best = None
+    for p in pubs[:n]:
+        if p.stamp_ns <= stamp_ns and (stamp_ns - p.stamp_ns) * 1e-9 <= max_age_s and \
+                (best is None or p.stamp_ns > best.stamp_ns):
+            best = p
+    return best
+
+
+def live_detections(keyframes: Sequence[tuple], full: Sequence[Publication], mandatory: Sequence[Publication],
+                    max_age_s: float, dedupe_m: float = 1.0) -> tuple[dict, dict]:
+    """What a planner had at each keyframe instant of a live run (DESIGN 3, 'Live scoring'): the newest full-frame
+    detections and the newest mandatory set published by the keyframe's exposure instant on the wall clock, each
+    moved by v*dt from its own sensor stamp to the keyframe's, at most max_age_s old. The two are merged: every
+    mandatory box, plus the full frame's boxes that no mandatory box of the same class already holds within
+    dedupe_m (the mandatory set is the fresher). keyframes: (sample_token, stamp_ns, instant_wall_ns).
+    Returns ({sample_token: boxes}, coverage: counts and the ages (s) of what was used)."""
+    if not (np.isfinite(max_age_s) and max_age_s >= 0):
+        raise ValueError(f"max_age_s must be a finite number >= 0, got {max_age_s!r}")
+    streams = []
+    for pubs in (full, mandatory):
+        ordered = sorted(pubs, key=lambda p: p.output_wall_ns)
+        streams.append((ordered, np.array([p.output_wall_ns for p in ordered], dtype=np.int64)))
+    out: dict = {}
+    ages = {"full": [], "mandatory": []}
+    none = {"full": 0, "mandatory": 0, "both": 0}
+    for tok, stamp, instant in keyframes:
+        got = []
+        for name, (pubs, walls) in zip(("full", "mandatory"), streams):
+            p = _newest_published(pubs, walls, instant, int(stamp), max_age_s)
+            if p is None:
+                none[name] += 1
+                got.append([])
+                continue
+            dt = (int(stamp) - p.stamp_ns) * 1e-9
+            ages[name].append(dt)
+            got.append(carry_boxes(p.boxes, dt))
+        full_boxes, mand_boxes = got
+        if not full_boxes and not mand_boxes:
+            none["both"] += 1
+        kept = list(mand_boxes)
+        for b in full_boxes:
+            if not any(m.class_name == b.class_name and
+                       np.hypot(*(np.asarray(m.center[:2]) - np.asarray(b.center[:2]))) <= dedupe_m
+                       for m in mand_boxes):
+                kept.append(b)
+        out[tok] = kept
+
+    def stats(v):
+        return {"mean_s": float(np.mean(v)), "p95_s": float(np.percentile(v, 95))} if v else None
+    coverage = {"keyframes": len(keyframes), "without_full": none["full"], "without_mandatory": none["mandatory"],
+                "without_any": none["both"], "full_age": stats(ages["full"]),
+                "mandatory_age": stats(ages["mandatory"])}
+    return out, coverage

@@ -103,3 +103,15 @@ def points_in_box(points: np.ndarray, center, size_wlh, yaw: float) -> np.ndarra
 
 def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def boxes_to_global(boxes: list, t, q) -> list:
+    """Box3D in the ego frame at pose (t, q) -> the same boxes in the global frame (centre, yaw and the planar
+    velocity rotated; a NaN velocity stays NaN). The one ego -> global move of detections (fusion head, lane)."""
+    from dataclasses import replace
+    pose = make_transform(t, q)
+    yaw0 = quat_to_yaw(q)
+    rot2 = pose[:2, :2]
+    return [replace(b, center=pose[:3, :3] @ np.asarray(b.center) + pose[:3, 3],
+                    yaw=float(wrap_angle(b.yaw + yaw0)),
+                    velocity=rot2 @ np.asarray(b.velocity, float)[:2]) for b in boxes]

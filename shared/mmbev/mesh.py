@@ -22,7 +22,7 @@ import numpy as np
 
 from .classes import default_attribute
 from .geometry import yaw_to_quat
-from .supervisor import Child, Supervisor, python_argv
+from .supervisor import Child, StallWatch, Supervisor, python_argv
 
 log = logging.getLogger("mmbev.up")
 
@@ -38,6 +38,7 @@ class ProcessSpec:
 PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("control"),  # first: the config owner, so the services find the current version at start
     ProcessSpec("coordinator"),
+    ProcessSpec("mandatory_lane"),  # beside the full frame: the braking cone and mandatory objects at sensor rate
     ProcessSpec("fusion_head"),
     ProcessSpec("lidar_encoder"),
     ProcessSpec("camera_encoder"),
@@ -45,6 +46,49 @@ PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("ingest", source=True),
 )
 SERVICE_MODULES = {p.name: f"services.{p.name}.main" for p in PROCESSES}
+# What the stall watch reads as each pipeline stage's own input (a stage whose input flows must make progress).
+PRIMARY_INPUT = {"sync": "sensor/lidar/LIDAR_TOP", "lidar_encoder": "bundle", "camera_encoder": "bundle",
+                 "fusion_head": "feature/lidar", "coordinator": "detections",
+                 "mandatory_lane": "sensor/lidar/LIDAR_TOP"}
+# (producer, its output counter, consumer): when the producer's output flows, the consumer's input must too.
+PIPELINE_EDGES = (("sync", "bundles", "lidar_encoder"), ("lidar_encoder", "frames", "fusion_head"),
+                  ("fusion_head", "frames", "coordinator"))
+
+
+class StatusWatch:
+    """run_up's stall detector: the services' status messages into a StallWatch; a stalled stage is logged,
+    counted and restarted by the supervisor (mmbev.supervisor.Supervisor.restart)."""
+
+    def __init__(self, session, robot: str, sup, watch: Optional[StallWatch] = None):
+        from .transport import topics
+        from .transport.runtime import TopicSubscriber
+        self.sup, self.watch = sup, watch or StallWatch(edges=PIPELINE_EDGES)
+        self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, queue="fifo", depth=16)
+                     for name in PRIMARY_INPUT}
+        self.stalls: list = []  # {"service", "reason", "at_s", "restarted"}
+        self._pids: dict = {}
+        self._t0 = time.monotonic()
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        for name, sub in self.subs.items():
+            while (st := sub.poll()) is not None:
+                pid = st.meta.get("pid")
+                if self._pids.get(name) not in (None, pid):  # a new process: a fresh record
+                    self.watch.forget(name)
+                self._pids[name] = pid
+                received = (st.meta.get("inputs") or {}).get(PRIMARY_INPUT[name], {}).get("received", 0)
+                self.watch.observe(name, st.meta.get("counters") or {}, int(received or 0), now)
+        for name, reason in self.watch.stalled(now):
+            restarted = self.sup.restart(name, reason)
+            self.stalls.append({"service": name, "reason": reason, "at_s": round(now - self._t0, 1),
+                                "restarted": restarted})
+            if restarted:
+                self.watch.forget(name)
+
+    def close(self) -> None:
+        for s in self.subs.values():
+            s.close()
 
 
 def free_port() -> int:
@@ -88,6 +132,10 @@ class Recorder:
         self.mandatory_arrival_ns: dict = {}  # frame -> wall ns the mandatory set arrived here
         self.mandatory_output_ns: dict = {}  # frame -> wall ns the fusion head published the mandatory set
         self.mandatory_counts: dict = {}
+        self.keyframe_wall_ns: dict = {}  # sample token -> the keyframe's exposure instant on the wall clock
+        self.full_pubs: list = []  # evaluation.Publication of every full frame (live scoring)
+        self.lane_pubs: list = []  # evaluation.Publication of every mandatory-lane output
+        self.lane_records: list = []  # one dict per mandatory-lane output: stamps, latency, stages, objects
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
 
@@ -98,6 +146,9 @@ class Recorder:
         while not self._stop.is_set():
             det = self.det_sub.recv(timeout=0.2)
             while (m := self.mandatory_sub.poll()) is not None:
+                if m.meta.get("lane") == "mandatory":  # the mandatory lane (its own numbering, sensor rate)
+                    self._lane_output(m)
+                    continue
                 # the fusion head's own stamp when it has one (the publish instant), else the arrival here
                 lat = m.meta.get("mandatory_latency_s")
                 if lat is None:
@@ -113,6 +164,8 @@ class Recorder:
             while (t := self.truth_sub.poll()) is not None:
                 if t.sample_token:
                     self.keyframes.append((t.sample_token, int(t.stamp_ns)))
+                    wall = (self.truth_sub.last_header or {}).get("m", {}).get("exposure_wall_ns")
+                    self.keyframe_wall_ns[t.sample_token] = int(wall) if isinstance(wall, int) else time.time_ns()
             if det is None:
                 continue
             self.last_detection_wall = time.monotonic()
@@ -138,14 +191,35 @@ class Recorder:
                 "lidar_points": m.get("lidar_points"), "lidar_points_kept": m.get("lidar_points_kept"),
                 "camera_pixels_fraction": m.get("camera_pixels_fraction"), "slop_s": m.get("slop_s"),
                 "decode_fraction": m.get("decode_fraction"),
+                "walls": m.get("walls", {}),  # stage -> [arrival, pickup, publish] (mmbev.latency)
             })
             self.processed.append((int(det.stamp_ns), m.get("sample_token") or "", list(det.boxes)))
+            self.full_pubs.append(_publication(det))
+
+    def _lane_output(self, m) -> None:
+        now = time.time_ns()
+        meta = m.meta
+        self.lane_pubs.append(_publication(m))
+        self.lane_records.append({
+            "sensor_stamp_ns": int(m.stamp_ns), "exposure_wall_ns": meta.get("exposure_wall_ns"),
+            "output_wall_ns": meta.get("output_wall_ns"), "arrival_wall_ns": now,
+            "mandatory_latency_s": meta.get("mandatory_latency_s"), "stage_s": meta.get("stage_s", {}),
+            "objects": len(m.boxes), "windows": meta.get("windows"), "decode_fraction": meta.get("decode_fraction"),
+            "mandatory_objects_followed": meta.get("mandatory_objects_followed")})
 
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5)
         for s in (self.det_sub, self.mandatory_sub, self.truth_sub, self.source_sub):
             s.close()
+
+    def live_results_document(self, max_age_s: float) -> tuple[dict, dict]:
+        """The live score's results document (evaluation.live_detections): at each keyframe's exposure instant, the
+        newest full frame and mandatory set published by then, moved by v*dt, merged."""
+        from .evaluation import live_detections
+        kf = [(tok, stamp, self.keyframe_wall_ns.get(tok, 0)) for tok, stamp in self.keyframes]
+        boxes, coverage = live_detections(kf, self.full_pubs, self.lane_pubs, max_age_s)
+        return _results_doc({t: [box_to_result(t, b) for b in bs] for t, bs in boxes.items()}), coverage
 
     def results_document(self, carry_max_age_s: float) -> tuple[dict, dict]:
         """The nuScenes results document, one entry per keyframe sample the source published, and how each was
@@ -158,11 +232,43 @@ class Recorder:
             log.info("keyframes: %d processed themselves, %d carried from an earlier frame, %d with nothing",
                      coverage.own, coverage.carried, coverage.none)
         out = {t: [box_to_result(t, b) for b in bs] for t, bs in boxes.items()}
-        return ({"meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False,
-                          "use_external": False}, "results": out}, coverage.as_dict())
+        return _results_doc(out), coverage.as_dict()
+
+
+def _results_doc(results: dict) -> dict:
+    return {"meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False,
+                     "use_external": False}, "results": results}
+
+
+def _publication(det):
+    from .evaluation import Publication
+    wall = det.meta.get("output_wall_ns")
+    return Publication(int(det.stamp_ns), int(wall) if isinstance(wall, int) else time.time_ns(), tuple(det.boxes))
+
+
+def lane_summary(records: list, duration_s: Optional[float]) -> dict:
+    """The mandatory lane's figures: outputs, rate over the scene, latency sensor exposure -> publish."""
+    lat = np.array([r["mandatory_latency_s"] for r in records if r.get("mandatory_latency_s") is not None], float)
+    if not lat.size:
+        return {"lane_frames": 0}
+    walls = sorted(r["output_wall_ns"] for r in records if isinstance(r.get("output_wall_ns"), int))
+    span = (walls[-1] - walls[0]) * 1e-9 if len(walls) > 1 else 0.0
+    gaps = np.diff(walls) * 1e-9 if len(walls) > 1 else np.zeros(0)
+    stages: dict = {}
+    for r in records:
+        for k, v in (r.get("stage_s") or {}).items():
+            stages.setdefault(k, []).append(v)
+    return {"lane_frames": int(lat.size), "lane_rate_hz": (len(walls) - 1) / span if span > 0 else None,
+            "lane_latency_mean_s": float(lat.mean()), "lane_latency_p50_s": float(np.percentile(lat, 50)),
+            "lane_latency_p95_s": float(np.percentile(lat, 95)), "lane_latency_max_s": float(lat.max()),
+            "lane_gap_p95_s": float(np.percentile(gaps, 95)) if gaps.size else None,
+            "lane_gap_max_s": float(gaps.max()) if gaps.size else None,
+            "lane_stage_median_s": {k: float(np.median(v)) for k, v in sorted(stages.items())},
+            "lane_stage_p95_s": {k: float(np.percentile(v, 95)) for k, v in sorted(stages.items())}}
 
 
 def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
+    from .latency import summarize_breakdown
     lat = np.array([f["e2e_latency_s"] for f in frames if f.get("e2e_latency_s") is not None], dtype=float)
     stages: dict = {}
     for f in frames:
@@ -179,6 +285,7 @@ def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
         "e2e_max_s": float(lat.max()) if lat.size else None,
         "stage_median_s": {k: float(np.median(v)) for k, v in sorted(stages.items())},
         "stage_p95_s": {k: float(np.percentile(v, 95)) for k, v in sorted(stages.items())},
+        "breakdown": summarize_breakdown(frames),
     }
     if mandatory_latency:
         ml = np.array(list(mandatory_latency.values()), dtype=float)
@@ -232,6 +339,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     session = None
     recorder = None
     config_owner = None
+    stall_watch = None
     try:
         sup.start()
         session = open_session(cfg.transport.zenoh_profile, connect=[endpoint])
@@ -240,6 +348,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         # The control plane owns the run's config; until it is alive (and whenever it is not), the supervisor
         # answers the config as a latest value: the one it loaded, then the last version the control plane announced.
         config_owner = ConfigFallback(session, cfg)
+        stall_watch = StatusWatch(session, cfg.robot, sup)
         if on_started:
             on_started(sup, recorder)
         ingest = sup.children["ingest"]
@@ -250,6 +359,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         while not stop.is_set():
             sup.poll()
             config_owner.poll()
+            stall_watch.poll()
             mem = sup.memory_bytes()
             for n, (rss, pss) in mem.items():
                 peak_rss[n] = max(peak_rss.get(n, 0), rss)
@@ -275,6 +385,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             recorder.stop()
         if config_owner:
             config_owner.close()
+        if stall_watch:
+            stall_watch.close()
         if session is not None:
             session.close()
         for s, h in previous.items():
@@ -284,10 +396,19 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     # frames out while the scene was still playing: what a consumer gets live, not after the drive is over
     summary["frames_live"] = (sum(1 for f in recorder.frames if f["arrival_wall_ns"] <= end_wall)
                               if isinstance(end_wall, int) else None)
-    document, coverage = recorder.results_document(cfg.eval.carry_max_age_s)
+    frames_doc, coverage = recorder.results_document(cfg.eval.carry_max_age_s)
+    live_doc, live_coverage = recorder.live_results_document(cfg.eval.live_max_age_s)
+    # Live runs are scored the way a planner sees them; the sync baseline (every bundle, no time pressure) by each
+    # keyframe's own frame, which is how offline accuracy is checked. Both documents are written.
+    live_scored = cfg.pipeline.mode != "sync"
+    document = live_doc if live_scored else frames_doc
+    summary.update(lane_summary(recorder.lane_records, duration_s))
+    summary.update(scoring="live" if live_scored else "frames", live_coverage=live_coverage,
+                   lane_enabled=bool(cfg.lane.enabled and cfg.detector.kind == "learned"))
     summary.update(mode=cfg.pipeline.mode, source=source, seed=seed, keyframes=len(recorder.keyframes),
                    keyframes_processed=coverage["own"], keyframe_coverage=coverage,
                    restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
+                   stalls=stall_watch.stalls if stall_watch else [],
                    alive_at_end=alive_at_end, dataset=str(src.dataroot),
                    control_url=f"http://{cfg.control.host}:{control_port}",
                    peak_rss_mb={n: round(v / 2**20, 1) for n, v in peak_rss.items()},
@@ -296,11 +417,16 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     if results_path:
         Path(results_path).parent.mkdir(parents=True, exist_ok=True)
         Path(results_path).write_text(json.dumps(document))
+        other = frames_doc if live_scored else live_doc
+        Path(results_path).with_suffix(".frames.json" if live_scored else ".live.json").write_text(json.dumps(other))
     if frames_path:
         Path(frames_path).parent.mkdir(parents=True, exist_ok=True)
         with open(frames_path, "w") as f:
             for fr in recorder.frames:
                 f.write(json.dumps(fr) + "\n")
+        with open(Path(frames_path).with_suffix(".lane.jsonl"), "w") as f:
+            for rec in recorder.lane_records:
+                f.write(json.dumps(rec) + "\n")
     return summary
 
 

@@ -27,7 +27,7 @@ _metrics = None
 def add_service_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="config YAML (default configs/default.yaml)")
     p.add_argument("--profile", default=os.environ.get("MMBEV_PROFILE"), help="configs/profiles/NAME.yaml on top")
-    p.add_argument("--mode", choices=("sync", "async"), default=None, help="override pipeline.mode")
+    p.add_argument("--mode", choices=("sync", "lockstep", "async"), default=None, help="override pipeline.mode")
     p.add_argument("--robot", default=None, help="override the robot id")
 
 
@@ -54,15 +54,24 @@ def seconds_since(wall_ns) -> Optional[float]:
     return None if wall_ns is None else (time.time_ns() - int(wall_ns)) * 1e-9
 
 
+def stage_walls(sub, pickup_ns: int) -> list:
+    """[arrival, pickup, publish] wall ns of one stage for the frame record; publish is filled in at the put."""
+    arrival = sub.last_arrival_wall_ns
+    return [int(arrival) if arrival is not None else int(pickup_ns), int(pickup_ns), 0]
+
+
 def frame_meta(src: dict, **extra) -> dict:
     """Copy the per-frame fields a downstream stage must keep (frame id, stamps, keyframe, sample token, ego pose,
     stage timings so far) and add `extra`; stage timings merge instead of replacing."""
     keep = ("frame", "exposure_wall_ns", "keyframe", "sample_index", "sample_token", "t", "q", "sweeps",
-            "resolution", "cameras", "missing_cameras", "stage_s", "bundle_wall_ns", "plan", "slop_s")
+            "resolution", "cameras", "missing_cameras", "stage_s", "bundle_wall_ns", "plan", "slop_s", "walls")
     out = {k: src[k] for k in keep if k in src}
     stage = dict(out.get("stage_s", {}))
     stage.update(extra.pop("stage_s", {}))
     out["stage_s"] = stage
+    walls = dict(out.get("walls", {}))  # stage -> [arrival, pickup, publish] wall ns (timing.breakdown)
+    walls.update(extra.pop("walls", {}))
+    out["walls"] = walls
     out.update(extra)
     return out
 
@@ -95,6 +104,13 @@ def observe_frame(meta: dict) -> None:
     """A finished frame's latency record (stage_s, e2e_latency_s, keyframe, sweeps, resolution) into the metrics."""
     if _metrics is not None:
         _metrics.observe_frame(meta)
+
+
+def observe_mandatory(meta: dict) -> None:
+    """One mandatory-lane output: its stages' seconds and its latency from sensor exposure to publish."""
+    if _metrics is not None:
+        _metrics.observe_frame({"stage_s": meta.get("stage_s", {})})
+        _metrics.observe_mandatory_latency(meta.get("mandatory_latency_s"))
 
 
 def observe_coordinator(record: dict, plan: dict, mandatory_latency_s: Optional[float] = None) -> None:
@@ -260,7 +276,24 @@ class StatusReporter:
         self._pub.put(messages.Message("status", time.time_ns(), self._service, meta=meta))
 
 
-def load_detector(cfg: Config, service: str):
+OPTIONAL_STAGES = ("camera_encoder", "lidar_encoder", "fusion_head")  # the full frame's heavy work
+
+
+def lower_priority(cfg: Config, service: str) -> int:
+    """With the mandatory lane on, an optional stage lowers its own CPU priority (lane.optional_nice), so the lane
+    preempts it on a busy CPU (no privilege needed to lower one's own priority). Returns the nice level set."""
+    if service not in OPTIONAL_STAGES or not cfg.lane.enabled or cfg.lane.optional_nice <= 0:
+        return 0
+    try:
+        level = os.nice(int(cfg.lane.optional_nice))
+    except OSError as err:
+        log.warning("%s: cannot lower the CPU priority (%s); it competes with the mandatory lane", service, err)
+        return 0
+    log.info("%s: optional work at nice %d (the mandatory lane runs at the normal priority)", service, level)
+    return level
+
+
+def load_detector(cfg: Config, service: str, model: Optional[str] = None):
     """The learned detector this service runs (mmbev.detector.Detector), or None for the classical path: when the
     config asks for it (detector.kind = classical) or when the weights cannot be loaded, which is logged with the
     reason — the mesh keeps running on the classical proposer rather than not at all."""
@@ -270,16 +303,17 @@ def load_detector(cfg: Config, service: str):
         return None
     from .detector import Detector
     from .model.weights import WeightsError
-    path = os.path.join(dc.weights_dir, f"{dc.model}.pt") if dc.weights_dir else None
+    model = model or dc.model
+    path = os.path.join(dc.weights_dir, f"{model}.pt") if dc.weights_dir else None
     try:
-        det = Detector(dc.model, path, threads=dc.threads)
+        det = Detector(model, path, threads=dc.threads)
     except (WeightsError, OSError, ValueError, RuntimeError) as err:
         log.error("%s: cannot load the learned %s detector (%s); falling back to the classical one",
-                  service, dc.model, err)
+                  service, model, err)
         return None
     from .sensors import load_rig
     det.warm_up(load_rig() if service == "camera_encoder" else None)
-    log.info("%s: learned %s detector (%s)", service, dc.model, path or "shipped weights")
+    log.info("%s: learned %s detector (%s)", service, model, path or "shipped weights")
     return det
 
 
@@ -317,15 +351,16 @@ class Stage:
 
 
 @contextlib.contextmanager
-def pipeline_stage(name: str, args, model: bool = False):
+def pipeline_stage(name: str, args, model: bool = False, model_name: Optional[str] = None):
     """The start every pipeline stage (sync, the encoders, the fusion head) shares: its config, a frame counter, the
     learned model when it runs one (loaded before liveliness is declared: "alive" means ready to work), the Node
     with its live config and status reporter, and the rig from the calibration topic. The stage subscribes, then
     calls node.announce(), so that ingest (which waits for every stage) streams only once all are listening."""
     from .transport.runtime import Node
     cfg = service_config(args)
+    lower_priority(cfg, name)
     counter = FrameCounter(name)
-    detector = load_detector(cfg, name) if model else None
+    detector = load_detector(cfg, name, model_name) if model else None
     with Node(name, robot=cfg.robot, announce=False) as node:
         live = LiveConfig.attach(node, cfg)
         status = StatusReporter(node, name, live=live)

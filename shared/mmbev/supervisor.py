@@ -98,6 +98,26 @@ class Supervisor:
     def rss_bytes(self) -> dict:
         return {n: rss for n, (rss, _) in self.memory_bytes().items()}
 
+    def restart(self, name: str, reason: str) -> bool:
+        """Kill a running child that has stopped making progress (SIGKILL: a stopped or hung process ignores
+        SIGTERM) and start it again; counted like a crash restart. False when it is not running or out of
+        restarts."""
+        c = self.children[name]
+        if self._stopping or c.proc is None or c.proc.poll() is not None:
+            return False
+        if c.restarts >= c.max_restarts:
+            log.error("%s stalled (%s); out of restarts (%d)", name, reason, c.max_restarts)
+            return False
+        log.error("%s stalled (%s); killing and restarting it (%d/%d)", name, reason, c.restarts + 1, c.max_restarts)
+        try:
+            os.killpg(c.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            c.proc.kill()
+        c.exit_codes.append(c.proc.wait())
+        c.restarts += 1
+        self._spawn(c)
+        return True
+
     def pid(self, name: str) -> Optional[int]:
         c = self.children[name]
         return c.proc.pid if c.proc is not None else None
@@ -127,3 +147,81 @@ class Supervisor:
 
 def python_argv(*args: str) -> list:
     return [sys.executable, "-m", "mmbev.cli", *args]
+
+
+@dataclass
+class _Progress:
+    first_status: float  # when its first status arrived (monotonic s)
+    last_status: float
+    work: int  # sum of its counters: every frame, skip and error it counted
+    last_work_change: float
+    inputs: int  # messages received on its inputs
+    last_input_change: float
+    counters: dict = field(default_factory=dict)
+    counter_changed: dict = field(default_factory=dict)  # counter -> when it last moved
+    stalled_since: Optional[float] = None
+
+
+class StallWatch:
+    """Sees a stage that stops making progress while it should (DESIGN: no silent stall), from the 1 Hz status each
+    service publishes (its counters and its inputs' received counts):
+    - silent: no status for silent_s although it published before (a hung loop, SIGSTOP, a stuck call);
+    - stuck: its inputs keep arriving but none of its counters moved for stuck_s (it receives, yet does nothing);
+    - starved: along an edge (producer, output counter, consumer) the producer's output counter kept moving but the
+      consumer received nothing for stuck_s (a lost subscription or link: restarting the consumer re-declares it).
+    A process that restarts starts a fresh record (forget()). Pure: fed by the caller, times in monotonic seconds."""
+
+    def __init__(self, silent_s: float = 6.0, stuck_s: float = 8.0, grace_s: float = 10.0, edges=()):
+        self.silent_s, self.stuck_s, self.grace_s = silent_s, stuck_s, grace_s
+        self.edges = tuple(edges)  # (producer, its output counter, consumer)
+        self._seen: dict = {}
+        self.events: list = []  # (time, service, reason) of every stall reported
+
+    def observe(self, service: str, counters: dict, inputs_received: int, now: float) -> None:
+        work = int(sum(v for v in counters.values() if isinstance(v, (int, float)) and not isinstance(v, bool)))
+        p = self._seen.get(service)
+        if p is None:
+            self._seen[service] = _Progress(now, now, work, now, int(inputs_received), now, dict(counters),
+                                            {k: now for k in counters})
+            return
+        p.last_status = now
+        for k, v in counters.items():
+            if p.counters.get(k) != v:
+                p.counters[k], p.counter_changed[k] = v, now
+        if work != p.work:
+            p.work, p.last_work_change, p.stalled_since = work, now, None
+        if int(inputs_received) != p.inputs:
+            p.inputs, p.last_input_change = int(inputs_received), now
+
+    def _starved(self, name: str, p: _Progress, now: float) -> Optional[str]:
+        for producer, counter, consumer in self.edges:
+            q = self._seen.get(producer)
+            if consumer != name or q is None or now - q.last_status > self.silent_s:
+                continue
+            moved = now - q.counter_changed.get(counter, -1e18) < self.stuck_s / 2
+            if moved and now - p.last_input_change > self.stuck_s and now - q.first_status > self.stuck_s:
+                return (f"{producer} kept publishing ({counter}) but nothing arrived for "
+                        f"{now - p.last_input_change:.1f} s")
+        return None
+
+    def forget(self, service: str) -> None:
+        self._seen.pop(service, None)
+
+    def stalled(self, now: float) -> list:
+        """(service, reason) of every stage stalled now and not reported yet (each stall is reported once)."""
+        out = []
+        for name, p in self._seen.items():
+            if p.stalled_since is not None or now - p.first_status < self.grace_s:
+                continue
+            reason = None
+            if now - p.last_status > self.silent_s:
+                reason = f"no status for {now - p.last_status:.1f} s (hung or stopped)"
+            elif now - p.last_work_change > self.stuck_s and now - p.last_input_change < self.stuck_s / 2:
+                reason = f"inputs arriving but no progress for {now - p.last_work_change:.1f} s"
+            else:
+                reason = self._starved(name, p, now)
+            if reason:
+                p.stalled_since = now
+                self.events.append((now, name, reason))
+                out.append((name, reason))
+        return out

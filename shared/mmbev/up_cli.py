@@ -11,7 +11,7 @@ HELP = "start the whole mesh locally (synthetic urban by default), supervise it,
 def add_arguments(p) -> None:
     p.add_argument("--source", default="sim:urban", help="sim:SCENARIO | nuscenes:DIR")
     p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--mode", choices=("sync", "async"), default=None, help="override the profile's mode")
+    p.add_argument("--mode", choices=("sync", "lockstep", "async"), default=None, help="override the profile's mode")
     p.add_argument("--profile", default=None, help="configs/profiles/NAME.yaml (e.g. dense)")
     p.add_argument("--config", default=None, help="config YAML (default configs/default.yaml)")
     p.add_argument("--duration", type=float, default=0.0, help="seconds of source time; 0 = until the source ends")

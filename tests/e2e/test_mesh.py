@@ -47,7 +47,7 @@ def both_modes(cache_dir, tmp_path_factory):
     # Real time: the lockstep dense baseline cannot keep up on a small CPU, so its backlog (and latency) must grow,
     # while freshest-wins skips stale bundles and keeps latency bounded. (Faster replay starves the 2-core CI
     # machine so much that the async run has only a handful of frames to fit a trend to.)
-    sync = _run(tmp, "sync", profile="dense", rate=1.0)
+    sync = _run(tmp, "sync", profile="dense", mode="sync", rate=1.0)
     asyn = _run(tmp, "async", profile="scheduler-only", rate=1.0)
     return tmp, sync, asyn
 
@@ -122,6 +122,45 @@ def test_camera_encoder_killed_then_restarted(cache_dir, tmp_path, monkeypatch):
     assert any(f["lidar_only"] for f in after), "detections must continue LiDAR-only while the encoder is down"
     first_lidar_only = next(i for i, f in enumerate(after) if f["lidar_only"])
     assert any(not f["lidar_only"] for f in after[first_lidar_only:]), "fusion must resume after the restart"
+
+
+def test_mandatory_lane_publishes_while_a_full_frame_is_held_and_the_stall_is_caught(cache_dir, tmp_path):
+    """The default config (MM-BEV, mandatory lane on). Once full frames flow, the fusion head is stopped in the
+    middle of its work (SIGSTOP: the slowest a stage can be). The mandatory lane must keep publishing while no full
+    frame comes out; the stall watch must see the silent stage and restart it; full frames must then resume.
+    Counts of outputs between events, no wall-clock thresholds."""
+    events = {}
+
+    def hold(sup, recorder):
+        def run():
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and len(recorder.frames) < 2:
+                time.sleep(0.05)
+            events["frames_before"] = len(recorder.frames)
+            events["lane_before"] = len(recorder.lane_records)
+            os.kill(sup.pid("fusion_head"), signal.SIGSTOP)
+            events["stopped"] = True
+            while time.monotonic() < deadline and len(recorder.lane_records) < events["lane_before"] + 5:
+                time.sleep(0.05)
+            events["lane_during"] = len(recorder.lane_records) - events["lane_before"]
+            events["frames_during"] = len(recorder.frames) - events["frames_before"]
+            # left stopped: the supervisor's stall watch has to find it
+        threading.Thread(target=run, daemon=True).start()
+
+    summary, frames, _ = _run(tmp_path, "held", rate=0.15, on_started=hold)
+    assert events.get("stopped"), "the mesh produced no full frames to hold"
+    assert events["lane_during"] >= 5, "the mandatory lane must not wait for the held full frame"
+    assert events["frames_during"] == 0, "a stopped fusion head published full frames"
+    stalls = [st for st in summary["stalls"] if st["service"] == "fusion_head"]
+    assert stalls and stalls[0]["restarted"] and "no status" in stalls[0]["reason"], summary["stalls"]
+    assert summary["restarts"]["fusion_head"] == 1
+    assert len(frames) > events["frames_before"], "full frames must resume after the restart"
+    lane = [json.loads(line) for line in open(tmp_path / "held-frames.lane.jsonl") if line.strip()]
+    assert lane and all(r["mandatory_latency_s"] > 0 for r in lane)
+    assert {"lane_transport", "lane_queue", "lane_lidar", "lane_decode"} <= set(lane[0]["stage_s"])
+    assert summary["lane_frames"] == len(lane) and summary["lane_enabled"]
+    # the full frames' latency splits into transport, queueing and compute per stage along the critical path
+    assert {"sync.transport", "lidar_encoder.queue", "fusion_head.compute"} <= set(summary["breakdown"])
 
 
 def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):

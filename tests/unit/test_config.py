@@ -59,6 +59,16 @@ def test_tool_variables_are_not_config():
 
 def test_profile_merges_over_default():
     cfg = load_config(environ={}, profile="dense")
-    assert cfg.pipeline.mode == "sync" and cfg.pipeline.sweeps == 10
+    assert cfg.pipeline.mode == "lockstep" and cfg.pipeline.sweeps == 10
+    assert not cfg.pipeline.roi and not cfg.lane.enabled  # the baseline: no MM-BEV mechanism
+
+
+def test_the_default_config_runs_mmbev():
+    """The main job runs the product: the MM-BEV mechanisms are on without a profile, and the mmbev profile
+    changes nothing the default does not already do."""
+    cfg = load_config(environ={})
+    assert cfg.pipeline.mode == "async" and cfg.pipeline.roi and cfg.pipeline.adaptive
+    assert cfg.pipeline.lowres == "adaptive" and cfg.lane.enabled
+    assert load_config(environ={}, profile="mmbev").model_dump() == cfg.model_dump()
     with pytest.raises(ConfigError, match="unknown profile"):
         load_config(environ={}, profile="nope")

@@ -178,6 +178,11 @@ class TopicSubscriber:
         # A shared condition lets one consumer wait on several subscribers (wait_any).
         self._cond = condition or threading.Condition()
         self._pending: collections.deque = collections.deque()
+        self._pending_walls: collections.deque = collections.deque()  # arrival wall ns of each pending sample
+        self._popped_wall: Optional[int] = None
+        # wall-clock ns the last decoded message arrived on this process (its reader thread), before the service
+        # picked it up: transport = arrival - the sender's publish stamp, queueing = pickup - arrival
+        self.last_arrival_wall_ns: Optional[int] = None
         self._arrivals: collections.deque = collections.deque(maxlen=int(4 * (topic.rate_hz or 1)) + 8)
         self._closed = False
         self.received = 0
@@ -200,6 +205,7 @@ class TopicSubscriber:
                     log.warning("%s: subscriber channel ended: %s", self.key, err)
                 break
             now = time.monotonic()
+            wall = time.time_ns()
             if self.queue == "fifo":
                 # A queued sample may wait long (the sync baseline's backlog); holding it would pin the publisher's
                 # shared-memory buffer, and a drained pool sends later messages over TCP where DROP topics lose
@@ -213,11 +219,13 @@ class TopicSubscriber:
                 if self.queue == "latest":
                     self.skipped += len(self._pending)
                     self._pending.clear()
+                    self._pending_walls.clear()
                 else:
                     # FIFO: wait for room, so backpressure reaches zenoh's FifoChannel (BLOCK topics rely on it).
                     while len(self._pending) >= self.depth and not self._closed:
                         self._cond.wait(0.1)
                 self._pending.append(sample)
+                self._pending_walls.append(wall)
                 self._cond.notify_all()
         with self._cond:
             self._closed = True
@@ -226,6 +234,7 @@ class TopicSubscriber:
     def _pop(self):
         if self._pending:
             sample = self._pending.popleft()
+            self._popped_wall = self._pending_walls.popleft() if self._pending_walls else None
             self._cond.notify_all()
             return sample
         return None
@@ -262,6 +271,7 @@ class TopicSubscriber:
         try:
             decoded = self._decode_fn(header, payload)
             self.last_header = messages.decode_header(header)
+            self.last_arrival_wall_ns = self._popped_wall
         except DecodeError as err:
             self._count_error(err)
             return None

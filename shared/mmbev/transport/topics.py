@@ -23,7 +23,7 @@ DEFAULT_ROBOT = "ego"
 
 # Every process of the system, in start order (the liveliness tokens and status topics are per service).
 SERVICES: tuple[str, ...] = (
-    "ingest", "sync", "camera_encoder", "lidar_encoder", "fusion_head", "coordinator", "control",
+    "ingest", "sync", "camera_encoder", "lidar_encoder", "fusion_head", "coordinator", "mandatory_lane", "control",
 )
 
 QUEUES = ("latest", "fifo")
@@ -66,8 +66,9 @@ def _build_table() -> dict[str, Topic]:
         Topic("feature/camera", "camera_features", 20.0, group="feature"),
         Topic("feature/lidar", "lidar_features", 20.0, group="feature"),
         Topic("detections", "detections", 20.0, queryable=True, priority="data_high"),
-        # The mandatory set leaves first and must never wait behind optional work.
-        Topic("detections/mandatory", "detections", 20.0, queryable=True, priority="real_time", express=True),
+        # The mandatory set: from the mandatory lane at lane.rate_hz (or, with the lane off, from the fusion head
+        # before each full frame); it must never wait behind optional work.
+        Topic("detections/mandatory", "detections", 10.0, queryable=True, priority="real_time", express=True),
         Topic("plan", "plan", 20.0, queryable=True, priority="interactive_high", express=True),
         Topic("criticality", "criticality", 20.0, queryable=True, priority="interactive_high", express=True),
         Topic("config", "config", 0.2, queryable=True, queue="fifo", depth=8, congestion="block",
