@@ -22,6 +22,7 @@ import hashlib
 import hmac
 import json
 import math
+import time
 from pathlib import Path
 from typing import Any, Mapping, Optional, Protocol
 
@@ -287,6 +288,11 @@ def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optio
             if st:
                 frames = [i.get("last_frame") for i in (st.get("inputs") or {}).values()
                           if isinstance(i, dict) and isinstance(i.get("last_frame"), int)]
+                stamp = st.get("published_wall_ns")
+                if isinstance(stamp, int):
+                    entry["status_age_s"] = max(0.0, (time.time_ns() - stamp) * 1e-9)
+                entry["inputs_alive"] = {k: bool(v.get("alive")) for k, v in (st.get("inputs") or {}).items()
+                                         if isinstance(v, dict)}
                 entry.update(version=st.get("version"), pid=st.get("pid"),
                              config_version=(st.get("config") or {}).get("version"),
                              config_rejected=(st.get("config") or {}).get("rejected", {}),
@@ -294,7 +300,9 @@ def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optio
             services[name] = entry
         det = mesh.latest("detections")
         meta = (det or {}).get("meta", {})
-        return jsonable({"config_version": store.current.version, "services": services,
+        health, reasons = _health(services, mesh.latest("detections/mandatory"), time.time_ns())
+        return jsonable({"config_version": store.current.version, "services": services, "health": health,
+                         "degraded_reasons": reasons,
                          "last_frame": meta.get("frame"), "last_e2e_latency_s": meta.get("e2e_latency_s")})
 
     @app.get("/v1/budget", summary="Per-frame budget, measured stage latencies, current knob settings")
@@ -324,6 +332,28 @@ def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optio
         return latest_or_404("criticality")
 
     return app
+
+
+STALLED_STATUS_S = 6.0  # a live service publishes its status every second: silent this long, it is stuck
+STALE_MANDATORY_S = 2.0  # the mandatory lane publishes at lane.rate_hz: nothing this long while its LiDAR flows
+
+
+def _health(services: dict, mandatory, now_ns: int) -> tuple:
+    """("ok" | "degraded", reasons): a service alive on Zenoh whose status went silent (hung, stopped), or a
+    mandatory lane whose LiDAR input flows but whose newest mandatory set is old (or missing)."""
+    reasons = []
+    for name, e in services.items():
+        if e.get("alive") and (e.get("status_age_s") or 0.0) > STALLED_STATUS_S:
+            reasons.append(f"{name}: alive but no status for {e['status_age_s']:.1f} s (stalled?)")
+    lane = services.get("mandatory_lane", {})
+    if lane.get("alive") and any(lane.get("inputs_alive", {}).get(k) for k in lane.get("inputs_alive", {})
+                                 if k.startswith("sensor/lidar")):
+        out = ((mandatory or {}).get("meta") or {}).get("output_wall_ns")
+        age = (now_ns - out) * 1e-9 if isinstance(out, int) else None
+        if age is None or age > STALE_MANDATORY_S:
+            reasons.append("mandatory_lane: LiDAR flows but " + ("no mandatory set published yet" if age is None
+                                                                 else f"the newest mandatory set is {age:.1f} s old"))
+    return ("degraded" if reasons else "ok"), reasons
 
 
 class _MissingPrecondition(Exception):

@@ -42,7 +42,8 @@ class ZenohMesh:
 
     def status(self, service: str):
         msg = self._node.get_latest(topics.status_topic(service), timeout=self._timeout)
-        return msg.meta if msg is not None else None
+        # the publish instant rides along, so /v1/status can tell a stalled service (alive, but silent)
+        return dict(msg.meta, published_wall_ns=msg.stamp_ns) if msg is not None else None
 
     def latest(self, name: str):
         msg = self._node.get_latest(topics.topic(name), timeout=self._timeout)

@@ -182,11 +182,30 @@ def test_schema_and_openapi(client):
     assert "criticality" in body["properties"]
 
 
+def test_status_is_degraded_when_a_live_service_goes_silent_or_the_mandatory_set_is_old(store):
+    import time as _time
+    mesh = FakeMesh()
+    now = _time.time_ns()
+    mesh.alive = lambda: {"coordinator", "control", "mandatory_lane"}
+    mesh.status = lambda service: {"version": "0.1.0", "pid": 7, "counters": {"frames": 9},
+                                   "published_wall_ns": now - (30 * 10**9 if service == "coordinator" else 0),
+                                   "inputs": {"sensor/lidar/LIDAR_TOP": {"alive": True}}}
+    mesh.values["detections/mandatory"] = {"stamp_ns": 1, "meta": {"output_wall_ns": now - 10 * 10**9}}
+    with TestClient(create_app(store, mesh, TOKEN)) as c:
+        st = c.get("/v1/status").json()
+    assert st["health"] == "degraded"
+    assert any(r.startswith("coordinator: alive but no status") for r in st["degraded_reasons"])
+    assert any(r.startswith("mandatory_lane: LiDAR flows but the newest mandatory set") for r in st["degraded_reasons"])
+    assert st["services"]["coordinator"]["status_age_s"] > 20
+
+
 def test_mesh_endpoints(client):
     st = client.get("/v1/status").json()
     assert st["services"]["coordinator"] == {"alive": True, "version": "0.1.0", "pid": 7, "config_version": 2,
-                                             "config_rejected": {}, "last_frame": 41, "counters": {"frames": 9}}
+                                             "config_rejected": {}, "last_frame": 41, "counters": {"frames": 9},
+                                             "inputs_alive": {"detections": False}}
     assert st["services"]["sync"] == {"alive": False} and st["last_frame"] == 41
+    assert st["health"] == "ok" and st["degraded_reasons"] == []
     b = client.get("/v1/budget").json()
     assert b["budget_s"] == pytest.approx(0.05) and b["stage_s"]["fusion"] == 0.01 and b["knobs"]["sweeps"] == 3
     d = client.get("/v1/detections/latest").json()
