@@ -1,7 +1,7 @@
 # Jetson Orin (JetPack 6, L4T r36): the image builds on an L4T PyTorch base and keeps its CUDA torch; the GPU comes
 # through the NVIDIA container runtime; host networking as in docker-compose.yml. As the Orin half of a two-host
 # deployment, the router listens on the LAN for the laptop's clients (configs/zenoh/orin.json5):
-#   docker compose -f docker-compose.yml -f deploy/docker-compose.jetson.yml up -d router camera_encoder lidar_encoder fusion_head
+#   docker compose -f docker-compose.yml -f deploy/docker-compose.jetson.yml up -d router camera_encoder lidar_encoder fusion_head mandatory_lane
 x-jetson: &jetson
   image: mmbev:jetson
   build:
@@ -36,6 +36,8 @@ services:
     deploy: !reset {}
     environment:
       NVIDIA_VISIBLE_DEVICES: all
+  mandatory_lane:  # on the Orin too: it reads the LiDAR, and its latency is what the car has
+    <<: *jetson
   sync:
     <<: *jetson
   ingest:

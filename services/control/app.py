@@ -334,7 +334,7 @@ def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optio
     return app
 
 
-STALLED_STATUS_S = 6.0  # a live service publishes its status every second: silent this long, it is stuck
+STALLED_STATUS_S = 8.0  # a live service publishes its status every second: silent this long, it is stuck
 STALE_MANDATORY_S = 2.0  # the mandatory lane publishes at lane.rate_hz: nothing this long while its LiDAR flows
 
 

@@ -4,8 +4,9 @@ re-weighting the proposer's boxes. When the camera features are late past the de
 LiDAR-only (the fusion model with an empty camera map, which it was trained for) and marks the frame so. Boxes leave
 in the global frame with tracked velocities and the frame's latency record (per stage and end to end).
 
-Mandatory first (pipeline.mandatory_first, when the mandatory lane is off): right after the decode, before tracking and the full-frame output, the
-frame's mandatory set (boxes inside a mandatory LiDAR ROI of the frame's plan, or mandatory by criticality now:
+With the mandatory lane on (lane.enabled, the default), services/mandatory_lane publishes detections/mandatory at
+sensor rate and this stage publishes full frames only. Mandatory first (pipeline.mandatory_first, lane off): right
+after the decode, before tracking and the full-frame output, the frame's mandatory set (boxes inside a mandatory LiDAR ROI of the frame's plan, or mandatory by criticality now:
 mmbev.coordination.mandatory_mask) leaves on detections/mandatory at Zenoh's top priority; its latency from sensor
 exposure is mandatory_latency_s in both messages' meta, beside e2e_latency_s. A plan that runs no camera (LiDAR-only,
 or an ROI frame without camera ROIs) is not waited for."""
@@ -123,8 +124,11 @@ def main(args) -> int:
             # Wait for this frame's camera features until the deadline -- but not once the camera encoder has
             # answered a newer frame: freshest-wins skipped this one there, and it will never come.
             while frame not in camera_store and not (camera_store and max(camera_store) > frame):
-                cf = cam_sub.recv(timeout=max(0.0, deadline - time.perf_counter())) if time.perf_counter() < deadline \
-                    else cam_sub.poll()
+                status.maybe_publish(counter.counts, [lidar_sub, cam_sub])  # a long deadline is not a stall
+                cf = cam_sub.recv(timeout=min(0.5, max(0.0, deadline - time.perf_counter()))) \
+                    if time.perf_counter() < deadline else cam_sub.poll()
+                if cf is None and time.perf_counter() < deadline:
+                    continue
                 if cf is None:
                     break
                 camera_store[cf.meta.get("frame", -1)] = cf

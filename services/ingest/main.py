@@ -24,7 +24,11 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--duration", type=float, default=0.0, help="seconds of source time; 0 = until the source ends")
     p.add_argument("--rate", type=float, default=1.0, help="replay speed factor (2 = twice real time)")
-    p.add_argument("--wait-for", default="sync", help="comma-separated services to wait for before streaming")
+    p.add_argument("--wait-for", default=",".join(s for s in topics.SERVICES if s not in ("ingest", "control")),
+                   help="comma-separated services to wait for before streaming (default: every pipeline stage, so "
+                        "the first seconds of a scene are not lost while a stage still loads its model)")
+    p.add_argument("--wait-timeout-s", type=float, default=180.0,
+                   help="stream anyway after this long, with a warning naming who is missing")
     p.add_argument("--linger-s", type=float, default=1.0,
                    help="stay up this long after the source ends (its data stays readable; `mmbev up` stops it)")
 
@@ -47,8 +51,13 @@ def main(args) -> int:
         calib.put(messages.Message("calibration", servicekit.now_ns(), "ego", meta={"rig": rig_to_dict(source.reader.rig)}))
         wanted = {s for s in args.wait_for.split(",") if s}
         watcher = node.watch_alive()
-        if wanted and not watcher.wait_for(lambda alive: wanted <= alive, 60.0):
-            log.warning("streaming although %s not alive yet", sorted(wanted - watcher.alive))
+        waited = 0.0
+        while wanted and not watcher.wait_for(lambda alive: wanted <= alive, 10.0):
+            waited += 10.0
+            if waited >= args.wait_timeout_s:
+                log.warning("streaming although %s not alive after %.0f s", sorted(wanted - watcher.alive), waited)
+                break
+            log.info("waiting for %s to come up before streaming (%.0f s)", sorted(wanted - watcher.alive), waited)
         node.wait(0.5)  # let the subscribers' links settle
         scenes = [source.scene] if source.scene else source.reader.scenes
         s0, t0, sent, stopped = None, None, 0, False

@@ -211,9 +211,10 @@ def main(args) -> int:
                     bundle_pub.put(msg)
                     counter.count("bundle_resent", "lockstep: no detections for the first bundle yet; sent again")
 
-                _await_frame(node, det_sub, frame, counter, resend=resend if frame == 0 else None)
+                beat = lambda: status.maybe_publish(counter.counts, [lidar_sub])  # noqa: E731 -- alive while waiting
+                _await_frame(node, det_sub, frame, counter, resend=resend if frame == 0 else None, beat=beat)
                 if pc.roi:  # lockstep: the next bundle runs under the plan made from this frame's detections
-                    plan_meta, pending_key = _await_plan(node, plan_sub, frame, plan_meta, counter)
+                    plan_meta, pending_key = _await_plan(node, plan_sub, frame, plan_meta, counter, beat=beat)
             frame += 1
     return 0
 
@@ -228,11 +229,14 @@ def _valid_plan(meta, counter) -> bool:
         return False
 
 
-def _await_plan(node, plan_sub, frame: int, plan_meta: dict, counter, timeout_s: float = 2.0):
-    """Sync baseline with ROIs: wait (briefly) for the plan the coordinator makes from frame's detections."""
+def _await_plan(node, plan_sub, frame: int, plan_meta: dict, counter, timeout_s: float = 2.0, beat=None):
+    """Sync baseline with ROIs: wait (briefly) for the plan the coordinator makes from frame's detections.
+    beat(): called while waiting (the status heartbeat the stall watch reads)."""
     deadline = time.monotonic() + timeout_s
     pending = {}
     while node.ok() and time.monotonic() < deadline:
+        if beat is not None:
+            beat()
         p = plan_sub.recv(timeout=0.1)
         if p is None or not _valid_plan(p.meta, counter):
             continue
@@ -246,12 +250,14 @@ def _await_plan(node, plan_sub, frame: int, plan_meta: dict, counter, timeout_s:
 
 
 def _await_frame(node, det_sub, frame: int, counter, timeout_s: float = 10.0, resend=None,
-                 resend_after_s: float = 3.0) -> None:
+                 resend_after_s: float = 3.0, beat=None) -> None:
     """Sync baseline: hold the next bundle until the fusion head has published this frame. resend: called once
-    when nothing has come back after resend_after_s."""
+    when nothing has come back after resend_after_s; beat(): called while waiting (status heartbeat)."""
     start = time.monotonic()
     deadline = start + timeout_s
     while node.ok() and time.monotonic() < deadline:
+        if beat is not None:
+            beat()
         if resend is not None and time.monotonic() - start > resend_after_s:
             resend()
             resend = None

@@ -72,11 +72,13 @@ class StatusWatch:
     def poll(self) -> None:
         now = time.monotonic()
         for name, sub in self.subs.items():
+            running = self.sup.pid(name)
+            if self._pids.get(name) != running:  # a new process (restarted after a crash, or by us): fresh record
+                self.watch.forget(name)
+                self._pids[name] = running
             while (st := sub.poll()) is not None:
-                pid = st.meta.get("pid")
-                if self._pids.get(name) not in (None, pid):  # a new process: a fresh record
-                    self.watch.forget(name)
-                self._pids[name] = pid
+                if st.meta.get("pid") != running:  # an old process's last words, or not ours
+                    continue
                 received = (st.meta.get("inputs") or {}).get(PRIMARY_INPUT[name], {}).get("received", 0)
                 self.watch.observe(name, st.meta.get("counters") or {}, int(received or 0), now)
         for name, reason in self.watch.stalled(now):

@@ -171,7 +171,7 @@ class StallWatch:
       consumer received nothing for stuck_s (a lost subscription or link: restarting the consumer re-declares it).
     A process that restarts starts a fresh record (forget()). Pure: fed by the caller, times in monotonic seconds."""
 
-    def __init__(self, silent_s: float = 6.0, stuck_s: float = 8.0, grace_s: float = 10.0, edges=()):
+    def __init__(self, silent_s: float = 8.0, stuck_s: float = 10.0, grace_s: float = 10.0, edges=()):
         self.silent_s, self.stuck_s, self.grace_s = silent_s, stuck_s, grace_s
         self.edges = tuple(edges)  # (producer, its output counter, consumer)
         self._seen: dict = {}

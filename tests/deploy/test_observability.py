@@ -125,10 +125,13 @@ def test_series_come_from_the_right_services(observed):
     assert all(s["git_commit"] and s["version"] for s in series["mmbev_build_info"])
     assert {"sync", "lidar_encoder", "fusion", "camera_wait"} <= _by(series["mmbev_stage_latency_seconds_count"], "stage")
     assert _by(series["mmbev_e2e_latency_seconds_bucket"], "service") == {"fusion_head"}
-    assert _by(series["mmbev_mandatory_latency_seconds_count"], "service") == {"coordinator"}
+    # the default config runs the mandatory lane: it publishes (and measures) the mandatory set
+    assert _by(series["mmbev_mandatory_latency_seconds_count"], "service") == {"mandatory_lane"}
+    assert {"lane_lidar", "lane_decode"} <= _by(series["mmbev_stage_latency_seconds_count"], "stage")
     frames_in = {(s["service"], s["topic"]) for s in series["mmbev_frames_in_total"]}
     assert {("sync", "sensor/lidar/LIDAR_TOP"), ("lidar_encoder", "bundle"), ("camera_encoder", "bundle"),
-            ("fusion_head", "feature/lidar"), ("coordinator", "detections"), ("coordinator", "truth")} <= frames_in
+            ("fusion_head", "feature/lidar"), ("coordinator", "detections"), ("coordinator", "truth"),
+            ("mandatory_lane", "sensor/lidar/LIDAR_TOP")} <= frames_in
     assert {"sync", "camera_encoder", "lidar_encoder", "fusion_head", "coordinator"} <= \
         _by(series["mmbev_frames_processed_total"], "service")
     assert _by(series["mmbev_sweeps"], "service") == {"coordinator", "fusion_head"}

@@ -1,6 +1,6 @@
 """The two-host layout on one machine: two network namespaces this test creates ("orin" and "laptop"), joined by a
 veth pair whose ends get 10.77.0.1/30 and 10.77.0.2/30 inside those namespaces only. The Orin runs the router
-(configs/zenoh/orin.json5) and the encoders + fusion head as peers on its loopback (workstation.json5); the laptop
+(configs/zenoh/orin.json5) and the encoders, fusion head and mandatory lane as peers on its loopback (workstation.json5); the laptop
 runs ingest, sync and the coordinator as clients of the Orin's router (laptop.json5). Detections must flow: the
 laptop's coordinator answers the Orin's detections with criticality records, and a laptop observer sees both.
 No address outside the two namespaces is ever a target."""
@@ -65,19 +65,23 @@ OBSERVER = textwrap.dedent("""
     import json, sys, time
     from mmbev.transport import topics
     from mmbev.transport.runtime import TopicSubscriber, open_session
-    seen = {"detections": 0, "fused": 0, "criticality": 0, "plans": 0}
+    seen = {"detections": 0, "fused": 0, "criticality": 0, "plans": 0, "mandatory": 0}
     deadline = time.monotonic() + float(sys.argv[1])
     with open_session("laptop") as s:
         det = TopicSubscriber(s, topics.topic("detections"), "ego", queue="fifo", depth=1000)
         crit = TopicSubscriber(s, topics.topic("criticality"), "ego", queue="fifo", depth=1000)
-        while time.monotonic() < deadline and not (seen["criticality"] >= 5 and seen["fused"] >= 3):
+        mand = TopicSubscriber(s, topics.topic("detections/mandatory"), "ego", queue="fifo", depth=1000)
+        while time.monotonic() < deadline and not (seen["criticality"] >= 5 and seen["fused"] >= 3
+                                                   and seen["mandatory"] >= 5):
             d = det.recv(timeout=0.2)
             if d is not None:
                 seen["detections"] += 1
                 seen["fused"] += 0 if d.meta.get("lidar_only") else 1
             while crit.poll() is not None:
                 seen["criticality"] += 1
-        det.close(); crit.close()
+            while mand.poll() is not None:
+                seen["mandatory"] += 1
+        det.close(); crit.close(); mand.close()
     print(json.dumps(seen), flush=True)
 """)
 
@@ -93,7 +97,7 @@ def test_mesh_split_across_orin_and_laptop(two_hosts, scene_cache, tmp_path):
         [Child("router", _in(orin, python_argv_module("mmbev.transport.router", "--config", "orin", "--listen",
                                                       f"{ROUTER},tcp/127.0.0.1:7447")), restart=False)]
         + [Child(n, _in(orin, python_argv("service", n)), restart=False)
-           for n in ("fusion_head", "lidar_encoder", "camera_encoder")],
+           for n in ("fusion_head", "lidar_encoder", "camera_encoder", "mandatory_lane")],
         env=orin_env, log_dir=str(tmp_path / "orin"))
     laptop_sup = Supervisor(
         [Child(n, _in(laptop, python_argv("service", n)), restart=False) for n in ("coordinator", "sync")]
@@ -116,3 +120,4 @@ def test_mesh_split_across_orin_and_laptop(two_hosts, scene_cache, tmp_path):
     assert seen["detections"] >= 5, (seen, logs)
     assert seen["fused"] >= 3, f"camera features did not reach the Orin's fusion head: {seen}"
     assert seen["criticality"] >= 5, f"the laptop's coordinator did not answer the Orin's detections: {seen}"
+    assert seen["mandatory"] >= 5, f"the Orin's mandatory lane did not reach the laptop: {seen}"

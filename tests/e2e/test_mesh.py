@@ -48,7 +48,8 @@ def both_modes(cache_dir, tmp_path_factory):
     # while freshest-wins skips stale bundles and keeps latency bounded. (Faster replay starves the 2-core CI
     # machine so much that the async run has only a handful of frames to fit a trend to.)
     sync = _run(tmp, "sync", profile="dense", mode="sync", rate=1.0)
-    asyn = _run(tmp, "async", profile="scheduler-only", rate=1.0)
+    # freshest-wins at half speed: enough frames on a loaded 2-core machine to fit its (flat) latency trend
+    asyn = _run(tmp, "async", profile="scheduler-only", rate=0.5)
     return tmp, sync, asyn
 
 
@@ -101,8 +102,10 @@ def test_live_results_score_against_the_export(both_modes):
 
 
 def test_camera_encoder_killed_then_restarted(cache_dir, tmp_path, monkeypatch):
-    # A generous camera deadline, so that on a loaded machine a slow (not dead) encoder is not taken for a dead one.
+    # A generous camera deadline, so that on a loaded machine a slow (not dead) encoder is not taken for a dead one;
+    # a budget this shared machine can hold, so the planner keeps planning the camera (not LiDAR-only) throughout.
     monkeypatch.setenv("MMBEV_PIPELINE__CAMERA_DEADLINE_S", "1.0")
+    monkeypatch.setenv("MMBEV_PLANNER__BUDGET_MS", "5000")
     events = {}
 
     def chaos(sup, recorder):
@@ -114,7 +117,7 @@ def test_camera_encoder_killed_then_restarted(cache_dir, tmp_path, monkeypatch):
             os.kill(sup.pid("camera_encoder"), signal.SIGKILL)
         threading.Thread(target=run, daemon=True).start()
 
-    summary, frames, _ = _run(tmp_path, "chaos", rate=0.25, on_started=chaos)
+    summary, frames, _ = _run(tmp_path, "chaos", rate=0.2, on_started=chaos)
     assert summary["restarts"]["camera_encoder"] == 1
     before = [f for f in frames if f["output_stamp_ns"] < events["killed_at"]]
     after = [f for f in frames if f["exposure_wall_ns"] > events["killed_at"]]

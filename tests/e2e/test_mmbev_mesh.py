@@ -1,7 +1,7 @@
 """The mmbev profile through the whole mesh over real Zenoh (short scene): the coordinator's plans reach every
 stage, ROI frames run between keyframes (fewer LiDAR points, camera crops of the ROI cameras only, the braking cone
-as mandatory ROIs), and the mandatory set of each frame is published before that frame's full
-output."""
+as mandatory ROIs), and the mandatory lane publishes the mandatory set beside the full frames, more often than
+they come out."""
 from __future__ import annotations
 
 import json
@@ -25,7 +25,7 @@ def mmbev_run(tmp_path_factory):
     os.environ.update(env)
     try:
         frames_path = tmp / "frames.jsonl"
-        summary = run_up(SCENE, SEED, None, "mmbev", DURATION_S, 0.5, str(tmp / "results.json"), str(frames_path),
+        summary = run_up(SCENE, SEED, None, "mmbev", DURATION_S, 0.25, str(tmp / "results.json"), str(frames_path),
                          free_port(), str(tmp / "logs"))
     finally:
         for k, v in old.items():
@@ -33,11 +33,12 @@ def mmbev_run(tmp_path_factory):
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-    return summary, [json.loads(line) for line in open(frames_path) if line.strip()]
+    lane = [json.loads(line) for line in open(tmp / "frames.lane.jsonl") if line.strip()]
+    return summary, [json.loads(line) for line in open(frames_path) if line.strip()], lane
 
 
 def test_plans_flow_and_roi_frames_happen(mmbev_run):
-    summary, frames = mmbev_run
+    summary, frames, _ = mmbev_run
     assert all(v == 0 for v in summary["restarts"].values()), summary["restarts"]
     planned = [f for f in frames if f["plan_id"] is not None]
     assert planned, "no frame ran under a coordinator plan"
@@ -54,10 +55,19 @@ def test_plans_flow_and_roi_frames_happen(mmbev_run):
             assert f["lidar_points_kept"] == f["lidar_points"]
 
 
-def test_mandatory_set_is_published_before_the_full_frame(mmbev_run):
-    _, frames = mmbev_run
-    with_mand = [f for f in frames if f.get("mandatory_output_wall_ns")]
-    assert len(with_mand) >= 0.8 * len(frames)
-    for f in with_mand:
-        assert f["mandatory_output_wall_ns"] <= f["output_stamp_ns"]
-        assert 0 < f["mandatory_latency_s"] <= f["e2e_latency_s"]
+def test_the_mandatory_lane_publishes_beside_the_full_frames(mmbev_run):
+    summary, frames, lane = mmbev_run
+    assert summary["lane_enabled"] and summary["lane_frames"] > len(frames) > 0
+    # the lane is the mandatory set's only publisher: full frames carry no mandatory-first latency of their own
+    assert all(f.get("mandatory_latency_s") is None for f in frames)
+    assert len(lane) == summary["lane_frames"]
+    stamps = [r["sensor_stamp_ns"] for r in lane]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)  # freshest wins, never out of order
+    assert all(r["mandatory_latency_s"] > 0 and r["windows"] >= 1 for r in lane)
+    # between two consecutive full frames the lane has published again (it does not wait for them)
+    outs = sorted(f["output_stamp_ns"] for f in frames)
+    lane_out = [r["output_wall_ns"] for r in lane]
+    gaps = list(zip(outs, outs[1:]))
+    assert sum(any(a < t < b for t in lane_out) for a, b in gaps) >= 0.8 * len(gaps)
+    # live scoring: every keyframe instant had the newest mandatory set and full frame to look at
+    assert summary["scoring"] == "live" and summary["live_coverage"]["keyframes"] == summary["keyframes"]
