@@ -93,7 +93,7 @@ lane:
   enabled: true
   rate_hz: 10.0
   model: lidar
-  context_cells: 6
+  context_cells: 4
   optional_nice: 10
 detector:
   kind: learned

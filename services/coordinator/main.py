@@ -56,6 +56,7 @@ def next_frame_target(det, ego, period_ns: int, mode: str):
 
 def main(args) -> int:
     cfg = servicekit.service_config(args)
+    servicekit.lower_priority(cfg, "coordinator")  # plans are for the full frame: optional work
     counter = servicekit.FrameCounter("coordinator")
     with Node("coordinator", robot=cfg.robot) as node:
         live = servicekit.LiveConfig.attach(node, cfg)

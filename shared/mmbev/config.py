@@ -249,10 +249,11 @@ class LaneConfig(_Section):
     rate_hz: float = Field(10.0, gt=0, le=50, description="Sweeps decoded per second at most (freshest wins; the "
                                                           "LiDAR gives 20)")
     model: Literal["lidar"] = Field("lidar", description="Weights the lane runs (the LiDAR-only model: no camera to wait for)")
-    context_cells: int = Field(6, ge=0, le=32, description="BEV cells of context decoded around the lane's windows")
+    context_cells: int = Field(4, ge=0, le=32, description="BEV cells of context decoded around the lane's windows "
+                                                          "(its windows are already padded by roi.cone_margin_m)")
     optional_nice: int = Field(
-        10, ge=0, le=19, description="With the lane on, the optional stages (camera_encoder, lidar_encoder, "
-                                     "fusion_head) run at this nice level, so the lane (nice 0) preempts them on a "
+        10, ge=0, le=19, description="With the lane on, the full frame's stages (sync, camera_encoder, "
+                                     "lidar_encoder, fusion_head, coordinator) run at this nice level, so the lane (nice 0) preempts them on a "
                                      "busy CPU; 0: same priority")
 
 

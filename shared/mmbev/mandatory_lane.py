@@ -100,7 +100,8 @@ class MandatoryLane:
     def _with_priors(self, boxes_global: list, stamp_ns: int) -> list:
         """Each box's velocity: the followed object's it continues (same class, within PRIOR_GATE_M of its
         extrapolated centre), else unknown (NaN) — the single sweep's regressed velocity means nothing."""
-        cands = [c for c in (self._own, self.cache) if len(c) and c.stamp_ns <= stamp_ns]
+        # only the full frame's tracks: the lane's own velocities are its tracker's already (no feedback loop)
+        cands = [c for c in (self.cache,) if len(c) and c.stamp_ns <= stamp_ns]
         out = []
         for b in boxes_global:
             prior = np.full(2, np.nan)

@@ -46,6 +46,7 @@ PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("ingest", source=True),
 )
 SERVICE_MODULES = {p.name: f"services.{p.name}.main" for p in PROCESSES}
+MEMORY_POLL_S = 2.0  # how often run_up samples the children's memory (peak RSS / PSS in the summary)
 # What the stall watch reads as each pipeline stage's own input (a stage whose input flows must make progress).
 PRIMARY_INPUT = {"sync": "sensor/lidar/LIDAR_TOP", "lidar_encoder": "bundle", "camera_encoder": "bundle",
                  "fusion_head": "feature/lidar", "coordinator": "detections",
@@ -358,15 +359,18 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         peak_rss: dict = {}
         peak_pss: dict = {}
         peak_total = 0
+        next_memory = 0.0
         while not stop.is_set():
             sup.poll()
             config_owner.poll()
             stall_watch.poll()
-            mem = sup.memory_bytes()
-            for n, (rss, pss) in mem.items():
-                peak_rss[n] = max(peak_rss.get(n, 0), rss)
-                peak_pss[n] = max(peak_pss.get(n, 0), pss)
-            peak_total = max(peak_total, sum(pss for _, pss in mem.values()))
+            if time.monotonic() >= next_memory:  # smaps_rollup walks page tables: ~ms per process, not 5 Hz
+                next_memory = time.monotonic() + MEMORY_POLL_S
+                mem = sup.memory_bytes()
+                for n, (rss, pss) in mem.items():
+                    peak_rss[n] = max(peak_rss.get(n, 0), rss)
+                    peak_pss[n] = max(peak_pss.get(n, 0), pss)
+                peak_total = max(peak_total, sum(pss for _, pss in mem.values()))
             if not source_done and (recorder.source_end is not None or
                                     (ingest.exit_codes and ingest.exit_codes[-1] == 0)):
                 source_done, done_at = True, time.monotonic()

@@ -276,7 +276,8 @@ class StatusReporter:
         self._pub.put(messages.Message("status", time.time_ns(), self._service, meta=meta))
 
 
-OPTIONAL_STAGES = ("camera_encoder", "lidar_encoder", "fusion_head")  # the full frame's heavy work
+# The full frame's stages: everything the mandatory lane does not need (it reads the sensors from ingest directly).
+OPTIONAL_STAGES = ("sync", "camera_encoder", "lidar_encoder", "fusion_head", "coordinator")
 
 
 def lower_priority(cfg: Config, service: str) -> int:
