@@ -95,6 +95,7 @@ lane:
   model: lidar
   context_cells: 4
   optional_nice: 10
+  optional_policy: idle
 detector:
   kind: learned
   model: fusion

@@ -255,6 +255,9 @@ class LaneConfig(_Section):
         10, ge=0, le=19, description="With the lane on, the full frame's stages (sync, camera_encoder, "
                                      "lidar_encoder, fusion_head, coordinator) run at this nice level, so the lane (nice 0) preempts them on a "
                                      "busy CPU; 0: same priority")
+    optional_policy: Literal["idle", "nice"] = Field(
+        "idle", description="idle: the full frame's stages also take the SCHED_IDLE policy (Linux), so they only get "
+                            "the CPU time the lane and ingest leave; nice: optional_nice only")
 
 
 class DetectorConfig(_Section):

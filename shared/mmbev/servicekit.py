@@ -290,7 +290,17 @@ def lower_priority(cfg: Config, service: str) -> int:
     except OSError as err:
         log.warning("%s: cannot lower the CPU priority (%s); it competes with the mandatory lane", service, err)
         return 0
-    log.info("%s: optional work at nice %d (the mandatory lane runs at the normal priority)", service, level)
+    policy = "nice"
+    if cfg.lane.optional_policy == "idle" and hasattr(os, "sched_setscheduler"):
+        # SCHED_IDLE: this process runs only on CPU time the normal-priority ones (the lane, ingest) leave; a nice
+        # level alone still takes ~10% of a shared core from the lane at every wake-up (measured: lane p95 2x)
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            policy = "SCHED_IDLE"
+        except (OSError, AttributeError) as err:
+            log.warning("%s: cannot switch to SCHED_IDLE (%s); nice %d only", service, err, level)
+    log.info("%s: optional work at nice %d, %s (the mandatory lane runs at the normal priority)", service, level,
+             policy)
     return level
 
 
