@@ -77,6 +77,8 @@ def main(args) -> int:
                 if delay > 0 and node.wait(delay):
                     stopped = True
                     break
+                # heartbeat while streaming: mmbev up's stall watch sees the source publish (edge ingest -> sync)
+                status.maybe_publish({"messages": sent, "lidar_sweeps": lidar.published})
                 meta = {"exposure_wall_ns": exposure}
                 if isinstance(msg, GroundTruth):
                     truth.put_encoded(messages.encode_ground_truth(msg, meta))

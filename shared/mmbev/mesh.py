@@ -52,7 +52,8 @@ PRIMARY_INPUT = {"sync": "sensor/lidar/LIDAR_TOP", "lidar_encoder": "bundle", "c
                  "fusion_head": "feature/lidar", "coordinator": "detections",
                  "mandatory_lane": "sensor/lidar/LIDAR_TOP"}
 # (producer, its output counter, consumer): when the producer's output flows, the consumer's input must too.
-PIPELINE_EDGES = (("sync", "bundles", "lidar_encoder"), ("lidar_encoder", "frames", "fusion_head"),
+PIPELINE_EDGES = (("ingest", "lidar_sweeps", "sync"), ("ingest", "lidar_sweeps", "mandatory_lane"),
+                  ("sync", "bundles", "lidar_encoder"), ("lidar_encoder", "frames", "fusion_head"),
                   ("fusion_head", "frames", "coordinator"))
 
 
@@ -65,7 +66,7 @@ class StatusWatch:
         from .transport.runtime import TopicSubscriber
         self.sup, self.watch = sup, watch or StallWatch(edges=PIPELINE_EDGES)
         self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, queue="fifo", depth=16)
-                     for name in PRIMARY_INPUT}
+                     for name in (*PRIMARY_INPUT, "ingest")}
         self.stalls: list = []  # {"service", "reason", "at_s", "restarted"}
         self._pids: dict = {}
         self._t0 = time.monotonic()
@@ -80,8 +81,13 @@ class StatusWatch:
             while (st := sub.poll()) is not None:
                 if st.meta.get("pid") != running:  # an old process's last words, or not ours
                     continue
-                received = (st.meta.get("inputs") or {}).get(PRIMARY_INPUT[name], {}).get("received", 0)
-                self.watch.observe(name, st.meta.get("counters") or {}, int(received or 0), now)
+                if name not in PRIMARY_INPUT:  # the source: a producer only (its heartbeat ends with the scene)
+                    self.watch.observe_producer(name, st.meta.get("counters") or {}, now)
+                    continue
+                primary = (st.meta.get("inputs") or {}).get(PRIMARY_INPUT[name])
+                if primary is None:  # not subscribed to its input (an idle stage: lane off, LiDAR-only model)
+                    continue
+                self.watch.observe(name, st.meta.get("counters") or {}, int(primary.get("received") or 0), now)
         for name, reason in self.watch.stalled(now):
             restarted = self.sup.restart(name, reason)
             self.stalls.append({"service": name, "reason": reason, "at_s": round(now - self._t0, 1),

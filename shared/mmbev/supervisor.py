@@ -204,6 +204,11 @@ class StallWatch:
                         f"{now - p.last_input_change:.1f} s")
         return None
 
+    def observe_producer(self, service: str, counters: dict, now: float) -> None:
+        """A producer that is only watched as the source of an edge (ingest): never reported itself."""
+        self.observe(service, counters, 0, now)
+        self._seen[service].stalled_since = now  # excluded from stalled(); its counters still feed the edges
+
     def forget(self, service: str) -> None:
         self._seen.pop(service, None)
 

@@ -174,3 +174,16 @@ def test_stall_watch_sees_a_starved_consumer():
         w2.observe("sync", {"bundles": 3}, 60, float(t))
         w2.observe("lidar_encoder", {"frames": 3}, 3, float(t))
     assert w2.stalled(19.0) == []
+
+
+def test_stall_watch_takes_the_source_as_a_producer_only():
+    """ingest's heartbeat feeds the ingest -> sync edge, but ingest itself is never reported (it goes quiet when
+    the scene ends)."""
+    w = StallWatch(silent_s=5.0, stuck_s=6.0, grace_s=2.0, edges=[("ingest", "lidar_sweeps", "sync")])
+    for t in range(0, 20):
+        if t < 15:
+            w.observe_producer("ingest", {"lidar_sweeps": 20 * t}, float(t))
+        w.observe("sync", {"bundles": min(t, 2)}, min(t, 2) * 20, float(t))  # its sweeps stopped arriving at t=2
+    stalled = dict(w.stalled(16.0))
+    assert set(stalled) == {"sync"} and "ingest kept publishing" in stalled["sync"]
+    assert "ingest" not in dict(w.stalled(30.0))
