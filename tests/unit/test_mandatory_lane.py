@@ -187,3 +187,16 @@ def test_stall_watch_takes_the_source_as_a_producer_only():
     stalled = dict(w.stalled(16.0))
     assert set(stalled) == {"sync"} and "ingest kept publishing" in stalled["sync"]
     assert "ingest" not in dict(w.stalled(30.0))
+
+
+def test_latency_breakdown_adds_up_to_the_frames_e2e():
+    from mmbev.latency import frame_breakdown, summarize_breakdown
+    walls = {"sync": [110, 115, 130], "lidar_encoder": [140, 160, 300], "fusion_head": [305, 320, 400],
+             "camera_encoder": [135, 150, 250]}
+    parts = frame_breakdown(100, walls)
+    assert list(parts)[:3] == ["sync.transport", "sync.queue", "sync.compute"]
+    assert abs(sum(parts.values()) - 300e-9) < 1e-15  # exposure 100 -> published 400
+    assert parts["lidar_encoder.queue"] == 20e-9 and parts["fusion_head.transport"] == 5e-9
+    assert frame_breakdown(100, {"sync": [110, 115, 130]}) is None  # a stage's stamps missing
+    s = summarize_breakdown([{"exposure_wall_ns": 100, "walls": walls}, {"exposure_wall_ns": 100, "walls": {}}])
+    assert s["camera_encoder.compute"]["frames"] == 1 and s["sync.transport"]["mean_s"] == 10e-9

@@ -76,4 +76,7 @@ def test_occupancy_counts_above_ground_points():
 
 def test_frame_meta_keeps_frame_fields_and_merges_stage_timings():
     m = frame_meta({"frame": 1, "stage_s": {"sync": 0.1}, "junk": 1}, stage_s={"fusion": 0.2}, lidar_only=True)
-    assert m == {"frame": 1, "stage_s": {"sync": 0.1, "fusion": 0.2}, "lidar_only": True}
+    assert m == {"frame": 1, "stage_s": {"sync": 0.1, "fusion": 0.2}, "walls": {}, "lidar_only": True}
+    # the per-stage wall stamps ride along and merge the same way (mmbev.latency reads them)
+    m = frame_meta({"frame": 1, "walls": {"sync": [1, 2, 3]}}, walls={"lidar_encoder": [4, 5, 6]})
+    assert m["walls"] == {"sync": [1, 2, 3], "lidar_encoder": [4, 5, 6]}
