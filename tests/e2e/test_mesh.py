@@ -106,6 +106,9 @@ def test_camera_encoder_killed_then_restarted(cache_dir, tmp_path, monkeypatch):
     # a budget this shared machine can hold, so the planner keeps planning the camera (not LiDAR-only) throughout.
     monkeypatch.setenv("MMBEV_PIPELINE__CAMERA_DEADLINE_S", "1.0")
     monkeypatch.setenv("MMBEV_PLANNER__BUDGET_MS", "5000")
+    # The restarted encoder reloads its model; under SCHED_IDLE it would only get the CPU the lane and ingest leave
+    # and, on a loaded CI machine, come back after the scene has ended. Plain nice keeps the test about the fallback.
+    monkeypatch.setenv("MMBEV_LANE__OPTIONAL_POLICY", "nice")
     events = {}
 
     def chaos(sup, recorder):
@@ -117,7 +120,7 @@ def test_camera_encoder_killed_then_restarted(cache_dir, tmp_path, monkeypatch):
             os.kill(sup.pid("camera_encoder"), signal.SIGKILL)
         threading.Thread(target=run, daemon=True).start()
 
-    summary, frames, _ = _run(tmp_path, "chaos", rate=0.2, on_started=chaos)
+    summary, frames, _ = _run(tmp_path, "chaos", rate=0.15, on_started=chaos)
     assert summary["restarts"]["camera_encoder"] == 1
     before = [f for f in frames if f["output_stamp_ns"] < events["killed_at"]]
     after = [f for f in frames if f["exposure_wall_ns"] > events["killed_at"]]
