@@ -95,7 +95,7 @@ lane:
   model: lidar
   context_cells: 4
   optional_nice: 10
-  optional_policy: idle
+  optional_policy: nice
 detector:
   kind: learned
   model: fusion

@@ -256,8 +256,9 @@ class LaneConfig(_Section):
                                      "lidar_encoder, fusion_head, coordinator) run at this nice level, so the lane (nice 0) preempts them on a "
                                      "busy CPU; 0: same priority")
     optional_policy: Literal["idle", "nice"] = Field(
-        "idle", description="idle: the full frame's stages also take the SCHED_IDLE policy (Linux), so they only get "
-                            "the CPU time the lane and ingest leave; nice: optional_nice only")
+        "nice", description="nice: optional_nice only; idle: the full frame's stages also take the SCHED_IDLE policy "
+                            "(Linux), so they only get the CPU time the lane and ingest leave (lane p95 lower, but a "
+                            "starved stage can lose its Zenoh links on a busy machine: 2 of 3 demos stalled)")
 
 
 class DetectorConfig(_Section):

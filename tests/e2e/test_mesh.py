@@ -108,7 +108,7 @@ def test_camera_encoder_killed_then_restarted(cache_dir, tmp_path, monkeypatch):
     monkeypatch.setenv("MMBEV_PLANNER__BUDGET_MS", "5000")
     # The restarted encoder reloads its model; under SCHED_IDLE it would only get the CPU the lane and ingest leave
     # and, on a loaded CI machine, come back after the scene has ended. Plain nice keeps the test about the fallback.
-    monkeypatch.setenv("MMBEV_LANE__OPTIONAL_POLICY", "nice")
+    monkeypatch.setenv("MMBEV_LANE__OPTIONAL_POLICY", "nice")  # (the default; kept explicit for this test)
     events = {}
 
     def chaos(sup, recorder):
