@@ -24,7 +24,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .criticality import classify
-from .geometry import boxes_to_global, invert_transform, make_transform, transform_points
+from .geometry import boxes_to_global, make_transform
 from .roi import ObjectCache, braking_cone_rois, points_in_lidar_rois, roi_windows, swept_bev_rois, to_target_ego
 from .tracking import Tracker
 
@@ -146,10 +146,3 @@ class MandatoryLane:
                           {"lane_lidar": t_lidar - t_start, "lane_decode": t_end - t_lidar,
                            "lane_total": t_end - t_start})
 
-
-def ego_frame(boxes_global: Sequence, t, q) -> np.ndarray:
-    """(N, 2) centres of global boxes in the ego frame at (t, q) (for tests and the live scoring)."""
-    if not boxes_global:
-        return np.zeros((0, 2))
-    g2e = invert_transform(make_transform(t, q))
-    return transform_points(g2e, np.array([b.center for b in boxes_global], dtype=float))[:, :2]
