@@ -14,7 +14,8 @@ from mmbev import servicekit
 from mmbev.coordination import CoordinatorCore, pose_matrix, predict_pose
 from mmbev.criticality import classify
 from mmbev.geometry import quat_to_rotmat
-from mmbev.live_recall import score_frame
+from mmbev.evaluation import Publication
+from mmbev.live_recall import LiveScorer
 from mmbev.sensors import rig_from_dict
 from mmbev.transport import messages, topics
 from mmbev.transport.runtime import Node
@@ -54,6 +55,25 @@ def next_frame_target(det, ego, period_ns: int, mode: str):
     return target, predict_pose(base, v, float(ego.yaw_rate), (target - base_stamp) * 1e-9), v
 
 
+def _publication(det) -> Publication:
+    wall = det.meta.get("output_wall_ns")
+    return Publication(int(det.stamp_ns), int(wall) if isinstance(wall, int) else time.time_ns(), tuple(det.boxes))
+
+
+def _feed_scorer(scorer: LiveScorer, det, ego_sub, lane_sub, truth_sub) -> None:
+    """Everything that arrived since the last turn into the live scorer (truths with their exposure instant)."""
+    if det is not None:
+        scorer.add_publication("full", _publication(det))
+    while (m := lane_sub.poll()) is not None:
+        if m.meta.get("lane") == "mandatory":  # the mandatory lane's outputs (as mmbev up scores them)
+            scorer.add_publication("mandatory", _publication(m))
+    while (e := ego_sub.poll()) is not None:
+        scorer.add_ego(e)
+    while (t := truth_sub.poll()) is not None:
+        wall = (truth_sub.last_header or {}).get("m", {}).get("exposure_wall_ns")
+        scorer.add_truth(t, int(wall) if isinstance(wall, int) else time.time_ns())
+
+
 def main(args) -> int:
     cfg = servicekit.service_config(args)
     servicekit.lower_priority(cfg, "coordinator")  # plans are for the full frame: optional work
@@ -63,8 +83,12 @@ def main(args) -> int:
         status = servicekit.StatusReporter(node, "coordinator", live=live)
         det_sub = node.subscriber(topics.topic("detections"))
         ego_sub = node.subscriber(topics.topic("sensor/ego"))
-        truth_sub = node.subscriber(topics.topic("truth"), queue="fifo", depth=64)  # for live recall metrics
-        truths: dict = {}  # sweep stamp -> GroundTruth (keyframes only)
+        # Live recall metrics (live_recall.LiveScorer): each ground-truth keyframe against the newest full frame and
+        # mandatory set published by its exposure instant. FIFO queues: every truth, ego state and lane output counts.
+        truth_sub = node.subscriber(topics.topic("truth"), queue="fifo", depth=64)
+        lane_sub = node.subscriber(topics.topic("detections/mandatory"), queue="fifo", depth=64)
+        ego_hist_sub = node.subscriber(topics.topic("sensor/ego"), queue="fifo", depth=256)
+        scorer = LiveScorer(cfg)
         # The rig: camera ROIs are projected through its calibration. Criticality needs none, so it is published
         # from the first frame on; plans start once the calibration is known (asked again every second).
         core, next_calib_try = None, 0.0
@@ -74,12 +98,13 @@ def main(args) -> int:
         ego = None
         while node.ok():
             status.maybe_publish(counter.counts, [det_sub, ego_sub, truth_sub])
+            scorer.cfg = live.config
             det = det_sub.recv(timeout=0.5)
             e = ego_sub.poll()
             ego = e if e is not None else ego
-            truths.update((t.stamp_ns, t) for t in iter(truth_sub.poll, None))
-            while len(truths) > 64:  # no detections for a while: keep only the newest
-                del truths[min(truths)]
+            _feed_scorer(scorer, det, ego_hist_sub, lane_sub, truth_sub)
+            for _, objects, matched, _ in scorer.due(time.time_ns()):
+                servicekit.observe_recall(objects, matched)
             if det is None:
                 continue
             cfg = live.poll()  # thresholds as of this frame (the control plane may have changed them)
@@ -124,11 +149,5 @@ def main(args) -> int:
             counter.count("keyframe_plans" if step.plan.keyframe else
                           "full_frame_plans" if step.plan.full_frame else "roi_plans")
             servicekit.observe_coordinator(record, step.meta, det.meta.get("mandatory_latency_s"))
-            truth = truths.pop(det.stamp_ns, None)
-            for stamp in [s for s in truths if s < det.stamp_ns]:
-                del truths[stamp]
-            if truth is not None:
-                servicekit.observe_recall(*score_frame(truth.boxes, det.boxes, det.meta["t"], det.meta["q"], v_ego,
-                                                       speed, cfg))
             counter.count("frames")
     return 0

@@ -1,5 +1,9 @@
-"""Recall per criticality bucket of one frame's detections against the ground truth of the same sweep — the live
-counterpart of evaluation.bucketed_recall, cheap enough for the coordinator to run on every truth-bearing frame.
+"""Recall per criticality bucket against ground truth, cheap enough for the coordinator to run on every keyframe.
+
+score_frame scores one set of boxes against the truth of one sweep. LiveScorer is what the coordinator's recall
+metrics count: at each ground-truth keyframe's exposure instant, the newest full frame and the newest mandatory set
+the mesh had *published by then* (evaluation.live_detections: moved by v*dt to the keyframe's stamp, merged), so
+the metric is what a planner had at that instant, whatever frames freshest-wins skipped.
 
 Pure (numpy): the same greedy centre-distance matching (evaluation.match_greedy), the same scored set (the ten
 classes within eval.max_range_m of the ego, at least one LiDAR point where the source counts them), and the
@@ -7,13 +11,14 @@ criticality of the *true* objects from their true velocities relative to the ego
 """
 from __future__ import annotations
 
+from collections import deque
 from typing import Sequence
 
 import numpy as np
 
 from .config import Config
 from .criticality import classify
-from .evaluation import match_greedy
+from .evaluation import Publication, live_detections, match_greedy
 from .geometry import quat_to_rotmat
 
 BUCKETS = ("all", "geometry_critical", "safety_critical", "mandatory", "optional")
@@ -49,3 +54,60 @@ def score_frame(truth_boxes: Sequence, detected_boxes: Sequence, ego_t, ego_q, e
         objects[bucket] = int(mask.sum())
         matched[bucket] = int((mask & hit).sum())
     return objects, matched
+
+
+class LiveScorer:
+    """Scores ground-truth keyframes against what the mesh had published by each one's exposure instant.
+
+    Feed it publications (full frames, mandatory sets: stamp, wall instant out, global boxes), ego states and
+    truths with their exposure instant; due(now) scores every truth whose instant is settle_s in the past (so
+    what was published just before it has arrived). Keeps history_s of each stream; pure and clock-free.
+    """
+
+    def __init__(self, cfg: Config, settle_s: float = 0.3, history_s: float = 4.0, ego_tolerance_s: float = 0.1):
+        self.cfg = cfg
+        self.settle_ns = int(settle_s * 1e9)
+        self.history_ns = int(max(history_s, cfg.eval.live_max_age_s + settle_s + 0.5) * 1e9)
+        self.ego_tolerance_ns = int(ego_tolerance_s * 1e9)
+        self.pubs = {"full": deque(), "mandatory": deque()}
+        self.egos: deque = deque()
+        self.truths: list = []  # (instant_wall_ns, GroundTruth)
+        self.skipped = {"no_ego": 0}
+
+    def add_publication(self, kind: str, pub: Publication) -> None:
+        q = self.pubs[kind]
+        q.append(pub)
+        while q and pub.output_wall_ns - q[0].output_wall_ns > self.history_ns:
+            q.popleft()
+
+    def add_ego(self, ego) -> None:
+        self.egos.append(ego)
+        while self.egos and ego.stamp_ns - self.egos[0].stamp_ns > self.history_ns:
+            self.egos.popleft()
+
+    def add_truth(self, truth, instant_wall_ns: int) -> None:
+        self.truths.append((int(instant_wall_ns), truth))
+        if len(self.truths) > 64:  # nothing calls due(): keep the newest only
+            del self.truths[0]
+
+    def _ego_at(self, stamp_ns: int):
+        best = min(self.egos, key=lambda e: abs(e.stamp_ns - stamp_ns), default=None)
+        return best if best is not None and abs(best.stamp_ns - stamp_ns) <= self.ego_tolerance_ns else None
+
+    def due(self, now_wall_ns: int) -> list:
+        """[(truth, {bucket: scored}, {bucket: matched}, coverage)] for the truths now due, oldest first."""
+        ready = [t for t in self.truths if t[0] + self.settle_ns <= now_wall_ns]
+        self.truths = [t for t in self.truths if t[0] + self.settle_ns > now_wall_ns]
+        out = []
+        for instant, truth in sorted(ready, key=lambda t: t[0]):
+            ego = self._ego_at(truth.stamp_ns)
+            if ego is None:
+                self.skipped["no_ego"] += 1
+                continue
+            key = truth.sample_token or str(truth.stamp_ns)
+            boxes, coverage = live_detections([(key, truth.stamp_ns, instant)], list(self.pubs["full"]),
+                                              list(self.pubs["mandatory"]), self.cfg.eval.live_max_age_s)
+            objects, matched = score_frame(truth.boxes, boxes[key], ego.pose.translation, ego.pose.rotation,
+                                           ego.velocity, ego.speed, self.cfg)
+            out.append((truth, objects, matched, coverage))
+        return out

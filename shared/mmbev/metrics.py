@@ -129,12 +129,14 @@ class ServiceMetrics:
                                               "Objects per criticality bucket, summed over frames",
                                               svc + ["bucket"], registry=r)
         self.truth_objects = Counter(f"{ns}_truth_objects_total",
-                                     "Ground-truth objects scored, per criticality bucket", svc + ["bucket"],
+                                     "Ground-truth keyframe objects scored live, per criticality bucket", svc + ["bucket"],
                                      registry=r)
         self.truth_matched = Counter(f"{ns}_truth_matched_total",
-                                     "Ground-truth objects matched by a detection, per criticality bucket",
+                                     "Ground-truth keyframe objects matched by what the mesh had published by the "
+                                     "keyframe's exposure instant, per criticality bucket",
                                      svc + ["bucket"], registry=r)
-        self.recall = Gauge(f"{ns}_recall_ratio", "Recall since start per criticality bucket (ground truth present)",
+        self.recall = Gauge(f"{ns}_recall_ratio", "Live recall since start per criticality bucket: "
+                            "each keyframe against the newest outputs published by its instant",
                             svc + ["bucket"], registry=r)
         # Children that exist from the start export 0 instead of nothing, so rate() and absent-checks work at once.
         for family in (self.processed, self.keyframes, self.lidar_only):

@@ -75,7 +75,7 @@ def observed(tmp_path_factory, scene_cache):
         out["injected"] = _inject_garbage(endpoint)
         out["decode_errors_seen"] = bool(wait_until(
             lambda: _values(prom.query('mmbev_decode_errors_total{service="sync"}')), 20))
-        wait_until(lambda: _values(prom.query('sum(mmbev_truth_objects_total{bucket="all"})')), 20)
+        wait_until(lambda: _values(prom.query('sum(mmbev_truth_objects_total{bucket="all"})')), 60)
         time.sleep(3.0)  # a few more scrapes while frames flow
         out["targets"] = prom.targets()
         out["expositions"] = {s: get_text(f"http://127.0.0.1:{p}/metrics") for s, p in ports.items()}
