@@ -76,6 +76,7 @@ services:
   mandatory_lane:
     <<: *mmbev
     command: ["service", "mandatory_lane"]
+    cap_add: [SYS_NICE]  # lane.realtime_priority: SCHED_FIFO, so the full frame never delays a mandatory decode
     healthcheck:
       <<: *metrics-health
       test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9466/metrics', timeout=2)"]

@@ -95,6 +95,7 @@ lane:
   model: lidar
   context_cells: 4
   optional_nice: 10
+  realtime_priority: 10
   optional_policy: nice
 detector:
   kind: learned

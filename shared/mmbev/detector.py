@@ -51,8 +51,9 @@ class Detector:
         if threads:
             torch.set_num_threads(int(threads))
         self.kind = kind
+        from .model.bevfusion import fold_batchnorm
         self.model, self.cfg = load_weights(kind, weights)
-        self.model.eval()
+        self.model = fold_batchnorm(self.model.eval())  # inference only: BN folded into the convs
         self._net_hw = (self.cfg.image_height, self.cfg.image_width)
 
     def warm_up(self, rig: Optional[Rig] = None) -> None:

@@ -304,6 +304,34 @@ def lower_priority(cfg: Config, service: str) -> int:
     return level
 
 
+def raise_lane_priority(cfg: Config) -> str:
+    """The mandatory lane takes the CPU first (lane.realtime_priority): SCHED_FIFO where the OS allows it, else
+    nice -10, else normal priority. Called before the lane's Node opens, so its Zenoh threads inherit it. Returns
+    what it got ("SCHED_FIFO 10", "nice -10", "normal"), logged once."""
+    prio = int(cfg.lane.realtime_priority)
+    if prio <= 0:
+        return "normal"
+    got, why = "normal", ""
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            got = f"SCHED_FIFO {prio}"
+        except (OSError, AttributeError) as err:
+            why = f"SCHED_FIFO not allowed ({err})"
+    if got == "normal":
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, -10)
+            got = "nice -10"
+        except OSError as err:
+            why += f"; nice -10 not allowed ({err})"
+    if got == "normal":
+        log.warning("mandatory_lane: runs at normal priority (%s); on a busy CPU the optional stages' nice level "
+                    "is what keeps it ahead (compose: cap_add SYS_NICE)", why.strip("; "))
+    else:
+        log.info("mandatory_lane: %s (the optional stages run at nice %d)", got, cfg.lane.optional_nice)
+    return got
+
+
 def load_detector(cfg: Config, service: str, model: Optional[str] = None):
     """The learned detector this service runs (mmbev.detector.Detector), or None for the classical path: when the
     config asks for it (detector.kind = classical) or when the weights cannot be loaded, which is logged with the
@@ -370,6 +398,8 @@ def pipeline_stage(name: str, args, model: bool = False, model_name: Optional[st
     from .transport.runtime import Node
     cfg = service_config(args)
     lower_priority(cfg, name)
+    if name == "mandatory_lane" and cfg.lane.enabled:
+        raise_lane_priority(cfg)
     counter = FrameCounter(name)
     detector = load_detector(cfg, name, model_name) if model else None
     with Node(name, robot=cfg.robot, announce=False) as node:

@@ -37,6 +37,17 @@ WORKER = textwrap.dedent('''
             print("published", count, flush=True)
             while node.ok():
                 node.wait(0.1)
+        elif role == "publish_both":  # the same numbered detections on detections and detections/mandatory
+            outs = [node.publisher(topics.topic(k)) for k in ("detections", "detections/mandatory")]
+            print("ready", flush=True)
+            for seq in range(count):
+                for out in outs:
+                    out.put(Detections(stamp_ns=seq, boxes=[], meta={"seq": seq}))
+                if node.wait(period):
+                    break
+            print("published", count, flush=True)
+            while node.ok():
+                node.wait(0.1)
         elif role == "receive":      # print the seq of every detections message until SIGTERM
             sub = node.subscriber(topics.topic("detections"))
             print("ready", flush=True)
@@ -130,6 +141,28 @@ def test_ring_channel_slow_consumer_sees_newest(network):
         assert sub.poll() is None  # nothing old is waiting behind it
         assert sub.received < 40 or sub.skipped > 0
         assert publisher.stop(timeout=15) == 0  # shutdown speed is test_sigterm_exits_cleanly_and_fast's subject
+
+
+def test_a_full_fifo_of_a_drop_topic_never_stops_the_other_topics_of_the_link(network):
+    """A FIFO nobody drains, on a DROP topic, drops its oldest: waiting for room would block zenoh's reader for the
+    whole link, and every other topic from that peer would stop arriving (the sync stall: its camera queues full
+    while it waited for a LiDAR sweep stuck behind them)."""
+    with Node("fusion_head", handle_signals=False) as node:
+        newest = node.subscriber(topics.topic("detections"))  # latest value
+        undrained = node.subscriber(topics.topic("detections/mandatory"), queue="fifo", depth=2)
+        assert topics.topic("detections/mandatory").congestion == "drop"
+        publisher = network("publish_both", "coordinator", count=300, period=0.005)
+        publisher.wait_line("published", 20)
+        last = None
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and (last is None or last.meta["seq"] < 299):
+            got = newest.recv(timeout=0.5)
+            last = got or last
+        assert last is not None and last.meta["seq"] == 299, "the latest-value topic stopped behind the full FIFO"
+        kept = [m.meta["seq"] for m in iter(undrained.poll, None)]
+        assert len(kept) == 2 and kept == sorted(kept) and kept[-1] == 299  # the newest two, in order
+        assert undrained.skipped >= 290
+        assert publisher.stop(timeout=15) == 0
 
 
 def test_sigterm_exits_cleanly_and_fast(network):

@@ -79,6 +79,38 @@ def conv_bn(c_in: int, c_out: int, kernel: int = 3, stride: int = 1) -> nn.Seque
                          nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
 
 
+@torch.no_grad()
+def fold_batchnorm(model: nn.Module) -> nn.Module:
+    """For inference (eval mode) only: every BatchNorm that directly follows a Conv2d, ConvTranspose2d or Linear in
+    an nn.Sequential is folded into that layer's weight and bias and replaced by Identity — the same outputs up to
+    float rounding, one op less per layer (on the mandatory lane's small windows the BN calls were ~15% of the
+    step). In place; returns the model. Training keeps the unfolded model (the BNs' statistics still learn)."""
+    for seq in model.modules():
+        if not isinstance(seq, nn.Sequential):
+            continue
+        for i in range(len(seq) - 1):
+            layer, bn = seq[i], seq[i + 1]
+            if not isinstance(bn, (nn.BatchNorm1d, nn.BatchNorm2d)) or not bn.track_running_stats:
+                continue
+            if isinstance(layer, (nn.Conv2d, nn.Linear)):
+                axis = 0  # weight (out, in, ...)
+            elif isinstance(layer, nn.ConvTranspose2d) and layer.groups == 1:
+                axis = 1  # weight (in, out, kh, kw)
+            else:
+                continue
+            scale = torch.rsqrt(bn.running_var + bn.eps)
+            shift = -bn.running_mean * scale
+            if bn.affine:
+                scale, shift = scale * bn.weight, shift * bn.weight + bn.bias
+            shape = [1] * layer.weight.ndim
+            shape[axis] = -1
+            layer.weight.mul_(scale.view(shape))
+            bias = layer.bias if layer.bias is not None else torch.zeros_like(scale)
+            layer.bias = nn.Parameter(bias * scale + shift)
+            seq[i + 1] = nn.Identity()
+    return model
+
+
 class BasicBlock(nn.Module):
     """ResNet basic block (two 3x3 convs and a projection shortcut when the shape changes)."""
 
@@ -265,7 +297,9 @@ class PillarEncoder(nn.Module):
         pts, pillar_of_point, pillar_cells = self.voxelize(points)
         m = len(pillar_cells)
         c = self.cfg.lidar_channels
-        dense = pts.new_zeros((batch * n * n, c))
+        # channel-major from the start: (c, cells) filled column-wise, so the (batch, c, nx, ny) map needs no
+        # transposing copy of the whole grid for one sample (the mandatory lane's windows pay it on every sweep)
+        dense = pts.new_zeros((c, batch * n * n))
         if m:
             # Intensity arrives in nuScenes units (0..255); the PFN sees it in 0..1 like the other channels.
             pts = torch.cat([pts[:, :3], pts[:, 3:4] / 255.0, pts[:, 4:]], dim=1)
@@ -283,8 +317,8 @@ class PillarEncoder(nn.Module):
                 pooled = feats.new_zeros((m, c)).scatter_reduce(0, index, feats, reduce="amax", include_self=False)
             else:
                 pooled = feats.new_zeros((m, c)).scatter_reduce(0, index, feats, reduce="mean", include_self=False)
-            dense = dense.index_copy(0, pillar_cells, pooled)
-        return dense.view(batch, n, n, c).permute(0, 3, 1, 2).contiguous()
+            dense.index_copy_(1, pillar_cells, pooled.t())
+        return dense.view(c, batch, n, n).transpose(0, 1).contiguous()
 
 
 class LidarBevEncoder(nn.Module):

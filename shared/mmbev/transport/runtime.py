@@ -220,10 +220,19 @@ class TopicSubscriber:
                     self.skipped += len(self._pending)
                     self._pending.clear()
                     self._pending_walls.clear()
-                else:
-                    # FIFO: wait for room, so backpressure reaches zenoh's FifoChannel (BLOCK topics rely on it).
+                elif self.topic.congestion == "block":
+                    # FIFO of a BLOCK topic (commands, config): wait for room, so backpressure reaches zenoh's
+                    # FifoChannel and the sender — nothing of it may be lost.
                     while len(self._pending) >= self.depth and not self._closed:
                         self._cond.wait(0.1)
+                elif len(self._pending) >= self.depth:
+                    # FIFO of a DROP topic (sensor streams): full, the oldest goes. Waiting here would block zenoh's
+                    # reader for the whole link, so every other topic from that peer would stop arriving too — the
+                    # sync stall: camera queues full while sync waited for a LiDAR sweep stuck behind them.
+                    self._pending.popleft()
+                    if self._pending_walls:
+                        self._pending_walls.popleft()
+                    self.skipped += 1
                 self._pending.append(sample)
                 self._pending_walls.append(wall)
                 self._cond.notify_all()
