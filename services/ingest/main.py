@@ -79,7 +79,8 @@ def main(args) -> int:
                     break
                 # heartbeat while streaming: mmbev up's stall watch sees the source publish (edge ingest -> sync)
                 status.maybe_publish({"messages": sent, "lidar_sweeps": lidar.published})
-                meta = {"exposure_wall_ns": exposure}
+                # ingest_wall_ns: when ingest got to it (the segment "ingest.late" of the latency breakdown)
+                meta = {"exposure_wall_ns": exposure, "ingest_wall_ns": time.time_ns()}
                 if isinstance(msg, GroundTruth):
                     truth.put_encoded(messages.encode_ground_truth(msg, meta))
                 elif isinstance(msg, LidarSweep):

@@ -65,6 +65,8 @@ def main(args) -> int:
                 counter.count("rate_skipped")
                 continue
             exposure_ns = int(sweeps.last_header["m"].get("exposure_wall_ns", sweep.stamp_ns))
+            ingest_ns = sweeps.last_header["m"].get("ingest_wall_ns")
+            ingest_ns = int(ingest_ns) if isinstance(ingest_ns, int) and ingest_ns >= exposure_ns else exposure_ns
             v_ego = np.asarray(ego.velocity, float) if ego is not None else np.zeros(3)
             speed = float(ego.speed) if ego is not None else 0.0
             pose = sweep.ego_pose
@@ -77,7 +79,8 @@ def main(args) -> int:
             last_stamp = sweep.stamp_ns
             now = time.time_ns()
             arrival = sweeps.last_arrival_wall_ns or received_ns
-            stage = {"lane_transport": (arrival - exposure_ns) * 1e-9, "lane_queue": (received_ns - arrival) * 1e-9,
+            stage = {"lane_ingest": (ingest_ns - exposure_ns) * 1e-9, "lane_transport": (arrival - ingest_ns) * 1e-9,
+                     "lane_queue": (received_ns - arrival) * 1e-9,
                      **result.stage_s}
             meta = {"frame": seq, "lane": "mandatory", "exposure_wall_ns": exposure_ns, "output_wall_ns": now,
                     "mandatory_latency_s": (now - exposure_ns) * 1e-9, "stage_s": stage,

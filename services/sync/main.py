@@ -196,6 +196,8 @@ def main(args) -> int:
             }
             walls[2] = meta["bundle_wall_ns"]
             meta["walls"] = {"sync": walls}
+            if isinstance(meta_in.get("ingest_wall_ns"), int):  # when ingest published the sweep
+                meta["walls"]["ingest"] = [int(meta_in["ingest_wall_ns"])] * 3
             if bundle.missing_cameras:
                 counter.count("missing_camera", f"frame {frame}: no frame within {slop_s}s from "
                                                 f"{', '.join(bundle.missing_cameras)}")

@@ -32,8 +32,8 @@ MESH_PROFILES = ("dense", "scheduler-only", "mmbev", "lidar-mmbev")
 BUCKETS = ("all", "geometry_critical", "safety_critical", "optional")
 # The four scenes from their start, plus two windows of the crossing scene where pedestrians step out and a car
 # cuts in: the only place safety-critical objects are frequent enough to compare configurations on them.
-BREAKDOWN_SEGMENTS = tuple(f"{s}.{p}" for s in ("sync", "lidar_encoder", "fusion_head")
-                           for p in ("transport", "queue", "compute"))
+BREAKDOWN_SEGMENTS = ("ingest.late",) + tuple(f"{s}.{p}" for s in ("sync", "lidar_encoder", "fusion_head")
+                                               for p in ("transport", "queue", "compute"))
 DEFAULT_SCENES = "urban:3,intersection:5,highway:7,parking:9,crossing:1@20,crossing:2@130"
 FIRST_SWEEP = 9  # the first sweep with 10 sweeps of history
 
@@ -523,7 +523,7 @@ def breakdown_figure(plt, path: Path, mesh: dict) -> None:
     compute per stage along the critical path (mmbev.latency)."""
     fig, ax = plt.subplots(figsize=(8, 4.5))
     names = [p for p in mesh if mesh[p].get("breakdown")]
-    colors = {"transport": "tab:gray", "queue": "tab:orange", "compute": "tab:blue"}
+    colors = {"late": "tab:red", "transport": "tab:gray", "queue": "tab:orange", "compute": "tab:blue"}
     for i, p in enumerate(names):
         bottom = 0.0
         for k in BREAKDOWN_SEGMENTS:

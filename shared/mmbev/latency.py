@@ -2,7 +2,7 @@
 per stage, from the wall-clock stamps each stage adds to the frame record (meta "walls": stage -> [arrival on that
 process, pickup by its loop, publish]), starting at the sensor's exposure instant on the live timeline.
 
-    sensor exposure -> [transport] sync [queue, compute] -> [transport] lidar_encoder [queue, compute]
+    sensor exposure -> [late] ingest publish -> [transport] sync [queue, compute] -> [transport] lidar_encoder [queue, compute]
                     -> [transport] fusion_head [queue, compute] -> published
 
 The segments of the critical path add up to the frame's e2e latency. The camera branch runs beside the LiDAR one; the
@@ -21,6 +21,10 @@ def frame_breakdown(exposure_wall_ns: int, walls: Mapping) -> Optional[dict]:
     when a stage's stamps are missing (e.g. an older peer)."""
     out: dict = {}
     prev = int(exposure_wall_ns)
+    ing = (walls or {}).get("ingest")
+    if ing and isinstance(ing[-1], int) and ing[-1] >= prev:  # the source's own lateness (a busy ingest)
+        out["ingest.late"] = (int(ing[-1]) - prev) * 1e-9
+        prev = int(ing[-1])
     for stage in CRITICAL_PATH:
         w = walls.get(stage) if walls else None
         if not w or len(w) != 3 or not all(isinstance(v, int) and v > 0 for v in w):
@@ -51,6 +55,7 @@ def summarize_breakdown(frames: Sequence[Mapping]) -> dict:
         for part in (frame_breakdown(f.get("exposure_wall_ns") or 0, walls), camera_branch(walls)):
             for k, v in (part or {}).items():
                 rows.setdefault(k, []).append(v)
-    order = [f"{s}.{p}" for s in (*CRITICAL_PATH, "camera_encoder") for p in ("transport", "queue", "compute")]
+    order = ["ingest.late"] + [f"{s}.{p}" for s in (*CRITICAL_PATH, "camera_encoder")
+                               for p in ("transport", "queue", "compute")]
     return {k: {"mean_s": float(np.mean(rows[k])), "p50_s": float(np.percentile(rows[k], 50)),
                 "p95_s": float(np.percentile(rows[k], 95)), "frames": len(rows[k])} for k in order if k in rows}

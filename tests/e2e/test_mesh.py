@@ -163,7 +163,7 @@ def test_mandatory_lane_publishes_while_a_full_frame_is_held_and_the_stall_is_ca
     assert len(frames) > events["frames_before"], "full frames must resume after the restart"
     lane = [json.loads(line) for line in open(tmp_path / "held-frames.lane.jsonl") if line.strip()]
     assert lane and all(r["mandatory_latency_s"] > 0 for r in lane)
-    assert {"lane_transport", "lane_queue", "lane_lidar", "lane_decode"} <= set(lane[0]["stage_s"])
+    assert {"lane_ingest", "lane_transport", "lane_queue", "lane_lidar", "lane_decode"} <= set(lane[0]["stage_s"])
     assert summary["lane_frames"] == len(lane) and summary["lane_enabled"]
     # the full frames' latency splits into transport, queueing and compute per stage along the critical path
     assert {"sync.transport", "lidar_encoder.queue", "fusion_head.compute"} <= set(summary["breakdown"])

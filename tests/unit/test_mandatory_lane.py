@@ -198,5 +198,9 @@ def test_latency_breakdown_adds_up_to_the_frames_e2e():
     assert abs(sum(parts.values()) - 300e-9) < 1e-15  # exposure 100 -> published 400
     assert parts["lidar_encoder.queue"] == 20e-9 and parts["fusion_head.transport"] == 5e-9
     assert frame_breakdown(100, {"sync": [110, 115, 130]}) is None  # a stage's stamps missing
+    # ingest's own lateness (published at 104 for exposure 100) is a segment of its own, still adding up
+    late = frame_breakdown(100, {**walls, "ingest": [104, 104, 104]})
+    assert list(late)[:2] == ["ingest.late", "sync.transport"] and late["ingest.late"] == 4e-9
+    assert late["sync.transport"] == pytest.approx(6e-9) and abs(sum(late.values()) - 300e-9) < 1e-15
     s = summarize_breakdown([{"exposure_wall_ns": 100, "walls": walls}, {"exposure_wall_ns": 100, "walls": {}}])
     assert s["camera_encoder.compute"]["frames"] == 1 and s["sync.transport"]["mean_s"] == 10e-9
