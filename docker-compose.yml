@@ -117,6 +117,7 @@ services:
     # The source: the synthetic world by default (rendered once into the cache volume), or nuscenes:/data/...
     command: ["service", "ingest", "--source", "${MMBEV_SOURCE:-sim:urban}", "--seed", "${MMBEV_SEED:-7}",
               "--linger-s", "86400"]
+    cap_add: [SYS_NICE]  # lane.realtime_priority: the sensor side publishes on time on a busy machine
     restart: on-failure
     depends_on:
       router:

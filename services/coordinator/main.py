@@ -76,9 +76,9 @@ def _feed_scorer(scorer: LiveScorer, det, ego_sub, lane_sub, truth_sub) -> None:
 
 def main(args) -> int:
     cfg = servicekit.service_config(args)
-    servicekit.lower_priority(cfg, "coordinator")  # plans are for the full frame: optional work
     counter = servicekit.FrameCounter("coordinator")
     with Node("coordinator", robot=cfg.robot) as node:
+        servicekit.lower_priority(cfg, "coordinator")  # plans are for the full frame: optional work
         live = servicekit.LiveConfig.attach(node, cfg)
         status = servicekit.StatusReporter(node, "coordinator", live=live)
         det_sub = node.subscriber(topics.topic("detections"))

@@ -39,6 +39,7 @@ def main(args) -> int:
         raise SystemExit(f"--rate must be positive, got {args.rate}")
     source = open_source(args.source, args.seed, args.duration, cfg.sim.cache_dir)
     log.info("source %s", source.description)
+    servicekit.raise_priority(cfg, "ingest")  # after any render: the replay stands in for the sensor drivers
     encoding = cfg.pipeline.image_encoding
     with Node("ingest", robot=cfg.robot) as node:
         cams = {ch: node.publisher(topics.camera_topic(ch)) for ch in source.reader.rig.cameras}

@@ -7,7 +7,16 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+# A service process computes on one thread (detector.threads for torch): numpy's BLAS pool would add a worker per
+# core that spin-waits after every call — on a 2-core machine running nine processes that is CPU taken from the
+# others, and under the mandatory lane's SCHED_FIFO a spinning pool thread starved the full frame (the lane
+# process measured 112% CPU for ~55% of compute). Set before numpy is first imported; the environment still wins.
+if sys.argv[1:2] == ["service"]:
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
 
 # subcommand -> (module, one-line help)
 SUBCOMMANDS = {

@@ -256,11 +256,12 @@ class LaneConfig(_Section):
                                      "lidar_encoder, fusion_head, coordinator) run at this nice level, so the lane (nice 0) preempts them on a "
                                      "busy CPU; 0: same priority")
     realtime_priority: int = Field(
-        10, ge=0, le=99, description="The lane's own scheduling: SCHED_FIFO at this priority (1-99) when the OS "
+        10, ge=0, le=98, description="The lane's own scheduling: SCHED_FIFO at this priority (1-98) when the OS "
                                      "allows it (root or CAP_SYS_NICE, e.g. compose's cap_add), so a busy CPU "
                                      "never delays a mandatory decode; else nice -10 when allowed; else normal "
-                                     "(logged once). At rate_hz x its ~50 ms step it takes about half a core; "
-                                     "0: normal priority")
+                                     "(logged once). Ingest (the sensor drivers' stand-in) takes one above it. At "
+                                     "rate_hz x its ~50 ms step the lane takes about half a core; 0: normal "
+                                     "priority for both")
     optional_policy: Literal["idle", "nice"] = Field(
         "nice", description="nice: optional_nice only; idle: the full frame's stages also take the SCHED_IDLE policy "
                             "(Linux), so they only get the CPU time the lane and ingest leave (lane p95 lower, but a "

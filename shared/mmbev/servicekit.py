@@ -282,7 +282,13 @@ OPTIONAL_STAGES = ("sync", "camera_encoder", "lidar_encoder", "fusion_head", "co
 
 def lower_priority(cfg: Config, service: str) -> int:
     """With the mandatory lane on, an optional stage lowers its own CPU priority (lane.optional_nice), so the lane
-    preempts it on a busy CPU (no privilege needed to lower one's own priority). Returns the nice level set."""
+    preempts it on a busy CPU (no privilege needed to lower one's own priority). Returns the nice level set.
+
+    Linux keeps nice and the scheduling policy per thread, and new threads inherit them from their creator: call
+    this on the main thread *after* the Node opened, so the compute (this thread, and the subscriber threads it
+    starts later) runs low while Zenoh's own network threads, already running, keep the normal priority. Niced
+    before the session opened, a starved stage's Zenoh threads missed their link keep-alives (lease 3 s) on a
+    saturated machine, and a peer link between two optional stages was lost for good (the start-up stall)."""
     if service not in OPTIONAL_STAGES or not cfg.lane.enabled or cfg.lane.optional_nice <= 0:
         return 0
     try:
@@ -304,13 +310,17 @@ def lower_priority(cfg: Config, service: str) -> int:
     return level
 
 
-def raise_lane_priority(cfg: Config) -> str:
-    """The mandatory lane takes the CPU first (lane.realtime_priority): SCHED_FIFO where the OS allows it, else
-    nice -10, else normal priority. Called before the lane's Node opens, so its Zenoh threads inherit it. Returns
-    what it got ("SCHED_FIFO 10", "nice -10", "normal"), logged once."""
+def raise_priority(cfg: Config, service: str) -> str:
+    """With the mandatory lane on, the lane and the sensor side take the CPU first (lane.realtime_priority):
+    SCHED_FIFO where the OS allows it (root, CAP_SYS_NICE), else nice -10, else normal priority. The lane gets the
+    priority itself; ingest, which stands in for the sensor drivers (a sensor does not publish late because the
+    computer is busy), one above it: its bursts are short (~20% of a core) and each sweep it is late delays the
+    lane by as much. Called before the process opens its Node, so the Zenoh threads inherit it. Returns what it
+    got ("SCHED_FIFO 10", "nice -10", "normal"), logged once."""
     prio = int(cfg.lane.realtime_priority)
-    if prio <= 0:
+    if not cfg.lane.enabled or prio <= 0 or service not in ("mandatory_lane", "ingest"):
         return "normal"
+    prio = min(prio + (1 if service == "ingest" else 0), 99)
     got, why = "normal", ""
     if hasattr(os, "sched_setscheduler"):
         try:
@@ -325,10 +335,10 @@ def raise_lane_priority(cfg: Config) -> str:
         except OSError as err:
             why += f"; nice -10 not allowed ({err})"
     if got == "normal":
-        log.warning("mandatory_lane: runs at normal priority (%s); on a busy CPU the optional stages' nice level "
-                    "is what keeps it ahead (compose: cap_add SYS_NICE)", why.strip("; "))
+        log.warning("%s: runs at normal priority (%s); on a busy CPU the optional stages' nice level is what keeps "
+                    "it ahead (compose: cap_add SYS_NICE)", service, why.strip("; "))
     else:
-        log.info("mandatory_lane: %s (the optional stages run at nice %d)", got, cfg.lane.optional_nice)
+        log.info("%s: %s (the optional stages run at nice %d)", service, got, cfg.lane.optional_nice)
     return got
 
 
@@ -397,12 +407,11 @@ def pipeline_stage(name: str, args, model: bool = False, model_name: Optional[st
     calls node.announce(), so that ingest (which waits for every stage) streams only once all are listening."""
     from .transport.runtime import Node
     cfg = service_config(args)
-    lower_priority(cfg, name)
-    if name == "mandatory_lane" and cfg.lane.enabled:
-        raise_lane_priority(cfg)
+    raise_priority(cfg, name)  # the mandatory lane (a no-op for the other stages)
     counter = FrameCounter(name)
     detector = load_detector(cfg, name, model_name) if model else None
     with Node(name, robot=cfg.robot, announce=False) as node:
+        lower_priority(cfg, name)  # after the session opened: its network threads keep the normal priority
         live = LiveConfig.attach(node, cfg)
         status = StatusReporter(node, name, live=live)
         yield Stage(cfg, counter, detector, node, live, status, wait_for_rig(node))
