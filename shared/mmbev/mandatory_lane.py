@@ -24,7 +24,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .criticality import classify
-from .geometry import boxes_to_global, make_transform
+from .geometry import boxes_to_global, make_transform, quat_to_rotmat
 from .roi import ObjectCache, braking_cone_rois, points_in_lidar_rois, roi_windows, swept_bev_rois, to_target_ego
 from .tracking import Tracker
 
@@ -117,6 +117,16 @@ class MandatoryLane:
             out.append(replace(b, velocity=prior))
         return out
 
+    @staticmethod
+    def _mandatory_by_motion(tracked: list, centres_ego: np.ndarray, q, v_ego_global, speed_mps: float, cfg):
+        """Mandatory by criticality (geometry or TTC) at the box's ego-frame position with its tracked velocity."""
+        r = quat_to_rotmat(q)
+        v_obj = np.array([np.nan_to_num(np.asarray(b.velocity, dtype=float)[:2]) for b in tracked]).reshape(-1, 2)
+        v_ego = np.asarray(v_ego_global, dtype=float).reshape(-1)[:2]
+        v_rel = (np.column_stack([v_obj - v_ego, np.zeros(len(tracked))]) @ r)[:, :2]
+        return classify(centres_ego, v_rel, [b.class_name for b in tracked], max(speed_mps, 0.0),
+                        cfg.criticality).mandatory
+
     def step(self, points_ego: np.ndarray, stamp_ns: int, t, q, v_ego_global, speed_mps: float, cfg) -> LaneResult:
         """Decode the mandatory region of one sweep. points_ego: (N, 5) model input (sweep_points_ego); (t, q) the
         ego pose at stamp_ns; cfg: the full mmbev.config.Config (criticality, roi, detector, lane)."""
@@ -133,10 +143,15 @@ class MandatoryLane:
         dec.add(windows)
         thr = min(cfg.detector.mandatory_score_threshold, cfg.detector.score_threshold)
         boxes = dec.boxes(thr, cfg.detector.top_k)
-        if boxes:
-            centres = np.array([b.center[:2] for b in boxes], dtype=float)
-            boxes = [b for b, m in zip(boxes, points_in_lidar_rois(centres, rois)) if m]
+        # every decoded box is tracked (velocities for the next steps); a box leaves when its centre lies in the
+        # mandatory region, or when it is mandatory itself by its own motion (tracked velocity, unknown: standing
+        # still) — a pedestrian stepping towards the path from beside the cone, seen in the decoded window
         tracked = self.tracker.update(self._with_priors(boxes_to_global(boxes, t, q), stamp_ns), stamp_ns)
+        if tracked:
+            centres = np.array([b.center[:2] for b in boxes], dtype=float)
+            keep = points_in_lidar_rois(centres, rois) | self._mandatory_by_motion(tracked, centres, q,
+                                                                                   v_ego_global, speed_mps, cfg)
+            tracked = [b for b, k in zip(tracked, keep) if k]
         if tracked:
             self._own = ObjectCache.from_boxes(tracked, stamp_ns)
         elif self._own.stamp_ns < stamp_ns:

@@ -204,3 +204,18 @@ def test_latency_breakdown_adds_up_to_the_frames_e2e():
     assert late["sync.transport"] == pytest.approx(6e-9) and abs(sum(late.values()) - 300e-9) < 1e-15
     s = summarize_breakdown([{"exposure_wall_ns": 100, "walls": walls}, {"exposure_wall_ns": 100, "walls": {}}])
     assert s["camera_encoder.compute"]["frames"] == 1 and s["sync.transport"]["mean_s"] == 10e-9
+
+
+def test_a_decoded_box_beside_the_cone_leaves_when_its_own_motion_makes_it_mandatory():
+    """The lane keeps boxes in its region, and also the ones its decoded windows hold that are mandatory by their
+    tracked motion: a car crossing towards the path from beside the cone (TTC), not one driving away."""
+    from mmbev.mandatory_lane import MandatoryLane
+    from mmbev.roi import braking_cone_rois
+    cfg = load_config(environ={})
+    q, v_ego = [1.0, 0.0, 0.0, 0.0], np.array([8.0, 0.0, 0.0])
+    xy = np.array([[12.0, 14.0]])
+    assert not points_in_lidar_rois(xy, braking_cone_rois(8.0, cfg.criticality, cfg.roi.cone_margin_m)).any()
+    crossing = MandatoryLane._mandatory_by_motion([_box(12, 14, 0.0, -10.0)], xy, q, v_ego, 8.0, cfg)
+    leaving = MandatoryLane._mandatory_by_motion([_box(12, 14, 0.0, 10.0)], xy, q, v_ego, 8.0, cfg)
+    unknown = MandatoryLane._mandatory_by_motion([_box(12, 14, np.nan, np.nan)], xy, q, v_ego, 8.0, cfg)
+    assert crossing.tolist() == [True] and leaving.tolist() == [False] and unknown.tolist() == [False]
