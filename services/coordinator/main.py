@@ -14,8 +14,7 @@ from mmbev import servicekit
 from mmbev.coordination import CoordinatorCore, pose_matrix, predict_pose
 from mmbev.criticality import classify
 from mmbev.geometry import quat_to_rotmat
-from mmbev.evaluation import Publication
-from mmbev.live_recall import LiveScorer
+from mmbev.live_recall import LiveScorer, publication_of
 from mmbev.sensors import rig_from_dict
 from mmbev.transport import messages, topics
 from mmbev.transport.runtime import Node
@@ -55,18 +54,13 @@ def next_frame_target(det, ego, period_ns: int, mode: str):
     return target, predict_pose(base, v, float(ego.yaw_rate), (target - base_stamp) * 1e-9), v
 
 
-def _publication(det) -> Publication:
-    wall = det.meta.get("output_wall_ns")
-    return Publication(int(det.stamp_ns), int(wall) if isinstance(wall, int) else time.time_ns(), tuple(det.boxes))
-
-
 def _feed_scorer(scorer: LiveScorer, det, ego_sub, lane_sub, truth_sub) -> None:
     """Everything that arrived since the last turn into the live scorer (truths with their exposure instant)."""
     if det is not None:
-        scorer.add_publication("full", _publication(det))
+        scorer.add_publication("full", publication_of(det, time.time_ns()))
     while (m := lane_sub.poll()) is not None:
         if m.meta.get("lane") == "mandatory":  # the mandatory lane's outputs (as mmbev up scores them)
-            scorer.add_publication("mandatory", _publication(m))
+            scorer.add_publication("mandatory", publication_of(m, time.time_ns()))
     while (e := ego_sub.poll()) is not None:
         scorer.add_ego(e)
     while (t := truth_sub.poll()) is not None:

@@ -56,6 +56,14 @@ def score_frame(truth_boxes: Sequence, detected_boxes: Sequence, ego_t, ego_q, e
     return objects, matched
 
 
+def publication_of(det, arrival_wall_ns: int) -> Publication:
+    """A published Detections message as live scoring sees it: its sensor stamp, the wall instant its publisher
+    stamped (meta output_wall_ns; else arrival_wall_ns, when it arrived here), its boxes."""
+    wall = det.meta.get("output_wall_ns")
+    return Publication(int(det.stamp_ns), int(wall) if isinstance(wall, int) else int(arrival_wall_ns),
+                       tuple(det.boxes))
+
+
 class LiveScorer:
     """Scores ground-truth keyframes against what the mesh had published by each one's exposure instant.
 

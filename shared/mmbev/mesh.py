@@ -250,9 +250,8 @@ def _results_doc(results: dict) -> dict:
 
 
 def _publication(det):
-    from .evaluation import Publication
-    wall = det.meta.get("output_wall_ns")
-    return Publication(int(det.stamp_ns), int(wall) if isinstance(wall, int) else time.time_ns(), tuple(det.boxes))
+    from .live_recall import publication_of
+    return publication_of(det, time.time_ns())
 
 
 def lane_summary(records: list, duration_s: Optional[float]) -> dict:
