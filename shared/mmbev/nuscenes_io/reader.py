@@ -39,15 +39,21 @@ class DatasetError(ValueError):
 
 
 def _fit_slope(times: np.ndarray, values: np.ndarray, t0: float, half_window: float) -> np.ndarray:
-    """Least-squares slope d(values)/dt over samples within t0 +- half_window (at least the two nearest)."""
+    """Least-squares slope d(values)/dt over samples within t0 +- half_window (at least the two nearest). times:
+    ascending (the scene's ego track): the window is found by bisection, not a pass over the whole scene — ingest
+    fits four slopes per 50 Hz ego message, which scanning the track made ~10% of a core."""
     if len(times) < 2:
         return np.zeros(values.shape[1:])
-    inside = np.abs(times - t0) <= half_window
-    if inside.sum() < 2:
+    lo = int(np.searchsorted(times, t0 - half_window, side="left"))
+    hi = int(np.searchsorted(times, t0 + half_window, side="right"))
+    if hi - lo >= 2:
+        t = times[lo:hi] - t0
+        v = values[lo:hi]
+    else:
         inside = np.zeros(len(times), dtype=bool)
         inside[np.argsort(np.abs(times - t0), kind="stable")[:2]] = True
-    t = times[inside] - t0
-    v = values[inside]
+        t = times[inside] - t0
+        v = values[inside]
     tc = t - t.mean()
     denom = float(tc @ tc)
     if denom == 0.0:
