@@ -160,6 +160,7 @@ class _Progress:
     counters: dict = field(default_factory=dict)
     counter_changed: dict = field(default_factory=dict)  # counter -> when it last moved
     stalled_since: Optional[float] = None
+    inputs_since_work: Optional[float] = None  # when inputs first moved after the last work (None: not since)
 
 
 class StallWatch:
@@ -189,9 +190,11 @@ class StallWatch:
             if p.counters.get(k) != v:
                 p.counters[k], p.counter_changed[k] = v, now
         if work != p.work:
-            p.work, p.last_work_change, p.stalled_since = work, now, None
+            p.work, p.last_work_change, p.stalled_since, p.inputs_since_work = work, now, None, None
         if int(inputs_received) != p.inputs:
             p.inputs, p.last_input_change = int(inputs_received), now
+            if p.inputs_since_work is None and work == p.work and now > p.last_work_change:
+                p.inputs_since_work = now
 
     def _starved(self, name: str, p: _Progress, now: float) -> Optional[str]:
         for producer, counter, consumer in self.edges:
@@ -221,8 +224,12 @@ class StallWatch:
             reason = None
             if now - p.last_status > self.silent_s:
                 reason = f"no status for {now - p.last_status:.1f} s (hung or stopped)"
-            elif now - p.last_work_change > self.stuck_s and now - p.last_input_change < self.stuck_s / 2:
-                reason = f"inputs arriving but no progress for {now - p.last_work_change:.1f} s"
+            elif (now - p.last_work_change > self.stuck_s and now - p.last_input_change < self.stuck_s / 2
+                  and p.inputs_since_work is not None and now - p.inputs_since_work > self.stuck_s / 2):
+                # inputs have kept arriving for a while with no work: not a stage idle until its first input
+                # (whose status shows the input a beat before the frame it then counts)
+                reason = (f"inputs arriving for {now - p.inputs_since_work:.1f} s but no progress for "
+                          f"{now - p.last_work_change:.1f} s")
             else:
                 reason = self._starved(name, p, now)
             if reason:

@@ -153,6 +153,16 @@ def test_stall_watch_sees_a_silent_and_a_stuck_stage_once():
     for t in range(0, 20):
         quiet.observe("coordinator", {"frames": 3}, 10, float(t))
     assert quiet.stalled(19.0) == []
+    # idle until its first input (the first full frame came late): the status that shows the input a beat before
+    # the frame is counted is not a stall
+    late = StallWatch(silent_s=5.0, stuck_s=6.0, grace_s=2.0)
+    for t in range(0, 16):
+        late.observe("coordinator", {}, 0, float(t))
+    late.observe("coordinator", {}, 1, 16.0)
+    assert late.stalled(16.5) == []
+    for t in range(17, 30):
+        late.observe("coordinator", {"frames": 1}, 1, float(t))
+    assert late.stalled(29.5) == []
 
 
 def test_object_cache_from_lane_boxes_round_trips():
