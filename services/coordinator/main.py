@@ -54,8 +54,9 @@ def next_frame_target(det, ego, period_ns: int, mode: str):
     return target, predict_pose(base, v, float(ego.yaw_rate), (target - base_stamp) * 1e-9), v
 
 
-def _feed_scorer(scorer: LiveScorer, det, ego_sub, lane_sub, truth_sub) -> None:
-    """Everything that arrived since the last turn into the live scorer (truths with their exposure instant)."""
+def _feed_scorer(scorer: LiveScorer, det, ego_sub, lane_sub, truth_sub, ego):
+    """Everything that arrived since the last turn into the live scorer (truths with their exposure instant).
+    Returns the newest ego state (the one ego subscription serves the scorer's history and the planner)."""
     if det is not None:
         scorer.add_publication("full", publication_of(det, time.time_ns()))
     while (m := lane_sub.poll()) is not None:
@@ -63,9 +64,11 @@ def _feed_scorer(scorer: LiveScorer, det, ego_sub, lane_sub, truth_sub) -> None:
             scorer.add_publication("mandatory", publication_of(m, time.time_ns()))
     while (e := ego_sub.poll()) is not None:
         scorer.add_ego(e)
+        ego = e
     while (t := truth_sub.poll()) is not None:
         wall = (truth_sub.last_header or {}).get("m", {}).get("exposure_wall_ns")
         scorer.add_truth(t, int(wall) if isinstance(wall, int) else time.time_ns())
+    return ego
 
 
 def main(args) -> int:
@@ -76,12 +79,12 @@ def main(args) -> int:
         live = servicekit.LiveConfig.attach(node, cfg)
         status = servicekit.StatusReporter(node, "coordinator", live=live)
         det_sub = node.subscriber(topics.topic("detections"))
-        ego_sub = node.subscriber(topics.topic("sensor/ego"))
         # Live recall metrics (live_recall.LiveScorer): each ground-truth keyframe against the newest full frame and
-        # mandatory set published by its exposure instant. FIFO queues: every truth, ego state and lane output counts.
+        # mandatory set published by its exposure instant. FIFO queues: every truth, ego state and lane output counts
+        # (the ego FIFO's newest state is also the planner's).
         truth_sub = node.subscriber(topics.topic("truth"), queue="fifo", depth=64)
         lane_sub = node.subscriber(topics.topic("detections/mandatory"), queue="fifo", depth=64)
-        ego_hist_sub = node.subscriber(topics.topic("sensor/ego"), queue="fifo", depth=256)
+        ego_sub = node.subscriber(topics.topic("sensor/ego"), queue="fifo", depth=256)
         scorer = LiveScorer(cfg)
         # The rig: camera ROIs are projected through its calibration. Criticality needs none, so it is published
         # from the first frame on; plans start once the calibration is known (asked again every second).
@@ -94,9 +97,7 @@ def main(args) -> int:
             status.maybe_publish(counter.counts, [det_sub, ego_sub, truth_sub])
             scorer.cfg = live.config
             det = det_sub.recv(timeout=0.5)
-            e = ego_sub.poll()
-            ego = e if e is not None else ego
-            _feed_scorer(scorer, det, ego_hist_sub, lane_sub, truth_sub)
+            ego = _feed_scorer(scorer, det, ego_sub, lane_sub, truth_sub, ego)
             for _, objects, matched, _ in scorer.due(time.time_ns()):
                 servicekit.observe_recall(objects, matched)
             if det is None:

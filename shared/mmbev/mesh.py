@@ -22,6 +22,7 @@ import numpy as np
 
 from .classes import default_attribute
 from .geometry import yaw_to_quat
+from .live_recall import publication_of
 from .supervisor import Child, StallWatch, Supervisor, python_argv
 
 log = logging.getLogger("mmbev.up")
@@ -203,12 +204,12 @@ class Recorder:
                 "walls": m.get("walls", {}),  # stage -> [arrival, pickup, publish] (mmbev.latency)
             })
             self.processed.append((int(det.stamp_ns), m.get("sample_token") or "", list(det.boxes)))
-            self.full_pubs.append(_publication(det))
+            self.full_pubs.append(publication_of(det, time.time_ns()))
 
     def _lane_output(self, m) -> None:
         now = time.time_ns()
         meta = m.meta
-        self.lane_pubs.append(_publication(m))
+        self.lane_pubs.append(publication_of(m, time.time_ns()))
         self.lane_records.append({
             "sensor_stamp_ns": int(m.stamp_ns), "exposure_wall_ns": meta.get("exposure_wall_ns"),
             "output_wall_ns": meta.get("output_wall_ns"), "arrival_wall_ns": now,
@@ -247,11 +248,6 @@ class Recorder:
 def _results_doc(results: dict) -> dict:
     return {"meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False,
                      "use_external": False}, "results": results}
-
-
-def _publication(det):
-    from .live_recall import publication_of
-    return publication_of(det, time.time_ns())
 
 
 def lane_summary(records: list, duration_s: Optional[float]) -> dict:

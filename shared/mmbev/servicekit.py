@@ -305,8 +305,7 @@ def lower_priority(cfg: Config, service: str) -> int:
             policy = "SCHED_IDLE"
         except (OSError, AttributeError) as err:
             log.warning("%s: cannot switch to SCHED_IDLE (%s); nice %d only", service, err, level)
-    log.info("%s: optional work at nice %d, %s (the mandatory lane runs at the normal priority)", service, level,
-             policy)
+    log.info("%s: optional work at nice %d, %s (the mandatory lane runs ahead of it)", service, level, policy)
     return level
 
 
