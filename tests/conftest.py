@@ -5,6 +5,8 @@ import os
 import shutil
 import tempfile
 
+import pytest
+
 _made = None
 
 
@@ -19,3 +21,20 @@ def pytest_unconfigure(config):
     if _made:
         shutil.rmtree(_made, ignore_errors=True)
         os.environ.pop("MMBEV_TEST_CACHE", None)
+
+
+TEST_SCENE = ("sim:urban", 11, 4.0)  # deploy_mesh.SCENE, SEED, DURATION_S and tests/e2e replay this one
+
+
+@pytest.fixture(scope="session")
+def scene_source():
+    """The short test scene, rendered once per run into MMBEV_TEST_CACHE: its open Source (`.dataroot` is the
+    exported nuScenes-format folder, replayable as `--source nuscenes:ROOT`)."""
+    from mmbev.sources import open_source
+    return open_source(*TEST_SCENE, os.environ["MMBEV_TEST_CACHE"])
+
+
+@pytest.fixture(scope="session")
+def scene_cache(scene_source):
+    """The render cache holding the test scene (the deployment tests pass it as MMBEV_SIM__CACHE_DIR)."""
+    return os.environ["MMBEV_TEST_CACHE"]

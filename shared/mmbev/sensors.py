@@ -161,3 +161,18 @@ def rig_from_dict(data: dict) -> Rig:
     if LIDAR not in sensors:
         raise ValueError(f"rig has no {LIDAR}")
     return Rig(sensors=sensors, vehicle=str(data.get("vehicle", "")))
+
+
+def shifted(msg: SensorMessage, offset_ns: int) -> SensorMessage:
+    """The same message `offset_ns` later: its stamp and the stamp of the ego pose it carries (a replay's next
+    loop). Data and sample indices are unchanged."""
+    from dataclasses import replace
+    if offset_ns == 0:
+        return msg
+    if isinstance(msg, (LidarSweep, CameraFrame)):
+        return replace(msg, stamp_ns=msg.stamp_ns + offset_ns,
+                       ego_pose=replace(msg.ego_pose, stamp_ns=msg.ego_pose.stamp_ns + offset_ns))
+    if isinstance(msg, EgoState):
+        return replace(msg, stamp_ns=msg.stamp_ns + offset_ns,
+                       pose=replace(msg.pose, stamp_ns=msg.pose.stamp_ns + offset_ns))
+    return replace(msg, stamp_ns=msg.stamp_ns + offset_ns)

@@ -18,7 +18,7 @@ from mmbev.mesh import PROCESSES, python_argv_module
 from mmbev.supervisor import Child, Supervisor, python_argv
 
 REPO = Path(__file__).resolve().parents[2]
-SCENE, SEED, DURATION_S = "sim:urban", 11, 4.0  # as tests/e2e/test_mesh.py: one render serves both
+SCENE, SEED, DURATION_S = "sim:urban", 11, 4.0  # tests/conftest.py TEST_SCENE: one render serves every test
 MESH_SERVICES = [p.name for p in PROCESSES if p.name != "control"]  # the pipeline; control is tested apart
 
 
@@ -55,14 +55,9 @@ def wait_until(predicate, timeout_s: float, period_s: float = 0.5):
     return predicate()
 
 
-def render_source(cache_dir: str) -> None:
-    """Render the short scene once before any clock starts (as run_up does)."""
-    from mmbev.sources import open_source
-    open_source(SCENE, SEED, DURATION_S, cache_dir)
-
-
 def ingest_args(rate: float) -> list:
-    return ["--source", SCENE, "--seed", str(SEED), "--duration", str(DURATION_S), "--rate", str(rate),
+    """The test scene, looped until the test stops the mesh (a slow machine still sees frames flow)."""
+    return ["--loop", "0", "--source", SCENE, "--seed", str(SEED), "--duration", str(DURATION_S), "--rate", str(rate),
             "--linger-s", "86400"]
 
 

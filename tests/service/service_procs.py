@@ -26,7 +26,8 @@ class Proc:
         for line in self.popen.stdout:
             self.lines.put(line.rstrip("\n"))
 
-    def wait_line(self, prefix: str, timeout: float) -> str:
+    def wait_line(self, prefix: str, timeout: float, anywhere: bool = False) -> str:
+        """The first line starting with `prefix` (with `anywhere`: containing it, e.g. after a log time stamp)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
@@ -34,7 +35,7 @@ class Proc:
             except queue.Empty:
                 break
             self.seen.append(line)
-            if line.startswith(prefix):
+            if line.startswith(prefix) or (anywhere and prefix in line):
                 return line
         raise AssertionError(f"no line starting {prefix!r} within {timeout} s; output so far: {self.seen[-20:]}")
 

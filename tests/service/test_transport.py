@@ -9,6 +9,7 @@ import os
 import textwrap
 import time
 
+import numpy as np
 import pytest
 
 from mmbev.transport import topics
@@ -175,3 +176,34 @@ def test_sigterm_exits_cleanly_and_fast(network):
         elapsed = time.monotonic() - t0
         assert "closed" in proc.drain(), proc.seen[-5:]
         assert elapsed < 5
+
+
+def test_ingest_loops_a_source_with_monotonic_stamps(network, scene_source):
+    """`ingest --loop 2` plays the scene twice; the second pass is stamped after the first (clocks stay monotonic,
+    so sync and the trackers see time go on) and carries the same data."""
+    with Node("sync", handle_signals=False) as node:
+        sweeps = node.subscriber(topics.lidar_topic(), queue="fifo", depth=200)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", MMBEV_METRICS__BASE_PORT="0")
+        ingest = Proc(["-m", "mmbev.cli", "service", "ingest", "--source", f"nuscenes:{scene_source.dataroot}",
+                       "--duration", "0.45", "--rate", "2", "--loop", "2", "--wait-for", "", "--linger-s", "2"], env)
+        try:
+            ingest.wait_line("source finished", 180, anywhere=True)
+            got = []
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline:
+                sweep = sweeps.recv(timeout=0.5)
+                if sweep is None and got:
+                    break
+                if sweep is not None:
+                    got.append(sweep)
+        finally:
+            ingest.stop(timeout=10, strict=False)
+    stamps = [s.stamp_ns for s in got]
+    assert len(stamps) >= 8 and len(stamps) % 2 == 0, stamps
+    assert all(b > a for a, b in zip(stamps, stamps[1:])), "a later pass went back in time"
+    half = len(got) // 2
+    first, second = got[:half], got[half:]
+    assert second[0].stamp_ns - first[-1].stamp_ns >= 50_000_000  # a period between the passes
+    for a, b in zip(first, second):
+        assert b.stamp_ns - a.stamp_ns == second[0].stamp_ns - first[0].stamp_ns  # one shift for the whole pass
+        assert np.array_equal(a.points, b.points)
