@@ -128,6 +128,7 @@ def main(args) -> int:
             if core is None:
                 counter.count("no_calibration", f"frame {frame}: no calibration yet, so no plan from it")
                 continue
+            core.configure(cfg)  # live values (criticality, sweeps, slop) into the ROIs and the planner
             try:
                 core.observe(det.meta)
                 core.update_cache(det.boxes, det.stamp_ns)

@@ -115,7 +115,8 @@ def main(args) -> int:
                 continue
             walls = servicekit.stage_walls(lidar_sub, time.time_ns())
             frame = lf.meta.get("frame")
-            pc = live.poll().pipeline  # camera deadline and reuse window as of this frame
+            cfg = live.poll()  # the config as of this frame: camera deadline and reuse, criticality thresholds
+            pc = cfg.pipeline
             camera_deadline_s = 0.0 if lidar_model else pc.camera_deadline_s
             plan = lf.meta.get("plan")
             no_camera_planned = bool(plan) and (plan.get("lidar_only") or not plan.get("cameras"))

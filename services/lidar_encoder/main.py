@@ -15,7 +15,7 @@ import numpy as np
 
 from mmbev import servicekit
 from mmbev.coordination import lidar_keep_mask
-from mmbev.proposer import ProposerParams, propose
+from mmbev.proposer import propose
 from mmbev.transport import messages, topics
 
 log = logging.getLogger("mmbev.lidar_encoder")
@@ -60,7 +60,6 @@ def main(args) -> int:
         bundles = node.subscriber(topics.topic("bundle"), decoder=bundle_decoder, **queue)
         out = node.publisher(topics.topic("feature/lidar"))
         node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
-        params = ProposerParams(range_m=pc.bev_range_m)
         while node.ok():
             status.maybe_publish(counter.counts, [bundles])
             b = bundles.recv(timeout=0.5)
@@ -83,7 +82,7 @@ def main(args) -> int:
                 arrays, strings = {"bev": detector.lidar_features(np.hstack([xyz, pts[:, 3:5]]))}, {}
             else:
                 newest = xyz[pts[:, 4] > NEWEST_SWEEP_DT_S]
-                arrays, strings = messages.boxes_to_arrays(propose(newest, params))
+                arrays, strings = messages.boxes_to_arrays(propose(newest, cfg.detector.proposer, pc.bev_range_m))
                 arrays["occupancy"] = occupancy(xyz, pc.bev_range_m, pc.bev_cell_m)
             meta = servicekit.frame_meta(b.meta, stage_s={"lidar_encoder": time.perf_counter() - t0},
                                          lidar_points=int(len(keep)), lidar_points_kept=int(len(pts)),

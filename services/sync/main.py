@@ -172,9 +172,10 @@ def main(args) -> int:
                 counter.count("paced_sweeps", "async: sweeps arriving while both encoders are busy only refill the "
                                               "sweep buffer (freshest-wins at the source)")
                 continue
-            n_sweeps = int(use_plan.get("sweeps", pc.sweeps))
+            # pipeline.sweeps and pipeline.slop_s (live) bound what a plan asks for: a PATCH shows in the next bundle
+            n_sweeps = min(int(use_plan.get("sweeps", pc.sweeps)), pc.sweeps)
             wanted = [c for c in use_plan.get("cameras", rig.cameras) if c in rig.cameras]
-            slop_s = float(use_plan.get("slop_s", pc.slop_s)) if pc.roi and use_plan else pc.slop_s
+            slop_s = min(float(use_plan.get("slop_s", pc.slop_s)), pc.slop_s) if pc.roi and use_plan else pc.slop_s
             slop_ns = int(slop_s * 1e9)
             intake.fill_until(sweep.stamp_ns + slop_ns)
             bundle = assemble_bundle(frame, sweeps, intake.buffer, lidar_cal, n_sweeps, wanted, slop_s)

@@ -29,6 +29,7 @@ SUBCOMMANDS = {
     "demo": ("mmbev.demo_cli", "a 30 s synthetic scene through the whole mesh: latency, recall, memory summary"),
     "train": ("mmbev.model.train", "train the fusion or LiDAR-only detector on synthetic worlds (resumable)"),
     "bench": ("mmbev.bench_cli", "all nine configurations side by side: latency, recall by criticality, e2e mesh"),
+    "config": ("mmbev.config_cli", "the configuration schema: effective config, default.yaml, README table, drift check"),
     "status": ("mmbev.status_cli", "list the services alive on the Zenoh network and their counters"),
 }
 

@@ -66,15 +66,15 @@ class EvalConfig(_Section):
 
 class SimConfig(_Section):
     """Sensor timing of the synthetic world; the scene content lives in configs/scenarios/*.yaml."""
-    lidar_hz: float = Field(20.0, gt=0, le=50)
-    camera_hz: float = Field(12.0, gt=0, le=60)
+    lidar_hz: float = Field(20.0, gt=0, le=50, description="LiDAR sweep rate (Hz)")
+    camera_hz: float = Field(12.0, gt=0, le=60, description="Camera frame rate, each of the six (Hz)")
     ego_hz: float = Field(50.0, ge=50, le=500, description="Ego / CAN rate (Hz)")
     keyframe_hz: float = Field(2.0, gt=0, le=20, description="nuScenes sample (keyframe) rate (Hz)")
     clock_jitter_ms: float = Field(0.5, ge=0, le=20, description="Std of sensor-stamp jitter (ms)")
     camera_dropout: float = Field(0.0, ge=0, lt=1, description="Probability a camera frame is lost")
     lidar_dropout: float = Field(0.0, ge=0, lt=1, description="Probability a LiDAR sweep is lost")
-    image_width: int = Field(1600, ge=64, le=4096)
-    image_height: int = Field(900, ge=64, le=4096)
+    image_width: int = Field(1600, ge=64, le=4096, description="Rendered camera image width (px)")
+    image_height: int = Field(900, ge=64, le=4096, description="Rendered camera image height (px)")
     cache_dir: str = Field(".cache/mmbev", description="Where the live source keeps rendered exports")
 
 
@@ -85,9 +85,12 @@ class PipelineConfig(_Section):
                              "replay); lockstep: one frame in the pipeline at a time, the next built from the newest "
                              "sweep once it is out (the live synchronous baseline); async: freshest-wins single "
                              "slots, stages overlapping")
-    sweeps: int = Field(10, ge=1, le=20, description="LiDAR sweeps per frame (current + compensated past ones)",
+    sweeps: int = Field(10, ge=1, le=20, description="LiDAR sweeps per frame (current + compensated past ones): the "
+                                                      "count without the budget planner, the most it may choose "
+                                                      "with it (pipeline.adaptive); sync bounds every bundle by it",
                         json_schema_extra=LIVE)
-    slop_s: float = Field(0.09, gt=0, le=1.0, description="Camera-to-LiDAR stamp window for a bundle (s)",
+    slop_s: float = Field(0.09, gt=0, le=1.0, description="Camera-to-LiDAR stamp window for a bundle (s); with "
+                                                          "pipeline.roi the ROI-guided window (sync_group) narrows it",
                           json_schema_extra=LIVE)
     camera_deadline_s: float = Field(
         0.25, gt=0, le=30, description="How long fusion waits for a frame's camera features before LiDAR-only (s)",
@@ -136,7 +139,7 @@ class PipelineConfig(_Section):
 
 
 class RoiConfig(_Section):
-    """Temporal-ROI selector (mmbev.roi.RoiParams): margins, extrapolation limit, optional-ROI budgets."""
+    """Temporal-ROI selector (mmbev.roi.select_rois): margins, extrapolation limit, optional-ROI budgets."""
     lidar_margin_m: float = Field(1.0, ge=0, le=10, description="r: BEV padding of each LiDAR ROI on every side (m)")
     camera_margin_px: float = Field(16.0, ge=0, le=200, description="eps: padding of each projected camera ROI (px)")
     max_extrapolation_s: float = Field(
@@ -150,13 +153,9 @@ class RoiConfig(_Section):
                                               "entering it is decoded before any cache or keyframe knows of it")
     cone_margin_m: float = Field(2.0, ge=0, le=10, description="Padding of the braking-cone ROIs (m)")
 
-    def params(self):
-        from .roi import RoiParams
-        return RoiParams(**self.model_dump())
-
 
 class PlannerConfig(_Section):
-    """The coordinator's budget planner (mmbev.planner.PlannerParams) and its latency model."""
+    """The coordinator's budget planner (mmbev.planner.BudgetPlanner) and its latency model."""
     budget_ms: float = Field(600.0, gt=0, le=10000, description="Per-frame latency budget, critical path max(LiDAR, camera) + fusion (ms)")
     sweeps_max: int = Field(10, ge=1, le=20, description="Sweeps on a fast, sparse scene")
     sweeps_min: int = Field(5, ge=1, le=20, description="Sweeps on a slow or dense scene; the floor budget shedding goes down to")
@@ -191,14 +190,9 @@ class PlannerConfig(_Section):
             raise ValueError("slow_sparse_resolution must be one of resolution_levels")
         return self
 
-    def latency_params(self):
-        from .planner import LatencyModelParams
-        return LatencyModelParams(forgetting=self.forgetting, min_samples=self.min_samples,
-                                  outlier_factor=self.outlier_factor, flat_work_rel=self.flat_work_rel)
-
 
 class KeyframeConfig(_Section):
-    """Keyframes (full-scene passes): mmbev.planner.KeyframeParams."""
+    """Keyframes (full-scene passes): mmbev.planner.KeyframeScheduler."""
     policy: Literal["interval", "roi_change", "speed_cluster"] = Field(
         "interval", description="interval: every K frames; roi_change: also when Delta ROI_L / Delta ROI_C exceeds "
                                 "the threshold; speed_cluster: K in [k_min, k_max] from ego speed and BEV cluster shift")
@@ -215,14 +209,10 @@ class KeyframeConfig(_Section):
             raise ValueError("k_min must not exceed k_max")
         return self
 
-    def params(self):
-        from .planner import KeyframeParams
-        return KeyframeParams(**self.model_dump())
-
 
 class SyncGroupConfig(_Section):
     """ROI-guided sync groups: the camera-to-LiDAR slop window from ego speed and minimum TTC
-    (mmbev.planner.SyncParams). Used when pipeline.roi is on; otherwise pipeline.slop_s."""
+    (mmbev.planner.slop_window_s). Used when pipeline.roi is on; otherwise pipeline.slop_s."""
     slop_max_s: float = Field(0.09, gt=0, le=1, description="Widest window: slow ego, no close TTC (s)")
     slop_min_s: float = Field(0.025, gt=0, le=1, description="Narrowest window: fast ego / imminent TTC (s)")
     max_displacement_m: float = Field(0.5, gt=0, le=10, description="Ego travel allowed inside the window (m)")
@@ -233,10 +223,6 @@ class SyncGroupConfig(_Section):
         if self.slop_min_s > self.slop_max_s:
             raise ValueError("slop_min_s must not exceed slop_max_s")
         return self
-
-    def params(self):
-        from .planner import SyncParams
-        return SyncParams(**self.model_dump())
 
 
 class LaneConfig(_Section):
@@ -268,6 +254,23 @@ class LaneConfig(_Section):
                             "starved stage can lose its Zenoh links on a busy machine: 2 of 3 demos stalled)")
 
 
+class ProposerConfig(_Section):
+    """The classical LiDAR proposer (detector.kind classical, mmbev.proposer): ground cut, BEV occupancy,
+    connected components, one box per cluster. Its window is pipeline.bev_range_m."""
+    cell_m: float = Field(0.3, ge=0.05, le=2.0, description="BEV occupancy grid resolution (m)")
+    ground_z_m: float = Field(0.25, ge=-3, le=3, description="Points below this height (ego frame) are ground (m)")
+    max_z_m: float = Field(4.5, gt=0, le=20, description="Points above this are overhangs (trees, signs), ignored (m)")
+    min_points: int = Field(4, ge=1, le=1000, description="Fewest points of a cluster that becomes a box")
+    max_footprint_m: float = Field(14.0, gt=0, le=100, description="Longer clusters are walls or buildings (m)")
+    dilate_cells: int = Field(1, ge=0, le=5, description="Cells of dilation that close gaps before labelling")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.ground_z_m >= self.max_z_m:
+            raise ValueError("ground_z_m must be below max_z_m")
+        return self
+
+
 class DetectorConfig(_Section):
     """Which detector the encoders and the fusion head run (DESIGN section 4)."""
     kind: Literal["learned", "classical"] = Field(
@@ -285,6 +288,7 @@ class DetectorConfig(_Section):
                                          "threshold applies (a miss in the braking cone costs more than a false "
                                          "alarm); at or above score_threshold: no difference")
     top_k: int = Field(100, ge=1, le=1000, description="At most this many boxes per frame before NMS")
+    proposer: ProposerConfig = ProposerConfig()
 
 
 class TransportConfig(_Section):
@@ -292,17 +296,22 @@ class TransportConfig(_Section):
     router_port: int = Field(7447, ge=1, le=65535, description="Local rendezvous router port (one-host layout)")
 
 
+def _metrics_port(service: str):
+    return Field(None, ge=0, le=65535, description=f"{service}'s /metrics port (null: base_port + its offset; 0: off)")
+
+
 class MetricsPortsConfig(_Section):
     """Explicit /metrics ports per service; null = metrics.base_port + the service's offset, 0 = off."""
-    ingest: Optional[int] = Field(None, ge=0, le=65535)
-    sync: Optional[int] = Field(None, ge=0, le=65535)
-    camera_encoder: Optional[int] = Field(None, ge=0, le=65535)
-    lidar_encoder: Optional[int] = Field(None, ge=0, le=65535)
-    fusion_head: Optional[int] = Field(None, ge=0, le=65535)
-    coordinator: Optional[int] = Field(None, ge=0, le=65535)
-    mandatory_lane: Optional[int] = Field(None, ge=0, le=65535)
+    ingest: Optional[int] = _metrics_port("ingest")
+    sync: Optional[int] = _metrics_port("sync")
+    camera_encoder: Optional[int] = _metrics_port("camera_encoder")
+    lidar_encoder: Optional[int] = _metrics_port("lidar_encoder")
+    fusion_head: Optional[int] = _metrics_port("fusion_head")
+    coordinator: Optional[int] = _metrics_port("coordinator")
+    mandatory_lane: Optional[int] = _metrics_port("mandatory_lane")
     # The control plane serves its /metrics on its own HTTP port (mount servicekit.metrics().registry there).
-    control: Optional[int] = Field(0, ge=0, le=65535)
+    control: Optional[int] = Field(0, ge=0, le=65535, description="A /metrics server of the control plane's own (0: "
+                                                                   "none, its HTTP port serves /metrics)")
 
 
 class MetricsConfig(_Section):

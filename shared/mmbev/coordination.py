@@ -26,33 +26,33 @@ import numpy as np
 
 from .criticality import classify
 from .geometry import invert_transform, make_transform, quat_to_yaw, rotmat_to_quat
-from .planner import SWEEP_PERIOD_S, BudgetPlanner, KeyframeScheduler, LatencyModel, Plan, PlannerParams
+from .config import PlannerConfig
+from .planner import SWEEP_PERIOD_S, BudgetPlanner, KeyframeScheduler, LatencyModel, Plan
 from .roi import (ObjectCache, RoiSet, bev_footprints, braking_cone_rois, camera_roi_change, full_frame_rois,
                   lidar_roi_change, points_in_lidar_rois, roi_windows, select_rois, transform_lidar_rois)
 from .sensors import Rig
 
 
 
-def effective_planner_params(cfg) -> PlannerParams:
+def effective_planner_params(cfg) -> PlannerConfig:
     pc, pl = cfg.pipeline, cfg.planner
-    levels = tuple(float(v) for v in pl.resolution_levels)
+    levels = [float(v) for v in pl.resolution_levels]
     slow_sparse = float(pl.slow_sparse_resolution)
     if pc.lowres == "off":
         levels, slow_sparse = levels[:1], levels[0]
     elif pc.lowres == "always":
         levels, slow_sparse = levels[-1:], levels[-1]
-    if pc.adaptive:
-        budget, smax, smin = pl.budget_ms, pl.sweeps_max, pl.sweeps_min
+    if pc.adaptive:  # pipeline.sweeps (live) caps what the context and the budget may ask for
+        budget, smax = pl.budget_ms, min(pl.sweeps_max, pc.sweeps)
+        smin = min(pl.sweeps_min, smax)
     else:
         budget, smax, smin = 10000.0, pc.sweeps, pc.sweeps
-    return PlannerParams(budget_ms=budget, sweeps_max=smax, sweeps_min=smin, slow_speed_mps=pl.slow_speed_mps,
-                         fast_speed_mps=pl.fast_speed_mps, sparse_objects=pl.sparse_objects,
-                         dense_objects=pl.dense_objects, resolution_levels=levels,
-                         slow_sparse_resolution=slow_sparse, grow_headroom=pl.grow_headroom, rho_out=pl.rho_out,
-                         points_per_sweep=pl.points_per_sweep,
-                         # the cap needs the movers' speeds, which only the temporal-ROI cache knows; the dense and
-                         # scheduler-only baselines keep BEVFusion's fixed sweep count
-                         max_smear_m=pl.max_smear_m if pc.roi else 0.0)
+    return PlannerConfig.model_validate(dict(
+        pl.model_dump(), budget_ms=budget, sweeps_max=smax, sweeps_min=smin, resolution_levels=levels,
+        slow_sparse_resolution=slow_sparse,
+        # the cap needs the movers' speeds, which only the temporal-ROI cache knows; the dense and
+        # scheduler-only baselines keep BEVFusion's fixed sweep count
+        max_smear_m=pl.max_smear_m if pc.roi else 0.0))
 
 
 def mover_speed(cache: ObjectCache, ego_speed_mps: float) -> float:
@@ -97,10 +97,11 @@ class CoordinatorCore:
     def __init__(self, cfg, rig: Rig, latency: Optional[LatencyModel] = None):
         self.cfg = cfg
         self.rig = rig
-        self.roi_params = cfg.roi.params()
-        self.planner = BudgetPlanner(effective_planner_params(cfg), cfg.sync_group.params(),
-                                     latency if latency is not None else LatencyModel(cfg.planner.latency_params()))
-        self.keyframes = KeyframeScheduler(cfg.keyframe.params())
+        self.roi_params = cfg.roi
+        self.planner = BudgetPlanner(effective_planner_params(cfg), cfg.sync_group,
+                                     latency if latency is not None else LatencyModel(cfg.planner))
+        self.keyframes = KeyframeScheduler(cfg.keyframe)
+        self.reconfigured = 0
         self.cache = ObjectCache.empty()
         self.plans: "OrderedDict[int, Plan]" = OrderedDict()
         self.next_id = 0
@@ -108,6 +109,20 @@ class CoordinatorCore:
         self.points_per_sweep: Optional[float] = None
         self.roi_point_fraction: Optional[float] = None
         self.observed = 0
+
+    def configure(self, cfg) -> bool:
+        """Take the config in force now (servicekit.LiveConfig.poll() of this frame): everything built from the old
+        one (ROI thresholds, the planner's knobs and sync window, the keyframe policy) follows it at the next plan.
+        What was learnt (latency model, detection cache, keyframe phase) is kept. True when something changed."""
+        if cfg is self.cfg or cfg == self.cfg:
+            self.cfg = cfg
+            return False
+        self.cfg = cfg
+        self.roi_params = cfg.roi
+        self.planner.params, self.planner.sync = effective_planner_params(cfg), cfg.sync_group
+        self.keyframes.params = cfg.keyframe
+        self.reconfigured += 1
+        return True
 
     # ---------------------------------------------------------------- inputs
     def update_cache(self, boxes_global: Sequence, stamp_ns: int) -> None:
@@ -176,6 +191,9 @@ class CoordinatorCore:
                                  points_per_sweep=self.points_per_sweep,
                                  roi_point_fraction=None if rois.full_frame else self.roi_point_fraction,
                                  mover_speed_mps=mover_speed(self.cache, speed) if cfg.pipeline.roi else None)
+        if plan.slop_s > cfg.pipeline.slop_s:  # pipeline.slop_s bounds the ROI-guided window (sync applies it too)
+            plan.slop_s = float(cfg.pipeline.slop_s)
+            plan.reasons["slop"] = f"capped at pipeline.slop_s {cfg.pipeline.slop_s:g} s"
         if plan.full_frame:
             # Full passes run the dense camera path at full resolution whatever the ROI-frame resolution is.
             plan.resolution_scale = 1.0

@@ -31,6 +31,7 @@ from typing import Mapping, Optional
 
 import numpy as np
 
+from .config import KeyframeConfig, PlannerConfig, SyncGroupConfig
 from .roi import RoiSet, rect_union_area
 
 SWEEP_PERIOD_S = 0.05  # 20 Hz LiDAR: consecutive sweeps of a compensated cloud are this far apart in its dt column
@@ -38,33 +39,12 @@ SWEEP_PERIOD_S = 0.05  # 20 Hz LiDAR: consecutive sweeps of a compensated cloud 
 STAGES: tuple[str, ...] = ("lidar", "camera", "fusion")
 
 
-def _bad_fields(obj, checks: Mapping[str, bool]) -> None:
-    bad = [k for k, ok in checks.items() if not ok]
-    if bad:
-        raise ValueError(f"{type(obj).__name__} out of bounds: "
-                         + ", ".join(f"{k}={getattr(obj, k)!r}" for k in bad))
-
-
 # ------------------------------------------------------------------------------------------ latency model
-
-@dataclass(frozen=True)
-class LatencyModelParams:
-    forgetting: float = 0.9  # weight kept by old samples per new sample (memory ~ 1/(1-f) samples), [0.5, 0.999]
-    min_samples: int = 3  # samples before a stage predicts at all, [1, 100]
-    outlier_factor: float = 4.0  # residuals clipped at this many mean absolute residuals, [1, 100]
-    flat_work_rel: float = 0.02  # work spread (std / mean) under which the model scales in proportion, (0, 1]
-
-    def __post_init__(self):
-        _bad_fields(self, {"forgetting": 0.5 <= self.forgetting <= 0.999,
-                           "min_samples": 1 <= self.min_samples <= 100,
-                           "outlier_factor": 1 <= self.outlier_factor <= 100,
-                           "flat_work_rel": 0 < self.flat_work_rel <= 1})
-
 
 class StageLatencyModel:
     """t(work) for one stage from measured (work, ms) pairs; see the module docstring."""
 
-    def __init__(self, params: LatencyModelParams = LatencyModelParams()):
+    def __init__(self, params: PlannerConfig):
         self.params = params
         self.samples = 0
         self._w = self._sx = self._sy = self._sxx = self._sxy = 0.0
@@ -112,7 +92,7 @@ class StageLatencyModel:
 class LatencyModel:
     """One StageLatencyModel per stage of STAGES."""
 
-    def __init__(self, params: LatencyModelParams = LatencyModelParams()):
+    def __init__(self, params: PlannerConfig):
         self.params = params
         self.stages = {s: StageLatencyModel(params) for s in STAGES}
 
@@ -227,21 +207,7 @@ class Plan:
 
 # ----------------------------------------------------------------------------------------- sync group
 
-@dataclass(frozen=True)
-class SyncParams:
-    slop_max_s: float = 0.09  # widest camera-to-LiDAR window: slow ego, no close TTC (s), (0, 1]
-    slop_min_s: float = 0.025  # narrowest window: fast ego / imminent TTC (s), (0, slop_max_s]
-    max_displacement_m: float = 0.5  # ego travel allowed inside the window: slop <= this / speed (m), (0, 10]
-    ttc_fraction: float = 0.05  # window at most this share of the smallest TTC, (0, 1]
-
-    def __post_init__(self):
-        _bad_fields(self, {"slop_max_s": 0 < self.slop_max_s <= 1,
-                           "slop_min_s": 0 < self.slop_min_s <= self.slop_max_s,
-                           "max_displacement_m": 0 < self.max_displacement_m <= 10,
-                           "ttc_fraction": 0 < self.ttc_fraction <= 1})
-
-
-def slop_window_s(ego_speed_mps: float, min_ttc_s: float, params: SyncParams = SyncParams()) -> float:
+def slop_window_s(ego_speed_mps: float, min_ttc_s: float, params: SyncGroupConfig) -> float:
     """clip(min(slop_max, max_displacement / v, ttc_fraction * TTC_min), slop_min, slop_max): a camera frame
     offset by the window moves the scene by at most max_displacement at speed v, and stays a small share of the
     time left before the closest collision. v = 0 or TTC = inf leave that term out."""
@@ -271,34 +237,13 @@ KEYFRAME_POLICIES = ("interval", "roi_change", "speed_cluster")
 
 
 @dataclass(frozen=True)
-class KeyframeParams:
-    policy: str = "interval"  # one of KEYFRAME_POLICIES
-    interval: int = 5  # frames between keyframes ("interval", and the backstop of "roi_change"), [1, 100]
-    roi_change_threshold: float = 0.5  # Delta ROI_L or Delta ROI_C (1 - IoU) above this -> keyframe, (0, 1]
-    k_min: int = 1  # "speed_cluster": shortest interval (fast or shifting scene), [1, k_max]
-    k_max: int = 10  # "speed_cluster": longest interval (still scene), [k_min, 100]
-    speed_for_k_min_mps: float = 20.0  # "speed_cluster": speed at which K reaches k_min (m/s), (0, 80]
-    shift_for_k_min: float = 0.5  # "speed_cluster": BEV cluster change (1 - IoU) at which K = k_min, (0, 1]
-
-    def __post_init__(self):
-        if self.policy not in KEYFRAME_POLICIES:
-            raise ValueError(f"unknown keyframe policy {self.policy!r}; choose one of {list(KEYFRAME_POLICIES)}")
-        _bad_fields(self, {"interval": 1 <= self.interval <= 100,
-                           "roi_change_threshold": 0 < self.roi_change_threshold <= 1,
-                           "k_min": 1 <= self.k_min <= self.k_max,
-                           "k_max": self.k_min <= self.k_max <= 100,
-                           "speed_for_k_min_mps": 0 < self.speed_for_k_min_mps <= 80,
-                           "shift_for_k_min": 0 < self.shift_for_k_min <= 1})
-
-
-@dataclass(frozen=True)
 class KeyframeDecision:
     keyframe: bool
     interval: int  # the K in force this frame
     reason: str
 
 
-def speed_cluster_interval(ego_speed_mps: float, cluster_shift: float, params: KeyframeParams) -> int:
+def speed_cluster_interval(ego_speed_mps: float, cluster_shift: float, params: KeyframeConfig) -> int:
     """K = round(k_max - (k_max - k_min) * clip(max(v / v_ref, shift / shift_ref), 0, 1)), in [k_min, k_max]."""
     v, shift = float(ego_speed_mps), float(cluster_shift)
     if not math.isfinite(v) or v < 0 or not math.isfinite(shift) or not 0 <= shift <= 1:
@@ -310,7 +255,7 @@ def speed_cluster_interval(ego_speed_mps: float, cluster_shift: float, params: K
 class KeyframeScheduler:
     """Decides, frame by frame, whether the frame is a keyframe (a full-scene pass). The first frame is one."""
 
-    def __init__(self, params: KeyframeParams = KeyframeParams()):
+    def __init__(self, params: KeyframeConfig):
         self.params = params
         self.frames_since_keyframe: Optional[int] = None  # None: no frame yet
 
@@ -345,42 +290,6 @@ class KeyframeScheduler:
 # ----------------------------------------------------------------------------------------- budget planner
 
 @dataclass(frozen=True)
-class PlannerParams:
-    budget_ms: float = 100.0  # per-frame latency budget (ms), (0, 10000]
-    sweeps_max: int = 10  # sweeps on a fast ego, [1, 20]
-    sweeps_min: int = 5  # sweeps on a slow or dense scene, and the floor budget shedding goes down to, [1, max]
-    slow_speed_mps: float = 3.0  # at or below: slow (m/s), [0, fast)
-    fast_speed_mps: float = 10.0  # at or above: fast (m/s), (slow, 80]
-    sparse_objects: int = 10  # at or below this many cached objects: sparse, [0, dense)
-    dense_objects: int = 30  # at or above: dense, (sparse, 10000]
-    resolution_levels: tuple = (1.0, 0.5)  # image scales, full first, in the order the budget steps down them
-    slow_sparse_resolution: float = 0.5  # preferred scale on slow, sparse scenes (one of resolution_levels)
-    grow_headroom: float = 0.1  # raising a knob needs predicted <= (1 - this) * budget, [0, 0.9]
-    rho_out: float = 0.25  # keep-probability of points outside the LiDAR ROIs on ROI frames, [0, 1]
-    points_per_sweep: float = 34000.0  # LiDAR work when the caller has not measured it, (0, 1e7]
-    max_smear_m: float = 0.0  # the longest streak a mover may leave over the sweeps (m), 0 = no cap, [0, 50]
-
-    def __post_init__(self):
-        levels = tuple(self.resolution_levels)
-        _bad_fields(self, {
-            "budget_ms": 0 < self.budget_ms <= 10000,
-            "sweeps_max": 1 <= self.sweeps_max <= 20,
-            "sweeps_min": 1 <= self.sweeps_min <= self.sweeps_max,
-            "slow_speed_mps": 0 <= self.slow_speed_mps < self.fast_speed_mps,
-            "fast_speed_mps": self.slow_speed_mps < self.fast_speed_mps <= 80,
-            "sparse_objects": 0 <= self.sparse_objects < self.dense_objects,
-            "dense_objects": self.sparse_objects < self.dense_objects <= 10000,
-            "resolution_levels": len(levels) >= 1 and all(0 < s <= 1 for s in levels)
-            and all(a > b for a, b in zip(levels, levels[1:])),
-            "slow_sparse_resolution": self.slow_sparse_resolution in levels,
-            "grow_headroom": 0 <= self.grow_headroom <= 0.9,
-            "rho_out": 0 <= self.rho_out <= 1,
-            "points_per_sweep": 0 < self.points_per_sweep <= 1e7,
-            "max_smear_m": 0 <= self.max_smear_m <= 50,
-        })
-
-
-@dataclass(frozen=True)
 class _Knobs:
     sweeps: int
     level: int  # index into resolution_levels
@@ -397,11 +306,10 @@ class _Knobs:
 class BudgetPlanner:
     """Turns the frame's ROIs, keyframe decision and context into a Plan that the latency model predicts fits."""
 
-    def __init__(self, params: PlannerParams = PlannerParams(), sync: SyncParams = SyncParams(),
-                 latency: Optional[LatencyModel] = None):
+    def __init__(self, params: PlannerConfig, sync: SyncGroupConfig, latency: Optional[LatencyModel] = None):
         self.params = params
         self.sync = sync
-        self.latency = latency if latency is not None else LatencyModel()
+        self.latency = latency if latency is not None else LatencyModel(params)
         self._previous: Optional[_Knobs] = None
 
     # ---- context preferences

@@ -5,25 +5,13 @@ Pure numpy / scipy / OpenCV; input and output in the ego frame (x forward, y lef
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 from scipy import ndimage
 
 from .classes import CLASSES, MEAN_SIZE_WLH
+from .config import ProposerConfig
 from .sensors import Box3D
-
-
-@dataclass(frozen=True)
-class ProposerParams:
-    cell_m: float = 0.3  # BEV grid resolution
-    range_m: float = 54.0  # half-width of the square BEV window
-    ground_z_m: float = 0.25  # points below this height (ego frame) are ground
-    max_z_m: float = 4.5  # points above this are overhangs (trees, signs) and ignored
-    min_points: int = 4
-    max_footprint_m: float = 14.0  # clusters longer than this are walls / buildings, not objects
-    dilate_cells: int = 1  # close one-cell gaps before labelling
 
 
 _SIZE_TABLE = np.log(np.array([MEAN_SIZE_WLH[c] for c in CLASSES]))
@@ -37,20 +25,21 @@ def classify_by_size(w: float, l: float, h: float) -> tuple[int, float]:
     return k, float(np.exp(-d[k]))
 
 
-def propose(points_ego: np.ndarray, params: ProposerParams = ProposerParams()) -> list[Box3D]:
-    """Boxes (ego frame) for the clusters of above-ground points. `points_ego` is (N, >=3); NaN rows are ignored."""
+def propose(points_ego: np.ndarray, params: ProposerConfig, range_m: float) -> list[Box3D]:
+    """Boxes (ego frame) for the clusters of above-ground points within the square window of half-width range_m.
+    `points_ego` is (N, >=3); NaN rows are ignored."""
     p = np.asarray(points_ego, dtype=np.float32)
     if p.ndim != 2 or p.shape[1] < 3:
         raise ValueError(f"points must be (N, >=3), got {p.shape}")
     keep = np.isfinite(p[:, :3]).all(axis=1)
     keep &= (p[:, 2] > params.ground_z_m) & (p[:, 2] < params.max_z_m)
-    keep &= (np.abs(p[:, 0]) < params.range_m) & (np.abs(p[:, 1]) < params.range_m)
+    keep &= (np.abs(p[:, 0]) < range_m) & (np.abs(p[:, 1]) < range_m)
     p = p[keep]
     if len(p) == 0:
         return []
-    n = int(np.ceil(2 * params.range_m / params.cell_m))
-    ix = ((p[:, 0] + params.range_m) / params.cell_m).astype(np.int64).clip(0, n - 1)
-    iy = ((p[:, 1] + params.range_m) / params.cell_m).astype(np.int64).clip(0, n - 1)
+    n = int(np.ceil(2 * range_m / params.cell_m))
+    ix = ((p[:, 0] + range_m) / params.cell_m).astype(np.int64).clip(0, n - 1)
+    iy = ((p[:, 1] + range_m) / params.cell_m).astype(np.int64).clip(0, n - 1)
     occ = np.zeros((n, n), dtype=bool)
     occ[ix, iy] = True
     if params.dilate_cells:

@@ -31,40 +31,10 @@ from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
-from .config import CriticalityConfig
+from .config import CriticalityConfig, RoiConfig
 from .criticality import Criticality, classify
 from .geometry import box_corners, invert_transform, transform_points
 from .sensors import Box3D, Rig
-
-
-@dataclass(frozen=True)
-class RoiParams:
-    """Thresholds of the ROI selector (all distances in the target ego frame)."""
-    lidar_margin_m: float = 1.0  # r: BEV padding of each LiDAR ROI on every side (m), [0, 10]
-    camera_margin_px: float = 16.0  # eps: padding of each projected camera ROI (px), [0, 200]
-    max_extrapolation_s: float = 1.0  # a cache older than this is stale -> full-frame pass (s), (0, 10]
-    near_plane_m: float = 0.1  # camera near plane for clipping projected hulls (m), (0, 5]
-    max_optional_rois: int = 32  # optional objects kept at most (mandatory ones not counted), [0, 1000]
-    max_lidar_area_m2: float = 2000.0  # summed LiDAR ROI area optional ROIs may fill up to (m^2), [0, 1e5]
-    camera_area_fraction: float = 0.5  # per camera, optional ROIs may fill ROI union up to this image share, [0, 1]
-    cone_rois: bool = True  # cover the braking cone itself with mandatory LiDAR ROIs (objects not in the cache too)
-    cone_margin_m: float = 2.0  # padding of the cone ROIs (m): the points of an object centred on the edge, [0, 10]
-
-    def __post_init__(self):
-        checks = {
-            "lidar_margin_m": 0 <= self.lidar_margin_m <= 10,
-            "camera_margin_px": 0 <= self.camera_margin_px <= 200,
-            "max_extrapolation_s": 0 < self.max_extrapolation_s <= 10,
-            "near_plane_m": 0 < self.near_plane_m <= 5,
-            "max_optional_rois": isinstance(self.max_optional_rois, (int, np.integer))
-            and 0 <= self.max_optional_rois <= 1000,
-            "max_lidar_area_m2": 0 <= self.max_lidar_area_m2 <= 1e5,
-            "camera_area_fraction": 0 <= self.camera_area_fraction <= 1,
-            "cone_margin_m": 0 <= self.cone_margin_m <= 10,
-        }
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"RoiParams out of bounds: {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
 
 
 # ------------------------------------------------------------------------------------------- object cache
@@ -368,7 +338,7 @@ def full_frame_rois(rig: Rig, reason: str, dt_s: float = 0.0) -> RoiSet:
 
 
 def select_rois(cache: ObjectCache, ego_to_global, target_stamp_ns: int, ego_velocity_global, rig: Rig,
-                criticality_cfg: CriticalityConfig, params: RoiParams = RoiParams()) -> RoiSet:
+                criticality_cfg: CriticalityConfig, params: RoiConfig) -> RoiSet:
     """The ROIs of the frame at target_stamp_ns, whose ego pose (ego -> global) is ego_to_global."""
     sizes = _image_sizes(rig)
     if len(cache) == 0:

@@ -36,8 +36,8 @@ def mesh(tmp_path, monkeypatch):
     monkeypatch.setenv("MMBEV_ZENOH_CONNECT", endpoint)
     procs = []
 
-    def start(*args, wait_for=None):
-        p = Proc(list(args), env)
+    def start(*args, wait_for=None, **env_extra):
+        p = Proc(list(args), dict(env, **env_extra))
         procs.append(p)
         if wait_for:
             p.wait_line(wait_for, 60)
@@ -185,3 +185,200 @@ def test_one_config_owner_the_control_plane_when_it_runs(mesh):
                 assert r.status_code == 412
         finally:
             fallback.close()
+
+
+# ------------------------------------------------------------------ every x-live field, in the running processes
+PATCHED = {  # a value for each live criticality field (within its bounds and the section's ordering rules)
+    "d_min_m": 20.0, "a_brake_mps2": 3.0, "theta_max_deg": 80.0, "theta_min_deg": 30.0, "speed_low_mps": 8.0,
+    "speed_high_mps": 40.0, "tau_vulnerable_s": 4.0, "tau_motorized_s": 5.0, "collision_radius_m": 6.0}
+
+
+def _flipping_object(field: str):
+    """(ego speed, class, position, velocity) of one object the patched value makes mandatory and the default
+    does not, found with the pure classifier (the oracle; its rules are unit-tested)."""
+    from mmbev.config import CriticalityConfig
+    from mmbev.criticality import classify
+    default, patched = CriticalityConfig(), CriticalityConfig(**{field: PATCHED[field]})
+    xs, ys = np.meshgrid(np.arange(-4.0, 60.0, 1.0), np.arange(-20.0, 21.0, 1.0))
+    pos = np.column_stack([xs.ravel(), ys.ravel()])
+    for speed in (0.0, 5.0, 10.0, 15.0, 25.0):
+        for cls in ("car", "pedestrian"):
+            for vx in (0.0, -4.0, -10.0):
+                v_rel = np.tile([vx - speed, 0.0], (len(pos), 1))
+                a = classify(pos, v_rel, [cls] * len(pos), speed, default).mandatory
+                b = classify(pos, v_rel, [cls] * len(pos), speed, patched).mandatory
+                hit = np.flatnonzero(b & ~a)
+                if len(hit):
+                    x, y = pos[hit[len(hit) // 2]]
+                    return speed, cls, (float(x), float(y)), (vx, 0.0)
+    raise AssertionError(f"no object flips with {field}={PATCHED[field]}")
+
+
+def test_every_live_value_applies_in_the_running_coordinator_within_two_frames(mesh):
+    """For each x-live value the coordinator reads: a PATCH over HTTP shows in what the running process publishes
+    within two frames. Criticality thresholds: an object the new value makes mandatory is in the next records'
+    mandatory set (and tau_motorized_s takes its ROI out of the plan's mandatory ROIs); pipeline.sweeps and
+    pipeline.slop_s: the plan's sweep count and sync window follow (sync applies the same bounds to every bundle)."""
+    from mmbev.config import Config, flagged_paths
+    from mmbev.sensors import EgoPose, EgoState, load_rig, rig_to_dict
+    from mmbev.transport import messages
+    start, url = mesh
+    start("-m", "mmbev.cli", "service", "control")
+    start("-m", "mmbev.cli", "service", "coordinator")
+    live_fields = {p for p in flagged_paths("x-live") if "." in p} | {
+        f"criticality.{k}" for k in Config().criticality.model_dump()}
+    covered = set()
+    with Node("fusion_head") as node, httpx.Client(base_url=url, timeout=10.0) as client:
+        calib = node.publisher(topics.topic("calibration"))
+        calib.put(messages.Message("calibration", 1, "ego", meta={"rig": rig_to_dict(load_rig())}))
+        ego_pub = node.publisher(topics.topic("sensor/ego"))
+        det_pub = node.publisher(topics.topic("detections"))
+        crit = node.subscriber(topics.topic("criticality"), queue="fifo", depth=64)
+        plans = node.subscriber(topics.topic("plan"), queue="fifo", depth=64)
+        _wait_http(client)
+        frame = [0]
+
+        def step(speed, cls, pos, vel):
+            """One frame of one object; returns (criticality record, plan) of that frame."""
+            frame[0] += 1
+            f = frame[0]
+            stamp = 1_000_000_000 + 50_000_000 * f
+            pose = EgoPose(stamp, np.zeros(3), np.array([1.0, 0, 0, 0]))
+            ego_pub.put_encoded(messages.encode_ego_state(EgoState(stamp, pose, np.array([speed, 0.0, 0.0]), speed,
+                                                                   0.0, 0.0), {}))
+            time.sleep(0.05)
+            box = Box3D(cls, np.array([pos[0], pos[1], 0.8]), np.array([1.9, 4.6, 1.6]), 0.0, np.array(vel),
+                        instance_id="obj-1")
+            det_pub.put(Detections(stamp_ns=stamp, boxes=[box], frame_id="global",
+                                   meta={"frame": f, "t": [0.0, 0.0, 0.0], "q": [1.0, 0.0, 0.0, 0.0],
+                                         "exposure_wall_ns": time.time_ns(), "stage_s": {}}))
+            record = plan = None
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and (record is None or plan is None):
+                m = crit.recv(timeout=0.05)
+                if m is not None and m.meta.get("frame") == f:
+                    record = m.meta
+                p = plans.poll()
+                if p is not None and p.meta.get("source_frame") == f:
+                    plan = p.meta
+            assert record is not None, f"no criticality record for frame {f}"
+            return record, plan
+
+        def patch(body):
+            r = client.patch("/v1/config", json=body, headers={"Authorization": f"Bearer {TOKEN}", "If-Match": "*"})
+            assert r.status_code == 200, r.text
+            assert r.json()["restart_required"] == [], r.json()
+            return r.json()["version"]
+
+        def within_two_frames(version, scene, ok):
+            got = [step(*scene) for _ in range(2)]
+            assert any(rec["config_version"] == version and ok(rec, plan) for rec, plan in got), (version, got)
+
+        # the plan needs the calibration: wait for the first one (the core is built once the rig is known)
+        deadline = time.monotonic() + 30
+        while step(0.0, "car", (30.0, 0.0), (-15.0, 0.0))[1] is None:
+            assert time.monotonic() < deadline, "the coordinator never planned (no calibration?)"
+
+        for field in PATCHED:
+            scene = _flipping_object(field)
+            rec, _ = step(*scene)
+            assert rec["mandatory_ids"] == [], (field, scene, rec)
+            version = patch({"criticality": {field: PATCHED[field]}})
+            within_two_frames(version, scene, lambda rec, plan: rec["mandatory_ids"] == ["obj-1"])
+            version = patch({"criticality": {field: None}})  # merge patch null: back to the schema default
+            within_two_frames(version, scene, lambda rec, plan: rec["mandatory_ids"] == [])
+            covered.add(f"criticality.{field}")
+
+        # tau_motorized_s also reaches the planner's ROIs: the closing car's mandatory ROI leaves the plan
+        closing = (0.0, "car", (30.0, 0.0), (-15.0, 0.0))  # TTC ~1.8 s, outside a standing ego's cone
+        _, before = step(*closing)
+        _, before = step(*closing)
+        version = patch({"criticality": {"tau_motorized_s": 1.0}})
+        within_two_frames(version, closing,
+                          lambda rec, plan: plan is not None and
+                          plan["mandatory_roi_count"] == before["mandatory_roi_count"] - 1)
+        patch({"criticality": {"tau_motorized_s": None}})
+
+        # pipeline.sweeps bounds the planner's sweep count, pipeline.slop_s its sync window (a parked car: no
+        # motion-smear cap, no close TTC narrowing the window)
+        parked = (0.0, "car", (30.0, 10.0), (0.0, 0.0))
+        _, plan = step(*parked)
+        _, plan = step(*parked)
+        assert plan["sweeps"] > 3 and plan["slop_s"] > 0.02, plan
+        version = patch({"pipeline": {"sweeps": 3}})
+        within_two_frames(version, parked, lambda rec, plan: plan is not None and plan["sweeps"] == 3)
+        covered.add("pipeline.sweeps")
+        version = patch({"pipeline": {"slop_s": 0.02}})
+        within_two_frames(version, parked, lambda rec, plan: plan is not None and plan["slop_s"] == 0.02)
+        covered.add("pipeline.slop_s")
+    # the fusion head's live values: the next test
+    assert live_fields - covered == {"pipeline.camera_deadline_s", "pipeline.camera_reuse_s"}, live_fields - covered
+
+
+def test_the_fusion_heads_live_values_apply_at_its_next_frame(mesh):
+    """pipeline.camera_deadline_s and pipeline.camera_reuse_s, read by a running fusion head (classical detector,
+    so no model loads): the test plays both encoders. A longer deadline shows as a longer camera wait on the next
+    frame; a reuse window of 0 makes the next frame whose own camera features are missing LiDAR-only instead of
+    fused with its neighbour's."""
+    from mmbev.sensors import load_rig, rig_to_dict
+    from mmbev.transport import messages
+    start, url = mesh
+    start("-m", "mmbev.cli", "service", "control")
+    start("-m", "mmbev.cli", "service", "fusion_head", MMBEV_DETECTOR__KIND="classical")
+    with Node("lidar_encoder") as node, httpx.Client(base_url=url, timeout=10.0) as client:
+        node.publisher(topics.topic("calibration")).put(
+            messages.Message("calibration", 1, "ego", meta={"rig": rig_to_dict(load_rig())}))
+        lidar = node.publisher(topics.topic("feature/lidar"))
+        camera = node.publisher(topics.topic("feature/camera"))
+        dets = node.subscriber(topics.topic("detections"), queue="fifo", depth=64)
+        _wait_http(client)
+        frame = [0]
+
+        def meta(f):
+            return {"frame": f, "t": [0.0, 0.0, 0.0], "q": [1.0, 0.0, 0.0, 0.0], "exposure_wall_ns": time.time_ns(),
+                    "stage_s": {}}
+
+        def step(neighbour_camera: bool, timeout: float = 20.0) -> dict:
+            """Frame f's LiDAR features (one car), after camera features of frame f - 1 when asked; the fusion
+            head's record of frame f."""
+            frame[0] += 2
+            f = frame[0]
+            if neighbour_camera:
+                camera.put(messages.Message("camera_features", 50_000_000 * (f - 1), "ego",
+                                            {"bev": np.zeros((3, 200, 200), np.float16)}, meta(f - 1)))
+                time.sleep(0.1)
+            car = Box3D("car", np.array([12.0, 3.0, 0.8]), np.array([1.9, 4.6, 1.6]), 0.0, np.zeros(2), score=0.9)
+            arrays, strings = messages.boxes_to_arrays([car])
+            lidar.put(messages.Message("lidar_features", 50_000_000 * f, "ego", arrays, dict(meta(f), **strings)))
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                d = dets.recv(timeout=0.1)
+                if d is not None and d.meta.get("frame") == f:
+                    return d.meta
+            raise AssertionError(f"no detections for frame {f} within {timeout} s")
+
+        def patch(body):
+            r = client.patch("/v1/config", json=body, headers={"Authorization": f"Bearer {TOKEN}", "If-Match": "*"})
+            assert r.status_code == 200 and r.json()["restart_required"] == [], r.text
+
+        deadline = time.monotonic() + 60
+        while True:  # the fusion head is up once it answers a frame
+            try:
+                first = step(False, timeout=2.0)
+                break
+            except AssertionError:
+                assert time.monotonic() < deadline, "the fusion head never answered"
+        assert first["lidar_only"] and first["stage_s"]["camera_wait"] < 1.5  # the default 0.25 s deadline
+
+        patch({"pipeline": {"camera_deadline_s": 3.0}})
+        waits = [step(False)["stage_s"]["camera_wait"] for _ in range(2)]
+        assert max(waits) > 2.0, waits  # the next frames wait for the new deadline
+        patch({"pipeline": {"camera_deadline_s": 0.25}})
+        waits = [step(False)["stage_s"]["camera_wait"] for _ in range(2)]
+        assert min(waits) < 1.5, waits
+
+        fused = step(True)  # the neighbour's features, 50 ms older: within the default 0.1 s reuse window
+        assert not fused["lidar_only"] and fused["camera_age_s"] == pytest.approx(0.05), fused
+        patch({"pipeline": {"camera_reuse_s": 0.0}})
+        after = [step(True) for _ in range(2)]
+        assert any(a["lidar_only"] for a in after), after

@@ -179,9 +179,9 @@ def test_coordinator_sheds_sweeps_then_resolution_then_optional_cameras_then_cam
 
 
 def test_non_adaptive_never_sheds_and_lowres_switch_shapes_the_levels():
-    assert effective_planner_params(cfg("roi")).resolution_levels == (1.0,)
-    assert effective_planner_params(cfg("roi-lowres")).resolution_levels == (0.5,)
-    assert effective_planner_params(cfg("mmbev")).resolution_levels == (1.0, 0.5)
+    assert effective_planner_params(cfg("roi")).resolution_levels == [1.0]
+    assert effective_planner_params(cfg("roi-lowres")).resolution_levels == [0.5]
+    assert effective_planner_params(cfg("mmbev")).resolution_levels == [1.0, 0.5]
     for smear, sweeps in ((0.0, 10), (1.0, 3)):  # 8 m/s ego: the motion-smear cap allows 1 + 1 m / 0.4 m sweeps
         core = core_for("roi", planner={"max_smear_m": smear})
         s = step(core, 0, [])

@@ -6,11 +6,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from mmbev.config import CriticalityConfig
-from mmbev.planner import (BudgetPlanner, KeyframeParams, KeyframeScheduler, LatencyModel, LatencyModelParams,
-                           Plan, PlannerParams, StageLatencyModel, SyncParams, slop_window_s, speed_cluster_interval,
-                           sync_cameras)
-from mmbev.roi import ObjectCache, RoiParams, camera_roi_change, lidar_roi_change, points_in_lidar_rois, select_rois
+from mmbev.config import CriticalityConfig, KeyframeConfig, PlannerConfig, RoiConfig, SyncGroupConfig
+from mmbev.planner import (BudgetPlanner, KeyframeScheduler, LatencyModel, Plan, StageLatencyModel, slop_window_s,
+                           speed_cluster_interval, sync_cameras)
+from mmbev.roi import ObjectCache, camera_roi_change, lidar_roi_change, points_in_lidar_rois, select_rois
 from mmbev.sensors import Box3D, load_rig
 
 RIG = load_rig()
@@ -24,13 +23,13 @@ def box(cls, x, y, vx=0.0, vy=0.0, size=(1.9, 4.5, 1.6)):
 def scene_rois(ego_speed=12.0):
     """One mandatory car ahead (closing), optional cars left and behind."""
     cache = ObjectCache.from_boxes([box("car", 12, 0, vx=2.0), box("car", 30, 15), box("car", -20, 3)], 0)
-    return select_rois(cache, np.eye(4), int(0.05e9), [ego_speed, 0, 0], RIG, CRIT)
+    return select_rois(cache, np.eye(4), int(0.05e9), [ego_speed, 0, 0], RIG, CRIT, RoiConfig())
 
 
 # ----------------------------------------------------------------------------------------- latency model
 
 def test_stage_model_learns_a_linear_cost_and_tracks_a_change():
-    m = StageLatencyModel(LatencyModelParams(forgetting=0.85))
+    m = StageLatencyModel(PlannerConfig(forgetting=0.85))
     assert m.predict(100.0) is None  # nothing measured yet
     for k in range(30):
         work = 100.0 + 50.0 * (k % 5)
@@ -45,7 +44,7 @@ def test_stage_model_learns_a_linear_cost_and_tracks_a_change():
 
 
 def test_stage_model_clips_a_single_stall_and_scales_flat_work_in_proportion():
-    m = StageLatencyModel()
+    m = StageLatencyModel(PlannerConfig())
     for _ in range(20):
         m.observe(100.0, 20.0)
     m.observe(100.0, 500.0)  # one stall
@@ -54,7 +53,7 @@ def test_stage_model_clips_a_single_stall_and_scales_flat_work_in_proportion():
     with pytest.raises(ValueError):
         m.observe(-1.0, 3.0)
     with pytest.raises(ValueError, match="unknown stage"):
-        LatencyModel().observe("radar", 1.0, 1.0)
+        LatencyModel(PlannerConfig()).observe("radar", 1.0, 1.0)
 
 
 # ---------------------------------------------------------------------------------------------- planner
@@ -88,14 +87,14 @@ def knobs(plan):
 
 
 def test_untrained_planner_runs_the_preferred_configuration():
-    planner = BudgetPlanner(PlannerParams(budget_ms=1.0))
+    planner = BudgetPlanner(PlannerConfig(budget_ms=1.0), SyncGroupConfig())
     plan = planner.plan(0, scene_rois(), keyframe=False, ego_speed_mps=12.0)
     assert plan.sweeps == 10 and plan.resolution_scale == 1.0 and not plan.lidar_only
     assert plan.predicted_ms is None and "no latency model" in plan.reasons["budget"]
 
 
 def test_context_preferences_sweeps_and_resolution():
-    planner = BudgetPlanner()
+    planner = BudgetPlanner(PlannerConfig(), SyncGroupConfig())
     assert planner.preferred_sweeps(15.0, 3)[0] == 10  # fast, sparse
     assert planner.preferred_sweeps(1.0, 3)[0] == 5  # slow
     assert planner.preferred_sweeps(15.0, 40)[0] == 5  # dense
@@ -106,7 +105,7 @@ def test_context_preferences_sweeps_and_resolution():
 
 def explored_planner(rois, pipeline):
     """A planner whose latency model has measured a spread of sweep counts and camera loads."""
-    planner = BudgetPlanner(PlannerParams(budget_ms=1000.0))
+    planner = BudgetPlanner(PlannerConfig(budget_ms=1000.0), SyncGroupConfig())
     for k in range(12):
         plan = planner.plan(k, rois, keyframe=k % 2 == 0, ego_speed_mps=12.0, points_per_sweep=30000 + 3000 * k)
         planner.observe(plan, pipeline.run(plan))
@@ -123,7 +122,7 @@ def test_planner_sheds_in_order_then_grows_back():
     planner = explored_planner(rois, pipeline)
     seen = []
     for budget in np.arange(40.0, 15.0, -0.25):
-        planner.params = PlannerParams(budget_ms=float(budget))
+        planner.params = PlannerConfig(budget_ms=float(budget))
         plan = run_frames(planner, rois, pipeline, 2, start=100)[-1]
         seen.append(knobs(plan))
         assert plan.lidar_rois and plan.lidar_roi_mandatory[0]  # the mandatory LiDAR ROI stays
@@ -145,7 +144,7 @@ def test_planner_sheds_in_order_then_grows_back():
     assert first_res_cut < first_mand_only < first_lidar_only
     assert "over budget" in plan.reasons["budget"] and "dropped" in plan.reasons["lidar_only"]
     # the budget relaxes: back to the full configuration
-    planner.params = PlannerParams(budget_ms=1000.0)
+    planner.params = PlannerConfig(budget_ms=1000.0)
     plan = run_frames(planner, rois, pipeline, 3, start=500)[-1]
     assert knobs(plan) == (10, 1.0, False, False)
     assert plan.reasons["sweeps"].startswith("context")
@@ -156,23 +155,23 @@ def test_growth_needs_headroom():
     pipeline = SyntheticPipeline(lidar_ms_per_kpt=0.1, camera_ms_per_mpx=35.0, camera_base_ms=14.0)
     planner = explored_planner(rois, pipeline)
     # frame time max(2 + 3 s, 19.4) + 5: 7 sweeps 28 ms, 8 sweeps 31 ms, 9 sweeps 34 ms
-    planner.params = PlannerParams(budget_ms=30.0, grow_headroom=0.1)
+    planner.params = PlannerConfig(budget_ms=30.0, grow_headroom=0.1)
     assert run_frames(planner, rois, pipeline, 2)[-1].sweeps == 7
-    planner.params = PlannerParams(budget_ms=33.0, grow_headroom=0.1)  # 8 sweeps fit, but not 0.9 * 33 = 29.7
+    planner.params = PlannerConfig(budget_ms=33.0, grow_headroom=0.1)  # 8 sweeps fit, but not 0.9 * 33 = 29.7
     assert run_frames(planner, rois, pipeline, 2)[-1].sweeps == 7
-    planner.params = PlannerParams(budget_ms=35.0, grow_headroom=0.1)  # 31 <= 0.9 * 35 = 31.5: grows
+    planner.params = PlannerConfig(budget_ms=35.0, grow_headroom=0.1)  # 31 <= 0.9 * 35 = 31.5: grows
     assert run_frames(planner, rois, pipeline, 2)[-1].sweeps == 8
 
 
 def test_resolution_cut_is_only_taken_when_minimum_sweeps_do_not_fit():
     rois = scene_rois()
     pipeline = SyntheticPipeline(lidar_ms_per_kpt=0.1, camera_ms_per_mpx=20.0)
-    planner = BudgetPlanner(PlannerParams(budget_ms=1000.0))
+    planner = BudgetPlanner(PlannerConfig(budget_ms=1000.0), SyncGroupConfig())
     for k in range(12):
         plan = planner.plan(k, rois, keyframe=k % 2 == 0, ego_speed_mps=12.0, points_per_sweep=30000 + 3000 * k)
         planner.observe(plan, pipeline.run(plan))
     for budget in np.linspace(40.0, 5.0, 36):
-        planner.params = PlannerParams(budget_ms=float(budget))
+        planner.params = PlannerConfig(budget_ms=float(budget))
         plan = run_frames(planner, rois, pipeline, 1, start=200)[-1]
         if plan.resolution_scale < 1.0 and not plan.lidar_only:
             full_res_min_sweeps = planner.latency.frame_ms(
@@ -184,7 +183,7 @@ def test_resolution_cut_is_only_taken_when_minimum_sweeps_do_not_fit():
 
 def test_latency_change_moves_the_plan():
     rois = scene_rois()
-    planner = BudgetPlanner(PlannerParams(budget_ms=30.0))
+    planner = BudgetPlanner(PlannerConfig(budget_ms=30.0), SyncGroupConfig())
     fast = SyntheticPipeline(lidar_ms_per_kpt=0.05, camera_ms_per_mpx=5.0)
     plans = run_frames(planner, rois, fast, 20)
     assert plans[-1].sweeps == 10
@@ -196,24 +195,24 @@ def test_latency_change_moves_the_plan():
 
 def test_keyframe_plan_is_a_full_pass():
     rois = scene_rois()
-    plan = BudgetPlanner().plan(3, rois, keyframe=True, ego_speed_mps=12.0)
+    plan = BudgetPlanner(PlannerConfig(), SyncGroupConfig()).plan(3, rois, keyframe=True, ego_speed_mps=12.0)
     assert plan.keyframe and plan.full_frame and plan.rho_out == 1.0
     assert plan.cameras == RIG.cameras
     for cam in RIG.cameras:
         assert plan.camera_rois[cam] == [[0.0, 0.0, 1600.0, 900.0]]
-    roi_plan = BudgetPlanner().plan(4, rois, keyframe=False, ego_speed_mps=12.0)
-    assert not roi_plan.full_frame and roi_plan.rho_out == PlannerParams().rho_out
+    roi_plan = BudgetPlanner(PlannerConfig(), SyncGroupConfig()).plan(4, rois, keyframe=False, ego_speed_mps=12.0)
+    assert not roi_plan.full_frame and roi_plan.rho_out == PlannerConfig().rho_out
     assert set(roi_plan.cameras) == set(rois.roi_cameras) and len(roi_plan.cameras) < len(RIG.cameras)
 
 
 def test_empty_cache_plan_is_full_frame():
-    rois = select_rois(ObjectCache.empty(), np.eye(4), 1, [0, 0, 0], RIG, CRIT)
-    plan = BudgetPlanner().plan(0, rois, keyframe=False, ego_speed_mps=0.0)
+    rois = select_rois(ObjectCache.empty(), np.eye(4), 1, [0, 0, 0], RIG, CRIT, RoiConfig())
+    plan = BudgetPlanner(PlannerConfig(), SyncGroupConfig()).plan(0, rois, keyframe=False, ego_speed_mps=0.0)
     assert plan.full_frame and plan.cameras == RIG.cameras and plan.rho_out == 1.0 and not plan.lidar_rois
 
 
 def test_plan_round_trips_through_msgpack_and_rejects_garbage():
-    plan = BudgetPlanner().plan(7, scene_rois(), keyframe=False, ego_speed_mps=12.0)
+    plan = BudgetPlanner(PlannerConfig(), SyncGroupConfig()).plan(7, scene_rois(), keyframe=False, ego_speed_mps=12.0)
     wire = msgpack.unpackb(msgpack.packb(plan.to_dict()), raw=False)
     back = Plan.from_dict(wire)
     assert back.to_dict() == plan.to_dict()
@@ -231,7 +230,7 @@ def test_plan_round_trips_through_msgpack_and_rejects_garbage():
 # ------------------------------------------------------------------------------------------- sync group
 
 def test_slop_window_bounds_and_monotonicity():
-    p = SyncParams()
+    p = SyncGroupConfig()
     assert slop_window_s(0.0, math.inf, p) == p.slop_max_s
     assert slop_window_s(100.0 / 3.6 * 3, math.inf, p) == p.slop_min_s  # very fast: the floor
     assert slop_window_s(0.0, 0.1, p) == p.slop_min_s  # imminent collision: the floor
@@ -242,30 +241,30 @@ def test_slop_window_bounds_and_monotonicity():
     assert all(p.slop_min_s <= slop_window_s(v, t, p) <= p.slop_max_s
                for v in (0, 1, 5, 50) for t in (0.0, 0.5, 3.0, math.inf))
     with pytest.raises(ValueError):
-        slop_window_s(-1.0, 1.0)
+        slop_window_s(-1.0, 1.0, p)
     with pytest.raises(ValueError):
-        SyncParams(slop_min_s=0.2, slop_max_s=0.1)
+        SyncGroupConfig(slop_min_s=0.2, slop_max_s=0.1)
 
 
 def test_sync_group_is_roi_cameras_except_on_keyframes():
     rois = scene_rois()
     assert set(sync_cameras(rois, keyframe=False)) == set(rois.cameras) != set(RIG.cameras)
     assert sync_cameras(rois, keyframe=True) == RIG.cameras
-    empty = select_rois(ObjectCache.empty(), np.eye(4), 1, [0, 0, 0], RIG, CRIT)
+    empty = select_rois(ObjectCache.empty(), np.eye(4), 1, [0, 0, 0], RIG, CRIT, RoiConfig())
     assert sync_cameras(empty, keyframe=False) == RIG.cameras
 
 
 # -------------------------------------------------------------------------------------------- keyframes
 
 def test_interval_policy():
-    s = KeyframeScheduler(KeyframeParams(policy="interval", interval=5))
+    s = KeyframeScheduler(KeyframeConfig(policy="interval", interval=5))
     flags = [s.decide().keyframe for _ in range(12)]
     assert flags == [True, False, False, False, False, True, False, False, False, False, True, False]
     assert s.decide(cache_empty=True).keyframe
 
 
 def test_roi_change_policy_triggers_on_delta_and_keeps_the_interval_backstop():
-    s = KeyframeScheduler(KeyframeParams(policy="roi_change", interval=5, roi_change_threshold=0.4))
+    s = KeyframeScheduler(KeyframeConfig(policy="roi_change", interval=5, roi_change_threshold=0.4))
     assert s.decide().keyframe  # first frame
     assert not s.decide(delta_roi_lidar=0.3, delta_roi_camera=0.2).keyframe
     d = s.decide(delta_roi_camera=0.6)
@@ -276,7 +275,7 @@ def test_roi_change_policy_triggers_on_delta_and_keeps_the_interval_backstop():
 
 
 def test_speed_cluster_policy_interval_range():
-    p = KeyframeParams(policy="speed_cluster")
+    p = KeyframeConfig(policy="speed_cluster")
     assert speed_cluster_interval(0.0, 0.0, p) == 10
     assert speed_cluster_interval(25.0, 0.0, p) == 1
     assert speed_cluster_interval(0.0, 0.9, p) == 1
@@ -285,13 +284,13 @@ def test_speed_cluster_policy_interval_range():
     s = KeyframeScheduler(p)
     flags = [s.decide(ego_speed_mps=20.0).keyframe for _ in range(4)]
     assert flags == [True, True, True, True]  # K = 1 at speed_for_k_min
-    with pytest.raises(ValueError, match="unknown keyframe policy"):
-        KeyframeParams(policy="sometimes")
+    with pytest.raises(ValueError, match="policy"):
+        KeyframeConfig(policy="sometimes")
 
 
 # --------------------------------------------------------------- a new object is caught (closed loop sim)
 
-def _simulate(policy: KeyframeParams, world, frames, appear_at):
+def _simulate(policy: KeyframeConfig, world, frames, appear_at):
     """Closed loop: detect = the world objects whose centre lies in the plan's LiDAR ROIs (all on a full pass);
     returns the frame at which the object that appears at `appear_at` is first detected."""
     scheduler = KeyframeScheduler(policy)
@@ -301,7 +300,7 @@ def _simulate(policy: KeyframeParams, world, frames, appear_at):
     for f in range(frames):
         stamp = f * dt_ns
         present = [b for k, b in enumerate(world(f)) if k == 0 or f >= appear_at]
-        rois = select_rois(cache, np.eye(4), stamp, [0, 0, 0], RIG, CRIT, RoiParams(lidar_margin_m=1.0))
+        rois = select_rois(cache, np.eye(4), stamp, [0, 0, 0], RIG, CRIT, RoiConfig(lidar_margin_m=1.0))
         d_l = lidar_roi_change(prev_lidar, rois.lidar_boxes())
         d_c = camera_roi_change(prev_cams, {c: rois.camera_boxes(c) for c in rois.cameras}, rois.image_sizes)
         decision = scheduler.decide(cache_empty=len(cache) == 0, delta_roi_lidar=d_l, delta_roi_camera=d_c)
@@ -325,7 +324,7 @@ def _world_static(f):
 
 def test_new_object_is_caught_by_the_next_keyframe():
     for appear_at in (1, 2, 3, 4, 6, 7):
-        caught = _simulate(KeyframeParams(policy="interval", interval=5), _world_static, 20, appear_at)
+        caught = _simulate(KeyframeConfig(policy="interval", interval=5), _world_static, 20, appear_at)
         assert caught is not None and caught - appear_at < 5
         assert caught % 5 == 0  # on a keyframe: the object was outside every ROI until then
 
@@ -336,14 +335,14 @@ def test_new_object_entering_an_roi_is_caught_and_triggers_a_roi_change_keyframe
     def world(f):
         return [box("car", 15, 0), box("pedestrian", 15, 1.6, size=(0.6, 0.7, 1.7))]
 
-    policy = KeyframeParams(policy="roi_change", interval=10, roi_change_threshold=0.2)
+    policy = KeyframeConfig(policy="roi_change", interval=10, roi_change_threshold=0.2)
     caught = _simulate(policy, world, 20, appear_at=3)
     assert caught == 3
     # and the ROI set change that it causes on the next frame is over the threshold
     cache_one = ObjectCache.from_boxes(world(0)[:1], 0)
     cache_two = ObjectCache.from_boxes(world(0), 0)
-    one = select_rois(cache_one, np.eye(4), 1, [0, 0, 0], RIG, CRIT)
-    two = select_rois(cache_two, np.eye(4), 1, [0, 0, 0], RIG, CRIT)
+    one = select_rois(cache_one, np.eye(4), 1, [0, 0, 0], RIG, CRIT, RoiConfig())
+    two = select_rois(cache_two, np.eye(4), 1, [0, 0, 0], RIG, CRIT, RoiConfig())
     assert lidar_roi_change(one.lidar_boxes(), two.lidar_boxes()) > 0.2 or camera_roi_change(
         {c: one.camera_boxes(c) for c in one.cameras}, {c: two.camera_boxes(c) for c in two.cameras},
         one.image_sizes) > 0.2
@@ -351,22 +350,22 @@ def test_new_object_entering_an_roi_is_caught_and_triggers_a_roi_change_keyframe
 
 def test_planner_params_are_validated():
     with pytest.raises(ValueError, match="sweeps_min"):
-        PlannerParams(sweeps_min=12)
+        PlannerConfig(sweeps_min=12)
     with pytest.raises(ValueError, match="slow_sparse_resolution"):
-        PlannerParams(slow_sparse_resolution=0.3)
+        PlannerConfig(slow_sparse_resolution=0.3)
     with pytest.raises(ValueError):
-        BudgetPlanner().plan(0, scene_rois(), keyframe=False, ego_speed_mps=-1.0)
+        BudgetPlanner(PlannerConfig(), SyncGroupConfig()).plan(0, scene_rois(), keyframe=False, ego_speed_mps=-1.0)
 
 
 def test_smear_cap_is_one_plus_the_sweeps_a_mover_takes_to_streak_the_limit():
     from mmbev.planner import SWEEP_PERIOD_S
-    planner = BudgetPlanner(PlannerParams(max_smear_m=1.0))
+    planner = BudgetPlanner(PlannerConfig(max_smear_m=1.0), SyncGroupConfig())
     assert SWEEP_PERIOD_S == 0.05
     assert planner.smear_cap(10.0)[0] == 3  # 0.5 m per sweep: 2 more sweeps fit in 1 m
     assert planner.smear_cap(30.0)[0] == 1
     assert planner.smear_cap(20.0)[0] == 2  # exactly 1 m over two sweeps is within the limit
     assert planner.smear_cap(1.0)[0] is None  # ten sweeps streak 0.45 m: no cap
     assert planner.smear_cap(0.0)[0] is None and planner.smear_cap(None)[0] is None
-    assert BudgetPlanner(PlannerParams()).smear_cap(30.0)[0] is None  # max_smear_m 0: off
+    assert BudgetPlanner(PlannerConfig(max_smear_m=0.0), SyncGroupConfig()).smear_cap(30.0)[0] is None  # 0: off
     with pytest.raises(ValueError, match="max_smear_m"):
-        PlannerParams(max_smear_m=-1.0)
+        PlannerConfig(max_smear_m=-1.0)

@@ -1,7 +1,10 @@
 import numpy as np
 import pytest
 
-from mmbev.proposer import ProposerParams, classify_by_size, propose
+from mmbev.config import ProposerConfig
+from mmbev.proposer import classify_by_size, propose
+
+P, RANGE = ProposerConfig(), 54.0
 
 
 def _box_surface_points(center, size_wlh, yaw, n, rng):
@@ -21,7 +24,7 @@ def test_two_objects_and_ground_give_two_boxes():
     car = _box_surface_points(np.array([12.0, 3.0, 0.85]), (1.9, 4.5, 1.7), 0.4, 400, rng)
     ped = _box_surface_points(np.array([6.0, -4.0, 0.9]), (0.6, 0.7, 1.8), 0.0, 80, rng)
     ground = np.column_stack([rng.uniform(-40, 40, 5000), rng.uniform(-40, 40, 5000), rng.normal(0, 0.03, 5000)])
-    boxes = propose(np.vstack([car, ped, ground]))
+    boxes = propose(np.vstack([car, ped, ground]), P, RANGE)
     assert len(boxes) == 2
     by_class = {b.class_name: b for b in boxes}
     assert set(by_class) == {"car", "pedestrian"}
@@ -33,15 +36,15 @@ def test_two_objects_and_ground_give_two_boxes():
 
 def test_nan_points_are_ignored_and_bad_shape_is_an_error():
     pts = np.full((10, 4), np.nan, dtype=np.float32)
-    assert propose(pts) == []
+    assert propose(pts, P, RANGE) == []
     with pytest.raises(ValueError, match="points must be"):
-        propose(np.zeros((5, 2)))
+        propose(np.zeros((5, 2)), P, RANGE)
 
 
 def test_wall_is_not_an_object():
     rng = np.random.default_rng(2)
     wall = np.column_stack([rng.uniform(0, 30, 3000), np.full(3000, 8.0), rng.uniform(0.3, 3.0, 3000)])
-    assert propose(wall, ProposerParams()) == []
+    assert propose(wall, P, RANGE) == []
 
 
 def test_size_classifier():

@@ -3,15 +3,15 @@ ROI change metrics. Uses the real nuScenes camera calibration of configs/sensors
 import numpy as np
 import pytest
 
-from mmbev.config import CriticalityConfig
+from mmbev.config import CriticalityConfig, RoiConfig
 from mmbev.geometry import box_corners, make_transform, transform_points, yaw_to_quat
-from mmbev.roi import (ObjectCache, RoiParams, camera_roi_change, lidar_roi_change, points_in_lidar_rois,
+from mmbev.roi import (ObjectCache, camera_roi_change, lidar_roi_change, points_in_lidar_rois,
                        rect_union_area, select_rois, swept_bev_rois)
 from mmbev.sensors import Box3D, load_rig
 
 RIG = load_rig()
 CRIT = CriticalityConfig()
-NEAR = RoiParams().near_plane_m
+NEAR = RoiConfig().near_plane_m
 
 
 def box(cls, x, y, vx=0.0, vy=0.0, yaw=0.0, size=(1.9, 4.5, 1.6)):
@@ -23,7 +23,7 @@ def pose(x=0.0, y=0.0, yaw=0.0):
 
 
 def test_empty_cache_is_a_full_frame_pass():
-    rois = select_rois(ObjectCache.empty(), pose(), 50_000_000, [3.0, 0, 0], RIG, CRIT)
+    rois = select_rois(ObjectCache.empty(), pose(), 50_000_000, [3.0, 0, 0], RIG, CRIT, RoiConfig())
     assert rois.full_frame and not rois.lidar and not rois.cameras
     assert set(rois.image_sizes) == set(RIG.cameras)
     assert "empty" in rois.reason
@@ -31,20 +31,20 @@ def test_empty_cache_is_a_full_frame_pass():
 
 def test_stale_cache_is_a_full_frame_pass():
     cache = ObjectCache.from_boxes([box("car", 10, 0)], 0)
-    rois = select_rois(cache, pose(), int(2e9), [0, 0, 0], RIG, CRIT, RoiParams(max_extrapolation_s=1.0))
+    rois = select_rois(cache, pose(), int(2e9), [0, 0, 0], RIG, CRIT, RoiConfig(max_extrapolation_s=1.0))
     assert rois.full_frame and "old" in rois.reason
 
 
 def test_target_before_cache_is_refused():
     cache = ObjectCache.from_boxes([box("car", 10, 0)], 1_000)
     with pytest.raises(ValueError, match="precedes"):
-        select_rois(cache, pose(), 0, [0, 0, 0], RIG, CRIT)
+        select_rois(cache, pose(), 0, [0, 0, 0], RIG, CRIT, RoiConfig())
 
 
 def test_lidar_roi_covers_box_and_its_extrapolation_with_margin():
     # a car moving 10 m/s along +x, extrapolated 0.5 s: b spans x in [17.75, 22.25], b+v dt [22.75, 27.25]
     cache = ObjectCache.from_boxes([box("car", 20, 5, vx=10.0)], 0)
-    rois = select_rois(cache, pose(), int(0.5e9), [0, 0, 0], RIG, CRIT, RoiParams(lidar_margin_m=1.0,
+    rois = select_rois(cache, pose(), int(0.5e9), [0, 0, 0], RIG, CRIT, RoiConfig(lidar_margin_m=1.0,
                                                                                    cone_rois=False))
     (cx, cy, length, width, yaw), = rois.lidar_boxes()
     assert (cx, cy, yaw) == pytest.approx((22.5, 5.0, 0.0))
@@ -58,7 +58,7 @@ def test_lidar_roi_covers_box_and_its_extrapolation_with_margin():
 def test_ego_motion_is_applied_through_the_target_pose():
     # a parked car at global (30, 0); the ego has driven to global x = 10 and turned 90 degrees left
     cache = ObjectCache.from_boxes([box("car", 30, 0)], 0)
-    rois = select_rois(cache, pose(10, 0, np.pi / 2), int(0.1e9), [0, 5, 0], RIG, CRIT)
+    rois = select_rois(cache, pose(10, 0, np.pi / 2), int(0.1e9), [0, 5, 0], RIG, CRIT, RoiConfig())
     cx, cy, _, _, yaw = rois.lidar_boxes()[0]
     assert (cx, cy) == pytest.approx((0.0, -20.0), abs=1e-9)  # now on the ego's right
     assert yaw == pytest.approx(-np.pi / 2)
@@ -87,7 +87,7 @@ def test_camera_roi_per_camera_and_ranking():
         box("pedestrian", 6, 0.5, vx=-2.0, size=(0.6, 0.7, 1.7)),  # ahead, closing: mandatory
         box("car", -15, 0),  # behind, optional
     ], 0)
-    rois = select_rois(cache, pose(), int(0.05e9), [4.0, 0, 0], RIG, CRIT)
+    rois = select_rois(cache, pose(), int(0.05e9), [4.0, 0, 0], RIG, CRIT, RoiConfig())
     assert rois.criticality.mandatory.tolist() == [False, True, False]
     assert rois.ranking[0] == 1  # mandatory first
     assert rois.ranking[1:] == (2, 0)  # then by distance (no TTC)
@@ -104,7 +104,7 @@ def test_camera_roi_per_camera_and_ranking():
 def test_object_straddling_the_camera_plane_is_clipped_not_mirrored():
     # a long truck alongside the ego: its rear is behind CAM_FRONT, its front well ahead
     cache = ObjectCache.from_boxes([box("truck", 2.0, 3.5, size=(2.5, 12.0, 3.0))], 0)
-    rois = select_rois(cache, pose(), int(0.05e9), [0, 0, 0], RIG, CRIT)
+    rois = select_rois(cache, pose(), int(0.05e9), [0, 0, 0], RIG, CRIT, RoiConfig())
     (front_roi,) = [r for r in rois.cameras["CAM_FRONT"]]
     u0, v0, u1, v1 = front_roi.box
     # the truck is on the left: its ROI must touch the left image edge, not wrap to the right
@@ -136,7 +136,7 @@ def test_mandatory_objects_are_always_inside_the_rois_even_with_tiny_budgets():
     """Property over random scenes: each mandatory object's extrapolated box lies inside ROI_L and its visible
     projection inside a camera ROI of every camera that sees it, whatever the optional budgets."""
     rng = np.random.default_rng(11)
-    tiny = RoiParams(max_optional_rois=0, max_lidar_area_m2=0.0, camera_area_fraction=0.0,
+    tiny = RoiConfig(max_optional_rois=0, max_lidar_area_m2=0.0, camera_area_fraction=0.0,
                      lidar_margin_m=0.5, camera_margin_px=4.0)
     classes = ["car", "truck", "pedestrian", "bicycle", "barrier", "bus"]
     checked = 0
@@ -188,21 +188,21 @@ def test_mandatory_objects_are_always_inside_the_rois_even_with_tiny_budgets():
 def test_optional_rois_shrink_then_drop_under_the_budgets():
     boxes = [box("car", 20 + 8 * k, 10, size=(2.0, 4.0, 1.5)) for k in range(6)]  # all optional (not in cone)
     cache = ObjectCache.from_boxes(boxes, 0)
-    loose = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT, RoiParams(lidar_margin_m=1.0,
+    loose = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT, RoiConfig(lidar_margin_m=1.0,
                                                                                    cone_rois=False))
     assert len(loose.lidar) == 6 and not any(r.shrunk for r in loose.lidar)
     full_area = 6.0 * 4.0  # (4 + 2) x (2 + 2) per padded ROI
     # room for two padded ROIs and one tight one (8 m^2)
     tight = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT,
-                        RoiParams(lidar_margin_m=1.0, max_lidar_area_m2=2 * full_area + 8.5, cone_rois=False))
+                        RoiConfig(lidar_margin_m=1.0, max_lidar_area_m2=2 * full_area + 8.5, cone_rois=False))
     assert [r.shrunk for r in tight.lidar] == [False, False, True]
     assert [r.rank for r in tight.lidar] == [0, 1, 2]  # the most critical kept first
-    counted = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT, RoiParams(max_optional_rois=2,
+    counted = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT, RoiConfig(max_optional_rois=2,
                                                                                      cone_rois=False))
     assert len(counted.lidar) == 2 and len(counted.dropped) == 4
     # a per-camera pixel budget bounds the ROI union of every camera
     frac = 0.002
-    px = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT, RoiParams(camera_area_fraction=frac))
+    px = select_rois(cache, pose(), int(0.1e9), [0, 0, 0], RIG, CRIT, RoiConfig(camera_area_fraction=frac))
     for cam, rs in px.cameras.items():
         w, h = px.image_sizes[cam]
         assert rect_union_area([r.box for r in rs]) <= frac * w * h + 1e-6
@@ -251,8 +251,8 @@ def test_bad_cache_is_refused():
         ObjectCache(0, np.array([[np.nan, 0, 0]]), np.ones((1, 3)), np.zeros(1), np.zeros((1, 2)), ("car",))
     with pytest.raises(ValueError, match="shape"):
         ObjectCache(0, np.zeros((2, 3)), np.ones((1, 3)), np.zeros(1), np.zeros((1, 2)), ("car",))
-    with pytest.raises(ValueError, match="out of bounds"):
-        RoiParams(camera_area_fraction=2.0)
+    with pytest.raises(ValueError, match="camera_area_fraction"):
+        RoiConfig(camera_area_fraction=2.0)
 
 
 @pytest.mark.parametrize("speed", [0.0, 8.0, 14.0, 27.0])
@@ -275,12 +275,12 @@ def test_braking_cone_rois_cover_the_whole_cone_and_stay_near_it(speed):
 def test_the_cone_rois_are_mandatory_and_catch_an_object_no_cache_knows():
     from mmbev.roi import points_in_lidar_rois
     cache = ObjectCache.from_boxes([box("car", -30, 20)], 0)  # one far optional object behind
-    rois = select_rois(cache, pose(), int(0.1e9), [8, 0, 0], RIG, CRIT, RoiParams(max_lidar_area_m2=0.0))
+    rois = select_rois(cache, pose(), int(0.1e9), [8, 0, 0], RIG, CRIT, RoiConfig(max_lidar_area_m2=0.0))
     cone = [r for r in rois.lidar if r.object_index == -1]
     assert cone and all(r.mandatory for r in cone)
     newcomer = np.array([[7.0, 2.0], [4.0, -3.0]])  # just stepped into the cone, not in the cache
     assert points_in_lidar_rois(newcomer, rois.lidar_boxes(mandatory_only=True)).all()
-    off = select_rois(cache, pose(), int(0.1e9), [8, 0, 0], RIG, CRIT, RoiParams(cone_rois=False))
+    off = select_rois(cache, pose(), int(0.1e9), [8, 0, 0], RIG, CRIT, RoiConfig(cone_rois=False))
     assert not any(r.object_index == -1 for r in off.lidar)
 
 
