@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from mmbev import servicekit
+from mmbev.health import InputHealth
 from mmbev.coordination import camera_crops, is_roi_frame
 from mmbev.camera_bev import BevGrid, IpmEncoder
 from mmbev.transport import messages, topics
@@ -49,7 +50,6 @@ def bundle_images(msg, reduce: int, counter) -> dict:
 
 
 def main(args) -> int:
-    from services.lidar_encoder.main import bundle_decoder
     with servicekit.pipeline_stage("camera_encoder", args, model=True) as st:
         cfg, counter, detector, node, live, status, rig = st
         if rig is None:
@@ -63,7 +63,7 @@ def main(args) -> int:
             return 0
         encoder = IpmEncoder(rig, BevGrid(pc.bev_cell_m, pc.bev_range_m), scale=1.0 / pc.image_reduce)
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
-        bundles = node.subscriber(topics.topic("bundle"), decoder=bundle_decoder, **queue)
+        bundles = node.subscriber(topics.topic("bundle"), decoder=messages.decode_bundle, **queue)
         out = node.publisher(topics.topic("feature/camera"))
         node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         while node.ok():
@@ -78,7 +78,14 @@ def main(args) -> int:
             if plan and (plan.get("lidar_only") or not plan.get("cameras")):
                 counter.count("skipped_by_plan")
                 continue
+            health = InputHealth("camera_encoder")
+            health.upstream(b.valid, b.meta, "the bundle")
             images = {ch: img for ch, img in bundle_images(b, pc.image_reduce, counter).items() if ch in rig.sensors}
+            sent = [ch for ch in b.meta.get("cameras", {}) if ch in rig.sensors]
+            health.require(len(images) == len(sent), f"{len(sent) - len(images)} of the bundle's images did not decode")
+            missing = b.meta.get("missing_cameras") or []
+            health.require(not missing, f"no image from {', '.join(missing)} within the {b.meta.get('slop_s')} s "
+                                        f"slop window")
             crops = None
             if detector is not None and is_roi_frame(plan):
                 try:
@@ -86,6 +93,7 @@ def main(args) -> int:
                                          detector.cfg.feature_stride)
                 except (ValueError, TypeError, KeyError) as err:
                     counter.count("bad_plan", f"frame {b.meta.get('frame')}: {err}; dense pass")
+                    health.require(False, f"malformed plan ({err}): dense pass")
             if detector is not None and crops is not None:
                 feat = detector.camera_features({ch: images[ch] for ch in crops.rig.cameras}, crops.rig,
                                                 crop_plan=crops.crop_plan)
@@ -102,6 +110,9 @@ def main(args) -> int:
                                          detector="classical" if detector is None else detector.kind)
             walls[2] = time.time_ns()
             meta["walls"]["camera_encoder"] = walls
-            out.put(messages.Message("camera_features", b.stamp_ns, "ego", {"bev": feat}, meta))
+            if not health.valid:
+                counter.count("invalid_input", f"frame {b.meta.get('frame')}: {health.summary()}")
+            out.put(messages.Message("camera_features", b.stamp_ns, "ego", {"bev": feat}, health.stamp(meta),
+                                     valid=health.valid))
             counter.count("frames")
     return 0

@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from mmbev import servicekit
+from mmbev.health import InputHealth
 from mmbev.coordination import CoordinatorCore, pose_matrix, predict_pose
 from mmbev.criticality import classify
 from mmbev.geometry import quat_to_rotmat
@@ -119,7 +120,13 @@ def main(args) -> int:
                                          "mandatory_ids": [], "min_ttc_s": None}
             record["ego_speed_mps"] = speed
             record["config_version"] = live.version
-            crit_pub.put(messages.Message("criticality", det.stamp_ns, "global", meta=record))
+            health = InputHealth("coordinator")
+            health.upstream(det.valid, det.meta, "the detections")
+            health.require(ego is not None, "no ego state yet: the ego is taken as standing")
+            if not health.valid:
+                counter.count("invalid_input", f"frame {frame}: {health.summary()}")
+            crit_pub.put(messages.Message("criticality", det.stamp_ns, "global", meta=health.stamp(record),
+                                          valid=health.valid))
             if core is None and time.monotonic() >= next_calib_try:
                 calib = node.get_latest(topics.topic("calibration"), timeout=0.5)
                 next_calib_try = time.monotonic() + 1.0
@@ -137,7 +144,8 @@ def main(args) -> int:
             except ValueError as err:  # a malformed frame record or box: counted, logged once, no plan from it
                 counter.count("bad_detections", f"frame {frame}: {err}")
                 continue
-            plan_pub.put(messages.Message("plan", det.stamp_ns, "ego", meta=step.meta))
+            plan_pub.put(messages.Message("plan", det.stamp_ns, "ego", meta=health.stamp(step.meta),
+                                          valid=health.valid))
             if step.plan.frame < 20:  # the first plans' reasons, for the log
                 log.info("plan %d (from frame %s): keyframe=%s full=%s sweeps=%d scale=%g lidar_only=%s; %s",
                          step.plan.frame, frame, step.plan.keyframe, step.plan.full_frame, step.plan.sweeps,

@@ -20,6 +20,7 @@ from dataclasses import replace
 import numpy as np
 
 from mmbev import servicekit
+from mmbev.health import InputHealth
 from mmbev.coordination import mandatory_mask, plan_record
 from mmbev.camera_bev import BevGrid, IpmEncoder
 from mmbev.geometry import boxes_to_global
@@ -68,7 +69,7 @@ def learned_decoder(detector, lf, cf, counter, context_cells: int):
     return SparseDecoder(detector, lf.arrays["bev"], camera, context_cells), camera is not None
 
 
-def publish_mandatory(pub, boxes, lf, plan, cfg, counter, t0, lidar_only) -> float:
+def publish_mandatory(pub, boxes, lf, plan, cfg, counter, t0, lidar_only, health=None) -> float:
     """Publish the mandatory subset of `boxes` (ego frame) at once; returns its latency from sensor exposure."""
     try:
         mand = mandatory_mask(boxes, plan, cfg.criticality)
@@ -82,7 +83,10 @@ def publish_mandatory(pub, boxes, lf, plan, cfg, counter, t0, lidar_only) -> flo
                                  lidar_only=lidar_only, stage_s={"fusion_mandatory": time.perf_counter() - t0},
                                  **plan_record(plan))
     meta.pop("plan", None)
-    pub.put(Detections(lf.stamp_ns, mand_boxes, "global", meta))
+    valid = True if health is None else health.valid
+    if health is not None:
+        health.stamp(meta)
+    pub.put(Detections(lf.stamp_ns, mand_boxes, "global", meta, valid=valid))
     return latency_s
 
 
@@ -158,6 +162,10 @@ def main(args) -> int:
                     cf = newest
             for old_frame in [f for f in camera_store if f < frame]:
                 del camera_store[old_frame]
+            health = InputHealth("fusion_head")
+            health.upstream(lf.valid, lf.meta, "the LiDAR features")
+            if cf is not None:
+                health.upstream(cf.valid, cf.meta, "the camera features")
             stage = {"camera_wait": camera_wait}
             extra_cam: dict = {}
             mandatory_latency_s = None  # set once the mandatory set is out
@@ -169,7 +177,7 @@ def main(args) -> int:
                 def send_mandatory(mboxes):  # mandatory first: out before the optional windows decode
                     nonlocal mandatory_latency_s
                     mandatory_latency_s = publish_mandatory(mandatory_out, mboxes, lf, plan, cfg, counter, t0,
-                                                            lidar_only=lidar_only)
+                                                            lidar_only=lidar_only, health=health)
 
                 boxes = decode_plan(dec, plan, pc, cfg.detector, cfg.criticality,
                                     send_mandatory if mandatory_first else None)
@@ -189,8 +197,11 @@ def main(args) -> int:
                 for k in ("crop_hw", "crop_downsample", "camera_pixels_fraction", "cameras_used"):
                     if k in cf.meta:
                         extra_cam[k] = cf.meta[k]
+            late_camera = lidar_only and camera_deadline_s > 0 and not no_camera_planned
+            health.require(not late_camera, f"no camera features within {camera_deadline_s:g} s: LiDAR-only")
             if mandatory_first and mandatory_latency_s is None:  # no mandatory ROI decoded first: from the frame
-                mandatory_latency_s = publish_mandatory(mandatory_out, boxes, lf, plan, cfg, counter, t0, lidar_only)
+                mandatory_latency_s = publish_mandatory(mandatory_out, boxes, lf, plan, cfg, counter, t0, lidar_only,
+                                                        health=health)
             boxes = tracker.update(to_global(boxes, lf.meta["t"], lf.meta["q"]), lf.stamp_ns)
             stage["fusion"] = time.perf_counter() - t0
             now = time.time_ns()
@@ -208,9 +219,11 @@ def main(args) -> int:
             meta["walls"]["fusion_head"] = walls
             if cf is not None and not lidar_only and "camera_encoder" in cf.meta.get("walls", {}):
                 meta["walls"]["camera_encoder"] = cf.meta["walls"]["camera_encoder"]
-            if lidar_only and camera_deadline_s > 0 and not no_camera_planned:
+            if late_camera:
                 counter.count("lidar_only", f"frame {frame}: no camera features within {camera_deadline_s}s")
-            out.put(Detections(lf.stamp_ns, boxes, "global", meta))
+            if not health.valid:
+                counter.count("invalid_input", f"frame {frame}: {health.summary()}")
+            out.put(Detections(lf.stamp_ns, boxes, "global", health.stamp(meta), valid=health.valid))
             servicekit.observe_frame(meta)
             counter.count("frames")
     return 0

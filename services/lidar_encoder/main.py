@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from mmbev import servicekit
+from mmbev.health import InputHealth
 from mmbev.coordination import lidar_keep_mask
 from mmbev.proposer import propose
 from mmbev.transport import messages, topics
@@ -24,20 +25,6 @@ NEWEST_SWEEP_DT_S = -0.025  # points of the current sweep have dt = 0; older swe
 
 def add_arguments(p) -> None:
     servicekit.add_service_arguments(p)
-
-
-def bundle_decoder(header, payload):
-    msg = messages.decode_message(header, payload, "bundle")
-    pts = msg.arrays.get("points")
-    if pts is None or pts.ndim != 2 or pts.shape[1] != 5 or pts.dtype != np.float32:
-        raise messages.DecodeError("shape", f"bundle points must be (N, 5) float32, got "
-                                            f"{None if pts is None else (pts.shape, pts.dtype)}")
-    if not np.isfinite(pts).all():
-        raise messages.DecodeError("non_finite", "bundle points hold NaN or inf")
-    for k in ("frame", "exposure_wall_ns", "t", "q"):
-        if k not in msg.meta:
-            raise messages.DecodeError("shape", f"bundle metadata lacks {k!r}")
-    return msg
 
 
 def occupancy(points_ego: np.ndarray, range_m: float, cell_m: float) -> np.ndarray:
@@ -57,7 +44,7 @@ def main(args) -> int:
         pc = cfg.pipeline
         to_ego = rig["LIDAR_TOP"].sensor_to_ego
         queue = {"queue": "fifo", "depth": 64} if pc.mode == "sync" else {}
-        bundles = node.subscriber(topics.topic("bundle"), decoder=bundle_decoder, **queue)
+        bundles = node.subscriber(topics.topic("bundle"), decoder=messages.decode_bundle, **queue)
         out = node.publisher(topics.topic("feature/lidar"))
         node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         while node.ok():
@@ -68,6 +55,8 @@ def main(args) -> int:
             walls = servicekit.stage_walls(bundles, time.time_ns())
             live.poll()
             t0 = time.perf_counter()
+            health = InputHealth("lidar_encoder")
+            health.upstream(b.valid, b.meta, "the bundle")
             pts = b.arrays["points"]
             xyz = pts[:, :3] @ to_ego[:3, :3].T.astype(np.float32) + to_ego[:3, 3].astype(np.float32)
             try:
@@ -75,6 +64,7 @@ def main(args) -> int:
                                                      np.random.default_rng(int(b.meta["frame"])))
             except (ValueError, TypeError) as err:  # a malformed plan: counted once-logged, the frame runs dense
                 counter.count("bad_plan", f"frame {b.meta['frame']}: {err}")
+                health.require(False, f"malformed plan ({err}): dense pass")
                 keep, roi_fraction = np.ones(len(pts), dtype=bool), None
             if not keep.all():
                 xyz, pts = xyz[keep], pts[keep]
@@ -91,6 +81,9 @@ def main(args) -> int:
             meta.update(strings)
             walls[2] = time.time_ns()
             meta["walls"]["lidar_encoder"] = walls
-            out.put(messages.Message("lidar_features", b.stamp_ns, "ego", arrays, meta))
+            if not health.valid:
+                counter.count("invalid_input", f"frame {b.meta.get('frame')}: {health.summary()}")
+            out.put(messages.Message("lidar_features", b.stamp_ns, "ego", arrays, health.stamp(meta),
+                                     valid=health.valid))
             counter.count("frames")
     return 0

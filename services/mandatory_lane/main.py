@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from mmbev import servicekit
+from mmbev.health import InputHealth
 from mmbev.mandatory_lane import MandatoryLane, sweep_points_ego
 from mmbev.transport import topics
 from mmbev.transport.messages import Detections
@@ -88,7 +89,12 @@ def main(args) -> int:
                     "windows": len(result.windows), "decode_fraction": result.fraction,
                     "mandatory_objects_followed": result.mandatory_objects, "full_frame_stamp_ns": lane.cache.stamp_ns,
                     "sample_token": sweeps.last_header["m"].get("sample_token", "")}
-            out.put(Detections(sweep.stamp_ns, result.boxes, "global", meta))
+            health = InputHealth("mandatory_lane")
+            health.upstream(sweeps.valid, sweeps.last_header["m"], "the LiDAR sweep")
+            health.require(ego is not None, "no ego state yet: the braking cone of a standing ego")
+            if not health.valid:
+                counter.count("invalid_input", f"sweep {sweep.stamp_ns}: {health.summary()}")
+            out.put(Detections(sweep.stamp_ns, result.boxes, "global", health.stamp(meta), valid=health.valid))
             servicekit.observe_mandatory(meta)
             counter.count("frames")
             seq += 1

@@ -20,6 +20,7 @@ import time
 
 
 from mmbev import servicekit
+from mmbev.health import InputHealth
 from mmbev.coordination import parse_plan, plan_for_bundle, pose_matrix
 from mmbev.sensors import CameraFrame
 from mmbev.sync import CameraBuffer, SweepBuffer, assemble_bundle
@@ -202,7 +203,14 @@ def main(args) -> int:
             if bundle.missing_cameras:
                 counter.count("missing_camera", f"frame {frame}: no frame within {slop_s}s from "
                                                 f"{', '.join(bundle.missing_cameras)}")
-            bundle_msg = messages.Message("bundle", sweep.stamp_ns, str(frame), arrays, meta)
+            # the bundle's own flag is its LiDAR sweep's; a missing camera is the camera branch's concern (meta
+            # missing_cameras: the camera encoder's features are the ones computed without it)
+            health = InputHealth("sync")
+            health.upstream(lidar_sub.valid, meta_in, "the LiDAR sweep")
+            if not health.valid:
+                counter.count("invalid_input", f"frame {frame}: {health.summary()}")
+            bundle_msg = messages.Message("bundle", sweep.stamp_ns, str(frame), arrays, health.stamp(meta),
+                                          valid=health.valid)
             bundle_pub.put(bundle_msg)
             counter.count("bundles")
             if pacer is not None:

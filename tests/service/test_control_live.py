@@ -279,6 +279,20 @@ def test_every_live_value_applies_in_the_running_coordinator_within_two_frames(m
         while step(0.0, "car", (30.0, 0.0), (-15.0, 0.0))[1] is None:
             assert time.monotonic() < deadline, "the coordinator never planned (no calibration?)"
 
+        # health flows downstream: detections marked invalid make the criticality record and the plan say so
+        frame[0] += 1
+        stamp = 1_000_000_000 + 50_000_000 * frame[0]
+        det_pub.put(Detections(stamp_ns=stamp, boxes=[], frame_id="global", valid=False,
+                               meta={"frame": frame[0], "t": [0.0, 0.0, 0.0], "q": [1.0, 0.0, 0.0, 0.0],
+                                     "exposure_wall_ns": time.time_ns(), "stage_s": {}, "inputs_valid": False,
+                                     "invalid_inputs": ["fusion_head: no camera features within 0.25 s"]}))
+        deadline = time.monotonic() + 10
+        while (m := crit.recv(timeout=0.1)) is None or m.meta.get("frame") != frame[0]:
+            assert time.monotonic() < deadline, "no criticality record for the invalid frame"
+        assert m.valid is False and m.meta["invalid_inputs"] == ["fusion_head: no camera features within 0.25 s"]
+        rec, plan = step(0.0, "car", (30.0, 0.0), (-15.0, 0.0))
+        assert rec["inputs_valid"] is True and plan["inputs_valid"] is True
+
         for field in PATCHED:
             scene = _flipping_object(field)
             rec, _ = step(*scene)
@@ -377,7 +391,24 @@ def test_the_fusion_heads_live_values_apply_at_its_next_frame(mesh):
         waits = [step(False)["stage_s"]["camera_wait"] for _ in range(2)]
         assert min(waits) < 1.5, waits
 
+        # health flows downstream: LiDAR features marked invalid upstream make the detections invalid, with the
+        # root cause carried on; the next valid frame is valid again
+        frame[0] += 2
+        f = frame[0]
+        car = Box3D("car", np.array([12.0, 3.0, 0.8]), np.array([1.9, 4.6, 1.6]), 0.0, np.zeros(2), score=0.9)
+        arrays, strings = messages.boxes_to_arrays([car])
+        bad = dict(meta(f), **strings, inputs_valid=False, invalid_inputs=["sync: the LiDAR sweep was marked invalid"])
+        lidar.put(messages.Message("lidar_features", 50_000_000 * f, "ego", arrays, bad, valid=False))
+        deadline = time.monotonic() + 20
+        while (d := dets.recv(timeout=0.1)) is None or d.meta.get("frame") != f:
+            assert time.monotonic() < deadline, "no detections for the invalid frame"
+        assert d.valid is False and d.meta["inputs_valid"] is False
+        assert "sync: the LiDAR sweep was marked invalid" in d.meta["invalid_inputs"], d.meta
+        again = step(False)
+        assert again["inputs_valid"] is False and any("LiDAR-only" in r for r in again["invalid_inputs"]), again
+
         fused = step(True)  # the neighbour's features, 50 ms older: within the default 0.1 s reuse window
+        assert fused["inputs_valid"] is True and "invalid_inputs" not in fused, fused
         assert not fused["lidar_only"] and fused["camera_age_s"] == pytest.approx(0.05), fused
         patch({"pipeline": {"camera_reuse_s": 0.0}})
         after = [step(True) for _ in range(2)]

@@ -10,7 +10,8 @@ from mmbev.transport import messages
 from services.camera_encoder.main import bundle_images
 from services.coordinator.main import ego_frame_motion
 from services.fusion_head.main import fuse_scores, to_global
-from services.lidar_encoder.main import bundle_decoder, occupancy
+from services.lidar_encoder.main import occupancy
+from mmbev.transport.messages import decode_bundle as bundle_decoder
 from services.sync.main import _camera_decoder
 
 

@@ -545,3 +545,19 @@ def unpack_blob(blob: Union[bytes, bytearray, memoryview]) -> tuple[bytes, memor
     if end > len(view):
         raise DecodeError("garbage", f"blob header length {header_len} runs past its {len(view)} bytes")
     return bytes(view[_BLOB_PREFIX.size:end]), view[end:]
+
+
+def decode_bundle(header, payload) -> Message:
+    """A sync bundle, checked for what both encoders rely on: (N, 5) float32 finite points and the frame's id,
+    exposure instant and ego pose. DecodeError otherwise (the subscriber counts and drops it)."""
+    msg = decode_message(header, payload, "bundle")
+    pts = msg.arrays.get("points")
+    if pts is None or pts.ndim != 2 or pts.shape[1] != 5 or pts.dtype != np.float32:
+        raise DecodeError("shape", f"bundle points must be (N, 5) float32, got "
+                                            f"{None if pts is None else (pts.shape, pts.dtype)}")
+    if not np.isfinite(pts).all():
+        raise DecodeError("non_finite", "bundle points hold NaN or inf")
+    for k in ("frame", "exposure_wall_ns", "t", "q"):
+        if k not in msg.meta:
+            raise DecodeError("shape", f"bundle metadata lacks {k!r}")
+    return msg
