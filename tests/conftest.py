@@ -30,7 +30,7 @@ TEST_SCENE = ("sim:urban", 11, 4.0)  # deploy_mesh.SCENE, SEED, DURATION_S and t
 def scene_source():
     """The short test scene, rendered once per run into MMBEV_TEST_CACHE: its open Source (`.dataroot` is the
     exported nuScenes-format folder, replayable as `--source nuscenes:ROOT`)."""
-    from mmbev.sources import open_source
+    from mmbev.stages.ingest.sources import open_source
     return open_source(*TEST_SCENE, os.environ["MMBEV_TEST_CACHE"])
 
 

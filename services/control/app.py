@@ -1,4 +1,4 @@
-"""The control plane's HTTP face (FastAPI): a thin shell over mmbev.config_store and a view of the Zenoh mesh.
+"""The control plane's HTTP face (FastAPI): a thin shell over mmbev.config.store and a view of the Zenoh mesh.
 
     GET   /v1/config                  current version: {"version", "store", "config"}; ETag "<version>-<store>"
     GET   /v1/config/schema           the pydantic schema (bounds, "x-live" = applied without restart, "readOnly")
@@ -33,8 +33,8 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from mmbev import __version__
-from mmbev.config import Config, ConfigError
-from mmbev.config_store import (BadPrecondition, ConfigStore, InvalidPatch, StaleVersion, StoreError,
+from mmbev.config.schema import Config, ConfigError
+from mmbev.config.store import (BadPrecondition, ConfigStore, InvalidPatch, StaleVersion, StoreError,
                                 UnknownVersion)
 
 TOKEN_ENV = "MMBEV_CONTROL_TOKEN"  # the secret's variable when control.token_file is empty

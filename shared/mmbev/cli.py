@@ -20,17 +20,17 @@ if sys.argv[1:2] == ["service"]:
 
 # subcommand -> (module, one-line help)
 SUBCOMMANDS = {
-    "sim": ("mmbev.sim.cli", "run the synthetic world: previews, throughput benchmark"),
-    "export": ("mmbev.nuscenes_io.cli_export", "write a synthetic scene as a nuScenes v1.0 dataset"),
-    "criticality": ("mmbev.criticality_cli", "mandatory / optional fractions of a dataset, with a figure"),
-    "eval": ("mmbev.evaluation_cli", "score detections: nuScenes mAP/NDS and criticality-bucketed recall"),
-    "up": ("mmbev.up_cli", "start the whole mesh locally, supervised; results and frame records out"),
-    "service": ("mmbev.service_cli", "run one service process"),
-    "demo": ("mmbev.demo_cli", "a 30 s synthetic scene through the whole mesh: latency, recall, memory summary"),
+    "sim": ("mmbev.commands.sim", "run the synthetic world: previews, throughput benchmark"),
+    "export": ("mmbev.commands.export", "write a synthetic scene as a nuScenes v1.0 dataset"),
+    "criticality": ("mmbev.commands.criticality", "mandatory / optional fractions of a dataset, with a figure"),
+    "eval": ("mmbev.commands.eval", "score detections: nuScenes mAP/NDS and criticality-bucketed recall"),
+    "up": ("mmbev.commands.up", "start the whole mesh locally, supervised; results and frame records out"),
+    "service": ("mmbev.commands.service", "run one service process"),
+    "demo": ("mmbev.commands.demo", "a 30 s synthetic scene through the whole mesh: latency, recall, memory summary"),
     "train": ("mmbev.model.train", "train the fusion or LiDAR-only detector on synthetic worlds (resumable)"),
-    "bench": ("mmbev.bench_cli", "all nine configurations side by side: latency, recall by criticality, e2e mesh"),
-    "config": ("mmbev.config_cli", "the configuration schema: effective config, default.yaml, README table, drift check"),
-    "status": ("mmbev.status_cli", "list the services alive on the Zenoh network and their counters"),
+    "bench": ("mmbev.commands.bench", "all nine configurations side by side: latency, recall by criticality, e2e mesh"),
+    "config": ("mmbev.commands.config", "the configuration schema: effective config, default.yaml, README table, drift check"),
+    "status": ("mmbev.commands.status", "list the services alive on the Zenoh network and their counters"),
 }
 
 
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
         _top_parser().print_help()
         return 0 if argv else 2
     if argv[0] == "--version":
-        from . import __version__
+        from mmbev import __version__
         print(__version__)
         return 0
     name = argv[0]

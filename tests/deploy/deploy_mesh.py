@@ -14,8 +14,8 @@ from typing import Optional
 
 import yaml
 
-from mmbev.mesh import PROCESSES, python_argv_module
-from mmbev.supervisor import Child, Supervisor, python_argv
+from mmbev.mesh.processes import PROCESSES, python_argv_module
+from mmbev.mesh.supervisor import Child, Supervisor, python_argv
 
 REPO = Path(__file__).resolve().parents[2]
 SCENE, SEED, DURATION_S = "sim:urban", 11, 4.0  # tests/conftest.py TEST_SCENE: one render serves every test

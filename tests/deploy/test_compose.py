@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from mmbev.config import load_config
-from mmbev.metrics import metrics_port
+from mmbev.config.schema import load_config
+from mmbev.mesh.metrics import metrics_port
 from mmbev.transport.topics import SERVICES
 
 REPO = Path(__file__).resolve().parents[2]

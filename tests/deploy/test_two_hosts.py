@@ -16,8 +16,8 @@ import textwrap
 import pytest
 
 from deploy_mesh import ingest_args
-from mmbev.mesh import python_argv_module
-from mmbev.supervisor import Child, Supervisor, python_argv
+from mmbev.mesh.processes import python_argv_module
+from mmbev.mesh.supervisor import Child, Supervisor, python_argv
 
 pytestmark = pytest.mark.slow
 ORIN_IP, LAPTOP_IP = "10.77.0.1", "10.77.0.2"

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from mmbev.mesh import free_port, run_up
+from mmbev.mesh.processes import free_port, run_up
 
 SCENE = "sim:urban"
 SEED = 11
@@ -92,8 +92,8 @@ def _latency_slope(frames) -> float:
 
 
 def test_live_results_score_against_the_export(both_modes):
-    from mmbev.config import load_config
-    from mmbev.evaluation import evaluate
+    from mmbev.config.schema import load_config
+    from mmbev.evaluation.nuscenes import evaluate
     tmp, (s_sum, _, _), _ = both_modes
     metrics = evaluate(s_sum["dataset"], tmp / "sync-results.json", load_config())
     assert metrics["samples"] == s_sum["keyframes"]
@@ -170,7 +170,8 @@ def test_mandatory_lane_publishes_while_a_full_frame_is_held_and_the_stall_is_ca
 
 
 def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
-    from mmbev.transport import messages, topics
+    from mmbev.transport import messages
+    from mmbev.transport import topics
     from mmbev.transport.runtime import open_session
     injected = {}
 

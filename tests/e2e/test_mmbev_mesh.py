@@ -9,7 +9,7 @@ import os
 
 import pytest
 
-from mmbev.mesh import free_port, run_up
+from mmbev.mesh.processes import free_port, run_up
 
 SCENE, SEED, DURATION_S = "sim:urban", 11, 4.0
 pytestmark = pytest.mark.slow

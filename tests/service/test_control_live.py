@@ -14,10 +14,10 @@ import httpx
 import numpy as np
 import pytest
 
-from mmbev.sensors import Box3D
+from mmbev.core.sensors import Box3D
 from mmbev.transport import topics
 from mmbev.transport.messages import Detections
-from mmbev.mesh import free_port
+from mmbev.mesh.processes import free_port
 from mmbev.transport.runtime import Node
 from service_procs import Proc
 
@@ -141,8 +141,8 @@ def _config_replies(session, timeout: float = 2.0) -> list:
 def test_one_config_owner_the_control_plane_when_it_runs(mesh):
     """mmbev up's supervisor answers the config query only while no control plane is alive, and afterwards
     with the last version the control plane announced."""
-    from mmbev.config import load_config
-    from mmbev.mesh import ConfigFallback
+    from mmbev.config.schema import load_config
+    from mmbev.mesh.processes import ConfigFallback
     from mmbev.transport.runtime import open_session
     start, url = mesh
     with open_session(connect=[os.environ["MMBEV_ZENOH_CONNECT"]]) as session:
@@ -196,8 +196,8 @@ PATCHED = {  # a value for each live criticality field (within its bounds and th
 def _flipping_object(field: str):
     """(ego speed, class, position, velocity) of one object the patched value makes mandatory and the default
     does not, found with the pure classifier (the oracle; its rules are unit-tested)."""
-    from mmbev.config import CriticalityConfig
-    from mmbev.criticality import classify
+    from mmbev.config.schema import CriticalityConfig
+    from mmbev.coordinator.criticality import classify
     default, patched = CriticalityConfig(), CriticalityConfig(**{field: PATCHED[field]})
     xs, ys = np.meshgrid(np.arange(-4.0, 60.0, 1.0), np.arange(-20.0, 21.0, 1.0))
     pos = np.column_stack([xs.ravel(), ys.ravel()])
@@ -219,8 +219,8 @@ def test_every_live_value_applies_in_the_running_coordinator_within_two_frames(m
     within two frames. Criticality thresholds: an object the new value makes mandatory is in the next records'
     mandatory set (and tau_motorized_s takes its ROI out of the plan's mandatory ROIs); pipeline.sweeps and
     pipeline.slop_s: the plan's sweep count and sync window follow (sync applies the same bounds to every bundle)."""
-    from mmbev.config import Config, flagged_paths
-    from mmbev.sensors import EgoPose, EgoState, load_rig, rig_to_dict
+    from mmbev.config.schema import Config, flagged_paths
+    from mmbev.core.sensors import EgoPose, EgoState, load_rig, rig_to_dict
     from mmbev.transport import messages
     start, url = mesh
     start("-m", "mmbev.cli", "service", "control")
@@ -334,7 +334,7 @@ def test_the_fusion_heads_live_values_apply_at_its_next_frame(mesh):
     so no model loads): the test plays both encoders. A longer deadline shows as a longer camera wait on the next
     frame; a reuse window of 0 makes the next frame whose own camera features are missing LiDAR-only instead of
     fused with its neighbour's."""
-    from mmbev.sensors import load_rig, rig_to_dict
+    from mmbev.core.sensors import load_rig, rig_to_dict
     from mmbev.transport import messages
     start, url = mesh
     start("-m", "mmbev.cli", "service", "control")

@@ -3,8 +3,8 @@ import time
 
 import pytest
 
-from mmbev.sources import parse_source
-from mmbev.supervisor import Child, Supervisor
+from mmbev.stages.ingest.sources import parse_source
+from mmbev.mesh.supervisor import Child, Supervisor
 
 
 def _py(code):

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 from mmbev.transport import topics
-from mmbev.mesh import free_port
+from mmbev.mesh.processes import free_port
 from mmbev.transport.runtime import Node
 from service_procs import Proc
 
 
 WORKER = textwrap.dedent('''
     import sys, time, numpy as np
-    from mmbev.sensors import Box3D
+    from mmbev.core.sensors import Box3D
     from mmbev.transport import topics
     from mmbev.transport.messages import Detections
     from mmbev.transport.runtime import Node

@@ -16,11 +16,11 @@ import time
 import numpy as np
 import torch
 
-from .bevfusion import BEVFusion
-from .data import SampleCache, collate, training_specs
-from .sparse import plan_camera_crops, rois_from_boxes, roi_point_mask
-from .targets import decode
-from .train import Trainer, model_config
+from mmbev.model.bevfusion import BEVFusion
+from mmbev.model.data import SampleCache, collate, training_specs
+from mmbev.model.sparse import plan_camera_crops, rois_from_boxes, roi_point_mask
+from mmbev.model.targets import decode
+from mmbev.model.train import Trainer, model_config
 
 
 def _timed(fn, times: list):
@@ -142,7 +142,7 @@ def main(argv=None) -> int:
     sample = SampleCache(cfg).get(spec)
     batch, _ = collate([sample], cfg)
     if args.weights == "shipped":
-        from .weights import load_weights
+        from mmbev.model.weights import load_weights
 
         model, cfg = load_weights("fusion")
     else:

@@ -7,9 +7,9 @@
 
 Conventions (the whole model package):
 - Everything geometric is in the EGO frame (x forward, y left, z up, ground near z = 0). Points arrive ego-frame
-  as (x, y, z, intensity, dt), dt <= 0 the sweep age in seconds (mmbev.sync.compensate_sweeps, then lidar->ego).
+  as (x, y, z, intensity, dt), dt <= 0 the sweep age in seconds (mmbev.stages.sync.bundle.compensate_sweeps, then lidar->ego).
 - BEV tensors are (B, C, nx, ny): dim -2 indexes x, dim -1 indexes y, cell (ix, iy) covers
-  [-range + ix*cell, -range + (ix+1)*cell) in x, the same in y (mmbev.camera_bev.BevGrid.to_cell).
+  [-range + ix*cell, -range + (ix+1)*cell) in x, the same in y (mmbev.stages.camera.ipm.BevGrid.to_cell).
 - Pixels: the convention of the calibrated intrinsic (pixel (0, 0)'s centre at (0, 0)). A camera's
   `image_transform` (3x3 affine) maps original-image pixels to the pixels of the tensor the backbone sees
   (resize, crop, downsample); a feature cell j at stride s sits at input pixel j*s + (s - 1)/2. Keeping every
@@ -28,8 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..camera_bev import BevGrid
-from ..classes import CLASSES
+from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.classes import CLASSES
 
 HEAD_CHANNELS = {"heatmap": len(CLASSES), "offset": 2, "z": 1, "size": 3, "rot": 2, "vel": 2}
 POINT_FEATURES = 5  # x, y, z, intensity, dt
@@ -423,7 +423,7 @@ class BEVFusion(nn.Module):
         """The sparse path: crop every camera's window (one shared shape), downsample if the plan says so, one
         batched backbone pass, upsample back to the feature stride, paste onto the full-image canvas.
         Returns the canvas (B, N, D + C, h, w) and the mask (B, N, h, w) of cells that hold real features."""
-        from .sparse import crop_batch, paste_features  # sparse.py imports this module's config only
+        from mmbev.model.sparse import crop_batch, paste_features  # sparse.py imports this module's config only
 
         b, n = images.shape[:2]
         crops = crop_batch(images, plan)  # (B*N, 3, hc, wc)

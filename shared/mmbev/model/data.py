@@ -24,13 +24,13 @@ import cv2
 import numpy as np
 import torch
 
-from ..classes import CLASS_INDEX
-from ..config import SimConfig
-from ..geometry import quat_to_yaw, transform_points
-from ..sensors import LIDAR
-from ..sync import compensate_sweeps
-from .bevfusion import ModelConfig
-from .targets import depth_bin_targets, encode_targets
+from mmbev.core.classes import CLASS_INDEX
+from mmbev.config.schema import SimConfig
+from mmbev.core.geometry import quat_to_yaw, transform_points
+from mmbev.core.sensors import LIDAR
+from mmbev.stages.sync.bundle import compensate_sweeps
+from mmbev.model.bevfusion import ModelConfig
+from mmbev.model.targets import depth_bin_targets, encode_targets
 
 TRAIN_SEED_START = 1000
 EVAL_SEEDS = range(0, 100)
@@ -103,7 +103,7 @@ def lidar_stamps(world) -> list[int]:
 
 
 def make_world(scenario: str, seed: int, cfg: ModelConfig):
-    from ..sim import World  # the world is heavy; import it only when samples are built
+    from mmbev.sim import World  # the world is heavy; import it only when samples are built
 
     sim = SimConfig(image_width=cfg.image_width * RENDER_FACTOR, image_height=cfg.image_height * RENDER_FACTOR)
     return World(scenario, seed, sim=sim)

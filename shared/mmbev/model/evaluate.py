@@ -11,11 +11,11 @@ service that just started would). Both models see the same inputs.
 Reported per model (fusion and LiDAR-only side by side):
 - recall of the scored ground truth (the ten classes, BEV range <= 50 m, >= 1 LiDAR point in the keyframe sweep),
   a match = a detection of the same class with its BEV centre within eval.match_distance_m (greedy by score,
-  mmbev.evaluation.match_greedy): all / geometry-critical / safety-critical / mandatory / optional
-  (mmbev.criticality.classify with the ego speed of world.ego_state and the ground truth's object velocities,
+  mmbev.evaluation.nuscenes.match_greedy): all / geometry-critical / safety-critical / mandatory / optional
+  (mmbev.coordinator.criticality.classify with the ego speed of world.ego_state and the ground truth's object velocities,
   relative velocity = object - ego, ego axes), per class, per range bucket (0-20, 20-35, 35-50 m), per scenario;
   and the precision of the detections at the same score threshold;
-- the devkit's mAP / NDS (and its own bucketed recall, a cross-check) from mmbev.evaluation.evaluate on one
+- the devkit's mAP / NDS (and its own bucketed recall, a cross-check) from mmbev.evaluation.nuscenes.evaluate on one
   dataset that merges the worlds' exports, the detections written in the nuScenes results format (global frame:
   ego-frame boxes moved with the keyframe's LIDAR_TOP ego pose, velocity rotated to global).
 """
@@ -32,15 +32,15 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from ..classes import CLASSES, default_attribute
-from ..config import Config, load_config
-from ..criticality import classify
-from ..geometry import quat_to_rotmat, quat_to_yaw, rotmat_to_quat, yaw_to_quat
-from ..sensors import LIDAR, EgoPose
-from ..tokens import sample_token
-from .bevfusion import BEVFusion, ModelConfig
-from .data import EVAL_SEEDS, SampleSpec, build_sample, collate, lidar_stamps, make_world
-from .targets import decode
+from mmbev.core.classes import CLASSES, default_attribute
+from mmbev.config.schema import Config, load_config
+from mmbev.coordinator.criticality import classify
+from mmbev.core.geometry import quat_to_rotmat, quat_to_yaw, rotmat_to_quat, yaw_to_quat
+from mmbev.core.sensors import LIDAR, EgoPose
+from mmbev.core.tokens import sample_token
+from mmbev.model.bevfusion import BEVFusion, ModelConfig
+from mmbev.model.data import EVAL_SEEDS, SampleSpec, build_sample, collate, lidar_stamps, make_world
+from mmbev.model.targets import decode
 
 SCENARIOS = ("urban", "highway", "intersection", "parking", "crossing")  # crossing: never in training
 RANGE_BUCKETS_M = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0))
@@ -151,7 +151,7 @@ def _summary(matched: np.ndarray, mask: np.ndarray) -> dict:
 
 def score_frames(frames: Sequence[dict], detections: Sequence[tuple], cfg: Config) -> dict:
     """Recall per bucket / class / range / scenario and precision, over frames with their detections."""
-    from ..evaluation import match_greedy
+    from mmbev.evaluation.nuscenes import match_greedy
 
     rows = {"matched": [], "geometry_critical": [], "safety_critical": [], "range_m": [], "names": [],
             "scenario": []}
@@ -202,9 +202,9 @@ def export_for_eval(scenario: str, seed: int, duration_s: float, cache_dir: Path
     import shutil
     import tempfile
 
-    from ..nuscenes_io.cache import code_version
-    from ..nuscenes_io.writer import write_nuscenes
-    from ..sim import World
+    from mmbev.nuscenes_io.cache import code_version
+    from mmbev.nuscenes_io.writer import write_nuscenes
+    from mmbev.sim import World
 
     cache_dir = Path(cache_dir)
     final = cache_dir / f"lidaronly-{scenario}-{int(seed)}-{float(duration_s):g}-{code_version(scenario)}"
@@ -271,7 +271,7 @@ def merge_exports(roots: Sequence[Path], out_root: Path, version: str = "v1.0-mm
 
 
 def devkit_metrics(dataroot: Path, results: dict, use_camera: bool, cfg: Config, out_path: Path) -> dict:
-    from ..evaluation import evaluate
+    from mmbev.evaluation.nuscenes import evaluate
 
     doc = {"meta": {"use_camera": use_camera, "use_lidar": True, "use_radar": False, "use_map": False,
                     "use_external": False}, "results": results}
@@ -350,7 +350,7 @@ def _dig(d, path):
 
 
 def main(argv=None) -> int:
-    from .weights import load_weights
+    from mmbev.model.weights import load_weights
 
     p = argparse.ArgumentParser(prog="python -m mmbev.model.evaluate", description=__doc__.splitlines()[0])
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))

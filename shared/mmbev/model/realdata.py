@@ -20,11 +20,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..classes import CLASSES
-from ..geometry import transform_points
-from ..sensors import LIDAR
-from .bevfusion import ModelConfig
-from .data import boxes_to_ego
+from mmbev.core.classes import CLASSES
+from mmbev.core.geometry import transform_points
+from mmbev.core.sensors import LIDAR
+from mmbev.model.bevfusion import ModelConfig
+from mmbev.model.data import boxes_to_ego
 
 
 def area_resize_transform(src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
@@ -86,7 +86,7 @@ def describe_points(points: np.ndarray) -> dict:
 def recall_report(sample: dict, detections: tuple, match_distance_m: float = 2.0,
                   max_range_m: float = 50.0) -> dict:
     """Recall (class + BEV centre distance) of the sample's GT within max_range_m, overall and per class."""
-    from ..evaluation import match_greedy
+    from mmbev.evaluation.nuscenes import match_greedy
 
     boxes, scores, labels = detections
     gt, gl = np.asarray(sample["boxes"]).reshape(-1, 9), np.asarray(sample["labels"])
@@ -107,9 +107,9 @@ def recall_report(sample: dict, detections: tuple, match_distance_m: float = 2.0
 def main(argv=None) -> int:
     import torch
 
-    from ..nuscenes_io.reader import NuScenesReader
-    from .evaluate import detect
-    from .weights import load_weights
+    from mmbev.nuscenes_io.reader import NuScenesReader
+    from mmbev.model.evaluate import detect
+    from mmbev.model.weights import load_weights
 
     p = argparse.ArgumentParser(prog="python -m mmbev.model.realdata", description=__doc__.splitlines()[0])
     p.add_argument("dataroot", type=Path)

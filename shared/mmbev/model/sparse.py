@@ -22,7 +22,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from ..geometry import project_to_image, transform_points, box_corners
+from mmbev.core.geometry import project_to_image, transform_points, box_corners
 
 Roi = Optional[tuple[float, float, float, float]]  # (x0, y0, x1, y1) network-input pixels, or None
 

@@ -1,7 +1,7 @@
 """CenterPoint targets, losses, decoding and circle NMS; boxes in and out in the ego frame.
 
 A box array row is (x, y, z, w, l, h, yaw, vx, vy): the geometric centre, nuScenes size (w, l, h; l along the
-heading), yaw about z, velocity in ego axes (NaN when unknown). Labels index mmbev.classes.CLASSES.
+heading), yaw about z, velocity in ego axes (NaN when unknown). Labels index mmbev.core.classes.CLASSES.
 
 Regression targets at a box's centre cell (ix, iy), in the head's channel order:
     offset (2)  x / cell - ix, y / cell - iy in [0, 1) (positions measured from the grid corner)
@@ -16,9 +16,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..camera_bev import BevGrid
-from ..classes import CLASSES
-from ..sensors import Box3D
+from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.classes import CLASSES
+from mmbev.core.sensors import Box3D
 
 REGRESSION_KEYS = ("offset", "z", "size", "rot", "vel")
 REGRESSION_WIDTH = 10
@@ -278,7 +278,7 @@ def to_box3d(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray) -> list[
 
 def boxes_to_array(boxes: list[Box3D]) -> tuple[np.ndarray, np.ndarray]:
     """Box3D list (ego frame) -> (M, 9) rows and (M,) labels; boxes of other classes are refused."""
-    from ..classes import CLASS_INDEX
+    from mmbev.core.classes import CLASS_INDEX
 
     rows, labels = [], []
     for b in boxes:

@@ -24,10 +24,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..classes import CLASSES
-from .bevfusion import BEVFusion, ModelConfig
-from .data import SampleCache, augment_sample, collate, training_specs
-from .targets import depth_loss, detection_loss
+from mmbev.core.classes import CLASSES
+from mmbev.model.bevfusion import BEVFusion, ModelConfig
+from mmbev.model.data import SampleCache, augment_sample, collate, training_specs
+from mmbev.model.targets import depth_loss, detection_loss
 
 HELP = "train the fusion or LiDAR-only detector on synthetic worlds (resumable checkpoints)"
 REGRESSION_WEIGHT = 0.25
@@ -246,7 +246,7 @@ def config_to_dict(cfg: ModelConfig) -> dict:
 
 def load_model(path: Path, device: str | torch.device = "cpu") -> BEVFusion:
     """A trained detector from a checkpoint, in eval mode."""
-    from ..camera_bev import BevGrid
+    from mmbev.stages.camera.ipm import BevGrid
 
     state = torch.load(Path(path), map_location=device, weights_only=False)
     cfg_dict = dict(state["config"])

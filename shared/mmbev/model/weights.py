@@ -16,8 +16,8 @@ from typing import Optional
 
 import torch
 
-from ..camera_bev import BevGrid
-from .bevfusion import BEVFusion, ModelConfig
+from mmbev.stages.camera.ipm import BevGrid
+from mmbev.model.bevfusion import BEVFusion, ModelConfig
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 WEIGHTS_FORMAT = "mmbev-detector-weights/1"
@@ -43,7 +43,7 @@ def config_from_dict(d: dict) -> ModelConfig:
 
 def export_weights(checkpoint: Path, kind: str, out_path: Optional[Path] = None, half: bool = True) -> Path:
     """A training checkpoint (train.Trainer.save) -> a model-only weights file. Returns the path written."""
-    from .train import config_to_dict
+    from mmbev.model.train import config_to_dict
 
     out_path = Path(out_path) if out_path is not None else default_weights_path(kind)
     state = torch.load(Path(checkpoint), map_location="cpu", weights_only=False)

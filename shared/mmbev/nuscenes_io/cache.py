@@ -13,8 +13,8 @@ import tempfile
 from pathlib import Path
 from typing import Union
 
-from ..sensors import CONFIG_DIR, DEFAULT_RIG
-from .writer import DEFAULT_JPEG_QUALITY
+from mmbev.core.sensors import CONFIG_DIR, DEFAULT_RIG
+from mmbev.nuscenes_io.writer import DEFAULT_JPEG_QUALITY
 
 SIM_DIR = Path(__file__).resolve().parents[1] / "sim"
 WRITER_FILE = Path(__file__).resolve().with_name("writer.py")
@@ -44,7 +44,7 @@ def cached_export(scenario: str, seed: int, duration_s: float, cache_dir: Union[
     Written into a temporary folder beside the final one and renamed into place, so a crash or a concurrent
     caller never leaves a half-written dataset under the final name.
     """
-    from .cli_export import export_world
+    from mmbev.nuscenes_io.export import export_world
 
     if duration_s <= 0:
         raise ValueError(f"duration_s must be positive, got {duration_s}")

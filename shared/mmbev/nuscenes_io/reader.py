@@ -19,11 +19,11 @@ from typing import Iterator, Optional, Union
 import cv2
 import numpy as np
 
-from .. import classes
-from ..geometry import quat_to_yaw
-from ..sensors import (Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, Rig, SensorCalib,
+from mmbev.core import classes
+from mmbev.core.geometry import quat_to_yaw
+from mmbev.core.sensors import (Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, Rig, SensorCalib,
                        SensorMessage)
-from .taxonomy import VISIBILITY_FRACTION
+from mmbev.nuscenes_io.taxonomy import VISIBILITY_FRACTION
 
 # Half-width (s) of the window of ego poses an EgoState's velocity and yaw rate are fitted over.
 EGO_STATE_HALF_WINDOW_S = 0.25

@@ -32,10 +32,11 @@ from typing import Iterable, Optional, Union
 import cv2
 import numpy as np
 
-from .. import classes, tokens
-from ..geometry import points_in_box, transform_points, yaw_to_quat
-from ..sensors import Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, Rig
-from .taxonomy import attribute_token, category_token, taxonomy, visibility_token
+from mmbev.core import classes
+from mmbev.core import tokens
+from mmbev.core.geometry import points_in_box, transform_points, yaw_to_quat
+from mmbev.core.sensors import Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, Rig
+from mmbev.nuscenes_io.taxonomy import attribute_token, category_token, taxonomy, visibility_token
 
 DEFAULT_VERSION = "v1.0-mmbev"
 EVAL_SPLIT = "mmbev"  # must not be a devkit predefined split name (train, val, mini_val, ...)

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..geometry import box_corners
-from ..sensors import SensorCalib
-from .layout import (KIND_BUILDING, KIND_CANOPY, KIND_POLE, KIND_TRUNK, KIND_WALL, Ground, Solids, _hash01)
+from mmbev.core.geometry import box_corners
+from mmbev.core.sensors import SensorCalib
+from mmbev.sim.layout import (KIND_BUILDING, KIND_CANOPY, KIND_POLE, KIND_TRUNK, KIND_WALL, Ground, Solids, _hash01)
 
 NEAR_M = 0.1
 GROUND_FAR_M = 400.0  # beyond this the ground melts into the horizon haze (depth 0, like the sky)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scenario import Road, Scenario
+from mmbev.sim.scenario import Road, Scenario
 
 # Appearance kinds of solids (the camera's texture and the LiDAR's reflectivity follow the kind).
 KIND_OF_CLASS = {

@@ -12,8 +12,8 @@ from typing import Literal, Optional, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from ..classes import CLASSES
-from ..sensors import CONFIG_DIR
+from mmbev.core.classes import CLASSES
+from mmbev.core.sensors import CONFIG_DIR
 
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
 

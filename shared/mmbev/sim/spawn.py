@@ -11,11 +11,11 @@ from dataclasses import dataclass
 import numpy as np
 from shapely.geometry import Polygon
 
-from ..classes import MEAN_SIZE_WLH, MOTORIZED
-from .layout import (KIND_BUILDING, KIND_CANOPY, KIND_OF_CLASS, KIND_POLE, KIND_TRUNK, KIND_WALL, Solids,
+from mmbev.core.classes import MEAN_SIZE_WLH, MOTORIZED
+from mmbev.sim.layout import (KIND_BUILDING, KIND_CANOPY, KIND_OF_CLASS, KIND_POLE, KIND_TRUNK, KIND_WALL, Solids,
                      carriageway_polygons, lane_offset, road_extent, road_frame, road_point)
-from .motion import AgentSpec, ResolvedManeuver
-from .scenario import ActorGroup, Maneuver, Scenario
+from mmbev.sim.motion import AgentSpec, ResolvedManeuver
+from mmbev.sim.scenario import ActorGroup, Maneuver, Scenario
 
 EGO_SIZE_WLH = np.array([1.73, 4.08, 1.56])  # Renault Zoe, the nuScenes data-collection car
 EGO_REAR_AXLE_TO_CENTER_M = 1.3

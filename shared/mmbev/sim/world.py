@@ -19,17 +19,17 @@ from typing import Iterator, Optional, Union
 
 import numpy as np
 
-from .. import tokens
-from ..classes import default_attribute
-from ..config import SimConfig
-from ..geometry import invert_transform, points_in_box, transform_points, yaw_to_quat
-from ..sensors import LIDAR, Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, Rig, load_rig
-from . import lidar as lidar_model
-from .camera import CameraModel, Lighting, render
-from .layout import KIND_CANOPY, Ground, Solids
-from .motion import simulate
-from .scenario import Scenario, load_scenario
-from .spawn import build_scene, draw
+from mmbev.core import tokens
+from mmbev.core.classes import default_attribute
+from mmbev.config.schema import SimConfig
+from mmbev.core.geometry import invert_transform, points_in_box, transform_points, yaw_to_quat
+from mmbev.core.sensors import LIDAR, Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, Rig, load_rig
+from mmbev.sim import lidar as lidar_model
+from mmbev.sim.camera import CameraModel, Lighting, render
+from mmbev.sim.layout import KIND_CANOPY, Ground, Solids
+from mmbev.sim.motion import simulate
+from mmbev.sim.scenario import Scenario, load_scenario
+from mmbev.sim.spawn import build_scene, draw
 
 START_NS = 1_700_000_000_000_000_000
 EGO = "EGO"

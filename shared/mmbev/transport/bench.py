@@ -16,7 +16,7 @@ import time
 import numpy as np
 import zenoh
 
-from .runtime import zenoh_config
+from mmbev.transport.runtime import zenoh_config
 
 PAYLOADS = (("image 1600x900x3", 1600 * 900 * 3), ("sweep 35000x5 f32", 700_000))
 PING, PONG = "mmbev/bench/ping", "mmbev/bench/pong"

@@ -31,7 +31,7 @@ import cv2
 import msgpack
 import numpy as np
 
-from ..sensors import Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep
+from mmbev.core.sensors import Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep
 
 SCHEMA_VERSION = 1
 
@@ -561,3 +561,14 @@ def decode_bundle(header, payload) -> Message:
         if k not in msg.meta:
             raise DecodeError("shape", f"bundle metadata lacks {k!r}")
     return msg
+
+
+def decode_camera_header(header, payload):
+    """A camera frame with its header checked and its image kept encoded (sync bundles it; decoding the JPEG is
+    the camera encoder's job)."""
+    m = decode_message(header, payload, "camera_frame")
+    data = m.arrays.get("jpeg" if m.encoding == "jpeg" else "image")
+    if data is None:
+        raise DecodeError("shape", f"camera_frame without its {m.encoding} array")
+    return CameraFrame(m.frame_id, m.stamp_ns, data if m.encoding == "raw" else None, None,
+                       jpeg=data if m.encoding == "jpeg" else None)

@@ -12,7 +12,7 @@ import signal
 import sys
 import threading
 
-from .runtime import zenoh_config, _endpoints
+from mmbev.transport.runtime import zenoh_config, _endpoints
 import zenoh
 
 

@@ -19,6 +19,7 @@ session (DESIGN 7: a process with subscribers that exits without session.close()
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import logging
 import os
@@ -31,9 +32,10 @@ from typing import Callable, Optional, Sequence, Union
 
 import zenoh
 
-from . import messages, topics
-from .messages import DecodeError, Encoded
-from .topics import Topic
+from mmbev.transport import messages
+from mmbev.transport import topics
+from mmbev.transport.messages import DecodeError, Encoded
+from mmbev.transport.topics import Topic
 
 log = logging.getLogger("mmbev.transport")
 
@@ -451,12 +453,27 @@ class Node:
         """Sleep up to `timeout` s; True when a stop was requested."""
         return self.stop_event.wait(timeout)
 
-    def publisher(self, topic: Topic) -> TopicPublisher:
+    def publisher(self, topic: Topic, mode: Optional[str] = None) -> TopicPublisher:
+        """A publisher of `topic` with the table's QoS, and its congestion in pipeline `mode`
+        (topics.congestion: the sync baseline's bundles block instead of dropping)."""
+        congestion = topics.congestion(topic.name, mode)
+        if congestion != topic.congestion:
+            topic = dataclasses.replace(topic, congestion=congestion)
         return self._keep(TopicPublisher(self.session, topic, self.robot))
 
-    def subscriber(self, topic: Topic, **kwargs) -> TopicSubscriber:
-        """kwargs: queue/depth (override the table, e.g. a FIFO for a recorder), alive_window_s,
-        rate_tolerance, condition (shared with other subscribers for wait_any)."""
+    def subscriber(self, topic: Topic, mode: Optional[str] = None, backlog: Optional[int] = None,
+                   **kwargs) -> TopicSubscriber:
+        """This service's subscription to `topic`, queued as the topic table says for it in pipeline `mode`
+        (topics.subscription; `backlog` resolves a depth the table takes from the config). kwargs: queue/depth
+        (a tool's own override, e.g. a FIFO for a recorder), alive_window_s, rate_tolerance, condition (shared
+        with other subscribers for wait_any), decoder."""
+        if "queue" not in kwargs:
+            queue, depth = topics.subscription(self.service, topic.name, mode)
+            if depth == topics.SYNC_BACKLOG:
+                if backlog is None:
+                    raise ValueError(f"{self.service} reads {topic.name} with the configured backlog; pass backlog")
+                depth = backlog
+            kwargs.update(queue=queue, depth=depth)
         return self._keep(TopicSubscriber(self.session, topic, self.robot, **kwargs))
 
     def get_latest(self, topic: Topic, timeout: float = 1.0):

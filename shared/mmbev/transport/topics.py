@@ -2,7 +2,7 @@
 
 Every service takes its keys from here (`key(topic, robot)`); nothing spells a key expression by hand. Keys live
 under ``mmbev/<robot>/`` so several vehicles share one Zenoh network. The table is data, checked by
-tests/unit/test_topics.py (unique keys, sane rates, a codec for every payload type).
+tests/unit/transport/test_topics.py (unique keys, sane rates, a codec for every payload type).
 
 QoS vocabulary (kept as plain strings so this module imports no zenoh; runtime.py maps them):
 - queue "latest": the subscriber keeps a ring of one (newest wins, never blocks the network thread) — sensor
@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
-from ..sensors import CAMERAS, LIDAR
+from mmbev.core.sensors import CAMERAS, LIDAR
 
 ROOT = "mmbev"
 DEFAULT_ROBOT = "ego"
@@ -90,6 +90,83 @@ def _build_table() -> dict[str, Topic]:
 
 
 TOPICS: dict[str, Topic] = _build_table()
+
+
+# ------------------------------------------------------------------------------------ subscriptions per mode
+@dataclass(frozen=True)
+class Subscription:
+    """How one service reads one topic when it departs from the topic's own queue: per pipeline mode
+    ("sync": lockstep replay, nothing skipped; "async"/"lockstep": freshest-wins), or in every mode (modes ())."""
+    service: str
+    topic: str
+    queue: str
+    depth: int
+    modes: tuple = ()  # pipeline.mode values this line is for; () = every mode
+    why: str = ""
+
+
+SYNC_BACKLOG = "pipeline.sync_backlog"  # a depth read from the config (the sync baseline's replay backlog)
+
+SUBSCRIPTIONS: tuple[Subscription, ...] = (
+    # sync mode: every bundle through every stage in order, so each stage queues instead of taking the newest
+    Subscription("sync", "sensor/lidar/LIDAR_TOP", "fifo", SYNC_BACKLOG, ("sync",), "every sweep, in order"),
+    Subscription("sync", "sensor/camera/*", "fifo", SYNC_BACKLOG, ("sync",), "every image, in order"),
+    Subscription("sync", "sensor/camera/*", "fifo", 16, ("async", "lockstep"),
+                 "the intake picks the nearest image in the slop window, so recent ones are kept"),
+    Subscription("sync", "plan", "fifo", 16, (), "keyframe plans must not be overwritten before they apply"),
+    Subscription("sync", "detections", "fifo", 64, ("sync",), "lockstep: wait for this frame's detections"),
+    Subscription("camera_encoder", "bundle", "fifo", 64, ("sync",), "every bundle"),
+    Subscription("lidar_encoder", "bundle", "fifo", 64, ("sync",), "every bundle"),
+    Subscription("fusion_head", "feature/lidar", "fifo", 64, ("sync",), "every frame"),
+    Subscription("fusion_head", "feature/camera", "fifo", 16, (),
+                 "camera features are matched to their LiDAR frame, which may come later"),
+    # the coordinator's live scorer counts every truth, ego state and lane output; its newest ego is the planner's
+    Subscription("coordinator", "truth", "fifo", 64, (), "every ground-truth keyframe is scored"),
+    Subscription("coordinator", "detections/mandatory", "fifo", 64, (), "every lane output is scored"),
+    Subscription("coordinator", "sensor/ego", "fifo", 256, (), "the ego history moves boxes to keyframe instants"),
+    # mmbev up (supervisor, recorder, live scoring): it records every output and watches every status
+    Subscription("up", "detections", "fifo", 100000, (), "the run's record keeps every frame"),
+    Subscription("up", "detections/mandatory", "fifo", 100000, (), "the run's record keeps every lane output"),
+    Subscription("up", "truth", "fifo", 100000, (), "every ground-truth keyframe is scored"),
+    Subscription("up", "status/*", "fifo", 64, (), "every heartbeat feeds the stall watch"),
+    # a config update carries the whole config, so only the newest matters: a ring of one that never backs up
+    Subscription("*", "config/update", "latest", 1, (), "each update is the whole config"),
+)
+
+
+# Publishers whose congestion depends on the mode: (topic, modes, congestion).
+CONGESTION_BY_MODE: tuple = (
+    ("bundle", ("sync",), "block"),  # the sync baseline skips nothing: a full link stalls sync, not drops a bundle
+)
+
+
+def congestion(name: str, mode: Optional[str] = None) -> str:
+    """The congestion control a publisher of `name` uses in pipeline `mode`."""
+    for t, modes, c in CONGESTION_BY_MODE:
+        if t == name and mode in modes:
+            return c
+    return topic(name).congestion
+
+
+def _topic_matches(pattern: str, name: str) -> bool:
+    return pattern == name or (pattern.endswith("/*") and name.startswith(pattern[:-1]) and name != pattern[:-2])
+
+
+def subscription(service: str, name: str, mode: Optional[str] = None) -> tuple:
+    """(queue, depth) for `service` reading topic `name` in pipeline `mode`: the most specific SUBSCRIPTIONS line
+    (this mode before every mode, this service before "*"), else the topic's own queue. depth may be SYNC_BACKLOG,
+    a config path the caller resolves."""
+    t = topic(name)
+    best, rank = None, None
+    for s in SUBSCRIPTIONS:
+        if s.service not in (service, "*") or not _topic_matches(s.topic, t.name):
+            continue
+        if s.modes and mode not in s.modes:
+            continue
+        r = (bool(s.modes), s.service == service)
+        if rank is None or r > rank:
+            best, rank = s, r
+    return (best.queue, best.depth) if best is not None else (t.queue, t.depth)
 
 
 def topic(name: str) -> Topic:

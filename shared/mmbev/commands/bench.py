@@ -1,0 +1,607 @@
+"""`mmbev bench --out DIR`: all nine configurations side by side on the same held-out synthetic scenes, one run.
+
+(a) Offline, per frame, through the same Detector stages the services run (lidar_features, camera_features with the
+    plan's crop plan, decode) and the same coordination core (mmbev.coordinator.coordination.CoordinatorCore: cache of tracked
+    detections, keyframes, ROIs, budget planner fed with the stage times it measures). Every configuration sees the
+    same rendered frames (evaluation seeds 0..99 only; 10 compensated sweeps rendered once, each plan takes its
+    newest k). Per-frame inference latency = lidar + camera + decode on one thread (the encoders run in parallel in
+    the mesh; both sums are reported), split keyframe vs ROI frame, per stage; recall per criticality bucket
+    (mmbev.evaluation.nuscenes.match_greedy, criticality.classify on the ground truth: all / geometry-critical /
+    safety-critical / optional), on every processed frame.
+(b) The end-to-end mesh (mmbev.mesh.processes.run_up): dense sync vs scheduler-only vs mmbev on one short scene: frames per
+    scene, e2e mean / p95, the mandatory-set latency.
+Writes report.md, bench.json (headline keys at the top level) and PNG figures. Speed only as ratios of runs made
+side by side in this one invocation.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+from mmbev.coordinator.criticality import BUCKETS as CRITICALITY_BUCKETS
+
+HELP = "all nine configurations side by side: per-frame latency and recall by criticality, e2e mesh table"
+log = logging.getLogger("mmbev.bench")
+PROFILES = ("dense", "scheduler-only", "roi", "roi-lowres", "roi-adapt-lowres", "mmbev", "mmbev-lowres", "lidar",
+            "lidar-mmbev")
+ROI_FUSION = ("roi", "roi-lowres", "roi-adapt-lowres", "mmbev", "mmbev-lowres")
+MESH_PROFILES = ("dense", "scheduler-only", "mmbev", "lidar-mmbev")
+BUCKETS = tuple(b for b in CRITICALITY_BUCKETS if b != "mandatory")  # the report's columns
+# The four scenes from their start, plus two windows of the crossing scene where pedestrians step out and a car
+# cuts in: the only place safety-critical objects are frequent enough to compare configurations on them.
+BREAKDOWN_SEGMENTS = ("ingest.late",) + tuple(f"{s}.{p}" for s in ("sync", "lidar_encoder", "fusion_head")
+                                               for p in ("transport", "queue", "compute"))
+DEFAULT_SCENES = "urban:3,intersection:5,highway:7,parking:9,crossing:1@20,crossing:2@130"
+FIRST_SWEEP = 9  # the first sweep with 10 sweeps of history
+
+
+def parse_scenes(text: str) -> list:
+    """'urban:3,crossing:2@130' -> [("urban", 3, 9), ("crossing", 2, 130)]."""
+    out = []
+    for item in (s.strip() for s in text.split(",")):
+        if not item:
+            continue
+        head, _, first = item.partition("@")
+        scenario, _, seed = head.partition(":")
+        try:
+            seed_i, first_i = int(seed), int(first) if first else FIRST_SWEEP
+        except ValueError:
+            raise ValueError(f"scene {item!r}: expected scenario:seed[@first_sweep] with integers") from None
+        if not scenario or first_i < FIRST_SWEEP:
+            raise ValueError(f"scene {item!r}: needs a scenario name and first_sweep >= {FIRST_SWEEP}")
+        out.append((scenario, seed_i, first_i))
+    if not out:
+        raise ValueError("no scenes given")
+    return out
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--out", required=True, help="output folder (report.md, bench.json, *.png)")
+    p.add_argument("--quick", action="store_true", help="one scene, a few frames, no mesh run (tests)")
+    p.add_argument("--scenes", default=DEFAULT_SCENES,
+                   help="scenario:seed[@first_sweep] list (evaluation seeds 0..99); first_sweep (default 9, the "
+                        "first with 10 sweeps of history) picks the window, e.g. where a scene's conflicts happen")
+    p.add_argument("--frames", type=int, default=16, help="frames per scene (offline part)")
+    p.add_argument("--step", type=int, default=2, help="LiDAR sweeps between processed frames (2: 10 Hz)")
+    p.add_argument("--mesh", choices=("on", "off"), default=None, help="run the e2e mesh table (default: on, off "
+                                                                       "with --quick)")
+    p.add_argument("--mesh-scenes", default=DEFAULT_MESH_SCENES,
+                   help="live mesh scenes, scenario:seed[:duration_s] (rendered once into the cache)")
+    p.add_argument("--mesh-duration", type=float, default=20.0, help="duration of a mesh scene that gives none (s)")
+    p.add_argument("--mesh-only", action="store_true", help="only the live mesh part (no offline configurations)")
+    p.add_argument("--mesh-profiles", default=None, help=f"mesh configurations (default {','.join(MESH_PROFILES)})")
+    p.add_argument("--mesh-repeats", type=int, default=3,
+                   help="runs of each mesh configuration, interleaved; the table shows their medians")
+    p.add_argument("--profiles", default=",".join(PROFILES))
+
+
+# ------------------------------------------------------------------------------------------------ offline
+def render_frames(scenario: str, seed: int, n_frames: int, step: int, mcfg, first: int = FIRST_SWEEP):
+    from mmbev.model.data import EVAL_SEEDS, SampleSpec, build_sample, lidar_stamps, make_world
+    if int(seed) not in EVAL_SEEDS:
+        raise ValueError(f"seed {seed} is not an evaluation seed (0..99): the bench never runs on training scenes")
+    world = make_world(scenario, seed, mcfg)
+    stamps = lidar_stamps(world)
+    frames = []
+    for i in range(first, min(len(stamps), first + n_frames * step), step):
+        s = build_sample(world, SampleSpec(scenario, int(seed), i, 10), mcfg)
+        frames.append({"scenario": scenario, "seed": int(seed), "stamp_ns": int(stamps[i]), "sample": s,
+                       "ego_state": world.ego_state(int(stamps[i]))})
+    return world.rig, frames
+
+
+def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
+    """One configuration over one scene's frames: per-frame records (timings, plan, matches per bucket)."""
+    from mmbev.config.schema import load_config
+    from mmbev.model.detector import SparseDecoder, decode_plan
+    from mmbev.coordinator.coordination import (CoordinatorCore, camera_crops, fast_points_in_rois, is_roi_frame, lidar_keep_mask,
+                               pose_matrix, select_sweeps)
+    from mmbev.evaluation.nuscenes import match_greedy
+    from mmbev.model.evaluate import frame_ground_truth
+    from mmbev.core.geometry import boxes_to_global as to_global
+    from mmbev.stages.fusion.tracking import Tracker
+
+    cfg = load_config(profile=profile, environ={})
+    det = detectors[cfg.detector.model]
+    core = CoordinatorCore(cfg, rig)
+    tracker = Tracker()
+    net_hw = (det.cfg.image_height, det.cfg.image_width)
+    out = []
+    for k, fr in enumerate(frames):
+        s, ego = fr["sample"], fr["ego_state"]
+        pose = pose_matrix(ego.pose.translation, ego.pose.rotation)
+        step = core.plan(fr["stamp_ns"], pose, ego.velocity, float(ego.speed), source_frame=k - 1)
+        plan = step.meta
+        pts = select_sweeps(s["points"], step.plan.sweeps)
+        keep, roi_frac = lidar_keep_mask(pts, plan, np.random.default_rng(k))
+        t0 = time.perf_counter()
+        lidar = det.lidar_features(pts[keep])
+        t1 = time.perf_counter()
+        camera, cam_frac = None, 0.0
+        if det.uses_camera and not step.plan.lidar_only and step.plan.cameras:
+            images = {ch: s["images"][i][:, :, ::-1] for i, ch in enumerate(rig.cameras) if ch in step.plan.cameras}
+            crops = camera_crops(plan, rig, list(images), net_hw, det.cfg.feature_stride) \
+                if not step.plan.full_frame else None
+            if crops is not None:
+                camera = det.camera_features({c: images[c] for c in crops.rig.cameras}, crops.rig,
+                                             crop_plan=crops.crop_plan)
+                cam_frac = crops.pixels_fraction
+            else:
+                camera = det.camera_features(images, rig)
+                cam_frac = len(images) / len(rig.cameras)
+        t2 = time.perf_counter()
+        # the decode as fusion_head runs it: mandatory windows first, then the rest into the same map
+        dec = SparseDecoder(det, lidar, camera, cfg.pipeline.decode_context_cells)
+        mand_at = []
+        boxes = decode_plan(dec, plan, cfg.pipeline, cfg.detector, cfg.criticality,
+                            lambda _: mand_at.append(time.perf_counter()))
+        decode_fraction = dec.fraction
+        t3 = time.perf_counter()
+        t_mand = mand_at[0] if mand_at else t3  # without mandatory ROIs the set is out with the whole frame
+        tracked = tracker.update(to_global(boxes, ego.pose.translation, ego.pose.rotation), fr["stamp_ns"])
+        stage_s = {"lidar_encoder": t1 - t0, "fusion": t3 - t2}
+        if camera is not None:
+            stage_s["camera_encoder"] = t2 - t1
+        core.observe({"plan_id": plan["plan_id"], "sweeps": step.plan.sweeps, "lidar_points": int(len(pts)),
+                      "roi_point_fraction": roi_frac, "stage_s": stage_s, "lidar_only": camera is None})
+        core.update_cache(tracked, fr["stamp_ns"])
+        gt = frame_ground_truth(fr, cfg)
+        pred_xy = np.array([b.center[:2] for b in boxes], dtype=float).reshape(-1, 2)
+        matched = match_greedy(gt["boxes"][:, :2], gt["names"], pred_xy, [b.class_name for b in boxes],
+                               np.array([b.score for b in boxes], dtype=float), cfg.eval.match_distance_m)
+        # class-agnostic too: for the mandatory set, an obstacle found under the wrong class is still found
+        matched_any = match_greedy(gt["boxes"][:, :2], ["object"] * len(gt["names"]), pred_xy,
+                                   ["object"] * len(boxes), np.array([b.score for b in boxes], dtype=float),
+                                   cfg.eval.match_distance_m)
+        crit = gt["criticality"]
+        # the selector's own guarantee, apart from the detector: is the object inside the frame's LiDAR ROIs?
+        in_rois = (fast_points_in_rois(gt["boxes"][:, :2], np.asarray(plan.get("lidar_rois") or [], float)
+                                       .reshape(-1, 5)) if is_roi_frame(plan) else np.ones(len(matched), bool))
+        masks = {"all": np.ones(len(matched), bool), "geometry_critical": crit.geometry_critical,
+                 "safety_critical": crit.safety_critical, "optional": ~crit.mandatory}
+        out.append({
+            "profile": profile, "scene": fr["scene"], "frame": k,
+            "kind": "keyframe" if step.plan.keyframe else ("full" if step.plan.full_frame else "roi"),
+            "sweeps": step.plan.sweeps, "resolution": step.plan.resolution_scale, "lidar_only": camera is None,
+            "lidar_ms": (t1 - t0) * 1e3, "camera_ms": (t2 - t1) * 1e3, "decode_ms": (t3 - t2) * 1e3,
+            "total_ms": (t3 - t0) * 1e3, "critical_path_ms": (max(t1 - t0, t2 - t1) + (t3 - t2)) * 1e3,
+            # the mandatory set is out after the encoders + the mandatory windows' decode when the plan has
+            # mandatory ROIs, else with the whole frame
+            "mandatory_path_ms": (max(t1 - t0, t2 - t1) + (t_mand - t2)) * 1e3,
+            "mandatory_decode_ms": (t_mand - t2) * 1e3, "decode_fraction": decode_fraction,
+            "points_kept": int(keep.sum()), "points": int(len(pts)), "camera_pixels_fraction": cam_frac,
+            "lidar_rois": len(step.plan.lidar_rois), "mandatory_rois": int(sum(step.plan.lidar_roi_mandatory)),
+            "matched": {b: [int(matched[masks[b]].sum()), int(masks[b].sum())] for b in BUCKETS},
+            "matched_any_class": {b: int(matched_any[masks[b]].sum()) for b in BUCKETS},
+            "in_rois": {b: int(in_rois[masks[b]].sum()) for b in BUCKETS},
+            "mandatory_misses": _misses(gt, crit.mandatory & ~matched, boxes, pred_xy),
+        })
+    return out
+
+
+def _misses(gt: dict, missed: np.ndarray, boxes: list, pred_xy: np.ndarray) -> list:
+    """Each missed mandatory object with the nearest box the frame output (class, score, distance): a wrong
+    class at the right place reads differently from nothing there."""
+    out = []
+    for j in np.flatnonzero(missed):
+        g = gt["boxes"][j]
+        rec = {"class": gt["names"][j], "xy": [round(float(g[0]), 1), round(float(g[1]), 1)],
+               "speed_mps": round(float(np.hypot(*np.nan_to_num(g[7:9]))), 1), "nearest": None}
+        if len(pred_xy):
+            d = np.hypot(*(pred_xy - g[:2]).T)
+            i = int(np.argmin(d))
+            rec["nearest"] = [boxes[i].class_name, round(float(boxes[i].score), 2), round(float(d[i]), 1)]
+        out.append(rec)
+    return out
+
+
+def aggregate(records: list) -> dict:
+    out = {}
+    for prof in dict.fromkeys(r["profile"] for r in records):
+        rs = [r for r in records if r["profile"] == prof]
+        rec = {}
+        for b in BUCKETS:
+            m = sum(r["matched"][b][0] for r in rs)
+            n = sum(r["matched"][b][1] for r in rs)
+            m_any = sum(r["matched_any_class"][b] for r in rs)
+            in_rois = sum(r["in_rois"][b] for r in rs)
+            rec[b] = {"recall": m / n if n else None, "matched": m, "objects": n,
+                      "recall_any_class": m_any / n if n else None, "matched_any_class": m_any,
+                      "roi_coverage": in_rois / n if n else None, "in_rois": in_rois}
+        kinds = {}
+        for kind in ("keyframe", "full", "roi"):
+            ks = [r for r in rs if r["kind"] == kind]
+            if ks:
+                kinds[kind] = {"frames": len(ks), **{f"{k}_mean": float(np.mean([r[k] for r in ks]))
+                                                     for k in ("total_ms", "critical_path_ms", "lidar_ms",
+                                                               "camera_ms", "decode_ms", "mandatory_path_ms",
+                                                               "decode_fraction")}}
+        out[prof] = {"frames": len(rs), "recall": rec, "by_kind": kinds,
+                     "total_ms_mean": float(np.mean([r["total_ms"] for r in rs])),
+                     "total_ms_p95": float(np.percentile([r["total_ms"] for r in rs], 95)),
+                     "critical_path_ms_mean": float(np.mean([r["critical_path_ms"] for r in rs])),
+                     "mandatory_path_ms_mean": float(np.mean([r["mandatory_path_ms"] for r in rs])),
+                     "stage_ms_mean": {k: float(np.mean([r[k] for r in rs])) for k in ("lidar_ms", "camera_ms",
+                                                                                        "decode_ms")},
+                     "lidar_only_frames": int(sum(r["lidar_only"] for r in rs)),
+                     "sweeps_mean": float(np.mean([r["sweeps"] for r in rs]))}
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ mesh
+MESH_KEYS = ("frames", "frames_live", "e2e_mean_s", "e2e_p95_s", "roi_frames", "lidar_only_frames", "mandatory_mean_s",
+             "mandatory_p95_s", "restarts", "lane_frames", "lane_rate_hz", "lane_latency_mean_s",
+             "lane_latency_p50_s", "lane_latency_p95_s", "full_rate_hz", "stalls")
+DEFAULT_MESH_SCENES = "urban:7:30,crossing:2:20,highway:7:20"
+
+
+def parse_mesh_scenes(text: str, default_duration_s: float) -> list:
+    """'urban:7:30,crossing:2' -> [("urban", 7, 30.0), ("crossing", 2, default_duration_s)]."""
+    out = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        parts = item.split(":")
+        try:
+            scenario, seed = parts[0], int(parts[1])
+            duration = float(parts[2]) if len(parts) > 2 else float(default_duration_s)
+        except (IndexError, ValueError):
+            raise ValueError(f"mesh scene {item!r}: expected scenario:seed[:duration_s]") from None
+        if not scenario or duration <= 0 or len(parts) > 3:
+            raise ValueError(f"mesh scene {item!r}: expected scenario:seed[:duration_s] with a positive duration")
+        out.append((scenario, seed, duration))
+    if not out:
+        raise ValueError("no mesh scenes given")
+    return out
+
+
+def _live_recall(summary: dict, results_path: str) -> dict:
+    """The live results (what the mesh had published at each keyframe instant) scored by bucket."""
+    from mmbev.config.schema import load_config
+    from mmbev.evaluation.nuscenes import EvaluationError, evaluate
+    try:
+        metrics = evaluate(summary["dataset"], results_path, load_config())
+    except (EvaluationError, ValueError, KeyError, OSError) as err:
+        log.warning("live scoring of %s failed: %s", results_path, err)
+        return {}
+    buckets = metrics["criticality_recall"]["buckets"]
+    out = {b: {"matched": buckets[b].get("matched"), "objects": buckets[b].get("objects")} for b in BUCKETS
+           if b in buckets}
+    out["mAP"], out["mAVE"] = metrics["nuscenes"].get("mAP"), metrics["nuscenes"].get("mAVE")
+    return out
+
+
+def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profiles=MESH_PROFILES) -> dict:
+    """Each profile's mesh run on each scene `repeats` times, the profiles interleaved (dense, scheduler-only,
+    mmbev, lidar-mmbev, dense, ...) so a slow spell of the machine hits them alike. Every run is scored live (the
+    newest publications at each keyframe instant, evaluation.live_detections). Per profile: the median of each
+    figure over its runs, recall pooled over them by bucket, and the runs themselves under "runs"."""
+    from mmbev.mesh.processes import free_port, run_up
+    scenes = parse_mesh_scenes(scene, duration_s)
+    runs = {prof: [] for prof in profiles}
+    for scenario, seed, dur in scenes:
+        for r in range(int(repeats)):
+            for prof in profiles:
+                stem = out / f"mesh-{scenario}-{seed}-{prof}-{r}"
+                frames_path = Path(f"{stem}-frames.jsonl")
+                summary = run_up(f"sim:{scenario}", int(seed), None, prof, dur, 1.0, f"{stem}.json",
+                                 str(frames_path), free_port(), f"{stem}-logs")
+                frames = [json.loads(line) for line in open(frames_path) if line.strip()]
+                mand = [f["mandatory_latency_s"] for f in frames if f.get("mandatory_latency_s") is not None]
+                run = {k: summary.get(k) for k in MESH_KEYS}
+                run.update(scene=f"{scenario}:{seed}:{dur:g}", repeat=r,
+                           # run_up counts restarts per service; the table wants how many happened
+                           restarts=int(sum(dict(summary.get("restarts", {})).values())),
+                           stalls=len(summary.get("stalls", [])),
+                           full_rate_hz=(summary.get("frames_live") or 0) / dur,
+                           breakdown={k: v["mean_s"] for k, v in (summary.get("breakdown") or {}).items()},
+                           live_recall=_live_recall(summary, f"{stem}.json") if "dataset" in summary else {})
+                if summary.get("lane_frames"):  # the lane is the mandatory set's publisher
+                    run["mandatory_mean_s"] = summary.get("lane_latency_mean_s")
+                    run["mandatory_p95_s"] = summary.get("lane_latency_p95_s")
+                else:  # mandatory-first out of each full frame
+                    run["mandatory_mean_s"] = float(np.mean(mand)) if mand else None
+                    run["mandatory_p95_s"] = float(np.percentile(mand, 95)) if mand else None
+                runs[prof].append(run)
+                log.info("mesh %s %s:%s run %d/%d: %s", prof, scenario, seed, r + 1, repeats,
+                         {k: run[k] for k in ("frames_live", "e2e_mean_s", "e2e_p95_s", "lane_rate_hz")})
+    table = {}
+    for prof, rs in runs.items():
+        recall = {}
+        for b in BUCKETS:
+            m = sum((x.get("live_recall") or {}).get(b, {}).get("matched") or 0 for x in rs)
+            n = sum((x.get("live_recall") or {}).get(b, {}).get("objects") or 0 for x in rs)
+            recall[b] = {"matched": m, "objects": n, "recall": m / n if n else None}
+        segs = sorted({k for x in rs for k in x.get("breakdown", {})})
+        table[prof] = {**{k: _median(x.get(k) for x in rs) for k in MESH_KEYS}, "scene_s": duration_s,
+                       "scenes": [f"{a}:{b}:{c:g}" for a, b, c in scenes], "repeats": int(repeats),
+                       "live_recall": recall,
+                       "breakdown": {k: _median(x.get("breakdown", {}).get(k) for x in rs) for k in segs},
+                       "runs": rs}
+    return table
+
+
+def paired_ratio(mesh: dict, base: str, other: str, key: str) -> Optional[float]:
+    """Median over the side-by-side runs (same scene, same repeat) of base[key] / other[key]."""
+    b = {(x.get("scene"), x.get("repeat")): x.get(key) for x in mesh.get(base, {}).get("runs", [])}
+    ratios = [b[(x.get("scene"), x.get("repeat"))] / x[key] for x in mesh.get(other, {}).get("runs", [])
+              if x.get(key) and b.get((x.get("scene"), x.get("repeat")))]
+    return float(np.median(ratios)) if ratios else None
+
+
+def _median(values):
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return None
+    m = float(np.median(vals))
+    return int(round(m)) if all(isinstance(v, int) for v in vals) else m
+
+
+# ------------------------------------------------------------------------------------------------ report
+def headlines(agg: dict, mesh: dict) -> dict:
+    h = {}
+    dense = agg.get("dense")
+    mm = agg.get("mmbev")
+    if dense and mm and "roi" in mm["by_kind"]:
+        h["roi_frame_speedup"] = dense["total_ms_mean"] / mm["by_kind"]["roi"]["total_ms_mean"]
+    geo = [agg[p]["recall"]["geometry_critical"]["recall"] for p in ROI_FUSION + ("lidar-mmbev",)
+           if p in agg and agg[p]["recall"]["geometry_critical"]["recall"] is not None]
+    h["geom_recall_min"] = min(geo) if geo else None
+    if dense and dense["recall"]["safety_critical"]["recall"] is not None:
+        base = dense["recall"]["safety_critical"]["recall"]
+        drops = [(base - agg[p]["recall"]["safety_critical"]["recall"]) * 100 for p in ROI_FUSION if p in agg]
+        h["safety_drop_pp"] = max(drops) if drops else None
+    # the same two with class-agnostic matching, and the selector's coverage of the mandatory objects
+    geo_any = [agg[p]["recall"]["geometry_critical"]["recall_any_class"] for p in ROI_FUSION + ("lidar-mmbev",)
+               if p in agg and agg[p]["recall"]["geometry_critical"]["recall_any_class"] is not None]
+    h["geom_recall_min_any_class"] = min(geo_any) if geo_any else None
+    if dense and dense["recall"]["safety_critical"]["recall_any_class"] is not None:
+        base = dense["recall"]["safety_critical"]["recall_any_class"]
+        drops = [(base - agg[p]["recall"]["safety_critical"]["recall_any_class"]) * 100 for p in ROI_FUSION
+                 if p in agg]
+        h["safety_drop_pp_any_class"] = max(drops) if drops else None
+    cov = [agg[p]["recall"][b]["roi_coverage"] for p in ROI_FUSION + ("lidar-mmbev",) if p in agg
+           for b in ("geometry_critical", "safety_critical") if agg[p]["recall"][b]["roi_coverage"] is not None]
+    h["mandatory_roi_coverage_min"] = min(cov) if cov else None
+    if mesh.get("dense") and mesh.get("mmbev") and mesh["mmbev"]["e2e_mean_s"]:
+        d, m = mesh["dense"], mesh["mmbev"]
+        h["e2e_mean_speedup"] = d["e2e_mean_s"] / m["e2e_mean_s"]
+        h["e2e_p95_speedup"] = d["e2e_p95_s"] / m["e2e_p95_s"]
+        # frames out while the scene plays (the paper's frames per scene: a late frame is no use to a planner);
+        # frames_ratio_all counts every frame eventually out, which the lockstep baseline wins by queueing
+        if m.get("frames_live") is not None and d.get("frames_live"):
+            h["frames_ratio"] = m["frames_live"] / d["frames_live"]
+        h["frames_ratio_all"] = m["frames"] / max(d["frames"], 1)
+        if m["mandatory_mean_s"]:
+            h["mandatory_latency_fraction"] = m["mandatory_mean_s"] / m["e2e_mean_s"]
+        so = mesh.get("scheduler-only")
+        if so and so["e2e_mean_s"]:  # the ROI mechanisms alone, both sides freshest-wins
+            h["e2e_mean_speedup_vs_scheduler_only"] = so["e2e_mean_s"] / m["e2e_mean_s"]
+            h["e2e_p95_speedup_vs_scheduler_only"] = so["e2e_p95_s"] / m["e2e_p95_s"]
+            # the same as medians of the per-run ratios (same scene, same repeat: measured side by side)
+            h["e2e_mean_speedup_vs_scheduler_only_paired"] = paired_ratio(mesh, "scheduler-only", "mmbev",
+                                                                          "e2e_mean_s")
+            h["e2e_p95_speedup_vs_scheduler_only_paired"] = paired_ratio(mesh, "scheduler-only", "mmbev",
+                                                                         "e2e_p95_s")
+            h["frames_live_ratio_vs_scheduler_only"] = paired_ratio(mesh, "mmbev", "scheduler-only", "frames_live")
+        h["lane_rate_hz"], h["lane_latency_p95_s"] = m.get("lane_rate_hz"), m.get("lane_latency_p95_s")
+        for bucket in ("all", "geometry_critical", "safety_critical"):
+            h[f"live_recall_{bucket}_mmbev"] = (m.get("live_recall") or {}).get(bucket, {}).get("recall")
+        if so and (so.get("live_recall") or {}).get("all", {}).get("recall") is not None and \
+                h["live_recall_all_mmbev"] is not None:
+            h["live_recall_all_drop_pp_vs_scheduler_only"] = 100 * (so["live_recall"]["all"]["recall"]
+                                                                    - h["live_recall_all_mmbev"])
+    for k in ("roi_frame_speedup", "e2e_mean_speedup", "e2e_p95_speedup", "frames_ratio", "geom_recall_min",
+              "safety_drop_pp", "mandatory_latency_fraction", "geom_recall_min_any_class", "safety_drop_pp_any_class",
+              "mandatory_roi_coverage_min", "frames_ratio_all", "e2e_mean_speedup_vs_scheduler_only",
+              "e2e_p95_speedup_vs_scheduler_only", "e2e_mean_speedup_vs_scheduler_only_paired",
+              "e2e_p95_speedup_vs_scheduler_only_paired", "frames_live_ratio_vs_scheduler_only", "lane_rate_hz",
+              "lane_latency_p95_s", "live_recall_all_mmbev", "live_recall_geometry_critical_mmbev",
+              "live_recall_safety_critical_mmbev", "live_recall_all_drop_pp_vs_scheduler_only"):
+        h.setdefault(k, None)
+    return h
+
+
+def _f(v, fmt="{:.1f}"):
+    return "–" if v is None else fmt.format(v)
+
+
+def markdown(h: dict, agg: dict, mesh: dict, args_desc: str) -> str:
+    lines = ["# mmbev bench", "", args_desc, "", "## Headline (ratios from this one run)", ""]
+    for k, v in h.items():
+        lines.append(f"- `{k}`: {_f(v, '{:.3f}')}")
+    lines += ["", "## 1. Accuracy vs per-frame inference latency", "",
+              "| config | frames | mean ms | p95 ms | crit. path ms | recall all | geometry | safety | optional |"
+              " LiDAR-only | sweeps |", "|" + "---|" * 11]
+    for p, a in agg.items():
+        r = a["recall"]
+        lines.append(f"| {p} | {a['frames']} | {a['total_ms_mean']:.0f} | {a['total_ms_p95']:.0f} | "
+                     f"{a['critical_path_ms_mean']:.0f} | " + " | ".join(_f(r[b]["recall"] and 100 * r[b]["recall"])
+                                                                          + f" ({r[b]['matched']}/{r[b]['objects']})"
+                                                                          for b in BUCKETS)
+                     + f" | {a['lidar_only_frames']} | {a['sweeps_mean']:.1f} |")
+    lines += ["", "Mandatory objects three ways: matched with the right class (the table above), matched as any "
+              "object (an obstacle found under the wrong class is still found), and inside the frame's LiDAR ROIs "
+              "(the selector's own guarantee, apart from the detector; full-frame passes cover everything).", "",
+              "| config | geometry: class / any / in ROIs | safety: class / any / in ROIs |", "|---|---|---|"]
+    for p, a in agg.items():
+        cells = []
+        for b in ("geometry_critical", "safety_critical"):
+            r = a["recall"][b]
+            cells.append(" / ".join(_f(v if v is None else 100 * v) for v in
+                                    (r["recall"], r["recall_any_class"], r["roi_coverage"])) + f" (n={r['objects']})")
+        lines.append(f"| {p} | " + " | ".join(cells) + " |")
+    lines += ["", "## 2. Latency split: keyframe vs ROI frame, per stage (ms, mean)", "",
+              "| config | kind | frames | total | LiDAR | camera | decode |", "|" + "---|" * 7]
+    for p, a in agg.items():
+        for kind, kd in a["by_kind"].items():
+            lines.append(f"| {p} | {kind} | {kd['frames']} | {kd['total_ms_mean']:.0f} | {kd['lidar_ms_mean']:.0f} | "
+                         f"{kd['camera_ms_mean']:.0f} | {kd['decode_ms_mean']:.0f} |")
+    if mesh:
+        first = next(iter(mesh.values()))
+        reps = first.get("repeats", 1)
+        lines += ["", "## 3. The live mesh (run_up, real Zenoh, every service its own process): what counts", "",
+                  f"Scenes {', '.join(first.get('scenes', []))}; {reps} interleaved run{'s' if reps > 1 else ''} of "
+                  "each configuration per scene; figures are medians over the runs, recall is pooled over them. "
+                  "Recall is live: at every keyframe instant, the newest mandatory set and full frame published by "
+                  "then, moved by v*dt. Every run is in bench.json under mesh.<config>.runs.", "",
+                  "| config | full frames out while playing | full-frame rate Hz | e2e mean ms | e2e p95 ms | "
+                  "mandatory out: rate Hz | mandatory mean ms | mandatory p95 ms | live recall all | geometry | "
+                  "safety | LiDAR-only | stalls |", "|" + "---|" * 13]
+        for p, m in mesh.items():
+            rec = m.get("live_recall") or {}
+            cells = [_f((rec.get(b) or {}).get("recall") and 100 * rec[b]["recall"])
+                     + f" ({(rec.get(b) or {}).get('matched')}/{(rec.get(b) or {}).get('objects')})"
+                     for b in ("all", "geometry_critical", "safety_critical")]
+            lines.append(f"| {p} | {_f(m.get('frames_live'), '{:d}')} | {_f(m.get('full_rate_hz'), '{:.2f}')} | "
+                         f"{_f(m['e2e_mean_s'] and m['e2e_mean_s'] * 1e3, '{:.0f}')} | "
+                         f"{_f(m['e2e_p95_s'] and m['e2e_p95_s'] * 1e3, '{:.0f}')} | "
+                         f"{_f(m.get('lane_rate_hz'), '{:.1f}') if m.get('lane_frames') else 'per frame'} | "
+                         f"{_f(m['mandatory_mean_s'] and m['mandatory_mean_s'] * 1e3, '{:.0f}')} | "
+                         f"{_f(m.get('mandatory_p95_s') and m['mandatory_p95_s'] * 1e3, '{:.0f}')} | "
+                         + " | ".join(cells) + f" | {m['lidar_only_frames']} | {m.get('stalls')} |")
+        lines += ["", "Where a full frame's time goes (mean ms per segment, median over runs; breakdown.png):", "",
+                  "| config | " + " | ".join(BREAKDOWN_SEGMENTS) + " |", "|" + "---|" * (len(BREAKDOWN_SEGMENTS) + 1)]
+        for p, m in mesh.items():
+            bd = m.get("breakdown") or {}
+            lines.append(f"| {p} | " + " | ".join(_f(bd.get(k) and bd[k] * 1e3, "{:.0f}") for k in
+                                                   BREAKDOWN_SEGMENTS) + " |")
+    lines += ["", "Figures: accuracy_vs_latency.png, latency_split.png, e2e_table.png, tradeoff.png, mandatory.png, "
+              "breakdown.png", ""]
+    return "\n".join(lines)
+
+
+def figures(out: Path, agg: dict, mesh: dict) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = list(agg)
+    lat = [agg[p]["total_ms_mean"] for p in names]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for b, mk in zip(("all", "geometry_critical", "safety_critical"), "os^"):
+        ax.scatter(lat, [100 * (agg[p]["recall"][b]["recall"] or 0) for p in names], marker=mk, label=b)
+    for p, x in zip(names, lat):
+        ax.annotate(p, (x, 100 * (agg[p]["recall"]["all"]["recall"] or 0)), fontsize=7)
+    ax.set_xlabel("per-frame inference latency (ms, mean)"), ax.set_ylabel("recall (%)"), ax.legend()
+    fig.tight_layout(), fig.savefig(out / "accuracy_vs_latency.png", dpi=110), plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    labels, i = [], 0
+    for p in names:
+        for kind, kd in agg[p]["by_kind"].items():
+            b = 0.0
+            for stage, c in (("lidar_ms_mean", "tab:blue"), ("camera_ms_mean", "tab:orange"),
+                             ("decode_ms_mean", "tab:green")):
+                ax.bar(i, kd[stage], bottom=b, color=c, label=stage if i == 0 else None)
+                b += kd[stage]
+            labels.append(f"{p}\n{kind}")
+            i += 1
+    ax.set_xticks(range(len(labels)), labels, rotation=70, fontsize=6), ax.set_ylabel("ms"), ax.legend()
+    fig.tight_layout(), fig.savefig(out / "latency_split.png", dpi=110), plt.close(fig)
+
+    _mesh_bars(plt, out / "e2e_table.png", mesh, ("e2e_mean_s", "e2e mean"), ("e2e_p95_s", "e2e p95"), "ms",
+               frames=True)
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for b, mk in (("all", "o"), ("optional", "v")):
+        ax.plot(lat, [100 * (agg[p]["recall"][b]["recall"] or 0) for p in names], mk, label=b)
+    for p, x in zip(names, lat):
+        ax.annotate(p, (x, 100 * (agg[p]["recall"]["all"]["recall"] or 0)), fontsize=7)
+    ax.set_xlabel("mean per-frame latency (ms)"), ax.set_ylabel("recall (%)"), ax.legend()
+    fig.tight_layout(), fig.savefig(out / "tradeoff.png", dpi=110), plt.close(fig)
+
+    _mesh_bars(plt, out / "mandatory.png", mesh, ("mandatory_mean_s", "mandatory set"),
+               ("e2e_mean_s", "full frame"), "ms from exposure (mean)")
+    breakdown_figure(plt, out / "breakdown.png", mesh)
+
+
+def breakdown_figure(plt, path: Path, mesh: dict) -> None:
+    """Stacked bars, one per mesh configuration: a full frame's mean latency split into transport, queueing and
+    compute per stage along the critical path (mmbev.evaluation.latency)."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    names = [p for p in mesh if mesh[p].get("breakdown")]
+    colors = {"late": "tab:red", "transport": "tab:gray", "queue": "tab:orange", "compute": "tab:blue"}
+    for i, p in enumerate(names):
+        bottom = 0.0
+        for k in BREAKDOWN_SEGMENTS:
+            v = (mesh[p]["breakdown"].get(k) or 0.0) * 1e3
+            ax.bar(i, v, bottom=bottom, color=colors[k.split(".")[1]], edgecolor="white", linewidth=0.5)
+            if v > 40:
+                ax.annotate(k.replace(".", "\n"), (i, bottom + v / 2), ha="center", va="center", fontsize=6)
+            bottom += v
+    for kind, c in colors.items():
+        ax.bar(0, 0, color=c, label=kind)
+    ax.set_xticks(range(len(names)), names), ax.set_ylabel("ms from sensor exposure (mean)"), ax.legend()
+    ax.set_title("where a full frame's time goes")
+    fig.tight_layout(), fig.savefig(path, dpi=110), plt.close(fig)
+
+
+def _mesh_bars(plt, path: Path, mesh: dict, left: tuple, right: tuple, ylabel: str, frames: bool = False) -> None:
+    """Two bars per mesh configuration (mesh-table keys in seconds, drawn in ms)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    if mesh:
+        mp = list(mesh)
+        x = np.arange(len(mp))
+        for dx, (key, label) in ((-0.2, left), (0.2, right)):
+            ax.bar(x + dx, [(mesh[p][key] or 0) * 1e3 for p in mp], 0.4, label=label)
+        if frames:
+            for xi, p in zip(x, mp):
+                ax.annotate(f"{mesh[p]['frames']} frames", (xi, 0), fontsize=7, ha="center")
+        ax.set_xticks(x, mp), ax.set_ylabel(ylabel), ax.legend()
+    fig.tight_layout(), fig.savefig(path, dpi=110), plt.close(fig)
+
+
+def run(args) -> int:
+    import torch
+    from mmbev.model.detector import Detector
+    from mmbev.model.bevfusion import ModelConfig
+    if args.mesh_repeats < 1:  # refused before minutes of offline work, not after
+        raise SystemExit("--mesh-repeats must be at least 1")
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scenes = parse_scenes(args.scenes)
+    n_frames = args.frames
+    if args.quick:
+        scenes, n_frames = scenes[:1], min(n_frames, 6)
+    profiles = [p for p in args.profiles.split(",") if p]
+    mesh_profiles = [p for p in (args.mesh_profiles or ",".join(MESH_PROFILES)).split(",") if p]
+    parse_mesh_scenes(args.mesh_scenes, args.mesh_duration)  # refused before minutes of offline work, not after
+    detectors = {} if args.mesh_only else {"fusion": Detector("fusion", threads=1),
+                                           "lidar": Detector("lidar", threads=1)}
+    records = []
+    for scenario, seed, first in ([] if args.mesh_only else scenes):
+        rig, frames = render_frames(scenario, seed, n_frames, args.step, ModelConfig(), first)
+        for fr in frames:
+            fr["scene"] = f"{scenario}:{seed}@{first}"
+        for d in detectors.values():
+            d.warm_up(rig)
+        for p in profiles:
+            t = time.time()
+            records += run_config(p, rig, frames, detectors)
+            log.info("%s:%s@%s %s: %d frames in %.1f s", scenario, seed, first, p, len(frames), time.time() - t)
+    agg = aggregate(records)
+
+    def write_json(mesh: dict) -> dict:
+        h = headlines(agg, mesh)
+        (out / "bench.json").write_text(json.dumps({**h, "offline": agg, "mesh": mesh, "frames": records},
+                                                   indent=1, default=float))
+        return h
+    mesh_on = args.mesh_only or args.mesh == "on" or (args.mesh is None and not args.quick)
+    if mesh_on:  # the offline part took minutes: keep it even if a mesh run fails
+        write_json({})
+    mesh = run_mesh(out, args.mesh_scenes, args.mesh_duration, args.mesh_repeats, mesh_profiles) if mesh_on else {}
+    h = write_json(mesh)
+    mesh_desc = f"{args.mesh_scenes}, {args.mesh_repeats} run(s) each" if mesh_on else "not run"
+    desc = (f"Scenes {args.scenes if not args.quick else '%s:%s@%s' % scenes[0]} (evaluation seeds), {n_frames} frames "
+            f"each every {args.step} sweeps; mesh: {mesh_desc}. Latency: one torch "
+            "thread, lidar + camera + decode in sequence (`crit. path` = max(lidar, camera) + decode, as in the mesh)."
+            " Keyframe = a full pass the coordinator scheduled; full = a full pass with ROIs off.")
+    (out / "report.md").write_text(markdown(h, agg, mesh, desc))
+    figures(out, agg, mesh)
+    print(json.dumps(h, indent=1))
+    return 0

@@ -1,0 +1,76 @@
+"""`mmbev eval`: nuScenes mAP / NDS (official devkit) and criticality-bucketed recall of a results file."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from mmbev.config.schema import ConfigError, load_config
+from mmbev.evaluation.nuscenes import BUCKETS, EvaluationError, evaluate
+
+HELP = "nuScenes mAP/NDS (devkit) and criticality-bucketed recall of a detection-results JSON"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset", required=True, type=Path, help="nuScenes-format dataroot (ground truth)")
+    parser.add_argument("--results", type=Path, help="nuScenes detection-results JSON")
+    parser.add_argument("--write-gt-results", type=Path, metavar="FILE",
+                        help="write the dataset's ground truth as a results file here and score that (self-check)")
+    parser.add_argument("--out", type=Path, help="write the metrics (JSON) here")
+    parser.add_argument("--eval-set", help="split: a nuScenes split (mini_train, mini_val, val, ...) or one from "
+                                           "<version>/splits.json (default: mini_val / val / test by version)")
+    parser.add_argument("--config", type=Path, help="config YAML (default configs/default.yaml + MMBEV_* env)")
+    parser.add_argument("--nusc-version", help="version folder under the dataroot (auto-detected when omitted)")
+
+
+def _fmt(value) -> str:
+    return "n/a" if value is None else f"{value:.4f}"
+
+
+def print_report(report: dict) -> None:
+    nus = report["nuscenes"]
+    print(f"dataset {report['dataset']} ({report['version']}), split {report['eval_set']}: "
+          f"{report['samples']} samples")
+    print(f"mAP: {_fmt(nus['mAP'])}  NDS: {_fmt(nus['NDS'])}")
+    print("  " + "  ".join(f"{k}: {_fmt(v)}" for k, v in nus["tp_errors"].items()))
+    print(f"  {'class':22s} {'AP':>6s} " + " ".join(f"{k[:3].upper():>6s}" for k in
+                                                     ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")))
+    for name, ap in nus["per_class_ap"].items():
+        tp = nus["per_class_tp_errors"][name]
+        errs = " ".join(f"{'n/a' if tp[k] is None else f'{tp[k]:.3f}':>6s}"
+                        for k in ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err"))
+        print(f"  {name:22s} {ap:6.3f} {errs}")
+    recall = report["criticality_recall"]
+    print(f"criticality-bucketed recall (same class, BEV centre <= {recall['match_distance_m']} m, "
+          f"GT within {recall['max_range_m']} m):")
+    for bucket in BUCKETS:
+        entry = recall["buckets"][bucket]
+        print(f"  {bucket:18s} {_fmt(entry['recall']):>7s}  ({entry['matched']}/{entry['objects']})")
+    if report["results_samples_outside_split"]:
+        print(f"note: {report['results_samples_outside_split']} results sample(s) outside the split were ignored")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        cfg = load_config(args.config)
+        if args.write_gt_results:
+            from mmbev.evaluation.nuscenes import default_eval_set, ground_truth_results, load_nuscenes, split_sample_tokens
+            nusc = load_nuscenes(args.dataset, args.nusc_version)
+            split = args.eval_set or default_eval_set(nusc.version, args.dataset)
+            args.write_gt_results.parent.mkdir(parents=True, exist_ok=True)
+            args.write_gt_results.write_text(json.dumps(ground_truth_results(nusc, split_sample_tokens(nusc, split))))
+            print(f"wrote the ground truth of split {split} as results: {args.write_gt_results}")
+            args.results = args.results or args.write_gt_results
+        if args.results is None:
+            raise EvaluationError("pass --results FILE (or --write-gt-results FILE for the self-check)")
+        report = evaluate(args.dataset, args.results, cfg, eval_set=args.eval_set, version=args.nusc_version)
+    except (ConfigError, EvaluationError) as e:
+        print(f"mmbev eval: {e}", file=sys.stderr)
+        return 2
+    print_report(report)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=2))
+        print(f"wrote {args.out}")
+    return 0

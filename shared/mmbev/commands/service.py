@@ -1,0 +1,32 @@
+"""`mmbev service NAME`: run one service process (services/<NAME>/main.py)."""
+from __future__ import annotations
+
+import importlib
+import sys
+
+HELP = "run one service process: control, ingest, sync, camera_encoder, lidar_encoder, fusion_head, coordinator"
+
+
+def add_arguments(p) -> None:
+    from mmbev.mesh.processes import SERVICE_MODULES
+    sub = p.add_subparsers(dest="name", metavar="NAME", required=True)
+    for name, module_name in SERVICE_MODULES.items():
+        module = importlib.import_module(module_name)
+        sp = sub.add_parser(name, help=(module.__doc__ or "").split("\n")[0])
+        module.add_arguments(sp)
+
+
+def run(args) -> int:
+    from mmbev.mesh import servicekit
+    from mmbev.config.schema import ConfigError
+    from mmbev.mesh.processes import SERVICE_MODULES
+    servicekit.setup_logging(args.name)
+    module = importlib.import_module(SERVICE_MODULES[args.name])
+    try:
+        servicekit.start_metrics(args.name, servicekit.service_config(args))
+        return int(module.main(args) or 0)
+    except ConfigError as e:
+        print(f"mmbev service {args.name}: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0

@@ -1,0 +1,41 @@
+"""`mmbev up`: every service as its own process on this machine, supervised; results and frame records out."""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+
+HELP = "start the whole mesh locally (synthetic urban by default), supervise it, write results"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--source", default="sim:urban", help="sim:SCENARIO | nuscenes:DIR")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--mode", choices=("sync", "lockstep", "async"), default=None, help="override the profile's mode")
+    p.add_argument("--profile", default=None, help="configs/profiles/NAME.yaml (e.g. dense)")
+    p.add_argument("--config", default=None, help="config YAML (default configs/default.yaml)")
+    p.add_argument("--duration", type=float, default=0.0, help="seconds of source time; 0 = until the source ends")
+    p.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
+    p.add_argument("--results", default=None, help="write nuScenes detection results JSON here")
+    p.add_argument("--frames", default=None, help="write one JSON line per processed frame here")
+    p.add_argument("--port", type=int, default=None, help="local router port (default transport.router_port)")
+    p.add_argument("--log-dir", default=None, help="per-service log files (default: inherit this terminal)")
+    p.add_argument("--summary", default=None, help="write the run summary JSON here")
+
+
+def run(args) -> int:
+    from mmbev.config.schema import ConfigError
+    from mmbev.mesh.processes import run_up
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s up %(levelname)s: %(message)s")
+    try:
+        summary = run_up(args.source, args.seed, args.mode, args.profile, args.duration, args.rate, args.results,
+                         args.frames, args.port, args.log_dir, args.config)
+    except (ConfigError, ValueError) as e:
+        print(f"mmbev up: {e}", file=sys.stderr)
+        return 2
+    text = json.dumps(summary, indent=2)
+    if args.summary:
+        with open(args.summary, "w") as f:
+            f.write(text)
+    print(text)
+    return 0

@@ -1,0 +1,1 @@
+"""Running the processes: the process table, supervisor, the service shell (servicekit) and its metrics."""

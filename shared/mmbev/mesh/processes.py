@@ -1,0 +1,497 @@
+"""The process table and `mmbev up`: every service as its own process on this machine, supervised, plus a recorder
+that writes the run's detections (nuScenes results JSON, one entry per keyframe sample) and one JSON line per
+processed frame.
+
+Like openpilot's process_config, the whole topology is one table: which processes run, in which order, how they
+restart. The services find each other through a local rendezvous router (configs/zenoh/workstation.json5).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from mmbev.core.classes import default_attribute
+from mmbev.core.geometry import yaw_to_quat
+from mmbev.evaluation.live import publication_of
+from mmbev.mesh.supervisor import Child, StallWatch, Supervisor, python_argv
+
+log = logging.getLogger("mmbev.up")
+
+
+def _up_queue(name: str) -> dict:
+    """The queue `mmbev up` reads a topic with, from the topic table (topics.SUBSCRIPTIONS, service "up")."""
+    from mmbev.transport import topics
+    queue, depth = topics.subscription("up", name)
+    return {"queue": queue, "depth": depth}
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    name: str
+    restart: bool = True  # restart when it exits with an error
+    source: bool = False  # the data source: its clean exit means the run's input has ended
+
+
+# Start order: the router first, consumers before producers, the source last (it also waits for sync).
+PROCESSES: tuple[ProcessSpec, ...] = (
+    ProcessSpec("control"),  # first: the config owner, so the services find the current version at start
+    ProcessSpec("coordinator"),
+    ProcessSpec("mandatory_lane"),  # beside the full frame: the braking cone and mandatory objects at sensor rate
+    ProcessSpec("fusion_head"),
+    ProcessSpec("lidar_encoder"),
+    ProcessSpec("camera_encoder"),
+    ProcessSpec("sync"),
+    ProcessSpec("ingest", source=True),
+)
+SERVICE_MODULES = {p.name: f"services.{p.name}.main" for p in PROCESSES}
+MEMORY_POLL_S = 2.0  # how often run_up samples the children's memory (peak RSS / PSS in the summary)
+# What the stall watch reads as each pipeline stage's own input (a stage whose input flows must make progress).
+PRIMARY_INPUT = {"sync": "sensor/lidar/LIDAR_TOP", "lidar_encoder": "bundle", "camera_encoder": "bundle",
+                 "fusion_head": "feature/lidar", "coordinator": "detections",
+                 "mandatory_lane": "sensor/lidar/LIDAR_TOP"}
+# (producer, its output counter, consumer): when the producer's output flows, the consumer's input must too.
+PIPELINE_EDGES = (("ingest", "lidar_sweeps", "sync"), ("ingest", "lidar_sweeps", "mandatory_lane"),
+                  ("sync", "bundles", "lidar_encoder"), ("lidar_encoder", "frames", "fusion_head"),
+                  ("fusion_head", "frames", "coordinator"))
+
+
+class StatusWatch:
+    """run_up's stall detector: the services' status messages into a StallWatch; a stalled stage is logged,
+    counted and restarted by the supervisor (mmbev.mesh.supervisor.Supervisor.restart)."""
+
+    def __init__(self, session, robot: str, sup, watch: Optional[StallWatch] = None):
+        from mmbev.transport import topics
+        from mmbev.transport.runtime import TopicSubscriber
+        self.sup, self.watch = sup, watch or StallWatch(edges=PIPELINE_EDGES)
+        self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, **_up_queue(f"status/{name}"))
+                     for name in (*PRIMARY_INPUT, "ingest")}
+        self.stalls: list = []  # {"service", "reason", "at_s", "restarted"}
+        self._pids: dict = {}
+        self._t0 = time.monotonic()
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        for name, sub in self.subs.items():
+            running = self.sup.pid(name)
+            if self._pids.get(name) != running:  # a new process (restarted after a crash, or by us): fresh record
+                self.watch.forget(name)
+                self._pids[name] = running
+            while (st := sub.poll()) is not None:
+                if st.meta.get("pid") != running:  # an old process's last words, or not ours
+                    continue
+                if name not in PRIMARY_INPUT:  # the source: a producer only (its heartbeat ends with the scene)
+                    self.watch.observe_producer(name, st.meta.get("counters") or {}, now)
+                    continue
+                primary = (st.meta.get("inputs") or {}).get(PRIMARY_INPUT[name])
+                if primary is None:  # not subscribed to its input (an idle stage: lane off, LiDAR-only model)
+                    continue
+                self.watch.observe(name, st.meta.get("counters") or {}, int(primary.get("received") or 0), now)
+        for name, reason in self.watch.stalled(now):
+            restarted = self.sup.restart(name, reason)
+            self.stalls.append({"service": name, "reason": reason, "at_s": round(now - self._t0, 1),
+                                "restarted": restarted})
+            if restarted:
+                self.watch.forget(name)
+
+    def close(self) -> None:
+        for s in self.subs.values():
+            s.close()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def box_to_result(sample_token: str, box) -> dict:
+    v = np.nan_to_num(np.asarray(box.velocity, dtype=float))
+    speed = float(np.hypot(*v[:2]))
+    return {
+        "sample_token": sample_token,
+        "translation": [float(x) for x in box.center],
+        "size": [float(max(x, 1e-3)) for x in box.size_wlh],
+        "rotation": [float(x) for x in yaw_to_quat(box.yaw)],
+        "velocity": [float(v[0]), float(v[1])],
+        "detection_name": box.class_name,
+        "detection_score": float(np.clip(box.score, 0.0, 1.0)),
+        "attribute_name": default_attribute(box.class_name, speed > 0.5),
+    }
+
+
+class Recorder:
+    """Subscribes to detections (FIFO: every frame counts) and ground truth; writes results and frame records."""
+
+    def __init__(self, session, robot: str):
+        from mmbev.transport import topics
+        from mmbev.transport.runtime import TopicSubscriber
+        self.det_sub = TopicSubscriber(session, topics.topic("detections"), robot, **_up_queue("detections"))
+        self.mandatory_sub = TopicSubscriber(session, topics.topic("detections/mandatory"), robot,
+                                             **_up_queue("detections/mandatory"))
+        self.truth_sub = TopicSubscriber(session, topics.topic("truth"), robot, **_up_queue("truth"))
+        self.source_sub = TopicSubscriber(session, topics.status_topic("ingest"), robot, **_up_queue("status/ingest"))
+        self.source_end: Optional[dict] = None  # ingest's end-of-source counters, once it has published them
+        self.frames: list = []
+        self.processed: list = []  # (sensor stamp ns, sample token or "", global boxes) per processed frame
+        self.keyframes: list = []  # (sample token, stamp ns) of every keyframe the source published, in order
+        self.last_detection_wall = time.monotonic()
+        self.mandatory_latency_s: dict = {}
+        self.mandatory_arrival_ns: dict = {}  # frame -> wall ns the mandatory set arrived here
+        self.mandatory_output_ns: dict = {}  # frame -> wall ns the fusion head published the mandatory set
+        self.mandatory_counts: dict = {}
+        self.keyframe_wall_ns: dict = {}  # sample token -> the keyframe's exposure instant on the wall clock
+        self.full_pubs: list = []  # evaluation.Publication of every full frame (live scoring)
+        self.lane_pubs: list = []  # evaluation.Publication of every mandatory-lane output
+        self.lane_records: list = []  # one dict per mandatory-lane output: stamps, latency, stages, objects
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            det = self.det_sub.recv(timeout=0.2)
+            while (m := self.mandatory_sub.poll()) is not None:
+                if m.meta.get("lane") == "mandatory":  # the mandatory lane (its own numbering, sensor rate)
+                    self._lane_output(m)
+                    continue
+                # the fusion head's own stamp when it has one (the publish instant), else the arrival here
+                lat = m.meta.get("mandatory_latency_s")
+                if lat is None:
+                    lat = (time.time_ns() - m.meta["exposure_wall_ns"]) * 1e-9
+                self.mandatory_latency_s[m.meta.get("frame")] = float(lat)
+                self.mandatory_arrival_ns[m.meta.get("frame")] = time.time_ns()
+                self.mandatory_output_ns[m.meta.get("frame")] = m.meta.get("output_wall_ns")
+                self.mandatory_counts[m.meta.get("frame")] = len(m.boxes)
+            while (st := self.source_sub.poll()) is not None:
+                counters = st.meta.get("counters", {})
+                if counters.get("done"):
+                    self.source_end = counters
+            while (t := self.truth_sub.poll()) is not None:
+                if t.sample_token:
+                    self.keyframes.append((t.sample_token, int(t.stamp_ns)))
+                    wall = (self.truth_sub.last_header or {}).get("m", {}).get("exposure_wall_ns")
+                    self.keyframe_wall_ns[t.sample_token] = int(wall) if isinstance(wall, int) else time.time_ns()
+            if det is None:
+                continue
+            self.last_detection_wall = time.monotonic()
+            m = det.meta
+            self.frames.append({
+                "frame": m.get("frame"), "sensor_stamp_ns": det.stamp_ns, "output_stamp_ns": m.get("output_wall_ns"),
+                "exposure_wall_ns": m.get("exposure_wall_ns"), "e2e_latency_s": m.get("e2e_latency_s"),
+                "keyframe": bool(m.get("keyframe")), "sample_token": m.get("sample_token", ""),
+                "sweeps": m.get("sweeps"), "resolution": m.get("resolution"),
+                "lidar_only": bool(m.get("lidar_only")), "camera_age_s": m.get("camera_age_s"),
+                "cameras": sorted(m.get("cameras", {})),
+                "objects": len(det.boxes), "stage_s": m.get("stage_s", {}),
+                "arrival_wall_ns": time.time_ns(),
+                "mandatory_latency_s": m.get("mandatory_latency_s"),
+                "mandatory_arrival_wall_ns": self.mandatory_arrival_ns.get(m.get("frame")),
+                "mandatory_output_wall_ns": self.mandatory_output_ns.get(m.get("frame")),
+                "mandatory_objects": self.mandatory_counts.get(m.get("frame")),
+                # the coordinator's plan the frame ran under (mmbev.coordinator.coordination.plan_record)
+                "plan_id": m.get("plan_id"), "plan_keyframe": bool(m.get("plan_keyframe")),
+                "plan_full_frame": bool(m.get("plan_full_frame", True)),
+                "lidar_roi_count": m.get("lidar_roi_count", 0), "mandatory_roi_count": m.get("mandatory_roi_count", 0),
+                "camera_roi_count": m.get("camera_roi_count", 0), "roi_cameras": m.get("roi_cameras", []),
+                "lidar_points": m.get("lidar_points"), "lidar_points_kept": m.get("lidar_points_kept"),
+                "camera_pixels_fraction": m.get("camera_pixels_fraction"), "slop_s": m.get("slop_s"),
+                "decode_fraction": m.get("decode_fraction"),
+                "walls": m.get("walls", {}),  # stage -> [arrival, pickup, publish] (mmbev.evaluation.latency)
+            })
+            self.processed.append((int(det.stamp_ns), m.get("sample_token") or "", list(det.boxes)))
+            self.full_pubs.append(publication_of(det, time.time_ns()))
+
+    def _lane_output(self, m) -> None:
+        now = time.time_ns()
+        meta = m.meta
+        self.lane_pubs.append(publication_of(m, time.time_ns()))
+        self.lane_records.append({
+            "sensor_stamp_ns": int(m.stamp_ns), "exposure_wall_ns": meta.get("exposure_wall_ns"),
+            "output_wall_ns": meta.get("output_wall_ns"), "arrival_wall_ns": now,
+            "mandatory_latency_s": meta.get("mandatory_latency_s"), "stage_s": meta.get("stage_s", {}),
+            "objects": len(m.boxes), "windows": meta.get("windows"), "decode_fraction": meta.get("decode_fraction"),
+            "mandatory_objects_followed": meta.get("mandatory_objects_followed")})
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        for s in (self.det_sub, self.mandatory_sub, self.truth_sub, self.source_sub):
+            s.close()
+
+    def live_results_document(self, max_age_s: float) -> tuple[dict, dict]:
+        """The live score's results document (evaluation.live_detections): at each keyframe's exposure instant, the
+        newest full frame and mandatory set published by then, moved by v*dt, merged."""
+        from mmbev.evaluation.nuscenes import live_detections
+        kf = [(tok, stamp, self.keyframe_wall_ns.get(tok, 0)) for tok, stamp in self.keyframes]
+        boxes, coverage = live_detections(kf, self.full_pubs, self.lane_pubs, max_age_s)
+        return _results_doc({t: [box_to_result(t, b) for b in bs] for t, bs in boxes.items()}), coverage
+
+    def results_document(self, carry_max_age_s: float) -> tuple[dict, dict]:
+        """The nuScenes results document, one entry per keyframe sample the source published, and how each was
+        covered (evaluation.keyframe_detections). A keyframe whose own frame freshest-wins skipped is scored from
+        what the system knew then: the latest processed frame at most carry_max_age_s older, moved by v * dt;
+        with none, an empty list, and the score says so."""
+        from mmbev.evaluation.nuscenes import keyframe_detections
+        boxes, coverage = keyframe_detections(self.keyframes, self.processed, carry_max_age_s)
+        if coverage.own < len(self.keyframes):
+            log.info("keyframes: %d processed themselves, %d carried from an earlier frame, %d with nothing",
+                     coverage.own, coverage.carried, coverage.none)
+        out = {t: [box_to_result(t, b) for b in bs] for t, bs in boxes.items()}
+        return _results_doc(out), coverage.as_dict()
+
+
+def _results_doc(results: dict) -> dict:
+    return {"meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False,
+                     "use_external": False}, "results": results}
+
+
+def lane_summary(records: list, duration_s: Optional[float]) -> dict:
+    """The mandatory lane's figures: outputs, rate over the scene, latency sensor exposure -> publish."""
+    lat = np.array([r["mandatory_latency_s"] for r in records if r.get("mandatory_latency_s") is not None], float)
+    if not lat.size:
+        return {"lane_frames": 0}
+    walls = sorted(r["output_wall_ns"] for r in records if isinstance(r.get("output_wall_ns"), int))
+    span = (walls[-1] - walls[0]) * 1e-9 if len(walls) > 1 else 0.0
+    gaps = np.diff(walls) * 1e-9 if len(walls) > 1 else np.zeros(0)
+    stages: dict = {}
+    for r in records:
+        for k, v in (r.get("stage_s") or {}).items():
+            stages.setdefault(k, []).append(v)
+    return {"lane_frames": int(lat.size), "lane_rate_hz": (len(walls) - 1) / span if span > 0 else None,
+            "lane_latency_mean_s": float(lat.mean()), "lane_latency_p50_s": float(np.percentile(lat, 50)),
+            "lane_latency_p95_s": float(np.percentile(lat, 95)), "lane_latency_max_s": float(lat.max()),
+            "lane_gap_p95_s": float(np.percentile(gaps, 95)) if gaps.size else None,
+            "lane_gap_max_s": float(gaps.max()) if gaps.size else None,
+            "lane_stage_median_s": {k: float(np.median(v)) for k, v in sorted(stages.items())},
+            "lane_stage_p95_s": {k: float(np.percentile(v, 95)) for k, v in sorted(stages.items())}}
+
+
+def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
+    from mmbev.evaluation.latency import summarize_breakdown
+    lat = np.array([f["e2e_latency_s"] for f in frames if f.get("e2e_latency_s") is not None], dtype=float)
+    stages: dict = {}
+    for f in frames:
+        for k, v in (f.get("stage_s") or {}).items():
+            stages.setdefault(k, []).append(v)
+    out = {
+        "frames": len(frames),
+        "lidar_only_frames": int(sum(f["lidar_only"] for f in frames)),
+        "roi_frames": int(sum(not f.get("plan_full_frame", True) for f in frames)),
+        "plan_keyframes": int(sum(bool(f.get("plan_keyframe")) for f in frames)),
+        "e2e_mean_s": float(lat.mean()) if lat.size else None,
+        "e2e_p50_s": float(np.percentile(lat, 50)) if lat.size else None,
+        "e2e_p95_s": float(np.percentile(lat, 95)) if lat.size else None,
+        "e2e_max_s": float(lat.max()) if lat.size else None,
+        "stage_median_s": {k: float(np.median(v)) for k, v in sorted(stages.items())},
+        "stage_p95_s": {k: float(np.percentile(v, 95)) for k, v in sorted(stages.items())},
+        "breakdown": summarize_breakdown(frames),
+    }
+    if mandatory_latency:
+        ml = np.array(list(mandatory_latency.values()), dtype=float)
+        out["mandatory_mean_s"], out["mandatory_p95_s"] = float(ml.mean()), float(np.percentile(ml, 95))
+    return out
+
+
+def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], duration_s: float, rate: float,
+           results_path: Optional[str], frames_path: Optional[str], port: Optional[int], log_dir: Optional[str],
+           config: Optional[str] = None, drain_timeout_s: float = 900.0, on_started=None) -> dict:
+    """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary."""
+    from mmbev.config.schema import load_config
+    from mmbev.stages.ingest.sources import open_source
+    from mmbev.transport.runtime import open_session
+
+    overrides = {"pipeline": {"mode": mode}} if mode else {}
+    cfg = load_config(config, profile=profile, overrides=overrides)
+    # Render (or find) the source before any clock starts, so no service ever waits on rendering.
+    src = open_source(source, seed, duration_s, cfg.sim.cache_dir)
+    log.info("source ready: %s", src.description)
+    port = port or cfg.transport.router_port
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = dict(os.environ, MMBEV_ZENOH_CONNECT=endpoint)
+    env.pop("MMBEV_ZENOH_LISTEN", None)
+    control_port = cfg.control.port
+    if not port_free(cfg.control.host, control_port):  # e.g. a second run on this machine
+        control_port = free_port()
+        log.warning("control port %d is in use: this run's control plane listens on %s:%d",
+                    cfg.control.port, cfg.control.host, control_port)
+        env["MMBEV_CONTROL__PORT"] = str(control_port)
+    common = []
+    if config:
+        common += ["--config", str(config)]
+    if profile:
+        common += ["--profile", profile]
+    if mode:
+        common += ["--mode", mode]
+    children = [Child("router", python_argv_module("mmbev.transport.router", "--listen", endpoint))]
+    for spec in PROCESSES:
+        argv = python_argv("service", spec.name, *common)
+        if spec.source:
+            argv += ["--source", source, "--seed", str(seed), "--duration", str(duration_s), "--rate", str(rate),
+                     "--linger-s", "86400",
+                     # Stream only once every stage is up (the model services load their weights before they
+                     # declare liveliness), so the first seconds of a scene are not lost to start-up.
+                     "--wait-for", ",".join(p.name for p in PROCESSES if not p.source)]
+        children.append(Child(spec.name, argv, restart=spec.restart))
+    sup = Supervisor(children, env=env, log_dir=log_dir)
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    session = None
+    recorder = None
+    config_owner = None
+    stall_watch = None
+    try:
+        sup.start()
+        session = open_session(cfg.transport.zenoh_profile, connect=[endpoint])
+        recorder = Recorder(session, cfg.robot)
+        recorder.start()
+        # The control plane owns the run's config; until it is alive (and whenever it is not), the supervisor
+        # answers the config as a latest value: the one it loaded, then the last version the control plane announced.
+        config_owner = ConfigFallback(session, cfg)
+        stall_watch = StatusWatch(session, cfg.robot, sup)
+        if on_started:
+            on_started(sup, recorder)
+        ingest = sup.children["ingest"]
+        source_done = False
+        peak_rss: dict = {}
+        peak_pss: dict = {}
+        peak_total = 0
+        next_memory = 0.0
+        while not stop.is_set():
+            sup.poll()
+            config_owner.poll()
+            stall_watch.poll()
+            if time.monotonic() >= next_memory:  # smaps_rollup walks page tables: ~ms per process, not 5 Hz
+                next_memory = time.monotonic() + MEMORY_POLL_S
+                mem = sup.memory_bytes()
+                for n, (rss, pss) in mem.items():
+                    peak_rss[n] = max(peak_rss.get(n, 0), rss)
+                    peak_pss[n] = max(peak_pss.get(n, 0), pss)
+                peak_total = max(peak_total, sum(pss for _, pss in mem.values()))
+            if not source_done and (recorder.source_end is not None or
+                                    (ingest.exit_codes and ingest.exit_codes[-1] == 0)):
+                source_done, done_at = True, time.monotonic()
+            if source_done:
+                # Drain. The sync baseline owes one frame per sweep and may work through a long backlog: wait for
+                # all of them (or for output to stall). Async owes nothing: stop once output has ceased.
+                owed = (recorder.source_end or {}).get("lidar_sweeps") if cfg.pipeline.mode == "sync" else None
+                idle = time.monotonic() - max(recorder.last_detection_wall, done_at)
+                if owed is not None and len(recorder.frames) >= owed:
+                    break
+                if idle > (15.0 if owed is not None else 3.0) or time.monotonic() - done_at > drain_timeout_s:
+                    break
+            stop.wait(0.2)
+    finally:
+        alive_at_end = sup.alive()
+        codes = sup.stop()
+        if recorder:
+            recorder.stop()
+        if config_owner:
+            config_owner.close()
+        if stall_watch:
+            stall_watch.close()
+        if session is not None:
+            session.close()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    summary = summarize(recorder.frames, recorder.mandatory_latency_s)
+    end_wall = (recorder.source_end or {}).get("end_wall_ns")
+    # frames out while the scene was still playing: what a consumer gets live, not after the drive is over
+    summary["frames_live"] = (sum(1 for f in recorder.frames if f["arrival_wall_ns"] <= end_wall)
+                              if isinstance(end_wall, int) else None)
+    frames_doc, coverage = recorder.results_document(cfg.eval.carry_max_age_s)
+    live_doc, live_coverage = recorder.live_results_document(cfg.eval.live_max_age_s)
+    # Live runs are scored the way a planner sees them; the sync baseline (every bundle, no time pressure) by each
+    # keyframe's own frame, which is how offline accuracy is checked. Both documents are written.
+    live_scored = cfg.pipeline.mode != "sync"
+    document = live_doc if live_scored else frames_doc
+    summary.update(lane_summary(recorder.lane_records, duration_s))
+    summary.update(scoring="live" if live_scored else "frames", live_coverage=live_coverage,
+                   lane_enabled=bool(cfg.lane.enabled and cfg.detector.kind == "learned"))
+    summary.update(mode=cfg.pipeline.mode, source=source, seed=seed, keyframes=len(recorder.keyframes),
+                   keyframes_processed=coverage["own"], keyframe_coverage=coverage,
+                   restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
+                   stalls=stall_watch.stalls if stall_watch else [],
+                   alive_at_end=alive_at_end, dataset=str(src.dataroot),
+                   control_url=f"http://{cfg.control.host}:{control_port}",
+                   peak_rss_mb={n: round(v / 2**20, 1) for n, v in peak_rss.items()},
+                   peak_pss_mb={n: round(v / 2**20, 1) for n, v in peak_pss.items()},
+                   peak_pss_total_mb=round(peak_total / 2**20, 1))
+    if results_path:
+        Path(results_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(results_path).write_text(json.dumps(document))
+        other = frames_doc if live_scored else live_doc
+        Path(results_path).with_suffix(".frames.json" if live_scored else ".live.json").write_text(json.dumps(other))
+    if frames_path:
+        Path(frames_path).parent.mkdir(parents=True, exist_ok=True)
+        with open(frames_path, "w") as f:
+            for fr in recorder.frames:
+                f.write(json.dumps(fr) + "\n")
+        with open(Path(frames_path).with_suffix(".lane.jsonl"), "w") as f:
+            for rec in recorder.lane_records:
+                f.write(json.dumps(rec) + "\n")
+    return summary
+
+
+def port_free(host: str, port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+class ConfigFallback:
+    """The supervisor's share of config ownership: serve the config as a latest value only while no control plane
+    holds its liveliness token, so exactly one answers. It follows config/update, so after a control-plane crash a
+    restarted service still gets the last announced version, not the startup one."""
+
+    def __init__(self, session, cfg):
+        from mmbev.transport import messages
+        from mmbev.transport import topics
+        from mmbev.transport.runtime import AliveWatcher, TopicSubscriber
+        self._session, self._robot = session, cfg.robot
+        self._messages, self._topics = messages, topics
+        self._watcher = AliveWatcher(session, cfg.robot)
+        self._updates = TopicSubscriber(session, topics.topic("config/update"), cfg.robot, **_up_queue("config/update"))
+        self._meta = {"version": 1, "store": None, "config": cfg.model_dump(mode="json")}
+        self._pub = None
+        self.handovers = 0
+        self.poll()
+
+    def poll(self) -> None:
+        from mmbev.transport.runtime import TopicPublisher
+        update = self._updates.poll()
+        if update is not None:
+            self._meta = update.meta
+        control_alive = "control" in self._watcher.alive
+        if control_alive and self._pub is not None:
+            self._pub.close()
+            self._pub = None
+            self.handovers += 1
+        elif not control_alive and self._pub is None:
+            self._pub = TopicPublisher(self._session, self._topics.topic("config"), self._robot)
+            self._pub.put(self._messages.Message("config", time.time_ns(), "", meta=self._meta))
+
+    def close(self) -> None:
+        if self._pub is not None:
+            self._pub.close()
+        self._updates.close()
+        self._watcher.close()
+
+
+def python_argv_module(module: str, *args: str) -> list:
+    import sys
+    return [sys.executable, "-m", module, *args]

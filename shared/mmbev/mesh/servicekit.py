@@ -1,0 +1,349 @@
+"""What every service process shares: its command line, config, logging, the wall clock of exposures, and the
+per-frame metadata that rides along with a frame from sync to the fusion head. No algorithm lives here.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import logging
+import os
+import time
+from dataclasses import dataclass
+from typing import Any, Optional
+
+from pydantic import ValidationError
+
+from mmbev import __version__
+from mmbev.config.live import LiveConfig as _PureLiveConfig
+from mmbev.config.schema import Config, load_config
+
+log = logging.getLogger("mmbev.service")
+
+# This process's Prometheus metrics (mmbev.mesh.metrics.ServiceMetrics), once start_metrics has run; None otherwise, and
+# then every hook below is a no-op (unit tests, offline tools).
+_metrics = None
+
+
+def add_service_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default=None, help="config YAML (default configs/default.yaml)")
+    p.add_argument("--profile", default=os.environ.get("MMBEV_PROFILE"), help="configs/profiles/NAME.yaml on top")
+    p.add_argument("--mode", choices=("sync", "lockstep", "async"), default=None, help="override pipeline.mode")
+    p.add_argument("--robot", default=None, help="override the robot id")
+
+
+def service_config(args) -> Config:
+    overrides: dict = {}
+    if getattr(args, "mode", None):
+        overrides.setdefault("pipeline", {})["mode"] = args.mode
+    if getattr(args, "robot", None):
+        overrides["robot"] = args.robot
+    return load_config(args.config, profile=args.profile, overrides=overrides)
+
+
+def setup_logging(service: str) -> None:
+    logging.basicConfig(level=os.environ.get("MMBEV_LOG_LEVEL", "INFO"),
+                        format=f"%(asctime)s {service} %(levelname)s %(name)s: %(message)s")
+
+
+def now_ns() -> int:
+    return time.time_ns()
+
+
+def seconds_since(wall_ns) -> Optional[float]:
+    """Seconds from a wall-clock stamp in ns (e.g. exposure_wall_ns) to now; None when the stamp is missing."""
+    return None if wall_ns is None else (time.time_ns() - int(wall_ns)) * 1e-9
+
+
+def stage_walls(sub, pickup_ns: int) -> list:
+    """[arrival, pickup, publish] wall ns of one stage for the frame record; publish is filled in at the put."""
+    arrival = sub.last_arrival_wall_ns
+    return [int(arrival) if arrival is not None else int(pickup_ns), int(pickup_ns), 0]
+
+
+def start_metrics(service: str, cfg: Config):
+    """Create this process's metrics and serve /metrics on its configured port (config `metrics`; 0 = off).
+    A port that is taken is logged and metrics stay in-process only: observability never stops a service."""
+    global _metrics
+    from mmbev.mesh.metrics import ServiceMetrics, metrics_port
+    from mmbev.transport.topics import SERVICES
+    _metrics = ServiceMetrics(service)
+    mc = cfg.metrics
+    port = metrics_port(service, mc.base_port, mc.ports.model_dump(), SERVICES)
+    if port:
+        try:
+            _metrics.serve(port, mc.bind)
+            log.info("%s: /metrics on http://%s:%d/metrics", service, mc.bind, port)
+        except OSError as err:
+            log.warning("%s: cannot serve /metrics on %s:%d (%s); metrics off", service, mc.bind, port, err)
+    return _metrics
+
+
+def metrics():
+    """This process's ServiceMetrics (None before start_metrics): e.g. the control plane mounts
+    `prometheus_client.make_asgi_app(registry=servicekit.metrics().registry)` at /metrics on its own port."""
+    return _metrics
+
+
+def observe_frame(meta: dict) -> None:
+    """A finished frame's latency record (stage_s, e2e_latency_s, keyframe, sweeps, resolution) into the metrics."""
+    if _metrics is not None:
+        _metrics.observe_frame(meta)
+
+
+def observe_mandatory(meta: dict) -> None:
+    """One mandatory-lane output: its stages' seconds and its latency from sensor exposure to publish."""
+    if _metrics is not None:
+        _metrics.observe_frame({"stage_s": meta.get("stage_s", {})})
+        _metrics.observe_mandatory_latency(meta.get("mandatory_latency_s"))
+
+
+def observe_coordinator(record: dict, plan: dict, mandatory_latency_s: Optional[float] = None) -> None:
+    """The coordinator's per-frame outputs: criticality counts, the plan's knobs, the mandatory set's latency."""
+    if _metrics is not None:
+        _metrics.observe_criticality(record)
+        _metrics.observe_plan(plan)
+        if mandatory_latency_s is not None:
+            _metrics.observe_mandatory_latency(mandatory_latency_s)
+
+
+def observe_recall(objects: dict, matched: dict) -> None:
+    """One frame scored against ground truth (live_recall.score_frame) into the recall metrics."""
+    if _metrics is not None:
+        _metrics.observe_recall(objects, matched)
+
+
+class FrameCounter:
+    """Counts per outcome, logs the first of each kind once (bad input is counted and logged once, never fatal)."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.counts: dict = {}
+
+    def count(self, what: str, detail: Optional[str] = None) -> None:
+        n = self.counts.get(what, 0) + 1
+        self.counts[what] = n
+        if _metrics is not None:
+            _metrics.count(what)
+        if n == 1 and detail:
+            log.warning("%s: %s: %s (further ones are only counted)", self.name, what, detail)
+
+
+class LiveConfig(_PureLiveConfig):
+    """config.live.LiveConfig attached to a node (see there)."""
+
+    @classmethod
+    def attach(cls, node, cfg: Config, fetch_timeout_s: float = 0.5, fetch_window_s: float = 2.0) -> "LiveConfig":
+        """Subscribe to config/update first (so nothing is missed), then fetch the current version (latest value
+        of `config`, answered by the control plane) so a restarted service starts with it. A session that has
+        just opened may not reach the answering queryable yet, so the fetch is retried for fetch_window_s (the
+        periodic announcement catches a service up later in any case)."""
+        from mmbev.transport import topics
+        # Each update carries the whole config, so only the newest matters: a ring of one (never backs up into
+        # zenoh, even in a process that polls rarely) instead of the table's FIFO.
+        live = cls(cfg, node.subscriber(topics.topic("config/update")), node.service)
+        deadline = time.monotonic() + fetch_window_s
+        while True:
+            current = node.get_latest(topics.topic("config"), timeout=fetch_timeout_s)
+            if current is not None:
+                live.offer(current.meta)
+                break
+            if time.monotonic() >= deadline or not node.ok():
+                break
+            time.sleep(0.2)
+        return live
+
+
+class StatusReporter:
+    """Publishes a service's counters on status/<service> about once a second (queryable: `mmbev status`),
+    with the software version, the config version it runs (when given its LiveConfig) and the last frame each
+    input delivered."""
+
+    def __init__(self, node, service: str, period_s: float = 1.0, live: Optional[LiveConfig] = None):
+        from mmbev.transport import topics
+        self._pub = node.publisher(topics.status_topic(service))
+        self._service = service
+        self._period = period_s
+        self._next = 0.0
+        self._live = live
+
+    def maybe_publish(self, counters: dict, subscribers=(), force: bool = False) -> None:
+        if _metrics is not None:  # the scrape reads these subscribers' own counters
+            _metrics.watch_subscribers(subscribers)
+        now = time.monotonic()
+        if now < self._next and not force:
+            return
+        self._next = now + self._period
+        from mmbev.transport import messages
+        meta = {"service": self._service, "pid": os.getpid(), "version": __version__, "counters": dict(counters)}
+        if self._live is not None:
+            meta["config"] = self._live.status()
+        meta["inputs"] = {s.topic.name: {"received": s.received, "skipped": s.skipped,
+                                         "decode_errors": dict(s.decode_errors), "alive": s.alive,
+                                         "last_frame": _last_frame(s)}
+                          for s in subscribers}
+        self._pub.put(messages.Message("status", time.time_ns(), self._service, meta=meta))
+
+
+# The full frame's stages: everything the mandatory lane does not need (it reads the sensors from ingest directly).
+OPTIONAL_STAGES = ("sync", "camera_encoder", "lidar_encoder", "fusion_head", "coordinator")
+
+
+def lower_priority(cfg: Config, service: str) -> int:
+    """With the mandatory lane on, an optional stage lowers its own CPU priority (lane.optional_nice), so the lane
+    preempts it on a busy CPU (no privilege needed to lower one's own priority). Returns the nice level set.
+
+    Linux keeps nice and the scheduling policy per thread, and new threads inherit them from their creator: call
+    this on the main thread *after* the Node opened, so the compute (this thread, and the subscriber threads it
+    starts later) runs low while Zenoh's own network threads, already running, keep the normal priority. Niced
+    before the session opened, a starved stage's Zenoh threads missed their link keep-alives (lease 3 s) on a
+    saturated machine, and a peer link between two optional stages was lost for good (the start-up stall)."""
+    if service not in OPTIONAL_STAGES or not cfg.lane.enabled or cfg.lane.optional_nice <= 0:
+        return 0
+    try:
+        level = os.nice(int(cfg.lane.optional_nice))
+    except OSError as err:
+        log.warning("%s: cannot lower the CPU priority (%s); it competes with the mandatory lane", service, err)
+        return 0
+    policy = "nice"
+    if cfg.lane.optional_policy == "idle" and hasattr(os, "sched_setscheduler"):
+        # SCHED_IDLE: this process runs only on CPU time the normal-priority ones (the lane, ingest) leave; a nice
+        # level alone still takes ~10% of a shared core from the lane at every wake-up (measured: lane p95 2x)
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            policy = "SCHED_IDLE"
+        except (OSError, AttributeError) as err:
+            log.warning("%s: cannot switch to SCHED_IDLE (%s); nice %d only", service, err, level)
+    log.info("%s: optional work at nice %d, %s (the mandatory lane runs ahead of it)", service, level, policy)
+    return level
+
+
+def raise_priority(cfg: Config, service: str) -> str:
+    """With the mandatory lane on, the lane and the sensor side take the CPU first (lane.realtime_priority):
+    SCHED_FIFO where the OS allows it (root, CAP_SYS_NICE), else nice -10, else normal priority. The lane gets the
+    priority itself; ingest, which stands in for the sensor drivers (a sensor does not publish late because the
+    computer is busy), one above it: its bursts are short (~20% of a core) and each sweep it is late delays the
+    lane by as much. Called before the process opens its Node, so the Zenoh threads inherit it. Returns what it
+    got ("SCHED_FIFO 10", "nice -10", "normal"), logged once."""
+    prio = int(cfg.lane.realtime_priority)
+    if not cfg.lane.enabled or prio <= 0 or service not in ("mandatory_lane", "ingest"):
+        return "normal"
+    prio = min(prio + (1 if service == "ingest" else 0), 99)
+    got, why = "normal", ""
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            got = f"SCHED_FIFO {prio}"
+        except (OSError, AttributeError) as err:
+            why = f"SCHED_FIFO not allowed ({err})"
+    if got == "normal":
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, -10)
+            got = "nice -10"
+        except OSError as err:
+            why += f"; nice -10 not allowed ({err})"
+    if got == "normal":
+        log.warning("%s: runs at normal priority (%s); on a busy CPU the optional stages' nice level is what keeps "
+                    "it ahead (compose: cap_add SYS_NICE)", service, why.strip("; "))
+    else:
+        log.info("%s: %s (the optional stages run at nice %d)", service, got, cfg.lane.optional_nice)
+    return got
+
+
+def load_detector(cfg: Config, service: str, model: Optional[str] = None):
+    """The learned detector this service runs (mmbev.model.detector.Detector), or None for the classical path: when the
+    config asks for it (detector.kind = classical) or when the weights cannot be loaded, which is logged with the
+    reason — the mesh keeps running on the classical proposer rather than not at all."""
+    dc = cfg.detector
+    if dc.kind == "classical":
+        log.info("%s: classical detector (voxel proposer + camera IPM), as configured", service)
+        return None
+    from mmbev.model.detector import Detector
+    from mmbev.model.weights import WeightsError
+    model = model or dc.model
+    path = os.path.join(dc.weights_dir, f"{model}.pt") if dc.weights_dir else None
+    try:
+        det = Detector(model, path, threads=dc.threads)
+    except (WeightsError, OSError, ValueError, RuntimeError) as err:
+        log.error("%s: cannot load the learned %s detector (%s); falling back to the classical one",
+                  service, model, err)
+        return None
+    from mmbev.core.sensors import load_rig
+    det.warm_up(load_rig() if service == "camera_encoder" else None)
+    log.info("%s: learned %s detector (%s)", service, model, path or "shipped weights")
+    return det
+
+
+def _last_frame(sub) -> Optional[int]:
+    header = sub.last_header or {}
+    frame = (header.get("m") or {}).get("frame")
+    return frame if isinstance(frame, int) else None
+
+
+def wait_for_rig(node):
+    """The sensor rig from the calibration topic's latest value (asked again every second until a source answers),
+    or None when the node is stopped first."""
+    from mmbev.core.sensors import rig_from_dict
+    from mmbev.transport import topics
+    while node.ok():
+        calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
+        if calib is not None:
+            return rig_from_dict(calib.meta["rig"])
+    return None
+
+
+@dataclass
+class Stage:
+    """What a pipeline stage starts with (pipeline_stage)."""
+    cfg: Config
+    counter: FrameCounter
+    detector: Any  # mmbev.model.detector.Detector, or None on the classical path / for stages without a model
+    node: Any  # mmbev.transport.runtime.Node, not yet announced
+    live: LiveConfig
+    status: StatusReporter
+    rig: Any  # mmbev.core.sensors.Rig, or None when the node was stopped before calibration arrived
+
+    def __iter__(self):  # cfg, counter, detector, node, live, status, rig = stage
+        return iter((self.cfg, self.counter, self.detector, self.node, self.live, self.status, self.rig))
+
+
+def wait_for_services(node, wanted: set, timeout_s: float) -> None:
+    """Block until every service in `wanted` holds its liveliness token (logged every 10 s), or timeout_s passed
+    (then go on, with a warning naming who is missing); then let the subscribers' links settle."""
+    watcher = node.watch_alive()
+    waited = 0.0
+    while wanted and not watcher.wait_for(lambda alive: wanted <= alive, 10.0):
+        waited += 10.0
+        if waited >= timeout_s:
+            log.warning("%s: streaming although %s not alive after %.0f s", node.service,
+                        sorted(wanted - watcher.alive), waited)
+            break
+        log.info("%s: waiting for %s to come up before streaming (%.0f s)", node.service,
+                 sorted(wanted - watcher.alive), waited)
+    node.wait(0.5)
+
+
+def open_node(name: str, cfg: Config, node=None, announce: bool = False):
+    """A context manager yielding `node` as given (a test's fake, or one the caller owns) or a new Node."""
+    if node is not None:
+        return contextlib.nullcontext(node)
+    from mmbev.transport.runtime import Node
+    return Node(name, robot=cfg.robot, announce=announce)
+
+
+@contextlib.contextmanager
+def pipeline_stage(name: str, args, model: bool = False, model_name: Optional[str] = None, node=None):
+    """The start every pipeline stage (sync, the encoders, the fusion head) shares: its config, a frame counter, the
+    learned model when it runs one (loaded before liveliness is declared: "alive" means ready to work), the Node
+    with its live config and status reporter, and the rig from the calibration topic. The stage subscribes, then
+    calls node.announce(), so that ingest (which waits for every stage) streams only once all are listening.
+    `node`: a Node (or a test's fake with the same methods) to run on instead of opening one."""
+    cfg = service_config(args)
+    raise_priority(cfg, name)  # the mandatory lane (a no-op for the other stages)
+    counter = FrameCounter(name)
+    detector = load_detector(cfg, name, model_name) if model else None
+    with open_node(name, cfg, node) as node:
+        lower_priority(cfg, name)  # after the session opened: its network threads keep the normal priority
+        live = LiveConfig.attach(node, cfg)
+        status = StatusReporter(node, name, live=live)
+        yield Stage(cfg, counter, detector, node, live, status, wait_for_rig(node))

@@ -1,0 +1,314 @@
+"""The learned detector split into the mesh's three stages: the LiDAR encoder's BEV features, the camera encoder's
+BEV features, and the fusion head's fuser + BEV backbone + heads + decoding. Each stage takes and returns numpy, so a
+service only moves arrays over Zenoh; features travel as float16.
+
+A missing camera (dropped frame, dead encoder) is handled the way the model sees it: that camera's cells are masked
+out of the lift; with no camera features at all the fusion head decodes with an all-zero camera map (LiDAR-only).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import cv2
+import numpy as np
+import torch
+
+from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.sensors import Rig
+
+# Receptive-field radius of fuser + BEV backbone + head in BEV cells (3x3 fuser 1, stage 1 2, the stride-2 stage
+# 2 x (1 + 2), the transposed conv 1, head 2: 12), rounded up: a window decoded with this margin around its cells
+# gives those cells the dense decode's values.
+HEAD_MARGIN_CELLS = 14
+# The detection head's own receptive radius (two 3x3 convs on each branch): a head output is exact given the
+# backbone features this many cells around it.
+HEAD_RADIUS_CELLS = 2
+# Windows covering more of the grid than this decode densely instead. With the head run only where it is pasted, a
+# windowed decode costs about its cell fraction of the dense one (measured on the bench's ROI frames, one thread:
+# 0.45 of the cells -> 52 of 117 ms, 0.73 -> 81 of 113 ms), so only near-total cover is cheaper dense.
+SPARSE_DECODE_MAX_FRACTION = 0.9
+
+
+def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1) -> list:
+    """The decode windows of BEV ROIs for this model (mmbev.coordinator.roi.roi_windows with its receptive-field margin)."""
+    from mmbev.coordinator.roi import roi_windows as windows
+    return windows(rois, grid, pad_cells=pad_cells, context_cells=HEAD_MARGIN_CELLS)
+
+
+def window_span(window, grid_size: int, context_cells: int) -> tuple:
+    """The cells a window (ix0, ix1, iy0, iy1) is decoded over: the window plus context_cells on every side,
+    clipped to the grid, with even starts and ends (the BEV backbone's stride 2)."""
+    x0, x1, y0, y1 = window
+    n, m = int(grid_size), int(context_cells)
+    ex0, ey0 = max(0, x0 - m) & ~1, max(0, y0 - m) & ~1
+    ex1, ey1 = min(n, (x1 + m + 1) & ~1), min(n, (y1 + m + 1) & ~1)
+    return ex0, ex1, ey0, ey1
+
+
+class Detector:
+    def __init__(self, kind: str = "fusion", weights: Optional[str] = None, threads: Optional[int] = None):
+        from mmbev.model.weights import load_weights
+        if threads:
+            torch.set_num_threads(int(threads))
+        self.kind = kind
+        from mmbev.model.bevfusion import fold_batchnorm
+        self.model, self.cfg = load_weights(kind, weights)
+        self.model = fold_batchnorm(self.model.eval())  # inference only: BN folded into the convs
+        self._net_hw = (self.cfg.image_height, self.cfg.image_width)
+
+    def warm_up(self, rig: Optional[Rig] = None) -> None:
+        """One pass of every stage on synthetic input, so the first real frame does not pay torch's first-call
+        allocations (hundreds of ms on a small CPU)."""
+        rng = np.random.default_rng(0)
+        pts = np.hstack([rng.uniform(-40, 40, (2000, 2)), rng.uniform(-1, 2, (2000, 1)),
+                         rng.uniform(0, 255, (2000, 1)), np.zeros((2000, 1))]).astype(np.float32)
+        lidar = self.lidar_features(pts)
+        camera = None
+        if self.uses_camera and rig is not None:
+            h, w = self._net_hw
+            camera = self.camera_features({ch: np.zeros((h, w, 3), np.uint8) for ch in rig.cameras}, rig)
+        self.decode(lidar, camera)
+
+    @property
+    def uses_camera(self) -> bool:
+        return bool(self.cfg.use_camera)
+
+    # ------------------------------------------------------------------ LiDAR encoder
+    @torch.no_grad()
+    def lidar_features(self, points_ego: np.ndarray) -> np.ndarray:
+        """(N, 5) ego-frame x, y, z, intensity (0..255), dt -> (C, nx, ny) float16 LiDAR BEV features."""
+        pts = torch.from_numpy(np.ascontiguousarray(points_ego, dtype=np.float32))
+        bev = self.model.lidar_bev(self.model.pillars([pts]))
+        return bev[0].numpy().astype(np.float16)
+
+    @torch.no_grad()
+    def lidar_features_spans(self, points_ego: np.ndarray, spans: list) -> np.ndarray:
+        """The LiDAR branch on cell spans (ex0, ex1, iy0, iy1) only (the mandatory lane): the points whose BEV cell
+        lies in a span are pillarised, and the LiDAR BEV block runs on each span; everywhere else the map is zero.
+        Returns (C, nx, ny) float32, for SparseDecoder over windows whose spans (window_span) these are: inside
+        them it matches lidar_features up to the spans' edges (points beyond a span do not reach it)."""
+        g = self.cfg.grid
+        n = g.size
+        pts = np.ascontiguousarray(points_ego, dtype=np.float32)
+        ix = np.floor((pts[:, 0] + g.range_m) / g.cell_m)
+        iy = np.floor((pts[:, 1] + g.range_m) / g.cell_m)
+        keep = np.zeros(len(pts), dtype=bool)
+        for x0, x1, y0, y1 in spans:
+            keep |= (ix >= x0) & (ix < x1) & (iy >= y0) & (iy < y1)
+        pillars = self.model.pillars([torch.from_numpy(pts[keep])])
+        out = torch.zeros((self.cfg.lidar_channels, n, n))
+        for x0, x1, y0, y1 in spans:
+            out[:, x0:x1, y0:y1] = self.model.lidar_bev(pillars[:, :, x0:x1, y0:y1])[0]
+        return out.numpy()
+
+    # ----------------------------------------------------------------- camera encoder
+    @torch.no_grad()
+    def camera_features(self, images: dict, rig: Rig, crop_plan=None) -> np.ndarray:
+        """images: channel -> BGR image of the calibrated view at any scale (e.g. a 1/4 JPEG decode).
+        Cameras not in `images` are masked out. Returns (C, nx, ny) float16 camera BEV features."""
+        if not self.uses_camera:
+            raise ValueError("the LiDAR-only model has no camera branch")
+        h, w = self._net_hw
+        chans = rig.cameras
+        imgs = np.zeros((1, len(chans), 3, h, w), dtype=np.uint8)
+        cam_to_ego = np.zeros((1, len(chans), 4, 4))
+        intrinsic = np.zeros((1, len(chans), 3, 3))
+        transform = np.zeros((1, len(chans), 3, 3))
+        present = np.zeros(len(chans), dtype=bool)
+        for i, ch in enumerate(chans):
+            cal = rig[ch]
+            cam_to_ego[0, i] = cal.sensor_to_ego
+            intrinsic[0, i] = cal.intrinsic
+            s = w / float(cal.width)  # calibrated pixel -> network-input pixel (area resize of pixel centres)
+            transform[0, i] = [[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]]
+            img = images.get(ch)
+            if img is None:
+                continue
+            present[i] = True
+            small = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+            imgs[0, i] = cv2.cvtColor(small, cv2.COLOR_BGR2RGB).transpose(2, 0, 1)
+        m = self.model
+        images_t = torch.from_numpy(imgs)
+        if crop_plan is None:
+            feats, mask = m.camera_dense(images_t)
+        else:
+            feats, mask = m.camera_sparse(images_t, crop_plan)
+        if mask is None:
+            fh, fw = feats.shape[-2:]
+            mask = torch.ones((1, len(chans), fh, fw), dtype=torch.bool)
+        mask = mask & torch.from_numpy(present).view(1, -1, 1, 1)
+        bev, _ = m.view_transform(feats, torch.from_numpy(cam_to_ego).float(), torch.from_numpy(intrinsic).float(),
+                                  torch.from_numpy(transform).float(), mask)
+        return bev[0].numpy().astype(np.float16)
+
+    # -------------------------------------------------------------------- fusion head
+    def _maps(self, lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray]) -> list:
+        maps = [torch.from_numpy(np.asarray(lidar_bev, dtype=np.float32))[None]]
+        if self.uses_camera:
+            if camera_bev is None:
+                camera = torch.zeros((1, self.cfg.camera_bev_channels, *maps[0].shape[-2:]))
+            else:
+                camera = torch.from_numpy(np.asarray(camera_bev, dtype=np.float32))[None]
+            maps.insert(0, camera)
+        return maps
+
+    def decode_windows(self, lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray], windows: list,
+                       score_threshold: float = 0.2, top_k: int = 100) -> tuple[list, float]:
+        """Sparse decode of the cell windows (ix0, ix1, iy0, iy1) of roi_windows in one go: (boxes, fraction of
+        the grid's cells computed). See SparseDecoder for the staged form (mandatory windows first)."""
+        dec = SparseDecoder(self, lidar_bev, camera_bev)
+        dec.add(windows)
+        return dec.boxes(score_threshold, top_k), dec.fraction
+
+    @torch.no_grad()
+    def decode(self, lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray] = None, score_threshold: float = 0.2,
+               top_k: int = 100) -> list:
+        """BEV features -> boxes (Box3D, ego frame; velocity in ego axes). camera_bev None -> LiDAR-only decode."""
+        from mmbev.model.targets import decode, to_box3d
+        m = self.model
+        out = m.head(m.bev_backbone(m.fuser(self._maps(lidar_bev, camera_bev))))
+        boxes, scores, labels = decode(out, self.cfg.grid, top_k=top_k, score_threshold=score_threshold)[0]
+        return to_box3d(boxes, scores, labels)
+
+
+class SparseDecoder:
+    """One frame's sparse decode, in stages. add(windows) runs the fuser, BEV backbone and heads on those cell
+    windows (ix0, ix1, iy0, iy1) only, each with context_cells of context, into one output map shared by every
+    stage (background everywhere no window reached); boxes() decodes what has been added so far, keeping the boxes
+    inside the windows. Mandatory first is add(mandatory windows), boxes(), add(the other windows), boxes(): no
+    cell is computed twice except where windows of the two stages overlap. When the windows added would cover more
+    than SPARSE_DECODE_MAX_FRACTION of the grid, or add_dense() is called, the whole grid is decoded once (cheaper)
+    and every later stage reuses it."""
+
+    def __init__(self, detector: "Detector", lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray],
+                 context_cells: int = HEAD_MARGIN_CELLS):
+        """context_cells: the context decoded around each window (HEAD_MARGIN_CELLS: exactly the dense values
+        inside the windows; fewer: cheaper, approximate near the edges; config pipeline.decode_context_cells)."""
+        self.det = detector
+        self.context_cells = int(context_cells)
+        self.n = detector.cfg.grid.size
+        self.maps = detector._maps(lidar_bev, camera_bev)
+        self.out: Optional[dict] = None
+        self.windows: list = []
+        self.cells = 0
+        self.dense = False
+
+    @property
+    def fraction(self) -> float:
+        """Share of the grid's cells computed so far (1.0 once decoded densely)."""
+        return 1.0 if self.dense else self.cells / float(self.n * self.n)
+
+    def _span(self, w) -> tuple:
+        return window_span(w, self.n, self.context_cells)
+
+    @torch.no_grad()
+    def add_dense(self) -> None:
+        if not self.dense:
+            m = self.det.model
+            self.out = m.head(m.bev_backbone(m.fuser(self.maps)))
+            self.dense = True
+
+    @torch.no_grad()
+    def add(self, windows: list) -> None:
+        windows = [tuple(int(v) for v in w) for w in windows]
+        self.windows += windows
+        if self.dense or not windows:
+            return
+        spans = [self._span(w) for w in windows]
+        cells = sum((ex1 - ex0) * (ey1 - ey0) for ex0, ex1, ey0, ey1 in spans)
+        if (self.cells + cells) / float(self.n * self.n) > SPARSE_DECODE_MAX_FRACTION:
+            self.add_dense()
+            return
+        m = self.det.model
+        r = HEAD_RADIUS_CELLS
+        for (x0, x1, y0, y1), (ex0, ex1, ey0, ey1) in zip(windows, spans):
+            feats = m.bev_backbone(m.fuser([t[:, :, ex0:ex1, ey0:ey1] for t in self.maps]))
+            # paste one ring of context cells beyond the window too, so peak finding (3x3 max) at the window's
+            # edge sees its real neighbours; boxes are then kept only inside the windows themselves
+            px0, px1, py0, py1 = max(ex0, x0 - 1), min(ex1, x1 + 1), max(ey0, y0 - 1), min(ey1, y1 + 1)
+            # the head only where it is pasted, plus its own receptive radius: the context cells feed the
+            # backbone, but their head outputs would be thrown away (the head is ~40% of the decode per cell)
+            hx0, hx1, hy0, hy1 = max(ex0, px0 - r), min(ex1, px1 + r), max(ey0, py0 - r), min(ey1, py1 + r)
+            part = m.head(feats[:, :, hx0 - ex0:hx1 - ex0, hy0 - ey0:hy1 - ey0])
+            if self.out is None:  # background everywhere the windows do not reach
+                self.out = {k: torch.zeros((1, v.shape[1], self.n, self.n)) for k, v in part.items()}
+                self.out["heatmap"].fill_(-30.0)
+            for k, v in part.items():
+                self.out[k][:, :, px0:px1, py0:py1] = v[:, :, px0 - hx0:px1 - hx0, py0 - hy0:py1 - hy0]
+        self.cells += cells
+
+    def _decode_windows(self, grid, top_k: int, score_threshold: float):
+        """decode() over the square crop of the output that holds every window (peak finding and top-k over the
+        windows' region, not the whole grid: the same peaks, since the background outside scores nothing)."""
+        from mmbev.model.targets import decode
+        n = self.n
+        x0 = max(0, min(w[0] for w in self.windows) - 2)
+        x1 = min(n, max(w[1] for w in self.windows) + 2)
+        y0 = max(0, min(w[2] for w in self.windows) - 2)
+        y1 = min(n, max(w[3] for w in self.windows) + 2)
+        side = max(x1 - x0, y1 - y0)
+        sx, sy = _square_crop(x0, x1, side, n), _square_crop(y0, y1, side, n)
+        crop = {k: v[:, :, sx:sx + side, sy:sy + side] for k, v in self.out.items()}
+        # decode maps cell (ix, iy) to ix * cell - range: a crop starting at (sx, sy) is a grid whose range is
+        # shifted by sx cells in x; y is shifted back by (sy - sx) cells after
+        local = BevGrid(cell_m=grid.cell_m, range_m=grid.range_m - sx * grid.cell_m)
+        boxes, scores, labels = decode(crop, local, top_k=top_k, score_threshold=score_threshold)[0]
+        if len(boxes):
+            boxes = boxes.copy()
+            boxes[:, 1] += (sy - sx) * grid.cell_m
+        return boxes, scores, labels
+
+    @torch.no_grad()
+    def boxes(self, score_threshold: float = 0.2, top_k: int = 100) -> list:
+        """Boxes (Box3D, ego frame) of everything added so far: inside the windows, or anywhere once dense."""
+        from mmbev.model.targets import decode, to_box3d
+        if self.out is None:
+            return []
+        grid = self.det.cfg.grid
+        if self.dense:
+            boxes, scores, labels = decode(self.out, grid, top_k=top_k, score_threshold=score_threshold)[0]
+        else:
+            boxes, scores, labels = self._decode_windows(grid, top_k, score_threshold)
+        if len(boxes) and not self.dense:
+            ij = grid.to_cell(boxes[:, :2])
+            keep = np.zeros(len(boxes), dtype=bool)
+            for x0, x1, y0, y1 in self.windows:
+                keep |= (ij[:, 0] >= x0) & (ij[:, 0] < x1) & (ij[:, 1] >= y0) & (ij[:, 1] < y1)
+            boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
+        return to_box3d(boxes, scores, labels)
+
+
+def _square_crop(lo: int, hi: int, side: int, n: int) -> int:
+    """Start of a side-long crop of [0, n) that holds [lo, hi)."""
+    return int(min(max(0, lo - (side - (hi - lo)) // 2), n - side))
+
+
+def decode_plan(dec: SparseDecoder, plan, pipeline, detector_cfg, criticality_cfg, on_mandatory=None) -> list:
+    """Decode one frame the way its plan says, as the fusion head does. With pipeline.mandatory_first and mandatory
+    ROIs, their windows decode first and on_mandatory(boxes) gets that set before anything else runs; then an ROI
+    frame with pipeline.sparse_decode adds the other ROIs' windows, and any other frame decodes the whole grid.
+    Boxes pass detector_cfg.score_threshold, or the lower mandatory_score_threshold when they are mandatory
+    (coordination.mandatory_mask: inside a mandatory ROI, or by criticality). Returns the frame's boxes (ego
+    frame); dec.fraction tells how much of the grid was computed."""
+    from mmbev.coordinator.coordination import mandatory_mask, plan_windows, windowed_frame
+    thr = detector_cfg.score_threshold
+    low = min(detector_cfg.mandatory_score_threshold, thr)
+
+    def passing(boxes):
+        if low >= thr or all(b.score >= thr for b in boxes):
+            return boxes
+        mand = mandatory_mask(boxes, plan, criticality_cfg)
+        return [b for b, m in zip(boxes, mand) if b.score >= thr or m]
+
+    grid, ctx, top_k = dec.det.cfg.grid, dec.context_cells, detector_cfg.top_k
+    mwin = plan_windows(plan, grid, ctx, "mandatory") if pipeline.mandatory_first else None
+    if mwin:
+        dec.add(mwin)
+        if on_mandatory is not None:
+            on_mandatory(passing(dec.boxes(low, top_k)))
+    if pipeline.roi and pipeline.sparse_decode and windowed_frame(plan):
+        # the mandatory windows are in already when they went first
+        dec.add(plan_windows(plan, grid, ctx, "optional" if mwin else "all") or [])
+    else:
+        dec.add_dense()
+    return passing(dec.boxes(low, top_k))

@@ -1,0 +1,1 @@
+"""The classical camera branch: inverse perspective mapping onto the BEV grid."""

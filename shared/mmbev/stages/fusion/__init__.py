@@ -1,0 +1,1 @@
+"""Tracking of the fused detections (velocities from track history)."""

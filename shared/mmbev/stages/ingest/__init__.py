@@ -1,0 +1,1 @@
+"""Sources of sensor data: the synthetic world's cached export or a nuScenes folder."""

@@ -1,0 +1,163 @@
+"""The mandatory lane (DESIGN section 3): the mandatory region decoded on its own, at sensor rate, beside the full
+frame — so an optional full frame in progress never delays the objects the ego may hit.
+
+Each step takes the newest LiDAR sweep alone (no multi-sweep aggregation: nothing to wait for, no motion smear) and
+its ego pose, and decodes only the mandatory region of that instant:
+- the braking cone for the ego's speed (mmbev.coordinator.roi.braking_cone_rois, padded by roi.cone_margin_m), which holds
+  whatever is geometry-critical now, cached or not;
+- every object of the newest full-frame detections (and of the lane's own tracks) that is mandatory once moved by
+  v*dt to this sweep: geometry-critical or under its TTC threshold (mmbev.coordinator.criticality.classify), as its swept BEV box
+  padded by roi.lidar_margin_m — so a car closing from 60 m at 25 m/s stays covered.
+The LiDAR-only model's branch runs on those windows' spans only (Detector.lidar_features_spans), the fuser + BEV
+backbone + heads on the windows (SparseDecoder), and the boxes whose centre lies in the mandatory region leave,
+with the lower mandatory score threshold. Velocities come from the lane's own tracker (one sweep carries no motion),
+seeded with the full frame's tracked velocity of the object a box continues.
+
+Pure: numpy + the detector; the service (services/mandatory_lane) wires it to Zenoh.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Optional, Sequence
+
+import numpy as np
+
+from mmbev.coordinator.criticality import classify
+from mmbev.core.geometry import boxes_to_global, make_transform, quat_to_rotmat
+from mmbev.coordinator.roi import ObjectCache, braking_cone_rois, points_in_lidar_rois, roi_windows, swept_bev_rois, to_target_ego
+from mmbev.stages.fusion.tracking import Tracker
+
+# Points of a single sweep carry dt = 0 (the model's fifth point feature: time before the frame's newest sweep).
+SINGLE_SWEEP_DT = 0.0
+# A lane box continues a cached full-frame object (and takes its velocity as the tracker's prior) within this
+# distance of the object's extrapolated centre, same class.
+PRIOR_GATE_M = 2.5
+
+
+@dataclass
+class LaneResult:
+    boxes: list  # Box3D, global frame, tracked velocities, mandatory region only
+    rois: np.ndarray  # (M, 5) the mandatory region (ego frame of the sweep): cone pieces, then objects
+    windows: list  # BEV cell windows decoded
+    fraction: float  # share of the BEV grid the decode computed
+    mandatory_objects: int  # cached objects mandatory at this instant (besides the cone)
+    stage_s: dict = field(default_factory=dict)  # lane_lidar, lane_decode, lane_total
+
+
+def sweep_points_ego(points_sensor: np.ndarray, sensor_to_ego: np.ndarray) -> np.ndarray:
+    """(N, >=4) sensor-frame sweep (x, y, z, intensity, ...) -> (N, 5) ego-frame model input (x, y, z, intensity,
+    dt = 0)."""
+    pts = np.asarray(points_sensor, dtype=np.float32)
+    if pts.ndim != 2 or pts.shape[1] < 4:
+        raise ValueError(f"sweep points must be (N, >=4), got {pts.shape}")
+    rot = np.asarray(sensor_to_ego, dtype=np.float32)
+    xyz = pts[:, :3] @ rot[:3, :3].T + rot[:3, 3]
+    return np.hstack([xyz, pts[:, 3:4], np.full((len(pts), 1), SINGLE_SWEEP_DT, np.float32)])
+
+
+class MandatoryLane:
+    """One lane: the objects it follows (newest full frame + its own tracks) and its tracker."""
+
+    def __init__(self, detector, tracker: Optional[Tracker] = None):
+        if detector.uses_camera:
+            raise ValueError("the mandatory lane runs the LiDAR-only model (detector.model lidar)")
+        self.det = detector
+        self.grid = detector.cfg.grid
+        self.cache = ObjectCache.empty()
+        self.tracker = tracker or Tracker()
+        self._own = ObjectCache.empty()  # the lane's last output: followed too while the full frame lags
+
+    def observe(self, boxes_global: Sequence, stamp_ns: int) -> None:
+        """The newest full-frame detections (global frame, tracked velocities). Older than what is held: ignored."""
+        if stamp_ns <= self.cache.stamp_ns and len(self.cache):
+            return
+        self.cache = ObjectCache.from_boxes(list(boxes_global), int(stamp_ns))
+
+    def _followed(self, ego_to_global, stamp_ns: int, v_ego, max_age_s: float):
+        """Caches (full frame, own output) young enough to extrapolate to stamp_ns, as target-ego objects."""
+        out = []
+        for cache in (self.cache, self._own):
+            if len(cache) == 0 or cache.stamp_ns > stamp_ns or (stamp_ns - cache.stamp_ns) * 1e-9 > max_age_s:
+                continue
+            out.append((cache, to_target_ego(cache, ego_to_global, stamp_ns, v_ego)))
+        return out
+
+    def region(self, ego_to_global, stamp_ns: int, v_ego_global, speed_mps: float, cfg) -> tuple:
+        """(rois (M, 5) in the sweep's ego frame, number of followed objects mandatory now)."""
+        rows = [braking_cone_rois(max(speed_mps, 0.0), cfg.criticality, cfg.roi.cone_margin_m)]
+        n_mand = 0
+        for _, objs in self._followed(ego_to_global, stamp_ns, v_ego_global, cfg.roi.max_extrapolation_s):
+            crit = classify(objs.centers_next, objs.velocities_rel, list(objs.class_names), max(speed_mps, 0.0),
+                            cfg.criticality)
+            if crit.mandatory.any():
+                swept = swept_bev_rois(objs.centers_now, objs.centers_next, objs.sizes_wlh, objs.yaws,
+                                       cfg.roi.lidar_margin_m)
+                rows.append(swept[crit.mandatory])
+                n_mand += int(crit.mandatory.sum())
+        return np.vstack(rows), n_mand
+
+    def _with_priors(self, boxes_global: list, stamp_ns: int) -> list:
+        """Each box's velocity: the followed object's it continues (same class, within PRIOR_GATE_M of its
+        extrapolated centre), else unknown (NaN) — the single sweep's regressed velocity means nothing."""
+        # only the full frame's tracks: the lane's own velocities are its tracker's already (no feedback loop)
+        cands = [c for c in (self.cache,) if len(c) and c.stamp_ns <= stamp_ns]
+        out = []
+        for b in boxes_global:
+            prior = np.full(2, np.nan)
+            for c in cands:
+                dt = (stamp_ns - c.stamp_ns) * 1e-9
+                pred = c.centers[:, :2] + c.velocities * dt
+                d = np.hypot(*(pred - np.asarray(b.center[:2])).T)
+                same = np.array([n == b.class_name for n in c.class_names])
+                d[~same] = np.inf
+                if len(d) and d.min() <= PRIOR_GATE_M:
+                    prior = c.velocities[int(np.argmin(d))].copy()
+                    break
+            out.append(replace(b, velocity=prior))
+        return out
+
+    @staticmethod
+    def _mandatory_by_motion(tracked: list, centres_ego: np.ndarray, q, v_ego_global, speed_mps: float, cfg):
+        """Mandatory by criticality (geometry or TTC) at the box's ego-frame position with its tracked velocity."""
+        r = quat_to_rotmat(q)
+        v_obj = np.array([np.nan_to_num(np.asarray(b.velocity, dtype=float)[:2]) for b in tracked]).reshape(-1, 2)
+        v_ego = np.asarray(v_ego_global, dtype=float).reshape(-1)[:2]
+        v_rel = (np.column_stack([v_obj - v_ego, np.zeros(len(tracked))]) @ r)[:, :2]
+        return classify(centres_ego, v_rel, [b.class_name for b in tracked], max(speed_mps, 0.0),
+                        cfg.criticality).mandatory
+
+    def step(self, points_ego: np.ndarray, stamp_ns: int, t, q, v_ego_global, speed_mps: float, cfg) -> LaneResult:
+        """Decode the mandatory region of one sweep. points_ego: (N, 5) model input (sweep_points_ego); (t, q) the
+        ego pose at stamp_ns; cfg: the full mmbev.config.schema.Config (criticality, roi, detector, lane)."""
+        from mmbev.model.detector import SparseDecoder, window_span
+        t_start = time.perf_counter()
+        ego_to_global = make_transform(t, q)
+        rois, n_mand = self.region(ego_to_global, stamp_ns, v_ego_global, speed_mps, cfg)
+        ctx = cfg.lane.context_cells
+        windows = roi_windows(rois, self.grid, pad_cells=1, context_cells=ctx)
+        spans = [window_span(w, self.grid.size, ctx) for w in windows]
+        bev = self.det.lidar_features_spans(points_ego, spans)
+        t_lidar = time.perf_counter()
+        dec = SparseDecoder(self.det, bev, None, ctx)
+        dec.add(windows)
+        thr = min(cfg.detector.mandatory_score_threshold, cfg.detector.score_threshold)
+        boxes = dec.boxes(thr, cfg.detector.top_k)
+        # every decoded box is tracked (velocities for the next steps); a box leaves when its centre lies in the
+        # mandatory region, or when it is mandatory itself by its own motion (tracked velocity, unknown: standing
+        # still) — a pedestrian stepping towards the path from beside the cone, seen in the decoded window
+        tracked = self.tracker.update(self._with_priors(boxes_to_global(boxes, t, q), stamp_ns), stamp_ns)
+        if tracked:
+            centres = np.array([b.center[:2] for b in boxes], dtype=float)
+            keep = points_in_lidar_rois(centres, rois) | self._mandatory_by_motion(tracked, centres, q,
+                                                                                   v_ego_global, speed_mps, cfg)
+            tracked = [b for b, k in zip(tracked, keep) if k]
+        if tracked:
+            self._own = ObjectCache.from_boxes(tracked, stamp_ns)
+        elif self._own.stamp_ns < stamp_ns:
+            self._own = ObjectCache.empty(stamp_ns)
+        t_end = time.perf_counter()
+        return LaneResult(tracked, rois, windows, dec.fraction, n_mand,
+                          {"lane_lidar": t_lidar - t_start, "lane_decode": t_end - t_lidar,
+                           "lane_total": t_end - t_start})
+

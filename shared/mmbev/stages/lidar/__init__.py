@@ -1,0 +1,1 @@
+"""The classical LiDAR proposer (the learned LiDAR branch lives in mmbev.model)."""

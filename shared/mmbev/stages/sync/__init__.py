@@ -1,0 +1,1 @@
+"""The sweep buffer, ego-motion compensation and camera bundling."""

@@ -1,0 +1,229 @@
+"""What sync does with each sweep (services/sync runs it): the LiDAR sweep buffer, ego-motion compensation of the
+previous sweeps into the current frame (stages.sync.bundle), and the bundle of the sweep with the nearest frame of
+every planned camera inside the slop window — never blocking on a late camera.
+
+The coordinator's latest plan decides the bundle: its sweep count, its cameras (ROI cameras only on ROI frames, all
+on keyframes), its slop window (from ego speed and minimum TTC, when pipeline.roi is on), each bounded by the live
+pipeline.sweeps and pipeline.slop_s. The plan rides in the bundle meta ("plan"), its LiDAR ROIs moved into the
+bundle's own ego frame. A keyframe plan is never skipped: when several plans arrived since the last bundle, a
+pending keyframe plan goes first.
+
+async mode: the freshest sweep wins (ring of one); a bundle leaves as soon as its sweep arrives (paced, see Pacer).
+lockstep mode (the live dense baseline, the paper's synchronous pipeline): one frame in the whole pipeline at a time,
+and whenever the fusion head has answered it, the next bundle is built from the newest sweep (stale ones skipped).
+sync mode (the baseline): every sweep queued FIFO and bundled in order, one bundle in flight through the whole
+pipeline at a time (the next leaves when the fusion head has answered the last), so a slow pipeline backs up.
+"""
+from __future__ import annotations
+
+import time
+from typing import Optional
+
+from mmbev.coordinator.coordination import parse_plan, plan_for_bundle, pose_matrix
+from mmbev.core.health import InputHealth
+from mmbev.stages.sync.bundle import CameraBuffer, SweepBuffer, assemble_bundle
+from mmbev.transport import messages
+
+LOCKSTEP_TIMEOUT_S = 5.0  # lockstep: a frame the fusion head never answers (lost, crashed stage) releases the next
+
+
+class CameraIntake:
+    """Moves camera frames from their subscribers into a CameraBuffer up to a stamp; a frame newer than the stamp
+    stays held for the next bundle (so the FIFO order of the sync baseline is kept)."""
+
+    def __init__(self, subscribers: dict, keep: int):
+        self.subs = subscribers
+        self.buffer = CameraBuffer(keep)  # frames kept per camera
+        self._held: dict = {}
+
+    def fill_until(self, stamp_ns: int) -> None:
+        for ch, sub in self.subs.items():
+            while True:
+                frame = self._held.pop(ch, None) or sub.poll()
+                if frame is None:
+                    break
+                if frame.stamp_ns > stamp_ns:
+                    self._held[ch] = frame
+                    break
+                self.buffer.push(frame)
+
+
+class Pacer:
+    """Freshest-wins at the source (async mode): after bundle N goes out, later sweeps only refill the sweep buffer
+    until both encoders have published N's features and the fusion head has published frame N-1 (at most one frame
+    in the encoders and one in the fusion head); then the next bundle is built from the newest sweep. Without it
+    each stage grabs the newest input it sees: the faster encoder works on frames the slower one skips, the fusion
+    head gets features of different frames and skips encoder output it has no time for (wasted work, LiDAR-only
+    frames). A stage is awaited only once it has answered at all (the first bundles may go out before every
+    subscriber is up), the camera only while its encoder is publishing (a LiDAR-only model or a dead encoder must
+    not stall the LiDAR), and pace_timeout_s bounds every wait."""
+
+    ACTIVE_S = 3.0
+
+    TOPICS = (("lidar", "feature/lidar"), ("camera", "feature/camera"), ("fusion", "detections"))
+
+    def __init__(self, subscribers: dict, strict: bool = False):
+        """subscribers: {"lidar", "camera", "fusion"} -> poll() of the decoded headers of the feature/lidar,
+        feature/camera and detections topics (the frame id is all that is needed). strict (lockstep mode): the
+        next bundle waits for the fusion head to answer this one, not the one before (one frame in the whole
+        pipeline at a time)."""
+        self.strict = strict
+        self._subs = subscribers
+        self._last = {name: -1 for name in self._subs}  # newest frame each stage answered
+        self._seen = {name: -1e9 for name in self._subs}  # when
+        self.frame = None
+        self._since = 0.0
+        self._need_camera = False
+
+    def _drain(self) -> None:
+        for name, sub in self._subs.items():
+            for h in iter(sub.poll, None):
+                self._seen[name] = time.monotonic()
+                self._last[name] = max(self._last[name], int(h.get("m", {}).get("frame", -1)))
+
+    def _active(self, name: str) -> bool:
+        return time.monotonic() - self._seen[name] < self.ACTIVE_S
+
+    def sent(self, frame: int, camera_planned: bool) -> None:
+        self._drain()
+        self.frame, self._since = frame, time.monotonic()
+        self._need_camera = camera_planned
+
+    def ready(self, timeout_s: float) -> bool:
+        if self.frame is None:
+            return True
+        self._drain()
+        f = self.frame
+        done = ((self._last["lidar"] >= f or not self._active("lidar"))
+                and (self._last["camera"] >= f or not self._need_camera or not self._active("camera"))
+                and (self._last["fusion"] >= f - (0 if self.strict else 1) or not self._active("fusion")))
+        if done or time.monotonic() - self._since > timeout_s:
+            self.frame = None
+            return True
+        return False
+
+
+class SyncStage:
+    """Sweeps in, bundles out; plans offered as they arrive (offer_plan), a keyframe plan kept until it applies."""
+
+    def __init__(self, rig, cam_subs: dict, counter):
+        self.rig, self.counter = rig, counter
+        self.lidar_cal = rig["LIDAR_TOP"]
+        self.intake = CameraIntake(cam_subs, keep=8)
+        self.sweeps = SweepBuffer(capacity=20)
+        self.plan_meta: dict = {}
+        self.pending_key: dict = {}  # a keyframe plan not yet applied
+        self.frame = 0
+
+    def offer_plan(self, meta) -> None:
+        if valid_plan(meta, self.counter):
+            self.plan_meta = meta
+            if meta.get("keyframe"):
+                self.pending_key = meta
+
+    def push(self, sweep) -> Optional[dict]:
+        """The sweep into the buffer; the plan this bundle would run under (None: out of order, dropped)."""
+        use_plan = self.pending_key or self.plan_meta
+        self.pending_key = {}
+        if not self.sweeps.push(sweep):
+            self.counter.count("out_of_order_sweep", f"sweep stamp {sweep.stamp_ns} not after the previous one")
+            return None
+        return use_plan
+
+    def hold(self, use_plan: dict) -> None:
+        """The pacer held this sweep back: a keyframe plan waits for the next bundle that goes out."""
+        if use_plan.get("keyframe"):
+            self.pending_key = use_plan
+        self.counter.count("paced_sweeps", "async: sweeps arriving while both encoders are busy only refill the "
+                                           "sweep buffer (freshest-wins at the source)")
+
+    def bundle(self, sweep, meta_in: dict, valid: bool, use_plan: dict, pc, walls: list,
+               t_start: int) -> messages.Message:
+        """The bundle of `sweep` under `use_plan` (pc: the live pipeline section)."""
+        frame = self.frame
+        # pipeline.sweeps and pipeline.slop_s (live) bound what a plan asks for: a PATCH shows in the next bundle
+        n_sweeps = min(int(use_plan.get("sweeps", pc.sweeps)), pc.sweeps)
+        wanted = [c for c in use_plan.get("cameras", self.rig.cameras) if c in self.rig.cameras]
+        slop_s = min(float(use_plan.get("slop_s", pc.slop_s)), pc.slop_s) if pc.roi and use_plan else pc.slop_s
+        self.intake.fill_until(sweep.stamp_ns + int(slop_s * 1e9))
+        bundle = assemble_bundle(frame, self.sweeps, self.intake.buffer, self.lidar_cal, n_sweeps, wanted, slop_s)
+        bundle_plan = plan_for_bundle(use_plan, pose_matrix(sweep.ego_pose.translation, sweep.ego_pose.rotation))
+        arrays = {"points": bundle.points}
+        for ch, f in bundle.cameras.items():
+            arrays[f"jpeg/{ch}" if f.jpeg is not None else f"image/{ch}"] = f.jpeg if f.jpeg is not None else f.image
+        meta = {
+            "frame": frame, "exposure_wall_ns": int(meta_in.get("exposure_wall_ns", sweep.stamp_ns)),
+            "keyframe": bool(sweep.is_key_frame), "sample_index": sweep.sample_index,
+            "sample_token": meta_in.get("sample_token", ""),
+            "t": [float(v) for v in sweep.ego_pose.translation], "q": [float(v) for v in sweep.ego_pose.rotation],
+            "sweeps": bundle.sweeps, "cameras": {ch: int(f.stamp_ns) for ch, f in bundle.cameras.items()},
+            "missing_cameras": list(bundle.missing_cameras),
+            "resolution": float((bundle_plan or {}).get("resolution_scale", 1.0)) / pc.image_reduce,
+            "plan": bundle_plan, "slop_s": slop_s, "bundle_wall_ns": time.time_ns(),
+            "stage_s": {"sync": (time.time_ns() - t_start) * 1e-9},
+        }
+        walls[2] = meta["bundle_wall_ns"]
+        meta["walls"] = {"sync": walls}
+        if isinstance(meta_in.get("ingest_wall_ns"), int):  # when ingest published the sweep
+            meta["walls"]["ingest"] = [int(meta_in["ingest_wall_ns"])] * 3
+        if bundle.missing_cameras:
+            self.counter.count("missing_camera", f"frame {frame}: no frame within {slop_s}s from "
+                                                 f"{', '.join(bundle.missing_cameras)}")
+        # the bundle's own flag is its LiDAR sweep's; a missing camera is the camera branch's concern (meta
+        # missing_cameras: the camera encoder's features are the ones computed without it)
+        health = InputHealth("sync")
+        health.upstream(valid, meta_in, "the LiDAR sweep")
+        if not health.valid:
+            self.counter.count("invalid_input", f"frame {frame}: {health.summary()}")
+        self.frame += 1
+        self.last_camera_planned = bool(bundle.cameras) and not (bundle_plan or {}).get("lidar_only")
+        return messages.Message("bundle", sweep.stamp_ns, str(frame), arrays, health.stamp(meta), valid=health.valid)
+
+
+def valid_plan(meta, counter) -> bool:
+    """A plan is used only when it parses (planner.Plan.from_dict's checks); a bad one is counted and dropped."""
+    try:
+        parse_plan(meta)
+        return bool(meta)
+    except ValueError as err:
+        counter.count("bad_plan", str(err))
+        return False
+
+
+def await_plan(ok, plan_sub, frame: int, plan_meta: dict, counter, timeout_s: float = 2.0, beat=None):
+    """Sync baseline with ROIs: wait (briefly) for the plan the coordinator makes from frame's detections.
+    beat(): called while waiting (the status heartbeat the stall watch reads)."""
+    deadline = time.monotonic() + timeout_s
+    pending = {}
+    while ok() and time.monotonic() < deadline:
+        if beat is not None:
+            beat()
+        p = plan_sub.recv(timeout=0.1)
+        if p is None or not valid_plan(p.meta, counter):
+            continue
+        plan_meta = p.meta
+        if p.meta.get("keyframe"):
+            pending = p.meta
+        if int(p.meta.get("source_frame", -1)) >= frame:
+            return plan_meta, pending
+    counter.count("plan_timeout", f"no plan from frame {frame} within {timeout_s}s; the latest one is used")
+    return plan_meta, pending
+
+
+def await_frame(ok, det_sub, frame: int, counter, timeout_s: float = 10.0, resend=None,
+                 resend_after_s: float = 3.0, beat=None) -> None:
+    """Sync baseline: hold the next bundle until the fusion head has published this frame. resend: called once
+    when nothing has come back after resend_after_s; beat(): called while waiting (status heartbeat)."""
+    start = time.monotonic()
+    deadline = start + timeout_s
+    while ok() and time.monotonic() < deadline:
+        if beat is not None:
+            beat()
+        if resend is not None and time.monotonic() - start > resend_after_s:
+            resend()
+            resend = None
+        det = det_sub.recv(timeout=0.2)
+        if det is not None and det.meta.get("frame", -1) >= frame:
+            return
+    if ok():
+        counter.count("lockstep_timeout", f"no detections for frame {frame} within {timeout_s}s; moving on")

@@ -1,0 +1,99 @@
+"""The shipped detector weights: they load, run on a small input with finite outputs, stay small; export from a
+checkpoint round-trips; a missing or wrong file is refused with a clear error."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from mmbev.stages.camera.ipm import BevGrid
+from mmbev.model.bevfusion import BEVFusion, ModelConfig
+from mmbev.model.targets import decode
+from mmbev.model.train import Trainer
+from mmbev.model.weights import (MAX_WEIGHTS_BYTES, WeightsError, default_weights_path, export_weights,
+                                 load_weights)
+from mmbev.core.sensors import load_rig
+
+TINY = ModelConfig(grid=BevGrid(cell_m=1.0, range_m=24.0), image_height=32, image_width=64, depth_bins=8,
+                   depth_step_m=3.0, camera_channels=16, camera_bev_channels=8, lidar_channels=16, bev_channels=16)
+
+
+def small_batch(cfg: ModelConfig, n_points: int = 3000, seed: int = 0) -> dict:
+    """A frame shaped like a real one: ego-frame points around the car, the real rig's cameras at the network
+    size (image transform = the 1600x900 -> network resize)."""
+    rng = np.random.default_rng(seed)
+    pts = np.zeros((n_points, 5), np.float32)
+    pts[:, 0] = rng.uniform(-40, 40, n_points)
+    pts[:, 1] = rng.uniform(-40, 40, n_points)
+    pts[:, 2] = rng.uniform(0, 2, n_points)
+    pts[:, 3] = rng.uniform(0, 255, n_points)
+    batch = {"points": [torch.from_numpy(pts)]}
+    if cfg.use_camera:
+        rig = load_rig()
+        cams = rig.cameras
+        s = cfg.image_width / 1600
+        resize = np.array([[s, 0, 0.5 * s - 0.5], [0, cfg.image_height / 900, 0.5 * cfg.image_height / 900 - 0.5],
+                           [0, 0, 1]])
+        batch["images"] = torch.from_numpy(rng.integers(0, 255, (1, len(cams), 3, cfg.image_height,
+                                                                  cfg.image_width), dtype=np.uint8))
+        batch["cam_to_ego"] = torch.tensor(np.stack([rig[c].sensor_to_ego for c in cams])[None]).float()
+        batch["intrinsic"] = torch.tensor(np.stack([rig[c].intrinsic for c in cams])[None]).float()
+        batch["image_transform"] = torch.tensor(np.repeat(resize[None, None], len(cams), axis=1)).float()
+    return batch
+
+
+@pytest.mark.parametrize("kind", ["fusion", "lidar"])
+def test_shipped_weights_load_and_give_finite_outputs(kind):
+    path = default_weights_path(kind)
+    assert path.is_file(), f"shipped weights missing: {path}"
+    assert path.stat().st_size < MAX_WEIGHTS_BYTES
+    assert path.with_suffix(".json").is_file(), "provenance JSON beside the weights"
+    torch.set_num_threads(2)
+    model, cfg = load_weights(kind)
+    assert not model.training and cfg.use_camera == (kind == "fusion")
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    with torch.no_grad():
+        out = model(small_batch(cfg))
+    n = cfg.grid.size
+    assert out["heatmap"].shape == (1, 10, n, n)
+    for k in ("heatmap", "offset", "z", "size", "rot", "vel"):
+        assert torch.isfinite(out[k]).all(), k
+    boxes, scores, labels = decode(out, cfg.grid)[0]
+    assert boxes.shape[1] == 9 and np.isfinite(boxes[:, :7]).all() and len(scores) == len(labels)
+
+
+def test_missing_or_wrong_weights_are_refused(tmp_path):
+    with pytest.raises(WeightsError, match="no fusion weights at"):
+        load_weights("fusion", tmp_path / "nothing.pt")
+    with pytest.raises(ValueError, match="kind must be one of"):
+        load_weights("camera")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a torch file")
+    with pytest.raises(WeightsError, match="cannot read weights file"):
+        load_weights("lidar", junk)
+    torch.save({"state_dict": {}}, tmp_path / "foreign.pt")
+    with pytest.raises(WeightsError, match="not an mmbev weights file"):
+        load_weights("lidar", tmp_path / "foreign.pt")
+
+
+def test_export_round_trips_a_checkpoint_in_fp16(tmp_path):
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(TINY, use_camera=False)
+    batch = small_batch(cfg, 500)
+    trainer = Trainer(cfg, lambda i: None, 1)
+    trainer.save(tmp_path / "ckpt.pt")
+    path = export_weights(tmp_path / "ckpt.pt", "lidar", tmp_path / "lidar.pt")
+    with pytest.raises(WeightsError, match="holds a lidar model"):
+        export_weights(tmp_path / "ckpt.pt", "fusion", tmp_path / "fusion.pt")
+    with pytest.raises(WeightsError, match="holds 'lidar' weights"):
+        load_weights("fusion", path)
+    model, loaded_cfg = load_weights("lidar", path)
+    assert loaded_cfg == cfg
+    reference = trainer.model.eval()
+    with torch.no_grad():
+        a, b = reference(batch)["heatmap"], model(batch)["heatmap"]
+    assert torch.allclose(a, b, atol=2e-2, rtol=1e-2)  # fp16 storage
+    fp32 = export_weights(tmp_path / "ckpt.pt", "lidar", tmp_path / "lidar32.pt", half=False)
+    with torch.no_grad():
+        assert torch.allclose(a, load_weights("lidar", fp32)[0](batch)["heatmap"], atol=1e-6)
+    assert isinstance(reference, BEVFusion)

@@ -1,0 +1,86 @@
+"""Every service's main takes `node=`: a test runs the real loop on a fake node, no Zenoh, no processes. Here the
+LiDAR encoder (classical detector, so no model loads) encodes one bundle the fake serves and publishes it."""
+import argparse
+import time
+
+import numpy as np
+
+from mmbev.core.sensors import load_rig, rig_to_dict
+from mmbev.transport import messages
+
+
+class FakeSubscriber:
+    def __init__(self, topic, items):
+        self.topic, self.items = topic, list(items)
+        self.received = self.skipped = 0
+        self.decode_errors, self.alive, self.valid = {}, True, True
+        self.last_header, self.last_arrival_wall_ns = None, None
+
+    def recv(self, timeout=0.0):
+        return self.poll()
+
+    def poll(self):
+        if not self.items:
+            return None
+        self.received += 1
+        msg = self.items.pop(0)
+        self.last_header, self.last_arrival_wall_ns = {"m": msg.meta}, time.time_ns()
+        return msg
+
+
+class FakePublisher:
+    def __init__(self):
+        self.sent, self.published = [], 0
+
+    def put(self, msg):
+        self.sent.append(msg)
+        self.published += 1
+
+
+class FakeNode:
+    """What the services use of runtime.Node; stops once every input was served and a few turns passed."""
+
+    def __init__(self, service, inputs, latest):
+        self.service, self.inputs, self.latest = service, inputs, latest
+        self.pubs, self.subs, self.announced, self.turns = {}, [], False, 0
+
+    def subscriber(self, topic, mode=None, **kwargs):
+        self.subs.append(FakeSubscriber(topic, self.inputs.get(topic.name, [])))
+        return self.subs[-1]
+
+    def publisher(self, topic, mode=None):
+        return self.pubs.setdefault(topic.name, FakePublisher())
+
+    def get_latest(self, topic, timeout=1.0):
+        return self.latest.get(topic.name)
+
+    def announce(self):
+        self.announced = True
+
+    def ok(self):
+        self.turns += 1
+        return any(s.items for s in self.subs) or self.turns < 30
+
+    def wait(self, timeout):
+        return not self.ok()
+
+
+def test_the_lidar_encoder_loop_runs_on_an_injected_node(monkeypatch):
+    from services.lidar_encoder.main import main
+    monkeypatch.setenv("MMBEV_DETECTOR__KIND", "classical")
+    monkeypatch.setenv("MMBEV_LANE__OPTIONAL_NICE", "0")  # the test process keeps its priority
+    rng = np.random.default_rng(0)
+    car = rng.uniform([9.0, -1.0, 0.3, 0, 0], [13.0, 1.0, 1.5, 1, 0], (400, 5)).astype(np.float32)
+    bundle = messages.Message("bundle", 1_000, "0", {"points": car},
+                              {"frame": 0, "exposure_wall_ns": time.time_ns(), "t": [0.0, 0.0, 0.0],
+                               "q": [1.0, 0.0, 0.0, 0.0], "stage_s": {}, "walls": {}}, valid=False)
+    bundle.meta["invalid_inputs"] = ["sync: the LiDAR sweep was marked invalid"]
+    calib = messages.Message("calibration", 1, "ego", meta={"rig": rig_to_dict(load_rig())})
+    node = FakeNode("lidar_encoder", {"bundle": [bundle]}, {"calibration": calib})
+    args = argparse.Namespace(config=None, profile=None, mode=None, robot=None)
+    assert main(args, node=node) == 0
+    assert node.announced
+    (out,) = node.pubs["feature/lidar"].sent
+    assert out.message_type == "lidar_features" and out.meta["frame"] == 0 and out.meta["lidar_points"] == 400
+    assert messages.boxes_from_message(out), "the proposer found no box in a dense cluster"
+    assert out.valid is False and out.meta["invalid_inputs"] == ["sync: the LiDAR sweep was marked invalid"]

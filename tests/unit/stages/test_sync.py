@@ -1,0 +1,55 @@
+import numpy as np
+import pytest
+
+from mmbev.core.geometry import transform_points, yaw_to_quat
+from mmbev.core.sensors import CameraFrame, EgoPose, LidarSweep, load_rig
+from mmbev.stages.sync.bundle import CameraBuffer, SweepBuffer, assemble_bundle, compensate_sweeps
+
+RIG = load_rig()
+LIDAR = RIG["LIDAR_TOP"]
+
+
+def _pose(t_ns, x, y, yaw):
+    return EgoPose(t_ns, np.array([x, y, 0.0]), yaw_to_quat(yaw))
+
+
+def _sweep_seeing(point_global, pose, t_ns):
+    """A sweep whose single point is a fixed global point, expressed in the LiDAR frame at `pose`."""
+    to_lidar = LIDAR.ego_to_sensor @ pose.global_to_ego
+    p = transform_points(to_lidar, np.array([point_global]))[0]
+    return LidarSweep("LIDAR_TOP", t_ns, np.array([[*p, 10.0, 3.0]], dtype=np.float32), pose)
+
+
+def test_compensation_maps_a_static_point_onto_itself():
+    world_point = [20.0, 5.0, 1.0]
+    s0 = _sweep_seeing(world_point, _pose(0, 0.0, 0.0, 0.0), 0)
+    s1 = _sweep_seeing(world_point, _pose(50_000_000, 1.0, 0.2, 0.05), 50_000_000)
+    s2 = _sweep_seeing(world_point, _pose(100_000_000, 2.0, 0.5, 0.12), 100_000_000)
+    pts = compensate_sweeps([s0, s1, s2], LIDAR)
+    assert pts.shape == (3, 5)
+    assert np.allclose(pts[:, :3], pts[2, :3], atol=1e-4)
+    assert np.allclose(pts[:, 4], [-0.1, -0.05, 0.0])
+    assert np.allclose(pts[:, 3], 10.0)
+
+
+def test_sweep_buffer_refuses_out_of_order_and_keeps_capacity():
+    buf = SweepBuffer(3)
+    for t in (1, 2, 3, 4):
+        assert buf.push(_sweep_seeing([1, 1, 1], _pose(t, 0, 0, 0), t))
+    assert not buf.push(_sweep_seeing([1, 1, 1], _pose(2, 0, 0, 0), 2))
+    assert len(buf) == 3 and [s.stamp_ns for s in buf.latest(10)] == [2, 3, 4]
+    with pytest.raises(ValueError):
+        SweepBuffer(0)
+
+
+def test_bundle_takes_nearest_camera_in_slop_and_never_waits():
+    sweeps, cams = SweepBuffer(), CameraBuffer()
+    sweeps.push(_sweep_seeing([10, 0, 1], _pose(1_000_000_000, 0, 0, 0), 1_000_000_000))
+    img = np.zeros((4, 4, 3), np.uint8)
+    for t in (900_000_000, 990_000_000):
+        cams.push(CameraFrame("CAM_FRONT", t, img, _pose(t, 0, 0, 0)))
+    cams.push(CameraFrame("CAM_BACK", 800_000_000, img, _pose(0, 0, 0, 0)))  # too old
+    b = assemble_bundle(7, sweeps, cams, LIDAR, 3, ["CAM_FRONT", "CAM_BACK", "CAM_FRONT_LEFT"], slop_s=0.05)
+    assert b.frame_id == 7 and b.stamp_ns == 1_000_000_000 and b.sweeps == 1
+    assert b.cameras["CAM_FRONT"].stamp_ns == 990_000_000
+    assert set(b.missing_cameras) == {"CAM_BACK", "CAM_FRONT_LEFT"}
