@@ -33,7 +33,7 @@ import numpy as np
 
 from mmbev.config.schema import CriticalityConfig, RoiConfig
 from mmbev.coordinator.criticality import Criticality, classify
-from mmbev.core.geometry import box_corners, invert_transform, transform_points
+from mmbev.core.geometry import box_corners, global_to_ego_motion, invert_transform, transform_points
 from mmbev.core.sensors import Box3D, Rig
 
 
@@ -105,16 +105,15 @@ def to_target_ego(cache: ObjectCache, ego_to_global: np.ndarray, target_stamp_ns
     if dt < 0:
         raise ValueError(f"target stamp {target_stamp_ns} precedes the cache stamp {cache.stamp_ns}")
     v_ego = _ego_velocity(ego_velocity_global)
-    g2e = invert_transform(t)
     shift = np.column_stack([cache.velocities * dt, np.zeros(len(cache))])
-    rot_t = t[:3, :3].T  # global axes -> ego axes
-    v_rel = np.column_stack([cache.velocities - v_ego, np.zeros(len(cache))]) @ rot_t.T
+    now, v_rel = global_to_ego_motion(cache.centers, cache.velocities, t, v_ego)
+    nxt, _ = global_to_ego_motion(cache.centers + shift, cache.velocities, t)
     return EgoFrameObjects(
-        centers_now=transform_points(g2e, cache.centers),
-        centers_next=transform_points(g2e, cache.centers + shift),
+        centers_now=now,
+        centers_next=nxt,
         sizes_wlh=cache.sizes_wlh.copy(),
         yaws=cache.yaws - _yaw_of(t),
-        velocities_rel=v_rel[:, :2],
+        velocities_rel=v_rel,
         class_names=cache.class_names, dt_s=dt)
 
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from mmbev.coordinator.coordination import CoordinatorCore, pose_matrix, predict_pose
 from mmbev.coordinator.criticality import classify
-from mmbev.core.geometry import quat_to_rotmat
+from mmbev.core.geometry import global_to_ego_motion, make_transform
 from mmbev.core.health import InputHealth
 from mmbev.transport import messages
 
@@ -20,13 +20,10 @@ log = logging.getLogger("mmbev.coordinator")
 
 def ego_frame_motion(boxes: list, t, q, ego_velocity_global: np.ndarray):
     """Object centres and velocities relative to the ego, in the ego frame (x forward, y left)."""
-    r = quat_to_rotmat(q)
     centers = np.array([b.center for b in boxes], dtype=float).reshape(-1, 3)
-    p = (centers - np.asarray(t, dtype=float)) @ r
     v_obj = np.array([np.nan_to_num(np.asarray(b.velocity, dtype=float)) for b in boxes]).reshape(-1, 2)
-    v_rel_global = np.column_stack([v_obj - ego_velocity_global[:2], np.zeros(len(boxes))])
-    v_rel = v_rel_global @ r
-    return p[:, :2], v_rel[:, :2]
+    p, v_rel = global_to_ego_motion(centers, v_obj, make_transform(t, q), ego_velocity_global)
+    return p[:, :2], v_rel
 
 
 def next_frame_target(det, ego, period_ns: int, mode: str):

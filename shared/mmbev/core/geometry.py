@@ -105,6 +105,19 @@ def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
+def global_to_ego_motion(centers_global, velocities_global, ego_to_global, ego_velocity_global=None) -> tuple:
+    """The one global -> ego move of object motion: centres (N, 3) through the inverse pose, planar velocities
+    (N, 2) rotated only (a direction), relative to the ego's own velocity when it is given. Returns (centres in
+    the ego frame (N, 3), velocities in the ego frame (N, 2))."""
+    pose = np.asarray(ego_to_global, dtype=float)
+    rot = pose[:3, :3]
+    c = np.asarray(centers_global, dtype=float).reshape(-1, 3)
+    v = np.asarray(velocities_global, dtype=float).reshape(-1, 2)
+    if ego_velocity_global is not None:
+        v = v - np.asarray(ego_velocity_global, dtype=float).reshape(-1)[:2]
+    return (c - pose[:3, 3]) @ rot, (np.column_stack([v, np.zeros(len(v))]) @ rot)[:, :2]
+
+
 def boxes_to_global(boxes: list, t, q) -> list:
     """Box3D in the ego frame at pose (t, q) -> the same boxes in the global frame (centre, yaw and the planar
     velocity rotated; a NaN velocity stays NaN). The one ego -> global move of detections (fusion head, lane)."""

@@ -26,7 +26,7 @@ import torch
 
 from mmbev.core.classes import CLASS_INDEX
 from mmbev.config.schema import SimConfig
-from mmbev.core.geometry import quat_to_yaw, transform_points
+from mmbev.core.geometry import global_to_ego_motion, quat_to_yaw, transform_points
 from mmbev.core.sensors import LIDAR
 from mmbev.stages.sync.bundle import compensate_sweeps
 from mmbev.model.bevfusion import ModelConfig
@@ -82,15 +82,14 @@ def _area_downsample_depth(depth: np.ndarray, out_hw: tuple[int, int]) -> np.nda
 
 def boxes_to_ego(boxes, ego_pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Global-frame Box3D list -> ego-frame (M, 9) rows, (M,) labels and (M,) num_lidar_pts."""
-    g2e = ego_pose.global_to_ego
     ego_yaw = quat_to_yaw(ego_pose.rotation)
-    rot = g2e[:2, :2]
     rows, labels, npts = [], [], []
     for b in boxes:
         if b.class_name not in CLASS_INDEX:
             continue
-        center = transform_points(g2e, np.asarray(b.center, float)[None])[0]
-        vel = rot @ np.asarray(b.velocity, float)[:2]  # velocity is a direction: rotate only
+        c, v = global_to_ego_motion(np.asarray(b.center, float)[None], np.asarray(b.velocity, float)[:2][None],
+                                    ego_pose.ego_to_global)
+        center, vel = c[0], v[0]
         yaw = float(np.arctan2(np.sin(b.yaw - ego_yaw), np.cos(b.yaw - ego_yaw)))
         rows.append([*center, *b.size_wlh, yaw, *vel])
         labels.append(CLASS_INDEX[b.class_name])
