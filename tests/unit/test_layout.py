@@ -1,6 +1,5 @@
 """The tree follows the data, and each package keeps to what it may import (see each __init__.py)."""
 import ast
-import inspect
 import re
 from pathlib import Path
 
@@ -48,7 +47,7 @@ def test_each_package_keeps_to_what_it_may_import():
     assert bad == []
     users = [f for f, mods in _package_imports("").items()
              if any(m.startswith("mmbev.commands") for m in mods) and not f.startswith("commands/")]
-    assert users == ["cli.py"] or users == [], users  # only the CLI dispatches to the commands (by name)
+    assert users == [], users  # only the CLI dispatches to the commands, by module name
 
 
 def test_every_service_is_a_short_loop_with_an_injectable_node():

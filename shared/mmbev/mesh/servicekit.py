@@ -4,15 +4,12 @@ per-frame metadata that rides along with a frame from sync to the fusion head. N
 from __future__ import annotations
 
 import argparse
-import collections
 import contextlib
 import logging
 import os
 import time
 from dataclasses import dataclass
 from typing import Any, Optional
-
-from pydantic import ValidationError
 
 from mmbev import __version__
 from mmbev.config.live import LiveConfig as _PureLiveConfig

@@ -117,6 +117,10 @@ class FusionHead:
         self.support_grid = None  # the classical path's IPM support grid, built the first time that path runs
         self.tracker = Tracker()
         self.cameras = CameraStore()
+        self.decode_plan = None
+        if detector is not None:  # torch only where the learned model runs
+            from mmbev.model.detector import decode_plan
+            self.decode_plan = decode_plan
 
     def camera_deadline_s(self, lf, cfg) -> float:
         plan = lf.meta.get("plan")
@@ -169,7 +173,6 @@ class FusionHead:
         decode_fraction = 1.0
         mandatory_first = self.send_mandatory is not None
         if learned:
-            from mmbev.model.detector import decode_plan  # torch only where the learned model runs
             dec, fused = learned_decoder(detector, lf, cf, counter, pc.decode_context_cells)
             lidar_only = not fused
 
@@ -177,7 +180,7 @@ class FusionHead:
                 nonlocal mandatory_latency_s
                 mandatory_latency_s = self._mandatory(mboxes, lf, plan, cfg, t0, lidar_only, health)
 
-            boxes = decode_plan(dec, plan, pc, cfg.detector, cfg.criticality, first if mandatory_first else None)
+            boxes = self.decode_plan(dec, plan, pc, cfg.detector, cfg.criticality, first if mandatory_first else None)
             decode_fraction = dec.fraction
         else:
             lidar_only = cf is None

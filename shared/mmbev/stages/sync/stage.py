@@ -114,6 +114,7 @@ class SyncStage:
         self.plan_meta: dict = {}
         self.pending_key: dict = {}  # a keyframe plan not yet applied
         self.frame = 0
+        self.last_camera_planned = False  # whether the last bundle asked the camera encoder for work
 
     def offer_plan(self, meta) -> None:
         if valid_plan(meta, self.counter):
