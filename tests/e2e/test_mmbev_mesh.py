@@ -64,10 +64,14 @@ def test_the_mandatory_lane_publishes_beside_the_full_frames(mmbev_run):
     stamps = [r["sensor_stamp_ns"] for r in lane]
     assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)  # freshest wins, never out of order
     assert all(r["mandatory_latency_s"] > 0 and r["windows"] >= 1 for r in lane)
-    # between two consecutive full frames the lane has published again (it does not wait for them)
+    # between two consecutive full frames the lane has published again (it does not wait for them); two full
+    # frames closer than two lane periods (a burst after a slow frame) leave no room for an output to be due
     outs = sorted(f["output_stamp_ns"] for f in frames)
     lane_out = [r["output_wall_ns"] for r in lane]
-    gaps = list(zip(outs, outs[1:]))
+    from mmbev.config.schema import LaneConfig
+    lane_period_ns = 1e9 / LaneConfig().rate_hz  # the mesh runs the default config
+    gaps = [(a, b) for a, b in zip(outs, outs[1:]) if b - a > 2 * lane_period_ns]
+    assert len(gaps) >= 0.5 * (len(outs) - 1), (len(gaps), len(outs))
     assert sum(any(a < t < b for t in lane_out) for a, b in gaps) >= 0.8 * len(gaps)
     # live scoring: every keyframe instant had the newest mandatory set and full frame to look at
     assert summary["scoring"] == "live" and summary["live_coverage"]["keyframes"] == summary["keyframes"]
