@@ -24,10 +24,12 @@ up: setup
 bench-transport: setup
 	$(BIN)/python -m mmbev.transport.bench --rounds 50
 
-# How many full sensor sets (one LiDAR sweep + six camera images) the world makes per second, on 1 and 2 cores.
+# How fast the world renders against its own clock: the live source (400x225) on 1 core and on 2 worker
+# processes, and the 1600x900 export on 2.
 bench-sim: setup
-	$(BIN)/mmbev sim --bench --scenario urban --seed 7 --duration 3 --threads 1
-	$(BIN)/mmbev sim --bench --scenario urban --seed 7 --duration 3 --threads 2
+	$(BIN)/mmbev sim --bench --scenario urban --seed 7 --duration 6 --workers 1
+	$(BIN)/mmbev sim --bench --scenario urban --seed 7 --duration 6 --workers 2
+	$(BIN)/mmbev sim --bench --scenario urban --seed 7 --duration 3 --workers 2 --size export
 
 export-urban: setup
 	$(BIN)/mmbev export --scenario urban --seed 7 --duration 20 --out out/urban-7

@@ -29,6 +29,10 @@ sim:
   lidar_dropout: 0.0
   image_width: 1600
   image_height: 900
+  live_image_width: 400
+  live_image_height: 225
+  render_workers: 2
+  render_ahead_s: 3.0
   cache_dir: .cache/mmbev
 # How frames flow through the mesh (DESIGN sections 1.4 and 2).
 pipeline:

@@ -1,5 +1,6 @@
-"""ingest: streams a source at real sensor rates and clocks (mmbev.stages.ingest.replay), each sensor on its own
-topic, ground truth on its own; each message carries `exposure_wall_ns`, its instant on the live timeline."""
+"""ingest: streams a source at real sensor rates and clocks (mmbev.stages.ingest.replay), each sensor and the
+ground truth on its own topic, stamped `exposure_wall_ns` (its instant on the live timeline) and `ingest_wall_ns`
+(segment "ingest.late"); its status heartbeat feeds mmbev up's stall watch."""
 from __future__ import annotations
 
 import logging
@@ -22,29 +23,28 @@ def add_arguments(p) -> None:
 def main(args, node=None) -> int:
     cfg = servicekit.service_config(args)
     try:
-        source = open_source(args.source, args.seed, args.duration, cfg.sim.cache_dir)
+        source = open_source(args.source, args.seed, args.duration, cfg.sim.cache_dir, sim=cfg.sim, stream=True)
         replay = Replay(source, args.duration, args.loop, args.rate, cfg.pipeline.image_encoding == "raw")
     except ValueError as err:
         raise SystemExit(f"ingest: {err}")
-    log.info("source %s", source.description)
-    servicekit.raise_priority(cfg, "ingest")  # after any render: the replay stands in for the sensor drivers
+    source.start()  # a sim scene not cached yet: render workers start (and render ahead) while the stages load
+    servicekit.raise_priority(cfg, "ingest")  # the replay stands in for the sensor drivers (workers keep theirs)
     with servicekit.open_node("ingest", cfg, node, announce=True) as node:
         out = {LidarSweep: (node.publisher(topics.lidar_topic()), messages.encode_lidar_sweep),
                EgoState: (node.publisher(topics.topic("sensor/ego")), messages.encode_ego_state),
                GroundTruth: (node.publisher(topics.topic("truth")), messages.encode_ground_truth)}
-        cams = {ch: node.publisher(topics.camera_topic(ch)) for ch in source.reader.rig.cameras}
+        cams = {ch: node.publisher(topics.camera_topic(ch)) for ch in source.rig.cameras}
         status = servicekit.StatusReporter(node, "ingest", live=servicekit.LiveConfig.attach(node, cfg))
         node.publisher(topics.topic("calibration")).put(messages.Message(
-            "calibration", servicekit.now_ns(), "ego", meta={"rig": rig_to_dict(source.reader.rig)}))
+            "calibration", servicekit.now_ns(), "ego", meta={"rig": rig_to_dict(source.rig)}))
         servicekit.wait_for_services(node, {s for s in args.wait_for.split(",") if s}, args.wait_timeout_s)
         sent, sweeps = 0, out[LidarSweep][0]
         for msg, exposure, extra in replay:
             delay = (exposure - time.time_ns()) * 1e-9
             if not node.ok() or (delay > 0 and node.wait(delay)):
                 break
-            # heartbeat while streaming: mmbev up's stall watch sees the source publish (edge ingest -> sync)
-            status.maybe_publish({"messages": sent, "lidar_sweeps": sweeps.published, "pass": replay.passes})
-            # ingest_wall_ns: when ingest got to it (the segment "ingest.late" of the latency breakdown)
+            status.maybe_publish({"messages": sent, "lidar_sweeps": sweeps.published, "pass": replay.passes,
+                                  "clock_slip_s": replay.slipped_s})
             meta = {"exposure_wall_ns": exposure, "ingest_wall_ns": time.time_ns(), **extra}
             if isinstance(msg, CameraFrame):
                 cams[msg.channel].put_encoded(messages.encode_camera_frame(msg, cfg.pipeline.image_encoding, meta=meta))
@@ -52,9 +52,9 @@ def main(args, node=None) -> int:
                 pub, encode = out[type(msg)]
                 pub.put_encoded(encode(msg, meta))
             sent += 1
-        log.info("source finished: %d messages published (%d LiDAR sweeps)", sent, sweeps.published)
-        # The end-of-source record: `mmbev up` reads it to know how many frames the pipeline owes.
-        status.maybe_publish({"done": True, "messages": sent, "lidar_sweeps": sweeps.published,
-                              "end_wall_ns": time.time_ns()}, force=True)
+        log.info("source done: %d messages, %d sweeps, clock slip %.1f s", sent, sweeps.published, replay.slipped_s)
+        status.maybe_publish({"done": True, "messages": sent, "lidar_sweeps": sweeps.published,  # what mmbev up awaits
+                              "end_wall_ns": time.time_ns(), "clock_slip_s": replay.slipped_s}, force=True)
+        source.close()
         node.wait(args.linger_s)  # samples still queued downstream may live in this process's shared memory
     return 0

@@ -13,15 +13,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="urban", help="scenario name (configs/scenarios) or a YAML path")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--duration", type=float, default=None, help="seconds of scenario (default: its own)")
-    parser.add_argument("--bench", action="store_true", help="time full sensor sets (1 sweep + 6 images)")
-    parser.add_argument("--threads", type=int, default=1, help="threads for the benchmark / rendering")
+    parser.add_argument("--bench", action="store_true",
+                        help="render the scenario as the live source does (JPEG images, keyframe truth) as fast as it "
+                             "can and report its real-time factor")
+    parser.add_argument("--size", choices=("live", "export"), default="live",
+                        help="--bench: the live source's image size (sim.live_image_*) or the export's (1600x900)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="--bench: render processes (1 = in this process, on one core; N > 1 = N workers)")
     parser.add_argument("--preview", metavar="DIR", default=None, help="write camera + BEV preview PNGs here")
 
 
 def _set_threads(n: int) -> None:
     # numpy is already imported by the time a subcommand runs, so cap its pools through threadpoolctl; OpenCV's
-    # own pool through cv2.setNumThreads. The six cameras and the sweep are spread over n Python threads (numpy
-    # and OpenCV release the GIL in their inner loops).
+    # own pool through cv2.setNumThreads. Parallel rendering is processes (the live source's render workers).
     import cv2
     cv2.setNumThreads(n)
     try:
@@ -32,14 +36,14 @@ def _set_threads(n: int) -> None:
 
 
 def run(args) -> int:
-    if args.threads < 1:
-        raise SystemExit("--threads must be at least 1")
-    _set_threads(args.threads)
+    if args.workers < 1:
+        raise SystemExit("--workers must be at least 1")
+    _set_threads(1)
     from mmbev.sim.world import World
     world = World(args.scenario, args.seed)
     duration = args.duration if args.duration is not None else world.duration_s
     if args.bench:
-        return _bench(world, duration, args.threads)
+        return _bench(args.scenario, args.seed, duration, args.size, args.workers)
     if args.preview:
         return _preview(world, duration, Path(args.preview))
     return _summary(world, duration)
@@ -58,52 +62,39 @@ def _summary(world, duration: float) -> int:
     return 0
 
 
-def _bench(world, duration: float, threads: int) -> int:
-    from concurrent.futures import ThreadPoolExecutor
-    from mmbev.core.sensors import LIDAR
-    sched = world.schedule(duration)
-    sweeps = [t for t, ch in sched if ch == LIDAR]
-    cams = world.rig.cameras
-    for cam in cams:  # per-camera precomputation is a one-off cost, not per frame
-        world.camera_model(cam)
-    world.lidar_sweep(sweeps[0])
-    lidar_s, cam_s = [], []
-    pool = ThreadPoolExecutor(threads) if threads > 1 else None
-
-    def timed(fn, *a):
-        t0 = time.perf_counter()
-        fn(*a)
-        return time.perf_counter() - t0
-
-    t_start = time.perf_counter()
-    n_sets = max(1, min(len(sweeps), int(round(duration * 2))))  # two sets per scenario second keeps it short
-    picks = [sweeps[int(i * len(sweeps) / n_sets)] for i in range(n_sets)]
-    for t in picks:
-        if pool is None:
-            lidar_s.append(timed(world.lidar_sweep, t))
-            cam_s.extend(timed(world.camera_frame, c, t) for c in cams)
-        else:
-            fl = pool.submit(timed, world.lidar_sweep, t)
-            fc = [pool.submit(timed, world.camera_frame, c, t) for c in cams]
-            lidar_s.append(fl.result())
-            cam_s.extend(f.result() for f in fc)
-    wall = time.perf_counter() - t_start
-    sets_per_s = n_sets / wall
-    # Split the wall time between LiDAR and cameras in proportion to their measured call times, then ask what a
-    # real-time scenario second costs: lidar_hz sweeps + camera_hz x 6 images (20 + 72 with the defaults).
-    share_lidar = sum(lidar_s) / (sum(lidar_s) + sum(cam_s))
-    wall_per_sweep = wall / n_sets * share_lidar
-    wall_per_image = wall / n_sets * (1 - share_lidar) / len(cams)
-    lidar_hz, images_hz = world.sim.lidar_hz, world.sim.camera_hz * len(cams)
-    rtf = 1.0 / (lidar_hz * wall_per_sweep + images_hz * wall_per_image)
-    print(f"scene {world.scene}: {n_sets} sensor sets at {world.sim.image_width}x{world.sim.image_height}, "
-          f"threads {threads}, wall {wall:.2f} s")
-    print(f"  sensor sets/s (1 sweep + {len(cams)} images): {sets_per_s:.2f}")
-    print(f"  lidar  ms/sweep: {1e3 * wall_per_sweep:.1f} wall share, {1e3 * sum(lidar_s) / len(lidar_s):.1f} per call")
-    print(f"  camera ms/image: {1e3 * wall_per_image:.1f} wall share, {1e3 * sum(cam_s) / len(cam_s):.1f} per call")
-    print(f"  real-time factor: {rtf:.3f} (real time = {lidar_hz:.0f} sweeps + {images_hz:.0f} images per second)")
-    if pool:
-        pool.shutdown()
+def _bench(scenario: str, seed: int, duration: float, size: str, workers: int) -> int:
+    """Render `duration` s of the scenario through the live source's own path (mmbev.stages.ingest.live_world:
+    worker processes, JPEG encoding, keyframe truth, stamp order) with nothing waiting on the clock."""
+    from mmbev.config.schema import load_config
+    from mmbev.core.sensors import CameraFrame, LidarSweep
+    from mmbev.stages.ingest.live_world import LiveWorld
+    sim = load_config().sim
+    sim = sim.live() if size == "live" else sim
+    lw = LiveWorld(scenario, seed, duration, sim, workers=0 if workers == 1 else workers, ahead_s=duration + 1)
+    lw.start()
+    # warm-up outside the timing: the workers' start and the first frames (the kernels load, the cameras build)
+    gen = lw.stream(write_cache=False)
+    sweeps = images = 0
+    first = last = None
+    started = None
+    for msg, _ in gen:
+        if started is None and isinstance(msg, LidarSweep):
+            started, first = time.perf_counter(), msg.stamp_ns
+            continue
+        if started is None:
+            continue
+        sweeps += isinstance(msg, LidarSweep)
+        images += isinstance(msg, CameraFrame)
+        last = msg.stamp_ns
+    wall = time.perf_counter() - started
+    lw.close()
+    span = (last - first) / 1e9
+    rtf = span / wall
+    print(f"sim {scenario} seed {seed}: {span:.2f} s of sensor data at {sim.image_width}x{sim.image_height} "
+          f"({sweeps} sweeps, {images} images) in {wall:.2f} s on {workers} "
+          f"{'core' if workers == 1 else 'worker processes'}")
+    print(f"  sensor sets/s (1 sweep + 6 images): {sweeps / wall:.2f}")
+    print(f"  real-time factor: {rtf:.2f} (1.0 = {sim.lidar_hz:.0f} sweeps + {sim.camera_hz * 6:.0f} images a second)")
     return 0
 
 

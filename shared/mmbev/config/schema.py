@@ -73,9 +73,22 @@ class SimConfig(_Section):
     clock_jitter_ms: float = Field(0.5, ge=0, le=20, description="Std of sensor-stamp jitter (ms)")
     camera_dropout: float = Field(0.0, ge=0, lt=1, description="Probability a camera frame is lost")
     lidar_dropout: float = Field(0.0, ge=0, lt=1, description="Probability a LiDAR sweep is lost")
-    image_width: int = Field(1600, ge=64, le=4096, description="Rendered camera image width (px)")
-    image_height: int = Field(900, ge=64, le=4096, description="Rendered camera image height (px)")
-    cache_dir: str = Field(".cache/mmbev", description="Where the live source keeps rendered exports")
+    image_width: int = Field(1600, ge=64, le=4096, description="Camera image width of exports (`mmbev export`) (px)")
+    image_height: int = Field(900, ge=64, le=4096, description="Camera image height of exports (px)")
+    live_image_width: int = Field(400, ge=64, le=4096, description="Camera image width of the live source "
+                                  "(`--source sim:...`), intrinsics scaled to it; 400 = what the camera encoder "
+                                  "reads of a 1600x900 image at pipeline.image_reduce 4 (px)")
+    live_image_height: int = Field(225, ge=64, le=4096, description="Camera image height of the live source (px)")
+    render_workers: int = Field(2, ge=0, le=64, description="Processes rendering the live source ahead of its "
+                                "clock; 0 = render in the ingest process itself")
+    render_ahead_s: float = Field(3.0, gt=0, le=60, description="How far ahead of the replay clock the live source "
+                                  "renders (s of sensor time)")
+    cache_dir: str = Field(".cache/mmbev", description="Where the live source keeps what it rendered (a nuScenes "
+                           "export per scenario, seed, duration and size) for repeat runs")
+
+    def live(self) -> "SimConfig":
+        """This config with the export size replaced by the live source's."""
+        return self.model_copy(update={"image_width": self.live_image_width, "image_height": self.live_image_height})
 
 
 class PipelineConfig(_Section):

@@ -314,9 +314,10 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
 
     overrides = {"pipeline": {"mode": mode}} if mode else {}
     cfg = load_config(config, profile=profile, overrides=overrides)
-    # Render (or find) the source before any clock starts, so no service ever waits on rendering.
-    src = open_source(source, seed, duration_s, cfg.sim.cache_dir)
-    log.info("source ready: %s", src.description)
+    # Check the source before anything starts; a sim scene not rendered yet is rendered by ingest as it plays.
+    src = open_source(source, seed, duration_s, cfg.sim.cache_dir, sim=cfg.sim, stream=True)
+    src.close()
+    log.info("source: %s", src.description)
     port = port or cfg.transport.router_port
     endpoint = f"tcp/127.0.0.1:{port}"
     env = dict(os.environ, MMBEV_ZENOH_CONNECT=endpoint)
@@ -410,6 +411,9 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     # frames out while the scene was still playing: what a consumer gets live, not after the drive is over
     summary["frames_live"] = (sum(1 for f in recorder.frames if f["arrival_wall_ns"] <= end_wall)
                               if isinstance(end_wall, int) else None)
+    # a scene rendered as it played: how far its clock slipped behind real time (0 when it kept up or was cached)
+    summary["source_streamed"] = src.streaming
+    summary["source_clock_slip_s"] = (recorder.source_end or {}).get("clock_slip_s")
     frames_doc, coverage = recorder.results_document(cfg.eval.carry_max_age_s)
     live_doc, live_coverage = recorder.live_results_document(cfg.eval.live_max_age_s)
     # Live runs are scored the way a planner sees them; the sync baseline (every bundle, no time pressure) by each

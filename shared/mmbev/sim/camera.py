@@ -1,11 +1,12 @@
-"""Rendering the six cameras with OpenCV + numpy: ground (roads, markings), sky, and oriented boxes as shaded,
-textured, occluding solids with a real z-buffer.
+"""Rendering the six cameras: ground (roads, markings), sky, and oriented boxes as shaded, textured, occluding
+solids with a real z-buffer.
 
 Geometry is exact w.r.t. the calibration: every pixel (u, v) has the camera-frame ray (x, y, 1) =
-K^-1 (u, v, 1), so a plane n.p = d is met at camera depth z = d / (n . ray). Faces are rasterised with
-cv2.fillConvexPoly (sub-pixel vertices) over their bounding rectangle and depth-tested per pixel against the ground
-plane's depth, which is fixed per camera because the ground is the plane z = 0 of the (yaw-only, z = 0) ego frame.
-Pixel centres sit at integer (u, v), as geometry.project_to_image assumes.
+K^-1 (u, v, 1), so a plane n.p = d is met at camera depth z = d / (n . ray). The ground's depth is fixed per camera
+(the ground is the plane z = 0 of the yaw-only, z = 0 ego frame); the solids are culled against the view frustum
+here and rasterised, z-tested and shaded per pixel by the compiled kernels (mmbev.sim.kernels): a pixel belongs to a
+face when its centre lies inside the face's projection. Pixel centres sit at integer (u, v), as
+geometry.project_to_image assumes.
 """
 from __future__ import annotations
 
@@ -14,14 +15,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mmbev.core.geometry import box_corners
 from mmbev.core.sensors import SensorCalib
-from mmbev.sim.layout import (KIND_BUILDING, KIND_CANOPY, KIND_POLE, KIND_TRUNK, KIND_WALL, Ground, Solids, _hash01)
+from mmbev.sim import kernels
+from mmbev.sim.layout import Ground, Solids
 
 NEAR_M = 0.1
 GROUND_FAR_M = 400.0  # beyond this the ground melts into the horizon haze (depth 0, like the sky)
 RENDER_FAR_M = 160.0  # solids farther than this are not drawn
-SUBPIXEL_BITS = 4
 NOISE_EXTRA_ROWS = 97
 
 # Faces of geometry.box_corners' 8 corners, vertices in cyclic order, with their box-local outward normals.
@@ -50,21 +50,6 @@ def scaled_intrinsic(calib: SensorCalib, width: int, height: int) -> np.ndarray:
     return k
 
 
-def clip_polygon_near(poly: np.ndarray, near: float = NEAR_M) -> np.ndarray:
-    """Sutherland-Hodgman clip of a camera-frame polygon (N, 3) against the plane z = near."""
-    out = []
-    n = len(poly)
-    for i in range(n):
-        a, b = poly[i], poly[(i + 1) % n]
-        a_in, b_in = a[2] >= near, b[2] >= near
-        if a_in:
-            out.append(a)
-        if a_in != b_in:
-            t = (near - a[2]) / (b[2] - a[2])
-            out.append(a + t * (b - a))
-    return np.array(out) if out else np.zeros((0, 3))
-
-
 class CameraModel:
     """Everything about one camera that does not change with time: rays, the ground's depth and position."""
 
@@ -77,8 +62,8 @@ class CameraModel:
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         u = np.arange(width, dtype=np.float32)
         v = np.arange(height, dtype=np.float32)
-        self.rx = np.broadcast_to(((u - cx) / fx)[None, :], (height, width))
-        self.ry = np.broadcast_to(((v - cy) / fy)[:, None], (height, width))
+        self.rx = np.ascontiguousarray(np.broadcast_to(((u - cx) / fx)[None, :], (height, width)))
+        self.ry = np.ascontiguousarray(np.broadcast_to(((v - cy) / fy)[:, None], (height, width)))
         rot = self.cam_to_ego[:3, :3]
         self.cam_pos_ego = self.cam_to_ego[:3, 3]
         self.up_in_cam = rot[2].astype(np.float32)  # ego z axis in camera coordinates
@@ -88,6 +73,14 @@ class CameraModel:
             depth = np.where(gz < -1e-6, -self.cam_pos_ego[2] / gz, np.inf).astype(np.float32)
         self.ground_mask = depth < GROUND_FAR_M
         self.ground_depth = np.where(self.ground_mask, depth, np.inf).astype(np.float32)
+        # Full-resolution ground points in the ego frame (nan off the ground), for the actors' contact shadows.
+        with np.errstate(invalid="ignore"):
+            self.ground_ex = np.where(self.ground_mask, self.cam_pos_ego[0] + depth * ray_e[0], np.nan)
+            self.ground_ey = np.where(self.ground_mask, self.cam_pos_ego[1] + depth * ray_e[1], np.nan)
+        # Inward normals of the four side planes of the view frustum (camera frame), for culling.
+        planes = np.array([[1.0, 0.0, cx / fx], [-1.0, 0.0, (width - 1 - cx) / fx],
+                           [0.0, 1.0, cy / fy], [0.0, -1.0, (height - 1 - cy) / fy]])
+        self.frustum = planes / np.linalg.norm(planes, axis=1, keepdims=True)
         # Ground colour is computed on a half-resolution grid and upsampled (markings stay sharp enough, 4x cheaper).
         self.half_shape = ((height + 1) // 2, (width + 1) // 2)
         hs = (slice(None, None, 2), slice(None, None, 2))
@@ -115,93 +108,99 @@ class CameraModel:
         self.lighting = lighting
 
 
-def _pattern(kind: int, hf: np.ndarray, a: np.ndarray, h: np.ndarray, face_axis: int, main, second):
-    """Per-pixel colour (n, 3) of a face from its texture coordinates: hf fraction of object height, a metres along
-    the face, h metres above ground. face_axis: 0 front/back, 1 side, 2 top/bottom."""
-    n = hf.shape[0]
-    col = np.empty((n, 3), np.float32)
-    col[:] = main
-    vertical = face_axis != 2
-    if kind == 0:  # car: glass greenhouse, dark wheel strip
-        if vertical:
-            col[(hf > 0.58) & (hf < 0.93)] = second
-            col[hf < 0.22] *= 0.3
-    elif kind in (1, 2):  # truck / construction vehicle: windscreen on the front face, dark chassis
-        if face_axis == 0:
-            col[(hf > 0.6) & (hf < 0.88)] = second
-        if vertical:
-            col[hf < 0.2] *= 0.3
-    elif kind == 3:  # bus: window band with pillars
-        if vertical:
-            band = (hf > 0.45) & (hf < 0.85) & ((a % 1.3) > 0.15)
-            col[band] = second
-            col[hf < 0.12] *= 0.3
-    elif kind == 4:  # trailer: ribbed container on a dark chassis
-        if vertical:
-            col[(a % 0.6) < 0.06] *= 0.75
-            col[hf < 0.22] *= 0.25
-    elif kind == 5:  # barrier: striped or concrete
-        if vertical and main[2] > 0.5 and main[0] < 0.4:
-            col[(a % 1.0) < 0.5] = second
-    elif kind in (6, 7):  # motorcycle / bicycle: dark frame below, rider above, helmet/head on top
-        lower = hf < 0.5
-        col[lower] = np.asarray(main) * 0.6
-        col[~lower] = second
-        col[hf > 0.88] = (0.1, 0.1, 0.1) if kind == 6 else (0.45, 0.6, 0.8)
-    elif kind == 8:  # pedestrian: trousers, shirt, head
-        col[hf < 0.47] = second
-        col[hf > 0.86] = (0.45, 0.58, 0.78)
-        col[hf > 0.95] = (0.1, 0.12, 0.15)
-    elif kind == 9:  # traffic cone: white reflective band, black base
-        col[(hf > 0.45) & (hf < 0.68)] = second
-        col[hf < 0.07] = (0.05, 0.05, 0.05)
-    elif kind == KIND_BUILDING:
-        if vertical:
-            win = ((a % 3.0) > 0.7) & ((a % 3.0) < 2.3) & ((h % 3.2) > 1.0) & ((h % 3.2) < 2.4)
-            col[win] = second
-        else:
-            col *= 0.8
-    elif kind == KIND_CANOPY:
-        col *= (0.7 + 0.6 * _hash01(np.floor(a * 3), np.floor(h * 3), 5))[:, None]
-    elif kind in (KIND_WALL, KIND_TRUNK, KIND_POLE):
-        col *= (0.9 + 0.2 * _hash01(np.floor(a * 4), np.floor(h * 4), 6))[:, None]
-    return col
-
-
 SHADOW_RANGE_M = 60.0
 SHADOW_DARKEN = 0.55
 ACTOR_KINDS_MAX = 9  # kinds 0..9 are the ten classes
 
+_SIGN = np.array([[1, 1, 1], [1, -1, 1], [1, -1, -1], [1, 1, -1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [-1, 1, -1]],
+                 float)  # geometry.box_corners' corner order: (x along l, y along w, z) signs
+_FACE_NORMALS = np.array([n for _, n in FACES], float)  # (6, 3) box-local
+_FACE_TANGENTS = np.array([[0, 1, 0], [0, 1, 0], [1, 0, 0], [1, 0, 0], [1, 0, 0], [1, 0, 0]], float)
 
-def _contact_shadows(cam: CameraModel, img: np.ndarray, solids: Solids, g2c: np.ndarray) -> None:
+
+def boxes_corners(center: np.ndarray, size_wlh: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """geometry.box_corners for N boxes at once: (N, 8, 3)."""
+    half = np.asarray(size_wlh, float)[:, [1, 0, 2]] / 2  # (l, w, h) / 2
+    local = _SIGN[None] * half[:, None, :]
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    x = c * local[..., 0] - s * local[..., 1]
+    y = s * local[..., 0] + c * local[..., 1]
+    return np.stack([x, y, local[..., 2]], axis=-1) + np.asarray(center, float)[:, None, :]
+
+
+def _yaw_rotations(yaw: np.ndarray) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.zeros((len(yaw), 3, 3))
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
+    return rot
+
+
+def _contact_shadows(cam: CameraModel, img: np.ndarray, solids: Solids, g2c: np.ndarray, ego_yaw: float,
+                     ego_xy: np.ndarray) -> None:
     """Darken the ground under and down-sun of each actor: its footprint swept a little away from the sun."""
+    actors = np.nonzero(solids.kind <= ACTOR_KINDS_MAX)[0]
+    if not len(actors):
+        return
     sun = cam.lighting.sun_dir
     push = -sun[:2] / max(sun[2], 0.25)  # ground shift per metre of height, away from the sun
+    size = solids.size_wlh[actors]
+    grown = size + [0.1, 0.1, 0.0]
+    foot = boxes_corners(solids.center[actors], grown, solids.yaw[actors])[:, [2, 3, 6, 7]]  # the bottom four
+    foot[..., 2] = 0.0
+    shift = push[None, :] * (np.minimum(size[:, 2], 2.0) * 0.5)[:, None]
+    pts_g = np.concatenate([foot, foot + np.concatenate([shift, np.zeros((len(actors), 1))], 1)[:, None, :]], 1)
+    pts_c = pts_g @ g2c[:3, :3].T + g2c[:3, 3]
+    keep = (pts_c[..., 2].min(1) >= NEAR_M) & (np.linalg.norm(pts_c.mean(1), axis=1) <= SHADOW_RANGE_M)
+    if not keep.any():
+        return
+    pts_c, actors, shift, grown = pts_c[keep], actors[keep], shift[keep], grown[keep]
+    uv = pts_c[..., :2] / pts_c[..., 2:3] @ cam.K[:2, :2].T + cam.K[:2, 2]
     h, w = cam.height, cam.width
-    for i in np.nonzero(solids.kind <= ACTOR_KINDS_MAX)[0]:
-        size = solids.size_wlh[i]
-        foot = box_corners(solids.center[i], size + [0.1, 0.1, 0.0], float(solids.yaw[i]))
-        foot = foot[foot[:, 2] < solids.center[i, 2]]  # the bottom four
-        foot[:, 2] = 0.0
-        shifted = foot.copy()
-        shifted[:, :2] += push * min(size[2], 2.0) * 0.5
-        pts_g = np.concatenate([foot, shifted])
-        pts_c = pts_g @ g2c[:3, :3].T + g2c[:3, 3]
-        if pts_c[:, 2].max() < NEAR_M or np.linalg.norm(pts_c.mean(0)) > SHADOW_RANGE_M:
-            continue
-        if pts_c[:, 2].min() < NEAR_M:
-            continue  # too close to clip cleanly; the body covers it anyway
-        uv = pts_c[:, :2] / pts_c[:, 2:3] @ cam.K[:2, :2].T + cam.K[:2, 2]
-        hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2)
-        x0, y0 = max(int(np.floor(hull[:, 0].min())), 0), max(int(np.floor(hull[:, 1].min())), 0)
-        x1, y1 = min(int(np.ceil(hull[:, 0].max())) + 1, w), min(int(np.ceil(hull[:, 1].max())) + 1, h)
-        if x0 >= x1 or y0 >= y1:
-            continue
-        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        pts = np.round((hull - [x0, y0]) * (1 << SUBPIXEL_BITS)).astype(np.int32)
-        cv2.fillConvexPoly(mask, pts, 1, lineType=cv2.LINE_AA, shift=SUBPIXEL_BITS)
-        sel = (mask > 0) & cam.ground_mask[y0:y1, x0:x1]
-        img[y0:y1, x0:x1][sel] *= SHADOW_DARKEN
+    bbox = np.stack([np.maximum(np.ceil(uv[..., 0].min(1)), 0), np.maximum(np.ceil(uv[..., 1].min(1)), 0),
+                     np.minimum(np.floor(uv[..., 0].max(1)), w - 1), np.minimum(np.floor(uv[..., 1].max(1)), h - 1)],
+                    1)
+    on = (bbox[:, 0] <= bbox[:, 2]) & (bbox[:, 1] <= bbox[:, 3])
+    if not on.any():
+        return
+    actors, shift, grown, bbox = actors[on], shift[on], grown[on], bbox[on]
+    yaw = solids.yaw[actors]
+    boxes = np.stack([solids.center[actors, 0], solids.center[actors, 1], np.cos(yaw), np.sin(yaw),
+                      grown[:, 1] / 2, grown[:, 0] / 2], 1)
+    c, s = np.cos(ego_yaw), np.sin(ego_yaw)
+    gx = ego_xy[0] + c * cam.ground_ex - s * cam.ground_ey
+    gy = ego_xy[1] + s * cam.ground_ex + c * cam.ground_ey
+    kernels.contact_shadows(img, gx, gy, boxes, shift, bbox.astype(np.int64), SHADOW_DARKEN)
+
+
+def _draw_solids(cam: CameraModel, img: np.ndarray, zbuf: np.ndarray, solids: Solids, g2c: np.ndarray) -> None:
+    """Cull the solids to the view, then rasterise (z-buffered) and shade them."""
+    rot_c = g2c[:3, :3]
+    centers_cam = solids.center @ rot_c.T + g2c[:3, 3]
+    dist = np.linalg.norm(centers_cam, axis=1)
+    radius = np.linalg.norm(solids.size_wlh, axis=1) / 2
+    keep = (dist - radius < RENDER_FAR_M) & (centers_cam[:, 2] + radius > NEAR_M)
+    keep &= (centers_cam @ cam.frustum.T >= -radius[:, None]).all(1)
+    idx = np.nonzero(keep)[0]
+    if not len(idx):
+        return
+    yaw = solids.yaw[idx]
+    corners = boxes_corners(solids.center[idx], solids.size_wlh[idx], yaw) @ rot_c.T + g2c[:3, 3]
+    to_cam = rot_c[None] @ _yaw_rotations(yaw)  # (M, 3, 3): box-local -> camera
+    normals = np.einsum("mij,fj->mfi", to_cam, _FACE_NORMALS)
+    tangents = np.einsum("mij,fj->mfi", to_cam, _FACE_TANGENTS)
+    first = corners[:, kernels.FACE_VERTS[:, 0]]  # (M, 6, 3): each face's first vertex
+    t_off = np.einsum("mfi,mfi->mf", tangents, first)
+    lt = cam.lighting
+    n_global = np.einsum("mij,fj->mfi", _yaw_rotations(yaw), _FACE_NORMALS)
+    light = lt.ambient + (1 - lt.ambient) * np.maximum(n_global @ lt.sun_dir, 0.0)
+    fid = np.full(zbuf.shape, -1, np.int32)
+    kernels.raster_faces(corners, normals, np.ones((len(idx), 6), np.bool_), cam.K, cam.rx, cam.ry, NEAR_M, zbuf,
+                         fid)
+    size = solids.size_wlh[idx]
+    kernels.shade_faces(img, fid, zbuf, cam.rx, cam.ry, cam.up_in_cam.astype(np.float64), float(cam.cam_pos_ego[2]),
+                        solids.kind[idx].astype(np.int64), solids.center[idx, 2] - size[:, 2] / 2, size[:, 2],
+                        solids.color[idx].astype(np.float64), solids.color2[idx].astype(np.float64), tangents,
+                        t_off, light)
 
 
 def render(cam: CameraModel, ground: Ground, solids: Solids, global_to_ego: np.ndarray, ego_yaw: float,
@@ -224,76 +223,12 @@ def render(cam: CameraModel, ground: Ground, solids: Solids, global_to_ego: np.n
     np.copyto(img, cam.sky, where=cam.sky_mask)
     zbuf = cam.ground_depth.copy()
     if len(solids):
-        _contact_shadows(cam, img, solids, cam.ego_to_cam @ global_to_ego)
-
-    # Solids: camera-frame corners of every box at once, then face by face.
-    if len(solids):
         g2c = cam.ego_to_cam @ global_to_ego
-        centers_cam = solids.center @ g2c[:3, :3].T + g2c[:3, 3]
-        dist = np.linalg.norm(centers_cam, axis=1)
-        radius = np.linalg.norm(solids.size_wlh, axis=1) / 2
-        # Cull: too far, or entirely behind the image plane.
-        keep = (dist - radius < RENDER_FAR_M) & (centers_cam[:, 2] + radius > NEAR_M)
-        order = np.nonzero(keep)[0]
-        order = order[np.argsort(dist[order])]  # near first: later faces mostly fail the depth test early
-        up = cam.up_in_cam
-        cam_h = cam.cam_pos_ego[2]
-        for i in order:
-            yaw = float(solids.yaw[i])
-            corners_g = box_corners(solids.center[i], solids.size_wlh[i], yaw)
-            corners = corners_g @ g2c[:3, :3].T + g2c[:3, 3]
-            cy_, sy_ = np.cos(yaw), np.sin(yaw)
-            local_to_global = np.array([[cy_, -sy_, 0], [sy_, cy_, 0], [0, 0, 1]])
-            bottom_z = solids.center[i, 2] - solids.size_wlh[i, 2] / 2
-            height = solids.size_wlh[i, 2]
-            for verts, n_local in FACES:
-                n_g = local_to_global @ np.array(n_local, float)
-                n_c = g2c[:3, :3] @ n_g
-                poly = corners[list(verts)]
-                d_plane = float(n_c @ poly[0])
-                if d_plane >= 0:  # the camera is behind this face (back-face)
-                    continue
-                clipped = clip_polygon_near(poly)
-                if len(clipped) < 3:
-                    continue
-                uv = clipped[:, :2] / clipped[:, 2:3]
-                uv = uv @ cam.K[:2, :2].T + cam.K[:2, 2]
-                x0 = max(int(np.floor(uv[:, 0].min())), 0)
-                x1 = min(int(np.ceil(uv[:, 0].max())) + 1, w)
-                y0 = max(int(np.floor(uv[:, 1].min())), 0)
-                y1 = min(int(np.ceil(uv[:, 1].max())) + 1, h)
-                if x0 >= x1 or y0 >= y1:
-                    continue
-                mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-                pts = np.round((uv - [x0, y0]) * (1 << SUBPIXEL_BITS)).astype(np.int32)
-                cv2.fillConvexPoly(mask, pts, 1, lineType=cv2.LINE_8, shift=SUBPIXEL_BITS)
-                rx = cam.rx[y0:y1, x0:x1]
-                ry = cam.ry[y0:y1, x0:x1]
-                denom = n_c[0] * rx + n_c[1] * ry + n_c[2]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    z = d_plane / denom
-                sel = (mask > 0) & (z > NEAR_M) & (z < zbuf[y0:y1, x0:x1])
-                if not sel.any():
-                    continue
-                zs = z[sel]
-                rxs, rys = rx[sel], ry[sel]
-                h_pix = cam_h + zs * (up[0] * rxs + up[1] * rys + up[2])
-                hf = (h_pix - bottom_z) / height
-                axis = int(np.argmax(np.abs(n_local)))
-                tangent_local = np.array([0.0, 1.0, 0.0]) if axis == 0 else np.array([1.0, 0.0, 0.0])
-                t_c = g2c[:3, :3] @ (local_to_global @ tangent_local)
-                a = zs * (t_c[0] * rxs + t_c[1] * rys + t_c[2]) - float(t_c @ corners[verts[0]])
-                a = np.abs(a)
-                col = _pattern(int(solids.kind[i]), hf, a, h_pix, axis, solids.color[i], solids.color2[i])
-                light = lt.ambient + (1 - lt.ambient) * max(float(n_g @ lt.sun_dir), 0.0)
-                img[y0:y1, x0:x1][sel] = col * light
-                zbuf[y0:y1, x0:x1][sel] = zs
+        _contact_shadows(cam, img, solids, g2c, ego_yaw, ego_xy)
+        _draw_solids(cam, img, zbuf, solids, g2c)
 
-    img *= cam.gain
     off = int(frame_seed % cam.noise_rows)
-    img += cam.noise[off:off + h]
-    np.clip(img, 0, 255, out=img)
-    out = img.astype(np.uint8)
+    out = kernels.expose(img, cam.gain, cam.noise, off)
     depth = None
     if want_depth:
         depth = np.where(np.isfinite(zbuf), zbuf, 0.0).astype(np.float32)

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mmbev.sim import kernels
+
 N_RINGS = 32
 N_AZIMUTH = 1085
 ELEVATION_TOP_DEG = 10.67
@@ -22,8 +24,8 @@ RANGE_NOISE_CLIP_M = 0.03  # truncated at 2.5 sigma so a return never lands deep
 GEOMETRY_INSET_M = 0.04  # solids are cast this much smaller than their annotated box (boxes are drawn snug)
 BASE_DROPOUT = 0.015
 
-HIT_NONE = -2
-HIT_GROUND = -1
+HIT_NONE = kernels.HIT_NONE
+HIT_GROUND = kernels.HIT_GROUND
 
 
 def beam_directions() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -41,61 +43,24 @@ def cast_rays(origin: np.ndarray, dirs: np.ndarray, center: np.ndarray, size_wlh
     """Nearest hit of rays (R, 3) from one origin against the ground (z = 0) and yaw-only boxes.
 
     Returns range (R,) (inf on no hit), hit id (R,) (box index, HIT_GROUND or HIT_NONE) and the cosine of the
-    incidence angle (R,). The boxes are slab-tested all at once: (boxes x rays) broadcasting in box-local frames.
+    incidence angle (R,). The slab test runs compiled (kernels.cast_rays), skipping boxes whose bounding sphere
+    the ray misses.
     """
-    r = dirs.shape[0]
-    t_best = np.full(r, np.inf)
-    hit = np.full(r, HIT_NONE, np.int64)
-    cos_inc = np.zeros(r)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tg = np.where(dirs[:, 2] < -1e-6, -origin[2] / dirs[:, 2], np.inf)
-    ground = tg < max_range
-    t_best[ground] = tg[ground]
-    hit[ground] = HIT_GROUND
-    cos_inc[ground] = -dirs[ground, 2]
-    if len(yaw):
-        # Box-local axes: x along the heading (length l), y across (width w), z up (height h).
-        half = np.asarray(size_wlh, float)[:, [1, 0, 2]] / 2
-        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        o = origin[None, :2] - center[:, :2]
-        ox = c[:, 0] * o[:, 0] + s[:, 0] * o[:, 1]
-        oy = -s[:, 0] * o[:, 0] + c[:, 0] * o[:, 1]
-        oz = origin[2] - center[:, 2]
-        dx = c * dirs[None, :, 0] + s * dirs[None, :, 1]
-        dy = -s * dirs[None, :, 0] + c * dirs[None, :, 1]
-        dz = np.broadcast_to(dirs[None, :, 2], dx.shape)
-        tnear = np.full(dx.shape, -np.inf)
-        tfar = np.full(dx.shape, np.inf)
-        axis = np.zeros(dx.shape, np.int8)
-        for k, (oo, dd) in enumerate(((ox, dx), (oy, dy), (oz, dz))):
-            h = half[:, k][:, None]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                inv = 1.0 / dd
-                t1 = (-h - oo[:, None]) * inv
-                t2 = (h - oo[:, None]) * inv
-            lo = np.minimum(t1, t2)
-            hi = np.maximum(t1, t2)
-            # A ray parallel to a slab hits it only if its origin lies between the slab's planes.
-            parallel = np.abs(dd) < 1e-12
-            inside = np.abs(oo)[:, None] <= h
-            lo = np.where(parallel, np.where(inside, -np.inf, np.inf), lo)
-            hi = np.where(parallel, np.where(inside, np.inf, -np.inf), hi)
-            better = lo > tnear
-            axis = np.where(better, k, axis)
-            tnear = np.maximum(tnear, lo)
-            tfar = np.minimum(tfar, hi)
-        valid = (tnear <= tfar) & (tnear > 0) & (tnear < max_range)
-        tnear = np.where(valid, tnear, np.inf)
-        best_box = np.argmin(tnear, axis=0)
-        t_box = tnear[best_box, np.arange(r)]
-        closer = t_box < t_best
-        t_best[closer] = t_box[closer]
-        hit[closer] = best_box[closer]
-        ax = axis[best_box, np.arange(r)]
-        comp = np.stack([dx[best_box, np.arange(r)], dy[best_box, np.arange(r)], dz[best_box, np.arange(r)]], 1)
-        cos_box = np.abs(comp[np.arange(r), ax])
-        cos_inc[closer] = cos_box[closer]
-    return t_best, hit, cos_inc
+    size = np.asarray(size_wlh, float).reshape(-1, 3)
+    yaw = np.asarray(yaw, float).reshape(-1)
+    half = np.ascontiguousarray(size[:, [1, 0, 2]] / 2)
+    return kernels.cast_rays(np.asarray(origin, float), np.ascontiguousarray(dirs, dtype=float),
+                             np.ascontiguousarray(np.asarray(center, float).reshape(-1, 3)), half, np.cos(yaw),
+                             np.sin(yaw), float(max_range))
+
+
+def count_points_in_boxes(points: np.ndarray, center: np.ndarray, size_wlh: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """How many of the points (N, >=3) lie in each yaw-only box (B,): geometry.points_in_box's rule, compiled."""
+    size = np.asarray(size_wlh, float).reshape(-1, 3)
+    yaw = np.asarray(yaw, float).reshape(-1)
+    return kernels.count_points_in_boxes(np.ascontiguousarray(points[:, :3], dtype=float),
+                                         np.ascontiguousarray(np.asarray(center, float).reshape(-1, 3)),
+                                         np.ascontiguousarray(size[:, [1, 0, 2]] / 2), np.cos(yaw), np.sin(yaw))
 
 
 def sector_candidates(origin_xy: np.ndarray, center_xy: np.ndarray, radius: np.ndarray, sector_mid_az: float,

@@ -76,6 +76,19 @@ class Tracks:
         out["yaw"] = self.yaw[i] + a * dyaw
         return out
 
+    def at_many(self, t_s: np.ndarray) -> dict:
+        """at() for several times at once: {name: (len(t_s), N)} (the same interpolation, row by row)."""
+        f = np.clip(np.asarray(t_s, float) / DT_S, 0.0, len(self.t_s) - 1.000001)
+        i = f.astype(np.int64)
+        a = (f - i)[:, None]
+        out = {}
+        for name in ("x", "y", "speed", "accel", "yaw_rate"):
+            v = getattr(self, name)
+            out[name] = v[i] * (1 - a) + v[i + 1] * a
+        dyaw = np.arctan2(np.sin(self.yaw[i + 1] - self.yaw[i]), np.cos(self.yaw[i + 1] - self.yaw[i]))
+        out["yaw"] = self.yaw[i] + a * dyaw
+        return out
+
 
 def _yaw_rate_of(m: ResolvedManeuver, walked: float, speed: float) -> float:
     """Yaw rate = speed x curvature, with the curvature a smooth function of distance along the maneuver."""
@@ -115,10 +128,12 @@ def simulate(agents: list[AgentSpec], duration_s: float) -> Tracks:
     free_until = np.zeros(n)
     out = {k: np.zeros((steps, n)) for k in ("x", "y", "yaw", "speed", "accel", "yaw_rate")}
     started = [set() for _ in range(n)]
+    scripted = [(i, ag) for i, ag in enumerate(agents) if ag.maneuvers]  # the only ones with events / yaw rate
+    idm_rows = np.nonzero(idm)[0]
     for k in range(steps):
         t = k * DT_S
         # Scripted speed events start.
-        for i, ag in enumerate(agents):
+        for i, ag in scripted:
             for j, m in enumerate(ag.maneuvers):
                 if m.after_m >= 0 and walked[i] >= m.after_m:
                     m.start_s = t
@@ -140,25 +155,31 @@ def simulate(agents: list[AgentSpec], duration_s: float) -> Tracks:
         cy = y + ref * np.sin(yaw)
         acc = np.zeros(n)
         if idm.any():
+            # Only IDM agents follow a leader: rows are them, columns every agent they may have to brake for.
+            ri = idm_rows
+            m = len(ri)
             c, s = np.cos(yaw), np.sin(yaw)
-            dx = cx[None, :] - cx[:, None]
-            dy = cy[None, :] - cy[:, None]
-            lon = c[:, None] * dx + s[:, None] * dy  # (i, j): j in i's frame
-            lat = -s[:, None] * dx + c[:, None] * dy
-            rel = yaw[None, :] - yaw[:, None]
-            half_lon_j = np.abs(np.cos(rel)) * length[None, :] / 2 + np.abs(np.sin(rel)) * w[None, :] / 2
-            half_lat_j = np.abs(np.sin(rel)) * length[None, :] / 2 + np.abs(np.cos(rel)) * w[None, :] / 2
-            gap = lon - length[:, None] / 2 - half_lon_j
-            in_path = (lon > 0) & (np.abs(lat) < w[:, None] / 2 + half_lat_j + 0.4) & (gap > -1.0)
-            np.fill_diagonal(in_path, False)
+            dx = cx[None, :] - cx[ri, None]
+            dy = cy[None, :] - cy[ri, None]
+            lon = c[ri, None] * dx + s[ri, None] * dy  # (i, j): j in i's frame
+            lat = -s[ri, None] * dx + c[ri, None] * dy
+            rel = yaw[None, :] - yaw[ri, None]
+            cr, sr = np.abs(np.cos(rel)), np.abs(np.sin(rel))
+            half_lon_j = cr * length[None, :] / 2 + sr * w[None, :] / 2
+            half_lat_j = sr * length[None, :] / 2 + cr * w[None, :] / 2
+            gap = lon - length[ri, None] / 2 - half_lon_j
+            in_path = (lon > 0) & (np.abs(lat) < w[ri, None] / 2 + half_lat_j + 0.4) & (gap > -1.0)
+            in_path[np.arange(m), ri] = False
             gap = np.where(in_path, np.maximum(gap, 0.1), np.inf)
             lead = np.argmin(gap, axis=1)
-            s_gap = gap[np.arange(n), lead]
-            v_lead = v[lead] * np.cos(rel[np.arange(n), lead])
-            dv = v - v_lead
-            s_star = IDM_S0_M + np.maximum(0.0, v * IDM_T_S + v * dv / (2 * np.sqrt(amax * IDM_B_MPS2)))
+            s_gap = gap[np.arange(m), lead]
+            v_lead = v[lead] * np.cos(rel[np.arange(m), lead])
+            vi = v[ri]
+            dv = vi - v_lead
+            s_star = IDM_S0_M + np.maximum(0.0, vi * IDM_T_S + vi * dv / (2 * np.sqrt(amax[ri] * IDM_B_MPS2)))
             inter = np.where(np.isfinite(s_gap), (s_star / s_gap) ** 2, 0.0)
-            a_idm = amax * (1 - (v / v0) ** 4 - inter)
+            a_idm = np.zeros(n)
+            a_idm[ri] = amax[ri] * (1 - (vi / v0[ri]) ** 4 - inter)
             capped = v > brake_until
             a_idm = np.where(np.isfinite(brake_cap) & capped, np.minimum(a_idm, -brake_cap), a_idm)
             done = np.isfinite(brake_cap) & ~capped
@@ -170,8 +191,9 @@ def simulate(agents: list[AgentSpec], duration_s: float) -> Tracks:
             a_free = np.where(towards, free_accel, 0.0)
             a_free = np.where(walked >= stop_after, -2.0, a_free)
             acc = np.where(free, a_free, acc)
-        yaw_rate = np.array([sum(_yaw_rate_of(m, walked[i], v[i]) for m in ag.maneuvers)
-                             for i, ag in enumerate(agents)])
+        yaw_rate = np.zeros(n)
+        for i, ag in scripted:
+            yaw_rate[i] = sum(_yaw_rate_of(m, walked[i], v[i]) for m in ag.maneuvers)
         yaw_rate = np.where(v > 0.05, yaw_rate, 0.0)
         for name, val in (("x", x), ("y", y), ("yaw", yaw), ("speed", v), ("accel", acc), ("yaw_rate", yaw_rate)):
             out[name][k] = val

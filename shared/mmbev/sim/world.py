@@ -14,6 +14,7 @@ Ground-truth definitions (as nuScenes defines them where it does):
 """
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from typing import Iterator, Optional, Union
 
@@ -22,8 +23,9 @@ import numpy as np
 from mmbev.core import tokens
 from mmbev.core.classes import default_attribute
 from mmbev.config.schema import SimConfig
-from mmbev.core.geometry import invert_transform, points_in_box, transform_points, yaw_to_quat
+from mmbev.core.geometry import invert_transform, transform_points, yaw_to_quat
 from mmbev.core.sensors import LIDAR, Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, Rig, load_rig
+from mmbev.sim import kernels
 from mmbev.sim import lidar as lidar_model
 from mmbev.sim.camera import CameraModel, Lighting, render
 from mmbev.sim.layout import KIND_CANOPY, Ground, Solids
@@ -64,6 +66,7 @@ class World:
         self.ground = Ground(self.scenario, salt=self.seed % 100003)
         self._tracks = None
         self._tracks_span = 0.0
+        self._last_state = None
         self._ensure_tracks(self.duration_s)
         self._cameras: dict[str, CameraModel] = {}
         self._lidar_to_ego = self.rig[LIDAR].sensor_to_ego
@@ -72,6 +75,14 @@ class World:
         self._key_lookup: dict[tuple[str, int], Optional[int]] = {}
         self.schedule(self.duration_s)
         self.instance_ids = [tokens.make_token(self.scene, "instance", i) for i in range(len(self._scene.agents) - 1)]
+
+    def __getstate__(self) -> dict:
+        """Picklable without the per-camera models (large, rebuilt on first use): the live source hands its built
+        world to its render workers instead of each building it again."""
+        state = dict(self.__dict__)
+        state["_cameras"] = {}
+        state["_last_state"] = None
+        return state
 
     # ----- scene content -------------------------------------------------------------------------------------
     def _sample_lighting(self, rng) -> Lighting:
@@ -92,6 +103,7 @@ class World:
             # The integration is causal and deterministic, so a longer run repeats the shorter one's prefix.
             self._tracks_span = max(duration_s + 1.0, self._tracks_span * 1.5)
             self._tracks = simulate(self._scene.agents, self._tracks_span)
+            self._last_state = None
 
     def _t(self, t_ns: int) -> float:
         t = (int(t_ns) - self.start_ns) / 1e9
@@ -101,7 +113,9 @@ class World:
         return max(t, 0.0)
 
     def _state(self, t_s: float) -> dict:
-        return self._tracks.at(t_s)
+        if self._last_state is None or self._last_state[0] != t_s:  # a sector's solids and pose ask twice
+            self._last_state = (t_s, self._tracks.at(t_s))
+        return self._last_state[1]
 
     def ego_state(self, t_ns: int) -> EgoState:
         st = self._state(self._t(t_ns))
@@ -151,53 +165,54 @@ class World:
         period_ns = int(round(1e9 / self.sim.lidar_hz))
         rng = np.random.default_rng(_seed_of(self.scene, "lidar", stamp_ns))
         steps = lidar_model.N_AZIMUTH // N_SECTORS
-        pts, dts, ids, rings, intens = [], [], [], [], []
-        for j in range(N_SECTORS):
-            t_ns = stamp_ns - period_ns + int((j + 0.5) * period_ns / N_SECTORS)
-            t_s = self._t(t_ns)
-            solids, n_actors = self._solids(t_s, inset=lidar_model.GEOMETRY_INSET_M)
-            l2g = self._lidar_to_global(t_ns)
-            origin = l2g[:3, 3]
-            block = self._beams[j * steps:(j + 1) * steps].reshape(-1, 3)
-            dirs = block @ l2g[:3, :3].T
-            mid_dir = dirs[len(dirs) // 2 - 16]
-            mid_az = float(np.arctan2(mid_dir[1], mid_dir[0]))
-            radius = np.linalg.norm(solids.size_wlh[:, :2], axis=1) / 2
-            cand = lidar_model.sector_candidates(origin[:2], solids.center[:, :2], radius, mid_az,
-                                                 np.pi / N_SECTORS + 0.02)
-            rng_t, hit, cos_inc = lidar_model.cast_rays(origin, dirs, solids.center[cand],
-                                                        solids.size_wlh[cand], solids.yaw[cand])
-            if len(cand):  # map hits on the candidate subset back to solid indices (none: only ground / misses)
-                hit = np.where(hit >= 0, cand[np.maximum(hit, 0)], hit)
-            ok = np.isfinite(rng_t) & (rng_t >= lidar_model.MIN_RANGE_M)
-            rng_t, hit, cos_inc, dirs_ok = rng_t[ok], hit[ok], cos_inc[ok], dirs[ok]
-            ring = np.tile(self._rings, steps)[ok]
-            p = origin + dirs_ok * rng_t[:, None]
-            refl = np.empty(len(hit), np.float32)
-            on_ground = hit == lidar_model.HIT_GROUND
-            if on_ground.any():
-                refl[on_ground] = self.ground.appearance(p[on_ground, 0], p[on_ground, 1])[1]
-            refl[~on_ground] = solids.reflectivity[hit[~on_ground]]
-            # Dropout: a base rate, weak far returns, and leaves that let part of the beam through.
-            p_drop = lidar_model.BASE_DROPOUT + np.clip((rng_t - 45.0) / 55.0, 0, 1) * (1 - refl) * 0.9
-            canopy = ~on_ground & (solids.kind[np.maximum(hit, 0)] == KIND_CANOPY)
-            p_drop = np.where(canopy, p_drop + 0.3, p_drop)
-            keep = rng.random(len(hit)) >= p_drop
-            noise = np.clip(rng.normal(0, lidar_model.RANGE_NOISE_STD_M, keep.sum()),
-                            -lidar_model.RANGE_NOISE_CLIP_M, lidar_model.RANGE_NOISE_CLIP_M)
-            p = p[keep] + dirs_ok[keep] * noise[:, None]
-            inten = np.clip(100.0 * refl[keep] * (0.3 + 0.7 * cos_inc[keep]) * rng.normal(1.0, 0.1, keep.sum()),
-                            0, 255)
-            pts.append(p)
-            intens.append(inten)
-            rings.append(ring[keep])
-            ids.append(hit[keep])
-            dts.append(np.full(keep.sum(), (t_ns - stamp_ns) / 1e9, np.float32))
+        # Every sector's instant, ego pose and actor positions at once (the clutter does not move).
+        t_ns = stamp_ns - period_ns + ((np.arange(N_SECTORS) + 0.5) * period_ns / N_SECTORS).astype(np.int64)
+        t_s = np.array([self._t(t) for t in t_ns])
+        st = self._tracks.at_many(t_s)
+        c, s = np.cos(st["yaw"][:, 0]), np.sin(st["yaw"][:, 0])
+        e2g = np.zeros((N_SECTORS, 4, 4))
+        e2g[:, 0, 0], e2g[:, 0, 1], e2g[:, 1, 0], e2g[:, 1, 1] = c, -s, s, c
+        e2g[:, 2, 2] = e2g[:, 3, 3] = 1.0
+        e2g[:, 0, 3], e2g[:, 1, 3] = st["x"][:, 0], st["y"][:, 0]
+        l2g = e2g @ self._lidar_to_ego
+        origins = np.ascontiguousarray(l2g[:, :3, 3])
+        blocks = self._beams.reshape(N_SECTORS, steps * lidar_model.N_RINGS, 3)
+        dirs = np.ascontiguousarray(np.matmul(blocks, l2g[:, :3, :3].transpose(0, 2, 1)))
+        mid = dirs[:, dirs.shape[1] // 2 - 16]
+        mid_az = np.arctan2(mid[:, 1], mid[:, 0])
+        solids, n_actors = self._solids(float(t_s[-1]), inset=lidar_model.GEOMETRY_INSET_M)  # sizes, appearance
+        centers = np.repeat(solids.center[None], N_SECTORS, axis=0)
+        yaws = np.repeat(solids.yaw[None], N_SECTORS, axis=0)
+        centers[:, :n_actors, 0], centers[:, :n_actors, 1] = st["x"][:, 1:], st["y"][:, 1:]
+        yaws[:, :n_actors] = st["yaw"][:, 1:]
+        half = np.ascontiguousarray(solids.size_wlh[:, [1, 0, 2]] / 2)
+        rng_t, hit, cos_inc = kernels.cast_sweep(origins, dirs, centers, half, yaws, mid_az,
+                                                 np.pi / N_SECTORS + 0.02, lidar_model.MAX_RANGE_M)
+        ok = np.isfinite(rng_t) & (rng_t >= lidar_model.MIN_RANGE_M)  # (S, R)
+        sector = np.broadcast_to(np.arange(N_SECTORS)[:, None], ok.shape)[ok]
+        rng_t, hit, cos_inc, dirs_ok = rng_t[ok], hit[ok], cos_inc[ok], dirs[ok]
+        p = origins[sector] + dirs_ok * rng_t[:, None]
+        ring = np.broadcast_to(np.tile(self._rings, steps)[None], ok.shape)[ok]
+        dts = ((t_ns - stamp_ns) / 1e9).astype(np.float32)[sector]
+        # Returns of the whole revolution at once: reflectivity, dropout, range noise and intensity.
+        refl = np.empty(len(hit), np.float32)
+        on_ground = hit == lidar_model.HIT_GROUND
+        if on_ground.any():
+            refl[on_ground] = self.ground.appearance(p[on_ground, 0], p[on_ground, 1])[1]
+        refl[~on_ground] = solids.reflectivity[hit[~on_ground]]  # appearance is static: any sector's solids do
+        # Dropout: a base rate, weak far returns, and leaves that let part of the beam through.
+        p_drop = lidar_model.BASE_DROPOUT + np.clip((rng_t - 45.0) / 55.0, 0, 1) * (1 - refl) * 0.9
+        canopy = ~on_ground & (solids.kind[np.maximum(hit, 0)] == KIND_CANOPY)
+        p_drop = np.where(canopy, p_drop + 0.3, p_drop)
+        keep = rng.random(len(hit)) >= p_drop
+        noise = np.clip(rng.normal(0, lidar_model.RANGE_NOISE_STD_M, keep.sum()),
+                        -lidar_model.RANGE_NOISE_CLIP_M, lidar_model.RANGE_NOISE_CLIP_M)
+        p = p[keep] + dirs_ok[keep] * noise[:, None]
+        inten = np.clip(100.0 * refl[keep] * (0.3 + 0.7 * cos_inc[keep]) * rng.normal(1.0, 0.1, keep.sum()), 0, 255)
         g2l = invert_transform(self._lidar_to_global(stamp_ns))
-        p_sensor = transform_points(g2l, np.concatenate(pts))
-        points = np.concatenate([p_sensor, np.concatenate(intens)[:, None], np.concatenate(rings)[:, None]],
-                                axis=1).astype(np.float32)
-        return points, np.concatenate(dts), np.concatenate(ids)
+        p_sensor = transform_points(g2l, p)
+        points = np.concatenate([p_sensor, inten[:, None], ring[keep][:, None]], axis=1).astype(np.float32)
+        return points, dts[keep], hit[keep]
 
     def _visibility(self, stamp_ns: int, boxes: list[Box3D], index: list[int]) -> np.ndarray:
         if not boxes:
@@ -253,8 +268,12 @@ class World:
                  if np.hypot(*(b.center[:2] - ego.translation[:2])) <= GT_RANGE_M]
         boxes = [all_boxes[i] for i in index]
         p_global = transform_points(self._lidar_to_global(stamp_ns), points_sensor[:, :3])
-        for b in boxes:
-            b.num_lidar_pts = int(points_in_box(p_global, b.center, b.size_wlh, b.yaw).sum())
+        if boxes:
+            counts = lidar_model.count_points_in_boxes(p_global, np.array([b.center for b in boxes]),
+                                                       np.array([b.size_wlh for b in boxes]),
+                                                       np.array([b.yaw for b in boxes]))
+            for b, n in zip(boxes, counts):
+                b.num_lidar_pts = int(n)
         for b, v in zip(boxes, self._visibility(stamp_ns, boxes, index)):
             b.visibility = float(v)
         sample_index = self._key_lookup.get((LIDAR, int(stamp_ns)))
@@ -262,13 +281,14 @@ class World:
                            sample_token=tokens.sample_token(self.scene, sample_index) if sample_index is not None
                            else "")
 
-    def lidar_sweep(self, t_ns: int) -> tuple[LidarSweep, GroundTruth]:
-        """The sweep that ends at t_ns (points in LIDAR_TOP's frame at t_ns) and its ground truth."""
+    def lidar_sweep(self, t_ns: int, truth: bool = True) -> tuple[LidarSweep, Optional[GroundTruth]]:
+        """The sweep that ends at t_ns (points in LIDAR_TOP's frame at t_ns) and its ground truth (None with
+        truth=False: a third of a sweep's cost is its truth's point counts and visibility)."""
         points, dts, _ = self.cast_sweep(t_ns)
         sample_index = self._key_lookup.get((LIDAR, int(t_ns)))
         sweep = LidarSweep(channel=LIDAR, stamp_ns=int(t_ns), points=points, ego_pose=self._ego_pose(t_ns),
                            is_key_frame=sample_index is not None, sample_index=sample_index, point_dt_s=dts)
-        return sweep, self.ground_truth(t_ns, points)
+        return sweep, self.ground_truth(t_ns, points) if truth else None
 
     # ----- cameras -------------------------------------------------------------------------------------------
     def camera_model(self, channel: str) -> CameraModel:
@@ -278,6 +298,17 @@ class World:
             self._cameras[channel] = CameraModel(self.rig[channel], self.sim.image_width, self.sim.image_height,
                                                  self._lighting, noise_seed=_seed_of(self.scene, "noise", channel))
         return self._cameras[channel]
+
+    def rendered_rig(self) -> Rig:
+        """The rig as the world renders it: each camera's intrinsics and image size scaled to sim.image_width x
+        sim.image_height (the rig itself when that is its own size), so K always matches the images."""
+        sensors = {}
+        for ch, cal in self.rig.sensors.items():
+            if cal.modality == "camera" and (cal.width, cal.height) != (self.sim.image_width, self.sim.image_height):
+                cal = dataclasses.replace(cal, intrinsic=self.camera_intrinsic(ch), width=self.sim.image_width,
+                                          height=self.sim.image_height)
+            sensors[ch] = cal
+        return Rig(sensors=sensors, vehicle=self.rig.vehicle)
 
     def camera_intrinsic(self, channel: str) -> np.ndarray:
         """K for the rendered resolution (the rig's K scaled when sim.image_width/height differ from 1600x900)."""

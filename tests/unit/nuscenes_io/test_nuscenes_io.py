@@ -348,10 +348,14 @@ class _FakeWorld:
     renders = 0
     fail = False
 
-    def __init__(self, scenario: str, seed: int):
+    def __init__(self, scenario: str, seed: int, sim=None):
         self.scene = SCENE
         self.rig = small_rig()
         self.duration_s = 1.0
+        self.start_ns = 0
+
+    def rendered_rig(self):
+        return self.rig
 
     def stream(self, duration_s: float, depth: bool = False):
         type(self).renders += 1

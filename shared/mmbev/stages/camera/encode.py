@@ -27,12 +27,28 @@ _READ = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUC
          8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
-def bundle_images(msg, reduce: int, counter) -> dict:
+NUSCENES_WIDTH = 1600  # pipeline.image_reduce is relative to nuScenes' 1600 x 900 cameras
+
+
+def decode_factor(calib_width: int, image_reduce: int) -> int:
+    """The JPEG (DCT) reduction that brings a camera of calib_width px to the encoder's working width,
+    1600 / image_reduce (400 px by default): a 1600 px camera decodes at 1/4, the live source's 400 px images
+    whole; an image already at or below the working width is read as it is."""
+    target = NUSCENES_WIDTH / image_reduce
+    for f in (8, 4, 2):
+        if (calib_width or NUSCENES_WIDTH) / f >= target - 0.5:
+            return f
+    return 1
+
+
+def bundle_images(msg, reduce, counter) -> dict:
+    """The bundle's images, decoded; reduce: one factor, or {channel: factor} (decode_factor per camera)."""
     images = {}
     for name, arr in msg.arrays.items():
         kind, _, ch = name.partition("/")
+        f = reduce.get(ch, 1) if isinstance(reduce, dict) else reduce
         if kind == "jpeg":
-            img = cv2.imdecode(arr, _READ[reduce]) if arr.size else None
+            img = cv2.imdecode(arr, _READ[f]) if arr.size else None
             if img is None:
                 counter.count("bad_image", f"{ch} JPEG of frame {msg.meta.get('frame')} does not decode")
                 continue
@@ -41,7 +57,7 @@ def bundle_images(msg, reduce: int, counter) -> dict:
             if arr.ndim != 3 or arr.shape[2] != 3:
                 counter.count("bad_image", f"{ch} raw image has shape {arr.shape}")
                 continue
-            images[ch] = arr[::reduce, ::reduce]
+            images[ch] = arr[::f, ::f]
     return images
 
 
@@ -51,7 +67,9 @@ class CameraEncoder:
     def __init__(self, cfg, rig, detector, counter):
         pc = cfg.pipeline
         self.rig, self.detector, self.counter = rig, detector, counter
-        self.ipm = IpmEncoder(rig, BevGrid(pc.bev_cell_m, pc.bev_range_m), scale=1.0 / pc.image_reduce)
+        first = rig[rig.cameras[0]].width if rig.cameras else NUSCENES_WIDTH
+        self.ipm = IpmEncoder(rig, BevGrid(pc.bev_cell_m, pc.bev_range_m), scale=1.0 / decode_factor(first,
+                                                                                                    pc.image_reduce))
 
     def encode(self, b: messages.Message, cfg, walls: list) -> Optional[messages.Message]:
         pc, rig, detector, counter = cfg.pipeline, self.rig, self.detector, self.counter
@@ -62,7 +80,8 @@ class CameraEncoder:
             return None
         health = InputHealth("camera_encoder")
         health.upstream(b.valid, b.meta, "the bundle")
-        images = {ch: img for ch, img in bundle_images(b, pc.image_reduce, counter).items() if ch in rig.sensors}
+        reduce = {ch: decode_factor(rig[ch].width, pc.image_reduce) for ch in rig.cameras}
+        images = {ch: img for ch, img in bundle_images(b, reduce, counter).items() if ch in rig.sensors}
         sent = [ch for ch in b.meta.get("cameras", {}) if ch in rig.sensors]
         health.require(len(images) == len(sent), f"{len(sent) - len(images)} of the bundle's images did not decode")
         missing = b.meta.get("missing_cameras") or []

@@ -2,7 +2,12 @@
 order, with the wall-clock instant of its exposure at the replay rate, looped when asked.
 
 Stamps stay the sensors' own (so ego motion, velocities and sample tokens are the source's); the exposure instant
-is what every later stage measures end-to-end latency from. A later pass of a loop is stamped one scene span plus
+is what every later stage measures end-to-end latency from.
+
+A world rendered as it plays (a sim scene not cached yet) can fall behind its clock when the machine is busy. Then
+the clock slips instead of the messages being late: a message rendered after its exposure instant moves the rest
+of the timeline later by the difference (slipped_s counts it), so end-to-end latency measures the mesh, not the
+renderer, and the run reports how far below real time the world played. A later pass of a loop is stamped one scene span plus
 one LiDAR period after the previous one, so clocks stay monotonic while the world restarts.
 """
 from __future__ import annotations
@@ -10,20 +15,30 @@ from __future__ import annotations
 import time
 from typing import Callable, Iterator
 
-from mmbev.core.sensors import LidarSweep, shifted
+from mmbev.core.sensors import shifted
 from mmbev.transport import topics
 
 
 class Replay:
     def __init__(self, source, duration_s: float = 0.0, loop: int = 1, rate: float = 1.0,
-                 decode_images: bool = False, clock: Callable[[], int] = time.time_ns, lead_ns: int = 200_000_000):
+                 decode_images: bool = False, clock: Callable[[], int] = time.time_ns, lead_ns: int = 200_000_000,
+                 slip_tolerance_ns: int = 20_000_000):
         if rate <= 0:
             raise ValueError(f"the replay rate must be positive, got {rate}")
         if loop < 0:
             raise ValueError(f"loop must be 0 (until stopped) or a number of passes, got {loop}")
-        self.source, self.duration_s, self.loop, self.rate = source, duration_s, loop, rate
+        # a sim source is already cut to its duration (its world renders exactly that span)
+        self.source, self.loop, self.rate = source, loop, rate
+        self.duration_s = 0.0 if getattr(source, "kind", None) == "sim" else duration_s
         self.decode_images, self.clock, self.lead_ns = decode_images, clock, lead_ns
+        self.slip_tolerance_ns = slip_tolerance_ns
         self.passes = 0
+        self.slipped_ns = 0  # how far the clock slipped behind a source rendering slower than real time
+        self.slips = 0
+
+    @property
+    def slipped_s(self) -> float:
+        return self.slipped_ns / 1e9
 
     @staticmethod
     def add_arguments(p) -> None:
@@ -45,30 +60,27 @@ class Replay:
 
     def __iter__(self) -> Iterator[tuple]:
         """(message, exposure wall ns, extra meta) in stamp order; keyframe sweeps carry their sample_token."""
-        reader = self.source.reader
-        scenes = [self.source.scene] if self.source.scene else reader.scenes
         s0 = t0 = last = None
         offset = 0
         while self.loop == 0 or self.passes < self.loop:
-            first, over = None, False
-            for scene in scenes:
-                tokens = reader.sample_tokens(scene)
-                for raw in reader.stream(scene, decode_images=self.decode_images):
-                    first = raw.stamp_ns if first is None else first
-                    if self.duration_s > 0 and raw.stamp_ns - first > self.duration_s * 1e9:
-                        over = True
-                        break
-                    msg = shifted(raw, offset)
-                    if s0 is None:
-                        s0, t0 = msg.stamp_ns, self.clock() + self.lead_ns
-                    last = msg.stamp_ns
-                    extra = {}
-                    if isinstance(msg, LidarSweep) and msg.is_key_frame and msg.sample_index is not None \
-                            and msg.sample_index < len(tokens):
-                        extra["sample_token"] = tokens[msg.sample_index]
-                    yield msg, t0 + int((msg.stamp_ns - s0) / self.rate), extra
-                if over:
+            first = None
+            for raw, extra in self.source.messages(decode_images=self.decode_images):
+                first = raw.stamp_ns if first is None else first
+                if self.duration_s > 0 and raw.stamp_ns - first > self.duration_s * 1e9:
                     break
+                msg = shifted(raw, offset)
+                if s0 is None:
+                    s0, t0 = msg.stamp_ns, self.clock() + self.lead_ns
+                last = msg.stamp_ns
+                exposure = t0 + int((msg.stamp_ns - s0) / self.rate)
+                if getattr(self.source, "streaming", False):
+                    behind = self.clock() - exposure
+                    if behind > self.slip_tolerance_ns:  # rendered after its instant: the clock slips
+                        t0 += behind
+                        exposure += behind
+                        self.slipped_ns += behind
+                        self.slips += 1
+                yield msg, exposure, extra
             self.passes += 1
             if first is None or last is None:
                 return  # an empty source: nothing to loop

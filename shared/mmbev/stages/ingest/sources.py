@@ -1,22 +1,77 @@
-"""Data sources for the ingest service: the synthetic world (rendered once into a cached nuScenes export, so the
-services never wait on rendering) or any nuScenes-format dataset on disk. Both replay through NuScenesReader, so
-a live run and `mmbev eval` agree on sample tokens.
+"""Data sources for the ingest service: the synthetic world or any nuScenes-format dataset on disk.
+
+A sim source whose scene (scenario, seed, duration, live image size) is in the cache replays the cached export
+through NuScenesReader; one that is not streams from the world as it renders (live_world.LiveWorld) and leaves the
+export in the cache for the next run. Either way a live run and `mmbev eval` agree on sample tokens.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator, Optional
 
+from mmbev.core.sensors import LidarSweep, Rig
 from mmbev.nuscenes_io.reader import NuScenesReader
+
+log = logging.getLogger("mmbev.ingest")
 
 
 @dataclass
 class Source:
     kind: str  # "sim" | "nuscenes"
-    reader: NuScenesReader
-    dataroot: Path
-    scene: str | None  # None: every scene of the dataset, in order
+    rig: Rig
+    dataroot: Path  # the export (a sim source streaming its first run: where the cache will hold it)
+    scene: Optional[str]  # None: every scene of the dataset, in order
     description: str
+    reader: Optional[NuScenesReader] = None  # None while a sim scene is not cached yet
+    world: object = field(default=None, repr=False)  # live_world.LiveWorld of a sim scene not cached yet
+
+    @property
+    def streaming(self) -> bool:
+        return self.reader is None
+
+    def messages(self, decode_images: bool = False) -> Iterator[tuple]:
+        """One pass: (message, extra) in stamp order; extra holds a keyframe sweep's sample_token. A streamed
+        pass that completes leaves the export in the cache, and the next pass replays it."""
+        if self.reader is None and self.dataroot.is_dir():
+            self._open_reader()
+        if self.reader is None:
+            for msg, extra in self.world.stream():
+                if decode_images and getattr(msg, "jpeg", None) is not None and msg.image is None:
+                    import cv2
+                    import numpy as np
+                    msg.image = cv2.imdecode(np.frombuffer(msg.jpeg, np.uint8), cv2.IMREAD_COLOR)
+                yield msg, extra
+            return
+        scenes = [self.scene] if self.scene else self.reader.scenes
+        for scene in scenes:
+            tokens = self.reader.sample_tokens(scene)
+            for msg in self.reader.stream(scene, decode_images=decode_images):
+                extra = {}
+                if isinstance(msg, LidarSweep) and msg.is_key_frame and msg.sample_index is not None \
+                        and msg.sample_index < len(tokens):
+                    extra["sample_token"] = tokens[msg.sample_index]
+                yield msg, extra
+
+    def _open_reader(self) -> None:
+        self.reader = NuScenesReader(self.dataroot)
+        self.scene = self.reader.scenes[0]
+        if self.world is not None:
+            self.world.close()
+            self.world = None
+
+    def start(self) -> None:
+        """Log what is played and start rendering now (a sim scene not cached yet): the first messages are then
+        ready when asked."""
+        log.info("source %s", self.description)
+        if self.world is not None:
+            self.world.start()
+
+    def close(self) -> None:
+        if self.world is not None:
+            self.world.close()
+            self.world = None
 
 
 def parse_source(spec: str) -> tuple[str, str]:
@@ -26,21 +81,32 @@ def parse_source(spec: str) -> tuple[str, str]:
     return kind, arg
 
 
-def open_source(spec: str, seed: int, duration_s: float, cache_dir: str) -> Source:
-    """duration_s <= 0: the whole scenario (sim: its default duration) or dataset."""
+def open_source(spec: str, seed: int, duration_s: float, cache_dir: str, sim=None, stream: bool = False) -> Source:
+    """duration_s <= 0: the whole scenario (sim: its default duration) or dataset. sim: the SimConfig (default:
+    the schema's); a sim source renders at its live size (sim.live()). stream=False renders an uncached scene
+    into the cache first (with progress), stream=True returns at once and renders as the source is read."""
     kind, arg = parse_source(spec)
     if kind == "sim":
-        from mmbev.nuscenes_io.cache import cached_export
+        from mmbev.config.schema import SimConfig
+        from mmbev.nuscenes_io.cache import cache_path, cached_export
         from mmbev.sim import World, list_scenarios
         if arg not in list_scenarios():
             raise ValueError(f"unknown scenario {arg!r}; scenarios: {', '.join(list_scenarios())}")
+        live = (sim or SimConfig()).live()
         if duration_s <= 0:
             duration_s = World(arg, seed).duration_s
-        root = cached_export(arg, seed, duration_s, cache_dir)
+        desc = f"sim:{arg} seed {seed}, {duration_s:g} s, {live.image_width}x{live.image_height}"
+        final = cache_path(arg, seed, duration_s, cache_dir, live)
+        if not final.is_dir() and stream:
+            from mmbev.stages.ingest.live_world import LiveWorld
+            world = LiveWorld(arg, seed, duration_s, live, workers=live.render_workers, ahead_s=live.render_ahead_s,
+                              cache_final=final)
+            return Source("sim", world.rig, final, world.scene, desc + " (rendering as it plays)", world=world)
+        root = cached_export(arg, seed, duration_s, cache_dir, sim=live)
         reader = NuScenesReader(root)
-        return Source("sim", reader, root, reader.scenes[0], f"sim:{arg} seed {seed}, {duration_s:g} s")
+        return Source("sim", reader.rig, root, reader.scenes[0], desc + " (cached)", reader=reader)
     root = Path(arg)
     if not root.is_dir():
         raise ValueError(f"nuScenes dataset folder {root} does not exist")
     reader = NuScenesReader(root)
-    return Source("nuscenes", reader, root, None, f"nuscenes:{root} ({len(reader.scenes)} scenes)")
+    return Source("nuscenes", reader.rig, root, None, f"nuscenes:{root} ({len(reader.scenes)} scenes)", reader=reader)
