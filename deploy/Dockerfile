@@ -12,7 +12,7 @@ ENV PYTHONUNBUFFERED=1 \
     MMBEV_GIT_COMMIT=${GIT_COMMIT} \
     MMBEV_SIM__CACHE_DIR=/var/cache/mmbev
 
-# The package finds configs/ beside its sources (an editable install keeps the repository layout).
+# configs/ is copied beside shared/ because shared/mmbev/configs links to it; the install makes it package data.
 WORKDIR /opt/mmbev
 COPY pyproject.toml README.md ./
 COPY shared ./shared

@@ -1,12 +1,13 @@
 #!/bin/sh
-# Install mm-bev (editable, so configs/ is found beside the sources) into the image.
+# Install mm-bev into the image (a regular, non-editable install: configs, scenarios, the rig and the weights are
+# package data).
 # KEEP_BASE_TORCH=1 (Jetson L4T images): keep the base image's CUDA build of torch and install every other pinned
 # dependency; a PyPI torch wheel for aarch64 is a CPU build.
 set -eu
 python3 -m pip install --upgrade pip
 if [ "${KEEP_BASE_TORCH:-0}" = "1" ]; then
     python3 -c "import torch; print('keeping the base image torch', torch.__version__, 'cuda', torch.cuda.is_available())"
-    python3 -m pip install --no-deps -e .
+    python3 -m pip install --no-deps .
     python3 - <<'PY' > /tmp/mmbev-requirements.txt
 import re
 text = open("pyproject.toml").read()
@@ -17,5 +18,5 @@ for name in re.findall(r'"([^"]+)"', deps):
 PY
     python3 -m pip install -r /tmp/mmbev-requirements.txt
 else
-    python3 -m pip install -e .
+    python3 -m pip install .
 fi

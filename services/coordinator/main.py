@@ -33,7 +33,8 @@ def main(args, node=None) -> int:
         crit_pub, plan_pub = node.publisher(topics.topic("criticality")), node.publisher(topics.topic("plan"))
         stage, scorer, next_calib_try = CoordinatorStage(cfg, counter), LiveScorer(cfg), 0.0
         while node.ok():
-            status.maybe_publish(counter.counts, [det_sub, ego_sub, truth_sub])
+            # the run's live recall so far ({bucket: [scored, matched]}) rides along: `mmbev up` prints it
+            status.maybe_publish({**counter.counts, "live_recall": scorer.totals}, [det_sub, ego_sub, truth_sub])
             det = det_sub.recv(timeout=0.5)
             scorer.cfg = live.config
             stage.ego = scorer.feed(time.time_ns(), det, iter(lane_sub.poll, None), iter(ego_sub.poll, None),

@@ -6,10 +6,10 @@ from __future__ import annotations
 import logging
 import time
 
+from mmbev.config.schema import ConfigError
 from mmbev.core.sensors import CameraFrame, EgoState, GroundTruth, LidarSweep, rig_to_dict
 from mmbev.mesh import servicekit
-from mmbev.stages.ingest.replay import Replay
-from mmbev.stages.ingest.sources import open_source
+from mmbev.stages.ingest import Replay, open_source
 from mmbev.transport import messages, topics
 
 log = logging.getLogger("mmbev.ingest")
@@ -25,8 +25,8 @@ def main(args, node=None) -> int:
     try:
         source = open_source(args.source, args.seed, args.duration, cfg.sim.cache_dir, sim=cfg.sim, stream=True)
         replay = Replay(source, args.duration, args.loop, args.rate, cfg.pipeline.image_encoding == "raw")
-    except ValueError as err:
-        raise SystemExit(f"ingest: {err}")
+    except ValueError as err:  # a source that does not exist or cannot be read: a usage error, exit 2
+        raise ConfigError(f"ingest: {err}") from None
     source.start()  # a sim scene not cached yet: render workers start (and render ahead) while the stages load
     servicekit.raise_priority(cfg, "ingest")  # the replay stands in for the sensor drivers (workers keep theirs)
     with servicekit.open_node("ingest", cfg, node, announce=True) as node:
@@ -52,7 +52,7 @@ def main(args, node=None) -> int:
                 pub, encode = out[type(msg)]
                 pub.put_encoded(encode(msg, meta))
             sent += 1
-        log.info("source done: %d messages, %d sweeps, clock slip %.1f s", sent, sweeps.published, replay.slipped_s)
+        log.info("source finished: %d messages, %d sweeps, clock slip %.1fs", sent, sweeps.published, replay.slipped_s)
         status.maybe_publish({"done": True, "messages": sent, "lidar_sweeps": sweeps.published,  # what mmbev up awaits
                               "end_wall_ns": time.time_ns(), "clock_slip_s": replay.slipped_s}, force=True)
         source.close()

@@ -280,16 +280,25 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
     mmbev, lidar-mmbev, dense, ...) so a slow spell of the machine hits them alike. Every run is scored live (the
     newest publications at each keyframe instant, evaluation.live_detections). Per profile: the median of each
     figure over its runs, recall pooled over them by bucket, and the runs themselves under "runs"."""
+    from mmbev.config.schema import load_config
     from mmbev.mesh.processes import free_port, run_up
+    from mmbev.stages.ingest.sources import open_source
     scenes = parse_mesh_scenes(scene, duration_s)
+    sim = load_config().sim
+    for scenario, seed, dur in scenes:  # every profile replays the same cached scene: none pays for its rendering
+        open_source(f"sim:{scenario}", int(seed), dur, sim.cache_dir, sim=sim, stream=False).close()
     runs = {prof: [] for prof in profiles}
+    total, done = len(scenes) * int(repeats) * len(profiles), 0
     for scenario, seed, dur in scenes:
         for r in range(int(repeats)):
             for prof in profiles:
+                done += 1
+                log.info("mesh run %d of %d: %s seed %d (%g s), profile %s, repeat %d", done, total, scenario, seed,
+                         dur, prof, r + 1)
                 stem = out / f"mesh-{scenario}-{seed}-{prof}-{r}"
                 frames_path = Path(f"{stem}-frames.jsonl")
                 summary = run_up(f"sim:{scenario}", int(seed), None, prof, dur, 1.0, f"{stem}.json",
-                                 str(frames_path), free_port(), f"{stem}-logs")
+                                 str(frames_path), free_port(), f"{stem}-logs", status_every_s=10.0)
                 frames = [json.loads(line) for line in open(frames_path) if line.strip()]
                 mand = [f["mandatory_latency_s"] for f in frames if f.get("mandatory_latency_s") is not None]
                 run = {k: summary.get(k) for k in MESH_KEYS}

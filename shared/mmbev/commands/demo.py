@@ -21,6 +21,8 @@ def add_arguments(p) -> None:
     p.add_argument("--profile", default=None)
     p.add_argument("--out", default="out/demo", help="folder for summary.md, summary.json and the plots")
     p.add_argument("--port", type=int, default=None)
+    p.add_argument("--status-every", type=float, default=5.0,
+                   help="print a one-line live status this often while the mesh runs (s; 0 = never)")
     p.add_argument("--min-frame-rate", type=float, default=0.5,
                    help="exit non-zero when fewer full frames per second of scene came out while it played (an idle "
                         "2-core CPU gives 2-4)")
@@ -37,9 +39,12 @@ def health_problems(summary: dict, duration_s: float, min_frame_rate: float, min
         problems.append(f"only {live} full frames came out while the {duration_s:g} s scene played "
                         f"(< {min_frame_rate:g}/s): the mesh stalled or the machine is overloaded")
     if summary.get("lane_enabled"):
-        rate = summary.get("lane_rate_hz") or 0.0
+        # a world rendered as it played ran slower than real time: judge the lane per second of sensor time
+        slipped = summary.get("source_streamed") and (summary.get("source_clock_slip_s") or 0) > 0
+        rate = (summary.get("lane_rate_sensor_hz") if slipped else summary.get("lane_rate_hz")) or 0.0
         if rate < min_lane_rate:
-            problems.append(f"the mandatory lane published at {rate:.1f} Hz (< {min_lane_rate:g} Hz)")
+            problems.append(f"the mandatory lane published at {rate:.1f} Hz (< {min_lane_rate:g} Hz)"
+                            + (" of sensor time" if slipped else ""))
     for st in summary.get("stalls", []):
         problems.append(f"{st['service']} stalled at +{st['at_s']} s ({st['reason']})"
                         + ("; restarted" if st.get("restarted") else "; not restarted"))
@@ -109,7 +114,8 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     try:
         summary = run_up(f"sim:{args.scenario}", args.seed, args.mode, args.profile, args.duration, 1.0,
-                         str(out / "results.json"), str(out / "frames.jsonl"), args.port, str(out / "logs"))
+                         str(out / "results.json"), str(out / "frames.jsonl"), args.port, str(out / "logs"),
+                         status_every_s=args.status_every)
         cfg = load_config(profile=args.profile)
         metrics = evaluate(summary["dataset"], out / "results.json", cfg)
     except (ConfigError, EvaluationError, ValueError) as e:
@@ -129,8 +135,8 @@ def run(args) -> int:
                                else "per frame: each keyframe from its own frame (sync mode, no time pressure)."),
         "",
         "| measure | value |", "|---|---|",
-        f"| mandatory lane: outputs / rate | {summary.get('lane_frames', 0)} / "
-        f"{_hz(summary.get('lane_rate_hz'))} |",
+        f"| mandatory lane: outputs / rate (wall clock; per second of sensor time) | {summary.get('lane_frames', 0)} / "
+        f"{_hz(summary.get('lane_rate_hz'))}; {_hz(summary.get('lane_rate_sensor_hz'))} |",
         f"| mandatory lane: sensor exposure -> publish mean / p50 / p95 (ms) | "
         f"{_ms(summary.get('lane_latency_mean_s'))} / {_ms(summary.get('lane_latency_p50_s'))} / "
         f"{_ms(summary.get('lane_latency_p95_s'))} |",
@@ -138,6 +144,9 @@ def run(args) -> int:
         f"{_ms(summary.get('lane_gap_max_s'))} |",
         f"| full frames processed | {summary['frames']} of {int(round(args.duration * 20))} sweeps |",
         f"| frames out while the scene played | {summary.get('frames_live')} |",
+        "| world source | " + (f"rendered as it played (first run of this scene); its clock slipped "
+                               f"{summary.get('source_clock_slip_s') or 0:.1f} s behind real time |"
+                               if summary.get("source_streamed") else "replayed from the scene cache |"),
         f"| LiDAR-only frames | {summary['lidar_only_frames']} |",
         f"| keyframes processed | {summary['keyframes_processed']} of {summary['keyframes']} |",
         f"| keyframes scored from their own frame / carried from an earlier one (v*dt, <= {cfg.eval.carry_max_age_s:g}"

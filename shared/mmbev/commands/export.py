@@ -23,10 +23,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mmbev.config.schema import load_config
+    from mmbev.core.progress import Progress
     started = time.perf_counter()
     try:
-        summary = export_world(args.scenario, args.seed, args.duration, args.out, args.jpeg_quality,
-                               args.dataset_version, args.force)
+        with Progress(f"export {args.scenario} seed {args.seed}", total=args.duration, unit="s") as bar:
+            summary = export_world(args.scenario, args.seed, args.duration, args.out, args.jpeg_quality,
+                                   args.dataset_version, args.force, sim=load_config().sim,
+                                   progress=lambda done, total: (bar.set_total(total), bar.update_to(min(done, total))))
     except (ValueError, FileExistsError) as e:
         print(f"mmbev export: {e}")
         return 2

@@ -21,6 +21,8 @@ def add_arguments(p) -> None:
     p.add_argument("--port", type=int, default=None, help="local router port (default transport.router_port)")
     p.add_argument("--log-dir", default=None, help="per-service log files (default: inherit this terminal)")
     p.add_argument("--summary", default=None, help="write the run summary JSON here")
+    p.add_argument("--status-every", type=float, default=5.0,
+                   help="print a one-line live status this often (s; 0 = never)")
 
 
 def run(args) -> int:
@@ -29,7 +31,7 @@ def run(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s up %(levelname)s: %(message)s")
     try:
         summary = run_up(args.source, args.seed, args.mode, args.profile, args.duration, args.rate, args.results,
-                         args.frames, args.port, args.log_dir, args.config)
+                         args.frames, args.port, args.log_dir, args.config, status_every_s=args.status_every)
     except (ConfigError, ValueError) as e:
         print(f"mmbev up: {e}", file=sys.stderr)
         return 2

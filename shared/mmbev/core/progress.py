@@ -17,6 +17,7 @@ class Progress:
         self.desc, self.total, self.unit, self.every_s = desc, total, unit, every_s
         self.stream = stream or sys.stderr
         self.done = 0.0
+        self.postfix = ""
         self.started = time.monotonic()
         self._last_line = self.started
         use_bar = bar if bar is not None else bool(getattr(self.stream, "isatty", lambda: False)())
@@ -24,10 +25,7 @@ class Progress:
         if use_bar:
             try:
                 from tqdm import tqdm
-                self._tqdm = tqdm(total=total, desc=desc, unit=unit, file=self.stream, dynamic_ncols=True,
-                                  bar_format=None if unit == "it" else
-                                  "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} " + unit +
-                                  " [{elapsed}<{remaining}]")
+                self._tqdm = tqdm(total=total, desc=desc, unit=unit, file=self.stream, dynamic_ncols=True)
             except ImportError:
                 self._tqdm = None
 
@@ -49,8 +47,21 @@ class Progress:
             self._last_line = now
             self._line(now)
 
+    def set_total(self, total: Optional[float]) -> None:
+        """The total once known (e.g. a scenario's own duration)."""
+        self.total = total
+        if self._tqdm is not None and self._tqdm.total != total:
+            self._tqdm.total = total
+            self._tqdm.refresh()
+
     def update(self, n: float = 1.0) -> None:
         self.update_to(self.done + n)
+
+    def set_postfix(self, values: dict) -> None:
+        """Figures shown after the bar (or at the end of the periodic line): losses, rates."""
+        self.postfix = ", ".join(f"{k} {v}" for k, v in values.items())
+        if self._tqdm is not None:
+            self._tqdm.set_postfix(values, refresh=False)
 
     def line(self) -> str:
         """The plain status line: what, how far, how fast, how long to go."""
@@ -59,9 +70,11 @@ class Progress:
         if self.total:
             left = (self.total - self.done) / rate if rate > 0 else float("inf")
             eta = f", {left:.0f} s left" if left != float("inf") else ""
-            return (f"{self.desc}: {self.done:.1f}/{self.total:.1f} {self.unit} ({100 * self.done / self.total:.0f}%), "
+            line = (f"{self.desc}: {self.done:.4g}/{self.total:.4g} {self.unit} ({100 * self.done / self.total:.0f}%), "
                     f"{rate:.2f} {self.unit}/s{eta}")
-        return f"{self.desc}: {self.done:.1f} {self.unit}, {rate:.2f} {self.unit}/s"
+        else:
+            line = f"{self.desc}: {self.done:.4g} {self.unit}, {rate:.2f} {self.unit}/s"
+        return f"{line} [{self.postfix}]" if self.postfix else line
 
     def _line(self, now: float) -> None:
         print(self.line(), file=self.stream, flush=True)

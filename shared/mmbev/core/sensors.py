@@ -19,7 +19,14 @@ CAMERAS: tuple[str, ...] = (
 )
 LIDAR = "LIDAR_TOP"
 
-CONFIG_DIR = Path(__file__).resolve().parents[3] / "configs"
+def _config_dir() -> Path:
+    """The shipped configs: package data (mmbev/configs, which links to the repository's configs/ in a checkout),
+    found through importlib.resources, so an installed package finds them wherever it runs."""
+    from importlib.resources import files
+    return Path(str(files("mmbev") / "configs"))
+
+
+CONFIG_DIR = _config_dir()
 DEFAULT_RIG = CONFIG_DIR / "sensors" / "nuscenes_rig.yaml"
 
 

@@ -80,6 +80,7 @@ class LiveScorer:
         self.egos: deque = deque()
         self.truths: list = []  # (instant_wall_ns, GroundTruth)
         self.skipped = {"no_ego": 0}
+        self.totals = {b: [0, 0] for b in BUCKETS}  # every truth scored so far: {bucket: [scored, matched]}
 
     def add_publication(self, kind: str, pub: Publication) -> None:
         q = self.pubs[kind]
@@ -133,5 +134,8 @@ class LiveScorer:
                                               list(self.pubs["mandatory"]), self.cfg.eval.live_max_age_s)
             objects, matched = score_frame(truth.boxes, boxes[key], ego.pose.translation, ego.pose.rotation,
                                            ego.velocity, ego.speed, self.cfg)
+            for b in BUCKETS:
+                self.totals[b][0] += objects[b]
+                self.totals[b][1] += matched[b]
             out.append((truth, objects, matched, coverage))
         return out

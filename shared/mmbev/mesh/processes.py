@@ -76,6 +76,7 @@ class StatusWatch:
         self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, **_up_queue(f"status/{name}"))
                      for name in (*PRIMARY_INPUT, "ingest")}
         self.stalls: list = []  # {"service", "reason", "at_s", "restarted"}
+        self.latest: dict = {}  # service -> the counters of its newest status (the live status line reads them)
         self._pids: dict = {}
         self._t0 = time.monotonic()
 
@@ -89,6 +90,7 @@ class StatusWatch:
             while (st := sub.poll()) is not None:
                 if st.meta.get("pid") != running:  # an old process's last words, or not ours
                     continue
+                self.latest[name] = st.meta.get("counters") or {}
                 if name not in PRIMARY_INPUT:  # the source: a producer only (its heartbeat ends with the scene)
                     self.watch.observe_producer(name, st.meta.get("counters") or {}, now)
                     continue
@@ -106,6 +108,39 @@ class StatusWatch:
     def close(self) -> None:
         for s in self.subs.values():
             s.close()
+
+
+def _p50_p95(values) -> str:
+    v = np.asarray([x for x in values if isinstance(x, (int, float))], dtype=float)
+    if not len(v):
+        return "-"
+    return f"{1e3 * np.percentile(v, 50):.0f}/{1e3 * np.percentile(v, 95):.0f} ms"
+
+
+def live_status_line(recorder, latest: dict, elapsed_s: float, window_s: float = 5.0) -> str:
+    """The one-line live status `mmbev up` prints every few seconds: full frames out (LiDAR-only among them) and
+    their end-to-end p50/p95, the mandatory lane's rate over the last window and its latency p50/p95, live recall
+    per bucket as the coordinator scores it (when the source has truth), and a streaming source's clock slip."""
+    frames = list(recorder.frames)
+    lane = list(recorder.lane_records)
+    now = time.time_ns()
+    recent = [r for r in lane if now - int(r.get("arrival_wall_ns") or 0) <= window_s * 1e9]
+    if not (latest.get("ingest") or {}).get("messages"):
+        return f"{elapsed_s:5.0f} s | starting: the stages load their models, the source waits for them"
+    parts = [f"{elapsed_s:5.0f} s", f"full {len(frames)} frames ({sum(f['lidar_only'] for f in frames)} LiDAR-only) "
+             f"e2e {_p50_p95(f['e2e_latency_s'] for f in frames)}"]
+    if lane:
+        parts.append(f"mandatory {len(recent) / window_s:.1f} Hz {_p50_p95(r['mandatory_latency_s'] for r in lane)}")
+    recall = (latest.get("coordinator") or {}).get("live_recall") or {}
+    scored = {b: v for b, v in recall.items() if isinstance(v, (list, tuple)) and len(v) == 2 and v[0]}
+    if scored:
+        bits = [f"{'all' if b == 'all' else b.split('_')[0]} {v[1]}/{v[0]}" for b, v in scored.items()
+                if b in ("all", "geometry_critical", "safety_critical")]
+        parts.append("live recall " + ", ".join(bits))
+    slip = (latest.get("ingest") or {}).get("clock_slip_s")
+    if slip:
+        parts.append(f"world clock slip {slip:.1f} s")
+    return " | ".join(parts)
 
 
 def free_port() -> int:
@@ -265,11 +300,16 @@ def lane_summary(records: list, duration_s: Optional[float]) -> dict:
     walls = sorted(r["output_wall_ns"] for r in records if isinstance(r.get("output_wall_ns"), int))
     span = (walls[-1] - walls[0]) * 1e-9 if len(walls) > 1 else 0.0
     gaps = np.diff(walls) * 1e-9 if len(walls) > 1 else np.zeros(0)
+    stamps = sorted(int(r["sensor_stamp_ns"]) for r in records if isinstance(r.get("sensor_stamp_ns"), int))
+    sensor_span = (stamps[-1] - stamps[0]) * 1e-9 if len(stamps) > 1 else 0.0
     stages: dict = {}
     for r in records:
         for k, v in (r.get("stage_s") or {}).items():
             stages.setdefault(k, []).append(v)
     return {"lane_frames": int(lat.size), "lane_rate_hz": (len(walls) - 1) / span if span > 0 else None,
+            # per second of sensor time: the same as lane_rate_hz at real time, what to judge by when the world
+            # played slower than real time (a scene rendered as it played)
+            "lane_rate_sensor_hz": (len(stamps) - 1) / sensor_span if sensor_span > 0 else None,
             "lane_latency_mean_s": float(lat.mean()), "lane_latency_p50_s": float(np.percentile(lat, 50)),
             "lane_latency_p95_s": float(np.percentile(lat, 95)), "lane_latency_max_s": float(lat.max()),
             "lane_gap_p95_s": float(np.percentile(gaps, 95)) if gaps.size else None,
@@ -306,7 +346,8 @@ def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
 
 def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], duration_s: float, rate: float,
            results_path: Optional[str], frames_path: Optional[str], port: Optional[int], log_dir: Optional[str],
-           config: Optional[str] = None, drain_timeout_s: float = 900.0, on_started=None) -> dict:
+           config: Optional[str] = None, drain_timeout_s: float = 900.0, on_started=None,
+           status_every_s: float = 5.0) -> dict:
     """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary."""
     from mmbev.config.schema import load_config
     from mmbev.stages.ingest.sources import open_source
@@ -369,10 +410,16 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         peak_pss: dict = {}
         peak_total = 0
         next_memory = 0.0
+        started = next_status = time.monotonic()
         while not stop.is_set():
             sup.poll()
+            if sup.fatal:  # a service refused its configuration: the run cannot be what was asked for
+                break
             config_owner.poll()
             stall_watch.poll()
+            if status_every_s > 0 and time.monotonic() >= next_status + status_every_s:
+                next_status = time.monotonic()
+                log.info("%s", live_status_line(recorder, stall_watch.latest, next_status - started))
             if time.monotonic() >= next_memory:  # smaps_rollup walks page tables: ~ms per process, not 5 Hz
                 next_memory = time.monotonic() + MEMORY_POLL_S
                 mem = sup.memory_bytes()
@@ -406,6 +453,9 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             session.close()
         for s, h in previous.items():
             signal.signal(s, h)
+    if sup.fatal:
+        from mmbev.config.schema import ConfigError
+        raise ConfigError(f"a service refused its configuration: {sup.fatal}")
     summary = summarize(recorder.frames, recorder.mandatory_latency_s)
     end_wall = (recorder.source_end or {}).get("end_wall_ns")
     # frames out while the scene was still playing: what a consumer gets live, not after the drive is over

@@ -1,5 +1,10 @@
 """Process supervision for `mmbev up`: start every service as its own process, restart one that crashes, stop them
 all cleanly on Ctrl-C / SIGTERM. Knows nothing of Zenoh; it runs argv lists.
+
+A child that exits with EXIT_CONFIG (2: a usage or configuration error, e.g. a bad control.token_file) is not
+restarted: the same arguments would fail the same way. The supervisor records why (`fatal`), and `mmbev up` stops
+with that message. Restarts are budgeted per window: at most max_restarts within restart_window_s, so a child that
+crashed a few times early on may still be restarted an hour later.
 """
 from __future__ import annotations
 
@@ -14,6 +19,8 @@ from typing import Optional
 
 log = logging.getLogger("mmbev.supervisor")
 
+EXIT_CONFIG = 2  # `mmbev service` exits 2 on a ConfigError, argparse on a usage error
+
 
 @dataclass
 class Child:
@@ -21,10 +28,20 @@ class Child:
     argv: list
     restart: bool = True
     max_restarts: int = 5
+    restart_window_s: float = 300.0
     proc: Optional[subprocess.Popen] = None
-    restarts: int = 0
+    restarts: int = 0  # over the whole run
     started_at: float = 0.0
     exit_codes: list = field(default_factory=list)
+    restart_times: list = field(default_factory=list)  # monotonic instants of the restarts still in the window
+
+    def may_restart(self, now: float) -> bool:
+        self.restart_times = [t for t in self.restart_times if now - t < self.restart_window_s]
+        return len(self.restart_times) < self.max_restarts
+
+    def count_restart(self, now: float) -> None:
+        self.restarts += 1
+        self.restart_times.append(now)
 
 
 class Supervisor:
@@ -35,6 +52,7 @@ class Supervisor:
         self.log_dir = log_dir
         self.backoff_s = backoff_s
         self._stopping = False
+        self.fatal: Optional[str] = None  # why the run cannot go on: a child's configuration error
 
     def _spawn(self, c: Child) -> None:
         out = None
@@ -61,9 +79,15 @@ class Supervisor:
             if code == 0:
                 log.info("%s finished (exit 0)", c.name)  # a clean exit is the process's own decision
                 c.proc = None
-            elif c.restart and c.restarts < c.max_restarts:
-                log.warning("%s exited with %s; restarting (%d/%d)", c.name, code, c.restarts + 1, c.max_restarts)
-                c.restarts += 1
+            elif code == EXIT_CONFIG:
+                reason = self._last_words(c) or "see its output above"
+                log.error("%s exited with a configuration error (exit %d): %s; not restarting", c.name, code, reason)
+                self.fatal = self.fatal or f"{c.name}: {reason}"
+                c.proc = None
+            elif c.restart and c.may_restart(time.monotonic()):
+                log.warning("%s exited with %s; restarting (%d of %d within %.0f s)", c.name, code,
+                            len(c.restart_times) + 1, c.max_restarts, c.restart_window_s)
+                c.count_restart(time.monotonic())
                 time.sleep(self.backoff_s)
                 self._spawn(c)
                 restarted.append(c.name)
@@ -71,6 +95,22 @@ class Supervisor:
                 log.error("%s exited with %s; not restarting", c.name, code)
                 c.proc = None
         return restarted
+
+    def _last_words(self, c: Child) -> str:
+        """The child's error line from its log file (the last line naming it), when it writes to one."""
+        if not self.log_dir:
+            return ""
+        try:
+            with open(os.path.join(self.log_dir, f"{c.name}.log"), "rb") as f:
+                f.seek(0, os.SEEK_END)
+                f.seek(max(0, f.tell() - 8192))
+                lines = [ln.strip() for ln in f.read().decode(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        for ln in reversed(lines):
+            if "error" in ln.lower() or f"service {c.name}" in ln:
+                return ln
+        return lines[-1] if lines else ""
 
     def alive(self) -> dict:
         return {n: (c.proc is not None and c.proc.poll() is None) for n, c in self.children.items()}
@@ -105,16 +145,18 @@ class Supervisor:
         c = self.children[name]
         if self._stopping or c.proc is None or c.proc.poll() is not None:
             return False
-        if c.restarts >= c.max_restarts:
-            log.error("%s stalled (%s); out of restarts (%d)", name, reason, c.max_restarts)
+        if not c.may_restart(time.monotonic()):
+            log.error("%s stalled (%s); out of restarts (%d within %.0f s)", name, reason, c.max_restarts,
+                      c.restart_window_s)
             return False
-        log.error("%s stalled (%s); killing and restarting it (%d/%d)", name, reason, c.restarts + 1, c.max_restarts)
+        log.error("%s stalled (%s); killing and restarting it (%d of %d within %.0f s)", name, reason,
+                  len(c.restart_times) + 1, c.max_restarts, c.restart_window_s)
         try:
             os.killpg(c.proc.pid, signal.SIGKILL)
         except (ProcessLookupError, PermissionError):
             c.proc.kill()
         c.exit_codes.append(c.proc.wait())
-        c.restarts += 1
+        c.count_restart(time.monotonic())
         self._spawn(c)
         return True
 

@@ -34,7 +34,7 @@ from mmbev.model.targets import depth_bin_targets, encode_targets
 
 TRAIN_SEED_START = 1000
 EVAL_SEEDS = range(0, 100)
-DEFAULT_CACHE = Path(__file__).resolve().parents[3] / ".cache" / "model-samples"
+DEFAULT_CACHE = Path(".cache") / "model-samples"  # beside the scene cache (sim.cache_dir), under the working folder
 RENDER_FACTOR = 2  # render at twice the network size, then area-downsample
 
 

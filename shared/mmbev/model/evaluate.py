@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from mmbev.core.classes import CLASSES, default_attribute
+from mmbev.core.progress import Progress
 from mmbev.config.schema import Config, load_config
 from mmbev.coordinator.criticality import classify
 from mmbev.core.geometry import quat_to_rotmat, quat_to_yaw, rotmat_to_quat, yaw_to_quat
@@ -45,7 +46,7 @@ from mmbev.model.targets import decode
 SCENARIOS = ("urban", "highway", "intersection", "parking", "crossing")  # crossing: never in training
 RANGE_BUCKETS_M = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0))
 MOVING_SPEED_MPS = 0.2  # the exporter's threshold for a "moving" attribute
-DEFAULT_EXPORTS = Path(__file__).resolve().parents[3] / "out" / "eval-exports"
+DEFAULT_EXPORTS = Path("out") / "eval-exports"  # under the working folder
 MERGED_TABLES_SKIP = ("splits.json",)
 DEVKIT_SCORE_FLOOR = 0.05
 OPERATING_POINTS = (0.1, 0.2, 0.3, 0.4, 0.5)
@@ -375,8 +376,13 @@ def main(argv=None) -> int:
     dataroot, roots = None, {}
     if not args.no_devkit:
         t = time.perf_counter()
-        roots = {(sc, seed): export_for_eval(sc, seed, args.duration, args.exports)
-                 for sc in args.scenarios for seed in args.seeds}
+        with Progress("export held-out scenes (no cameras)", total=len(args.scenarios) * len(args.seeds),
+                      unit="scenes") as bar:
+            roots = {}
+            for sc in args.scenarios:
+                for seed in args.seeds:
+                    roots[(sc, seed)] = export_for_eval(sc, seed, args.duration, args.exports)
+                    bar.update()
         key = hashlib.sha256("|".join(sorted(r.name for r in roots.values())).encode()).hexdigest()[:12]
         dataroot = args.exports / f"merged-{key}"
         if not dataroot.is_dir():
@@ -384,12 +390,14 @@ def main(argv=None) -> int:
         timing["exports"] = round(time.perf_counter() - t, 1)
     t = time.perf_counter()
     frames = []
-    for scenario in args.scenarios:
-        for seed in args.seeds:
-            root = roots.get((scenario, seed))
-            frames.extend(heldout_frames(scenario, seed, args.duration, model_cfg,
-                                         n_sweeps=args.sweeps,
-                                         only_tokens=export_sample_tokens(root) if root is not None else None))
+    with Progress("render held-out keyframes", total=len(args.scenarios) * len(args.seeds), unit="scenes") as bar:
+        for scenario in args.scenarios:
+            for seed in args.seeds:
+                root = roots.get((scenario, seed))
+                frames.extend(heldout_frames(scenario, seed, args.duration, model_cfg,
+                                             n_sweeps=args.sweeps,
+                                             only_tokens=export_sample_tokens(root) if root is not None else None))
+                bar.update()
     timing["render_inputs"] = round(time.perf_counter() - t, 1)
     report = {"scenarios": args.scenarios, "seeds": args.seeds, "duration_s": args.duration,
               "frames": len(frames), "score_threshold": args.score_threshold,
@@ -400,7 +408,11 @@ def main(argv=None) -> int:
         # One pass, decoded down to DEVKIT_SCORE_FLOOR: the devkit ranks the low-score tail too (mAP integrates
         # over precision-recall), the recall figures keep the boxes at or above --score-threshold. Greedy NMS
         # never lets a lower box suppress a higher one, so filtering after it equals decoding at the threshold.
-        ranked = [detect(model, f["sample"], min(DEVKIT_SCORE_FLOOR, args.score_threshold)) for f in frames]
+        with Progress(f"{kind} inference", total=len(frames), unit="frames") as bar:
+            ranked = []
+            for f in frames:
+                ranked.append(detect(model, f["sample"], min(DEVKIT_SCORE_FLOOR, args.score_threshold)))
+                bar.update()
         timing[f"{kind}_inference"] = round(time.perf_counter() - t, 1)
         dets = [(b[s >= args.score_threshold], s[s >= args.score_threshold], lab[s >= args.score_threshold])
                 for b, s, lab in ranked]

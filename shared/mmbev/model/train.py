@@ -301,7 +301,7 @@ def _append_log(path: Path, row: dict) -> None:
 
 
 def run(args) -> int:
-    from tqdm import tqdm
+    from mmbev.core.progress import Progress
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -311,8 +311,10 @@ def run(args) -> int:
     cache = SampleCache(cfg, args.cache, max_worlds=1)
     if args.prepare_only:
         t0 = time.perf_counter()
-        for spec in tqdm(specs, desc="render samples", unit="sample"):
-            cache.get(spec)
+        with Progress("render samples", total=len(specs), unit="samples") as bar:
+            for spec in specs:
+                cache.get(spec)
+                bar.update()
         print(f"{len(specs)} samples cached under {cache.root} in {time.perf_counter() - t0:.1f} s")
         return 0
     device = pick_device(args.device)
@@ -335,7 +337,8 @@ def run(args) -> int:
     elif args.init_from is not None:
         trainer.init_model(args.init_from)
         print(f"fine-tuning from {args.init_from}")
-    bar = tqdm(total=args.steps, initial=trainer.step_count, desc=f"train {args.model}", unit="step")
+    bar = Progress(f"train {args.model}", total=args.steps, unit="steps")
+    bar.update_to(trainer.step_count)
     t0 = time.perf_counter()
     start = trainer.step_count
     stopped_early = False

@@ -32,6 +32,7 @@ from typing import Callable, Optional, Sequence, Union
 
 import zenoh
 
+from mmbev.core.sensors import CONFIG_DIR
 from mmbev.transport import messages
 from mmbev.transport import topics
 from mmbev.transport.messages import DecodeError, Encoded
@@ -39,7 +40,7 @@ from mmbev.transport.topics import Topic
 
 log = logging.getLogger("mmbev.transport")
 
-ZENOH_CONFIG_DIR = Path(__file__).resolve().parents[3] / "configs" / "zenoh"
+ZENOH_CONFIG_DIR = CONFIG_DIR / "zenoh"
 DEFAULT_PROFILE = "workstation"
 ENV_PROFILE = "MMBEV_ZENOH_CONFIG"  # profile name (configs/zenoh/<name>.json5) or a path to a json5 file
 ENV_LISTEN = "MMBEV_ZENOH_LISTEN"  # comma-separated endpoints replacing listen/endpoints

@@ -83,3 +83,12 @@ def test_frame_meta_keeps_frame_fields_and_merges_stage_timings():
     # the per-stage wall stamps ride along and merge the same way (mmbev.evaluation.latency reads them)
     m = frame_meta({"frame": 1, "walls": {"sync": [1, 2, 3]}}, walls={"lidar_encoder": [4, 5, 6]})
     assert m["walls"] == {"sync": [1, 2, 3], "lidar_encoder": [4, 5, 6]}
+
+
+def test_the_camera_encoder_reads_any_source_size_at_its_working_width():
+    from mmbev.stages.camera.encode import decode_factor
+    assert decode_factor(1600, 4) == 4  # nuScenes' cameras: decoded at 1/4 (400 px)
+    assert decode_factor(400, 4) == 1  # the live source renders 400 px: read whole
+    assert decode_factor(800, 4) == 2
+    assert decode_factor(1600, 2) == 2 and decode_factor(1600, 1) == 1
+    assert decode_factor(200, 4) == 1  # smaller than the working width: read as it is
