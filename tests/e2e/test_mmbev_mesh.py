@@ -1,17 +1,19 @@
 """The mmbev profile through the whole mesh over real Zenoh (short scene): the coordinator's plans reach every
 stage, ROI frames run between keyframes (fewer LiDAR points, camera crops of the ROI cameras only, the braking cone
-as mandatory ROIs), and the mandatory lane publishes the mandatory set beside the full frames, more often than
-they come out."""
+as mandatory ROIs), and the mandatory lane publishes the mandatory set beside the full frames at its own rate,
+whatever theirs."""
 from __future__ import annotations
 
 import json
 import os
 
+import numpy as np
 import pytest
 
 from mmbev.mesh.processes import free_port, run_up
 
 SCENE, SEED, DURATION_S = "sim:urban", 11, 4.0
+REPLAY_RATE = 0.25
 pytestmark = pytest.mark.slow
 
 
@@ -25,8 +27,8 @@ def mmbev_run(tmp_path_factory):
     os.environ.update(env)
     try:
         frames_path = tmp / "frames.jsonl"
-        summary = run_up(SCENE, SEED, None, "mmbev", DURATION_S, 0.25, str(tmp / "results.json"), str(frames_path),
-                         free_port(), str(tmp / "logs"))
+        summary = run_up(SCENE, SEED, None, "mmbev", DURATION_S, REPLAY_RATE, str(tmp / "results.json"),
+                         str(frames_path), free_port(), str(tmp / "logs"))
     finally:
         for k, v in old.items():
             if v is None:
@@ -57,21 +59,24 @@ def test_plans_flow_and_roi_frames_happen(mmbev_run):
 
 def test_the_mandatory_lane_publishes_beside_the_full_frames(mmbev_run):
     summary, frames, lane = mmbev_run
-    assert summary["lane_enabled"] and summary["lane_frames"] > len(frames) > 0
+    assert summary["lane_enabled"] and summary["lane_frames"] > 0 and len(frames) > 0
     # the lane is the mandatory set's only publisher: full frames carry no mandatory-first latency of their own
     assert all(f.get("mandatory_latency_s") is None for f in frames)
     assert len(lane) == summary["lane_frames"]
     stamps = [r["sensor_stamp_ns"] for r in lane]
     assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)  # freshest wins, never out of order
     assert all(r["mandatory_latency_s"] > 0 and r["windows"] >= 1 for r in lane)
-    # between two consecutive full frames the lane has published again (it does not wait for them); two full
-    # frames closer than two lane periods (a burst after a slow frame) leave no room for an output to be due
-    outs = sorted(f["output_stamp_ns"] for f in frames)
-    lane_out = [r["output_wall_ns"] for r in lane]
     from mmbev.config.schema import LaneConfig
     lane_period_ns = 1e9 / LaneConfig().rate_hz  # the mesh runs the default config
-    gaps = [(a, b) for a, b in zip(outs, outs[1:]) if b - a > 2 * lane_period_ns]
-    assert len(gaps) >= 0.5 * (len(outs) - 1), (len(gaps), len(outs))
+    # The lane keeps its own rate whatever the full frames do: over the scene its outputs are at most two lane
+    # periods of sensor time apart (almost everywhere), and there are about as many as lane periods.
+    assert np.percentile(np.diff(stamps), 90) <= 2 * lane_period_ns
+    assert len(lane) >= 0.7 * DURATION_S * LaneConfig().rate_hz
+    # Where two consecutive full frames are further apart than two lane periods (wall time at the replay rate),
+    # the lane has published between them: it does not wait for them.
+    outs = sorted(f["output_stamp_ns"] for f in frames)
+    lane_out = [r["output_wall_ns"] for r in lane]
+    gaps = [(a, b) for a, b in zip(outs, outs[1:]) if b - a > 2 * lane_period_ns / REPLAY_RATE]
     assert sum(any(a < t < b for t in lane_out) for a, b in gaps) >= 0.8 * len(gaps)
     # live scoring: every keyframe instant had the newest mandatory set and full frame to look at
     assert summary["scoring"] == "live" and summary["live_coverage"]["keyframes"] == summary["keyframes"]

@@ -418,3 +418,170 @@ def expose(img, gain, noise, row_offset):
                 v = img[y, x, k] * gain[y, x, k] + noise[y + row_offset, x, k]
                 out[y, x, k] = 0 if v < 0 else (255 if v > 255 else np.uint8(v))
     return out
+
+
+# ----- the ground's appearance -------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def ground_appearance(x, y, salt, base, base_refl, roads, road_meta, lots, asphalt, sidewalk, white, yellow,
+                      line_half_width):
+    """layout.Ground.appearance_reference compiled, point by point: colour (N, 3) float32 BGR and reflectivity
+    (N,) float32 at global (x, y) (float32). roads (R, 11): origin x, y, heading x, y, left x, y, length,
+    carriageway lo, hi, sidewalk, lane width; road_meta (R, 2 + C): lanes forward, lanes backward, then the zebra
+    crossings' distances along the road (nan: none); lots (L, 9): centre x, y, cos and sin of the heading, half
+    size along and across, aisle, bay length, bay width."""
+    n = x.shape[0]
+    nr, nl = roads.shape[0], lots.shape[0]
+    color = np.empty((n, 3), np.float32)
+    refl = np.empty(n, np.float32)
+    s_arr = np.empty(nr, np.float32)
+    l_arr = np.empty(nr, np.float32)
+    in_road = np.zeros(nr, np.bool_)
+    f3, f025 = np.float32(3.0), np.float32(0.25)
+    for i in range(n):
+        xi, yi = x[i], y[i]
+        grain = _hash01(np.floor(xi * f3), np.floor(yi * f3), salt)
+        patch = _hash01(np.floor(xi * f025), np.floor(yi * f025), salt + 1)
+        cb, cg, cr = base[0], base[1], base[2]
+        rf = np.float32(base_refl)
+        paved = False
+        marks = 0
+        for r in range(nr):
+            dx = xi - np.float32(roads[r, 0])
+            dy = yi - np.float32(roads[r, 1])
+            s = dx * np.float32(roads[r, 2]) + dy * np.float32(roads[r, 3])
+            l_ = dx * np.float32(roads[r, 4]) + dy * np.float32(roads[r, 5])
+            s_arr[r], l_arr[r] = s, l_
+            lo, hi, sw = roads[r, 7], roads[r, 8], roads[r, 9]
+            along = s >= 0 and s <= roads[r, 6]
+            if along and l_ >= lo - sw and l_ <= hi + sw and (l_ < lo or l_ > hi):
+                cb, cg, cr = sidewalk[0], sidewalk[1], sidewalk[2]
+                rf = np.float32(0.2)
+            in_road[r] = along and l_ >= lo and l_ <= hi
+            paved = paved or in_road[r]
+        for k in range(nl):
+            dx = xi - lots[k, 0]
+            dy = yi - lots[k, 1]
+            a = dx * lots[k, 2] + dy * lots[k, 3]
+            b = -dx * lots[k, 3] + dy * lots[k, 2]
+            if abs(a) <= lots[k, 4] and abs(b) <= lots[k, 5]:
+                paved = True
+                half_aisle, bay_l, bay_w = lots[k, 6] / 2, lots[k, 7], lots[k, 8]
+                row = abs(b) > half_aisle and abs(b) < half_aisle + bay_l
+                across = abs((a + lots[k, 4]) % bay_w) < 2 * line_half_width
+                end = abs(abs(b) - (half_aisle + bay_l)) < line_half_width
+                if (row and across) or end:
+                    marks = 1
+        if paved:
+            cb, cg, cr = asphalt[0], asphalt[1], asphalt[2]
+            rf = np.float32(0.07)
+        for r in range(nr):
+            if not in_road[r]:
+                continue
+            s, l_ = s_arr[r], l_arr[r]
+            here = True
+            for j in range(nr):
+                if j != r and in_road[j]:
+                    here = False
+            w = roads[r, 10]
+            fwd, bwd = int(road_meta[r, 0]), int(road_meta[r, 1])
+            lo = roads[r, 7]
+            if here:
+                dashed = (s % 9.0) < 3.0
+                if fwd and bwd and abs(abs(l_) - 0.12) < 0.06:
+                    marks = 2
+                if dashed:
+                    for j in range(1, fwd):
+                        if abs(l_ + j * w) < line_half_width:
+                            marks = 1
+                    for j in range(1, bwd):
+                        if abs(l_ - j * w) < line_half_width:
+                            marks = 1
+                if abs(l_ + fwd * w) < line_half_width or abs(l_ - bwd * w) < line_half_width:
+                    marks = 1
+            for c in range(2, road_meta.shape[1]):
+                sc = road_meta[r, c]
+                if sc != sc:
+                    continue
+                if abs(s - sc) < 2.0:
+                    marks = 1 if ((l_ - lo) % 1.2) < 0.6 else 0
+        if marks == 1:
+            cb, cg, cr = white[0], white[1], white[2]
+        elif marks == 2:
+            cb, cg, cr = yellow[0], yellow[1], yellow[2]
+        if marks > 0:
+            rf = np.float32(0.55)
+        shade = np.float32(0.88) + np.float32(0.16) * grain + np.float32(0.08) * (patch - np.float32(0.5))
+        color[i, 0], color[i, 1], color[i, 2] = cb * shade, cg * shade, cr * shade
+        refl[i] = rf * (np.float32(0.8) + np.float32(0.4) * grain)
+    return color, refl
+
+
+# ----- a sweep's returns -------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def compact_returns(origins, dirs, rng_t, hit, cos_inc, ring_of_ray, dt_of_sector, min_range):
+    """The rays of cast_sweep that returned (finite range >= min_range), flattened in firing order: hit point
+    (N, 3, global), direction (N, 3), range, hit id, incidence cosine, ring (float32), time offset (float32)."""
+    s_n, r_n = rng_t.shape
+    n = 0
+    for j in range(s_n):
+        for i in range(r_n):
+            if np.isfinite(rng_t[j, i]) and rng_t[j, i] >= min_range:
+                n += 1
+    p = np.empty((n, 3))
+    d = np.empty((n, 3))
+    rr = np.empty(n)
+    hh = np.empty(n, np.int64)
+    cc = np.empty(n)
+    ring = np.empty(n, np.float32)
+    dt = np.empty(n, np.float32)
+    k = 0
+    for j in range(s_n):
+        for i in range(r_n):
+            t = rng_t[j, i]
+            if not (np.isfinite(t) and t >= min_range):
+                continue
+            for q in range(3):
+                d[k, q] = dirs[j, i, q]
+                p[k, q] = origins[j, q] + dirs[j, i, q] * t
+            rr[k], hh[k], cc[k] = t, hit[j, i], cos_inc[j, i]
+            ring[k], dt[k] = ring_of_ray[i], dt_of_sector[j]
+            k += 1
+    return p, d, rr, hh, cc, ring, dt
+
+
+@njit(cache=True, nogil=True)
+def dropout_mask(rng_t, refl, canopy, u, base_dropout):
+    """Which returns survive: a base rate, weak far returns (beyond 45 m, more so on dark surfaces), and leaves
+    that let part of the beam through (canopy +0.3); u (N,) uniform draws."""
+    keep = np.empty(rng_t.shape[0], np.bool_)
+    for i in range(rng_t.shape[0]):
+        far = min(max((rng_t[i] - 45.0) / 55.0, 0.0), 1.0)
+        p_drop = base_dropout + far * (1.0 - refl[i]) * 0.9
+        if canopy[i]:
+            p_drop += 0.3
+        keep[i] = u[i] >= p_drop
+    return keep
+
+
+@njit(cache=True, nogil=True)
+def emit_points(p, d, refl, cos_inc, ring, keep, noise, noise_clip, gain, g2l):
+    """The kept returns as nuScenes points (K, 5) float32 in the sensor frame at the sweep's stamp: the hit point
+    moved along its ray by the (clipped) range noise, intensity from reflectivity, incidence and a gain draw."""
+    k_n = 0
+    for i in range(keep.shape[0]):
+        k_n += keep[i]
+    out = np.empty((k_n, 5), np.float32)
+    k = 0
+    for i in range(keep.shape[0]):
+        if not keep[i]:
+            continue
+        e = min(max(noise[k], -noise_clip), noise_clip)
+        x = p[i, 0] + d[i, 0] * e
+        y = p[i, 1] + d[i, 1] * e
+        z = p[i, 2] + d[i, 2] * e
+        for q in range(3):
+            out[k, q] = g2l[q, 0] * x + g2l[q, 1] * y + g2l[q, 2] * z + g2l[q, 3]
+        out[k, 3] = min(max(100.0 * refl[i] * (0.3 + 0.7 * cos_inc[i]) * gain[k], 0.0), 255.0)
+        out[k, 4] = ring[i]
+        k += 1
+    return out

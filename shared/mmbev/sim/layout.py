@@ -94,6 +94,21 @@ class Ground:
         self.base = np.array(GROUND_BGR[scenario.environment.ground], np.float32)
         self.base_reflectivity = {"grass": 0.25, "pavement": 0.12, "dirt": 0.18}[scenario.environment.ground]
         self.salt = salt
+        # The same geometry as flat arrays for the compiled appearance (kernels.ground_appearance).
+        n_cross = max([len(r.crosswalks_at_m) for r in self.roads] + [0])
+        self._roads = np.zeros((len(self.roads), 11))
+        self._road_meta = np.full((len(self.roads), 2 + n_cross), np.nan)
+        for i, road in enumerate(self.roads):
+            o, f, left = road_frame(road)
+            lo, hi = road_extent(road)
+            self._roads[i] = [o[0], o[1], f[0], f[1], left[0], left[1], road.length_m, lo, hi, road.sidewalk_m,
+                              road.lane_width_m]
+            self._road_meta[i, :2] = road.lanes_forward, road.lanes_backward
+            self._road_meta[i, 2:2 + len(road.crosswalks_at_m)] = road.crosswalks_at_m
+        self._lots = np.array([[lot.center[0], lot.center[1], np.cos(np.radians(lot.heading_deg)),
+                                np.sin(np.radians(lot.heading_deg)), lot.size_m[0] / 2, lot.size_m[1] / 2,
+                                lot.aisle_m, lot.bay_length_m, lot.bay_width_m] for lot in self.lots],
+                              float).reshape(-1, 9)
 
     def _local(self, road: Road, x, y):
         o, f, left = road_frame(road)
@@ -118,7 +133,16 @@ class Ground:
         return (np.abs(a) <= lot.size_m[0] / 2) & (np.abs(b) <= lot.size_m[1] / 2), a, b
 
     def appearance(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(colour (N, 3) float32, reflectivity (N,) float32) for flat arrays of global x, y."""
+        """(colour (N, 3) float32, reflectivity (N,) float32) for flat arrays of global x, y (compiled:
+        kernels.ground_appearance, the reference below point by point)."""
+        from mmbev.sim import kernels
+        return kernels.ground_appearance(np.ascontiguousarray(x, np.float32), np.ascontiguousarray(y, np.float32),
+                                         self.salt, self.base, np.float32(self.base_reflectivity), self._roads,
+                                         self._road_meta, self._lots, ASPHALT_BGR, SIDEWALK_BGR, WHITE_BGR,
+                                         YELLOW_BGR, LINE_HALF_WIDTH)
+
+    def appearance_reference(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """appearance() in numpy, road by road: the readable definition the compiled kernel follows."""
         x = np.asarray(x, np.float32)
         y = np.asarray(y, np.float32)
         n = x.shape[0]

@@ -71,6 +71,8 @@ class World:
         self._cameras: dict[str, CameraModel] = {}
         self._lidar_to_ego = self.rig[LIDAR].sensor_to_ego
         self._beams, self._azimuths, self._rings = lidar_model.beam_directions()
+        steps = lidar_model.N_AZIMUTH // N_SECTORS
+        self._ring_of_ray = np.tile(self._rings, steps).astype(np.float32)  # within a sector, in firing order
         self._schedule_cache: dict[float, list] = {}
         self._key_lookup: dict[tuple[str, int], Optional[int]] = {}
         self.schedule(self.duration_s)
@@ -188,30 +190,22 @@ class World:
         half = np.ascontiguousarray(solids.size_wlh[:, [1, 0, 2]] / 2)
         rng_t, hit, cos_inc = kernels.cast_sweep(origins, dirs, centers, half, yaws, mid_az,
                                                  np.pi / N_SECTORS + 0.02, lidar_model.MAX_RANGE_M)
-        ok = np.isfinite(rng_t) & (rng_t >= lidar_model.MIN_RANGE_M)  # (S, R)
-        sector = np.broadcast_to(np.arange(N_SECTORS)[:, None], ok.shape)[ok]
-        rng_t, hit, cos_inc, dirs_ok = rng_t[ok], hit[ok], cos_inc[ok], dirs[ok]
-        p = origins[sector] + dirs_ok * rng_t[:, None]
-        ring = np.broadcast_to(np.tile(self._rings, steps)[None], ok.shape)[ok]
-        dts = ((t_ns - stamp_ns) / 1e9).astype(np.float32)[sector]
+        p, dirs_ok, rng_t, hit, cos_inc, ring, dts = kernels.compact_returns(
+            origins, dirs, rng_t, hit, cos_inc, self._ring_of_ray, ((t_ns - stamp_ns) / 1e9).astype(np.float32),
+            lidar_model.MIN_RANGE_M)
         # Returns of the whole revolution at once: reflectivity, dropout, range noise and intensity.
-        refl = np.empty(len(hit), np.float32)
         on_ground = hit == lidar_model.HIT_GROUND
+        refl = solids.reflectivity[np.maximum(hit, 0)]  # appearance is static: any sector's solids do
         if on_ground.any():
             refl[on_ground] = self.ground.appearance(p[on_ground, 0], p[on_ground, 1])[1]
-        refl[~on_ground] = solids.reflectivity[hit[~on_ground]]  # appearance is static: any sector's solids do
-        # Dropout: a base rate, weak far returns, and leaves that let part of the beam through.
-        p_drop = lidar_model.BASE_DROPOUT + np.clip((rng_t - 45.0) / 55.0, 0, 1) * (1 - refl) * 0.9
         canopy = ~on_ground & (solids.kind[np.maximum(hit, 0)] == KIND_CANOPY)
-        p_drop = np.where(canopy, p_drop + 0.3, p_drop)
-        keep = rng.random(len(hit)) >= p_drop
-        noise = np.clip(rng.normal(0, lidar_model.RANGE_NOISE_STD_M, keep.sum()),
-                        -lidar_model.RANGE_NOISE_CLIP_M, lidar_model.RANGE_NOISE_CLIP_M)
-        p = p[keep] + dirs_ok[keep] * noise[:, None]
-        inten = np.clip(100.0 * refl[keep] * (0.3 + 0.7 * cos_inc[keep]) * rng.normal(1.0, 0.1, keep.sum()), 0, 255)
+        keep = kernels.dropout_mask(rng_t, refl, canopy, rng.random(len(hit)), lidar_model.BASE_DROPOUT)
+        n_keep = int(keep.sum())
+        noise = rng.normal(0, lidar_model.RANGE_NOISE_STD_M, n_keep)
+        gain = rng.normal(1.0, 0.1, n_keep)
         g2l = invert_transform(self._lidar_to_global(stamp_ns))
-        p_sensor = transform_points(g2l, p)
-        points = np.concatenate([p_sensor, inten[:, None], ring[keep][:, None]], axis=1).astype(np.float32)
+        points = kernels.emit_points(p, dirs_ok, refl, cos_inc, ring, keep, noise, lidar_model.RANGE_NOISE_CLIP_M,
+                                     gain, g2l)
         return points, dts[keep], hit[keep]
 
     def _visibility(self, stamp_ns: int, boxes: list[Box3D], index: list[int]) -> np.ndarray:

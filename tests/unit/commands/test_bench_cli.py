@@ -2,6 +2,7 @@
 and the scene-list parser."""
 import argparse
 import json
+from types import SimpleNamespace
 
 import pytest
 
@@ -52,7 +53,7 @@ def test_mesh_table_takes_the_median_of_its_runs_and_keeps_each_run(monkeypatch,
     calls = []
     e2e = {"dense": [9.0, 30.0, 12.0], "mmbev": [0.5, 0.4, 2.0]}
 
-    def fake_run_up(source, seed, mode, profile, duration_s, rate, results, frames_path, port, log_dir):
+    def fake_run_up(source, seed, mode, profile, duration_s, rate, results, frames_path, port, log_dir, **_):
         k = sum(1 for c in calls if c == profile)
         calls.append(profile)
         with open(frames_path, "w") as f:
@@ -60,7 +61,12 @@ def test_mesh_table_takes_the_median_of_its_runs_and_keeps_each_run(monkeypatch,
         return {"frames": 10 + k, "frames_live": 5 + k, "e2e_mean_s": e2e[profile][k], "e2e_p95_s": 2 * e2e[profile][k],
                 "roi_frames": k, "lidar_only_frames": 0, "restarts": {"sync": 0, "fusion_head": k}}
     monkeypatch.setattr(mesh_mod, "run_up", fake_run_up)
+    rendered = []  # the scene is rendered into the cache once, before any timed run
+    monkeypatch.setattr("mmbev.stages.ingest.sources.open_source",
+                        lambda spec, seed, dur, cache, sim=None, stream=False: rendered.append((spec, seed, dur, stream))
+                        or SimpleNamespace(close=lambda: None))
     table = bench_cli.run_mesh(tmp_path, "urban:11", 4.0, repeats=3, profiles=("dense", "mmbev"))
+    assert rendered == [("sim:urban", 11, 4.0, False)]
     assert calls == ["dense", "mmbev"] * 3
     assert table["dense"]["e2e_mean_s"] == 12.0 and table["mmbev"]["e2e_mean_s"] == 0.5
     assert table["dense"]["frames"] == 11 and isinstance(table["dense"]["frames"], int)

@@ -188,3 +188,17 @@ def test_crossing_scene_puts_safety_critical_objects_in_front_of_the_ego(seed):
         crit = classify(pos, vel, [b.class_name for b in boxes], float(ego.speed), cfg)
         seen |= {boxes[i].class_name for i in np.flatnonzero(crit.safety_critical)}
     assert seen, "no safety-critical object in 15 s of the crossing scene"
+
+
+@pytest.mark.parametrize("name", ["urban", "parking", "crossing", "highway", "intersection"])
+def test_the_compiled_ground_appearance_is_the_reference_point_by_point(name):
+    world = World(name, 3)
+    rng = np.random.default_rng(1)
+    ego = world.ego_state(world.start_ns).pose.translation
+    x = (ego[0] + rng.uniform(-80, 80, 50000)).astype(np.float32)
+    y = (ego[1] + rng.uniform(-80, 80, 50000)).astype(np.float32)
+    colour, refl = world.ground.appearance(x, y)
+    ref_colour, ref_refl = world.ground.appearance_reference(x, y)
+    np.testing.assert_allclose(colour, ref_colour, atol=1e-5)
+    np.testing.assert_allclose(refl, ref_refl, atol=1e-6)
+    assert len(np.unique(np.round(refl, 2))) > 5  # markings, asphalt, sidewalk and ground all sampled
