@@ -350,15 +350,12 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
            status_every_s: float = 5.0) -> dict:
     """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary."""
     from mmbev.config.schema import load_config
-    from mmbev.stages.ingest.sources import open_source
+    from mmbev.stages.ingest.sources import check_source, open_source
     from mmbev.transport.runtime import open_session
 
     overrides = {"pipeline": {"mode": mode}} if mode else {}
     cfg = load_config(config, profile=profile, overrides=overrides)
-    # Check the source before anything starts; a sim scene not rendered yet is rendered by ingest as it plays.
-    src = open_source(source, seed, duration_s, cfg.sim.cache_dir, sim=cfg.sim, stream=True)
-    src.close()
-    log.info("source: %s", src.description)
+    check_source(source)  # a source that does not exist stops the run before anything starts
     port = port or cfg.transport.router_port
     endpoint = f"tcp/127.0.0.1:{port}"
     env = dict(os.environ, MMBEV_ZENOH_CONNECT=endpoint)
@@ -394,6 +391,12 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     config_owner = None
     stall_watch = None
     try:
+        # The control plane first; then the source (a sim scene not cached yet: its world is built here once and
+        # kept for ingest's render workers, seconds the control plane does not wait for); then the pipeline.
+        sup.start(["router", "control"])
+        src = open_source(source, seed, duration_s, cfg.sim.cache_dir, sim=cfg.sim, stream=True)
+        src.close()
+        log.info("source: %s", src.description)
         sup.start()
         session = open_session(cfg.transport.zenoh_profile, connect=[endpoint])
         recorder = Recorder(session, cfg.robot)

@@ -64,9 +64,11 @@ class Supervisor:
         c.started_at = time.monotonic()
         log.info("started %s (pid %d)", c.name, c.proc.pid)
 
-    def start(self) -> None:
+    def start(self, names=None) -> None:
+        """Start the children named (default: every one not started yet)."""
         for c in self.children.values():
-            self._spawn(c)
+            if (names is None or c.name in names) and c.proc is None and not c.exit_codes:
+                self._spawn(c)
 
     def poll(self) -> list:
         """Restart children that exited; returns the names restarted in this call."""

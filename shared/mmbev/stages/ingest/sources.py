@@ -81,6 +81,17 @@ def parse_source(spec: str) -> tuple[str, str]:
     return kind, arg
 
 
+def check_source(spec: str) -> None:
+    """ValueError when the source does not exist (an unknown scenario, a missing folder), without opening it."""
+    kind, arg = parse_source(spec)
+    if kind == "sim":
+        from mmbev.sim.scenario import list_scenarios
+        if arg not in list_scenarios():
+            raise ValueError(f"unknown scenario {arg!r}; scenarios: {', '.join(list_scenarios())}")
+    elif not Path(arg).is_dir():
+        raise ValueError(f"nuScenes dataset folder {arg} does not exist")
+
+
 def open_source(spec: str, seed: int, duration_s: float, cache_dir: str, sim=None, stream: bool = False) -> Source:
     """duration_s <= 0: the whole scenario (sim: its default duration) or dataset. sim: the SimConfig (default:
     the schema's); a sim source renders at its live size (sim.live()). stream=False renders an uncached scene
