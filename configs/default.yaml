@@ -33,6 +33,7 @@ sim:
   live_image_height: 225
   render_workers: 2
   render_ahead_s: 3.0
+  render_nice: 10
   cache_dir: .cache/mmbev
 # How frames flow through the mesh (DESIGN sections 1.4 and 2).
 pipeline:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 from mmbev.config.schema import ConfigError, load_config
@@ -64,7 +65,10 @@ def run(args: argparse.Namespace) -> int:
             args.results = args.results or args.write_gt_results
         if args.results is None:
             raise EvaluationError("pass --results FILE (or --write-gt-results FILE for the self-check)")
-        report = evaluate(args.dataset, args.results, cfg, eval_set=args.eval_set, version=args.nusc_version)
+        started = time.monotonic()
+        report = evaluate(args.dataset, args.results, cfg, eval_set=args.eval_set, version=args.nusc_version,
+                          progress=lambda k, n, what: print(f"mmbev eval [{k}/{n}] +{time.monotonic() - started:.1f} s:"
+                                                            f" {what}", file=sys.stderr, flush=True))
     except (ConfigError, EvaluationError) as e:
         print(f"mmbev eval: {e}", file=sys.stderr)
         return 2

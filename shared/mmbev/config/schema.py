@@ -83,6 +83,9 @@ class SimConfig(_Section):
                                 "clock; 0 = render in the ingest process itself")
     render_ahead_s: float = Field(3.0, gt=0, le=60, description="How far ahead of the replay clock the live source "
                                   "renders (s of sensor time)")
+    render_nice: int = Field(10, ge=0, le=19, description="Nice level of the render workers: as low as the optional "
+                             "stages (lane.optional_nice), so a world rendering flat out shares the CPU with the "
+                             "pipeline it feeds instead of starving it (its clock slips instead)")
     cache_dir: str = Field(".cache/mmbev", description="Where the live source keeps what it rendered (a nuScenes "
                            "export per scenario, seed, duration and size) for repeat runs")
 

@@ -563,13 +563,21 @@ def summarize_detection_metrics(summary: Mapping) -> dict:
 
 
 def evaluate(dataroot, results_path, cfg: Config, eval_set: Optional[str] = None,
-             version: Optional[str] = None) -> dict:
-    """Everything `mmbev eval` reports, as a JSON-ready dict. Raises EvaluationError on bad input."""
+             version: Optional[str] = None, progress=None) -> dict:
+    """Everything `mmbev eval` reports, as a JSON-ready dict. Raises EvaluationError on bad input. progress: a
+    callable(step, of, what) told each phase as it starts (the devkit's own bars are silenced)."""
+    def phase(k: int, what: str) -> None:
+        if progress is not None:
+            progress(k, 4, what)
+    phase(1, f"loading the dataset {dataroot}")
     nusc = load_nuscenes(dataroot, version)
     eval_set = eval_set or default_eval_set(nusc.version, dataroot)
     split_tokens = split_sample_tokens(nusc, eval_set)
+    phase(2, f"reading the results {results_path}")
     results_doc = load_results(results_path, {s["token"] for s in nusc.sample}, split_tokens)
+    phase(3, f"the devkit's detection metrics over {len(split_tokens)} samples")
     nuscenes_metrics = summarize_detection_metrics(detection_metrics(nusc, results_doc, eval_set, split_tokens))
+    phase(4, "recall by criticality bucket")
     recall = bucketed_recall(nusc, split_tokens, results_doc["results"], cfg, load_velocity_sidecar(dataroot))
     in_split = set(split_tokens)
     ignored = len([t for t in results_doc["results"] if t not in in_split])

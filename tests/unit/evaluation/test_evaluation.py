@@ -316,8 +316,11 @@ def test_eval_cli_prints_and_writes_json(synthetic, tmp_path, capsys):
     out = tmp_path / "metrics" / "metrics.json"
     rc = _run_cli(evaluation_cli, ["--dataset", root, "--results", results, "--eval-set", SYNTH_SPLIT, "--out", out])
     assert rc == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "mAP: 0.3000" in printed and "geometry_critical" in printed
+    phases = [ln for ln in captured.err.splitlines() if ln.startswith("mmbev eval [")]
+    assert [ln.split("]")[0] for ln in phases] == [f"mmbev eval [{k}/4" for k in range(1, 5)]  # progress by phase
     report = json.loads(out.read_text())  # strict JSON: NaN was written as null
     assert report["eval_set"] == SYNTH_SPLIT and report["samples"] == N_SAMPLES
     assert report["criticality_recall"]["buckets"]["safety_critical"]["recall"] == 1.0

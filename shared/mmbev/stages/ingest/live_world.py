@@ -35,10 +35,18 @@ _WORLD = None  # the worker's own World
 _JPEG_QUALITY = DEFAULT_JPEG_QUALITY
 
 
-def _init_worker(world_pickle: bytes, jpeg_quality: int) -> None:
-    """A render worker: one core (the pool is the parallelism), the caller's world (built once, pickled)."""
+def _init_worker(world_pickle: bytes, jpeg_quality: int, nice: int = 0) -> None:
+    """A render worker: one core (the pool is the parallelism), the caller's world (built once, pickled), its nice
+    level, and the compiled kernels loaded (or compiled, the first time on a machine) by rendering one camera frame
+    and one sweep now, before the stream needs them."""
     global _WORLD, _JPEG_QUALITY
+    import os
     import pickle
+    if nice > 0:
+        try:
+            os.nice(nice)
+        except OSError:
+            pass
     cv2.setNumThreads(1)
     try:
         from threadpoolctl import threadpool_limits
@@ -47,6 +55,9 @@ def _init_worker(world_pickle: bytes, jpeg_quality: int) -> None:
         pass
     _WORLD = pickle.loads(world_pickle)
     _JPEG_QUALITY = jpeg_quality
+    events = _WORLD.schedule()
+    for stamp, channel in (next(e for e in events if e[1] == LIDAR), next(e for e in events if e[1].startswith("CAM"))):
+        _WORLD.lidar_sweep(stamp) if channel == LIDAR else _WORLD.camera_frame(channel, stamp)
 
 
 def _render(stamp_ns: int, channel: str):
@@ -183,18 +194,20 @@ class LiveWorld:
     scene cache at `cache_final` (when given) and commits it when the whole duration has been streamed."""
 
     def __init__(self, scenario: str, seed: int, duration_s: float, sim, workers: int = 2,
-                 ahead_s: float = 3.0, cache_final: Optional[Path] = None, jpeg_quality: int = DEFAULT_JPEG_QUALITY):
+                 ahead_s: float = 3.0, cache_final: Optional[Path] = None, jpeg_quality: int = DEFAULT_JPEG_QUALITY,
+                 nice: int = 0):
         if workers < 0:
             raise ValueError(f"render workers must be >= 0, got {workers}")
         self.world = built_world(scenario, seed, sim, duration_s,
                                  None if cache_final is None else cache_final.with_name(cache_final.name + ".world"))
         self.scenario, self.seed, self.duration_s, self.sim = scenario, int(seed), float(duration_s), sim
         self.workers, self.ahead_ns = int(workers), int(ahead_s * 1e9)
-        self.cache_final, self.jpeg_quality = cache_final, jpeg_quality
+        self.cache_final, self.jpeg_quality, self.nice = cache_final, jpeg_quality, int(nice)
         self.rig = self.world.rendered_rig()
         self.scene = self.world.scene
         self.events = [(e[0], e[2]) for e in self.world._events(round(self.duration_s, 6)) if e[2] != "EGO"]
         self._pool = None
+        self._prefetched: deque = deque()  # (stamp, channel, future) submitted by start()
         self.committed: Optional[Path] = None
 
     def _ensure_pool(self):
@@ -202,19 +215,24 @@ class LiveWorld:
             import pickle
             blob = pickle.dumps(self.world, protocol=pickle.HIGHEST_PROTOCOL)
             if self.workers == 0:
-                _init_worker(blob, self.jpeg_quality)
+                _init_worker(blob, self.jpeg_quality)  # in this process: its priority is the caller's
                 self._pool = _Inline()
             else:
                 self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                                 initializer=_init_worker, initargs=(blob, self.jpeg_quality))
+                                                 initializer=_init_worker, initargs=(blob, self.jpeg_quality,
+                                                                                     self.nice))
         return self._pool
 
     def start(self) -> "LiveWorld":
-        """Start the workers now (they import and build their worlds while the caller gets ready)."""
+        """Start the workers now and have them render the first render_ahead_s of the scene while the caller gets
+        ready (the mesh's stages load their models meanwhile); stream() picks those frames up."""
         pool = self._ensure_pool()
-        if self.workers:
-            for _ in range(self.workers):
-                pool.submit(int, 0)
+        if self.workers and not self._prefetched:
+            first = self.events[0][0] if self.events else 0
+            for stamp, channel in self.events:
+                if stamp - first > self.ahead_ns:
+                    break
+                self._prefetched.append((stamp, channel, pool.submit(_render, stamp, channel)))
         return self
 
     def stream(self, write_cache: bool = True) -> Iterator[tuple]:
@@ -223,8 +241,8 @@ class LiveWorld:
         writer = None
         if write_cache and self.cache_final is not None and not self.cache_final.is_dir():
             writer = _CacheWriter(self.world, self.duration_s, self.cache_final, self.jpeg_quality)
-        pending: deque = deque()
-        nxt = 0
+        pending, self._prefetched = self._prefetched, deque()
+        nxt = len(pending)
         finished = False
         try:
             emitted_ego = set()

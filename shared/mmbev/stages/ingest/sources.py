@@ -111,7 +111,7 @@ def open_source(spec: str, seed: int, duration_s: float, cache_dir: str, sim=Non
         if not final.is_dir() and stream:
             from mmbev.stages.ingest.live_world import LiveWorld
             world = LiveWorld(arg, seed, duration_s, live, workers=live.render_workers, ahead_s=live.render_ahead_s,
-                              cache_final=final)
+                              cache_final=final, nice=live.render_nice)
             return Source("sim", world.rig, final, world.scene, desc + " (rendering as it plays)", world=world)
         root = cached_export(arg, seed, duration_s, cache_dir, sim=live)
         reader = NuScenesReader(root)
