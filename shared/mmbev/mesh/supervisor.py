@@ -203,6 +203,7 @@ class _Progress:
     last_input_change: float
     counters: dict = field(default_factory=dict)
     counter_changed: dict = field(default_factory=dict)  # counter -> when it last moved
+    counter_started: dict = field(default_factory=dict)  # counter -> when it first moved (first seen: not yet)
     stalled_since: Optional[float] = None
     inputs_since_work: Optional[float] = None  # when inputs first moved after the last work (None: not since)
 
@@ -233,6 +234,7 @@ class StallWatch:
         for k, v in counters.items():
             if p.counters.get(k) != v:
                 p.counters[k], p.counter_changed[k] = v, now
+                p.counter_started.setdefault(k, now)
         if work != p.work:
             p.work, p.last_work_change, p.stalled_since, p.inputs_since_work = work, now, None, None
         if int(inputs_received) != p.inputs:
@@ -246,9 +248,14 @@ class StallWatch:
             if consumer != name or q is None or now - q.last_status > self.silent_s:
                 continue
             moved = now - q.counter_changed.get(counter, -1e18) < self.stuck_s / 2
-            if moved and now - p.last_input_change > self.stuck_s and now - q.first_status > self.stuck_s:
-                return (f"{producer} kept publishing ({counter}) but nothing arrived for "
-                        f"{now - p.last_input_change:.1f} s")
+            started = q.counter_started.get(counter)
+            if not moved or started is None:
+                continue
+            # silent since the later of its last input and the producer's first output: a consumer that waited
+            # before the pipeline began to flow (stages load their models, the source waits) is not starved
+            silent_s = now - max(p.last_input_change, started)
+            if silent_s > self.stuck_s and now - q.first_status > self.stuck_s:
+                return f"{producer} kept publishing ({counter}) but nothing arrived for {silent_s:.1f} s"
         return None
 
     def observe_producer(self, service: str, counters: dict, now: float) -> None:

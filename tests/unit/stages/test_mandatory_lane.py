@@ -229,3 +229,22 @@ def test_a_decoded_box_beside_the_cone_leaves_when_its_own_motion_makes_it_manda
     leaving = MandatoryLane._mandatory_by_motion([_box(12, 14, 0.0, 10.0)], xy, q, v_ego, 8.0, cfg)
     unknown = MandatoryLane._mandatory_by_motion([_box(12, 14, np.nan, np.nan)], xy, q, v_ego, 8.0, cfg)
     assert crossing.tolist() == [True] and leaving.tolist() == [False] and unknown.tolist() == [False]
+
+
+def test_a_consumer_that_waited_for_the_pipeline_to_start_is_not_starved():
+    """Both stages up and idle for a long start-up (models loading, the source waiting for them): when the producer
+    publishes its first output, the consumer's next status may still show nothing. Starved means nothing arrived
+    for stuck_s *while the producer published*, not since the consumer came up."""
+    w = StallWatch(silent_s=5.0, stuck_s=6.0, grace_s=2.0, edges=[("lidar_encoder", "frames", "fusion_head")])
+    for t in range(0, 20):
+        w.observe("lidar_encoder", {}, 0, float(t))
+        w.observe("fusion_head", {}, 0, float(t))
+    for t in range(20, 24):  # the first frames go out; the consumer's status lags
+        w.observe("lidar_encoder", {"frames": t - 19}, t - 19, float(t))
+        w.observe("fusion_head", {}, 0, float(t))
+    assert w.stalled(23.5) == []
+    for t in range(24, 30):  # ... but if nothing ever arrives, it is starved after stuck_s of publishing
+        w.observe("lidar_encoder", {"frames": t - 19}, t - 19, float(t))
+        w.observe("fusion_head", {}, 0, float(t))
+    stalled = dict(w.stalled(29.5))
+    assert set(stalled) == {"fusion_head"} and "lidar_encoder kept publishing (frames)" in stalled["fusion_head"]
