@@ -5,6 +5,7 @@ frame unless a function says otherwise. A source yields a time-ordered stream of
 """
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Union
@@ -183,3 +184,23 @@ def shifted(msg: SensorMessage, offset_ns: int) -> SensorMessage:
         return replace(msg, stamp_ns=msg.stamp_ns + offset_ns,
                        pose=replace(msg.pose, stamp_ns=msg.pose.stamp_ns + offset_ns))
     return replace(msg, stamp_ns=msg.stamp_ns + offset_ns)
+
+
+def jpeg_size(data: Union[bytes, bytearray, memoryview]) -> tuple[int, int]:
+    """(height, width) from a JPEG's start-of-frame marker, without decoding the image."""
+    b = bytes(data[:65536]) if not isinstance(data, bytes) else data
+    if b[:2] != b"\xff\xd8":
+        raise ValueError("not a JPEG (no SOI marker)")
+    i = 2
+    while i + 9 < len(b):
+        if b[i] != 0xFF:
+            i += 1
+            continue
+        marker = b[i + 1]
+        if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+            return struct.unpack(">HH", b[i + 5:i + 9])
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+            i += 2 if marker != 0xFF else 1
+            continue
+        i += 2 + struct.unpack(">H", b[i + 2:i + 4])[0]
+    raise ValueError("JPEG has no start-of-frame marker")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import struct
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -35,7 +36,7 @@ import numpy as np
 from mmbev.core import classes
 from mmbev.core import tokens
 from mmbev.core.geometry import points_in_box, transform_points, yaw_to_quat
-from mmbev.core.sensors import Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, Rig
+from mmbev.core.sensors import Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, Rig, jpeg_size
 from mmbev.nuscenes_io.taxonomy import attribute_token, category_token, taxonomy, visibility_token
 
 DEFAULT_VERSION = "v1.0-mmbev"
@@ -178,11 +179,12 @@ def write_nuscenes(messages: Iterable, rig: Rig, out_dir: Union[str, Path], scen
         elif isinstance(msg, CameraFrame):
             if msg.image is not None:
                 height, width = msg.image.shape[:2]
-            else:
-                decoded = cv2.imdecode(np.frombuffer(msg.jpeg or b"", np.uint8), cv2.IMREAD_COLOR)
-                if decoded is None:
-                    raise ValueError(f"{msg.channel} frame at {msg.stamp_ns} ns has neither an image nor a valid jpeg")
-                height, width = decoded.shape[:2]
+            else:  # the size from the JPEG's frame header: the file is written as it is, never decoded
+                try:
+                    height, width = jpeg_size(msg.jpeg or b"")
+                except (ValueError, struct.error):
+                    raise ValueError(f"{msg.channel} frame at {msg.stamp_ns} ns has neither an image nor a valid "
+                                     f"jpeg") from None
             calib = rig[msg.channel] if msg.channel in rig.sensors else None
             if calib is not None and calib.width and (calib.width, calib.height) != (width, height):
                 raise ValueError(f"{msg.channel} image is {width}x{height} but the rig's intrinsics are for "

@@ -24,11 +24,6 @@ GROUND_FAR_M = 400.0  # beyond this the ground melts into the horizon haze (dept
 RENDER_FAR_M = 160.0  # solids farther than this are not drawn
 NOISE_EXTRA_ROWS = 97
 
-# Faces of geometry.box_corners' 8 corners, vertices in cyclic order, with their box-local outward normals.
-FACES = (
-    ((0, 1, 2, 3), (1, 0, 0)), ((5, 4, 7, 6), (-1, 0, 0)), ((4, 0, 3, 7), (0, 1, 0)),
-    ((1, 5, 6, 2), (0, -1, 0)), ((0, 4, 5, 1), (0, 0, 1)), ((3, 2, 6, 7), (0, 0, -1)),
-)
 
 
 @dataclass
@@ -114,7 +109,8 @@ ACTOR_KINDS_MAX = 9  # kinds 0..9 are the ten classes
 
 _SIGN = np.array([[1, 1, 1], [1, -1, 1], [1, -1, -1], [1, 1, -1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [-1, 1, -1]],
                  float)  # geometry.box_corners' corner order: (x along l, y along w, z) signs
-_FACE_NORMALS = np.array([n for _, n in FACES], float)  # (6, 3) box-local
+# box-local outward normals and along-face texture axes of kernels.FACE_VERTS' six faces
+_FACE_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
 _FACE_TANGENTS = np.array([[0, 1, 0], [0, 1, 0], [1, 0, 0], [1, 0, 0], [1, 0, 0], [1, 0, 0]], float)
 
 
@@ -166,10 +162,9 @@ def _contact_shadows(cam: CameraModel, img: np.ndarray, solids: Solids, g2c: np.
     yaw = solids.yaw[actors]
     boxes = np.stack([solids.center[actors, 0], solids.center[actors, 1], np.cos(yaw), np.sin(yaw),
                       grown[:, 1] / 2, grown[:, 0] / 2], 1)
-    c, s = np.cos(ego_yaw), np.sin(ego_yaw)
-    gx = ego_xy[0] + c * cam.ground_ex - s * cam.ground_ey
-    gy = ego_xy[1] + s * cam.ground_ex + c * cam.ground_ey
-    kernels.contact_shadows(img, gx, gy, boxes, shift, bbox.astype(np.int64), SHADOW_DARKEN)
+    pose = np.array([ego_xy[0], ego_xy[1], np.cos(ego_yaw), np.sin(ego_yaw)])
+    kernels.contact_shadows(img, cam.ground_ex, cam.ground_ey, pose, boxes, shift, bbox.astype(np.int64),
+                            SHADOW_DARKEN)
 
 
 def _draw_solids(cam: CameraModel, img: np.ndarray, zbuf: np.ndarray, solids: Solids, g2c: np.ndarray) -> None:
@@ -194,8 +189,7 @@ def _draw_solids(cam: CameraModel, img: np.ndarray, zbuf: np.ndarray, solids: So
     n_global = np.einsum("mij,fj->mfi", _yaw_rotations(yaw), _FACE_NORMALS)
     light = lt.ambient + (1 - lt.ambient) * np.maximum(n_global @ lt.sun_dir, 0.0)
     fid = np.full(zbuf.shape, -1, np.int32)
-    kernels.raster_faces(corners, normals, np.ones((len(idx), 6), np.bool_), cam.K, cam.rx, cam.ry, NEAR_M, zbuf,
-                         fid)
+    kernels.raster_faces(corners, normals, cam.K, cam.rx, cam.ry, NEAR_M, zbuf, fid)
     size = solids.size_wlh[idx]
     kernels.shade_faces(img, fid, zbuf, cam.rx, cam.ry, cam.up_in_cam.astype(np.float64), float(cam.cam_pos_ego[2]),
                         solids.kind[idx].astype(np.int64), solids.center[idx, 2] - size[:, 2] / 2, size[:, 2],

@@ -18,7 +18,8 @@ from numba import njit
 HIT_NONE = -2
 HIT_GROUND = -1
 
-# Faces of geometry.box_corners' 8 corners, vertices in cyclic order (the same table as camera.FACES).
+# Faces of geometry.box_corners' 8 corners, vertices in cyclic order (+x, -x, +y, -y, +z, -z; camera.py has their
+# normals).
 FACE_VERTS = np.array([[0, 1, 2, 3], [5, 4, 7, 6], [4, 0, 3, 7], [1, 5, 6, 2], [0, 4, 5, 1], [3, 2, 6, 7]], np.int64)
 
 
@@ -202,9 +203,9 @@ def _clip_near(px, py, pz, n, near, ox, oy, oz):
 
 
 @njit(cache=True, nogil=True)
-def raster_faces(corners, normals, face_ok, K, rx, ry, near, zbuf, fid):
-    """Z-buffered rasterisation of box faces: corners (M, 8, 3) and outward normals (M, 6, 3) in the camera frame,
-    face_ok (M, 6) the faces to draw. A pixel centre inside a face's projection takes the face's exact depth
+def raster_faces(corners, normals, K, rx, ry, near, zbuf, fid):
+    """Z-buffered rasterisation of box faces: corners (M, 8, 3) and outward normals (M, 6, 3) in the camera frame
+    (faces turned away from the camera are skipped). A pixel centre inside a face's projection takes the face's exact depth
     (the ray meets the face's plane at z = d / (n . ray)) if it is nearer than zbuf; fid gets m * 6 + face."""
     h, w = zbuf.shape
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -218,8 +219,6 @@ def raster_faces(corners, normals, face_ok, K, rx, ry, near, zbuf, fid):
     vs = np.empty(8)
     for m in range(corners.shape[0]):
         for f in range(6):
-            if not face_ok[m, f]:
-                continue
             for k in range(4):
                 v = FACE_VERTS[f, k]
                 px[k], py[k], pz[k] = corners[m, v, 0], corners[m, v, 1], corners[m, v, 2]
@@ -364,9 +363,10 @@ def shade_faces(img, fid, zbuf, rx, ry, up, cam_h, kind, bottom_z, height, color
 
 
 @njit(cache=True, nogil=True)
-def contact_shadows(img, ground_gx, ground_gy, boxes, shifts, bbox, darken):
+def contact_shadows(img, ground_ex, ground_ey, ego_pose, boxes, shifts, bbox, darken):
     """Darken ground pixels inside each actor's footprint swept by its shadow shift (the convex hull of the
-    footprint and its shifted copy). ground_gx/gy (H, W): global ground point of each pixel (nan: not ground);
+    footprint and its shifted copy). ground_ex/ey (H, W): the ground point of each pixel in the ego frame (nan: not
+    ground); ego_pose (4,): ego x, y, cos yaw, sin yaw in the global frame;
     boxes (A, 6): centre x, y, cos yaw, sin yaw, half length, half width; shifts (A, 2): the shadow's shift in
     the global frame; bbox (A, 4): the pixel range x0, y0, x1, y1 (inclusive) to test."""
     for i in range(boxes.shape[0]):
@@ -375,11 +375,12 @@ def contact_shadows(img, ground_gx, ground_gy, boxes, shifts, bbox, darken):
         sy = -s * shifts[i, 0] + c * shifts[i, 1]
         for yy in range(int(bbox[i, 1]), int(bbox[i, 3]) + 1):
             for xx in range(int(bbox[i, 0]), int(bbox[i, 2]) + 1):
-                gx = ground_gx[yy, xx]
-                if gx != gx:  # nan: sky or beyond the ground's reach
+                ex = ground_ex[yy, xx]
+                if ex != ex:  # nan: sky or beyond the ground's reach
                     continue
-                dx = gx - cx
-                dy = ground_gy[yy, xx] - cy
+                ey = ground_ey[yy, xx]
+                dx = ego_pose[0] + ego_pose[2] * ex - ego_pose[3] * ey - cx
+                dy = ego_pose[1] + ego_pose[3] * ex + ego_pose[2] * ey - cy
                 lx = c * dx + s * dy
                 ly = -s * dx + c * dy
                 # Is there a t in [0, 1] with |lx - t sx| <= hl and |ly - t sy| <= hw?

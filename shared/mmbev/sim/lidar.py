@@ -61,17 +61,3 @@ def count_points_in_boxes(points: np.ndarray, center: np.ndarray, size_wlh: np.n
     return kernels.count_points_in_boxes(np.ascontiguousarray(points[:, :3], dtype=float),
                                          np.ascontiguousarray(np.asarray(center, float).reshape(-1, 3)),
                                          np.ascontiguousarray(size[:, [1, 0, 2]] / 2), np.cos(yaw), np.sin(yaw))
-
-
-def sector_candidates(origin_xy: np.ndarray, center_xy: np.ndarray, radius: np.ndarray, sector_mid_az: float,
-                      sector_half_width: float) -> np.ndarray:
-    """Indices of boxes whose bounding circle can meet a sector of azimuths seen from origin_xy (global frame)."""
-    d = center_xy - origin_xy
-    dist = np.hypot(d[:, 0], d[:, 1])
-    ang = np.arctan2(d[:, 1], d[:, 0])
-    diff = np.abs(np.arctan2(np.sin(ang - sector_mid_az), np.cos(ang - sector_mid_az)))
-    with np.errstate(invalid="ignore"):
-        spread = np.arcsin(np.clip(radius / np.maximum(dist, 1e-6), 0, 1))
-    near = dist <= radius + 0.5
-    reach = dist - radius < MAX_RANGE_M
-    return np.nonzero(reach & (near | (diff <= sector_half_width + spread + 1e-3)))[0]

@@ -64,20 +64,11 @@ class Tracks:
     yaw_rate: np.ndarray
 
     def at(self, t_s: float) -> dict:
-        """Linearly interpolated state of all agents at t_s (clamped to the simulated span)."""
-        f = np.clip(t_s / DT_S, 0.0, len(self.t_s) - 1.000001)
-        i = int(f)
-        a = f - i
-        out = {}
-        for name in ("x", "y", "speed", "accel", "yaw_rate"):
-            v = getattr(self, name)
-            out[name] = v[i] * (1 - a) + v[i + 1] * a
-        dyaw = np.arctan2(np.sin(self.yaw[i + 1] - self.yaw[i]), np.cos(self.yaw[i + 1] - self.yaw[i]))
-        out["yaw"] = self.yaw[i] + a * dyaw
-        return out
+        """Linearly interpolated state of all agents at t_s (clamped to the simulated span): {name: (N,)}."""
+        return {k: v[0] for k, v in self.at_many([t_s]).items()}
 
-    def at_many(self, t_s: np.ndarray) -> dict:
-        """at() for several times at once: {name: (len(t_s), N)} (the same interpolation, row by row)."""
+    def at_many(self, t_s) -> dict:
+        """at() for several times at once: {name: (len(t_s), N)}."""
         f = np.clip(np.asarray(t_s, float) / DT_S, 0.0, len(self.t_s) - 1.000001)
         i = f.astype(np.int64)
         a = (f - i)[:, None]

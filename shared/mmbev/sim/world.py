@@ -27,7 +27,7 @@ from mmbev.core.geometry import invert_transform, transform_points, yaw_to_quat
 from mmbev.core.sensors import LIDAR, Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, Rig, load_rig
 from mmbev.sim import kernels
 from mmbev.sim import lidar as lidar_model
-from mmbev.sim.camera import CameraModel, Lighting, render
+from mmbev.sim.camera import CameraModel, Lighting, render, scaled_intrinsic
 from mmbev.sim.layout import KIND_CANOPY, Ground, Solids
 from mmbev.sim.motion import simulate
 from mmbev.sim.scenario import Scenario, load_scenario
@@ -115,7 +115,7 @@ class World:
         return max(t, 0.0)
 
     def _state(self, t_s: float) -> dict:
-        if self._last_state is None or self._last_state[0] != t_s:  # a sector's solids and pose ask twice
+        if self._last_state is None or self._last_state[0] != t_s:  # a frame's solids and ego pose ask twice
             self._last_state = (t_s, self._tracks.at(t_s))
         return self._last_state[1]
 
@@ -299,7 +299,8 @@ class World:
         sensors = {}
         for ch, cal in self.rig.sensors.items():
             if cal.modality == "camera" and (cal.width, cal.height) != (self.sim.image_width, self.sim.image_height):
-                cal = dataclasses.replace(cal, intrinsic=self.camera_intrinsic(ch), width=self.sim.image_width,
+                k = scaled_intrinsic(cal, self.sim.image_width, self.sim.image_height)  # no camera model needed
+                cal = dataclasses.replace(cal, intrinsic=k, width=self.sim.image_width,
                                           height=self.sim.image_height)
             sensors[ch] = cal
         return Rig(sensors=sensors, vehicle=self.rig.vehicle)

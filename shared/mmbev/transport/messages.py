@@ -31,7 +31,7 @@ import cv2
 import msgpack
 import numpy as np
 
-from mmbev.core.sensors import Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep
+from mmbev.core.sensors import Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, jpeg_size
 
 SCHEMA_VERSION = 1
 
@@ -311,26 +311,6 @@ def encode_camera_frame(frame: CameraFrame, encoding: str = "raw", jpeg_quality:
 
 _REDUCED_READ = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
                  8: cv2.IMREAD_REDUCED_COLOR_8}
-
-
-def jpeg_size(data: Union[bytes, bytearray, memoryview]) -> tuple[int, int]:
-    """(height, width) from a JPEG's start-of-frame marker, without decoding the image."""
-    b = bytes(data[:65536]) if not isinstance(data, bytes) else data
-    if b[:2] != b"\xff\xd8":
-        raise ValueError("not a JPEG (no SOI marker)")
-    i = 2
-    while i + 9 < len(b):
-        if b[i] != 0xFF:
-            i += 1
-            continue
-        marker = b[i + 1]
-        if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
-            return struct.unpack(">HH", b[i + 5:i + 9])
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
-            i += 2 if marker != 0xFF else 1
-            continue
-        i += 2 + struct.unpack(">H", b[i + 2:i + 4])[0]
-    raise ValueError("JPEG has no start-of-frame marker")
 
 
 def decode_camera_frame(header, payload, reduce: int = 1) -> CameraFrame:

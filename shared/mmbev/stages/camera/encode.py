@@ -67,12 +67,12 @@ class CameraEncoder:
     def __init__(self, cfg, rig, detector, counter):
         pc = cfg.pipeline
         self.rig, self.detector, self.counter = rig, detector, counter
-        first = rig[rig.cameras[0]].width if rig.cameras else NUSCENES_WIDTH
-        self.ipm = IpmEncoder(rig, BevGrid(pc.bev_cell_m, pc.bev_range_m), scale=1.0 / decode_factor(first,
-                                                                                                    pc.image_reduce))
+        self.reduce = {ch: decode_factor(rig[ch].width, pc.image_reduce) for ch in rig.cameras}
+        first = self.reduce[rig.cameras[0]] if rig.cameras else decode_factor(NUSCENES_WIDTH, pc.image_reduce)
+        self.ipm = IpmEncoder(rig, BevGrid(pc.bev_cell_m, pc.bev_range_m), scale=1.0 / first)
 
     def encode(self, b: messages.Message, cfg, walls: list) -> Optional[messages.Message]:
-        pc, rig, detector, counter = cfg.pipeline, self.rig, self.detector, self.counter
+        rig, detector, counter = self.rig, self.detector, self.counter
         t0 = time.perf_counter()
         plan = b.meta.get("plan")
         if plan and (plan.get("lidar_only") or not plan.get("cameras")):
@@ -80,8 +80,7 @@ class CameraEncoder:
             return None
         health = InputHealth("camera_encoder")
         health.upstream(b.valid, b.meta, "the bundle")
-        reduce = {ch: decode_factor(rig[ch].width, pc.image_reduce) for ch in rig.cameras}
-        images = {ch: img for ch, img in bundle_images(b, reduce, counter).items() if ch in rig.sensors}
+        images = {ch: img for ch, img in bundle_images(b, self.reduce, counter).items() if ch in rig.sensors}
         sent = [ch for ch in b.meta.get("cameras", {}) if ch in rig.sensors]
         health.require(len(images) == len(sent), f"{len(sent) - len(images)} of the bundle's images did not decode")
         missing = b.meta.get("missing_cameras") or []

@@ -28,6 +28,7 @@ import cv2
 from mmbev.core import tokens
 from mmbev.core.sensors import LIDAR, shifted
 from mmbev.nuscenes_io.writer import DEFAULT_JPEG_QUALITY
+from mmbev.sim.world import EGO
 
 log = logging.getLogger("mmbev.ingest.world")
 
@@ -205,7 +206,7 @@ class LiveWorld:
         self.cache_final, self.jpeg_quality, self.nice = cache_final, jpeg_quality, int(nice)
         self.rig = self.world.rendered_rig()
         self.scene = self.world.scene
-        self.events = [(e[0], e[2]) for e in self.world._events(round(self.duration_s, 6)) if e[2] != "EGO"]
+        self.events = [(t, ch) for t, ch in self.world.schedule(self.duration_s) if ch != EGO]
         self._pool = None
         self._prefetched: deque = deque()  # (stamp, channel, future) submitted by start()
         self.committed: Optional[Path] = None

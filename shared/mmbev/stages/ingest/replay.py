@@ -7,8 +7,10 @@ is what every later stage measures end-to-end latency from.
 A world rendered as it plays (a sim scene not cached yet) can fall behind its clock when the machine is busy. Then
 the clock slips instead of the messages being late: a message rendered after its exposure instant moves the rest
 of the timeline later by the difference (slipped_s counts it), so end-to-end latency measures the mesh, not the
-renderer, and the run reports how far below real time the world played. A later pass of a loop is stamped one scene span plus
-one LiDAR period after the previous one, so clocks stay monotonic while the world restarts.
+renderer, and the run reports how far below real time the world played.
+
+A later pass of a loop is stamped one scene span plus one LiDAR period after the previous one, so clocks stay
+monotonic while the world restarts.
 """
 from __future__ import annotations
 
@@ -34,7 +36,6 @@ class Replay:
         self.slip_tolerance_ns = slip_tolerance_ns
         self.passes = 0
         self.slipped_ns = 0  # how far the clock slipped behind a source rendering slower than real time
-        self.slips = 0
 
     @property
     def slipped_s(self) -> float:
@@ -79,7 +80,6 @@ class Replay:
                         t0 += behind
                         exposure += behind
                         self.slipped_ns += behind
-                        self.slips += 1
                 yield msg, exposure, extra
             self.passes += 1
             if first is None or last is None:

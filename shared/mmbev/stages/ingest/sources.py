@@ -11,6 +11,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Optional
 
+import cv2
+import numpy as np
+
 from mmbev.core.sensors import LidarSweep, Rig
 from mmbev.nuscenes_io.reader import NuScenesReader
 
@@ -39,8 +42,6 @@ class Source:
         if self.reader is None:
             for msg, extra in self.world.stream():
                 if decode_images and getattr(msg, "jpeg", None) is not None and msg.image is None:
-                    import cv2
-                    import numpy as np
                     msg.image = cv2.imdecode(np.frombuffer(msg.jpeg, np.uint8), cv2.IMREAD_COLOR)
                 yield msg, extra
             return
@@ -96,13 +97,12 @@ def open_source(spec: str, seed: int, duration_s: float, cache_dir: str, sim=Non
     """duration_s <= 0: the whole scenario (sim: its default duration) or dataset. sim: the SimConfig (default:
     the schema's); a sim source renders at its live size (sim.live()). stream=False renders an uncached scene
     into the cache first (with progress), stream=True returns at once and renders as the source is read."""
+    check_source(spec)
     kind, arg = parse_source(spec)
     if kind == "sim":
         from mmbev.config.schema import SimConfig
         from mmbev.nuscenes_io.cache import cache_path, cached_export
-        from mmbev.sim import World, list_scenarios
-        if arg not in list_scenarios():
-            raise ValueError(f"unknown scenario {arg!r}; scenarios: {', '.join(list_scenarios())}")
+        from mmbev.sim import World
         live = (sim or SimConfig()).live()
         if duration_s <= 0:
             duration_s = World(arg, seed).duration_s
@@ -117,7 +117,5 @@ def open_source(spec: str, seed: int, duration_s: float, cache_dir: str, sim=Non
         reader = NuScenesReader(root)
         return Source("sim", reader.rig, root, reader.scenes[0], desc + " (cached)", reader=reader)
     root = Path(arg)
-    if not root.is_dir():
-        raise ValueError(f"nuScenes dataset folder {root} does not exist")
     reader = NuScenesReader(root)
     return Source("nuscenes", reader.rig, root, None, f"nuscenes:{root} ({len(reader.scenes)} scenes)", reader=reader)
