@@ -271,7 +271,7 @@ def _live_recall(summary: dict, results_path: str) -> dict:
     buckets = metrics["criticality_recall"]["buckets"]
     out = {b: {"matched": buckets[b].get("matched"), "objects": buckets[b].get("objects")} for b in BUCKETS
            if b in buckets}
-    out["mAP"], out["mAVE"] = metrics["nuscenes"].get("mAP"), metrics["nuscenes"].get("mAVE")
+    out["mAP"], out["mAVE"] = metrics["nuscenes"].get("mAP"), metrics["nuscenes"]["tp_errors"].get("mAVE")
     return out
 
 

@@ -162,7 +162,7 @@ def run(args) -> int:
         f"| live scoring: age of the full frame / mandatory set used, mean (ms) | "
         f"{_ms((lc.get('full_age') or {}).get('mean_s'))} / {_ms((lc.get('mandatory_age') or {}).get('mean_s'))} |",
         f"| nuScenes mAP / NDS / mAVE (m/s) | {metrics['nuscenes']['mAP']:.3f} / {metrics['nuscenes']['NDS']:.3f} / "
-        f"{_num(metrics['nuscenes'].get('mAVE'))} |",
+        f"{_num(metrics['nuscenes']['tp_errors'].get('mAVE'))} |",
         f"| stalls detected | {len(summary.get('stalls', []))} |",
         f"| peak memory of the whole mesh, sum of PSS (MB) | {summary['peak_pss_total_mb']} |",
         "", "| stage | median (ms) | p95 (ms) |", "|---|---|---|",

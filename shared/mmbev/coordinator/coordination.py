@@ -187,10 +187,27 @@ class CoordinatorCore:
             keyframe, key_reason = decision.keyframe, decision.reason
             self._prev = {"pose": np.array(ego_to_global, dtype=float), "lidar": rois.lidar_boxes(),
                           "camera": _camera_boxes(rois), "cache": self.cache}
-        plan = self.planner.plan(pid, rois, keyframe=keyframe, ego_speed_mps=speed, n_objects=len(self.cache),
-                                 points_per_sweep=self.points_per_sweep,
-                                 roi_point_fraction=None if rois.full_frame else self.roi_point_fraction,
-                                 mover_speed_mps=mover_speed(self.cache, speed) if cfg.pipeline.roi else None)
+        context = dict(ego_speed_mps=speed, n_objects=len(self.cache), points_per_sweep=self.points_per_sweep,
+                       roi_point_fraction=None if rois.full_frame else self.roi_point_fraction,
+                       mover_speed_mps=mover_speed(self.cache, speed) if cfg.pipeline.roi else None)
+        plan = self._finish(self.planner.plan(pid, rois, keyframe=keyframe, **context), rois, key_reason)
+        meta = self._meta(plan, pid, source_frame, target_stamp_ns, ego_to_global, v_ego, speed, rois)
+        if plan.keyframe and not rois.full_frame:
+            # A keyframe plan applies to one bundle. Async, the next bundle often goes out before the plan made
+            # from the keyframe's detections arrives; it must not rerun the full pass under the same plan (that
+            # made two of every five frames full), so the keyframe carries the ROI plan of the same instant for
+            # the bundles after it (sync: "then"). Its own id, so its frame times train the latency model
+            # against its own work.
+            rid = self.next_id
+            self.next_id += 1
+            after = self._finish(self.planner.plan(rid, rois, keyframe=False, commit=False, **context), rois,
+                                 f"after keyframe plan {pid}: its ROI plan until the next plan")
+            meta["then"] = self._meta(after, rid, source_frame, target_stamp_ns, ego_to_global, v_ego, speed, rois)
+        return CoordinatorStep(plan, meta, rois)
+
+    def _finish(self, plan: Plan, rois: RoiSet, key_reason: str) -> Plan:
+        """The planner's plan bounded by the live pipeline section, kept under its id for observe()."""
+        cfg = self.cfg
         if plan.slop_s > cfg.pipeline.slop_s:  # pipeline.slop_s bounds the ROI-guided window (sync applies it too)
             plan.slop_s = float(cfg.pipeline.slop_s)
             plan.reasons["slop"] = f"capped at pipeline.slop_s {cfg.pipeline.slop_s:g} s"
@@ -201,9 +218,15 @@ class CoordinatorCore:
             if not plan.lidar_only:
                 plan.work["camera"] = sum(w * h for w, h in rois.image_sizes.values()) / 1e6
         plan.reasons["keyframe"] = key_reason
-        self.plans[pid] = plan
+        self.plans[plan.frame] = plan
         while len(self.plans) > 64:
             self.plans.popitem(last=False)
+        return plan
+
+    def _meta(self, plan: Plan, pid: int, source_frame: int, target_stamp_ns: int, ego_to_global, v_ego,
+              speed: float, rois: RoiSet) -> dict:
+        """The published plan: plan.to_dict() plus its id, target pose and stamp, ego motion and ROI counts."""
+        cfg = self.cfg
         t, q = pose_tq(ego_to_global)
         meta = plan.to_dict()
         meta.update({
@@ -219,7 +242,7 @@ class CoordinatorCore:
             # the metrics' names for the knobs
             "resolution": float(plan.resolution_scale),
         })
-        return CoordinatorStep(plan, meta, rois)
+        return meta
 
 
 def _camera_boxes(rois: RoiSet) -> dict:
@@ -231,7 +254,7 @@ def plan_for_bundle(plan_meta: Optional[Mapping], bundle_ego_to_global: np.ndarr
     """The published plan with its LiDAR ROIs moved from the predicted ego frame into the bundle's actual one."""
     if not plan_meta:
         return None
-    out = dict(plan_meta)
+    out = {k: v for k, v in plan_meta.items() if k != "then"}  # the follow-up plan is the sync stage's business
     rois = np.asarray(plan_meta.get("lidar_rois") or [], dtype=float).reshape(-1, 5)
     if len(rois) and "target_t" in plan_meta:
         planned = pose_matrix(plan_meta["target_t"], plan_meta["target_q"])

@@ -360,8 +360,11 @@ class BudgetPlanner:
     # ---- the plan
     def plan(self, frame: int, rois: RoiSet, *, keyframe: bool, ego_speed_mps: float,
              n_objects: Optional[int] = None, points_per_sweep: Optional[float] = None,
-             roi_point_fraction: Optional[float] = None, mover_speed_mps: Optional[float] = None) -> Plan:
-        """mover_speed_mps: the fastest mover's speed (m/s, global frame) for the motion-smear cap; None: no cap."""
+             roi_point_fraction: Optional[float] = None, mover_speed_mps: Optional[float] = None,
+             commit: bool = True) -> Plan:
+        """mover_speed_mps: the fastest mover's speed (m/s, global frame) for the motion-smear cap; None: no cap.
+        commit: False plans without moving the knob hysteresis on (a second plan for the same instant, e.g. the ROI
+        plan that follows a keyframe)."""
         p = self.params
         speed = float(ego_speed_mps)
         if not math.isfinite(speed) or speed < 0:
@@ -440,7 +443,8 @@ class BudgetPlanner:
                                  "mandatory objects covered by LiDAR ROIs" if chosen.lidar_only else "camera runs")
         rho = 1.0 if full_frame else p.rho_out
         reasons["rho_out"] = "full pass: all points" if full_frame else f"ROI frame: outside points kept with {rho:g}"
-        self._previous = chosen
+        if commit:
+            self._previous = chosen
         return self._build(frame, rois, chosen, keyframe, full_frame, rho, t_pred,
                            self.work(rois, chosen, full_frame, pps, roi_point_fraction), speed, reasons)
 

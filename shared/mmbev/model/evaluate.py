@@ -43,7 +43,7 @@ from mmbev.model.bevfusion import BEVFusion, ModelConfig
 from mmbev.model.data import EVAL_SEEDS, SampleSpec, build_sample, collate, lidar_stamps, make_world
 from mmbev.model.targets import decode
 
-SCENARIOS = ("urban", "highway", "intersection", "parking", "crossing")  # crossing: never in training
+SCENARIOS = ("urban", "highway", "intersection", "parking", "closerange", "crossing")  # crossing: never in training
 RANGE_BUCKETS_M = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0))
 MOVING_SPEED_MPS = 0.2  # the exporter's threshold for a "moving" attribute
 DEFAULT_EXPORTS = Path("out") / "eval-exports"  # under the working folder

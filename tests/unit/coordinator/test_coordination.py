@@ -265,3 +265,44 @@ def test_observe_ignores_unknown_plans_and_learns_known_ones():
     assert not core.observe({"plan_id": 999, "stage_s": {"fusion": 0.1}})
     assert core.observe(ran(s))
     assert core.points_per_sweep == pytest.approx(330000 / s.plan.sweeps)
+
+
+def test_a_keyframe_plan_carries_the_roi_plan_of_the_same_instant_with_its_own_id():
+    core = core_for()
+    step(core, 0, [])  # the first keyframe: empty cache, nothing to follow it with
+    boxes = [box("car", 15.0, 0.0, 8.0), box("pedestrian", 25.0, 8.0)]
+    steps = [step(core, f, boxes) for f in range(1, 11)]
+    key = next(s for s in steps if s.plan.keyframe)
+    then = key.meta["then"]
+    assert Plan.from_dict(then).full_frame is False and then["keyframe"] is False
+    assert then["plan_id"] != key.meta["plan_id"] and then["target_stamp_ns"] == key.meta["target_stamp_ns"]
+    assert len(then["lidar_rois"]) == len(steps[0].plan.lidar_rois)  # the same objects' ROIs + the cone
+    # each id trains the latency model against its own work: a frame run under the follow-up is known
+    assert core.observe({**ran(key), "plan_id": then["plan_id"]})
+    # ROI plans carry no follow-up, nor does a keyframe forced by an empty cache
+    assert all("then" not in s.meta for s in steps if not s.plan.keyframe)
+    assert "then" not in step(core_for(), 0, []).meta
+
+
+def test_sync_runs_a_keyframe_plan_once_then_its_roi_plan_until_a_newer_plan():
+    from types import SimpleNamespace
+    from mmbev.mesh.servicekit import FrameCounter
+    from mmbev.stages.sync.stage import SyncStage
+    core = core_for()
+    step(core, 0, [])
+    boxes = [box("car", 15.0, 0.0, 8.0), box("pedestrian", 25.0, 8.0)]
+    key = next(s for s in (step(core, f, boxes) for f in range(1, 11)) if s.plan.keyframe)
+    stage = SyncStage(RIG, {}, FrameCounter("sync"))
+    stage.offer_plan(key.meta)
+    sweep = lambda k: SimpleNamespace(stamp_ns=k * PERIOD)  # noqa: E731  (push only reads the stamp)
+    stage.sweeps.push = lambda s: True
+    used = [stage.push(sweep(k))["plan_id"] for k in range(3)]
+    assert used == [key.meta["plan_id"], key.meta["then"]["plan_id"], key.meta["then"]["plan_id"]]
+    newer = step(core, 11, boxes)
+    stage.offer_plan(newer.meta)
+    assert stage.push(sweep(3))["plan_id"] == newer.meta["plan_id"]
+    # a keyframe held back by the pacer still goes first, and a newer plan is not overwritten by its follow-up
+    stage.offer_plan(key.meta)
+    stage.offer_plan(newer.meta)
+    assert stage.push(sweep(4))["plan_id"] == key.meta["plan_id"]
+    assert stage.push(sweep(5))["plan_id"] == newer.meta["plan_id"]

@@ -28,7 +28,7 @@ def _footprint(b, margin=0.0):
 
 def test_the_scenarios_ship_and_validate():
     names = list_scenarios()
-    assert {"urban", "highway", "intersection", "parking", "crossing"} <= set(names)
+    assert {"urban", "highway", "intersection", "parking", "closerange", "crossing"} <= set(names)
     for name in names:
         assert load_scenario(name).name == name
 
@@ -56,7 +56,7 @@ def test_all_ten_classes_appear_across_scenarios_with_plausible_sizes():
     assert seen == set(CLASSES)
 
 
-@pytest.mark.parametrize("name", ["urban", "highway", "intersection", "parking", "crossing"])
+@pytest.mark.parametrize("name", ["urban", "highway", "intersection", "parking", "closerange", "crossing"])
 @pytest.mark.parametrize("seed", [0, 11])
 def test_any_seed_starts_without_overlaps(name, seed):
     world = World(name, seed, sim=SMALL)
@@ -67,6 +67,25 @@ def test_any_seed_starts_without_overlaps(name, seed):
             assert not polys[i].intersects(polys[j]), (boxes[i].class_name, boxes[j].class_name)
     ego = world.ego_state(world.start_ns)
     assert ego.pose.translation[2] == 0.0
+
+
+def test_closerange_keeps_a_queue_ahead_and_people_beside_the_path():
+    """The close-range scene is what the geometry-critical bucket is made of: a vehicle a few metres ahead in the
+    ego's lane and pedestrians within a few metres of its path, on most seeds, through the scene."""
+    from mmbev.core.geometry import quat_to_rotmat
+    hits = 0
+    for seed in range(4):
+        world = World("closerange", seed, sim=SMALL)
+        for t_s in (1.0, 8.0):
+            t = world.start_ns + int(t_s * 1e9)
+            ego = world.ego_state(t)
+            boxes = world.boxes_at(t)
+            xy = ((np.array([b.center for b in boxes]) - ego.pose.translation) @ quat_to_rotmat(ego.pose.rotation))
+            names = np.array([b.class_name for b in boxes])
+            ahead = (names == "car") & (xy[:, 0] > 2) & (xy[:, 0] < 16) & (np.abs(xy[:, 1]) < 1.8)
+            people = (names == "pedestrian") & (np.hypot(xy[:, 0], xy[:, 1]) < 10)
+            hits += bool(ahead.any() and people.any())
+    assert hits >= 5  # 6 of 8 today; urban and crossing give 0
 
 
 def test_same_seed_same_scene_other_seed_other_scene(urban):

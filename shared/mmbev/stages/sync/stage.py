@@ -6,7 +6,8 @@ The coordinator's latest plan decides the bundle: its sweep count, its cameras (
 on keyframes), its slop window (from ego speed and minimum TTC, when pipeline.roi is on), each bounded by the live
 pipeline.sweeps and pipeline.slop_s. The plan rides in the bundle meta ("plan"), its LiDAR ROIs moved into the
 bundle's own ego frame. A keyframe plan is never skipped: when several plans arrived since the last bundle, a
-pending keyframe plan goes first.
+pending keyframe plan goes first. And it runs once: the bundles after it run under the ROI plan it carries ("then")
+until a newer plan arrives.
 
 async mode: the freshest sweep wins (ring of one); a bundle leaves as soon as its sweep arrives (paced, see Pacer).
 lockstep mode (the live dense baseline, the paper's synchronous pipeline): one frame in the whole pipeline at a time,
@@ -118,14 +119,21 @@ class SyncStage:
 
     def offer_plan(self, meta) -> None:
         if valid_plan(meta, self.counter):
+            if "then" in meta and not (meta.get("keyframe") and valid_plan(meta["then"], self.counter)):
+                meta = {k: v for k, v in meta.items() if k != "then"}  # counted by valid_plan; the keyframe stays
             self.plan_meta = meta
             if meta.get("keyframe"):
                 self.pending_key = meta
 
     def push(self, sweep) -> Optional[dict]:
-        """The sweep into the buffer; the plan this bundle would run under (None: out of order, dropped)."""
+        """The sweep into the buffer; the plan this bundle would run under (None: out of order, dropped).
+        A keyframe plan runs once: the bundles after it, until a newer plan arrives, run under the ROI plan it
+        carries ("then", the same instant's ROIs), not the full pass again."""
         use_plan = self.pending_key or self.plan_meta
         self.pending_key = {}
+        if use_plan.get("keyframe") and use_plan.get("then") and \
+                self.plan_meta.get("plan_id") == use_plan.get("plan_id"):
+            self.plan_meta = use_plan["then"]
         if not self.sweeps.push(sweep):
             self.counter.count("out_of_order_sweep", f"sweep stamp {sweep.stamp_ns} not after the previous one")
             return None
