@@ -66,6 +66,7 @@ roi:
   camera_area_fraction: 0.5
   cone_rois: true
   cone_margin_m: 2.0
+  coast_max_s: 2.0
 # The coordinator's budget planner (mmbev.coordinator.planner.BudgetPlanner) and its latency model.
 planner:
   budget_ms: 600.0

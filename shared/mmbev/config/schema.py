@@ -168,6 +168,11 @@ class RoiConfig(_Section):
     cone_rois: bool = Field(True, description="Cover the braking cone itself with mandatory LiDAR ROIs, so an object "
                                               "entering it is decoded before any cache or keyframe knows of it")
     cone_margin_m: float = Field(2.0, ge=0, le=10, description="Padding of the braking-cone ROIs (m)")
+    coast_max_s: float = Field(
+        2.0, ge=0, le=10, description="An ROI frame keeps, moved by v*dt, the tracked objects it did not look at "
+                                      "(shed optional ROIs) for up to this long after they were last seen, so they "
+                                      "stay in its output and in the ROI cache until a keyframe or an ROI sees them "
+                                      "again (s; 0: off, an ROI frame outputs what its windows hold)")
 
 
 class PlannerConfig(_Section):

@@ -395,6 +395,23 @@ def plan_record(plan: Optional[Mapping]) -> dict:
             "roi_cameras": list(plan.get("cameras") or [])}
 
 
+def outside_windows(windows: Sequence, grid, t, q):
+    """outside(xy) for Tracker.coasting: which global-frame BEV points (N, 2) lie in none of the decoded cell
+    windows (ix0, ix1, iy0, iy1) of the grid of a frame whose ego pose is (t, q)."""
+    w = np.asarray(windows, dtype=float).reshape(-1, 4)
+    to_ego = invert_transform(pose_matrix(t, q))
+
+    def outside(xy_global) -> np.ndarray:
+        xy = np.asarray(xy_global, dtype=float).reshape(-1, 2)
+        pts = np.column_stack([xy, np.zeros(len(xy)), np.ones(len(xy))]) @ to_ego.T
+        ix = (pts[:, 0] + grid.range_m) / grid.cell_m
+        iy = (pts[:, 1] + grid.range_m) / grid.cell_m
+        inside = ((ix[:, None] >= w[None, :, 0]) & (ix[:, None] < w[None, :, 1])
+                  & (iy[:, None] >= w[None, :, 2]) & (iy[:, None] < w[None, :, 3])).any(axis=1)
+        return ~inside
+    return outside
+
+
 def plan_windows(plan: Optional[Mapping], grid, context_cells: int, which: str = "all") -> Optional[list]:
     """BEV cell windows (mmbev.coordinator.roi.roi_windows) of the plan's LiDAR ROIs, or None when there is nothing to window.
     which: "all" (ROI frames only: None on a keyframe / full-frame pass), "mandatory" (any frame that has

@@ -145,3 +145,26 @@ def test_nan_velocities_nan_centres_and_empty_frames_never_crash():
     out = tr.update([_box(0.5, 0.0), _box(5.0, 5.0)], 300_000_000)  # an empty frame between: still the tracks
     assert [b.instance_id for b in out] == [first[0].instance_id, first[1].instance_id]
     assert np.allclose(out[0].velocity, [2.5, 0.0])
+
+
+def test_coasting_keeps_what_a_frame_did_not_look_at_and_drops_what_it_looked_at_and_missed():
+    from mmbev.coordinator.coordination import outside_windows
+    from mmbev.stages.camera.ipm import BevGrid
+    tr = Tracker(max_age_s=2.0)
+    for k in range(5):  # a car moving +x at 10 m/s, a pedestrian standing, both seen for 0.4 s
+        out = tr.update([_box(10 + 1.0 * k, 0.0), _box(-20.0, 5.0, "pedestrian")], k * 100_000_000)
+    car_id, ped_id = out[0].instance_id, out[1].instance_id
+    grid = BevGrid(cell_m=0.8, range_m=51.2)  # 128 cells, cell (64, 64) at the ego
+    # the next frame (t = 1.0 s) decodes one window around the pedestrian only, and finds nothing there
+    ix, iy = int((-20.0 + 51.2) / 0.8), int((5.0 + 51.2) / 0.8)
+    outside = outside_windows([(ix - 4, ix + 4, iy - 4, iy + 4)], grid, [0, 0, 0], [1, 0, 0, 0])
+    t1 = 1_000_000_000
+    assert tr.update([], t1) == []
+    coasted = tr.coasting(t1, outside, max_age_s=2.0)
+    assert [b.instance_id for b in coasted] == [car_id]  # the pedestrian was looked at and missed: gone
+    assert coasted[0].center[0] == pytest.approx(20.0, abs=0.2)  # moved along its line: 14 m + 10 m/s x 0.6 s
+    assert np.allclose(coasted[0].velocity, [10.0, 0.0], atol=0.1)
+    # past the age limit nothing coasts, and an ego pose moves the windows with it
+    assert tr.coasting(t1, outside, max_age_s=0.5) == []
+    moved = outside_windows([(ix - 4, ix + 4, iy - 4, iy + 4)], grid, [30.0, 0, 0], [1, 0, 0, 0])
+    assert moved(np.array([[-20.0, 5.0], [10.0, 5.0]])).tolist() == [True, False]

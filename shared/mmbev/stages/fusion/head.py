@@ -2,7 +2,8 @@
 conv fuser, BEV backbone and CenterPoint-style heads (top-k, per-class NMS); with the classical one, camera evidence
 re-weighting the proposer's boxes. When the camera features are late past the deadline or absent, it decodes
 LiDAR-only (the fusion model with an empty camera map, which it was trained for) and marks the frame so. Boxes leave
-in the global frame with tracked velocities and the frame's latency record (per stage and end to end).
+in the global frame with tracked velocities and the frame's latency record (per stage and end to end). An ROI frame
+also carries the tracked objects it did not look at, moved by v*dt (roi.coast_max_s; meta "coasted" counts them).
 
 With the mandatory lane on (lane.enabled, the default), services/mandatory_lane publishes detections/mandatory at
 sensor rate and this stage publishes full frames only. Mandatory first (pipeline.mandatory_first, lane off): right
@@ -19,7 +20,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from mmbev.coordinator.coordination import mandatory_mask, plan_record
+from mmbev.coordinator.coordination import mandatory_mask, outside_windows, plan_record
 from mmbev.core.geometry import boxes_to_global
 from mmbev.core.health import InputHealth
 from mmbev.stages.camera.ipm import BevGrid, IpmEncoder
@@ -202,6 +203,14 @@ class FusionHead:
         if mandatory_first and mandatory_latency_s is None:  # no mandatory ROI decoded first: from the frame
             mandatory_latency_s = self._mandatory(boxes, lf, plan, cfg, t0, lidar_only, health)
         boxes = self.tracker.update(boxes_to_global(boxes, lf.meta["t"], lf.meta["q"]), lf.stamp_ns)
+        coasted = []
+        if learned and not dec.dense and dec.windows and cfg.roi.coast_max_s > 0:
+            # an ROI frame saw only its windows: what it did not look at is not gone (tracking.Tracker.coasting)
+            self.tracker.max_age_ns = max(self.tracker.max_age_ns, int(cfg.roi.coast_max_s * 1e9))
+            coasted = self.tracker.coasting(lf.stamp_ns, outside_windows(dec.windows, detector.cfg.grid,
+                                                                         lf.meta["t"], lf.meta["q"]),
+                                            cfg.roi.coast_max_s)
+            boxes = boxes + coasted
         stage["fusion"] = time.perf_counter() - t0
         now = time.time_ns()
         meta = frame_meta(lf.meta, stage_s=stage, lidar_only=lidar_only, output_wall_ns=now,
@@ -210,6 +219,7 @@ class FusionHead:
                           mandatory_latency_s=mandatory_latency_s, lidar_points=lf.meta.get("lidar_points"),
                           lidar_points_kept=lf.meta.get("lidar_points_kept"),
                           roi_point_fraction=lf.meta.get("roi_point_fraction"), decode_fraction=decode_fraction,
+                          coasted=len(coasted),
                           **plan_record(plan), **extra_cam)
         meta.pop("plan", None)  # the record keeps the plan's summary, not its ROI lists
         walls[2] = now

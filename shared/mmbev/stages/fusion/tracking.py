@@ -15,7 +15,13 @@ speeds are clamped to what the class can plausibly do (MAX_SPEED_MPS). Associati
 prediction from its fitted line.
 
 A frame stamped at or before the last one the tracker took (duplicated or out of order) changes no track: its boxes
-are labelled from the tracks as they stand (see Tracker.update). Pure numpy, no transport.
+are labelled from the tracks as they stand (see Tracker.update).
+
+Coasting (Tracker.coasting): an ROI frame decodes only its windows, so a track it did not observe because it did not
+look there (an optional object shed by the ROI budget) is not gone. Its box, moved along its fitted line to the
+frame's stamp, stays in the frame's output (and so in the coordinator's cache, which may give it an ROI again) for
+up to roi.coast_max_s after it was last seen; a track whose predicted centre lies inside the decoded windows and was
+not detected there is not coasted. Pure numpy, no transport.
 """
 from __future__ import annotations
 
@@ -115,6 +121,25 @@ class Tracker:
                 tr.measured.append(_measured(b))
                 tr.velocity = self._velocity(tr, b.class_name)
             out[i] = replace(b, velocity=tr.velocity.copy(), instance_id=f"track-{tr.track_id}")
+        return out
+
+    def coasting(self, stamp_ns: int, outside, max_age_s: float) -> list[Box3D]:
+        """Boxes of the tracks the frame at stamp_ns did not observe, moved to stamp_ns along their fitted line,
+        last seen at most max_age_s before it, and whose moved centre outside(xy: (N, 2) global) -> (N,) bool says
+        the frame did not look at. Their velocity and id are the track's, their score its last detection's."""
+        stamp_ns = int(stamp_ns)
+        max_age_ns = int(max_age_s * 1e9)
+        cand = [t for t in self._tracks if 0 < stamp_ns - t.stamp_ns <= max_age_ns]
+        if not cand:
+            return []
+        xy = np.array([t.position + t.velocity * ((stamp_ns - t.stamp_ns) * 1e-9) for t in cand])
+        keep = np.asarray(outside(xy), dtype=bool).reshape(-1)
+        out = []
+        for t, p, k in zip(cand, xy, keep):
+            if k:
+                center = np.array([p[0], p[1], float(np.asarray(t.box.center, float)[2])])
+                out.append(replace(t.box, center=center, velocity=t.velocity.copy(),
+                                   instance_id=f"track-{t.track_id}"))
         return out
 
     # ------------------------------------------------------------------------------------------------ internals
