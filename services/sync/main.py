@@ -24,8 +24,8 @@ def main(args, node=None) -> int:
         plan_sub, bundle_pub = n.subscriber(topics.topic("plan"), mode), n.publisher(topics.topic("bundle"), mode)
         det_sub = n.subscriber(topics.topic("detections"), mode) if mode == "sync" else None  # lockstep waits on it
         header_only = lambda h, p: messages.decode_header(h)  # noqa: E731 -- the pacer needs only the frame ids
-        pacer = Pacer({k: n.subscriber(topics.topic(t), decoder=header_only) for k, t in Pacer.TOPICS},
-                      strict=mode == "lockstep") if mode != "sync" else None
+        subs = {k: n.subscriber(topics.topic(t), decoder=header_only) for k, t in Pacer.TOPICS} if mode != "sync" else {}
+        pacer = Pacer(subs, mode == "lockstep", pc.pace_jit, 0.5 / st.cfg.sim.lidar_hz) if subs else None
         stage = SyncStage(st.rig, cam_subs, counter)
         beat = lambda: st.status.maybe_publish(counter.counts, [lidar_sub, *cam_subs.values()])  # noqa: E731
         n.announce()  # alive once subscribed: ingest starts streaming when every stage is alive

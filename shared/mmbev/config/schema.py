@@ -125,6 +125,10 @@ class PipelineConfig(_Section):
                           "passed), so the stages overlap on consecutive frames and no stage works on a frame another "
                           "skips; off: every sweep's bundle goes out and each stage takes the newest it sees")
     pace_timeout_s: float = Field(1.0, gt=0, le=30, description="async pacing: stop waiting for a stage after (s)")
+    pace_jit: bool = Field(
+        True, description="async pacing just in time: the next bundle also waits until the fusion head's current "
+                          "frame is predicted to end within the encoders' time (measured medians), so its features "
+                          "do not age in the fusion head's queue; off: it leaves as soon as the encoders are free")
     sync_backlog: int = Field(20000, ge=10, le=100000, description="Sync mode: FIFO depth of queued sensor messages")
     # --- MM-BEV switches (DESIGN section 1): which mechanisms a configuration runs. Every profile in
     # configs/profiles/ is a combination of these, the scheduler mode above and detector.model.

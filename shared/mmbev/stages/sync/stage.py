@@ -18,7 +18,10 @@ pipeline at a time (the next leaves when the fusion head has answered the last),
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from typing import Optional
+
+import numpy as np
 
 from mmbev.coordinator.coordination import parse_plan, plan_for_bundle, pose_matrix
 from mmbev.core.health import InputHealth
@@ -57,30 +60,50 @@ class Pacer:
     head gets features of different frames and skips encoder output it has no time for (wasted work, LiDAR-only
     frames). A stage is awaited only once it has answered at all (the first bundles may go out before every
     subscriber is up), the camera only while its encoder is publishing (a LiDAR-only model or a dead encoder must
-    not stall the LiDAR), and pace_timeout_s bounds every wait."""
+    not stall the LiDAR), and pace_timeout_s bounds every wait.
+
+    Just in time (jit, pipeline.pace_jit): when the encoders are faster than the fusion head, bundle N+1's features
+    would wait in the fusion head's queue for frame N to finish, ageing there. So N+1 leaves only once frame N's
+    fusion, started when both its features and frame N-1's output were in, is predicted to end within the
+    encoders' time (medians of the last JIT_HISTORY frames as this pacer saw the topics), less lead_s (half a sweep
+    period: a bundle can only leave when a sweep arrives). Same throughput, fresher inputs."""
 
     ACTIVE_S = 3.0
+    JIT_HISTORY = 9
+    JIT_MIN_SAMPLES = 3
 
     TOPICS = (("lidar", "feature/lidar"), ("camera", "feature/camera"), ("fusion", "detections"))
 
-    def __init__(self, subscribers: dict, strict: bool = False):
+    def __init__(self, subscribers: dict, strict: bool = False, jit: bool = False, lead_s: float = 0.025):
         """subscribers: {"lidar", "camera", "fusion"} -> poll() of the decoded headers of the feature/lidar,
         feature/camera and detections topics (the frame id is all that is needed). strict (lockstep mode): the
         next bundle waits for the fusion head to answer this one, not the one before (one frame in the whole
-        pipeline at a time)."""
+        pipeline at a time). jit, lead_s: see the class doc (async only)."""
         self.strict = strict
+        self.jit = bool(jit) and not strict
+        self.lead_s = float(lead_s)
         self._subs = subscribers
         self._last = {name: -1 for name in self._subs}  # newest frame each stage answered
         self._seen = {name: -1e9 for name in self._subs}  # when
+        self._at: dict = {name: OrderedDict() for name in self._subs}  # frame -> when its answer was first seen
+        self._sent_at: OrderedDict = OrderedDict()  # frame -> when its bundle left
         self.frame = None
         self._since = 0.0
         self._need_camera = False
+        self.held_jit = 0  # sweeps held back only by the just-in-time rule (counted by the caller)
 
     def _drain(self) -> None:
         for name, sub in self._subs.items():
             for h in iter(sub.poll, None):
-                self._seen[name] = time.monotonic()
-                self._last[name] = max(self._last[name], int(h.get("m", {}).get("frame", -1)))
+                now = time.monotonic()
+                self._seen[name] = now
+                f = int(h.get("m", {}).get("frame", -1))
+                self._last[name] = max(self._last[name], f)
+                at = self._at[name]
+                if f not in at:
+                    at[f] = now
+                    while len(at) > 4 * self.JIT_HISTORY:
+                        at.popitem(last=False)
 
     def _active(self, name: str) -> bool:
         return time.monotonic() - self._seen[name] < self.ACTIVE_S
@@ -89,6 +112,45 @@ class Pacer:
         self._drain()
         self.frame, self._since = frame, time.monotonic()
         self._need_camera = camera_planned
+        self._sent_at[frame] = self._since
+        while len(self._sent_at) > 4 * self.JIT_HISTORY:
+            self._sent_at.popitem(last=False)
+
+    def _features_at(self, f: int) -> Optional[float]:
+        """When frame f's features were all in (the camera's only where it answered f)."""
+        lidar = self._at.get("lidar", {}).get(f)
+        if lidar is None:
+            return None
+        camera = self._at.get("camera", {}).get(f)
+        return lidar if camera is None else max(lidar, camera)
+
+    def timings(self) -> Optional[tuple]:
+        """(encoders, fusion) seconds, medians over the recent frames seen whole; None until enough were."""
+        enc, fus = [], []
+        fusion_at = self._at.get("fusion", {})
+        for f, sent in list(self._sent_at.items())[-self.JIT_HISTORY - 1:]:
+            feats = self._features_at(f)
+            if feats is None:
+                continue
+            enc.append(feats - sent)
+            done = fusion_at.get(f)
+            if done is not None:  # its fusion began when its features and the previous frame's output were in
+                start = max(feats, fusion_at.get(f - 1, feats))
+                fus.append(done - start)
+        if len(enc) < self.JIT_MIN_SAMPLES or len(fus) < self.JIT_MIN_SAMPLES:
+            return None
+        return float(np.median(enc)), float(np.median(fus))
+
+    def _jit_wait(self) -> bool:
+        """True while frame N's fusion is predicted to outlast the next bundle's encoders by more than lead_s."""
+        f = self.frame
+        feats = self._features_at(f)
+        t = self.timings()
+        if feats is None or t is None or "fusion" not in self._at:
+            return False
+        enc_s, fus_s = t
+        start = max(feats, self._at["fusion"].get(f - 1, feats))
+        return time.monotonic() < start + fus_s - enc_s - self.lead_s
 
     def ready(self, timeout_s: float) -> bool:
         if self.frame is None:
@@ -98,7 +160,11 @@ class Pacer:
         done = ((self._last["lidar"] >= f or not self._active("lidar"))
                 and (self._last["camera"] >= f or not self._need_camera or not self._active("camera"))
                 and (self._last["fusion"] >= f - (0 if self.strict else 1) or not self._active("fusion")))
-        if done or time.monotonic() - self._since > timeout_s:
+        timed_out = time.monotonic() - self._since > timeout_s
+        if done and self.jit and not timed_out and self._active("fusion") and self._jit_wait():
+            self.held_jit += 1
+            return False
+        if done or timed_out:
             self.frame = None
             return True
         return False
