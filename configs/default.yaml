@@ -48,7 +48,7 @@ pipeline:
   bev_cell_m: 0.5
   pace: true
   pace_timeout_s: 1.0
-  pace_jit: true
+  pace_jit: false
   sync_backlog: 20000
   roi: true
   adaptive: true

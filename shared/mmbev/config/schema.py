@@ -126,9 +126,11 @@ class PipelineConfig(_Section):
                           "skips; off: every sweep's bundle goes out and each stage takes the newest it sees")
     pace_timeout_s: float = Field(1.0, gt=0, le=30, description="async pacing: stop waiting for a stage after (s)")
     pace_jit: bool = Field(
-        True, description="async pacing just in time: the next bundle also waits until the fusion head's current "
-                          "frame is predicted to end within the encoders' time (measured medians), so its features "
-                          "do not age in the fusion head's queue; off: it leaves as soon as the encoders are free")
+        False, description="async pacing just in time: the next bundle also waits until the fusion head's current "
+                           "frame is predicted to end within the encoders' time (measured medians), so its features "
+                           "do not age in the fusion head's queue; off: it leaves as soon as the encoders are free "
+                           "(2-core CPU, 3 interleaved pairs: fusion queue 72 -> 51 ms, e2e mean 394 -> 387 ms, but "
+                           "11% fewer frames, so off by default)")
     sync_backlog: int = Field(20000, ge=10, le=100000, description="Sync mode: FIFO depth of queued sensor messages")
     # --- MM-BEV switches (DESIGN section 1): which mechanisms a configuration runs. Every profile in
     # configs/profiles/ is a combination of these, the scheduler mode above and detector.model.
