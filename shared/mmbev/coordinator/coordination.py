@@ -25,7 +25,7 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 
 from mmbev.coordinator.criticality import classify
-from mmbev.core.geometry import invert_transform, make_transform, quat_to_yaw, rotmat_to_quat
+from mmbev.core.geometry import invert_transform, make_transform, quat_to_yaw, rotmat_to_quat, transform_points
 from mmbev.config.schema import PlannerConfig
 from mmbev.coordinator.planner import SWEEP_PERIOD_S, BudgetPlanner, KeyframeScheduler, LatencyModel, Plan
 from mmbev.coordinator.roi import (ObjectCache, RoiSet, bev_footprints, braking_cone_rois, camera_roi_change, full_frame_rois,
@@ -397,17 +397,15 @@ def plan_record(plan: Optional[Mapping]) -> dict:
 
 def outside_windows(windows: Sequence, grid, t, q):
     """outside(xy) for Tracker.coasting: which global-frame BEV points (N, 2) lie in none of the decoded cell
-    windows (ix0, ix1, iy0, iy1) of the grid of a frame whose ego pose is (t, q)."""
-    w = np.asarray(windows, dtype=float).reshape(-1, 4)
-    to_ego = invert_transform(pose_matrix(t, q))
+    windows (ix0, ix1, iy0, iy1) of the grid (BevGrid) of a frame whose ego pose is (t, q)."""
+    w = np.asarray(windows, dtype=np.int64).reshape(-1, 4)
+    global_to_ego = invert_transform(make_transform(t, q))
 
     def outside(xy_global) -> np.ndarray:
         xy = np.asarray(xy_global, dtype=float).reshape(-1, 2)
-        pts = np.column_stack([xy, np.zeros(len(xy)), np.ones(len(xy))]) @ to_ego.T
-        ix = (pts[:, 0] + grid.range_m) / grid.cell_m
-        iy = (pts[:, 1] + grid.range_m) / grid.cell_m
-        inside = ((ix[:, None] >= w[None, :, 0]) & (ix[:, None] < w[None, :, 1])
-                  & (iy[:, None] >= w[None, :, 2]) & (iy[:, None] < w[None, :, 3])).any(axis=1)
+        cells = grid.to_cell(transform_points(global_to_ego, np.column_stack([xy, np.zeros(len(xy))]))[:, :2])
+        ix, iy = cells[:, :1], cells[:, 1:]
+        inside = ((ix >= w[:, 0]) & (ix < w[:, 1]) & (iy >= w[:, 2]) & (iy < w[:, 3])).any(axis=1)
         return ~inside
     return outside
 

@@ -242,7 +242,7 @@ class Recorder:
                 "camera_roi_count": m.get("camera_roi_count", 0), "roi_cameras": m.get("roi_cameras", []),
                 "lidar_points": m.get("lidar_points"), "lidar_points_kept": m.get("lidar_points_kept"),
                 "camera_pixels_fraction": m.get("camera_pixels_fraction"), "slop_s": m.get("slop_s"),
-                "decode_fraction": m.get("decode_fraction"),
+                "decode_fraction": m.get("decode_fraction"), "coasted": m.get("coasted", 0),
                 "walls": m.get("walls", {}),  # stage -> [arrival, pickup, publish] (mmbev.evaluation.latency)
             })
             self.processed.append((int(det.stamp_ns), m.get("sample_token") or "", list(det.boxes)))

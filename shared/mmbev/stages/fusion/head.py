@@ -116,7 +116,8 @@ class FusionHead:
         self.send_mandatory = send_mandatory
         self.lidar_model = detector is not None and not detector.uses_camera  # no camera features to wait for
         self.support_grid = None  # the classical path's IPM support grid, built the first time that path runs
-        self.tracker = Tracker()
+        # tracks outlive roi.coast_max_s, so an ROI frame can coast what it did not look at that long
+        self.tracker = Tracker(max_age_s=max(1.0, cfg.roi.coast_max_s))
         self.cameras = CameraStore()
         self.decode_plan = None
         if detector is not None:  # torch only where the learned model runs
@@ -206,7 +207,6 @@ class FusionHead:
         coasted = []
         if learned and not dec.dense and dec.windows and cfg.roi.coast_max_s > 0:
             # an ROI frame saw only its windows: what it did not look at is not gone (tracking.Tracker.coasting)
-            self.tracker.max_age_ns = max(self.tracker.max_age_ns, int(cfg.roi.coast_max_s * 1e9))
             coasted = self.tracker.coasting(lf.stamp_ns, outside_windows(dec.windows, detector.cfg.grid,
                                                                          lf.meta["t"], lf.meta["q"]),
                                             cfg.roi.coast_max_s)

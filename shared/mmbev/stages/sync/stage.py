@@ -66,7 +66,8 @@ class Pacer:
     would wait in the fusion head's queue for frame N to finish, ageing there. So N+1 leaves only once frame N's
     fusion, started when both its features and frame N-1's output were in, is predicted to end within the
     encoders' time (medians of the last JIT_HISTORY frames as this pacer saw the topics), less lead_s (half a sweep
-    period: a bundle can only leave when a sweep arrives). Same throughput, fresher inputs."""
+    period: a bundle can only leave when a sweep arrives). Fresher inputs, but a frame can lose up to a sweep period
+    to those release points (live, 11% fewer frames: off by default)."""
 
     ACTIVE_S = 3.0
     JIT_HISTORY = 9
@@ -90,7 +91,7 @@ class Pacer:
         self.frame = None
         self._since = 0.0
         self._need_camera = False
-        self.held_jit = 0  # sweeps held back only by the just-in-time rule (counted by the caller)
+        self.held_jit = 0  # sweeps held back only by the just-in-time rule
 
     def _drain(self) -> None:
         for name, sub in self._subs.items():
