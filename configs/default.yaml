@@ -127,6 +127,14 @@ detector:
     min_points: 4
     max_footprint_m: 14.0
     dilate_cells: 1
+# The stall watch of `mmbev up` (DESIGN: no silent stall). Every service's heartbeat thread publishes its status (counters, inputs, how long since its loop last turned) every heartbeat_s; the watch restarts a stage silent for silent_s (hung or stopped as a whole), one whose loop has not turned for stuck_s, or one whose inputs keep arriving while none of its counters move for stuck_s.
+watchdog:
+  heartbeat_s: 0.5
+  silent_s: 2.5
+  stuck_s: 10.0
+  grace_s: 10.0
+  standby: [sync, camera_encoder, lidar_encoder, fusion_head, coordinator, mandatory_lane]
+  standby_delay_s: 20.0
 transport:
   zenoh_profile: workstation
   router_port: 7447

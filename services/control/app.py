@@ -140,6 +140,7 @@ def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optio
     app = FastAPI(title="mm-bev control plane", version=__version__,
                   description="Tune the running mm-bev mesh: versioned config, status, budget, latest outputs.")
     fingerprint = hashlib.sha256(token.encode()).hexdigest()[:8] if token else None
+    seen_alive: set = set()  # services /v1/status has seen alive: one gone since is reported
 
     # ---- errors: every failure is a 4xx with a reason
     @app.exception_handler(RequestValidationError)
@@ -300,7 +301,9 @@ def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optio
             services[name] = entry
         det = mesh.latest("detections")
         meta = (det or {}).get("meta", {})
-        health, reasons = _health(services, mesh.latest("detections/mandatory"), time.time_ns())
+        seen_alive.update(n for n, e in services.items() if e["alive"])
+        health, reasons = _health(services, mesh.latest("detections/mandatory"), time.time_ns(),
+                                  store.model.watchdog.silent_s, seen_alive)
         return jsonable({"config_version": store.current.version, "services": services, "health": health,
                          "degraded_reasons": reasons,
                          "last_frame": meta.get("frame"), "last_e2e_latency_s": meta.get("e2e_latency_s")})
@@ -334,17 +337,19 @@ def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optio
     return app
 
 
-STALLED_STATUS_S = 8.0  # a live service publishes its status every second: silent this long, it is stuck
 STALE_MANDATORY_S = 2.0  # the mandatory lane publishes at lane.rate_hz: nothing this long while its LiDAR flows
 
 
-def _health(services: dict, mandatory, now_ns: int) -> tuple:
-    """("ok" | "degraded", reasons): a service alive on Zenoh whose status went silent (hung, stopped), or a
+def _health(services: dict, mandatory, now_ns: int, stalled_s: float = 2.5, seen_alive=frozenset()) -> tuple:
+    """("ok" | "degraded", reasons): a service alive on Zenoh whose status went silent for stalled_s (the
+    watchdog's silent_s: hung, stopped), a service seen alive before that is gone (crashed, being restarted), or a
     mandatory lane whose LiDAR input flows but whose newest mandatory set is old (or missing)."""
     reasons = []
     for name, e in services.items():
-        if e.get("alive") and (e.get("status_age_s") or 0.0) > STALLED_STATUS_S:
+        if e.get("alive") and (e.get("status_age_s") or 0.0) > stalled_s:
             reasons.append(f"{name}: alive but no status for {e['status_age_s']:.1f} s (stalled?)")
+        elif not e.get("alive") and name in seen_alive:
+            reasons.append(f"{name}: was alive, now gone (crashed or restarting)")
     lane = services.get("mandatory_lane", {})
     if lane.get("alive") and any(lane.get("inputs_alive", {}).get(k) for k in lane.get("inputs_alive", {})
                                  if k.startswith("sensor/lidar")):

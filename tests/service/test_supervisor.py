@@ -74,3 +74,55 @@ def test_the_restart_budget_recovers_after_its_window():
     time.sleep(1.6)  # the window has passed: the old restarts no longer count
     assert crasher.may_restart(time.monotonic())
     sup.stop(timeout_s=5)
+
+
+STANDBY_CHILD = """
+import os, signal, sys, time
+log = sys.argv[1]
+def note(what):
+    with open(log, "a") as f:
+        f.write(f"{os.getpid()} {what}\\n")
+if "--standby" in sys.argv:
+    woken = []
+    signal.signal(signal.SIGUSR1, lambda *_: woken.append(1))
+    note("standby")
+    while not woken:
+        time.sleep(0.02)
+note("running")
+time.sleep(60)
+"""
+
+
+def test_a_hot_spare_takes_over_a_crashed_child_and_a_new_spare_follows(tmp_path):
+    log = tmp_path / "events.txt"
+    log.touch()
+    c = Child("stage", [sys.executable, "-c", STANDBY_CHILD, str(log)], standby=True)
+    sup = Supervisor([c, Child("plain", _py("import time; time.sleep(60)"))], backoff_s=0.05, spare_delay_s=0.0,
+                     spare_stagger_s=0.0)
+    sup.start()
+
+    def wait(pred, what):
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not pred():
+            sup.poll()
+            time.sleep(0.05)
+        assert pred(), what
+
+    def lines():
+        return [ln.split() for ln in log.read_text().splitlines()]
+    try:
+        first = c.proc.pid
+        wait(lambda: c.spare is not None and [str(c.spare.pid), "standby"] in lines(), "a spare starts and waits")
+        spare = c.spare.pid
+        assert [str(spare), "running"] not in lines()  # it waits off duty
+        assert "stage.standby" in sup.memory_bytes()
+        c.proc.kill()  # a crash: the spare takes over, no new cold start
+        wait(lambda: c.proc is not None and c.proc.pid == spare, "the spare becomes the child")
+        wait(lambda: [str(spare), "running"] in lines(), "the spare runs once it took over")
+        assert c.restarts == 1 and c.takeovers == 1 and sup.children["plain"].restarts == 0
+        wait(lambda: c.spare is not None and c.spare.pid not in (first, spare), "a new spare follows")
+        assert sup.restart("stage", "a stall") and c.proc.pid not in (first, spare) and c.takeovers == 2
+    finally:
+        spares = [c.spare] if c.spare is not None else []
+        sup.stop(timeout_s=5)
+    assert all(p.poll() is not None for p in spares), "a waiting spare must stop with the supervisor"

@@ -23,7 +23,10 @@ def run(args) -> int:
     servicekit.setup_logging(args.name)
     module = importlib.import_module(SERVICE_MODULES[args.name])
     try:
-        servicekit.start_metrics(args.name, servicekit.service_config(args))
+        cfg = servicekit.service_config(args)
+        if getattr(args, "standby", False) and not servicekit.standby(args.name, cfg):
+            return 0  # a spare told to stop before it was needed
+        servicekit.start_metrics(args.name, cfg)
         return int(module.main(args) or 0)
     except ConfigError as e:
         print(f"mmbev service {args.name}: {e}", file=sys.stderr)

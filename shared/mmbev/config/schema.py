@@ -365,6 +365,34 @@ class ControlConfig(_Section):
     announce_period_s: float = Field(5.0, gt=0, le=60, description="Re-publish the current config this often (s)")
 
 
+class WatchdogConfig(_Section):
+    """The stall watch of `mmbev up` (DESIGN: no silent stall). Every service's heartbeat thread publishes its status
+    (counters, inputs, how long since its loop last turned) every heartbeat_s; the watch restarts a stage silent for
+    silent_s (hung or stopped as a whole), one whose loop has not turned for stuck_s, or one whose inputs keep
+    arriving while none of its counters move for stuck_s."""
+    heartbeat_s: float = Field(0.5, gt=0, le=10, description="Status period of every service (s)")
+    silent_s: float = Field(2.5, gt=0, le=120, description="No status for this long: the process is hung or stopped, "
+                                                             "restarted (s)")
+    stuck_s: float = Field(10.0, gt=0, le=300, description="The loop has not turned, or inputs arrive and no counter "
+                                                           "moves, for this long: stuck, restarted (s); above the "
+                                                           "longest frame a stage computes on a loaded machine")
+    grace_s: float = Field(10.0, ge=0, le=600, description="After a process's first status, its loop and outputs are "
+                                                            "not judged for (s): its first frames warm the model up")
+    standby: list[Literal["sync", "camera_encoder", "lidar_encoder", "fusion_head", "coordinator", "mandatory_lane"]] = Field(
+        ["sync", "camera_encoder", "lidar_encoder", "fusion_head", "coordinator", "mandatory_lane"],
+        description="Stages `mmbev up` keeps a hot spare of (loaded, warmed up, off the network): a crashed or stalled "
+                    "one is replaced at once instead of after a cold start; [] saves their memory")
+    standby_delay_s: float = Field(20.0, ge=0, le=3600, description="A spare starts this long after the process it "
+                                                                     "stands in for (s), so the two do not share "
+                                                                     "the CPU while it warms up")
+
+    @model_validator(mode="after")
+    def _silent_above_heartbeat(self):
+        if self.silent_s < 2 * self.heartbeat_s:
+            raise ValueError(f"silent_s ({self.silent_s}) must be at least twice heartbeat_s ({self.heartbeat_s})")
+        return self
+
+
 class Config(_Section):
     robot: str = Field("ego", pattern=r"^[A-Za-z0-9_\-]+$", description="Robot id in key expressions mmbev/<robot>/...",
                        json_schema_extra=READ_ONLY)
@@ -378,6 +406,7 @@ class Config(_Section):
     sync_group: SyncGroupConfig = SyncGroupConfig()
     lane: LaneConfig = LaneConfig()
     detector: DetectorConfig = DetectorConfig()
+    watchdog: WatchdogConfig = WatchdogConfig()
     transport: TransportConfig = Field(TransportConfig(), json_schema_extra=READ_ONLY)
     metrics: MetricsConfig = Field(MetricsConfig(), json_schema_extra=READ_ONLY)
     control: ControlConfig = Field(ControlConfig(), json_schema_extra=READ_ONLY)

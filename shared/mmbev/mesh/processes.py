@@ -59,24 +59,40 @@ MEMORY_POLL_S = 2.0  # how often run_up samples the children's memory (peak RSS 
 PRIMARY_INPUT = {"sync": "sensor/lidar/LIDAR_TOP", "lidar_encoder": "bundle", "camera_encoder": "bundle",
                  "fusion_head": "feature/lidar", "coordinator": "detections",
                  "mandatory_lane": "sensor/lidar/LIDAR_TOP"}
+# Watched on their heartbeat alone (no pipeline input): the control plane and the rendezvous router.
+HEARTBEAT_ONLY = ("control", "router")
 # (producer, its output counter, consumer): when the producer's output flows, the consumer's input must too.
 PIPELINE_EDGES = (("ingest", "lidar_sweeps", "sync"), ("ingest", "lidar_sweeps", "mandatory_lane"),
                   ("sync", "bundles", "lidar_encoder"), ("lidar_encoder", "frames", "fusion_head"),
                   ("fusion_head", "frames", "coordinator"))
 
 
+@dataclass
+class RunHandle:
+    """What run_up's on_run hook gets: the supervisor, the recorder, the stall watch, the control plane's URL."""
+    sup: object
+    recorder: object
+    stall_watch: object
+    control_url: str
+    cfg: object
+
+
 class StatusWatch:
     """run_up's stall detector: the services' status messages into a StallWatch; a stalled stage is logged,
     counted and restarted by the supervisor (mmbev.mesh.supervisor.Supervisor.restart)."""
 
-    def __init__(self, session, robot: str, sup, watch: Optional[StallWatch] = None):
+    def __init__(self, session, robot: str, sup, watch: Optional[StallWatch] = None, watchdog=None):
         from mmbev.transport import topics
         from mmbev.transport.runtime import TopicSubscriber
-        self.sup, self.watch = sup, watch or StallWatch(edges=PIPELINE_EDGES)
+        wd = watchdog
+        self.sup = sup
+        self.watch = watch or (StallWatch(wd.silent_s, wd.stuck_s, wd.grace_s, edges=PIPELINE_EDGES) if wd else
+                               StallWatch(edges=PIPELINE_EDGES))
         self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, **_up_queue(f"status/{name}"))
-                     for name in (*PRIMARY_INPUT, "ingest")}
+                     for name in (*PRIMARY_INPUT, *HEARTBEAT_ONLY, "ingest")}
         self.stalls: list = []  # {"service", "reason", "at_s", "restarted"}
         self.latest: dict = {}  # service -> the counters of its newest status (the live status line reads them)
+        self.latest_inputs: dict = {}  # service -> its newest status's inputs (received, skipped, decode errors)
         self._pids: dict = {}
         self._t0 = time.monotonic()
 
@@ -91,17 +107,25 @@ class StatusWatch:
                 if st.meta.get("pid") != running:  # an old process's last words, or not ours
                     continue
                 self.latest[name] = st.meta.get("counters") or {}
+                self.latest_inputs[name] = st.meta.get("inputs") or {}
+                if name in HEARTBEAT_ONLY:  # no pipeline input: judged on its heartbeat (and its loop) only
+                    self.watch.observe(name, st.meta.get("counters") or {}, 0, now, st.meta.get("loop_age_s"))
+                    continue
                 if name not in PRIMARY_INPUT:  # the source: a producer only (its heartbeat ends with the scene)
                     self.watch.observe_producer(name, st.meta.get("counters") or {}, now)
                     continue
                 primary = (st.meta.get("inputs") or {}).get(PRIMARY_INPUT[name])
                 if primary is None:  # not subscribed to its input (an idle stage: lane off, LiDAR-only model)
                     continue
-                self.watch.observe(name, st.meta.get("counters") or {}, int(primary.get("received") or 0), now)
+                self.watch.observe(name, st.meta.get("counters") or {}, int(primary.get("received") or 0), now,
+                                   st.meta.get("loop_age_s"))
         for name, reason in self.watch.stalled(now):
-            restarted = self.sup.restart(name, reason)
+            if getattr(self.sup.children.get(name), "restarting", False):  # an operator's restart under way
+                self.watch.forget(name)
+                continue
+            restarted = self.sup.restart(name, f"stalled ({reason})")
             self.stalls.append({"service": name, "reason": reason, "at_s": round(now - self._t0, 1),
-                                "restarted": restarted})
+                                "wall_ns": time.time_ns(), "restarted": restarted})
             if restarted:
                 self.watch.forget(name)
 
@@ -347,8 +371,11 @@ def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
 def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], duration_s: float, rate: float,
            results_path: Optional[str], frames_path: Optional[str], port: Optional[int], log_dir: Optional[str],
            config: Optional[str] = None, drain_timeout_s: float = 900.0, on_started=None,
-           status_every_s: float = 5.0) -> dict:
-    """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary."""
+           status_every_s: float = 5.0, loop: int = 1, until: Optional[threading.Event] = None,
+           on_run=None) -> dict:
+    """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary.
+    loop: passes of the source (0: until stopped); until: an event that ends the run early (no drain);
+    on_run(RunHandle): called once everything is started (the fault suite and the soak drive the run from it)."""
     from mmbev.config.schema import load_config
     from mmbev.stages.ingest.sources import check_source, open_source
     from mmbev.transport.runtime import open_session
@@ -373,17 +400,18 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         common += ["--profile", profile]
     if mode:
         common += ["--mode", mode]
-    children = [Child("router", python_argv_module("mmbev.transport.router", "--listen", endpoint))]
+    children = [Child("router", python_argv_module("mmbev.transport.router", "--listen", endpoint, "--robot", cfg.robot,
+                                                   "--heartbeat-s", str(cfg.watchdog.heartbeat_s)))]
     for spec in PROCESSES:
         argv = python_argv("service", spec.name, *common)
         if spec.source:
             argv += ["--source", source, "--seed", str(seed), "--duration", str(duration_s), "--rate", str(rate),
-                     "--linger-s", "86400",
+                     "--linger-s", "86400", "--loop", str(loop),
                      # Stream only once every stage is up (the model services load their weights before they
                      # declare liveliness), so the first seconds of a scene are not lost to start-up.
                      "--wait-for", ",".join(p.name for p in PROCESSES if not p.source)]
-        children.append(Child(spec.name, argv, restart=spec.restart))
-    sup = Supervisor(children, env=env, log_dir=log_dir)
+        children.append(Child(spec.name, argv, restart=spec.restart, standby=spec.name in cfg.watchdog.standby))
+    sup = Supervisor(children, env=env, log_dir=log_dir, spare_delay_s=cfg.watchdog.standby_delay_s)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     session = None
@@ -404,9 +432,11 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         # The control plane owns the run's config; until it is alive (and whenever it is not), the supervisor
         # answers the config as a latest value: the one it loaded, then the last version the control plane announced.
         config_owner = ConfigFallback(session, cfg)
-        stall_watch = StatusWatch(session, cfg.robot, sup)
+        stall_watch = StatusWatch(session, cfg.robot, sup, watchdog=cfg.watchdog)
         if on_started:
             on_started(sup, recorder)
+        if on_run:
+            on_run(RunHandle(sup, recorder, stall_watch, f"http://{cfg.control.host}:{control_port}", cfg))
         ingest = sup.children["ingest"]
         source_done = False
         peak_rss: dict = {}
@@ -414,7 +444,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         peak_total = 0
         next_memory = 0.0
         started = next_status = time.monotonic()
-        while not stop.is_set():
+        while not stop.is_set() and not (until is not None and until.is_set()):
             sup.poll()
             if sup.fatal:  # a service refused its configuration: the run cannot be what was asked for
                 break
@@ -430,8 +460,9 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                     peak_rss[n] = max(peak_rss.get(n, 0), rss)
                     peak_pss[n] = max(peak_pss.get(n, 0), pss)
                 peak_total = max(peak_total, sum(pss for _, pss in mem.values()))
+            # (a clean exit, not one the supervisor made restarting it: it leaves no process behind)
             if not source_done and (recorder.source_end is not None or
-                                    (ingest.exit_codes and ingest.exit_codes[-1] == 0)):
+                                    (ingest.exit_codes and ingest.exit_codes[-1] == 0 and ingest.proc is None)):
                 source_done, done_at = True, time.monotonic()
             if source_done:
                 # Drain. The sync baseline owes one frame per sweep and may work through a long backlog: wait for
@@ -479,7 +510,9 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     summary.update(mode=cfg.pipeline.mode, source=source, seed=seed, keyframes=len(recorder.keyframes),
                    keyframes_processed=coverage["own"], keyframe_coverage=coverage,
                    restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
+                   standby_takeovers={c.name: c.takeovers for c in sup.children.values() if c.standby},
                    stalls=stall_watch.stalls if stall_watch else [],
+                   heartbeat_max_gap_s=stall_watch.watch.heartbeat_gaps() if stall_watch else {},
                    alive_at_end=alive_at_end, dataset=str(src.dataroot),
                    control_url=f"http://{cfg.control.host}:{control_port}",
                    peak_rss_mb={n: round(v / 2**20, 1) for n, v in peak_rss.items()},

@@ -7,6 +7,7 @@ import argparse
 import contextlib
 import logging
 import os
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Optional
@@ -27,6 +28,9 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", default=os.environ.get("MMBEV_PROFILE"), help="configs/profiles/NAME.yaml on top")
     p.add_argument("--mode", choices=("sync", "lockstep", "async"), default=None, help="override pipeline.mode")
     p.add_argument("--robot", default=None, help="override the robot id")
+    p.add_argument("--standby", action="store_true",
+                   help="a hot spare: load everything (the model too), then wait for SIGUSR1 before joining the "
+                        "network (the supervisor's watchdog.standby)")
 
 
 def service_config(args) -> Config:
@@ -152,27 +156,62 @@ class LiveConfig(_PureLiveConfig):
 
 
 class StatusReporter:
-    """Publishes a service's counters on status/<service> about once a second (queryable: `mmbev status`),
+    """Publishes a service's counters on status/<service> every watchdog.heartbeat_s (queryable: `mmbev status`),
     with the software version, the config version it runs (when given its LiveConfig) and the last frame each
-    input delivered."""
+    input delivered.
 
-    def __init__(self, node, service: str, period_s: float = 1.0, live: Optional[LiveConfig] = None):
+    The service's loop calls maybe_publish() every turn with its counters; a heartbeat thread publishes the newest
+    of them on the period, with loop_age_s (how long since the loop last turned). So a process that is stopped or
+    hung as a whole falls silent within one period whatever its frames cost, and a loop stuck inside one call shows
+    a growing loop_age_s while its heartbeat goes on: the stall watch tells the two apart
+    (mmbev.mesh.supervisor.StallWatch)."""
+
+    def __init__(self, node, service: str, period_s: Optional[float] = None, live: Optional[LiveConfig] = None):
+        from mmbev.config.schema import WatchdogConfig
         from mmbev.transport import topics
         self._pub = node.publisher(topics.status_topic(service))
+        self._node = node
         self._service = service
-        self._period = period_s
-        self._next = 0.0
+        # the heartbeat the stall watch judges (watchdog.heartbeat_s of the config this service runs)
+        self._period = period_s or (live.config.watchdog.heartbeat_s if live is not None else
+                                    WatchdogConfig().heartbeat_s)
         self._live = live
+        self._lock = threading.Lock()
+        self._counters: dict = {}
+        self._subscribers: tuple = ()
+        self._tick = time.monotonic()
+        self._thread: Optional[threading.Thread] = None
 
     def maybe_publish(self, counters: dict, subscribers=(), force: bool = False) -> None:
+        """The loop's turn: hand over its counters (published by the heartbeat; now when force)."""
         if _metrics is not None:  # the scrape reads these subscribers' own counters
             _metrics.watch_subscribers(subscribers)
-        now = time.monotonic()
-        if now < self._next and not force:
-            return
-        self._next = now + self._period
+        with self._lock:
+            self._counters, self._subscribers, self._tick = dict(counters), tuple(subscribers), time.monotonic()
+        if force:
+            self._publish()
+        if self._thread is None:
+            self._publish()  # the first status goes out at once: the watch's grace starts here
+            self._thread = threading.Thread(target=self._beat, name=f"{self._service}-heartbeat", daemon=True)
+            self._thread.start()
+
+    def _beat(self) -> None:
+        ok = getattr(self._node, "ok", lambda: True)
+        stop = getattr(self._node, "stop_event", None)
+        while ok():
+            if stop.wait(self._period) if stop is not None else time.sleep(self._period):
+                return
+            try:
+                self._publish()
+            except Exception:  # the session is closing with the process: the heartbeat ends with it
+                return
+
+    def _publish(self) -> None:
         from mmbev.transport import messages
-        meta = {"service": self._service, "pid": os.getpid(), "version": __version__, "counters": dict(counters)}
+        with self._lock:
+            counters, subscribers, tick = self._counters, self._subscribers, self._tick
+        meta = {"service": self._service, "pid": os.getpid(), "version": __version__, "counters": counters,
+                "loop_age_s": round(time.monotonic() - tick, 3)}
         if self._live is not None:
             meta["config"] = self._live.status()
         meta["inputs"] = {s.topic.name: {"received": s.received, "skipped": s.skipped,
@@ -247,6 +286,70 @@ def raise_priority(cfg: Config, service: str) -> str:
     return got
 
 
+# What a standby preloads (mmbev.mesh.supervisor: hot spares): the detector each model stage runs.
+def standby_model(cfg: Config, service: str) -> Optional[str]:
+    if cfg.detector.kind != "learned":
+        return None
+    if service in ("camera_encoder", "lidar_encoder", "fusion_head"):
+        return cfg.detector.model
+    if service == "mandatory_lane" and cfg.lane.enabled:
+        return cfg.lane.model
+    return None
+
+
+_preloaded: dict = {}  # (service, model) -> the Detector a standby loaded before it took over
+
+
+def standby(service: str, cfg: Config, poll_s: float = 0.5) -> bool:
+    """A hot spare's start: load what the service needs (its detector, warmed up), then wait, off the network (no
+    session, no liveliness, no metrics port), until the supervisor sends SIGUSR1 to make it the running process.
+    Python handlers (not a blocked sigwait): torch's threads must never take the signal's default action.
+    False: told to stop (SIGTERM / SIGINT) or orphaned before that."""
+    model = standby_model(cfg, service)
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    reniced = _can_return_to(base) and _renice(19)  # load at the lowest priority: the running mesh comes first
+    if model is not None:
+        _preloaded[(service, model)] = load_detector(cfg, service, model)
+    woken = threading.Event()
+    got = {}
+
+    def on_signal(signum, _frame):
+        got["signal"] = signum
+        woken.set()
+    import signal as _signal
+    old = {s: _signal.signal(s, on_signal) for s in (_signal.SIGUSR1, _signal.SIGTERM, _signal.SIGINT)}
+    parent = os.getppid()
+    log.info("%s: standby ready (%s), waiting to take over", service, model or "no model")
+    while not woken.wait(poll_s):
+        if os.getppid() != parent:  # the supervisor is gone: nobody will ever wake this spare
+            return False
+    for s, h in old.items():
+        _signal.signal(s, h)
+    if got.get("signal") == _signal.SIGUSR1:
+        if reniced:
+            _renice(base)
+        log.info("%s: standby taking over", service)
+        return True
+    return False
+
+
+def _can_return_to(nice: int) -> bool:
+    """Whether this process may lower its nice value back to `nice` after raising it (root, or RLIMIT_NICE)."""
+    import resource
+    if os.geteuid() == 0:
+        return True
+    soft, _ = resource.getrlimit(resource.RLIMIT_NICE)
+    return soft == resource.RLIM_INFINITY or 20 - soft <= nice
+
+
+def _renice(nice: int) -> bool:
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        return True
+    except OSError:
+        return False
+
+
 def load_detector(cfg: Config, service: str, model: Optional[str] = None):
     """The learned detector this service runs (mmbev.model.detector.Detector), or None for the classical path: when the
     config asks for it (detector.kind = classical) or when the weights cannot be loaded, which is logged with the
@@ -258,6 +361,8 @@ def load_detector(cfg: Config, service: str, model: Optional[str] = None):
     from mmbev.model.detector import Detector
     from mmbev.model.weights import WeightsError
     model = model or dc.model
+    if (service, model) in _preloaded:  # a standby that took over: loaded and warmed up already
+        return _preloaded.pop((service, model))
     path = os.path.join(dc.weights_dir, f"{model}.pt") if dc.weights_dir else None
     try:
         det = Detector(model, path, threads=dc.threads)

@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Optional
@@ -34,6 +35,11 @@ class Child:
     started_at: float = 0.0
     exit_codes: list = field(default_factory=list)
     restart_times: list = field(default_factory=list)  # monotonic instants of the restarts still in the window
+    restarting: bool = False  # a restart is under way (restart(): stopping the old process, spawning the new)
+    standby: bool = False  # keep a hot spare (argv + --standby: loaded, off the network) to take over at once
+    spare: Optional[subprocess.Popen] = None
+    spare_due: float = 0.0  # monotonic instant the next spare may be started
+    takeovers: int = 0  # restarts a spare took
 
     def may_restart(self, now: float) -> bool:
         self.restart_times = [t for t in self.restart_times if now - t < self.restart_window_s]
@@ -46,23 +52,54 @@ class Child:
 
 class Supervisor:
     def __init__(self, children: list, env: Optional[dict] = None, log_dir: Optional[str] = None,
-                 backoff_s: float = 0.5):
+                 backoff_s: float = 0.5, spare_delay_s: float = 20.0, spare_stagger_s: float = 5.0):
         self.children = {c.name: c for c in children}
+        # a spare starts spare_delay_s after the process it stands in for (so it does not compete with the mesh's
+        # own start or a restarted stage's warm-up), and spares start spare_stagger_s apart
+        self.spare_delay_s, self.spare_stagger_s = spare_delay_s, spare_stagger_s
+        self._next_spare = 0.0
         self.env = dict(os.environ if env is None else env)
         self.log_dir = log_dir
         self.backoff_s = backoff_s
         self._stopping = False
         self.fatal: Optional[str] = None  # why the run cannot go on: a child's configuration error
+        # poll() runs in the run's loop, restart() also from others (the stall watch, the fault suite): one at a time
+        self._lock = threading.RLock()
 
-    def _spawn(self, c: Child) -> None:
+    def _popen(self, c: Child, argv: list) -> subprocess.Popen:
         out = None
         if self.log_dir:
             os.makedirs(self.log_dir, exist_ok=True)
             out = open(os.path.join(self.log_dir, f"{c.name}.log"), "ab")
-        c.proc = subprocess.Popen(c.argv, env=self.env, stdout=out or None, stderr=subprocess.STDOUT if out else None,
-                                  start_new_session=True)
+        return subprocess.Popen(argv, env=self.env, stdout=out or None, stderr=subprocess.STDOUT if out else None,
+                                start_new_session=True)
+
+    def _spawn(self, c: Child) -> None:
+        """Start c: its hot spare takes over when it has one waiting (SIGUSR1), else a new process."""
+        spare, c.spare = c.spare, None
+        if spare is not None and spare.poll() is None:
+            spare.send_signal(signal.SIGUSR1)
+            c.proc, c.takeovers = spare, c.takeovers + 1
+            log.info("%s: its standby (pid %d) takes over", c.name, spare.pid)
+        else:
+            c.proc = self._popen(c, c.argv)
+            log.info("started %s (pid %d)", c.name, c.proc.pid)
         c.started_at = time.monotonic()
-        log.info("started %s (pid %d)", c.name, c.proc.pid)
+        c.spare_due = c.started_at + self.spare_delay_s
+
+    def _tend_spares(self) -> None:
+        """Start the spares that are due, one at a time; replace one that died while waiting."""
+        now = time.monotonic()
+        for c in self.children.values():
+            if not c.standby or c.proc is None or c.proc.poll() is not None:
+                continue
+            if c.spare is not None and c.spare.poll() is not None:
+                log.warning("%s: its standby exited with %s; starting another later", c.name, c.spare.returncode)
+                c.spare, c.spare_due = None, now + self.spare_delay_s
+            if c.spare is None and now >= c.spare_due and now >= self._next_spare:
+                c.spare = self._popen(c, [*c.argv, "--standby"])
+                self._next_spare = now + self.spare_stagger_s
+                log.info("%s: standby started (pid %d)", c.name, c.spare.pid)
 
     def start(self, names=None) -> None:
         """Start the children named (default: every one not started yet)."""
@@ -72,9 +109,15 @@ class Supervisor:
 
     def poll(self) -> list:
         """Restart children that exited; returns the names restarted in this call."""
+        with self._lock:
+            return self._poll()
+
+    def _poll(self) -> list:
+        if not self._stopping:
+            self._tend_spares()
         restarted = []
         for c in self.children.values():
-            if self._stopping or c.proc is None or c.proc.poll() is None:
+            if self._stopping or c.restarting or c.proc is None or c.proc.poll() is None:
                 continue
             code = c.proc.returncode
             c.exit_codes.append(code)
@@ -90,7 +133,8 @@ class Supervisor:
                 log.warning("%s exited with %s; restarting (%d of %d within %.0f s)", c.name, code,
                             len(c.restart_times) + 1, c.max_restarts, c.restart_window_s)
                 c.count_restart(time.monotonic())
-                time.sleep(self.backoff_s)
+                if c.spare is None or c.spare.poll() is not None:
+                    time.sleep(self.backoff_s)  # a spare is loaded already: no crash loop to slow down
                 self._spawn(c)
                 restarted.append(c.name)
             else:
@@ -122,12 +166,14 @@ class Supervisor:
         shared-memory pools, libraries) in every process that maps them; PSS splits them among their users, so
         the PSS of all children adds up to the memory the mesh really holds."""
         out = {}
-        for n, c in self.children.items():
-            if c.proc is None or c.proc.poll() is not None:
+        procs = [(n, c.proc) for n, c in self.children.items()]
+        procs += [(f"{n}.standby", c.spare) for n, c in self.children.items() if c.spare is not None]
+        for n, proc in procs:
+            if proc is None or proc.poll() is not None:
                 continue
             fields = {}
             try:
-                with open(f"/proc/{c.proc.pid}/smaps_rollup") as f:
+                with open(f"/proc/{proc.pid}/smaps_rollup") as f:
                     for line in f:
                         key, _, rest = line.partition(":")
                         if key in ("Rss", "Pss"):
@@ -140,26 +186,46 @@ class Supervisor:
     def rss_bytes(self) -> dict:
         return {n: rss for n, (rss, _) in self.memory_bytes().items()}
 
-    def restart(self, name: str, reason: str) -> bool:
-        """Kill a running child that has stopped making progress (SIGKILL: a stopped or hung process ignores
-        SIGTERM) and start it again; counted like a crash restart. False when it is not running or out of
-        restarts."""
+    def restart(self, name: str, reason: str, graceful: bool = False, timeout_s: float = 5.0) -> bool:
+        """Stop a running child and start it again; counted like a crash restart. By default SIGKILL (a child
+        that stopped making progress: a stopped or hung process ignores SIGTERM); graceful: SIGTERM, then SIGKILL
+        after timeout_s (an operator's restart). False when it is not running or out of restarts."""
         c = self.children[name]
-        if self._stopping or c.proc is None or c.proc.poll() is not None:
-            return False
-        if not c.may_restart(time.monotonic()):
-            log.error("%s stalled (%s); out of restarts (%d within %.0f s)", name, reason, c.max_restarts,
+        with self._lock:
+            if self._stopping or c.restarting or c.proc is None or c.proc.poll() is not None:
+                return False
+            if not c.may_restart(time.monotonic()):
+                log.error("%s: %s; out of restarts (%d within %.0f s)", name, reason, c.max_restarts,
+                          c.restart_window_s)
+                return False
+            log.error("%s: %s; %s and restarting it (%d of %d within %.0f s)", name, reason,
+                      "stopping" if graceful else "killing", len(c.restart_times) + 1, c.max_restarts,
                       c.restart_window_s)
-            return False
-        log.error("%s stalled (%s); killing and restarting it (%d of %d within %.0f s)", name, reason,
-                  len(c.restart_times) + 1, c.max_restarts, c.restart_window_s)
+            c.restarting = True
+            proc = c.proc
+        code = None  # the wait happens outside the lock: the run's poll() goes on meanwhile
         try:
-            os.killpg(c.proc.pid, signal.SIGKILL)
-        except (ProcessLookupError, PermissionError):
-            c.proc.kill()
-        c.exit_codes.append(c.proc.wait())
-        c.count_restart(time.monotonic())
-        self._spawn(c)
+            if graceful:
+                try:
+                    proc.send_signal(signal.SIGTERM)
+                    code = proc.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    log.error("%s did not stop within %.1f s; killing", name, timeout_s)
+                except ProcessLookupError:
+                    pass
+            if code is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except (ProcessLookupError, PermissionError):
+                    proc.kill()
+                code = proc.wait()
+            with self._lock:
+                c.exit_codes.append(code)
+                c.count_restart(time.monotonic())
+                if not self._stopping:
+                    self._spawn(c)
+        finally:
+            c.restarting = False
         return True
 
     def pid(self, name: str) -> Optional[int]:
@@ -168,7 +234,11 @@ class Supervisor:
 
     def stop(self, timeout_s: float = 5.0) -> dict:
         """SIGTERM every child, then SIGKILL what is left after timeout_s. Returns exit codes."""
-        self._stopping = True
+        with self._lock:
+            self._stopping = True
+        for c in self.children.values():
+            if c.spare is not None and c.spare.poll() is None:
+                c.spare.send_signal(signal.SIGTERM)  # a waiting spare exits at once
         for c in self.children.values():
             if c.proc is not None and c.proc.poll() is None:
                 try:
@@ -186,6 +256,13 @@ class Supervisor:
                 log.error("%s did not stop within %.1fs; killing", c.name, timeout_s)
                 c.proc.kill()
                 codes[c.name] = c.proc.wait()
+        for c in self.children.values():
+            if c.spare is not None:
+                try:
+                    c.spare.wait(max(0.05, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    c.spare.kill()
+                    c.spare.wait()
         return codes
 
 
@@ -206,30 +283,47 @@ class _Progress:
     counter_started: dict = field(default_factory=dict)  # counter -> when it first moved (first seen: not yet)
     stalled_since: Optional[float] = None
     inputs_since_work: Optional[float] = None  # when inputs first moved after the last work (None: not since)
+    max_gap: float = 0.0  # the longest wait between two of its statuses (s)
+    loop_age: float = 0.0  # its newest status: how long since its loop last turned (s)
+    max_gap_at: float = 0.0  # when that longest gap ended
 
 
 class StallWatch:
     """Sees a stage that stops making progress while it should (DESIGN: no silent stall), from the 1 Hz status each
     service publishes (its counters and its inputs' received counts):
-    - silent: no status for silent_s although it published before (a hung loop, SIGSTOP, a stuck call);
+    - silent: no status for silent_s although it published before (a hung process, SIGSTOP): the heartbeat
+      thread of a live process publishes every watchdog.heartbeat_s whatever its frames cost;
+    - busy: the heartbeat goes on but the loop has not turned for stuck_s (stuck inside one call);
     - stuck: its inputs keep arriving but none of its counters moved for stuck_s (it receives, yet does nothing);
     - starved: along an edge (producer, output counter, consumer) the producer's output counter kept moving but the
       consumer received nothing for stuck_s (a lost subscription or link: restarting the consumer re-declares it).
     A process that restarts starts a fresh record (forget()). Pure: fed by the caller, times in monotonic seconds."""
 
-    def __init__(self, silent_s: float = 8.0, stuck_s: float = 10.0, grace_s: float = 10.0, edges=()):
+    def __init__(self, silent_s: float = 8.0, stuck_s: float = 10.0, grace_s: float = 10.0, edges=(),
+                 common_silent: int = 3):
         self.silent_s, self.stuck_s, self.grace_s = silent_s, stuck_s, grace_s
+        # this many services silent at once is the transport (a router or link outage) or this watcher, not them:
+        # restarting them all would only lose their warm state; it is recorded in transport_silences instead
+        self.common_silent = common_silent
+        self.transport_silences: list = []  # (time, [services]) of each episode
+        self._common_since: Optional[float] = None
         self.edges = tuple(edges)  # (producer, its output counter, consumer)
         self._seen: dict = {}
         self.events: list = []  # (time, service, reason) of every stall reported
+        self.gaps: dict = {}  # service -> longest status gap of its earlier processes (forgotten records)
 
-    def observe(self, service: str, counters: dict, inputs_received: int, now: float) -> None:
+    def observe(self, service: str, counters: dict, inputs_received: int, now: float,
+                loop_age_s: Optional[float] = None) -> None:
         work = int(sum(v for v in counters.values() if isinstance(v, (int, float)) and not isinstance(v, bool)))
         p = self._seen.get(service)
         if p is None:
             self._seen[service] = _Progress(now, now, work, now, int(inputs_received), now, dict(counters),
                                             {k: now for k in counters})
             return
+        if isinstance(loop_age_s, (int, float)) and loop_age_s == loop_age_s:
+            p.loop_age = float(loop_age_s)
+        if now - p.last_status > p.max_gap:
+            p.max_gap, p.max_gap_at = now - p.last_status, now
         p.last_status = now
         for k, v in counters.items():
             if p.counters.get(k) != v:
@@ -264,17 +358,41 @@ class StallWatch:
         self._seen[service].stalled_since = now  # excluded from stalled(); its counters still feed the edges
 
     def forget(self, service: str) -> None:
-        self._seen.pop(service, None)
+        p = self._seen.pop(service, None)
+        if p is not None:
+            self.gaps[service] = max(self.gaps.get(service, 0.0), p.max_gap)
+
+    def heartbeat_gaps(self) -> dict:
+        """{service: the longest wait between two statuses of one process of it} (s): how close a run came to
+        the silent_s threshold."""
+        out = dict(self.gaps)
+        for name, p in self._seen.items():
+            out[name] = round(max(out.get(name, 0.0), p.max_gap), 3)
+        return out
 
     def stalled(self, now: float) -> list:
         """(service, reason) of every stage stalled now and not reported yet (each stall is reported once)."""
         out = []
+        silent = [n for n, p in self._seen.items() if p.stalled_since is None and now - p.last_status > self.silent_s]
+        common = self.common_silent and len(silent) >= self.common_silent
+        if common and self._common_since is None:
+            self._common_since = now
+            self.transport_silences.append((now, sorted(silent)))
+        elif not common:
+            self._common_since = None
         for name, p in self._seen.items():
-            if p.stalled_since is not None or now - p.first_status < self.grace_s:
+            if p.stalled_since is not None:
                 continue
             reason = None
             if now - p.last_status > self.silent_s:
+                # no grace: the heartbeat thread beats from the first status on, whatever the frames cost
+                if common:
+                    continue
                 reason = f"no status for {now - p.last_status:.1f} s (hung or stopped)"
+            elif now - p.first_status < self.grace_s:
+                continue  # its first frames warm the model up: slow loops and quiet outputs are not judged yet
+            elif p.loop_age > self.stuck_s:
+                reason = f"its heartbeat goes on but its loop has not turned for {p.loop_age:.1f} s (stuck in a call)"
             elif (now - p.last_work_change > self.stuck_s and now - p.last_input_change < self.stuck_s / 2
                   and p.inputs_since_work is not None and now - p.inputs_since_work > self.stuck_s / 2):
                 # inputs have kept arriving for a while with no work: not a stage idle until its first input

@@ -2,7 +2,8 @@
 
 Services are peers (configs/zenoh/workstation.json5) that connect only here; the router's gossip introduces them to
 each other and they then talk peer to peer. The supervisor starts this first; `--config orin` runs the Orin router
-that laptop clients connect to. Runs until SIGTERM/SIGINT, then closes its session.
+that laptop clients connect to. Runs until SIGTERM/SIGINT, then closes its session. It publishes a heartbeat
+(status/router) from its own session, so `mmbev up`'s stall watch sees a hung router and restarts it.
 """
 from __future__ import annotations
 
@@ -12,8 +13,13 @@ import signal
 import sys
 import threading
 
-from mmbev.transport.runtime import zenoh_config, _endpoints
+import os
+import time
+
 import zenoh
+
+from mmbev.transport import messages, topics
+from mmbev.transport.runtime import TopicPublisher, _endpoints, zenoh_config
 
 
 def main(argv=None) -> int:
@@ -21,6 +27,9 @@ def main(argv=None) -> int:
     parser.add_argument("--config", default="workstation",
                         help="zenoh profile or json5 path; for a peer profile the router listens where peers connect")
     parser.add_argument("--listen", default=None, help="comma-separated endpoints (default: from the profile)")
+    parser.add_argument("--robot", default=topics.DEFAULT_ROBOT, help="robot id of its heartbeat's key")
+    parser.add_argument("--heartbeat-s", type=float, default=0.5,
+                        help="publish status/router this often (watchdog.heartbeat_s; 0: never)")
     args = parser.parse_args(argv)
     cfg = zenoh_config(args.config)
     listen = _endpoints(args.listen)
@@ -34,10 +43,14 @@ def main(argv=None) -> int:
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
-    with zenoh.open(cfg):
+    with zenoh.open(cfg) as session:
         print(f"mmbev router listening on {', '.join(listen)}", flush=True)
-        while not stop.wait(0.5):
-            pass
+        beat = TopicPublisher(session, topics.topic("status/router"), args.robot) if args.heartbeat_s > 0 else None
+        period = args.heartbeat_s if beat is not None else 0.5
+        while not stop.wait(period):
+            if beat is not None:  # a heartbeat from its own session: silent when the router is hung or stopped
+                beat.put(messages.Message("status", time.time_ns(), "router",
+                                          meta={"service": "router", "pid": os.getpid(), "counters": {}}))
     return 0
 
 

@@ -79,8 +79,10 @@ def _build_table() -> dict[str, Topic]:
               priority="interactive_low"),
     ]
     for service in SERVICES:
-        topics.append(Topic(f"status/{service}", "status", 1.0, queryable=True, priority="background",
+        topics.append(Topic(f"status/{service}", "status", 2.0, queryable=True, priority="background",
                             group="status"))
+    # the rendezvous router's heartbeat (mmbev.transport.router): the stall watch restarts a router gone silent
+    topics.append(Topic("status/router", "status", 2.0, priority="background", group="status"))
     table = {}
     for t in topics:
         if t.name in table:
