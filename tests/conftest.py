@@ -12,6 +12,9 @@ _made = None
 
 def pytest_configure(config):
     global _made
+    # The meshes the tests start keep no hot spares (watchdog.standby): on a 2-core CI machine six more processes
+    # loading torch beside each short scene only slow every test down. tests/e2e/test_faults.py turns them on.
+    os.environ.setdefault("MMBEV_WATCHDOG__STANDBY", "[]")
     if not os.environ.get("MMBEV_TEST_CACHE"):
         _made = tempfile.mkdtemp(prefix="mmbev-test-cache-")
         os.environ["MMBEV_TEST_CACHE"] = _made

@@ -24,13 +24,13 @@ def add_arguments(p) -> None:
     p.add_argument("--stop-s", type=float, default=4.0, help="how long a stopped process stays stopped (s)")
     p.add_argument("--window-s", type=float, default=12.0, help="how long each fault is watched (s)")
     p.add_argument("--out", default="out/faults")
-    p.add_argument("--port", type=int, default=None)
+    p.add_argument("--port", type=int, default=None, help="local router port (default: a free one)")
 
 
 def run(args) -> int:
     from mmbev.config.schema import ConfigError
     from mmbev.mesh.faults import FAULTS, TARGETS, FaultInjector, report
-    from mmbev.mesh.processes import run_up
+    from mmbev.mesh.processes import free_port, run_up
     logging.basicConfig(level=logging.INFO, format="%(asctime)s faults %(levelname)s: %(message)s")
     services = [s for s in args.services.split(",") if s]
     faults = [f for f in args.faults.split(",") if f]
@@ -53,7 +53,7 @@ def run(args) -> int:
 
     try:
         summary = run_up(f"sim:{args.scenario}", args.seed, None, args.profile, 0.0, 1.0, None,
-                         str(out / "frames.jsonl"), args.port, str(out / "logs"), loop=0, until=until,
+                         str(out / "frames.jsonl"), args.port or free_port(), str(out / "logs"), loop=0, until=until,
                          on_run=on_run)
     except (ConfigError, ValueError) as e:
         print(f"mmbev faults: {e}", file=sys.stderr)

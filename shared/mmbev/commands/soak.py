@@ -21,12 +21,12 @@ def add_arguments(p) -> None:
     p.add_argument("--sample-s", type=float, default=10.0, help="memory and counter sampling period (s)")
     p.add_argument("--warmup-s", type=float, default=120.0, help="growth and drift are measured after this (s)")
     p.add_argument("--out", default="out/soak")
-    p.add_argument("--port", type=int, default=None)
+    p.add_argument("--port", type=int, default=None, help="local router port (default: a free one)")
 
 
 def run(args) -> int:
     from mmbev.config.schema import ConfigError
-    from mmbev.mesh.processes import run_up
+    from mmbev.mesh.processes import free_port, run_up
     from mmbev.mesh.soak import SoakSampler, figure, per_minute, summarise
     logging.basicConfig(level=logging.INFO, format="%(asctime)s soak %(levelname)s: %(message)s")
     if args.minutes <= 0:
@@ -45,7 +45,7 @@ def run(args) -> int:
 
     try:
         summary = run_up(f"sim:{args.scenario}", args.seed, None, args.profile, 0.0, 1.0, None,
-                         str(out / "frames.jsonl"), args.port, str(out / "logs"), loop=0, until=until, on_run=on_run,
+                         str(out / "frames.jsonl"), args.port or free_port(), str(out / "logs"), loop=0, until=until, on_run=on_run,
                          status_every_s=60.0)
     except (ConfigError, ValueError) as e:
         print(f"mmbev soak: {e}", file=sys.stderr)

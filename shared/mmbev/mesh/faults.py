@@ -51,6 +51,7 @@ class FaultResult:
     # in the frame's walls is after the recovery): for a stage of the full frame, when it is really back
     full_gap_s: float  # the longest gap between full detections in the window
     lane_gap_s: Optional[float]  # the longest gap between mandatory-lane outputs in the window
+    lane_during: Optional[int]  # mandatory-lane outputs between the fault and the recovery point
     frames_expected: int  # the rate before the fault, over the window
     frames_out: int
     frames_lost: int
@@ -90,6 +91,7 @@ def analyse(service: str, fault: str, at_s: float, t0_ns: int, t1_ns: int, recov
         _round(_first_after(full_ns, recovery_ns, t1_ns)),
         None if own_ns is None else _round(_first_after(own_ns, recovery_ns, t1_ns)),
         round(_gap(full_ns, t0_ns, t1_ns), 2), None if lane_ns is None else round(_gap(lane_ns, t0_ns, t1_ns), 2),
+        None if lane_ns is None else sum(1 for t in lane_ns if t0_ns <= t <= (recovery_ns or t1_ns)),
         expected, out, max(0, expected - out), list(status_said))
 
 
@@ -118,7 +120,7 @@ def get_status(url: str, timeout_s: float = 1.0):
 class FaultInjector:
     """Runs the plan [(service, fault), ...] against a RunHandle from a thread; `done` is set at the end."""
 
-    def __init__(self, handle, plan: list, stop_s: float = 4.0, window_s: float = 12.0, warmup_s: float = 90.0,
+    def __init__(self, handle, plan: list, stop_s: float = 4.0, window_s: float = 12.0, warmup_s: float = 240.0,
                  baseline_s: float = 8.0, settle_s: float = 2.0):
         self.h, self.plan = handle, list(plan)
         self.stop_s, self.window_s, self.warmup_s, self.baseline_s, self.settle_s = (stop_s, window_s, warmup_s,
@@ -269,8 +271,8 @@ def report(results: list, baseline_hz: float, lane_hz: Optional[float], notes: l
              + (f", mandatory lane {lane_hz:.1f} Hz." if lane_hz else "."), "",
              "| service | fault | others exited | restarted by | stall seen after (s) | recovery at (s) | "
              "full detections back after recovery (s) | its own work back (s) | longest full gap (s) | mandatory-lane gap (s) "
-             "| frames lost / expected | /v1/status said |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| lane outputs until recovery | frames lost / expected | /v1/status said |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def f(v):
         return "-" if v is None else f"{v:g}"
@@ -279,7 +281,7 @@ def report(results: list, baseline_hz: float, lane_hz: Optional[float], notes: l
         lines.append(f"| {r['service']} | {r['fault']} | {', '.join(r['others_exited']) or 'none'} | "
                      f"{r['restarted_by'] or '-'} | {f(r['detected_s'])} | {f(r['recovery_at_s'])} | "
                      f"{f(r['full_resume_s'])} | {f(r['own_resume_s'])} | {f(r['full_gap_s'])} | "
-                     f"{f(r['lane_gap_s'])} | {r['frames_lost']} / {r['frames_expected']} | "
+                     f"{f(r['lane_gap_s'])} | {f(r['lane_during'])} | {r['frames_lost']} / {r['frames_expected']} | "
                      f"{' → '.join(s.replace('|', '/') for s in r['status_said'])} |")
     if notes:
         lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]

@@ -418,6 +418,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     recorder = None
     config_owner = None
     stall_watch = None
+    memory = None
     try:
         # The control plane first; then the source (a sim scene not cached yet: its world is built here once and
         # kept for ingest's render workers, seconds the control plane does not wait for); then the pipeline.
@@ -439,27 +440,23 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             on_run(RunHandle(sup, recorder, stall_watch, f"http://{cfg.control.host}:{control_port}", cfg))
         ingest = sup.children["ingest"]
         source_done = False
-        peak_rss: dict = {}
-        peak_pss: dict = {}
-        peak_total = 0
-        next_memory = 0.0
+        memory = MemoryPeaks(sup)
+        memory.start()
         started = next_status = time.monotonic()
+        slow_steps: dict = {}  # step -> the longest it took (s), when over a second: the watch was blind meanwhile
         while not stop.is_set() and not (until is not None and until.is_set()):
+            t_step = time.monotonic()
             sup.poll()
+            t_step = _timed(slow_steps, "supervisor.poll", t_step)
             if sup.fatal:  # a service refused its configuration: the run cannot be what was asked for
                 break
             config_owner.poll()
+            t_step = _timed(slow_steps, "config_owner.poll", t_step)
             stall_watch.poll()
+            t_step = _timed(slow_steps, "stall_watch.poll", t_step)
             if status_every_s > 0 and time.monotonic() >= next_status + status_every_s:
                 next_status = time.monotonic()
                 log.info("%s", live_status_line(recorder, stall_watch.latest, next_status - started))
-            if time.monotonic() >= next_memory:  # smaps_rollup walks page tables: ~ms per process, not 5 Hz
-                next_memory = time.monotonic() + MEMORY_POLL_S
-                mem = sup.memory_bytes()
-                for n, (rss, pss) in mem.items():
-                    peak_rss[n] = max(peak_rss.get(n, 0), rss)
-                    peak_pss[n] = max(peak_pss.get(n, 0), pss)
-                peak_total = max(peak_total, sum(pss for _, pss in mem.values()))
             # (a clean exit, not one the supervisor made restarting it: it leaves no process behind)
             if not source_done and (recorder.source_end is not None or
                                     (ingest.exit_codes and ingest.exit_codes[-1] == 0 and ingest.proc is None)):
@@ -475,6 +472,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                     break
             stop.wait(0.2)
     finally:
+        if memory is not None:
+            memory.stop()
         alive_at_end = sup.alive()
         codes = sup.stop()
         if recorder:
@@ -512,12 +511,14 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                    restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
                    standby_takeovers={c.name: c.takeovers for c in sup.children.values() if c.standby},
                    stalls=stall_watch.stalls if stall_watch else [],
+                   transport_silences=stall_watch.watch.transport_silences if stall_watch else [],
+                   slow_loop_steps_s=slow_steps,
                    heartbeat_max_gap_s=stall_watch.watch.heartbeat_gaps() if stall_watch else {},
                    alive_at_end=alive_at_end, dataset=str(src.dataroot),
                    control_url=f"http://{cfg.control.host}:{control_port}",
-                   peak_rss_mb={n: round(v / 2**20, 1) for n, v in peak_rss.items()},
-                   peak_pss_mb={n: round(v / 2**20, 1) for n, v in peak_pss.items()},
-                   peak_pss_total_mb=round(peak_total / 2**20, 1))
+                   peak_rss_mb={n: round(v / 2**20, 1) for n, v in memory.rss.items()},
+                   peak_pss_mb={n: round(v / 2**20, 1) for n, v in memory.pss.items()},
+                   peak_pss_total_mb=round(memory.total / 2**20, 1))
     if results_path:
         Path(results_path).parent.mkdir(parents=True, exist_ok=True)
         Path(results_path).write_text(json.dumps(document))
@@ -532,6 +533,43 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             for rec in recorder.lane_records:
                 f.write(json.dumps(rec) + "\n")
     return summary
+
+
+class MemoryPeaks:
+    """The children's peak RSS / PSS, sampled every MEMORY_POLL_S from a thread of its own: reading smaps_rollup
+    walks each process's page tables, which took 1-6 s for the whole mesh with its spares on a loaded 2-core
+    machine, and the run's loop (the stall watch) must never wait for it."""
+
+    def __init__(self, sup):
+        self.sup, self.rss, self.pss, self.total = sup, {}, {}, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="memory", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+    def _run(self) -> None:
+        while True:
+            mem = self.sup.memory_bytes()
+            for n, (rss, pss) in mem.items():
+                self.rss[n] = max(self.rss.get(n, 0), rss)
+                self.pss[n] = max(self.pss.get(n, 0), pss)
+            self.total = max(self.total, sum(pss for _, pss in mem.values()))
+            if self._stop.wait(MEMORY_POLL_S):
+                return
+
+
+def _timed(slow: dict, step: str, since: float) -> float:
+    """Note a step of run_up's loop that took over a second (logged: the stall watch was blind meanwhile)."""
+    now = time.monotonic()
+    if now - since > 1.0:
+        log.warning("run loop: %s took %.1f s", step, now - since)
+        slow[step] = round(max(slow.get(step, 0.0), now - since), 2)
+    return now
 
 
 def port_free(host: str, port: int) -> bool:

@@ -91,6 +91,7 @@ def test_fault_figures_from_arrival_instants():
     assert r.recovery_at_s == 1.0 and r.full_resume_s == 2.0 and r.own_resume_s == 3.0
     assert r.full_gap_s == pytest.approx(2.9) and r.lane_gap_s == pytest.approx(0.1)
     assert (r.frames_expected, r.frames_out, r.frames_lost) == (10, 4, 6)
+    assert r.lane_during == 11  # lane outputs from the fault to the recovery point (0.0 .. 1.0 s, both ends)
     none = analyse("router", "stop", 0.0, t0, t0 + 5 * s, None, "", None, [], [], [], None, 2.0, [])
     assert none.full_resume_s is None and none.own_resume_s is None and none.full_gap_s == 5.0 and none.lane_gap_s is None
     md = report([r, none], 2.0, 10.0, ["a note"], "# faults")
