@@ -45,6 +45,9 @@ DEFAULT_PROFILE = "workstation"
 ENV_PROFILE = "MMBEV_ZENOH_CONFIG"  # profile name (configs/zenoh/<name>.json5) or a path to a json5 file
 ENV_LISTEN = "MMBEV_ZENOH_LISTEN"  # comma-separated endpoints replacing listen/endpoints
 ENV_CONNECT = "MMBEV_ZENOH_CONNECT"  # comma-separated endpoints replacing connect/endpoints
+ENV_CERTS = "MMBEV_ZENOH_CERTS"  # the folder a profile's relative TLS file names are in (deploy/make-certs.sh)
+TLS_FILES = ("root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate",
+             "connect_private_key")
 
 # DESIGN 7: a busy pure-Python thread delays delivery by the 5 ms default switch interval; 0.5 ms keeps it < 1 ms.
 SWITCH_INTERVAL_S = 0.0005
@@ -72,15 +75,48 @@ def _endpoints(value: Union[str, Sequence[str], None]) -> Optional[list]:
     return items
 
 
+def _tls_files(cfg: zenoh.Config, source: Path, certs: Union[str, Path, None]) -> None:
+    """Make the config's TLS file names absolute and check the files are there: a relative name is in the
+    certificate folder (`certs`, else MMBEV_ZENOH_CERTS). zenoh itself would report a missing or unreadable file
+    only as a connect timeout, or not at all until a client dials in."""
+    folder = None
+    for name in TLS_FILES:
+        value = json.loads(cfg.get_json(f"transport/link/tls/{name}"))
+        if value is None:
+            continue
+        where = f"transport.link.tls.{name} of {source}"
+        path = Path(value).expanduser()
+        if not path.is_absolute():
+            if folder is None:
+                raw = str(certs) if certs is not None else os.environ.get(ENV_CERTS, "")
+                if not raw:
+                    raise ValueError(f"{where} is {value!r}, a file in the certificate folder: set {ENV_CERTS}="
+                                     f"<folder> (deploy/make-certs.sh makes a test CA and the certificates)")
+                folder = Path(raw).expanduser()
+                if not folder.is_dir():
+                    raise FileNotFoundError(f"certificate folder {folder} ({ENV_CERTS}) not found")
+            path = folder / path
+        if not path.is_file():
+            raise FileNotFoundError(f"zenoh TLS file {path} not found ({where}); deploy/make-certs.sh makes one")
+        with open(path, "rb") as f:  # unreadable (a key's mode 600 for another user) fails here, naming the file
+            pem = f.read(1 << 16)
+        if b"-----BEGIN " not in pem:
+            raise ValueError(f"zenoh TLS file {path} ({where}) is not PEM (no -----BEGIN line)")
+        cfg.insert_json5(f"transport/link/tls/{name}", json.dumps(str(path.resolve())))
+
+
 def zenoh_config(profile: Union[str, Path, None] = None, *, listen: Union[str, Sequence[str], None] = None,
                  connect: Union[str, Sequence[str], None] = None, mode: Optional[str] = None,
-                 shared_memory: Optional[bool] = None, overrides: Optional[dict] = None) -> zenoh.Config:
+                 shared_memory: Optional[bool] = None, overrides: Optional[dict] = None,
+                 certs: Union[str, Path, None] = None) -> zenoh.Config:
     """A zenoh Config from configs/zenoh/<profile>.json5, then the environment, then the arguments.
 
     listen/connect replace the file's endpoint lists (arguments win over MMBEV_ZENOH_LISTEN/_CONNECT);
-    `overrides` maps zenoh config paths ("transport/link/tx/lease") to JSON-able values.
+    `overrides` maps zenoh config paths ("transport/link/tx/lease") to JSON-able values; `certs` is the folder
+    relative TLS file names are in (default MMBEV_ZENOH_CERTS; the two-host profiles orin/laptop need one).
     """
-    cfg = zenoh.Config.from_file(str(config_path(profile)))
+    source = config_path(profile)
+    cfg = zenoh.Config.from_file(str(source))
     listen = _endpoints(listen) if listen is not None else _endpoints(os.environ.get(ENV_LISTEN))
     connect = _endpoints(connect) if connect is not None else _endpoints(os.environ.get(ENV_CONNECT))
     if mode is not None:
@@ -95,6 +131,7 @@ def zenoh_config(profile: Union[str, Path, None] = None, *, listen: Union[str, S
         cfg.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
     for key, value in (overrides or {}).items():
         cfg.insert_json5(key, json.dumps(value))
+    _tls_files(cfg, source, certs)
     return cfg
 
 

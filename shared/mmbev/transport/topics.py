@@ -43,6 +43,9 @@ class Topic:
     priority: str = "data"
     express: bool = False  # skip batching: small, latency-critical messages
     group: str = ""  # family prefix for wildcard subscriptions ("sensor/camera"); "" when alone
+    # the processes that publish it: services, or "up" (mmbev up's own config fallback). The Orin router's access
+    # control lets a laptop client publish exactly what the laptop's services publish here (transport/acl.py).
+    publishers: tuple = ()
 
     def key(self, robot: str = DEFAULT_ROBOT) -> str:
         return f"{ROOT}/{_check_robot(robot)}/{self.name}"
@@ -57,30 +60,35 @@ def _check_robot(robot: str) -> str:
 def _build_table() -> dict[str, Topic]:
     topics: list[Topic] = []
     for cam in CAMERAS:
-        topics.append(Topic(f"sensor/camera/{cam}", "camera_frame", 12.0, group="sensor/camera"))
-    topics.append(Topic(f"sensor/lidar/{LIDAR}", "lidar_sweep", 20.0, group="sensor/lidar"))
+        topics.append(Topic(f"sensor/camera/{cam}", "camera_frame", 12.0, group="sensor/camera",
+                            publishers=("ingest",)))
+    topics.append(Topic(f"sensor/lidar/{LIDAR}", "lidar_sweep", 20.0, group="sensor/lidar", publishers=("ingest",)))
     topics += [
-        Topic("sensor/ego", "ego_state", 50.0, priority="data_high", express=True),
-        Topic("truth", "ground_truth", 20.0, priority="data_low"),
-        Topic("bundle", "bundle", 20.0),
-        Topic("feature/camera", "camera_features", 20.0, group="feature"),
-        Topic("feature/lidar", "lidar_features", 20.0, group="feature"),
-        Topic("detections", "detections", 20.0, queryable=True, priority="data_high"),
+        Topic("sensor/ego", "ego_state", 50.0, priority="data_high", express=True, publishers=("ingest",)),
+        Topic("truth", "ground_truth", 20.0, priority="data_low", publishers=("ingest",)),
+        Topic("bundle", "bundle", 20.0, publishers=("sync",)),
+        Topic("feature/camera", "camera_features", 20.0, group="feature", publishers=("camera_encoder",)),
+        Topic("feature/lidar", "lidar_features", 20.0, group="feature", publishers=("lidar_encoder",)),
+        Topic("detections", "detections", 20.0, queryable=True, priority="data_high", publishers=("fusion_head",)),
         # The mandatory set: from the mandatory lane at lane.rate_hz (or, with the lane off, from the fusion head
         # before each full frame); it must never wait behind optional work.
-        Topic("detections/mandatory", "detections", 10.0, queryable=True, priority="real_time", express=True),
-        Topic("plan", "plan", 20.0, queryable=True, priority="interactive_high", express=True),
-        Topic("criticality", "criticality", 20.0, queryable=True, priority="interactive_high", express=True),
+        Topic("detections/mandatory", "detections", 10.0, queryable=True, priority="real_time", express=True,
+              publishers=("mandatory_lane", "fusion_head")),
+        Topic("plan", "plan", 20.0, queryable=True, priority="interactive_high", express=True,
+              publishers=("coordinator",)),
+        Topic("criticality", "criticality", 20.0, queryable=True, priority="interactive_high", express=True,
+              publishers=("coordinator",)),
+        # the control plane owns the config; `mmbev up` serves it itself while no control plane is alive
         Topic("config", "config", 0.2, queryable=True, queue="fifo", depth=8, congestion="block",
-              priority="interactive_low"),
+              priority="interactive_low", publishers=("control", "up")),
         Topic("config/update", "config_update", None, queue="fifo", depth=16, congestion="block",
-              priority="interactive_low"),
+              priority="interactive_low", publishers=("control",)),
         Topic("calibration", "calibration", 0.2, queryable=True, queue="fifo", depth=4, congestion="block",
-              priority="interactive_low"),
+              priority="interactive_low", publishers=("ingest",)),
     ]
     for service in SERVICES:
         topics.append(Topic(f"status/{service}", "status", 1.0, queryable=True, priority="background",
-                            group="status"))
+                            group="status", publishers=(service,)))
     table = {}
     for t in topics:
         if t.name in table:
