@@ -29,8 +29,13 @@ x-mmbev: &mmbev
   stop_grace_period: 15s
   volumes:
     - mmbev-cache:/var/cache/mmbev
+    # The two-host layout's TLS files (configs/zenoh/orin.json5 and laptop.json5 name them; deploy/make-certs.sh
+    # makes them), read-only; the one-host layout has no TLS and ignores them. MMBEV_ZENOH_CERTS on the host names
+    # the folder (default ./deploy/certs, which git ignores).
+    - ${MMBEV_ZENOH_CERTS:-./deploy/certs}:/etc/mmbev/certs:ro
   environment: &mmbev-env
     MMBEV_ZENOH_CONFIG: ${MMBEV_ZENOH_CONFIG:-workstation}
+    MMBEV_ZENOH_CERTS: /etc/mmbev/certs
     MMBEV_ZENOH_CONNECT: ${MMBEV_ZENOH_CONNECT:-tcp/127.0.0.1:7447}
     MMBEV_PIPELINE__MODE: ${MMBEV_PIPELINE__MODE:-async}
     MMBEV_LOG_LEVEL: ${MMBEV_LOG_LEVEL:-INFO}

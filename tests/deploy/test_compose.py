@@ -32,14 +32,14 @@ HADOLINT = _tool("hadolint")
 needs_compose = pytest.mark.skipif(COMPOSE is None, reason="no docker-compose binary (pip compose-go, in .[test])")
 
 
-def _render(*files, profiles=()):
+def _render(*files, profiles=(), env=None):
     argv = [COMPOSE]
     for f in files:
         argv += ["-f", str(REPO / f)]
     for p in profiles:
         argv += ["--profile", p]
     r = subprocess.run(argv + ["config", "--format", "json"], cwd=REPO, capture_output=True, text=True, timeout=60,
-                       env={"PATH": "/usr/bin:/bin", "HOME": str(REPO)})  # no stray MMBEV_* from the caller
+                       env={"PATH": "/usr/bin:/bin", "HOME": str(REPO), **(env or {})})  # no stray MMBEV_*
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
 
@@ -108,6 +108,22 @@ def test_jetson_override_uses_l4t_nvidia_runtime_and_host_network():
         assert "l4t-pytorch" in s["build"]["args"]["BASE_IMAGE"] and s["build"]["args"]["KEEP_BASE_TORCH"] == "1"
     assert not any(services[s].get("deploy") for s in GPU_SERVICES)  # the runtime, not a device reservation
     assert services["router"]["command"] == ["--config", "orin"]
+
+
+@needs_compose
+def test_every_process_gets_the_zenoh_certificate_folder_read_only(tmp_path):
+    """The two-host profiles name their TLS files in MMBEV_ZENOH_CERTS (mmbev.transport.runtime); the containers
+    see the host's folder (MMBEV_ZENOH_CERTS on the host, default ./deploy/certs) at /etc/mmbev/certs."""
+    for files, env, source in ((("docker-compose.yml",), None, REPO / "deploy/certs"),
+                               (("docker-compose.yml", "deploy/docker-compose.jetson.yml"),
+                                {"MMBEV_ZENOH_CERTS": str(tmp_path)}, tmp_path)):
+        services = _render(*files, env=env)["services"]
+        for name in set(SERVICES) | {"router"}:
+            s = services[name]
+            assert s["environment"]["MMBEV_ZENOH_CERTS"] == "/etc/mmbev/certs", (files, name)
+            mounts = {v["target"]: v for v in s["volumes"] if v["type"] == "bind"}
+            assert Path(mounts["/etc/mmbev/certs"]["source"]) == source and mounts["/etc/mmbev/certs"]["read_only"]
+    assert "deploy/certs/" in (REPO / ".gitignore").read_text().split()  # private keys stay out of git
 
 
 def test_prometheus_scrapes_the_ports_the_services_serve():

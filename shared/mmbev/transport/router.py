@@ -2,7 +2,8 @@
 
 Services are peers (configs/zenoh/workstation.json5) that connect only here; the router's gossip introduces them to
 each other and they then talk peer to peer. The supervisor starts this first; `--config orin` runs the Orin router
-that laptop clients connect to. Runs until SIGTERM/SIGINT, then closes its session.
+that laptop clients connect to (TLS with mutual authentication and access control: its certificate folder is
+MMBEV_ZENOH_CERTS). Runs until SIGTERM/SIGINT, then closes its session.
 """
 from __future__ import annotations
 
