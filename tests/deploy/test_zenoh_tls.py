@@ -199,8 +199,9 @@ def test_other_common_name_gets_nothing_through_either_way(orin, certs):
         token.undeclare()
 
 
-def test_client_without_a_certificate_from_the_ca_is_refused(orin, certs):
-    """The router's TLS handshake needs a client certificate from ca.pem: zenoh.open on the client fails."""
+def test_client_without_a_certificate_from_the_ca_is_refused(orin, certs, caplog):
+    """The router's TLS handshake needs a client certificate from ca.pem: zenoh.open on the client fails (and the
+    runtime logs what to check, since zenoh's message reads like an unreachable router)."""
     from zenoh import ZError
     cases = {
         "certificate from another CA": lambda: laptop_client(orin, certs, folder=certs.rogue),
@@ -213,9 +214,12 @@ def test_client_without_a_certificate_from_the_ca_is_refused(orin, certs):
             orin, certs, connect=orin.tls.replace("127.0.0.1", "localhost")),
     }
     for what, open_client in cases.items():
+        caplog.clear()
         with pytest.raises(ZError, match="Unable to connect"):
             s = open_client()
             s.close()
             pytest.fail(f"{what}: the session opened")
+        if "TCP" not in what:
+            assert "no zenoh session over TLS to tls/" in caplog.text, what
     with laptop_client(orin, certs) as s:  # the same router takes the laptop's certificate
         assert s.info.routers_zid()

@@ -137,7 +137,22 @@ def zenoh_config(profile: Union[str, Path, None] = None, *, listen: Union[str, S
 
 def open_session(profile: Union[str, Path, None] = None, **kwargs) -> zenoh.Session:
     """Open a session (use it as a context manager so it is closed). kwargs as in zenoh_config."""
-    return zenoh.open(zenoh_config(profile, **kwargs))
+    cfg = zenoh_config(profile, **kwargs)
+    try:
+        return zenoh.open(cfg)
+    except zenoh.ZError:
+        # A refused TLS handshake reads like an unreachable router ("Unable to connect ... Timeout!"): say what to
+        # check.
+        endpoints = json.loads(cfg.get_json("connect/endpoints") or "[]")
+        if isinstance(endpoints, dict):  # zenoh also takes {mode: [endpoints]}
+            endpoints = [e for per_mode in endpoints.values() for e in per_mode]
+        tls = [e for e in endpoints if str(e).startswith("tls/")]
+        if tls:
+            cert = json.loads(cfg.get_json("transport/link/tls/connect_certificate"))
+            log.error("no zenoh session over TLS to %s: check that the router runs there, that its certificate's "
+                      "SANs name that host, and that this client's certificate comes from the router's CA (%s)",
+                      ", ".join(tls), cert or "this client presents none: transport.link.tls.connect_certificate")
+        raise
 
 
 _PRIORITY = {name: getattr(zenoh.Priority, name.upper()) for name in topics.PRIORITIES}
