@@ -2,8 +2,9 @@
 
 Services are peers (configs/zenoh/workstation.json5) that connect only here; the router's gossip introduces them to
 each other and they then talk peer to peer. The supervisor starts this first; `--config orin` runs the Orin router
-that laptop clients connect to. Runs until SIGTERM/SIGINT, then closes its session. It publishes a heartbeat
-(status/router) from its own session, so `mmbev up`'s stall watch sees a hung router and restarts it.
+that laptop clients connect to (TLS with mutual authentication and access control: its certificate folder is
+MMBEV_ZENOH_CERTS). Runs until SIGTERM/SIGINT, then closes its session. It publishes a heartbeat (status/router)
+from its own session, so `mmbev up`'s stall watch sees a hung router and restarts it.
 """
 from __future__ import annotations
 
