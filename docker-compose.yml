@@ -132,11 +132,19 @@ services:
   control:
     <<: *mmbev
     # FastAPI control plane (services/control): HTTP and its /metrics on control.port (8470), loopback unless
-    # MMBEV_CONTROL__HOST says otherwise; the write token comes from a file (secret).
+    # MMBEV_CONTROL__HOST says otherwise. The write token comes from a file (secret) only when one is given
+    # (MMBEV_CONTROL_TOKEN_FILE=path): without it the control plane is read-only (writes answered 403), never
+    # open with a known token; the shipped placeholder (deploy/control-token.example) is refused at start.
+    # The config history (versions, audit, rollbacks: control.data_dir) lives in the mmbev-control volume, so it
+    # survives `docker compose down` / `up` and image upgrades.
     command: ["service", "control"]
     environment:
       <<: *mmbev-env
-      MMBEV_CONTROL__TOKEN_FILE: /run/secrets/mmbev_control_token
+      MMBEV_CONTROL__TOKEN_FILE: ${MMBEV_CONTROL_TOKEN_FILE:+/run/secrets/mmbev_control_token}
+      MMBEV_CONTROL__DATA_DIR: /var/lib/mmbev
+    volumes:
+      - mmbev-cache:/var/cache/mmbev
+      - mmbev-control:/var/lib/mmbev
     secrets:
       - mmbev_control_token
     healthcheck:
@@ -185,9 +193,11 @@ services:
 
 secrets:
   mmbev_control_token:
-    file: ${MMBEV_CONTROL_TOKEN_FILE:-./deploy/control-token.example}
+    # no MMBEV_CONTROL_TOKEN_FILE: an empty secret nobody reads (the control plane is read-only)
+    file: ${MMBEV_CONTROL_TOKEN_FILE:-/dev/null}
 
 volumes:
   mmbev-cache:
+  mmbev-control:
   prometheus-data:
   grafana-data:

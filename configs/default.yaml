@@ -150,5 +150,7 @@ control:
   token_file: ''
   require_if_match: true
   history_limit: 1000
+  data_dir: .mmbev
+  busy_timeout_s: 5.0
   query_timeout_s: 0.5
   announce_period_s: 5.0

@@ -10,7 +10,8 @@ ENV PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     MMBEV_GIT_COMMIT=${GIT_COMMIT} \
-    MMBEV_SIM__CACHE_DIR=/var/cache/mmbev
+    MMBEV_SIM__CACHE_DIR=/var/cache/mmbev \
+    MMBEV_CONTROL__DATA_DIR=/var/lib/mmbev
 
 # configs/ is copied beside shared/ because shared/mmbev/configs links to it; the install makes it package data.
 WORKDIR /opt/mmbev
@@ -22,10 +23,12 @@ COPY deploy/install.sh ./deploy/install.sh
 
 RUN KEEP_BASE_TORCH=${KEEP_BASE_TORCH} sh deploy/install.sh \
     && useradd --system --uid 10001 --home-dir /var/cache/mmbev --create-home mmbev \
+    && install -d -o mmbev -g mmbev -m 0700 /var/lib/mmbev \
     && mmbev --help > /dev/null
 
 USER 10001
-VOLUME ["/var/cache/mmbev"]
+# the render cache; the control plane's config history (control.data_dir; a new named volume copies the owner)
+VOLUME ["/var/cache/mmbev", "/var/lib/mmbev"]
 # 7447: zenoh rendezvous/router; 9460-9465: /metrics of ingest .. coordinator; 8470: control plane HTTP + /metrics
 EXPOSE 7447 9460-9465 8470
 ENTRYPOINT ["mmbev"]

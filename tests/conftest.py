@@ -10,17 +10,28 @@ import pytest
 _made = None
 
 
+_history = None
+
+
 def pytest_configure(config):
-    global _made
+    global _made, _history
     if not os.environ.get("MMBEV_TEST_CACHE"):
         _made = tempfile.mkdtemp(prefix="mmbev-test-cache-")
         os.environ["MMBEV_TEST_CACHE"] = _made
+    # Every control plane the tests start (`mmbev up` in the end-to-end tests included) keeps its config history in
+    # a folder of this run, never in the working folder's .mmbev/ (control.data_dir), so no run sees another's.
+    if "MMBEV_CONTROL__DATA_DIR" not in os.environ:
+        _history = tempfile.mkdtemp(prefix="mmbev-test-history-")
+        os.environ["MMBEV_CONTROL__DATA_DIR"] = _history
 
 
 def pytest_unconfigure(config):
     if _made:
         shutil.rmtree(_made, ignore_errors=True)
         os.environ.pop("MMBEV_TEST_CACHE", None)
+    if _history:
+        shutil.rmtree(_history, ignore_errors=True)
+        os.environ.pop("MMBEV_CONTROL__DATA_DIR", None)
 
 
 TEST_SCENE = ("sim:urban", 11, 4.0)  # deploy_mesh.SCENE, SEED, DURATION_S and tests/e2e replay this one

@@ -10,40 +10,137 @@
     GET   /v1/budget                  per-frame budget, measured stage latencies, current knob settings
     GET   /v1/detections/latest       latest detections (latest-value Zenoh get)
     GET   /v1/criticality/latest      latest criticality record
+    GET   /v1/problems/{type}         what a problem type means (the `type` of error bodies)
 
-Status codes: 400 unparsable JSON or If-Match, 401 no bearer token, 403 wrong token or writes disabled, 404 unknown
-version or no value on the mesh yet, 412 stale If-Match, 413 body too large, 415 not JSON, 422 invalid value (every
-field with its reason; nothing is applied), 428 If-Match missing. Never a 5xx for any input.
+Every error is an RFC 9457 problem (application/problem+json: type, title, status, detail; extension members
+`errors` [{field, reason}], `current_version`, `retry_after_s`), FastAPI's own 404/405/422 included.
+Status codes: 400 unparsable JSON or If-Match; 401 no bearer token (WWW-Authenticate: Bearer) or a wrong one
+(error="invalid_token", RFC 6750); 403 writes disabled (no token configured); 404 unknown version or no value on
+the mesh yet; 412 If-Match does not match (strong comparison, RFC 9110: a weak W/"..." tag never matches); 413 body
+too large; 415 not JSON (with Accept-Patch); 422 invalid value (every field with its reason; nothing is applied);
+423 the config history is locked by another writer past control.busy_timeout_s (Retry-After; nothing applied);
+428 If-Match missing. No input gives a 5xx; 503 (Retry-After) only when the history database cannot be written
+at all (disk full, read-only, damaged while running).
 """
 from __future__ import annotations
 
 import copy
 import hashlib
 import hmac
+import http
 import json
+import logging
 import math
 import time
 from pathlib import Path
-from typing import Any, Mapping, Optional, Protocol
+from typing import Any, List, Mapping, Optional, Protocol
 
 from fastapi import FastAPI, Header, Query, Request
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, ConfigDict
+from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from mmbev import __version__
 from mmbev.config.schema import Config, ConfigError
-from mmbev.config.store import (BadPrecondition, ConfigStore, InvalidPatch, StaleVersion, StoreError,
-                                UnknownVersion)
+from mmbev.config.store import (BadPrecondition, ConfigStore, InvalidPatch, StaleVersion, StoreError, StoreLocked,
+                                StoreUnavailable, UnknownVersion)
+
+log = logging.getLogger("mmbev.control")
 
 TOKEN_ENV = "MMBEV_CONTROL_TOKEN"  # the secret's variable when control.token_file is empty
 MIN_TOKEN_CHARS = 16
+# deploy/control-token.example's value (a test keeps them equal): published, so it never opens writes
+PLACEHOLDER_TOKENS = frozenset({"change-me-example-token-not-for-use"})
 MAX_BODY_BYTES = 64 * 1024
 MAX_PATCH_DEPTH = 16
 JSON_TYPES = ("application/merge-patch+json", "application/json")
+ACCEPT_PATCH = ", ".join(JSON_TYPES)  # RFC 5789: the patch formats PATCH /v1/config takes
+PROBLEM_JSON = "application/problem+json"
+REALM = "mmbev"
 
-STATUS_OF = {InvalidPatch: 422, StaleVersion: 412, UnknownVersion: 404, BadPrecondition: 400}
+# Problem types (RFC 9457): /v1/problems/<name> -> (status, title, what it means). Plain HTTP failures (unknown
+# route, wrong method, too large, wrong media type) are "about:blank" with the status's reason phrase.
+PROBLEMS = {
+    "invalid-config": (422, "Invalid config", "The patch (or rollback) would make an invalid config; `errors` "
+                       "lists every offending field with its reason. Nothing was applied."),
+    "invalid-request": (422, "Invalid request", "A path or query parameter is missing, of the wrong type or out of "
+                        "range; `errors` lists them."),
+    "not-json": (400, "Body is not JSON", "The body is not a JSON document (NaN and Infinity are not JSON)."),
+    "bad-precondition": (400, "Malformed If-Match", "If-Match is not a version, an ETag of this store or '*'."),
+    "stale-version": (412, "Stale version", "If-Match names no current version: another write came first, the tag "
+                      "is weak (If-Match compares strongly) or of another store. `current_version` is the one to "
+                      "edit; GET /v1/config for its ETag."),
+    "precondition-required": (428, "If-Match required", "Writes need If-Match: <version or ETag> from GET /v1/config, "
+                              "or If-Match: * for whatever the current version is."),
+    "unknown-version": (404, "Unknown version", "No such config version is kept (control.history_limit)."),
+    "not-found": (404, "Not found", "Nothing to show: the control plane has no mesh, or the mesh has no such value "
+                  "yet (is the pipeline running?)."),
+    "unauthorized": (401, "Bearer token required", "Writes need Authorization: Bearer <token> (RFC 6750)."),
+    "invalid-token": (401, "Invalid bearer token", "The bearer token is not the control plane's write token."),
+    "writes-disabled": (403, "Writes disabled", "This control plane has no write token (control.token_file or "
+                        f"{TOKEN_ENV}): it is read-only, and no token can change that."),
+    "store-locked": (423, "Config history locked", "Another writer held the config history's lock longer than "
+                     "control.busy_timeout_s. Nothing was applied: send the same request again after Retry-After."),
+    "store-unavailable": (503, "Config history unavailable", "The config history database cannot be written "
+                          "(disk full, read-only, damaged while running). Nothing was applied; reads go on."),
+    "internal-error": (500, "Internal error", "An unexpected failure of the control plane; its log has the cause."),
+}
+PROBLEM_OF = {InvalidPatch: "invalid-config", StaleVersion: "stale-version", UnknownVersion: "unknown-version",
+              BadPrecondition: "bad-precondition", StoreLocked: "store-locked",
+              StoreUnavailable: "store-unavailable"}
+
+
+class FieldError(BaseModel):
+    field: str
+    reason: str
+    value: Any = None
+
+
+class Problem(BaseModel):
+    """An RFC 9457 problem detail (application/problem+json), with this API's extension members."""
+    model_config = ConfigDict(extra="allow")
+    type: str = "about:blank"
+    title: str
+    status: int
+    detail: Optional[str] = None
+    instance: Optional[str] = None
+    errors: Optional[List[FieldError]] = None
+    current_version: Optional[int] = None
+    retry_after_s: Optional[int] = None
+
+
+def problem(status: int, detail: str, kind: Optional[str] = None, headers: Optional[Mapping[str, str]] = None,
+            **extensions) -> JSONResponse:
+    """An RFC 9457 problem response: `kind` names one of PROBLEMS (else type about:blank, the reason phrase)."""
+    if kind:
+        body = {"type": f"/v1/problems/{kind}", "title": PROBLEMS[kind][1]}
+    else:
+        body = {"type": "about:blank", "title": _phrase(status)}
+    body.update(status=status, detail=detail, **extensions)
+    return JSONResponse(jsonable(body), status_code=status, headers=dict(headers or {}), media_type=PROBLEM_JSON)
+
+
+def _phrase(status: int) -> str:
+    try:
+        return http.HTTPStatus(status).phrase
+    except ValueError:
+        return "Error"
+
+
+class HTTPProblem(Exception):
+    """Raised inside a handler: answered as problem(status, detail, kind, headers)."""
+
+    def __init__(self, status: int, detail: str, kind: Optional[str] = None, headers: Optional[dict] = None):
+        super().__init__(detail)
+        self.status, self.detail, self.kind, self.headers = status, detail, kind, headers
+
+    def response(self) -> JSONResponse:
+        return problem(self.status, self.detail, self.kind, self.headers)
 
 
 class MeshView(Protocol):
@@ -57,8 +154,9 @@ class MeshView(Protocol):
 
 
 def load_token(token_file: str, environ: Mapping[str, str]) -> Optional[str]:
-    """The write token: the first line of `token_file`, else the MMBEV_CONTROL_TOKEN secret, else None (writes
-    refused). A configured but unreadable, empty or short token is a ConfigError: never silently open."""
+    """The write token: the first line of `token_file`, else the MMBEV_CONTROL_TOKEN secret, else None (read-only:
+    writes refused). A configured but unreadable, empty, short or published (the shipped placeholder) token is a
+    ConfigError: never silently open, never open with a token everyone knows."""
     if token_file:
         try:
             text = Path(token_file).read_text()
@@ -71,6 +169,20 @@ def load_token(token_file: str, environ: Mapping[str, str]) -> Optional[str]:
         return None
     if len(token) < MIN_TOKEN_CHARS or not token.isascii() or not token.isprintable():
         raise ConfigError(f"{source}: the token must be at least {MIN_TOKEN_CHARS} printable ASCII characters")
+    if token in PLACEHOLDER_TOKENS:
+        raise ConfigError(f"{source}: this is the example placeholder shipped in deploy/control-token.example, "
+                          "known to everyone: write a secret of your own (e.g. head -c 24 /dev/urandom | base64) "
+                          "or give no token for a read-only control plane")
+    return token
+
+
+def startup_token(cc, environ: Mapping[str, str]) -> Optional[str]:
+    """load_token for the control section `cc`, with the warnings an operator should see at start."""
+    if cc.host not in ("127.0.0.1", "localhost", "::1"):
+        log.warning("control plane listens on %s: reachable from other hosts", cc.host)
+    token = load_token(cc.token_file, environ)
+    if token is None:
+        log.warning("no write token (control.token_file or %s): read-only, writes are answered 403", TOKEN_ENV)
     return token
 
 
@@ -131,53 +243,109 @@ def patch_schema() -> dict:
     return schema
 
 
-def _error(status: int, message: str, **extra) -> JSONResponse:
-    return JSONResponse({"error": message, **extra}, status_code=status)
+def problem_responses(**codes: str) -> dict:
+    """OpenAPI `responses` of a route: {status: description}, each an application/problem+json Problem."""
+    return {int(code.lstrip("_")): {"description": text} for code, text in codes.items()}
+
+
+def _problem_openapi(app: FastAPI) -> dict:
+    """The OpenAPI document with every 4xx/5xx response declared as an application/problem+json Problem (FastAPI's
+    default 422 schema replaced), the Problem schema in components."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+    for name, schema in Problem.model_json_schema(ref_template="#/components/schemas/{model}").pop("$defs",
+                                                                                                   {}).items():
+        schemas[name] = schema
+    schemas["Problem"] = {k: v for k, v in Problem.model_json_schema(
+        ref_template="#/components/schemas/{model}").items() if k != "$defs"}
+    ref = {"schema": {"$ref": "#/components/schemas/Problem"}}
+    for item in doc.get("paths", {}).values():
+        for op in item.values():
+            responses = op.setdefault("responses", {})
+            if op.get("parameters") or op.get("requestBody"):
+                responses.setdefault("422", {"description": "invalid request"})
+            for code, resp in responses.items():
+                if code[0] in "45":
+                    resp["content"] = {PROBLEM_JSON: copy.deepcopy(ref)}
+    for unused in ("HTTPValidationError", "ValidationError"):
+        if unused in schemas and unused not in json.dumps(doc["paths"]):
+            del schemas[unused]
+    app.openapi_schema = doc
+    return doc
 
 
 def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optional[str] = None,
                require_if_match: bool = True) -> FastAPI:
     app = FastAPI(title="mm-bev control plane", version=__version__,
-                  description="Tune the running mm-bev mesh: versioned config, status, budget, latest outputs.")
+                  description="Tune the running mm-bev mesh: versioned config, status, budget, latest outputs. "
+                              "Every error is an RFC 9457 problem (application/problem+json).")
+    app.openapi = lambda: _problem_openapi(app)
     fingerprint = hashlib.sha256(token.encode()).hexdigest()[:8] if token else None
 
-    # ---- errors: every failure is a 4xx with a reason
+    # ---- errors: every failure is an RFC 9457 problem, a 4xx with a reason for any input
     @app.exception_handler(RequestValidationError)
     async def _invalid_request(_request, exc: RequestValidationError):
         errors = [{"field": ".".join(str(x) for x in e.get("loc", ()) if x not in ("body",)) or "<root>",
                    "reason": e.get("msg", "invalid")} for e in exc.errors()]
-        return _error(422, "invalid request", errors=errors)
+        return problem(422, "; ".join(f"{e['field']}: {e['reason']}" for e in errors) or "invalid request",
+                       "invalid-request", errors=errors)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http_error(_request, exc: StarletteHTTPException):
-        return _error(exc.status_code, str(exc.detail))
+    async def _http_error(request: Request, exc: StarletteHTTPException):  # unknown routes (404), methods (405)
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # Allow: every method of the path (the router names only its first route's)
+            allowed = {m for r in app.router.routes if r.matches(request.scope)[0] != Match.NONE
+                       for m in (getattr(r, "methods", None) or ())}
+            headers["Allow"] = ", ".join(sorted(allowed)) or headers.get("Allow", "")
+        return problem(exc.status_code, str(exc.detail), headers=headers)
 
-    def store_error(err: StoreError) -> JSONResponse:
-        return JSONResponse(err.detail(), status_code=STATUS_OF.get(type(err), 400))
+    @app.exception_handler(HTTPProblem)
+    async def _http_problem(_request, exc: HTTPProblem):
+        return exc.response()
+
+    @app.exception_handler(StoreError)
+    async def _store_error(_request, err: StoreError):
+        kind = PROBLEM_OF.get(type(err), "bad-precondition")
+        headers = {}
+        if isinstance(err, (StoreLocked, StoreUnavailable)):
+            headers["Retry-After"] = str(getattr(err, "retry_after_s", 5))
+            log.warning("%s", err)
+        return problem(PROBLEMS[kind][0], str(err), kind, headers, **err.extensions())
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_request, err: Exception):  # a bug: still a problem body (and the traceback logged)
+        return problem(500, f"unexpected {type(err).__name__}; the control plane's log has the cause",
+                       "internal-error")
 
     def versioned(v, status: int = 200, **extra) -> JSONResponse:
         body = {"version": v.version, "store": store.store_id, **extra, "config": v.config}
-        return JSONResponse(body, status_code=status, headers={"ETag": store.etag(v)})
+        return JSONResponse(body, status_code=status, headers={"ETag": store.etag(v), "Accept-Patch": ACCEPT_PATCH})
 
-    # ---- writes: bearer token, If-Match
-    def authorize(authorization: Optional[str], actor_header: Optional[str]):
-        """-> (actor, None) or (None, error response)."""
+    # ---- writes: bearer token (RFC 6750), If-Match (RFC 9110)
+    def authorize(authorization: Optional[str], actor_header: Optional[str]) -> str:
+        """-> the actor of a write; raises HTTPProblem 403 (writes disabled) or 401 (no or a wrong token)."""
+        if token is None:  # no token can open writes here: say so instead of asking for one
+            raise HTTPProblem(403, f"writes are disabled: this control plane has no write token (control.token_file "
+                                   f"or {TOKEN_ENV}); it is read-only", "writes-disabled")
         scheme, _, given = (authorization or "").strip().partition(" ")
         if scheme.lower() != "bearer" or not given.strip():
-            return None, JSONResponse({"error": "a write needs 'Authorization: Bearer <token>'"}, status_code=401,
-                                      headers={"WWW-Authenticate": 'Bearer realm="mmbev"'})
-        if token is None:
-            return None, _error(403, f"writes are disabled: no token configured (control.token_file or {TOKEN_ENV})")
+            raise HTTPProblem(401, "a write needs 'Authorization: Bearer <token>'", "unauthorized",
+                              {"WWW-Authenticate": f'Bearer realm="{REALM}"'})
         if not hmac.compare_digest(given.strip().encode("utf-8", "replace"), token.encode()):
-            return None, _error(403, "the bearer token is not valid")
+            raise HTTPProblem(401, "the bearer token is not valid", "invalid-token",
+                              {"WWW-Authenticate": f'Bearer realm="{REALM}", error="invalid_token", '
+                                                   'error_description="the bearer token is not valid"'})
         who = "".join(ch for ch in (actor_header or "") if ch.isprintable()).strip()[:64]
-        return (f"{who} (token {fingerprint})" if who else f"token {fingerprint}"), None
+        return f"{who} (token {fingerprint})" if who else f"token {fingerprint}"
 
     def precondition(if_match: Optional[str]) -> Optional[int]:
-        """The expected version from If-Match (None: unconditional). Raises StoreError; 428 via _Missing."""
+        """The expected version from If-Match (None: unconditional). Raises StoreError, or HTTPProblem 428."""
         if if_match is None or not if_match.strip():
             if require_if_match:
-                raise _MissingPrecondition()
+                raise HTTPProblem(428, "send If-Match: <version> (from GET /v1/config, its ETag) or If-Match: * "
+                                       "to write whatever the current version is", "precondition-required")
             return None
         return store.parse_if_match(if_match)
 
@@ -185,12 +353,17 @@ def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optio
         return versioned(version, changed=[dict(c) for c in version.changes] if created else [],
                          restart_required=list(version.restart_required) if created else [], created=created)
 
+    writes = dict(_401="no bearer token, or a wrong one (WWW-Authenticate)", _403="writes disabled: no token "
+                  "configured", _412="If-Match does not match the current version", _423="the config history is "
+                  "locked by another writer (Retry-After)", _428="If-Match missing", _503="the config history "
+                  "cannot be written (Retry-After)")
+
     # ---- config
     @app.get("/v1/config", summary="The current config version (ETag; If-None-Match gives 304)")
     def get_config(if_none_match: Optional[str] = Header(None)):
         v = store.current
-        if if_none_match is not None and store.etag(v) in [t.strip().removeprefix("W/")
-                                                           for t in if_none_match.split(",")]:
+        tags = [t.strip().removeprefix("W/") for t in (if_none_match or "").split(",")]  # weak comparison
+        if if_none_match is not None and (store.etag(v) in tags or "*" in tags):
             return Response(status_code=304, headers={"ETag": store.etag(v)})
         return versioned(v)
 
@@ -204,81 +377,77 @@ def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optio
         return {"store": store.store_id, "current": store.current.version,
                 "history": store.history(since, limit)}
 
-    @app.get("/v1/config/versions/{version}", summary="One kept version in full")
+    @app.get("/v1/config/versions/{version}", summary="One kept version in full",
+             responses=problem_responses(_404="no such version is kept"))
     def get_version(version: int = PathParam(..., ge=1, le=2**53)):
-        try:
-            return versioned(store.get(version))
-        except StoreError as err:
-            return store_error(err)
+        return versioned(store.get(version))
 
     patch_body = {"required": True, "content": {t: {"schema": patch_schema()} for t in JSON_TYPES}}
 
     @app.patch("/v1/config", summary="Change the config with a JSON merge patch (all or nothing)",
                openapi_extra={"requestBody": patch_body},
-               responses={401: {"description": "no bearer token"}, 403: {"description": "wrong token"},
-                          412: {"description": "stale If-Match"}, 422: {"description": "invalid value"},
-                          428: {"description": "If-Match missing"}})
+               responses=problem_responses(_400="the body is not JSON, or If-Match is malformed",
+                                           _413="body too large", _415="not JSON (Accept-Patch says what is)",
+                                           _422="an invalid value: every field with its reason", **writes))
     async def patch_config(request: Request, authorization: Optional[str] = Header(None),
                            if_match: Optional[str] = Header(None), x_actor: Optional[str] = Header(None)):
-        actor, denied = authorize(authorization, x_actor)
-        if denied:
-            return denied
+        actor = authorize(authorization, x_actor)
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if ctype not in JSON_TYPES:
-            return _error(415, f"send the patch as {' or '.join(JSON_TYPES)}, not {ctype or 'no content type'}")
+            return problem(415, f"send the patch as {' or '.join(JSON_TYPES)}, not {ctype or 'no content type'}",
+                           headers={"Accept-Patch": ACCEPT_PATCH})
         body = await request.body()
         if len(body) > MAX_BODY_BYTES:
-            return _error(413, f"a config patch is at most {MAX_BODY_BYTES} bytes")
+            return problem(413, f"a config patch is at most {MAX_BODY_BYTES} bytes")
         try:
             patch = json.loads(body, parse_constant=_reject_constant)
         except (ValueError, RecursionError) as err:
-            return _error(400, f"the body is not JSON: {str(err)[:200]}")
+            return problem(400, f"the body is not JSON: {str(err)[:200]}", "not-json")
         if _depth(patch, MAX_PATCH_DEPTH) > MAX_PATCH_DEPTH:
-            return store_error(InvalidPatch([{"field": "<root>",
-                                              "reason": f"nested deeper than {MAX_PATCH_DEPTH} levels"}]))
-        try:
-            expected = precondition(if_match)
-            version, created = store.patch(patch, actor, expected)
-        except _MissingPrecondition as err:
-            return err.response()
-        except StoreError as err:
-            return store_error(err)
-        return write_response(version, created)
+            raise InvalidPatch([{"field": "<root>", "reason": f"nested deeper than {MAX_PATCH_DEPTH} levels"}])
+
+        def write():  # in a worker thread: the store may wait for the history's lock (control.busy_timeout_s)
+            return store.patch(patch, actor, precondition(if_match))
+        return write_response(*await run_in_threadpool(write))
 
     @app.post("/v1/config/rollback/{version}", summary="A new version with an earlier version's values",
-              responses={401: {"description": "no bearer token"}, 403: {"description": "wrong token"},
-                         404: {"description": "unknown version"}, 412: {"description": "stale If-Match"},
-                         428: {"description": "If-Match missing"}})
+              responses=problem_responses(_400="If-Match is malformed", _404="no such version is kept",
+                                          _422="that version's values do not fit the config schema", **writes))
     def rollback(version: int = PathParam(..., ge=1, le=2**53), authorization: Optional[str] = Header(None),
                  if_match: Optional[str] = Header(None), x_actor: Optional[str] = Header(None)):
-        actor, denied = authorize(authorization, x_actor)
-        if denied:
-            return denied
-        try:
-            expected = precondition(if_match)
-            v, created = store.rollback(version, actor, expected)
-        except _MissingPrecondition as err:
-            return err.response()
-        except StoreError as err:
-            return store_error(err)
-        return write_response(v, created)
+        actor = authorize(authorization, x_actor)
+        return write_response(*store.rollback(version, actor, precondition(if_match)))
+
+    @app.get("/v1/problems", summary="Every problem type of this API's error bodies")
+    def problem_types():
+        return {f"/v1/problems/{k}": {"status": st, "title": t, "description": d} for k, (st, t, d) in PROBLEMS.items()}
+
+    @app.get("/v1/problems/{name}", summary="What one problem type means",
+             responses=problem_responses(_404="no such problem type"))
+    def problem_type(name: str = PathParam(..., max_length=64)):
+        if name not in PROBLEMS:
+            raise HTTPProblem(404, f"no problem type {name!r}; GET /v1/problems lists them")
+        st, title, description = PROBLEMS[name]
+        return {"type": f"/v1/problems/{name}", "status": st, "title": title, "description": description}
 
     # ---- the mesh
     def need_mesh():
-        return None if mesh is not None else _error(404, "this control plane is not connected to a mesh")
+        if mesh is None:
+            raise HTTPProblem(404, "this control plane is not connected to a mesh", "not-found")
 
     def latest_or_404(name: str):
-        if (missing := need_mesh()) is not None:
-            return missing
+        need_mesh()
         value = mesh.latest(name)
         if value is None:
-            return _error(404, f"no latest {name} on the mesh yet (is the pipeline running?)")
+            raise HTTPProblem(404, f"no latest {name} on the mesh yet (is the pipeline running?)", "not-found")
         return jsonable(value)
 
-    @app.get("/v1/status", summary="Services alive (Zenoh liveliness), their versions, last frames")
+    mesh_404 = problem_responses(_404="no mesh, or no such value on it yet")
+
+    @app.get("/v1/status", summary="Services alive (Zenoh liveliness), their versions, last frames",
+             responses=mesh_404)
     def status():
-        if (missing := need_mesh()) is not None:
-            return missing
+        need_mesh()
         from mmbev.transport.topics import SERVICES
         alive = mesh.alive()
         services = {}
@@ -305,10 +474,10 @@ def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optio
                          "degraded_reasons": reasons,
                          "last_frame": meta.get("frame"), "last_e2e_latency_s": meta.get("e2e_latency_s")})
 
-    @app.get("/v1/budget", summary="Per-frame budget, measured stage latencies, current knob settings")
+    @app.get("/v1/budget", summary="Per-frame budget, measured stage latencies, current knob settings",
+             responses=mesh_404)
     def budget():
-        if (missing := need_mesh()) is not None:
-            return missing
+        need_mesh()
         cfg = store.model
         plan = mesh.latest("plan") or {}
         det = (mesh.latest("detections") or {}).get("meta", {})
@@ -323,11 +492,11 @@ def create_app(store: ConfigStore, mesh: Optional[MeshView] = None, token: Optio
                       "lidar_only": det.get("lidar_only"), "mode": cfg.pipeline.mode},
         })
 
-    @app.get("/v1/detections/latest", summary="The latest detections")
+    @app.get("/v1/detections/latest", summary="The latest detections", responses=mesh_404)
     def detections_latest():
         return latest_or_404("detections")
 
-    @app.get("/v1/criticality/latest", summary="The latest criticality record")
+    @app.get("/v1/criticality/latest", summary="The latest criticality record", responses=mesh_404)
     def criticality_latest():
         return latest_or_404("criticality")
 
@@ -354,9 +523,3 @@ def _health(services: dict, mandatory, now_ns: int) -> tuple:
             reasons.append("mandatory_lane: LiDAR flows but " + ("no mandatory set published yet" if age is None
                                                                  else f"the newest mandatory set is {age:.1f} s old"))
     return ("degraded" if reasons else "ok"), reasons
-
-
-class _MissingPrecondition(Exception):
-    def response(self) -> JSONResponse:
-        return _error(428, "send If-Match: <version> (from GET /v1/config, its ETag) or If-Match: * "
-                           "to write whatever the current version is")

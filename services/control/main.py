@@ -18,17 +18,14 @@ def add_arguments(p) -> None:
 
 def main(args, node=None) -> int:
     import uvicorn  # FastAPI only in this process, not in every `mmbev service`
-    from .app import create_app, jsonable, load_token
-    from .plane import Announcer, ZenohMesh, restored_store
+    from .app import create_app, jsonable, startup_token
+    from .plane import Announcer, ZenohMesh, open_history, restored_store
     cfg = servicekit.service_config(args)
     cc = cfg.control
-    if cc.host not in ("127.0.0.1", "localhost", "::1"):
-        log.warning("control plane listens on %s: reachable from other hosts", cc.host)
-    token = load_token(cc.token_file, os.environ)  # a bad token file is a ConfigError: exit 2 with the reason
-    if token is None:
-        log.warning("no write token (control.token_file or MMBEV_CONTROL_TOKEN): the config is read-only over HTTP")
+    token = startup_token(cc, os.environ)  # a bad or placeholder token is a ConfigError: exit 2 with the reason
+    history = open_history(cfg)  # so is a damaged, foreign or locked history file (the message names it)
     with servicekit.open_node("control", cfg, node, announce=True) as node:
-        store, announce = restored_store(node, cfg), Announcer(node, jsonable)
+        store, announce = restored_store(node, cfg, history), Announcer(node, jsonable)
         store.add_listener(announce)
         announce(store.current, store.store_id)
         app = create_app(store, ZenohMesh(node, cc.query_timeout_s), token, cc.require_if_match)
@@ -55,6 +52,7 @@ def main(args, node=None) -> int:
                 announce.refresh()
         failed, server.should_exit = node.ok() and not http.is_alive(), True
         http.join(timeout=5.0)
+        store.close()
     if failed:  # the HTTP server died under a running node: exit non-zero so the supervisor restarts us
         log.error("the HTTP server stopped unexpectedly")
     return 1 if failed else 0

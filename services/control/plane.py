@@ -1,12 +1,15 @@
-"""The control plane's Zenoh side: the mesh as the HTTP shell sees it (ZenohMesh), the config store restored from
-what the services run now, and the announcer that puts every committed version on config/update and keeps it as
-the latest value of `config`."""
+"""The control plane's Zenoh side: the mesh as the HTTP shell sees it (ZenohMesh), the config store (its history
+in control.data_dir, else restored from what the services run now), and the announcer that puts every committed
+version on config/update and keeps it as the latest value of `config`."""
 from __future__ import annotations
 
 import logging
 import threading
 import time
 
+from typing import Optional
+
+from mmbev.config.sqlite_backend import SqliteBackend, history_file
 from mmbev.config.store import ConfigStore, Version, restore_config
 from mmbev.transport import messages, topics
 from mmbev.transport.runtime import Node
@@ -47,11 +50,23 @@ class ZenohMesh:
         return msg.meta if name in ("plan", "criticality") else {"stamp_ns": msg.stamp_ns, "meta": msg.meta}
 
 
-def restored_store(node: Node, cfg) -> ConfigStore:
-    """After a restart, carry on with what the services run now (while no control plane is alive, `mmbev up`'s
-    supervisor answers with the last announced version) instead of reverting them to the startup values. A session
-    that has just opened may not reach that queryable yet: ask for a couple of seconds before starting fresh."""
+def open_history(cfg) -> Optional[SqliteBackend]:
+    """The persistent history of this robot's config (control.data_dir), or None: in memory. A damaged, foreign
+    or locked file is a StoreFileError (a ConfigError: `mmbev service control` exits 2 naming the file)."""
     cc = cfg.control
+    return SqliteBackend(history_file(cc.data_dir, cfg.robot), cc.busy_timeout_s) if cc.data_dir else None
+
+
+def restored_store(node: Node, cfg, backend: Optional[SqliteBackend] = None) -> ConfigStore:
+    """A history that holds versions resumes (same store, next version; see ConfigStore). Otherwise, after a
+    restart, carry on with what the services run now (while no control plane is alive, `mmbev up`'s supervisor
+    answers with the last announced version) instead of reverting them to the startup values. A session that has
+    just opened may not reach that queryable yet: ask for a couple of seconds before starting fresh."""
+    cc = cfg.control
+    if backend is not None and backend.newest() is not None:
+        store = ConfigStore(cfg, limit=cc.history_limit, backend=backend)
+        _log_resume(store)
+        return store
     previous, deadline = None, time.monotonic() + 2.0
     while previous is None and node.ok():
         previous = node.get_latest(topics.topic("config"), timeout=cc.query_timeout_s)
@@ -61,10 +76,28 @@ def restored_store(node: Node, cfg) -> ConfigStore:
             time.sleep(0.2)
     restored = restore_config(cfg, previous.meta if previous is not None else None)
     if restored is None:
-        return ConfigStore(cfg, limit=cc.history_limit)
-    log.info("restored the config of store %s version %s", previous.meta["store"], previous.meta["version"])
-    return ConfigStore(restored, limit=cc.history_limit,
-                       actor=f"restored from store {previous.meta['store']} version {previous.meta['version']}")
+        store = ConfigStore(cfg, limit=cc.history_limit, backend=backend)
+    else:
+        log.info("restored the config of store %s version %s", previous.meta["store"], previous.meta["version"])
+        store = ConfigStore(restored, limit=cc.history_limit, backend=backend, startup=cfg,
+                            actor=f"restored from store {previous.meta['store']} version {previous.meta['version']}")
+    log.info("config history: %s (store %s, new)", store.location, store.store_id)
+    return store
+
+
+def _log_resume(store: ConfigStore) -> None:
+    r = store.resumed or {}
+    log.info("config history: %s (store %s) resumed at version %s", store.location, store.store_id,
+             r.get("from_version"))
+    if r.get("fallback"):
+        log.warning("the history's values and this run's config changes do not fit together (%s): this run's "
+                    "config as it is; the earlier versions stay for rollback", r["fallback"])
+    if r.get("startup_version"):
+        log.info("config version %d (startup): %s", r["startup_version"],
+                 ", ".join(f"{c['path']} {c['old']!r} -> {c['new']!r}" for c in r["changes"]))
+    if r.get("kept"):
+        log.info("the history keeps %s (PATCHed; this run's config file/environment has the same values as at the "
+                 "last start)", ", ".join(f"{c['path']} = {c['new']!r}" for c in r["kept"][:20]))
 
 
 class Announcer:

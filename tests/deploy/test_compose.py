@@ -32,14 +32,14 @@ HADOLINT = _tool("hadolint")
 needs_compose = pytest.mark.skipif(COMPOSE is None, reason="no docker-compose binary (pip compose-go, in .[test])")
 
 
-def _render(*files, profiles=()):
+def _render(*files, profiles=(), env=None):
     argv = [COMPOSE]
     for f in files:
         argv += ["-f", str(REPO / f)]
     for p in profiles:
         argv += ["--profile", p]
     r = subprocess.run(argv + ["config", "--format", "json"], cwd=REPO, capture_output=True, text=True, timeout=60,
-                       env={"PATH": "/usr/bin:/bin", "HOME": str(REPO)})  # no stray MMBEV_* from the caller
+                       env={"PATH": "/usr/bin:/bin", "HOME": str(REPO), **(env or {})})  # no stray MMBEV_*
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
 
@@ -78,6 +78,46 @@ def test_workstation_compose_runs_the_whole_mesh_from_one_image():
             assert gpus[0]["driver"] == "nvidia" and "gpu" in gpus[0]["capabilities"]
     assert services["ingest"]["depends_on"]["sync"]["condition"] == "service_healthy"
     assert services["router"]["entrypoint"][-1] == "mmbev.transport.router"
+
+
+@needs_compose
+def test_without_a_token_file_the_control_plane_is_read_only_never_the_example_token(tmp_path):
+    """No MMBEV_CONTROL_TOKEN_FILE: no token file configured (read-only control plane), and the secret is not the
+    example file, whose placeholder the control plane refuses anyway. With one: that file, read from the secret."""
+    from services.control.app import PLACEHOLDER_TOKENS, load_token
+    model = _render("docker-compose.yml")
+    control = model["services"]["control"]
+    assert control["environment"]["MMBEV_CONTROL__TOKEN_FILE"] == ""
+    secret = model["secrets"]["mmbev_control_token"]["file"]
+    assert "control-token.example" not in secret and Path(secret) == Path("/dev/null")
+    assert load_token(control["environment"]["MMBEV_CONTROL__TOKEN_FILE"], {}) is None  # read-only
+    example = (REPO / "deploy/control-token.example").read_text().split()[0]
+    assert example in PLACEHOLDER_TOKENS
+    token = tmp_path / "token"
+    token.write_text("a-real-secret-0123456789\n")
+    model = _render("docker-compose.yml", env={"MMBEV_CONTROL_TOKEN_FILE": str(token)})
+    control = model["services"]["control"]
+    assert control["environment"]["MMBEV_CONTROL__TOKEN_FILE"] == "/run/secrets/mmbev_control_token"
+    assert [s["source"] for s in control["secrets"]] == ["mmbev_control_token"]
+    assert model["secrets"]["mmbev_control_token"]["file"] == str(token)
+
+
+@needs_compose
+def test_the_config_history_lives_in_a_named_volume():
+    model = _render("docker-compose.yml")
+    control = model["services"]["control"]
+    data_dir = control["environment"]["MMBEV_CONTROL__DATA_DIR"]
+    mounts = {v["target"]: v for v in control["volumes"]}
+    assert mounts[data_dir]["type"] == "volume" and mounts[data_dir]["source"] == "mmbev-control"
+    assert mounts["/var/cache/mmbev"]["source"] == "mmbev-cache"  # the shared render cache stays
+    assert "mmbev-control" in model["volumes"]
+    assert not any(v["target"] == data_dir for name, svc in model["services"].items() if name != "control"
+                   for v in svc.get("volumes", []))  # one owner of the history
+    dockerfile = (REPO / "deploy/Dockerfile").read_text()
+    assert f"MMBEV_CONTROL__DATA_DIR={data_dir}" in dockerfile and f'"{data_dir}"' in dockerfile  # ENV, VOLUME
+    for override in ("deploy/docker-compose.cpu.yml", "deploy/docker-compose.jetson.yml"):
+        c = _render("docker-compose.yml", override)["services"]["control"]
+        assert c["environment"]["MMBEV_CONTROL__DATA_DIR"] == data_dir and data_dir in {v["target"] for v in c["volumes"]}
 
 
 @needs_compose

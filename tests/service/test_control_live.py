@@ -1,6 +1,9 @@
 """The control plane over real Zenoh: a router, the control service and the coordinator as real processes on
 loopback. A PATCH of a TTC threshold changes the coordinator's mandatory set at the very next frame, and a restarted
-coordinator starts with the current version (latest-value query), not the one it was started with.
+coordinator starts with the current version (latest-value query), not the one it was started with. A restarted
+control plane resumes its history from control.data_dir (same store, next version, rollback to a version from
+before); a damaged history file or the shipped placeholder token stop it with exit 2 and the reason; without a
+token it is read-only.
 
 The test process plays the fusion head: it publishes one detections frame at a time (a car 30 m ahead closing at
 15 m/s: TTC ~1.8 s, outside the braking cone of a standing ego, so only the TTC rule can make it mandatory).
@@ -31,7 +34,7 @@ def mesh(tmp_path, monkeypatch):
     token_file = tmp_path / "token"
     token_file.write_text(TOKEN + "\n")
     env = dict(os.environ, MMBEV_ZENOH_CONNECT=endpoint, PYTHONUNBUFFERED="1", MMBEV_CONTROL__PORT=str(http_port),
-               MMBEV_CONTROL__TOKEN_FILE=str(token_file))
+               MMBEV_CONTROL__TOKEN_FILE=str(token_file), MMBEV_CONTROL__DATA_DIR=str(tmp_path / "history"))
     env.pop("MMBEV_ZENOH_LISTEN", None)
     monkeypatch.setenv("MMBEV_ZENOH_CONNECT", endpoint)
     procs = []
@@ -174,17 +177,101 @@ def test_one_config_owner_the_control_plane_when_it_runs(mesh):
                 time.sleep(0.1)
             assert [(x["version"], x["store"]) for x in replies] == [(2, store)]  # kept, not the startup one
             assert replies[0]["config"]["criticality"]["d_min_m"] == 15.0
-            # A restarted control plane carries on with those values (a new store, so old ETags are stale).
-            start("-m", "mmbev.cli", "service", "control")
+            # A restarted control plane resumes its history (control.data_dir): the same store, so the ETag from
+            # before the restart still matches, the next version number, every entry kept.
+            control = start("-m", "mmbev.cli", "service", "control")
             with httpx.Client(base_url=url, timeout=10.0) as client:
                 again = _wait_http(client)
-                assert again["store"] != store and again["config"]["criticality"]["d_min_m"] == 15.0
-                assert client.get("/v1/config/history").json()["history"][0]["actor"].startswith("restored")
+                deadline = time.monotonic() + 20
+                while fallback.handovers == 1 and time.monotonic() < deadline:  # as mmbev up's loop does
+                    fallback.poll()
+                    time.sleep(0.1)
+                assert fallback.handovers == 2
+                assert again["store"] == store and again["version"] == 2
+                assert again["config"]["criticality"]["d_min_m"] == 15.0
+                hist = client.get("/v1/config/history").json()["history"]
+                assert [h["version"] for h in hist] == [1, 2] and hist[1]["changes"][0]["new"] == 15.0
                 r = client.patch("/v1/config", json={"criticality": {"d_min_m": 16.0}},
                                  headers={"Authorization": f"Bearer {TOKEN}", "If-Match": f'"2-{store}"'})
+                assert r.status_code == 200 and r.json()["version"] == 3, r.text
+                fallback.poll()  # it follows config/update
+            assert control.stop() == 0
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline:  # the supervisor answers again, with version 3
+                fallback.poll()
+                replies = _config_replies(session, timeout=0.5)
+                if replies and replies[0].get("version") == 3:
+                    break
+                time.sleep(0.1)
+            assert [(x["version"], x["store"]) for x in replies] == [(3, store)]
+            # In memory (control.data_dir empty) it carries on with the values the mesh runs, as version 1 of a new
+            # store (new ETags: an old If-Match gets 412).
+            start("-m", "mmbev.cli", "service", "control", MMBEV_CONTROL__DATA_DIR="")
+            with httpx.Client(base_url=url, timeout=10.0) as client:
+                again = _wait_http(client)
+                assert again["store"] != store and again["config"]["criticality"]["d_min_m"] == 16.0
+                assert client.get("/v1/config/history").json()["history"][0]["actor"].startswith("restored")
+                r = client.patch("/v1/config", json={"criticality": {"d_min_m": 17.0}},
+                                 headers={"Authorization": f"Bearer {TOKEN}", "If-Match": f'"3-{store}"'})
                 assert r.status_code == 412
         finally:
             fallback.close()
+
+
+def test_the_history_survives_a_control_plane_restart_with_a_new_port(mesh, tmp_path):
+    """PATCH twice, kill the control plane, restart it on another port: versions 1..3 with their actors, a
+    "startup" version 4 recording the new port, and a rollback to version 2 from before the restart."""
+    start, url = mesh
+    control = start("-m", "mmbev.cli", "service", "control")
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    with httpx.Client(base_url=url, timeout=10.0) as client:
+        first = _wait_http(client)
+        for actor, value in (("alice", 12.0), ("bob", 13.0)):
+            r = client.patch("/v1/config", json={"criticality": {"d_min_m": value}},
+                             headers={**auth, "X-Actor": actor, "If-Match": client.get("/v1/config").headers["ETag"]})
+            assert r.status_code == 200, r.text
+    control.popen.kill()  # no clean shutdown
+    control.popen.wait(timeout=10)
+    new_port = free_port()
+    start("-m", "mmbev.cli", "service", "control", MMBEV_CONTROL__PORT=str(new_port))
+    with httpx.Client(base_url=f"http://127.0.0.1:{new_port}", timeout=10.0) as client:
+        again = _wait_http(client)
+        assert again["store"] == first["store"] and again["version"] == 4
+        hist = client.get("/v1/config/history").json()["history"]
+        assert [(h["version"], h["kind"], h["actor"].split(" (")[0]) for h in hist] == [
+            (1, "initial", "startup"), (2, "patch", "alice"), (3, "patch", "bob"), (4, "startup", "startup")]
+        assert hist[3]["changes"] == [{"path": "control.port", "old": int(url.rsplit(":", 1)[1]), "new": new_port}]
+        r = client.post("/v1/config/rollback/2", headers={**auth, "If-Match": "4"})
+        assert r.status_code == 200 and r.json()["version"] == 5, r.text
+        assert r.json()["config"]["criticality"]["d_min_m"] == 12.0 and r.json()["config"]["control"]["port"] == new_port
+
+
+def test_a_damaged_history_or_the_placeholder_token_stop_the_control_plane_with_exit_2(mesh, tmp_path):
+    start, _ = mesh
+    history = tmp_path / "damaged"
+    history.mkdir()
+    (history / "control-ego.sqlite3").write_bytes(b"this is not a database" * 100)
+    before = (history / "control-ego.sqlite3").read_bytes()
+    p = start("-m", "mmbev.cli", "service", "control", MMBEV_CONTROL__DATA_DIR=str(history))
+    line = p.wait_line("mmbev service control:", 60)
+    assert str(history / "control-ego.sqlite3") in line and "damaged" in line, line
+    assert p.popen.wait(timeout=30) == 2
+    assert (history / "control-ego.sqlite3").read_bytes() == before  # never silently reset
+    example = os.path.join(os.path.dirname(__file__), "..", "..", "deploy", "control-token.example")
+    p = start("-m", "mmbev.cli", "service", "control", MMBEV_CONTROL__TOKEN_FILE=example)
+    assert "placeholder" in p.wait_line("mmbev service control:", 60)
+    assert p.popen.wait(timeout=30) == 2
+
+
+def test_without_a_token_the_control_plane_is_read_only(mesh):
+    start, url = mesh
+    start("-m", "mmbev.cli", "service", "control", MMBEV_CONTROL__TOKEN_FILE="")
+    with httpx.Client(base_url=url, timeout=10.0) as client:
+        _wait_http(client)
+        r = client.patch("/v1/config", json={"criticality": {"d_min_m": 12.0}},
+                         headers={"Authorization": f"Bearer {TOKEN}", "If-Match": "*"})
+        assert r.status_code == 403 and r.headers["content-type"] == "application/problem+json"
+        assert "writes are disabled" in r.json()["detail"]
 
 
 # ------------------------------------------------------------------ every x-live field, in the running processes

@@ -357,10 +357,17 @@ class ControlConfig(_Section):
                       description="HTTP bind address; 127.0.0.1 keeps it on this machine")
     port: int = Field(8470, ge=1, le=65535, description="HTTP port of the control plane")
     token_file: str = Field("", max_length=4096,
-                            description="File holding the bearer token for writes (first line); empty: the "
-                                        "MMBEV_CONTROL_TOKEN secret variable; neither: writes are refused")
+                            description="File holding the bearer token for writes (first line, 16+ characters, "
+                                        "not the shipped placeholder); empty: the MMBEV_CONTROL_TOKEN secret "
+                                        "variable; neither: read-only, writes are refused with 403")
     require_if_match: bool = Field(True, description="PATCH / rollback need If-Match: <version> (or *); 428 without")
     history_limit: int = Field(1000, ge=10, le=100000, description="Config versions kept for history and rollback")
+    data_dir: str = Field(".mmbev", max_length=4096,
+                          description="Folder of the config history (SQLite file control-<robot>.sqlite3: versions, "
+                                      "audit, rollbacks and the store id survive a restart); empty: in memory only, "
+                                      "lost when the control plane stops")
+    busy_timeout_s: float = Field(5.0, gt=0, le=60, description="A write waits this long for another writer's lock "
+                                  "on the config history, then 423 Locked (s)")
     query_timeout_s: float = Field(0.5, gt=0, le=10, description="Timeout of the Zenoh gets behind GET /v1/* (s)")
     announce_period_s: float = Field(5.0, gt=0, le=60, description="Re-publish the current config this often (s)")
 

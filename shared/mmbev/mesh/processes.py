@@ -530,8 +530,7 @@ class ConfigFallback:
 
     def poll(self) -> None:
         from mmbev.transport.runtime import TopicPublisher
-        update = self._updates.poll()
-        if update is not None:
+        while (update := self._updates.poll()) is not None:  # every update since the last poll: keep the newest
             self._meta = update.meta
         control_alive = "control" in self._watcher.alive
         if control_alive and self._pub is not None:

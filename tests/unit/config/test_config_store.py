@@ -7,6 +7,7 @@ from mmbev.config.schema import Config, flagged_paths
 from mmbev.config.store import (BadPrecondition, ConfigStore, InvalidPatch, StaleVersion, UnknownVersion,
                                 changed_paths, merge_patch, restore_config)
 from mmbev.config.live import LiveConfig
+from mmbev.config.sqlite_backend import SqliteBackend
 from mmbev.transport.messages import Message
 
 
@@ -19,9 +20,17 @@ class Clock:
         return self.t
 
 
-@pytest.fixture
-def store():
-    return ConfigStore(Config(), clock=Clock(), store_id="abc123")
+@pytest.fixture(params=["memory", "sqlite"])
+def store(request, tmp_path):
+    """Every store test runs on both backends: the semantics do not depend on where the versions live."""
+    if request.param == "memory":
+        yield ConfigStore(Config(), clock=Clock(), store_id="abc123")
+        return
+    backend = SqliteBackend(tmp_path / "history.sqlite3")
+    backend.store_id = "abc123"  # a fixed id for the ETag assertions (a new file's id is random)
+    s = ConfigStore(Config(), clock=Clock(), backend=backend)
+    yield s
+    s.close()
 
 
 # ---- RFC 7396 (the examples of its appendix A)
@@ -157,11 +166,14 @@ def test_history_is_bounded_and_filterable():
 def test_if_match_forms(store):
     store.patch({"criticality": {"d_min_m": 11.0}}, "a")
     assert store.parse_if_match("*") is None
-    for header in ("2", '"2"', 'W/"2"', '"2-abc123"', '"1-abc123", "2-abc123"'):
+    for header in ("2", '"2"', '"2-abc123"', '"1-abc123", "2-abc123"', 'W/"2-abc123", "2-abc123"'):
         assert store.parse_if_match(header) == 2, header
     assert store.parse_if_match('"1"') == 1  # then patch() says it is stale
     with pytest.raises(StaleVersion):
-        store.parse_if_match('"2-otherstore"')  # another control-plane run's ETag never matches
+        store.parse_if_match('"2-otherstore"')  # another store's ETag never matches
+    for weak in ('W/"2-abc123"', 'W/"2"', 'W/"1-abc123", W/"2-abc123"'):
+        with pytest.raises(StaleVersion):  # If-Match compares strongly (RFC 9110 13.1.1): a weak tag never matches
+            store.parse_if_match(weak)
     for bad in ("", "abc", "-1", '"2-a/b"', "1" * 40):
         with pytest.raises(BadPrecondition):
             store.parse_if_match(bad)

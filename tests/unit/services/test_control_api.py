@@ -1,10 +1,14 @@
-"""The control plane's HTTP shell (FastAPI TestClient, no network): auth, If-Match, 422 with field and reason,
-rollback, history, the mesh endpoints against a fake mesh, env overrides of the control settings, and a
-schemathesis fuzz of the whole OpenAPI document asserting no server error."""
+"""The control plane's HTTP shell (FastAPI TestClient, no network): auth (RFC 6750), If-Match (RFC 9110 strong
+comparison), RFC 9457 problem bodies for every error, 422 with field and reason, rollback, history, a history that
+survives a restart, concurrent writers, a locked history (423), the mesh endpoints against a fake mesh, env
+overrides of the control settings, token loading, and a schemathesis fuzz of the whole OpenAPI document asserting
+no server error and a problem body for every error."""
 from __future__ import annotations
 
+import threading
 import warnings
 import zlib
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -16,8 +20,12 @@ with warnings.catch_warnings():
 import schemathesis
 
 from mmbev.config.schema import Config, ConfigError, load_config
+from mmbev.config.sqlite_backend import SqliteBackend
 from mmbev.config.store import ConfigStore
-from services.control.app import TOKEN_ENV, create_app, jsonable, load_token
+from services.control.app import (PLACEHOLDER_TOKENS, PROBLEM_JSON, PROBLEMS, TOKEN_ENV, create_app, jsonable,
+                                  load_token)
+
+REPO = Path(__file__).resolve().parents[3]
 
 TOKEN = "unit-test-token-abcdef0123"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -60,6 +68,18 @@ def patch(client, body, etag="*", **headers):
     return client.patch("/v1/config", json=body, headers=h)
 
 
+def problem(r, status: int, kind: str = None) -> dict:
+    """Assert an RFC 9457 problem response; return its body."""
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"] == PROBLEM_JSON, r.headers
+    body = r.json()
+    assert body["status"] == status and body["title"] and body["detail"], body
+    assert body["type"] == (f"/v1/problems/{kind}" if kind else "about:blank"), body
+    if kind:
+        assert PROBLEMS[kind][0] == status
+    return body
+
+
 def test_get_config_with_etag_and_304(client):
     r = client.get("/v1/config")
     assert r.status_code == 200 and r.json()["version"] == 1 and r.headers["ETag"] == '"1-unit01"'
@@ -70,20 +90,27 @@ def test_get_config_with_etag_and_304(client):
 def test_writes_need_the_token(client, store):
     body = {"criticality": {"d_min_m": 12.0}}
     r = client.patch("/v1/config", json=body, headers={"If-Match": "*"})
-    assert r.status_code == 401 and r.headers["WWW-Authenticate"].startswith("Bearer")
-    assert client.patch("/v1/config", json=body, headers={"If-Match": "*", "Authorization": "Basic x"}).status_code == 401
+    problem(r, 401, "unauthorized")
+    assert r.headers["WWW-Authenticate"] == 'Bearer realm="mmbev"'  # RFC 6750 3.1: no error code without a token
+    r = client.patch("/v1/config", json=body, headers={"If-Match": "*", "Authorization": "Basic x"})
+    assert problem(r, 401, "unauthorized") and "error=" not in r.headers["WWW-Authenticate"]
     r = client.patch("/v1/config", json=body, headers={"If-Match": "*", "Authorization": "Bearer wrong-token"})
-    assert r.status_code == 403 and "not valid" in r.json()["error"]
+    assert "not valid" in problem(r, 401, "invalid-token")["detail"]
+    assert r.headers["WWW-Authenticate"].startswith('Bearer realm="mmbev", error="invalid_token"')
     r = client.post("/v1/config/rollback/1", headers={"If-Match": "*", "Authorization": "Bearer ünïcode".encode("latin-1")})
-    assert r.status_code == 403
+    problem(r, 401, "invalid-token")
     assert store.current.version == 1
     assert client.get("/v1/config/history").status_code == 200  # reads are open
 
 
 def test_writes_are_refused_without_a_configured_token(store):
     with TestClient(create_app(store, FakeMesh(), None)) as c:
-        r = c.patch("/v1/config", json={}, headers={**AUTH, "If-Match": "*"})
-        assert r.status_code == 403 and "no token configured" in r.json()["error"]
+        for headers in ({**AUTH, "If-Match": "*"}, {"If-Match": "*"}):  # no token can help: 403, not 401
+            r = c.patch("/v1/config", json={}, headers=headers)
+            assert "writes are disabled" in problem(r, 403, "writes-disabled")["detail"]
+            assert "WWW-Authenticate" not in r.headers
+        problem(c.post("/v1/config/rollback/1", headers=AUTH), 403, "writes-disabled")
+        assert c.get("/v1/config").status_code == 200
 
 
 def test_patch_applies_and_reports(client):
@@ -105,13 +132,14 @@ def test_merge_patch_media_type(client):
     assert r.status_code == 200 and r.json()["config"]["criticality"]["d_min_m"] == 12.0
     r = client.patch("/v1/config", content=b"d_min_m=3", headers={**AUTH, "If-Match": "*",
                                                                  "Content-Type": "text/plain"})
-    assert r.status_code == 415
+    problem(r, 415)
+    assert r.headers["Accept-Patch"].split(", ")[0] == "application/merge-patch+json"  # RFC 5789 3.1
+    assert "application/merge-patch+json" in client.get("/v1/config").headers["Accept-Patch"]
 
 
 def test_422_names_the_field_and_the_reason(client, store):
     r = patch(client, {"criticality": {"tau_motorized_s": 99, "d_min_m": 12.0}})
-    assert r.status_code == 422
-    (err,) = r.json()["errors"]
+    (err,) = problem(r, 422, "invalid-config")["errors"]
     assert err["field"] == "criticality.tau_motorized_s" and "less than or equal to 20" in err["reason"]
     assert err["value"] == 99
     assert store.model.criticality.d_min_m == 10.0  # all or nothing
@@ -124,7 +152,7 @@ def test_422_names_the_field_and_the_reason(client, store):
 @pytest.mark.parametrize("raw", [b"{", b"NaN", b'{"criticality": {"d_min_m": Infinity}}', b"\xff\xfe", b""])
 def test_unparsable_bodies_are_400(client, raw):
     r = client.patch("/v1/config", content=raw, headers={**AUTH, "If-Match": "*", "Content-Type": "application/json"})
-    assert r.status_code == 400 and "not JSON" in r.json()["error"]
+    assert "not JSON" in problem(r, 400, "not-json")["detail"]
 
 
 def test_deep_and_large_bodies_are_refused(client):
@@ -133,20 +161,30 @@ def test_deep_and_large_bodies_are_refused(client):
     for _ in range(50):
         node["a"] = {}
         node = node["a"]
-    assert patch(client, deep).status_code == 422
+    problem(patch(client, deep), 422, "invalid-config")
     big = b'{"x": "' + b"a" * 70000 + b'"}'
     r = client.patch("/v1/config", content=big, headers={**AUTH, "If-Match": "*", "Content-Type": "application/json"})
-    assert r.status_code == 413
+    problem(r, 413)
 
 
 def test_if_match(client):
-    assert patch(client, {"criticality": {"d_min_m": 12.0}}, etag=None).status_code == 428
+    problem(patch(client, {"criticality": {"d_min_m": 12.0}}, etag=None), 428, "precondition-required")
     assert patch(client, {"criticality": {"d_min_m": 12.0}}, etag='"1"').status_code == 200
     r = patch(client, {"criticality": {"d_min_m": 13.0}}, etag='"1"')
-    assert r.status_code == 412 and r.json()["current_version"] == 2
-    assert patch(client, {"criticality": {"d_min_m": 13.0}}, etag='"2-elsewhere"').status_code == 412
-    assert patch(client, {"criticality": {"d_min_m": 13.0}}, etag="garbage").status_code == 400
-    assert patch(client, {"criticality": {"d_min_m": 13.0}}, etag='W/"2-unit01"').status_code == 200
+    assert problem(r, 412, "stale-version")["current_version"] == 2
+    problem(patch(client, {"criticality": {"d_min_m": 13.0}}, etag='"2-elsewhere"'), 412, "stale-version")
+    problem(patch(client, {"criticality": {"d_min_m": 13.0}}, etag="garbage"), 400, "bad-precondition")
+    # RFC 9110 13.1.1: If-Match uses the strong comparison, so a weak tag never matches, even the current one
+    etag = client.get("/v1/config").headers["ETag"]
+    assert etag == '"2-unit01"' and not etag.startswith("W/")
+    body = problem(patch(client, {"criticality": {"d_min_m": 13.0}}, etag=f"W/{etag}"), 412, "stale-version")
+    assert body["current_version"] == 2 and "weak" in body["detail"]
+    assert patch(client, {"criticality": {"d_min_m": 13.0}}, etag=f"W/{etag}, {etag}").status_code == 200
+    # If-None-Match uses the weak comparison (13.1.2)
+    etag = client.get("/v1/config").headers["ETag"]
+    assert client.get("/v1/config", headers={"If-None-Match": f"W/{etag}"}).status_code == 304
+    assert client.get("/v1/config", headers={"If-None-Match": "*"}).status_code == 304
+    assert client.get("/v1/config", headers={"If-None-Match": '"1-unit01"'}).status_code == 200
 
 
 def test_if_match_optional_when_configured(store):
@@ -160,11 +198,14 @@ def test_rollback_and_versions(client):
     assert r.status_code == 200 and r.json()["version"] == 3
     assert r.json()["config"]["criticality"]["tau_vulnerable_s"] == 1.5
     assert client.get("/v1/config/versions/2").json()["config"]["criticality"]["tau_vulnerable_s"] == 3.0
-    assert client.post("/v1/config/rollback/99", headers={**AUTH, "If-Match": "*"}).status_code == 404
-    assert client.post("/v1/config/rollback/1", headers={**AUTH, "If-Match": "2"}).status_code == 412
-    assert client.post("/v1/config/rollback/1", headers=AUTH).status_code == 428
-    assert client.post("/v1/config/rollback/abc", headers={**AUTH, "If-Match": "*"}).status_code == 422
-    assert client.get("/v1/config/versions/0").status_code == 422
+    body = problem(client.post("/v1/config/rollback/99", headers={**AUTH, "If-Match": "*"}), 404, "unknown-version")
+    assert body["current_version"] == 3 and body["oldest_version"] == 1
+    problem(client.post("/v1/config/rollback/1", headers={**AUTH, "If-Match": "2"}), 412, "stale-version")
+    problem(client.post("/v1/config/rollback/1", headers=AUTH), 428, "precondition-required")
+    r = client.post("/v1/config/rollback/abc", headers={**AUTH, "If-Match": "*"})
+    assert problem(r, 422, "invalid-request")["errors"][0]["field"] == "path.version"
+    problem(client.get("/v1/config/versions/0"), 422, "invalid-request")
+    problem(client.get("/v1/config/versions/99"), 404, "unknown-version")
     hist = client.get("/v1/config/history", params={"since": 1}).json()["history"]
     assert [h["kind"] for h in hist] == ["patch", "rollback"] and hist[-1]["rollback_to"] == 1
 
@@ -180,6 +221,28 @@ def test_schema_and_openapi(client):
         assert path in api["paths"], path
     body = api["paths"]["/v1/config"]["patch"]["requestBody"]["content"]["application/merge-patch+json"]["schema"]
     assert "criticality" in body["properties"]
+    # every declared error is an application/problem+json Problem (FastAPI's own 422 schema included)
+    declared = {(path, method, code) for path, item in api["paths"].items() for method, op in item.items()
+                for code, resp in op["responses"].items() if code[0] in "45"}
+    assert {("/v1/config", "patch", c) for c in ("400", "401", "403", "412", "413", "415", "422", "423", "428",
+                                                 "503")} <= declared
+    assert ("/v1/config/rollback/{version}", "post", "404") in declared
+    for path, method, code in declared:
+        content = api["paths"][path][method]["responses"][code]["content"]
+        assert content == {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"}}}, (path, code)
+    schema = api["components"]["schemas"]["Problem"]
+    assert {"type", "title", "status", "detail", "errors", "current_version"} <= set(schema["properties"])
+    assert "HTTPValidationError" not in api["components"]["schemas"]
+
+
+def test_framework_errors_are_problems_too(client):
+    problem(client.get("/v1/nothing-here"), 404)
+    r = client.delete("/v1/config")
+    assert problem(r, 405) and "PATCH" in r.headers["Allow"]
+    problem(client.get("/v1/config/history", params={"limit": 0}), 422, "invalid-request")
+    assert client.get("/v1/problems/stale-version").json()["status"] == 412
+    assert set(client.get("/v1/problems").json()) == {f"/v1/problems/{k}" for k in PROBLEMS}
+    problem(client.get("/v1/problems/nope"), 404)
 
 
 def test_status_is_degraded_when_a_live_service_goes_silent_or_the_mandatory_set_is_old(store):
@@ -217,11 +280,11 @@ def test_mesh_endpoints_without_values_are_404(store):
     mesh = FakeMesh()
     mesh.values = {}
     with TestClient(create_app(store, mesh, TOKEN)) as c:
-        assert c.get("/v1/detections/latest").status_code == 404
+        assert "no latest detections" in problem(c.get("/v1/detections/latest"), 404, "not-found")["detail"]
         assert c.get("/v1/criticality/latest").status_code == 404
         assert c.get("/v1/budget").status_code == 200
     with TestClient(create_app(store, None, TOKEN)) as c:
-        assert c.get("/v1/status").status_code == 404
+        problem(c.get("/v1/status"), 404, "not-found")
 
 
 def test_jsonable():
@@ -255,6 +318,113 @@ def test_token_from_file_or_secret(tmp_path):
         load_token("", {TOKEN_ENV: ""})
 
 
+def test_the_shipped_placeholder_token_is_refused(tmp_path):
+    example = REPO / "deploy" / "control-token.example"
+    shipped = example.read_text().strip().splitlines()[0].strip()
+    assert shipped in PLACEHOLDER_TOKENS  # the constant follows the file
+    with pytest.raises(ConfigError, match="placeholder") as err:
+        load_token(str(example), {})
+    assert str(example) in str(err.value)
+    copy = tmp_path / "token"
+    copy.write_text(f"  {shipped}  \n")
+    with pytest.raises(ConfigError, match="placeholder"):
+        load_token(str(copy), {})
+    with pytest.raises(ConfigError, match="placeholder"):
+        load_token("", {TOKEN_ENV: shipped})
+
+
+# ---- persistence and concurrency through the HTTP shell
+def _auth(etag):
+    return {**AUTH, "If-Match": etag}
+
+
+def test_the_history_survives_a_control_plane_restart(tmp_path):
+    path = tmp_path / "control-ego.sqlite3"
+    first = ConfigStore(Config(), backend=SqliteBackend(path))
+    with TestClient(create_app(first, FakeMesh(), TOKEN)) as c:
+        etag1 = c.get("/v1/config").headers["ETag"]
+        r = c.patch("/v1/config", json={"criticality": {"d_min_m": 12.0}}, headers={**_auth(etag1), "X-Actor": "ann"})
+        r = c.patch("/v1/config", json={"criticality": {"d_min_m": 13.0}},
+                    headers={**_auth(r.headers["ETag"]), "X-Actor": "ben"})
+        etag3, store_id = r.headers["ETag"], r.json()["store"]
+    first.close()
+    restarted = ConfigStore(Config(), backend=SqliteBackend(path))  # a new process opening the same file
+    with TestClient(create_app(restarted, FakeMesh(), TOKEN)) as c:
+        r = c.get("/v1/config")
+        assert r.json()["version"] == 3 and r.json()["store"] == store_id and r.headers["ETag"] == etag3
+        hist = c.get("/v1/config/history").json()["history"]
+        assert [(h["version"], h["actor"].split(" (")[0]) for h in hist] == [(1, "startup"), (2, "ann"), (3, "ben")]
+        problem(c.patch("/v1/config", json={"criticality": {"d_min_m": 1.0}}, headers=_auth(etag1)), 412, "stale-version")
+        r = c.post("/v1/config/rollback/2", headers=_auth(etag3))  # the ETag from before the restart still matches
+        assert r.status_code == 200 and r.json()["version"] == 4
+        assert r.json()["config"]["criticality"]["d_min_m"] == 12.0
+    restarted.close()
+
+
+@pytest.mark.parametrize("backend", ["memory", "sqlite"])
+def test_concurrent_patches_exactly_one_wins_per_version_and_none_is_lost(tmp_path, backend):
+    store = ConfigStore(Config(), backend=SqliteBackend(tmp_path / "h.sqlite3") if backend == "sqlite" else None)
+    n = 8
+    with TestClient(create_app(store, FakeMesh(), TOKEN, require_if_match=False)) as c:
+        def race(make_headers, make_body):
+            barrier, codes = threading.Barrier(n), [None] * n
+
+            def one(i):
+                barrier.wait()
+                codes[i] = c.patch("/v1/config", json=make_body(i), headers=make_headers(i))
+            threads = [threading.Thread(target=one, args=(i,)) for i in range(n)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            return codes
+
+        etag = c.get("/v1/config").headers["ETag"]
+        replies = race(lambda i: _auth(etag), lambda i: {"criticality": {"d_min_m": 20.0 + i}})
+        assert sorted(r.status_code for r in replies) == [200] + [412] * (n - 1)
+        assert all(problem(r, 412, "stale-version")["current_version"] == 2 for r in replies if r.status_code == 412)
+        winner = next(r for r in replies if r.status_code == 200).json()
+        assert winner["version"] == 2 and store.current.version == 2
+
+        replies = race(lambda i: AUTH, lambda i: {"criticality": {"tau_vulnerable_s": 2.0 + i / 10}})  # no If-Match
+        assert [r.status_code for r in replies] == [200] * n
+        assert sorted(r.json()["version"] for r in replies) == list(range(3, 3 + n))  # every one landed, once
+        hist = c.get("/v1/config/history", params={"since": 2}).json()["history"]
+        assert sorted(h["changes"][0]["new"] for h in hist) == [2.0 + i / 10 for i in range(n)]
+    store.close()
+
+
+def test_a_locked_history_is_423_with_retry_after_and_nothing_applied(tmp_path):
+    import sqlite3
+    path = tmp_path / "h.sqlite3"
+    store = ConfigStore(Config(), backend=SqliteBackend(path, busy_timeout_s=0.2))
+    holder = sqlite3.connect(path, isolation_level=None)
+    with TestClient(create_app(store, FakeMesh(), TOKEN)) as c:
+        holder.execute("BEGIN IMMEDIATE")  # another writer (a second control plane, an sqlite3 shell)
+        try:
+            r = patch(c, {"criticality": {"d_min_m": 12.0}}, etag="1")
+            body = problem(r, 423, "store-locked")
+            assert str(path) in body["detail"] and r.headers["Retry-After"] == "1" and body["retry_after_s"] == 1
+            problem(c.post("/v1/config/rollback/1", headers=_auth("1")), 423, "store-locked")
+            assert c.get("/v1/config").json()["version"] == 1  # reads go on
+            assert c.get("/v1/config/history").status_code == 200
+        finally:
+            holder.execute("ROLLBACK")
+        assert patch(c, {"criticality": {"d_min_m": 12.0}}, etag="1").json()["version"] == 2  # the same request again
+    holder.close()
+    store.close()
+
+
+def test_an_unwritable_history_is_503_with_a_problem_body(tmp_path):
+    store = ConfigStore(Config(), backend=SqliteBackend(tmp_path / "h.sqlite3"))
+    store._backend._conn.execute("PRAGMA query_only = ON")  # as a read-only file or a full disk would
+    with TestClient(create_app(store, FakeMesh(), TOKEN)) as c:
+        r = patch(c, {"criticality": {"d_min_m": 12.0}})
+        assert "nothing was applied" in problem(r, 503, "store-unavailable")["detail"] and r.headers["Retry-After"]
+        assert c.get("/v1/config").json()["version"] == 1
+    store.close()
+
+
 # ---- property-based fuzz of the whole API (schemathesis: positive and negative cases from the OpenAPI)
 _fuzz_store = ConfigStore(Config(), store_id="fuzz01")
 api_schema = schemathesis.openapi.from_asgi("/openapi.json", create_app(_fuzz_store, FakeMesh(), TOKEN))
@@ -270,6 +440,11 @@ def test_fuzz_no_server_errors(case):
         headers.setdefault("If-Match", "*")
     response = case.call(headers=headers)
     assert response.status_code < 500, (case.method, case.path, case.body, response.text)
+    if response.status_code >= 400:  # every error an RFC 9457 problem
+        ctype = response.headers.get("content-type")
+        assert (ctype[0] if isinstance(ctype, list) else ctype) == PROBLEM_JSON, response.text
+        body = response.json()
+        assert body["status"] == response.status_code and body["title"] and body["type"], response.text
     if response.status_code == 422:
         assert all("field" in e and "reason" in e for e in response.json().get("errors", [])), response.text
     current = _fuzz_store.current
