@@ -38,7 +38,7 @@ def run(args) -> int:
     box = {}
 
     def on_run(handle):
-        sampler = SoakSampler(handle, args.sample_s)
+        sampler = SoakSampler(handle, args.sample_s, until)
         box["sampler"], box["handle"] = sampler, handle
         sampler.start()
         threading.Timer(args.minutes * 60.0, until.set).start()

@@ -91,6 +91,8 @@ class StatusWatch:
         self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, **_up_queue(f"status/{name}"))
                      for name in (*PRIMARY_INPUT, *HEARTBEAT_ONLY, "ingest")}
         self.stalls: list = []  # {"service", "reason", "at_s", "restarted"}
+        self.held: list = []  # silent stages found running (starved, not hung): not restarted then
+        self._ticks: dict = {}  # service -> (pid, CPU ticks) when its newest status arrived
         self.latest: dict = {}  # service -> the counters of its newest status (the live status line reads them)
         self.latest_inputs: dict = {}  # service -> its newest status's inputs (received, skipped, decode errors)
         self._pids: dict = {}
@@ -108,6 +110,7 @@ class StatusWatch:
                     continue
                 self.latest[name] = st.meta.get("counters") or {}
                 self.latest_inputs[name] = st.meta.get("inputs") or {}
+                self._ticks[name] = (running, self._cpu(name))
                 if name in HEARTBEAT_ONLY:  # no pipeline input: judged on its heartbeat (and its loop) only
                     self.watch.observe(name, st.meta.get("counters") or {}, 0, now, st.meta.get("loop_age_s"))
                     continue
@@ -123,11 +126,33 @@ class StatusWatch:
             if getattr(self.sup.children.get(name), "restarting", False):  # an operator's restart under way
                 self.watch.forget(name)
                 continue
+            if reason.startswith("no status") and "kept running" not in reason and self._running(name):
+                self.watch.hold(name)  # silent but working: a starved stage, not a hung one
+                self.held.append({"service": name, "at_s": round(now - self._t0, 1)})
+                log.warning("%s: %s, but it is running (%s): CPU-starved, not hung; judged again at %.0f s of "
+                            "silence", name, reason, self._ticks.get(name), self.watch.stuck_s)
+                continue
             restarted = self.sup.restart(name, f"stalled ({reason})")
             self.stalls.append({"service": name, "reason": reason, "at_s": round(now - self._t0, 1),
                                 "wall_ns": time.time_ns(), "restarted": restarted})
             if restarted:
                 self.watch.forget(name)
+
+    def _cpu(self, name: str) -> Optional[int]:
+        stat = getattr(self.sup, "proc_stat", lambda _n: None)(name)
+        return stat[1] if stat else None
+
+    def _running(self, name: str) -> bool:
+        """Whether a silent stage is still working: runnable now, or it used CPU (> 20 ms) since its last status.
+        A stopped (SIGSTOP), dead, or idle-asleep process is not: that one is hung."""
+        stat = getattr(self.sup, "proc_stat", lambda _n: None)(name)
+        if stat is None:
+            return False
+        state, ticks = stat
+        if state in "TtZXx":
+            return False
+        pid, before = self._ticks.get(name, (None, None))
+        return state == "R" or (before is not None and pid == self.sup.pid(name) and ticks - before > 2)
 
     def close(self) -> None:
         for s in self.subs.values():
@@ -512,6 +537,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                    standby_takeovers={c.name: c.takeovers for c in sup.children.values() if c.standby},
                    stalls=stall_watch.stalls if stall_watch else [],
                    transport_silences=stall_watch.watch.transport_silences if stall_watch else [],
+                   stalls_held=stall_watch.held if stall_watch else [],
                    slow_loop_steps_s=slow_steps,
                    heartbeat_max_gap_s=stall_watch.watch.heartbeat_gaps() if stall_watch else {},
                    alive_at_end=alive_at_end, dataset=str(src.dataroot),

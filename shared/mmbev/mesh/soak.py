@@ -16,8 +16,8 @@ import numpy as np
 
 
 class SoakSampler:
-    def __init__(self, handle, sample_s: float = 10.0):
-        self.h, self.sample_s = handle, sample_s
+    def __init__(self, handle, sample_s: float = 10.0, until: Optional[threading.Event] = None):
+        self.h, self.sample_s, self.until = handle, sample_s, until  # no samples once the run is told to end
         self.samples: list = []  # {"t_s", "rss_mb": {svc: MB}, "pss_mb", "inputs": {svc: {...}}, "counters"}
         self.t0_ns = time.time_ns()
         self._stop = threading.Event()
@@ -32,6 +32,8 @@ class SoakSampler:
 
     def _run(self) -> None:
         while not self._stop.wait(self.sample_s):
+            if self.until is not None and self.until.is_set():
+                return
             mem = self.h.sup.memory_bytes()
             watch = self.h.stall_watch
             inputs = {}
@@ -74,6 +76,7 @@ def summarise(samples: list, minutes_rows: list, warmup_s: float = 120.0, edge_m
     """RSS growth per process (%) from the first sample after warm-up to the last (a process restarted meanwhile
     is flagged: its memory started over), and e2e p95 drift (%): the median of the last edge_minutes' p95 against
     the first edge_minutes' after warm-up."""
+    samples = [s for s in samples if s.get("rss_mb")]  # (one taken while the mesh was stopping has no processes)
     after = [s for s in samples if s["t_s"] >= warmup_s] or samples
     growth = {}
     if after:

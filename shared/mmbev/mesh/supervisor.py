@@ -228,6 +228,19 @@ class Supervisor:
             c.restarting = False
         return True
 
+    def proc_stat(self, name: str) -> Optional[tuple]:
+        """(state, CPU ticks used) of a running child from /proc/<pid>/stat: state R running or runnable, S
+        sleeping, D in an uninterruptible wait, T stopped (SIGSTOP), t traced, Z zombie. None when not running."""
+        c = self.children[name]
+        if c.proc is None:
+            return None
+        try:
+            with open(f"/proc/{c.proc.pid}/stat") as f:
+                rest = f.read().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            return None
+        return rest[0], int(rest[11]) + int(rest[12])  # state; utime + stime
+
     def pid(self, name: str) -> Optional[int]:
         c = self.children[name]
         return c.proc.pid if c.proc is not None else None
@@ -286,6 +299,7 @@ class _Progress:
     max_gap: float = 0.0  # the longest wait between two of its statuses (s)
     loop_age: float = 0.0  # its newest status: how long since its loop last turned (s)
     max_gap_at: float = 0.0  # when that longest gap ended
+    held: bool = False  # silent but running (CPU-starved, or its status held up): judged on silence at stuck_s
 
 
 class StallWatch:
@@ -324,6 +338,7 @@ class StallWatch:
             p.loop_age = float(loop_age_s)
         if now - p.last_status > p.max_gap:
             p.max_gap, p.max_gap_at = now - p.last_status, now
+        p.held = False
         p.last_status = now
         for k, v in counters.items():
             if p.counters.get(k) != v:
@@ -357,6 +372,17 @@ class StallWatch:
         self.observe(service, counters, 0, now)
         self._seen[service].stalled_since = now  # excluded from stalled(); its counters still feed the edges
 
+    def hold(self, service: str) -> None:
+        """The caller found the silent service running (it used CPU, or is runnable): a busy machine starves it,
+        it is not hung; its silence is judged again at stuck_s. Its next status ends the hold."""
+        p = self._seen.get(service)
+        if p is not None:
+            p.stalled_since, p.held = None, True
+        for i in range(len(self.events) - 1, -1, -1):  # the stall just reported was not one
+            if self.events[i][1] == service:
+                del self.events[i]
+                break
+
     def forget(self, service: str) -> None:
         p = self._seen.pop(service, None)
         if p is not None:
@@ -384,11 +410,14 @@ class StallWatch:
             if p.stalled_since is not None:
                 continue
             reason = None
-            if now - p.last_status > self.silent_s:
+            if now - p.last_status > (self.stuck_s if p.held else self.silent_s):
                 # no grace: the heartbeat thread beats from the first status on, whatever the frames cost
                 if common:
                     continue
-                reason = f"no status for {now - p.last_status:.1f} s (hung or stopped)"
+                reason = (f"no status for {now - p.last_status:.1f} s although it kept running (starved or stuck)"
+                          if p.held else f"no status for {now - p.last_status:.1f} s (hung or stopped)")
+            elif now - p.last_status > self.silent_s:
+                continue  # held: silent, but running
             elif now - p.first_status < self.grace_s:
                 continue  # its first frames warm the model up: slow loops and quiet outputs are not judged yet
             elif p.loop_age > self.stuck_s:

@@ -132,3 +132,22 @@ def test_many_services_silent_at_once_is_the_transport_not_them():
         w.observe(n, {"frames": 9}, 9, 5.0)
     (name, reason), = w.stalled(5.1)
     assert name == "sync" and "no status" in reason
+
+
+def test_a_silent_stage_found_running_is_held_until_stuck_s_then_restarted():
+    w = StallWatch(silent_s=2.5, stuck_s=10.0, grace_s=0.0)
+    for k in range(3):
+        w.observe("camera_encoder", {"frames": k}, k, 0.5 * k)
+    (name, reason), = w.stalled(4.0)
+    assert "no status" in reason and "kept running" not in reason
+    w.hold("camera_encoder")  # the shell saw it runnable / using CPU: starved by a busy machine, not hung
+    assert w.events == [] and w.stalled(5.0) == [] and w.stalled(11.0) == []
+    (name, reason), = w.stalled(11.1)  # silent for stuck_s although running: restarted after all
+    assert "kept running" in reason
+    w2 = StallWatch(silent_s=2.5, stuck_s=10.0, grace_s=0.0)
+    w2.observe("sync", {}, 0, 0.0)
+    w2.observe("sync", {}, 0, 0.5)
+    w2.stalled(3.1)
+    w2.hold("sync")
+    w2.observe("sync", {"bundles": 1}, 1, 6.0)  # its status came back: the hold ends, silence is judged at 2.5 s
+    assert w2.stalled(8.0) == [] and w2.stalled(8.6) != []
