@@ -5,9 +5,9 @@ from __future__ import annotations
 import logging
 import time
 
-from mmbev.mesh import servicekit
+from mmbev.mesh import inputs, servicekit
 from mmbev.stages.camera.encode import CameraEncoder
-from mmbev.transport import messages, topics
+from mmbev.transport import topics
 
 log = logging.getLogger("mmbev.camera_encoder")
 
@@ -27,7 +27,7 @@ def main(args, node=None) -> int:
                 st.node.wait(0.5)
             return 0
         encoder = CameraEncoder(st.cfg, st.rig, st.detector, st.counter)
-        bundles = st.node.subscriber(topics.topic("bundle"), st.cfg.pipeline.mode, decoder=messages.decode_bundle)
+        bundles = inputs.subscriber(st.node, "bundle", st.cfg.pipeline.mode)
         out = st.node.publisher(topics.topic("feature/camera"))
         st.node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         while st.node.ok():

@@ -8,6 +8,7 @@ import threading
 import time
 
 from mmbev.config.store import ConfigStore, Version, restore_config
+from mmbev.mesh import inputs
 from mmbev.transport import messages, topics
 from mmbev.transport.runtime import Node
 
@@ -31,12 +32,12 @@ class ZenohMesh:
         return set(self._watcher.alive)
 
     def status(self, service: str):
-        msg = self._node.get_latest(topics.status_topic(service), timeout=self._timeout)
+        msg = self._node.get_latest(topics.status_topic(service), self._timeout, inputs.decode_status)
         # the publish instant rides along, so /v1/status can tell a stalled service (alive, but silent)
         return dict(msg.meta, published_wall_ns=msg.stamp_ns) if msg is not None else None
 
     def latest(self, name: str):
-        msg = self._node.get_latest(topics.topic(name), timeout=self._timeout)
+        msg = self._node.get_latest(topics.topic(name), self._timeout, inputs.decoder(name))
         if msg is None:
             return None
         if isinstance(msg, messages.Detections):

@@ -8,7 +8,7 @@ import time
 from mmbev.coordinator.stage import CoordinatorStage
 from mmbev.core.sensors import rig_from_dict
 from mmbev.evaluation.live import LiveScorer
-from mmbev.mesh import servicekit
+from mmbev.mesh import inputs, servicekit
 from mmbev.transport import topics
 
 
@@ -28,13 +28,13 @@ def main(args, node=None) -> int:
         servicekit.lower_priority(cfg, "coordinator")  # plans are for the full frame: optional work
         live = servicekit.LiveConfig.attach(node, cfg)
         status = servicekit.StatusReporter(node, "coordinator", live=live)
-        det_sub, truth_sub, lane_sub, ego_sub = (node.subscriber(topics.topic(n)) for n in (
+        det_sub, truth_sub, lane_sub, ego_sub = (inputs.subscriber(node, n) for n in (
             "detections", "truth", "detections/mandatory", "sensor/ego"))
         crit_pub, plan_pub = node.publisher(topics.topic("criticality")), node.publisher(topics.topic("plan"))
         stage, scorer, next_calib_try = CoordinatorStage(cfg, counter), LiveScorer(cfg), 0.0
         while node.ok():
             # the run's live recall so far ({bucket: [scored, matched]}) rides along: `mmbev up` prints it
-            status.maybe_publish({**counter.counts, "live_recall": scorer.totals}, [det_sub, ego_sub, truth_sub])
+            status.maybe_publish({**counter.counts, "live_recall": scorer.totals}, [det_sub, ego_sub, truth_sub, lane_sub])
             det = det_sub.recv(timeout=0.5)
             scorer.cfg = live.config
             stage.ego = scorer.feed(time.time_ns(), det, iter(lane_sub.poll, None), iter(ego_sub.poll, None),
@@ -45,7 +45,7 @@ def main(args, node=None) -> int:
                 continue
             cfg = live.poll()  # thresholds as of this frame (the control plane may have changed them)
             if stage.core is None and time.monotonic() >= next_calib_try:  # camera ROIs need the rig
-                calib = node.get_latest(topics.topic("calibration"), timeout=0.5)
+                calib = node.get_latest(topics.topic("calibration"), 0.5, inputs.decode_calibration)
                 next_calib_try = time.monotonic() + 1.0
                 if calib is not None:
                     stage.set_rig(cfg, rig_from_dict(calib.meta["rig"]))

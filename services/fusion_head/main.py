@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import time
 
-from mmbev.mesh import servicekit
+from mmbev.mesh import inputs, servicekit
 from mmbev.stages.fusion.head import FusionHead
 from mmbev.transport import topics
 
@@ -26,8 +26,8 @@ def main(args, node=None) -> int:
         mandatory = n.publisher(topics.topic("detections/mandatory")) if not lane_on else None
         head = FusionHead(cfg, st.rig, st.detector, st.counter,
                           mandatory.put if mandatory is not None and cfg.pipeline.mandatory_first else None)
-        lidar_sub = n.subscriber(topics.topic("feature/lidar"), cfg.pipeline.mode)
-        cam_sub = n.subscriber(topics.topic("feature/camera"), cfg.pipeline.mode)
+        lidar_sub = inputs.subscriber(n, "feature/lidar", cfg.pipeline.mode)
+        cam_sub = inputs.subscriber(n, "feature/camera", cfg.pipeline.mode)
         out = n.publisher(topics.topic("detections"))
         n.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         beat = lambda: st.status.maybe_publish(st.counter.counts, [lidar_sub, cam_sub])  # noqa: E731

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import time
 
-from mmbev.mesh import servicekit
+from mmbev.mesh import inputs, servicekit
 from mmbev.stages.lidar.encode import LidarEncoder
-from mmbev.transport import messages, topics
+from mmbev.transport import topics
 
 
 def add_arguments(p) -> None:
@@ -18,7 +18,7 @@ def main(args, node=None) -> int:
         if st.rig is None:
             return 0
         encoder = LidarEncoder(st.rig, st.detector, st.counter)
-        bundles = st.node.subscriber(topics.topic("bundle"), st.cfg.pipeline.mode, decoder=messages.decode_bundle)
+        bundles = inputs.subscriber(st.node, "bundle", st.cfg.pipeline.mode)
         out = st.node.publisher(topics.topic("feature/lidar"))
         st.node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         while st.node.ok():

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import time
 
-from mmbev.mesh import servicekit
+from mmbev.mesh import inputs, servicekit
 from mmbev.stages.lane.stage import LaneStage
 from mmbev.transport import topics
 
@@ -36,7 +36,7 @@ def main(args, node=None) -> int:
                 st.node.wait(0.5)
             return 0
         lane = LaneStage(st.detector, st.rig, st.counter)
-        sweeps, ego_sub, full_sub = (st.node.subscriber(topics.topic(n))
+        sweeps, ego_sub, full_sub = (inputs.subscriber(st.node, n)
                                      for n in ("sensor/lidar/LIDAR_TOP", "sensor/ego", "detections"))
         out = st.node.publisher(topics.topic("detections/mandatory"))
         st.node.announce()

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import time
 
-from mmbev.mesh import servicekit
+from mmbev.mesh import inputs, servicekit
 from mmbev.stages.sync.stage import LOCKSTEP_TIMEOUT_S, Pacer, SyncStage, await_frame, await_plan
-from mmbev.transport import messages, topics
+from mmbev.transport import topics
 
 
 def add_arguments(p) -> None:
@@ -18,16 +18,16 @@ def main(args, node=None) -> int:
         if st.rig is None:
             return 0
         n, pc, counter, mode = st.node, st.cfg.pipeline, st.counter, st.cfg.pipeline.mode
-        lidar_sub = n.subscriber(topics.lidar_topic(), mode, backlog=pc.sync_backlog)
-        cam_subs = {ch: n.subscriber(topics.camera_topic(ch), mode, backlog=pc.sync_backlog,
-                                     decoder=messages.decode_camera_header) for ch in st.rig.cameras}
-        plan_sub, bundle_pub = n.subscriber(topics.topic("plan"), mode), n.publisher(topics.topic("bundle"), mode)
-        det_sub = n.subscriber(topics.topic("detections"), mode) if mode == "sync" else None  # lockstep waits on it
-        header_only = lambda h, p: messages.decode_header(h)  # noqa: E731 -- the pacer needs only the frame ids
-        subs = {k: n.subscriber(topics.topic(t), decoder=header_only) for k, t in Pacer.TOPICS} if mode != "sync" else {}
+        sub = lambda name, **kw: inputs.subscriber(n, name, mode, backlog=pc.sync_backlog, **kw)  # noqa: E731
+        lidar_sub, plan_sub = sub(topics.lidar_topic().name), sub("plan")
+        cam_subs = {ch: sub(topics.camera_topic(ch).name) for ch in st.rig.cameras}
+        det_sub = sub("detections") if mode == "sync" else None  # lockstep waits on it
+        # the pacer needs only the frame ids of what the later stages publish
+        subs = {k: sub(t, decoder=inputs.decode_frame_header) for k, t in Pacer.TOPICS} if mode != "sync" else {}
         pacer = Pacer(subs, mode == "lockstep", pc.pace_jit, 0.5 / st.cfg.sim.lidar_hz) if subs else None
-        stage = SyncStage(st.rig, cam_subs, counter)
-        beat = lambda: st.status.maybe_publish(counter.counts, [lidar_sub, *cam_subs.values()])  # noqa: E731
+        stage, bundle_pub = SyncStage(st.rig, cam_subs, counter), n.publisher(topics.topic("bundle"), mode)
+        every = [lidar_sub, *cam_subs.values(), plan_sub, *([det_sub] if det_sub else []), *subs.values()]
+        beat = lambda: st.status.maybe_publish(counter.counts, every)  # noqa: E731
         n.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         while n.ok():
             beat()

@@ -14,6 +14,14 @@ from mmbev.config.schema import Config, flagged_paths, format_validation_error
 log = logging.getLogger("mmbev.service")
 
 
+def _short(value, limit: int = 120) -> str:
+    try:
+        text = str(value)
+    except RecursionError:
+        return "<nested too deep to print>"
+    return text[:limit]
+
+
 def _live_merge(base: dict, incoming: dict, live: frozenset, prefix: str = "") -> dict:
     """`base` with the values of `incoming` at the live paths (and everything below them)."""
     out = dict(base)
@@ -62,7 +70,7 @@ class LiveConfig:
         """Validate and apply one announcement {"version", "store", "config"}; False when rejected."""
         if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict) \
                 or not isinstance(meta.get("version"), int) or isinstance(meta.get("version"), bool):
-            return self._reject("malformed", f"not a versioned config: {str(meta)[:120]}")
+            return self._reject("malformed", f"not a versioned config: {_short(meta)}")
         version, store = meta["version"], meta.get("store")
         if store == self.store and self.version is not None and version <= self.version:
             return self._reject("stale", f"version {version} is not newer than {self.version}") if \
@@ -85,8 +93,11 @@ class LiveConfig:
         return True
 
     def _reject(self, reason: str, detail: str) -> bool:
+        """Counted per reason; the first of each reason logged (a flood of bad updates is one line per kind)."""
         self.rejected[reason] += 1
-        log.warning("%s: config update rejected (%s): %s", self._service, reason, detail)
+        if self.rejected[reason] == 1:
+            log.warning("%s: config update rejected (%s): %s — further '%s' rejections are only counted",
+                        self._service, reason, detail, reason)
         return False
 
     def status(self) -> dict:

@@ -306,7 +306,9 @@ def _set_path(doc: dict, path: str, value) -> None:
     parts = path.split(".")
     node = doc
     for p in parts[:-1]:
-        node = node.setdefault(p, {})
+        if not isinstance(node.get(p), dict):  # an announced config may hold anything there: the schema decides
+            node[p] = {}
+        node = node[p]
     if value is None:
         node.pop(parts[-1], None)
     else:

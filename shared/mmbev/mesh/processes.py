@@ -23,6 +23,7 @@ import numpy as np
 from mmbev.core.classes import default_attribute
 from mmbev.core.geometry import yaw_to_quat
 from mmbev.evaluation.live import publication_of
+from mmbev.mesh import inputs
 from mmbev.mesh.supervisor import Child, StallWatch, Supervisor, python_argv
 
 log = logging.getLogger("mmbev.up")
@@ -73,8 +74,8 @@ class StatusWatch:
         from mmbev.transport import topics
         from mmbev.transport.runtime import TopicSubscriber
         self.sup, self.watch = sup, watch or StallWatch(edges=PIPELINE_EDGES)
-        self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, **_up_queue(f"status/{name}"))
-                     for name in (*PRIMARY_INPUT, "ingest")}
+        self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, **_up_queue(f"status/{name}"),
+                                           decoder=inputs.decode_status) for name in (*PRIMARY_INPUT, "ingest")}
         self.stalls: list = []  # {"service", "reason", "at_s", "restarted"}
         self.latest: dict = {}  # service -> the counters of its newest status (the live status line reads them)
         self._pids: dict = {}
@@ -170,11 +171,13 @@ class Recorder:
     def __init__(self, session, robot: str):
         from mmbev.transport import topics
         from mmbev.transport.runtime import TopicSubscriber
-        self.det_sub = TopicSubscriber(session, topics.topic("detections"), robot, **_up_queue("detections"))
+        self.det_sub = TopicSubscriber(session, topics.topic("detections"), robot, **_up_queue("detections"),
+                                       decoder=inputs.decode_detections)
         self.mandatory_sub = TopicSubscriber(session, topics.topic("detections/mandatory"), robot,
-                                             **_up_queue("detections/mandatory"))
+                                             **_up_queue("detections/mandatory"), decoder=inputs.decode_detections)
         self.truth_sub = TopicSubscriber(session, topics.topic("truth"), robot, **_up_queue("truth"))
-        self.source_sub = TopicSubscriber(session, topics.status_topic("ingest"), robot, **_up_queue("status/ingest"))
+        self.source_sub = TopicSubscriber(session, topics.status_topic("ingest"), robot, **_up_queue("status/ingest"),
+                                          decoder=inputs.decode_status)
         self.source_end: Optional[dict] = None  # ingest's end-of-source counters, once it has published them
         self.frames: list = []
         self.processed: list = []  # (sensor stamp ns, sample token or "", global boxes) per processed frame

@@ -163,8 +163,14 @@ class StatusReporter:
         self._period = period_s
         self._next = 0.0
         self._live = live
+        self._node = node
 
     def maybe_publish(self, counters: dict, subscribers=(), force: bool = False) -> None:
+        """counters: the service's own; subscribers: its inputs (the live config's config/update subscriber is
+        added here), each with what arrived, what was skipped unread and what was rejected, per reason."""
+        updates = getattr(self._live, "_updates", None)
+        if updates is not None and hasattr(updates, "topic") and all(s is not updates for s in subscribers):
+            subscribers = [*subscribers, updates]
         if _metrics is not None:  # the scrape reads these subscribers' own counters
             _metrics.watch_subscribers(subscribers)
         now = time.monotonic()
@@ -175,6 +181,9 @@ class StatusReporter:
         meta = {"service": self._service, "pid": os.getpid(), "version": __version__, "counters": dict(counters)}
         if self._live is not None:
             meta["config"] = self._live.status()
+        query_errors = getattr(self._node, "query_errors", None)
+        if query_errors:  # latest-value replies (calibration, config, ...) that did not decode
+            meta["query_errors"] = dict(query_errors)
         meta["inputs"] = {s.topic.name: {"received": s.received, "skipped": s.skipped,
                                          "decode_errors": dict(s.decode_errors), "alive": s.alive,
                                          "last_frame": _last_frame(s)}
@@ -282,9 +291,10 @@ def wait_for_rig(node):
     or None when the node is stopped first."""
     from mmbev.core.sensors import rig_from_dict
     from mmbev.transport import topics
+    from mmbev.mesh.inputs import decode_calibration
     while node.ok():
-        calib = node.get_latest(topics.topic("calibration"), timeout=1.0)
-        if calib is not None:
+        calib = node.get_latest(topics.topic("calibration"), timeout=1.0, decoder=decode_calibration)
+        if calib is not None:  # a reply that is not a rig was counted and dropped (Node.query_errors)
             return rig_from_dict(calib.meta["rig"])
     return None
 

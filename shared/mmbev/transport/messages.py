@@ -22,6 +22,7 @@ This module is pure: it imports no zenoh (runtime.py does the sending).
 """
 from __future__ import annotations
 
+import math
 import struct
 import time
 from dataclasses import dataclass, field
@@ -31,6 +32,7 @@ import cv2
 import msgpack
 import numpy as np
 
+from mmbev.core.classes import CLASSES
 from mmbev.core.sensors import Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, jpeg_size
 
 SCHEMA_VERSION = 1
@@ -44,12 +46,27 @@ REASONS: tuple[str, ...] = (
     "array_size",      # payload length differs from what the header's dtypes and shapes add up to
     "shape",           # an array the message type needs is missing or has the wrong shape
     "non_finite",      # NaN/inf where the message type requires finite values
-    "image",           # the JPEG payload does not decode
+    "image",           # the JPEG payload does not decode (or declares a size other than its header's)
+    "range",           # a number outside what the field allows: a stamp outside int64, a non-unit quaternion,
+                       # a coordinate or speed beyond any vehicle's, an unknown class name
 )
+
+# Bounds of what a message may carry (a value beyond them is "range"): no sensor, pose or box of a vehicle comes
+# near them, and they keep every later product and sum of such values finite in float64.
+STAMP_MAX_NS = 2 ** 63 - 1  # stamps are int64 nanoseconds, >= 0
+MAX_COORD_M = 1e7  # |x|, |y|, |z| of a pose, a box or a LiDAR point (the global frame of a map is ~1e4 m across)
+MAX_SPEED_MPS = 1e3  # |velocity|, |speed|, |acceleration|, |yaw rate| of the ego or a box
+QUAT_NORM = (0.5, 2.0)  # a rotation quaternion's norm (quat_to_rotmat normalises; zero or absurd norms are refused)
+MAX_IMAGE_SIDE = 16384  # pixels: a camera frame's height and width
+MAX_IMAGE_PIXELS = 4096 * 4096  # a JPEG declaring more is not decoded (a decompression bomb, not a camera)
+MAX_NDIM = 32  # numpy's own limit on array dimensions
+MAX_HEADER_DEPTH = 32  # nesting of the header's maps and lists (a plan is 4 deep)
+MAX_ELEMENTS = 2 ** 40  # the product of an array's non-zero dimensions (numpy refuses shapes past int64)
 
 # Little-endian plain numeric dtypes only: no object, string or structured dtypes can come off the wire.
 ALLOWED_DTYPES = frozenset({"|b1", "|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<u8", "<i8", "<f2", "<f4", "<f8"})
 IMAGE_ENCODINGS = ("raw", "jpeg")
+_CLASS_SET = frozenset(CLASSES)
 _HEADER_KEYS = {"v": int, "t": str, "s": int, "p": int, "f": str, "e": str, "ok": bool, "a": list, "m": dict}
 
 
@@ -120,6 +137,23 @@ def encode_message(msg: Message) -> Encoded:
     return Encoded(header_bytes, payload)
 
 
+def _nesting_within(obj, limit: int) -> bool:
+    stack = [(obj, 1)]
+    while stack:
+        o, depth = stack.pop()
+        if depth > limit:
+            return False
+        values = o.values() if isinstance(o, dict) else o
+        stack.extend((v, depth + 1) for v in values if isinstance(v, (dict, list)))
+    return True
+
+
+def _short(value, limit: int = 120) -> str:
+    """repr for an error message: trimmed (a hostile list may hold 10**5 items)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text)} chars)"
+
+
 def decode_header(header: Union[bytes, bytearray, memoryview, None]) -> dict:
     """Parse and type-check a header; raises DecodeError('garbage' | 'schema_version')."""
     if header is None or len(header) == 0:
@@ -130,6 +164,9 @@ def decode_header(header: Union[bytes, bytearray, memoryview, None]) -> dict:
         raise DecodeError("garbage", f"header is not msgpack ({type(err).__name__}: {err})") from None
     if not isinstance(h, dict):
         raise DecodeError("garbage", f"header is a msgpack {type(h).__name__}, not a map")
+    if not _nesting_within(h, MAX_HEADER_DEPTH):
+        # msgpack unpacks ~1000 levels; repr, json and msgpack's own packer overflow Python's stack on them
+        raise DecodeError("garbage", f"header nested deeper than {MAX_HEADER_DEPTH} levels")
     if "v" not in h:
         raise DecodeError("garbage", "header has no schema version 'v'")
     if h["v"] != SCHEMA_VERSION:
@@ -140,6 +177,9 @@ def decode_header(header: Union[bytes, bytearray, memoryview, None]) -> dict:
         value = h[name]
         if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
             raise DecodeError("garbage", f"header field {name!r} is {type(value).__name__}, expected {kind.__name__}")
+    for name in ("s", "p"):
+        if not 0 <= h[name] <= STAMP_MAX_NS:
+            raise DecodeError("range", f"header stamp {name!r} = {h[name]} is not an int64 nanosecond count >= 0")
     if h["e"] not in IMAGE_ENCODINGS:
         raise DecodeError("garbage", f"unknown encoding {h['e']!r}")
     return h
@@ -155,26 +195,40 @@ def decode_message(header, payload, expected_type: Optional[str] = None) -> Mess
         buffer = payload.cast("B") if payload.format != "B" or payload.ndim != 1 else payload
     else:
         buffer = payload if isinstance(payload, (bytes, bytearray)) else bytes(payload)
-    layout, arrays, offset, seen = [], {}, 0, set()
+    # Sizes are checked against the bytes actually present before anything is viewed or allocated: Python ints
+    # (no int64 wrap-around of a shape product such as 2**32 x 2**32), and the running total is compared with the
+    # payload after every entry, so a header declaring 10**12 elements costs one multiplication.
+    layout, arrays, offset, seen, size = [], {}, 0, set(), len(buffer)
     for entry in h["a"]:
         if (not isinstance(entry, list) or len(entry) != 3 or not isinstance(entry[0], str)
                 or not isinstance(entry[1], str) or not isinstance(entry[2], list)
                 or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in entry[2])):
-            raise DecodeError("garbage", f"array entry {entry!r} is not [name, dtype, shape]")
+            raise DecodeError("garbage", f"array entry {str(entry)[:120]} is not [name, dtype, shape]")
         name, dtype_str, shape = entry
         if dtype_str not in ALLOWED_DTYPES:
-            raise DecodeError("dtype", f"array {name!r} has dtype {dtype_str!r}, not a plain little-endian number")
+            raise DecodeError("dtype", f"array {name[:80]!r} has dtype {dtype_str[:40]!r}, not a plain little-endian "
+                                       f"number")
         if name in seen:
-            raise DecodeError("garbage", f"array {name!r} listed twice")
+            raise DecodeError("garbage", f"array {name[:80]!r} listed twice")
+        if len(shape) > MAX_NDIM or math.prod(max(d, 1) for d in shape) > MAX_ELEMENTS:
+            raise DecodeError("shape", f"array {name[:80]!r} has shape {str(shape)[:120]}: more than {MAX_NDIM} "
+                                       f"dimensions or {MAX_ELEMENTS} elements even where one of them is 0")
         seen.add(name)
         dtype = np.dtype(dtype_str)
-        count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+        count = math.prod(shape)
+        nbytes = count * dtype.itemsize
+        if offset + nbytes > size:
+            raise DecodeError("array_size", f"array {name[:80]!r} declares {nbytes} bytes at offset {offset}; the "
+                                            f"payload has {size}")
         layout.append((name, dtype, tuple(shape), count, offset))
-        offset += count * dtype.itemsize
-    if offset != len(buffer):
-        raise DecodeError("array_size", f"header describes {offset} array bytes, payload has {len(buffer)}")
+        offset += nbytes
+    if offset != size:
+        raise DecodeError("array_size", f"header describes {offset} array bytes, payload has {size}")
     for name, dtype, shape, count, start in layout:
-        a = np.frombuffer(buffer, dtype=dtype, count=count, offset=start).reshape(shape)
+        try:
+            a = np.frombuffer(buffer, dtype=dtype, count=count, offset=start).reshape(shape)
+        except ValueError as err:  # not reached with the checks above; a numpy limit they do not know of
+            raise DecodeError("shape", f"array {name[:80]!r} of shape {shape}: {err}") from None
         a.flags.writeable = False
         arrays[name] = a
     return Message(message_type=h["t"], stamp_ns=h["s"], frame_id=h["f"], arrays=arrays, meta=h["m"],
@@ -200,28 +254,52 @@ def _need_array(msg: Message, name: str, dtype, ndim: int, last_dim: Optional[in
     return a
 
 
-def _meta(msg: Message, name: str, kind, finite: bool = False):
+def _meta(msg: Message, name: str, kind, finite: bool = False, bound: Optional[float] = None):
+    """Metadata field `name` of type `kind` ("garbage" when missing or mistyped); numbers: finite ("non_finite")
+    and |value| <= bound ("range") when asked."""
     if name not in msg.meta:
         raise DecodeError("garbage", f"{msg.message_type} metadata lacks {name!r}")
     value = msg.meta[name]
     kinds = kind if isinstance(kind, tuple) else (kind,)
     if float in kinds and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
-    if not isinstance(value, kinds):
+    if not isinstance(value, kinds) or (int in kinds and bool not in kinds and isinstance(value, bool)):
         raise DecodeError("garbage", f"{msg.message_type} metadata {name!r} is {type(value).__name__}")
-    if finite and not np.isfinite(np.asarray(value, dtype=float)).all():
-        raise DecodeError("non_finite", f"{msg.message_type} metadata {name!r} = {value!r} is not finite")
+    if (finite or bound is not None) and not np.isfinite(np.asarray(value, dtype=float)).all():
+        raise DecodeError("non_finite", f"{msg.message_type} metadata {name!r} = {_short(value)} is not finite")
+    if bound is not None and not np.all(np.abs(np.asarray(value, dtype=float)) <= bound):
+        raise DecodeError("range", f"{msg.message_type} metadata {name!r} = {_short(value)} is beyond +-{bound:g}")
     return value
 
 
-def _float_list(msg: Message, name: str, length: int, finite: bool = True) -> np.ndarray:
+def _float_list(msg: Message, name: str, length: int, finite: bool = True,
+                bound: Optional[float] = None) -> np.ndarray:
     value = _meta(msg, name, list)
     if len(value) != length or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-        raise DecodeError("garbage", f"{msg.message_type} metadata {name!r} must be {length} numbers, got {value!r}")
+        raise DecodeError("garbage", f"{msg.message_type} metadata {name!r} must be {length} numbers, got "
+                                     f"{_short(value)}")
     out = np.asarray(value, dtype=float)
-    if finite and not np.isfinite(out).all():
-        raise DecodeError("non_finite", f"{msg.message_type} metadata {name!r} = {value!r} is not finite")
+    if (finite or bound is not None) and not np.isfinite(out).all():
+        raise DecodeError("non_finite", f"{msg.message_type} metadata {name!r} = {_short(value)} is not finite")
+    if bound is not None and not np.all(np.abs(out) <= bound):
+        raise DecodeError("range", f"{msg.message_type} metadata {name!r} = {_short(value)} is beyond +-{bound:g}")
     return out
+
+
+def _stamp(msg: Message, name: str, value) -> int:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise DecodeError("garbage", f"{msg.message_type} metadata {name!r} = {_short(value)} is not an int")
+    if not 0 <= value <= STAMP_MAX_NS:
+        raise DecodeError("range", f"{msg.message_type} metadata {name!r} = {value} is not an int64 ns stamp >= 0")
+    return value
+
+
+def check_quaternion(msg: Message, name: str, q: np.ndarray) -> np.ndarray:
+    norm = float(np.sqrt(np.sum(np.asarray(q, dtype=float) ** 2)))
+    if not QUAT_NORM[0] <= norm <= QUAT_NORM[1]:
+        raise DecodeError("range", f"{msg.message_type} {name} {_short(list(q))} has norm {norm:.3g}, not a "
+                                   f"rotation quaternion")
+    return q
 
 
 def _pose_meta(pose: EgoPose) -> dict:
@@ -230,15 +308,38 @@ def _pose_meta(pose: EgoPose) -> dict:
 
 
 def _pose_from_meta(msg: Message) -> EgoPose:
-    return EgoPose(stamp_ns=_meta(msg, "pose_stamp_ns", int), translation=_float_list(msg, "translation", 3),
-                   rotation=_float_list(msg, "rotation", 4))
+    return EgoPose(stamp_ns=_stamp(msg, "pose_stamp_ns", _meta(msg, "pose_stamp_ns", int)),
+                   translation=_float_list(msg, "translation", 3, bound=MAX_COORD_M),
+                   rotation=check_quaternion(msg, "rotation", _float_list(msg, "rotation", 4, bound=QUAT_NORM[1])))
 
 
 def _optional_int(msg: Message, name: str) -> Optional[int]:
     value = msg.meta.get(name)
     if value is not None and (not isinstance(value, int) or isinstance(value, bool)):
-        raise DecodeError("garbage", f"{msg.message_type} metadata {name!r} = {value!r} is not an int")
+        raise DecodeError("garbage", f"{msg.message_type} metadata {name!r} = {_short(value)} is not an int")
     return value
+
+
+def _sensor_extras(msg: Message) -> None:
+    """The fields ingest adds to a sensor message (exposure and ingest instants, sample token, upstream reasons),
+    checked where present: sync and the mandatory lane copy them into what they publish."""
+    meta = msg.meta
+    for name in ("exposure_wall_ns", "ingest_wall_ns"):
+        if name in meta:
+            _stamp(msg, name, meta[name])
+    if "sample_token" in meta and not isinstance(meta["sample_token"], str):
+        raise DecodeError("garbage", f"{msg.message_type} metadata 'sample_token' is not a str")
+    reasons = meta.get("invalid_inputs")
+    if reasons is not None and not (isinstance(reasons, list) and all(isinstance(r, str) for r in reasons)):
+        raise DecodeError("garbage", f"{msg.message_type} metadata 'invalid_inputs' is not a list of str")
+
+
+def _bounded_array(msg: Message, name: str, a: np.ndarray, bound: float, columns=None) -> np.ndarray:
+    """An array already checked finite: |values| (of `columns`) <= bound, else "range"."""
+    part = a if columns is None else a[..., columns]
+    if part.size and not float(np.abs(part).max()) <= bound:
+        raise DecodeError("range", f"{msg.message_type}.{name} holds values beyond +-{bound:g}")
+    return a
 
 
 # -------------------------------------------------------------------------------------------- LiDAR sweeps
@@ -261,7 +362,9 @@ def encode_lidar_sweep(sweep: LidarSweep, meta: Optional[dict] = None) -> Encode
 
 def decode_lidar_sweep(header, payload) -> LidarSweep:
     msg = decode_message(header, payload, "lidar_sweep")
-    points = _need_array(msg, "points", np.float32, 2, last_dim=5, finite=True)
+    points = _bounded_array(msg, "points", _need_array(msg, "points", np.float32, 2, last_dim=5, finite=True),
+                            MAX_COORD_M, columns=slice(0, 3))
+    _sensor_extras(msg)
     dt = None
     if "point_dt_s" in msg.arrays:
         dt = _need_array(msg, "point_dt_s", np.float32, 1, rows=points.shape[0], finite=True)
@@ -313,36 +416,76 @@ _REDUCED_READ = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMRE
                  8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
-def decode_camera_frame(header, payload, reduce: int = 1) -> CameraFrame:
-    """JPEG payloads are decoded to BGR here and the file bytes kept in CameraFrame.jpeg.
+def jpeg_dimensions(msg: Message, data: np.ndarray, height: Optional[int] = None,
+                    width: Optional[int] = None) -> tuple:
+    """(height, width) a JPEG's start-of-frame declares, read without decoding; DecodeError("image") when there is
+    none, when it differs from the header's (height, width) or when it exceeds MAX_IMAGE_PIXELS — so a hostile
+    file declaring 60000 x 60000 pixels is refused before libjpeg allocates anything for it."""
+    try:
+        h, w = jpeg_size(memoryview(data))
+    except (ValueError, struct.error) as err:
+        raise DecodeError("image", f"{data.size}-byte JPEG from {msg.frame_id[:40]!r}: {err}") from None
+    if height is not None and (h, w) != (height, width):
+        raise DecodeError("image", f"JPEG from {msg.frame_id[:40]!r} declares {h}x{w}, the header {height}x{width}")
+    if h < 1 or w < 1 or h * w > MAX_IMAGE_PIXELS:
+        raise DecodeError("image", f"JPEG from {msg.frame_id[:40]!r} declares {h}x{w} pixels (at most "
+                                   f"{MAX_IMAGE_PIXELS})")
+    return h, w
 
-    reduce (1, 2, 4, 8) decodes a JPEG straight at 1/reduce scale (libjpeg's DCT scaling: several times cheaper
-    than decoding in full and resizing); a raw image is returned as sent."""
+
+def _camera_message(header, payload, channel: Optional[str] = None) -> tuple:
+    """A camera frame checked up to (not including) decoding its JPEG: (msg, height, width, image-or-JPEG array,
+    pose). `channel`: the topic's camera, which the frame must name."""
     msg = decode_message(header, payload, "camera_frame")
+    name = _meta(msg, "channel", str)
+    if name != msg.frame_id or (channel is not None and name != channel):
+        raise DecodeError("garbage", f"camera frame of {name[:40]!r} (frame id {msg.frame_id[:40]!r}) on the "
+                                     f"{channel or name} topic")
     height, width = _meta(msg, "height", int), _meta(msg, "width", int)
-    if reduce not in _REDUCED_READ:
-        raise ValueError(f"reduce must be one of {sorted(_REDUCED_READ)}, got {reduce}")
-    jpeg = None
+    if not (1 <= height <= MAX_IMAGE_SIDE and 1 <= width <= MAX_IMAGE_SIDE):
+        raise DecodeError("range", f"camera frame of {height}x{width} pixels (sides 1..{MAX_IMAGE_SIDE})")
+    pose = _pose_from_meta(msg)
+    _meta(msg, "is_key_frame", bool)
+    _optional_int(msg, "sample_index")
+    _sensor_extras(msg)
     if msg.encoding == "raw":
-        image = _need_array(msg, "image", np.uint8, 3, last_dim=3)
-        expect = (height, width)
+        data = _need_array(msg, "image", np.uint8, 3, last_dim=3)
+        if data.shape[:2] != (height, width):
+            raise DecodeError("shape", f"image is {data.shape[:2]}, header says {(height, width)}")
     else:
         data = _need_array(msg, "jpeg", np.uint8, 1)
-        image = cv2.imdecode(data, _REDUCED_READ[reduce]) if data.size else None
-        if image is None:
-            raise DecodeError("image", f"{data.size}-byte JPEG from {msg.frame_id} does not decode")
-        jpeg = data.tobytes()
-        expect = (-(-height // reduce), -(-width // reduce))
-    if image.shape[:2] != expect:
-        raise DecodeError("shape", f"image is {image.shape[:2]}, header says {(height, width)} at 1/{reduce}")
-    depth = None
+        jpeg_dimensions(msg, data, height, width)
     if "depth" in msg.arrays:
         depth = _need_array(msg, "depth", np.float32, 2, finite=True)
         if depth.shape != (height, width):
             raise DecodeError("shape", f"depth is {depth.shape}, image is {(height, width)}")
-    return CameraFrame(channel=_meta(msg, "channel", str), stamp_ns=msg.stamp_ns, image=image,
-                       ego_pose=_pose_from_meta(msg), is_key_frame=_meta(msg, "is_key_frame", bool),
-                       sample_index=_optional_int(msg, "sample_index"), depth=depth, jpeg=jpeg)
+    return msg, height, width, data, pose
+
+
+def decode_camera_frame(header, payload, reduce: int = 1) -> CameraFrame:
+    """JPEG payloads are decoded to BGR here and the file bytes kept in CameraFrame.jpeg.
+
+    reduce (1, 2, 4, 8) decodes a JPEG straight at 1/reduce scale (libjpeg's DCT scaling: several times cheaper
+    than decoding in full and resizing); a raw image is returned as sent. Everything else is checked before the
+    JPEG is decoded (its declared size among it)."""
+    if reduce not in _REDUCED_READ:
+        raise ValueError(f"reduce must be one of {sorted(_REDUCED_READ)}, got {reduce}")
+    msg, height, width, data, pose = _camera_message(header, payload)
+    jpeg = None
+    if msg.encoding == "raw":
+        image = data
+    else:
+        image = cv2.imdecode(data, _REDUCED_READ[reduce])
+        if image is None:
+            raise DecodeError("image", f"{data.size}-byte JPEG from {msg.frame_id[:40]} does not decode")
+        jpeg = data.tobytes()
+        expect = (-(-height // reduce), -(-width // reduce))
+        if image.shape[:2] != expect:
+            raise DecodeError("shape", f"image is {image.shape[:2]}, header says {(height, width)} at 1/{reduce}")
+    depth = msg.arrays.get("depth")
+    return CameraFrame(channel=msg.frame_id, stamp_ns=msg.stamp_ns, image=image, ego_pose=pose,
+                       is_key_frame=msg.meta["is_key_frame"], sample_index=msg.meta.get("sample_index"),
+                       depth=depth, jpeg=jpeg)
 
 
 # ----------------------------------------------------------------------------------------------- ego state
@@ -358,9 +501,11 @@ def decode_ego_state(header, payload) -> EgoState:
     msg = decode_message(header, payload, "ego_state")
     if msg.arrays:
         raise DecodeError("shape", f"ego_state carries no arrays, got {sorted(msg.arrays)}")
-    return EgoState(stamp_ns=msg.stamp_ns, pose=_pose_from_meta(msg), velocity=_float_list(msg, "velocity", 3),
-                    speed=_meta(msg, "speed", float, finite=True), yaw_rate=_meta(msg, "yaw_rate", float, finite=True),
-                    acceleration=_meta(msg, "acceleration", float, finite=True))
+    return EgoState(stamp_ns=msg.stamp_ns, pose=_pose_from_meta(msg),
+                    velocity=_float_list(msg, "velocity", 3, bound=MAX_SPEED_MPS),
+                    speed=_meta(msg, "speed", float, bound=MAX_SPEED_MPS),
+                    yaw_rate=_meta(msg, "yaw_rate", float, bound=MAX_SPEED_MPS),
+                    acceleration=_meta(msg, "acceleration", float, bound=MAX_SPEED_MPS))
 
 
 # ------------------------------------------------------------------------------ boxes (truth, detections)
@@ -401,6 +546,14 @@ def _boxes_from_message(msg: Message) -> list:
     for label, values in (("class_name", names), ("instance_id", ids), ("attribute", attrs)):
         if len(values) != n or not all(isinstance(v, str) for v in values):
             raise DecodeError("shape", f"{msg.message_type} metadata {label!r} must be {n} strings")
+    unknown = sorted(set(names) - _CLASS_SET)
+    if unknown:
+        raise DecodeError("range", f"{msg.message_type} boxes of unknown classes {_short(unknown)}")
+    for name in ("box_center", "box_size_wlh"):
+        _bounded_array(msg, name, cols[name], MAX_COORD_M)
+    vel = cols["box_velocity"]
+    if vel.size and not np.all(np.isnan(vel) | (np.abs(vel) <= MAX_SPEED_MPS)):  # NaN: unknown; inf is not
+        raise DecodeError("range", f"{msg.message_type}.box_velocity holds values beyond +-{MAX_SPEED_MPS:g}")
     return [Box3D(class_name=names[i], center=cols["box_center"][i], size_wlh=cols["box_size_wlh"][i],
                   yaw=float(cols["box_yaw"][i]), velocity=cols["box_velocity"][i], instance_id=ids[i],
                   num_lidar_pts=int(cols["box_num_lidar_pts"][i]), visibility=float(cols["box_visibility"][i]),
@@ -529,7 +682,9 @@ def unpack_blob(blob: Union[bytes, bytearray, memoryview]) -> tuple[bytes, memor
 
 def decode_bundle(header, payload) -> Message:
     """A sync bundle, checked for what both encoders rely on: (N, 5) float32 finite points and the frame's id,
-    exposure instant and ego pose. DecodeError otherwise (the subscriber counts and drops it)."""
+    exposure instant and ego pose. DecodeError otherwise (the subscriber counts and drops it). Its images are the
+    camera encoder's to check, one by one (stages.camera.encode.bundle_images: a bad one is counted and left out,
+    the frame goes on); mmbev.mesh.inputs.decode_bundle checks the rest of the frame record (the plan among it)."""
     msg = decode_message(header, payload, "bundle")
     pts = msg.arrays.get("points")
     if pts is None or pts.ndim != 2 or pts.shape[1] != 5 or pts.dtype != np.float32:
@@ -537,18 +692,18 @@ def decode_bundle(header, payload) -> Message:
                                             f"{None if pts is None else (pts.shape, pts.dtype)}")
     if not np.isfinite(pts).all():
         raise DecodeError("non_finite", "bundle points hold NaN or inf")
+    _bounded_array(msg, "points", pts, MAX_COORD_M, columns=slice(0, 3))
     for k in ("frame", "exposure_wall_ns", "t", "q"):
         if k not in msg.meta:
             raise DecodeError("shape", f"bundle metadata lacks {k!r}")
     return msg
 
 
-def decode_camera_header(header, payload):
+def decode_camera_header(header, payload, channel: Optional[str] = None) -> CameraFrame:
     """A camera frame with its header checked and its image kept encoded (sync bundles it; decoding the JPEG is
-    the camera encoder's job)."""
-    m = decode_message(header, payload, "camera_frame")
-    data = m.arrays.get("jpeg" if m.encoding == "jpeg" else "image")
-    if data is None:
-        raise DecodeError("shape", f"camera_frame without its {m.encoding} array")
-    return CameraFrame(m.frame_id, m.stamp_ns, data if m.encoding == "raw" else None, None,
+    the camera encoder's job): everything decode_camera_frame checks but the JPEG's decode itself (its declared
+    size is checked). `channel`: the camera of the topic it came on (a frame naming another is refused)."""
+    m, _, _, data, pose = _camera_message(header, payload, channel)
+    return CameraFrame(m.frame_id, m.stamp_ns, data if m.encoding == "raw" else None, pose,
+                       is_key_frame=m.meta["is_key_frame"], sample_index=m.meta.get("sample_index"),
                        jpeg=data if m.encoding == "jpeg" else None)

@@ -8,8 +8,9 @@
             if det is not None:
                 plan_out.put(make_plan(det, valid=detections.all_checks()))
 
-Threads: zenoh delivers into a RingChannel(1) (latest-only topics) or FifoChannel(depth) (FIFO topics); one reader
-thread per subscriber blocks in the channel's recv() (which releases the GIL), stamps the arrival and hands the raw
+Threads: zenoh delivers into a RingChannel(LATEST_SLACK) (latest-only topics) or FifoChannel(depth) (FIFO
+topics); one reader thread per subscriber blocks in the channel's recv() (which releases the GIL), stamps the
+arrival, keeps the ring of one of a latest-only topic (counting what it supersedes) and hands the raw
 sample to the consumer. Decoding happens in the consumer's recv(), so skipped stale samples cost nothing and no
 Python work ever runs on zenoh's network threads except the microsecond-sized queryable/liveliness callbacks.
 
@@ -48,6 +49,9 @@ ENV_CONNECT = "MMBEV_ZENOH_CONNECT"  # comma-separated endpoints replacing conne
 
 # DESIGN 7: a busy pure-Python thread delays delivery by the 5 ms default switch interval; 0.5 ms keeps it < 1 ms.
 SWITCH_INTERVAL_S = 0.0005
+# Samples zenoh may hold for a latest-only subscriber whose reader thread has not pulled them yet (see
+# TopicSubscriber): every one of them is still counted, received and skipped; only beyond it does zenoh drop.
+LATEST_SLACK = 64
 
 
 def config_path(profile: Union[str, Path, None] = None) -> Path:
@@ -193,7 +197,11 @@ class TopicSubscriber:
         self.decode_errors: collections.Counter = collections.Counter()
         self.last_header: Optional[dict] = None
         self.valid = True
-        channel = zenoh.handlers.RingChannel(1) if self.queue == "latest" else zenoh.handlers.FifoChannel(self.depth)
+        # "latest": the ring of one is kept here (the reader thread below), on a zenoh ring of LATEST_SLACK: a burst
+        # that arrives before the reader thread runs is then counted (received, skipped) instead of overwritten
+        # inside zenoh unseen. The reader pulls at once, so zenoh's ring holds one sample but for such bursts.
+        channel = zenoh.handlers.RingChannel(LATEST_SLACK) if self.queue == "latest" else \
+            zenoh.handlers.FifoChannel(self.depth)
         self._subscriber = session.declare_subscriber(self.key, channel)
         self._reader = threading.Thread(target=self._read_loop, name=f"sub:{topic.name}", daemon=True)
         self._reader.start()
@@ -425,6 +433,7 @@ class Node:
         self.stop_event = threading.Event()
         self._entities: list = []
         self._previous_handlers: dict = {}
+        self.query_errors: collections.Counter = collections.Counter()  # get_latest replies dropped, per topic+reason
         alive_key = topics.alive_key(service, robot)  # validates both names before anything opens
         self.session = open_session(profile, listen=listen, connect=connect, overrides=overrides,
                                     shared_memory=shared_memory)
@@ -477,11 +486,14 @@ class Node:
             kwargs.update(queue=queue, depth=depth)
         return self._keep(TopicSubscriber(self.session, topic, self.robot, **kwargs))
 
-    def get_latest(self, topic: Topic, timeout: float = 1.0):
-        """Fetch a queryable topic's latest value (late joiners); None when nobody answers within timeout."""
+    def get_latest(self, topic: Topic, timeout: float = 1.0, decoder: Optional[Callable] = None):
+        """Fetch a queryable topic's latest value (late joiners); None when nobody answers within timeout.
+        decoder(header, payload) replaces the codec's decode (mmbev.mesh.inputs: the topic's full check). A reply
+        that does not decode is counted in `query_errors` ({"topic: reason": n}, on the status record), logged
+        once per topic and reason, and skipped."""
         if not topic.queryable:
             raise ValueError(f"topic {topic.name!r} is not queryable")
-        codec = messages.CODECS[topic.payload]
+        decode = decoder or messages.CODECS[topic.payload].decode
         best, best_stamp = None, None
         for reply in self.session.get(topic.key(self.robot), timeout=timeout):
             sample = reply.ok
@@ -489,10 +501,14 @@ class Node:
                 continue
             header = sample.attachment.to_bytes() if sample.attachment is not None else b""
             try:
-                decoded = codec.decode(header, sample.payload.to_bytes())
+                decoded = decode(header, sample.payload.to_bytes())
                 stamp = messages.decode_header(header)["p"]
             except DecodeError as err:
-                log.warning("%s: latest-value reply dropped (%s): %s", topic.key(self.robot), err.reason, err.detail)
+                kind = f"{topic.name}: {err.reason}"
+                self.query_errors[kind] += 1
+                if self.query_errors[kind] == 1:
+                    log.warning("%s: latest-value reply dropped (%s): %s — further ones are only counted",
+                                topic.key(self.robot), err.reason, err.detail)
                 continue
             if best_stamp is None or stamp > best_stamp:
                 best, best_stamp = decoded, stamp

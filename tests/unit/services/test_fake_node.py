@@ -51,7 +51,7 @@ class FakeNode:
     def publisher(self, topic, mode=None):
         return self.pubs.setdefault(topic.name, FakePublisher())
 
-    def get_latest(self, topic, timeout=1.0):
+    def get_latest(self, topic, timeout=1.0, decoder=None):
         return self.latest.get(topic.name)
 
     def announce(self):

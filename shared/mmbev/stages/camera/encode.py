@@ -42,20 +42,34 @@ def decode_factor(calib_width: int, image_reduce: int) -> int:
 
 
 def bundle_images(msg, reduce, counter) -> dict:
-    """The bundle's images, decoded; reduce: one factor, or {channel: factor} (decode_factor per camera)."""
+    """The bundle's images, decoded; reduce: one factor, or {channel: factor} (decode_factor per camera). An image
+    that is not one (wrong shape or dtype, a JPEG that declares no sane size or does not decode) is counted
+    ("bad_image", logged once) and left out: the frame goes on with the others. A JPEG's declared size is read from
+    its header before libjpeg decodes it, so a file declaring 60000 x 60000 pixels allocates nothing."""
     images = {}
     for name, arr in msg.arrays.items():
         kind, _, ch = name.partition("/")
+        if kind not in ("jpeg", "image"):
+            continue
         f = reduce.get(ch, 1) if isinstance(reduce, dict) else reduce
+        if f not in _READ:
+            f = 1
         if kind == "jpeg":
-            img = cv2.imdecode(arr, _READ[f]) if arr.size else None
+            img = None
+            if arr.dtype == np.uint8 and arr.ndim == 1 and arr.size:
+                try:
+                    messages.jpeg_dimensions(msg, arr)
+                    img = cv2.imdecode(arr, _READ[f])
+                except messages.DecodeError as err:
+                    counter.count("bad_image", f"{ch} JPEG of frame {msg.meta.get('frame')}: {err.detail}")
+                    continue
             if img is None:
                 counter.count("bad_image", f"{ch} JPEG of frame {msg.meta.get('frame')} does not decode")
                 continue
             images[ch] = img
         elif kind == "image":
-            if arr.ndim != 3 or arr.shape[2] != 3:
-                counter.count("bad_image", f"{ch} raw image has shape {arr.shape}")
+            if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3 or not (arr.shape[0] and arr.shape[1]):
+                counter.count("bad_image", f"{ch} raw image has shape {arr.shape} {arr.dtype}")
                 continue
             images[ch] = arr[::f, ::f]
     return images

@@ -124,6 +124,11 @@ class FusionHead:
             from mmbev.model.detector import decode_plan
             self.decode_plan = decode_plan
 
+    def lidar_shape(self) -> tuple:
+        """(C, nx, ny) of the learned model's LiDAR BEV map: what feature/lidar must carry to be decoded here."""
+        c = self.detector.cfg
+        return (c.lidar_channels, c.grid.size, c.grid.size)
+
     def camera_deadline_s(self, lf, cfg) -> float:
         plan = lf.meta.get("plan")
         if self.lidar_model or (bool(plan) and (plan.get("lidar_only") or not plan.get("cameras"))):
@@ -158,6 +163,10 @@ class FusionHead:
         if learned and detector is None:
             counter.count("bad_lidar_features", f"frame {frame}: learned LiDAR features but no learned model here")
             return None
+        if learned and tuple(lf.arrays["bev"].shape) != self.lidar_shape():
+            counter.count("bad_lidar_features", f"frame {frame}: LiDAR features {lf.arrays['bev'].shape} are not "
+                                                f"the learned model's {self.lidar_shape()}")
+            return None
         if not learned:
             try:
                 boxes = messages.boxes_from_message(lf)
@@ -165,6 +174,14 @@ class FusionHead:
                 counter.count("bad_lidar_features", str(err))
                 return None
         cf, camera_age_s = self.cameras.take(frame, lf.stamp_ns, pc.mode, pc.camera_reuse_s)
+        if cf is not None and not learned:
+            if self.support_grid is None:
+                self.support_grid = IpmEncoder(self.rig, BevGrid(pc.bev_cell_m, pc.bev_range_m))
+            want = (3, self.support_grid.grid.size, self.support_grid.grid.size)
+            if tuple(cf.arrays["bev"].shape) != want:
+                counter.count("bad_camera_features", f"frame {frame}: camera features {cf.arrays['bev'].shape} are "
+                                                     f"not the IPM grid's {want}")
+                cf = None
         health = InputHealth("fusion_head")
         health.upstream(lf.valid, lf.meta, "the LiDAR features")
         if cf is not None:
@@ -188,8 +205,6 @@ class FusionHead:
             lidar_only = cf is None
             scores = np.array([b.score for b in boxes], dtype=np.float32)
             if cf is not None and boxes:
-                if self.support_grid is None:
-                    self.support_grid = IpmEncoder(self.rig, BevGrid(pc.bev_cell_m, pc.bev_range_m))
                 feat = cf.arrays["bev"].astype(np.float32)
                 support = self.support_grid.footprint_support(feat, np.array([b.center[:2] for b in boxes]))
                 scores = fuse_scores(scores, support)
