@@ -377,11 +377,10 @@ def test_huge_declared_sizes_decode_under_a_small_address_space_limit():
     assert out.stdout.count("rejected") == len(_huge_headers()), out.stdout + out.stderr[-2000:]
 
 
-def test_zz_report_the_per_topic_counts(capsys):
+def test_zz_report_the_per_topic_counts():
     """The table of the issue note (run with -s to see it)."""
     if not TOTALS:
         pytest.skip("the fuzz did not run in this session")
-    with capsys.disabled():
-        print("\ntopic | sent | rejected | accepted | crashes | reasons")
-        for name, t in TOTALS.items():
-            print(f"{name} | {t['sent']} | {t['rejected']} | {t['accepted']} | 0 | {t['reasons']}")
+    print("\ntopic | sent | rejected | accepted | crashes | reasons")
+    for name, t in TOTALS.items():
+        print(f"{name} | {t['sent']} | {t['rejected']} | {t['accepted']} | 0 | {t['reasons']}")
