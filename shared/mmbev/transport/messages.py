@@ -138,14 +138,18 @@ def encode_message(msg: Message) -> Encoded:
 
 
 def _nesting_within(obj, limit: int) -> bool:
-    stack = [(obj, 1)]
-    while stack:
-        o, depth = stack.pop()
-        if depth > limit:
-            return False
-        values = o.values() if isinstance(o, dict) else o
-        stack.extend((v, depth + 1) for v in values if isinstance(v, (dict, list)))
-    return True
+    """Whether the maps and lists of `obj` nest at most `limit` deep (level by level: no recursion, no generator)."""
+    level = [obj]
+    for _ in range(limit):
+        deeper = []
+        for o in level:
+            for v in (o.values() if type(o) is dict else o):
+                if type(v) is dict or type(v) is list:
+                    deeper.append(v)
+        if not deeper:
+            return True
+        level = deeper
+    return False
 
 
 def _short(value, limit: int = 120) -> str:
@@ -265,10 +269,13 @@ def _meta(msg: Message, name: str, kind, finite: bool = False, bound: Optional[f
         value = float(value)
     if not isinstance(value, kinds) or (int in kinds and bool not in kinds and isinstance(value, bool)):
         raise DecodeError("garbage", f"{msg.message_type} metadata {name!r} is {type(value).__name__}")
-    if (finite or bound is not None) and not np.isfinite(np.asarray(value, dtype=float)).all():
-        raise DecodeError("non_finite", f"{msg.message_type} metadata {name!r} = {_short(value)} is not finite")
-    if bound is not None and not np.all(np.abs(np.asarray(value, dtype=float)) <= bound):
-        raise DecodeError("range", f"{msg.message_type} metadata {name!r} = {_short(value)} is beyond +-{bound:g}")
+    if finite or bound is not None:
+        numbers = [float(v) for v in value] if isinstance(value, list) else [float(value)]
+        if not all(math.isfinite(v) for v in numbers):
+            raise DecodeError("non_finite", f"{msg.message_type} metadata {name!r} = {_short(value)} is not finite")
+        if bound is not None and not all(abs(v) <= bound for v in numbers):
+            raise DecodeError("range", f"{msg.message_type} metadata {name!r} = {_short(value)} is beyond "
+                                       f"+-{bound:g}")
     return value
 
 
@@ -278,12 +285,12 @@ def _float_list(msg: Message, name: str, length: int, finite: bool = True,
     if len(value) != length or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
         raise DecodeError("garbage", f"{msg.message_type} metadata {name!r} must be {length} numbers, got "
                                      f"{_short(value)}")
-    out = np.asarray(value, dtype=float)
-    if (finite or bound is not None) and not np.isfinite(out).all():
+    numbers = [float(v) for v in value]
+    if (finite or bound is not None) and not all(math.isfinite(v) for v in numbers):
         raise DecodeError("non_finite", f"{msg.message_type} metadata {name!r} = {_short(value)} is not finite")
-    if bound is not None and not np.all(np.abs(out) <= bound):
+    if bound is not None and not all(abs(v) <= bound for v in numbers):
         raise DecodeError("range", f"{msg.message_type} metadata {name!r} = {_short(value)} is beyond +-{bound:g}")
-    return out
+    return np.asarray(numbers, dtype=float)
 
 
 def _stamp(msg: Message, name: str, value) -> int:
@@ -295,7 +302,7 @@ def _stamp(msg: Message, name: str, value) -> int:
 
 
 def check_quaternion(msg: Message, name: str, q: np.ndarray) -> np.ndarray:
-    norm = float(np.sqrt(np.sum(np.asarray(q, dtype=float) ** 2)))
+    norm = math.sqrt(sum(float(v) * float(v) for v in q))
     if not QUAT_NORM[0] <= norm <= QUAT_NORM[1]:
         raise DecodeError("range", f"{msg.message_type} {name} {_short(list(q))} has norm {norm:.3g}, not a "
                                    f"rotation quaternion")
