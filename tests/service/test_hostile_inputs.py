@@ -11,10 +11,13 @@ of a stage, then one valid message that the stage must turn into its output (a b
 criticality record) before the next round starts — 100 rounds, so every stage shows 100 times that it still works
 after hostile input.
 
-Counted on status/<service>, per input topic: received == everything sent to it, and the hostile ones are
-rejected (decode_errors, per reason, == what the test's own decode says) — except where the topic's queue is a ring
-of one by design (config/update: each update is the whole config, the newest wins), where a payload superseded
-before the stage looked at it is counted `skipped` instead: rejected + skipped == sent there.
+Counted on status/<service>, per input topic (deltas from a status taken once every stage answered a valid warm-up
+message, i.e. every subscription was matched): received == everything sent to it, and every hostile payload is
+either rejected (decode_errors, per reason, == what the test's own decode says when none went unread) or unread:
+`skipped` by the queue's policy (a ring of one by design: config/update, where each update is the whole config and
+the newest wins; the coordinator's detections) or still `pending` (sent after the last frame that read the topic).
+Only on a ring over a DROP topic may zenoh itself drop what a reader starved past runtime.LATEST_SLACK samples
+never saw (the column "hostile received" shows it; it stays at 1000 unless the machine is saturated).
 """
 from __future__ import annotations
 
@@ -100,12 +103,11 @@ class Feeder:
         self.sent[name] += 1
 
     def wait(self, name, frame, timeout=20.0):
-        """The output of `frame` on topic `name` (older ones are skipped)."""
+        """The output of `frame` on topic `name` (older ones are skipped; frame None: the next one)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            msg = self.outs[name].recv(timeout=0.2)
-            got = getattr(msg, "meta", {}) or {}
-            if msg is not None and got.get("frame") == frame:
+            msg = self.outs[name].recv(timeout=min(0.2, timeout))
+            if msg is not None and (frame is None or (msg.meta or {}).get("frame") == frame):
                 return msg
         raise AssertionError(f"{self.robot}: no {name} for frame {frame} within {timeout} s")
 
@@ -134,48 +136,68 @@ def _batch(feeder, payloads, names, k, gap=None):
                 time.sleep(gap[name])
 
 
-def run_sync(f, payloads):
-    for k in range(ROUNDS):
-        _batch(f, payloads, [n for n in STAGES["hx1"][1]], k)
-        f.put("sensor/lidar/LIDAR_TOP", _sweep(k))
-        f.wait("bundle", k)
-        f.put("detections", _detections(k))  # sync mode: the next bundle waits for this frame's detections
+def flush_sync(f, frame, timeout):
+    """A valid sweep; sync bundles it (numbering bundles itself) and, in sync mode, waits for its detections."""
+    f.put("sensor/lidar/LIDAR_TOP", _sweep(frame))
+    try:
+        bundle = f.wait("bundle", None, timeout)
+    except AssertionError:
+        for k in range(frame + 2):  # a bundle the test did not see (its subscription not matched yet) waits too
+            f.put("detections", _detections(k))
+        raise
+    f.put("detections", _detections(bundle.meta["frame"]))
 
 
-def run_encoders(f, payloads):
-    for k in range(ROUNDS):
-        _batch(f, payloads, ["bundle", "config/update"], k)
-        pts = np.random.default_rng(k).normal(size=(64, 5)).astype(np.float32) * 5
-        f.put("bundle", m.encode_message(m.Message("bundle", hp.T0 + k, str(k), {"points": pts}, _record(k))))
-        f.wait("feature/lidar", k)
-        f.wait("feature/camera", k)
+def flush_encoders(f, frame, timeout):
+    pts = np.random.default_rng(frame).normal(size=(64, 5)).astype(np.float32) * 5
+    f.put("bundle", m.encode_message(m.Message("bundle", hp.T0 + frame, str(frame), {"points": pts}, _record(frame))))
+    f.wait("feature/lidar", frame, timeout)
+    f.wait("feature/camera", frame, timeout)
 
 
-def run_fusion(f, payloads):
+def flush_fusion(f, frame, timeout):
     pc = hp.cfg().pipeline
     s = BevGrid(pc.bev_cell_m, pc.bev_range_m).size
     arrays, strings = m.boxes_to_arrays([])
+    f.put("feature/camera", m.encode_message(m.Message("camera_features", hp.T0 + frame, "ego",
+                                                       {"bev": np.zeros((3, s, s), np.float16)}, _record(frame))))
+    f.put("feature/lidar", m.encode_message(m.Message(
+        "lidar_features", hp.T0 + frame, "ego", {**arrays, "occupancy": np.zeros((s, s), np.uint8)},
+        {**_record(frame), **strings, "detector": "classical"})))
+    f.wait("detections", frame, timeout)
+
+
+def flush_coordinator(f, frame, timeout):
+    time.sleep(RING_GAP_S)  # detections is a ring of one there: the hostile one before is looked at first
+    f.put("detections", _detections(frame))
+    f.wait("criticality", frame, timeout)
+
+
+# robot -> (the valid message(s) the stage must answer, what it answers on, the input topics in send order)
+FLUSH = {"hx1": (flush_sync, ("bundle",)), "hx2": (flush_encoders, ("feature/lidar", "feature/camera")),
+         "hx3": (flush_fusion, ("detections",)), "hx4": (flush_coordinator, ("criticality",))}
+GAPS = {"hx4": {"detections": RING_GAP_S}}
+
+
+def warm_up(f, robot, timeout_s=60.0) -> int:
+    """Valid messages until the stage answers one (every subscription on both sides matched); the first frame
+    number left for the rounds."""
+    deadline, frame = time.monotonic() + timeout_s, 0
+    while True:
+        try:
+            FLUSH[robot][0](f, frame, 1.0)
+            return frame + 1
+        except AssertionError:
+            frame += 1
+            if time.monotonic() > deadline:
+                raise
+
+
+def rounds(f, robot, payloads, first_frame):
+    """ROUNDS times: BATCH hostile payloads on every input topic, then the valid flush the stage must answer."""
     for k in range(ROUNDS):
-        _batch(f, payloads, ["feature/lidar", "feature/camera", "config/update"], k)
-        f.put("feature/camera", m.encode_message(m.Message("camera_features", hp.T0 + k, "ego",
-                                                           {"bev": np.zeros((3, s, s), np.float16)}, _record(k))))
-        f.put("feature/lidar", m.encode_message(m.Message(
-            "lidar_features", hp.T0 + k, "ego", {**arrays, "occupancy": np.zeros((s, s), np.uint8)},
-            {**_record(k), **strings, "detector": "classical"})))
-        f.wait("detections", k)
-
-
-def run_coordinator(f, payloads):
-    for k in range(ROUNDS):
-        _batch(f, payloads, ["truth", "detections/mandatory", "sensor/ego", "config/update", "detections"], k,
-               gap={"detections": RING_GAP_S})
-        time.sleep(RING_GAP_S)
-        f.put("detections", _detections(k))
-        f.wait("criticality", k)
-
-
-RUNNERS = {"hx1": (run_sync, ("bundle",)), "hx2": (run_encoders, ("feature/lidar", "feature/camera")),
-           "hx3": (run_fusion, ("detections",)), "hx4": (run_coordinator, ("criticality",))}
+        _batch(f, payloads, list(STAGES[robot][1]), k, gap=GAPS.get(robot))
+        FLUSH[robot][0](f, first_frame + k, 20.0)
 
 
 def _status(node, robot, service, timeout=1.0):
@@ -188,6 +210,33 @@ def _status(node, robot, service, timeout=1.0):
             if best is None or msg.stamp_ns > best.stamp_ns:
                 best = msg
     return best
+
+
+def _statuses(node, procs, after_ns, timeout_s=30.0) -> dict:
+    """service -> the inputs of its first status record published after `after_ns` (wall clock)."""
+    robot_of = {svc: robot for robot, (services, _) in STAGES.items() for svc in services}
+    out, deadline = {}, time.monotonic() + timeout_s
+    while len(out) < len(procs):
+        for service in procs:
+            if service not in out:
+                st = _status(node, robot_of[service], service, timeout=0.5)
+                if st is not None and st.stamp_ns > after_ns:
+                    out[service] = st.meta.get("inputs") or {}
+        assert time.monotonic() < deadline, f"no fresh status from {sorted(set(procs) - set(out))}"
+        time.sleep(0.1)
+    return out
+
+
+def delta(now: dict, before: dict) -> dict:
+    """Per input: received, skipped and decode_errors since `before`."""
+    out = {}
+    for name, rec in now.items():
+        b = before.get(name, {})
+        errors = {r: n - b.get("decode_errors", {}).get(r, 0) for r, n in rec.get("decode_errors", {}).items()}
+        out[name] = {"received": rec.get("received", 0) - b.get("received", 0),
+                     "skipped": rec.get("skipped", 0) - b.get("skipped", 0), "pending": rec.get("pending", 0),
+                     "decode_errors": {r: n for r, n in errors.items() if n}}
+    return out
 
 
 @pytest.fixture
@@ -222,31 +271,38 @@ def mesh(network):
 def test_services_survive_and_count_every_hostile_payload(mesh):
     endpoint, procs = mesh
     t0 = time.monotonic()
-    payloads = {robot: {name: hostile(name, PER_TOPIC, seed=zlib.crc32(f"{robot} {name}".encode())) for name in ins}
-                for robot, (_, ins) in STAGES.items()}  # built while the services start
+    names = {name for _, ins in STAGES.values() for name in ins}  # one stream per topic, whichever stage reads it
+    per_topic = {name: hostile(name, PER_TOPIC, seed=zlib.crc32(name.encode())) for name in sorted(names)}
+    payloads = {robot: {name: per_topic[name] for name in ins} for robot, (_, ins) in STAGES.items()}
     generated_s = time.monotonic() - t0
     with runtime.Node("ingest", robot="hx0", connect=[endpoint], handle_signals=False) as node:
-        feeders = {robot: Feeder(node, robot, ins, RUNNERS[robot][1]) for robot, (_, ins) in STAGES.items()}
+        feeders = {robot: Feeder(node, robot, ins, FLUSH[robot][1]) for robot, (_, ins) in STAGES.items()}
         for robot, (services, _) in STAGES.items():  # alive = subscribed (each stage announces after that)
             watcher = runtime.AliveWatcher(node.session, robot)
             assert watcher.wait_for(lambda alive, s=set(services): s <= alive, 90), \
                 (robot, watcher.alive, {s: procs[s].drain()[-10:] for s in services})
             watcher.close()
-        time.sleep(0.5)  # the subscribers' declarations reach the router
-        started_s = time.monotonic() - t0
-        errors = []
+        errors, first = [], {}
 
-        def drive(robot):
-            try:
-                RUNNERS[robot][0](feeders[robot], payloads[robot])
-            except BaseException as err:  # noqa: BLE001 -- reported below with the services' output
-                errors.append((robot, err))
-        threads = [threading.Thread(target=drive, args=(r,)) for r in STAGES]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(timeout=180)
-        assert not errors, (errors, {s: p.drain()[-15:] for s, p in procs.items()})
+        def in_threads(fn):
+            def run(robot):
+                try:
+                    fn(robot)
+                except BaseException as err:  # noqa: BLE001 -- reported below with the services' output
+                    errors.append((robot, err))
+            threads = [threading.Thread(target=run, args=(r,)) for r in STAGES]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(timeout=240)
+            assert not errors, (errors, {s: p.drain()[-15:] for s, p in procs.items()})
+        # until each stage has answered a valid message, some of what is sent may find no subscriber yet
+        in_threads(lambda robot: first.__setitem__(robot, warm_up(feeders[robot], robot)))
+        base = _statuses(node, procs, after_ns=time.time_ns())  # what the counters held before the first payload
+        for f in feeders.values():
+            f.sent.clear()
+        started_s = time.monotonic() - t0
+        in_threads(lambda robot: rounds(feeders[robot], robot, payloads[robot], first[robot]))
         flooded_s = time.monotonic() - t0
 
         # every service alive, and its status record accounts for every payload on every input
@@ -255,9 +311,10 @@ def test_services_survive_and_count_every_hostile_payload(mesh):
             f = feeders[robot]
             for service in services:
                 assert procs[service].popen.poll() is None, (service, procs[service].drain()[-20:])
+                before = base[service]
                 while True:
                     st = _status(node, robot, service)
-                    got = (st.meta["inputs"] if st is not None else {})
+                    got = delta(st.meta["inputs"] if st is not None else {}, before)
                     if all(got.get(n, {}).get("received") == f.sent[n] for n in ins) or time.monotonic() > deadline:
                         break
                     time.sleep(0.3)
@@ -265,13 +322,21 @@ def test_services_survive_and_count_every_hostile_payload(mesh):
                     rec = got.get(name)
                     assert rec is not None, (service, name, sorted(got))
                     rejected, hostile_sent = sum(rec["decode_errors"].values()), sum(f.expected[name].values())
-                    assert rec["received"] == f.sent[name], (service, name, rec, f.sent[name])
-                    assert rejected + rec["skipped"] == hostile_sent, (service, name, rec)
+                    valid_sent, lost = f.sent[name] - hostile_sent, f.sent[name] - rec["received"]
+                    unread = rec["skipped"] + rec["pending"]
+                    if queue == "ring" and topics.topic(name).congestion == "drop":
+                        # a ring over a DROP topic: past runtime.LATEST_SLACK unread samples (a reader starved
+                        # that long) zenoh drops before anything can count them; never a valid one (the test
+                        # waits for each to be answered)
+                        assert 0 <= lost <= hostile_sent, (service, name, rec, f.sent[name])
+                    else:
+                        assert lost == 0, (service, name, rec, f.sent[name])
+                    assert rejected + unread + lost == hostile_sent, (service, name, rec)
                     assert all(rec["decode_errors"].get(r, 0) <= n for r, n in f.expected[name].items())
-                    if rec["skipped"] == 0:
+                    if unread == lost == 0:
                         assert rec["decode_errors"] == dict(f.expected[name]), (service, name, rec)
-                    table.append((service, name, hostile_sent, rejected, rec["skipped"],
-                                  f.sent[name] - hostile_sent, dict(rec["decode_errors"])))
+                    table.append((service, name, hostile_sent, rec["received"] - valid_sent, rejected,
+                                  rec["skipped"], rec["pending"], valid_sent, dict(rec["decode_errors"])))
         for service, p in procs.items():
             assert p.popen.poll() is None, (service, p.drain()[-20:])
             # logged once per kind of error: one "dropped a message" line per (topic, reason), not per message
@@ -283,9 +348,10 @@ def test_services_survive_and_count_every_hostile_payload(mesh):
                 s.close()
             for pub in [*f.pubs.values(), f.calib]:
                 pub.close()
-    print(f"\nhostile payloads: generated in {generated_s:.1f} s, services up at {started_s:.1f} s, "
+    print(f"\nhostile payloads: generated in {generated_s:.1f} s, every stage answering at {started_s:.1f} s, "
           f"{ROUNDS} rounds done at {flooded_s:.1f} s")
-    print("service | topic | hostile sent | rejected (decode_errors) | skipped (ring of one) | valid sent | reasons")
+    print("service | topic | hostile sent | hostile received | rejected (decode_errors) | skipped unread | "
+          "pending unread | valid sent | reasons")
     for row in table:
         print(" | ".join(str(v) for v in row))
 

@@ -318,24 +318,33 @@ def _status_inputs(where, name, v):
     for topic, rec in v.items():
         if not isinstance(rec, dict):
             _fail("garbage", where, f"{name}.{topic}", rec, "not a map")
-        for k in ("received", "skipped"):
+        for k in ("received", "skipped", "pending"):
             if k in rec:
                 _count(where, f"{name}.{topic}.{k}", rec[k])
         if "decode_errors" in rec:
             _str_to(_count)(where, f"{name}.{topic}.decode_errors", rec["decode_errors"])
 
 
+def _map(where, name, v):
+    if not isinstance(v, dict):
+        _fail("garbage", where, name, v, "not a map")
+
+
 _STATUS_FIELDS = {"service": _str, "pid": _count, "version": _str, "counters": _status_counters,
-                  "inputs": _status_inputs}
+                  "inputs": _status_inputs, "config": _map, "loop_age_s": _number_or_none,
+                  "query_errors": _str_to(_count)}
 
 
 def decode_status(header, payload) -> Message:
-    """status/<service>: what the stall watch, `mmbev up` and the control plane read of it typed (numbers finite)."""
+    """status/<service>: the service it is from, and what the stall watch, `mmbev up` and the control plane read of
+    it typed where present (pid, version, counters with finite numbers, inputs; the router's heartbeat carries
+    only service, pid and counters)."""
     msg = messages.decode_message(header, payload, "status")
+    if "service" not in msg.meta:
+        raise DecodeError("garbage", "status record lacks 'service'")
     for name, check in _STATUS_FIELDS.items():
-        if name not in msg.meta:
-            raise DecodeError("garbage", f"status record lacks {name!r}")
-        check("status record", name, msg.meta[name])
+        if name in msg.meta:
+            check("status record", name, msg.meta[name])
     return msg
 
 

@@ -60,24 +60,41 @@ MEMORY_POLL_S = 2.0  # how often run_up samples the children's memory (peak RSS 
 PRIMARY_INPUT = {"sync": "sensor/lidar/LIDAR_TOP", "lidar_encoder": "bundle", "camera_encoder": "bundle",
                  "fusion_head": "feature/lidar", "coordinator": "detections",
                  "mandatory_lane": "sensor/lidar/LIDAR_TOP"}
+# Watched on their heartbeat alone (no pipeline input): the control plane and the rendezvous router.
+HEARTBEAT_ONLY = ("control", "router")
 # (producer, its output counter, consumer): when the producer's output flows, the consumer's input must too.
 PIPELINE_EDGES = (("ingest", "lidar_sweeps", "sync"), ("ingest", "lidar_sweeps", "mandatory_lane"),
                   ("sync", "bundles", "lidar_encoder"), ("lidar_encoder", "frames", "fusion_head"),
                   ("fusion_head", "frames", "coordinator"))
 
 
+@dataclass
+class RunHandle:
+    """What run_up's on_run hook gets: the supervisor, the recorder, the stall watch, the control plane's URL."""
+    sup: object
+    recorder: object
+    stall_watch: object
+    control_url: str
+    cfg: object
+
+
 class StatusWatch:
     """run_up's stall detector: the services' status messages into a StallWatch; a stalled stage is logged,
     counted and restarted by the supervisor (mmbev.mesh.supervisor.Supervisor.restart)."""
 
-    def __init__(self, session, robot: str, sup, watch: Optional[StallWatch] = None):
+    def __init__(self, session, robot: str, sup, watch: Optional[StallWatch] = None, watchdog=None):
         from mmbev.transport import topics
         from mmbev.transport.runtime import TopicSubscriber
-        self.sup, self.watch = sup, watch or StallWatch(edges=PIPELINE_EDGES)
+        wd = watchdog
+        self.sup = sup
+        self.watch = watch or (StallWatch(wd.silent_s, wd.stuck_s, wd.grace_s, edges=PIPELINE_EDGES) if wd else
+                               StallWatch(edges=PIPELINE_EDGES))
         self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, **_up_queue(f"status/{name}"),
-                                           decoder=inputs.decode_status) for name in (*PRIMARY_INPUT, "ingest")}
+                                           decoder=inputs.decode_status)
+                     for name in (*PRIMARY_INPUT, *HEARTBEAT_ONLY, "ingest")}
         self.stalls: list = []  # {"service", "reason", "at_s", "restarted"}
         self.latest: dict = {}  # service -> the counters of its newest status (the live status line reads them)
+        self.latest_inputs: dict = {}  # service -> its newest status's inputs (received, skipped, decode errors)
         self._pids: dict = {}
         self._t0 = time.monotonic()
 
@@ -92,17 +109,25 @@ class StatusWatch:
                 if st.meta.get("pid") != running:  # an old process's last words, or not ours
                     continue
                 self.latest[name] = st.meta.get("counters") or {}
+                self.latest_inputs[name] = st.meta.get("inputs") or {}
+                if name in HEARTBEAT_ONLY:  # no pipeline input: judged on its heartbeat (and its loop) only
+                    self.watch.observe(name, st.meta.get("counters") or {}, 0, now, st.meta.get("loop_age_s"))
+                    continue
                 if name not in PRIMARY_INPUT:  # the source: a producer only (its heartbeat ends with the scene)
                     self.watch.observe_producer(name, st.meta.get("counters") or {}, now)
                     continue
                 primary = (st.meta.get("inputs") or {}).get(PRIMARY_INPUT[name])
                 if primary is None:  # not subscribed to its input (an idle stage: lane off, LiDAR-only model)
                     continue
-                self.watch.observe(name, st.meta.get("counters") or {}, int(primary.get("received") or 0), now)
+                self.watch.observe(name, st.meta.get("counters") or {}, int(primary.get("received") or 0), now,
+                                   st.meta.get("loop_age_s"))
         for name, reason in self.watch.stalled(now):
-            restarted = self.sup.restart(name, reason)
+            if getattr(self.sup.children.get(name), "restarting", False):  # an operator's restart under way
+                self.watch.forget(name)
+                continue
+            restarted = self.sup.restart(name, f"stalled ({reason})")
             self.stalls.append({"service": name, "reason": reason, "at_s": round(now - self._t0, 1),
-                                "restarted": restarted})
+                                "wall_ns": time.time_ns(), "restarted": restarted})
             if restarted:
                 self.watch.forget(name)
 
@@ -350,8 +375,11 @@ def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
 def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], duration_s: float, rate: float,
            results_path: Optional[str], frames_path: Optional[str], port: Optional[int], log_dir: Optional[str],
            config: Optional[str] = None, drain_timeout_s: float = 900.0, on_started=None,
-           status_every_s: float = 5.0) -> dict:
-    """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary."""
+           status_every_s: float = 5.0, loop: int = 1, until: Optional[threading.Event] = None,
+           on_run=None) -> dict:
+    """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary.
+    loop: passes of the source (0: until stopped); until: an event that ends the run early (no drain);
+    on_run(RunHandle): called once everything is started (the fault suite and the soak drive the run from it)."""
     from mmbev.config.schema import load_config
     from mmbev.stages.ingest.sources import check_source, open_source
     from mmbev.transport.runtime import open_session
@@ -376,23 +404,25 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         common += ["--profile", profile]
     if mode:
         common += ["--mode", mode]
-    children = [Child("router", python_argv_module("mmbev.transport.router", "--listen", endpoint))]
+    children = [Child("router", python_argv_module("mmbev.transport.router", "--listen", endpoint, "--robot", cfg.robot,
+                                                   "--heartbeat-s", str(cfg.watchdog.heartbeat_s)))]
     for spec in PROCESSES:
         argv = python_argv("service", spec.name, *common)
         if spec.source:
             argv += ["--source", source, "--seed", str(seed), "--duration", str(duration_s), "--rate", str(rate),
-                     "--linger-s", "86400",
+                     "--linger-s", "86400", "--loop", str(loop),
                      # Stream only once every stage is up (the model services load their weights before they
                      # declare liveliness), so the first seconds of a scene are not lost to start-up.
                      "--wait-for", ",".join(p.name for p in PROCESSES if not p.source)]
-        children.append(Child(spec.name, argv, restart=spec.restart))
-    sup = Supervisor(children, env=env, log_dir=log_dir)
+        children.append(Child(spec.name, argv, restart=spec.restart, standby=spec.name in cfg.watchdog.standby))
+    sup = Supervisor(children, env=env, log_dir=log_dir, spare_delay_s=cfg.watchdog.standby_delay_s)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     session = None
     recorder = None
     config_owner = None
     stall_watch = None
+    memory = None
     try:
         # The control plane first; then the source (a sim scene not cached yet: its world is built here once and
         # kept for ingest's render workers, seconds the control plane does not wait for); then the pipeline.
@@ -407,34 +437,33 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         # The control plane owns the run's config; until it is alive (and whenever it is not), the supervisor
         # answers the config as a latest value: the one it loaded, then the last version the control plane announced.
         config_owner = ConfigFallback(session, cfg)
-        stall_watch = StatusWatch(session, cfg.robot, sup)
+        stall_watch = StatusWatch(session, cfg.robot, sup, watchdog=cfg.watchdog)
         if on_started:
             on_started(sup, recorder)
+        if on_run:
+            on_run(RunHandle(sup, recorder, stall_watch, f"http://{cfg.control.host}:{control_port}", cfg))
         ingest = sup.children["ingest"]
         source_done = False
-        peak_rss: dict = {}
-        peak_pss: dict = {}
-        peak_total = 0
-        next_memory = 0.0
+        memory = MemoryPeaks(sup)
+        memory.start()
         started = next_status = time.monotonic()
-        while not stop.is_set():
+        slow_steps: dict = {}  # step -> the longest it took (s), when over a second: the watch was blind meanwhile
+        while not stop.is_set() and not (until is not None and until.is_set()):
+            t_step = time.monotonic()
             sup.poll()
+            t_step = _timed(slow_steps, "supervisor.poll", t_step)
             if sup.fatal:  # a service refused its configuration: the run cannot be what was asked for
                 break
             config_owner.poll()
+            t_step = _timed(slow_steps, "config_owner.poll", t_step)
             stall_watch.poll()
+            t_step = _timed(slow_steps, "stall_watch.poll", t_step)
             if status_every_s > 0 and time.monotonic() >= next_status + status_every_s:
                 next_status = time.monotonic()
                 log.info("%s", live_status_line(recorder, stall_watch.latest, next_status - started))
-            if time.monotonic() >= next_memory:  # smaps_rollup walks page tables: ~ms per process, not 5 Hz
-                next_memory = time.monotonic() + MEMORY_POLL_S
-                mem = sup.memory_bytes()
-                for n, (rss, pss) in mem.items():
-                    peak_rss[n] = max(peak_rss.get(n, 0), rss)
-                    peak_pss[n] = max(peak_pss.get(n, 0), pss)
-                peak_total = max(peak_total, sum(pss for _, pss in mem.values()))
+            # (a clean exit, not one the supervisor made restarting it: it leaves no process behind)
             if not source_done and (recorder.source_end is not None or
-                                    (ingest.exit_codes and ingest.exit_codes[-1] == 0)):
+                                    (ingest.exit_codes and ingest.exit_codes[-1] == 0 and ingest.proc is None)):
                 source_done, done_at = True, time.monotonic()
             if source_done:
                 # Drain. The sync baseline owes one frame per sweep and may work through a long backlog: wait for
@@ -447,6 +476,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                     break
             stop.wait(0.2)
     finally:
+        if memory is not None:
+            memory.stop()
         alive_at_end = sup.alive()
         codes = sup.stop()
         if recorder:
@@ -482,12 +513,16 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     summary.update(mode=cfg.pipeline.mode, source=source, seed=seed, keyframes=len(recorder.keyframes),
                    keyframes_processed=coverage["own"], keyframe_coverage=coverage,
                    restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
+                   standby_takeovers={c.name: c.takeovers for c in sup.children.values() if c.standby},
                    stalls=stall_watch.stalls if stall_watch else [],
+                   transport_silences=stall_watch.watch.transport_silences if stall_watch else [],
+                   slow_loop_steps_s=slow_steps,
+                   heartbeat_max_gap_s=stall_watch.watch.heartbeat_gaps() if stall_watch else {},
                    alive_at_end=alive_at_end, dataset=str(src.dataroot),
                    control_url=f"http://{cfg.control.host}:{control_port}",
-                   peak_rss_mb={n: round(v / 2**20, 1) for n, v in peak_rss.items()},
-                   peak_pss_mb={n: round(v / 2**20, 1) for n, v in peak_pss.items()},
-                   peak_pss_total_mb=round(peak_total / 2**20, 1))
+                   peak_rss_mb={n: round(v / 2**20, 1) for n, v in memory.rss.items()},
+                   peak_pss_mb={n: round(v / 2**20, 1) for n, v in memory.pss.items()},
+                   peak_pss_total_mb=round(memory.total / 2**20, 1))
     if results_path:
         Path(results_path).parent.mkdir(parents=True, exist_ok=True)
         Path(results_path).write_text(json.dumps(document))
@@ -502,6 +537,43 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             for rec in recorder.lane_records:
                 f.write(json.dumps(rec) + "\n")
     return summary
+
+
+class MemoryPeaks:
+    """The children's peak RSS / PSS, sampled every MEMORY_POLL_S from a thread of its own: reading smaps_rollup
+    walks each process's page tables, which took 1-6 s for the whole mesh with its spares on a loaded 2-core
+    machine, and the run's loop (the stall watch) must never wait for it."""
+
+    def __init__(self, sup):
+        self.sup, self.rss, self.pss, self.total = sup, {}, {}, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="memory", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+    def _run(self) -> None:
+        while True:
+            mem = self.sup.memory_bytes()
+            for n, (rss, pss) in mem.items():
+                self.rss[n] = max(self.rss.get(n, 0), rss)
+                self.pss[n] = max(self.pss.get(n, 0), pss)
+            self.total = max(self.total, sum(pss for _, pss in mem.values()))
+            if self._stop.wait(MEMORY_POLL_S):
+                return
+
+
+def _timed(slow: dict, step: str, since: float) -> float:
+    """Note a step of run_up's loop that took over a second (logged: the stall watch was blind meanwhile)."""
+    now = time.monotonic()
+    if now - since > 1.0:
+        log.warning("run loop: %s took %.1f s", step, now - since)
+        slow[step] = round(max(slow.get(step, 0.0), now - since), 2)
+    return now
 
 
 def port_free(host: str, port: int) -> bool:
@@ -533,8 +605,7 @@ class ConfigFallback:
 
     def poll(self) -> None:
         from mmbev.transport.runtime import TopicPublisher
-        update = self._updates.poll()
-        if update is not None:
+        while (update := self._updates.poll()) is not None:  # every update since the last poll: keep the newest
             self._meta = update.meta
         control_alive = "control" in self._watcher.alive
         if control_alive and self._pub is not None:

@@ -46,11 +46,15 @@ DEFAULT_PROFILE = "workstation"
 ENV_PROFILE = "MMBEV_ZENOH_CONFIG"  # profile name (configs/zenoh/<name>.json5) or a path to a json5 file
 ENV_LISTEN = "MMBEV_ZENOH_LISTEN"  # comma-separated endpoints replacing listen/endpoints
 ENV_CONNECT = "MMBEV_ZENOH_CONNECT"  # comma-separated endpoints replacing connect/endpoints
+ENV_CERTS = "MMBEV_ZENOH_CERTS"  # the folder a profile's relative TLS file names are in (deploy/make-certs.sh)
+TLS_FILES = ("root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate",
+             "connect_private_key")
 
 # DESIGN 7: a busy pure-Python thread delays delivery by the 5 ms default switch interval; 0.5 ms keeps it < 1 ms.
 SWITCH_INTERVAL_S = 0.0005
 # Samples zenoh may hold for a latest-only subscriber whose reader thread has not pulled them yet (see
-# TopicSubscriber): every one of them is still counted, received and skipped; only beyond it does zenoh drop.
+# TopicSubscriber): every one of them is still counted, received and skipped; only beyond it does zenoh drop (a DROP
+# topic) or hold the sender back (a BLOCK topic).
 LATEST_SLACK = 64
 
 
@@ -76,15 +80,48 @@ def _endpoints(value: Union[str, Sequence[str], None]) -> Optional[list]:
     return items
 
 
+def _tls_files(cfg: zenoh.Config, source: Path, certs: Union[str, Path, None]) -> None:
+    """Make the config's TLS file names absolute and check the files are there: a relative name is in the
+    certificate folder (`certs`, else MMBEV_ZENOH_CERTS). zenoh itself would report a missing or unreadable file
+    only as a connect timeout, or not at all until a client dials in."""
+    folder = None
+    for name in TLS_FILES:
+        value = json.loads(cfg.get_json(f"transport/link/tls/{name}"))
+        if value is None:
+            continue
+        where = f"transport.link.tls.{name} of {source}"
+        path = Path(value).expanduser()
+        if not path.is_absolute():
+            if folder is None:
+                raw = str(certs) if certs is not None else os.environ.get(ENV_CERTS, "")
+                if not raw:
+                    raise ValueError(f"{where} is {value!r}, a file in the certificate folder: set {ENV_CERTS}="
+                                     f"<folder> (deploy/make-certs.sh makes a test CA and the certificates)")
+                folder = Path(raw).expanduser()
+                if not folder.is_dir():
+                    raise FileNotFoundError(f"certificate folder {folder} ({ENV_CERTS}) not found")
+            path = folder / path
+        if not path.is_file():
+            raise FileNotFoundError(f"zenoh TLS file {path} not found ({where}); deploy/make-certs.sh makes one")
+        with open(path, "rb") as f:  # unreadable (a key's mode 600 for another user) fails here, naming the file
+            pem = f.read(1 << 16)
+        if b"-----BEGIN " not in pem:
+            raise ValueError(f"zenoh TLS file {path} ({where}) is not PEM (no -----BEGIN line)")
+        cfg.insert_json5(f"transport/link/tls/{name}", json.dumps(str(path.resolve())))
+
+
 def zenoh_config(profile: Union[str, Path, None] = None, *, listen: Union[str, Sequence[str], None] = None,
                  connect: Union[str, Sequence[str], None] = None, mode: Optional[str] = None,
-                 shared_memory: Optional[bool] = None, overrides: Optional[dict] = None) -> zenoh.Config:
+                 shared_memory: Optional[bool] = None, overrides: Optional[dict] = None,
+                 certs: Union[str, Path, None] = None) -> zenoh.Config:
     """A zenoh Config from configs/zenoh/<profile>.json5, then the environment, then the arguments.
 
     listen/connect replace the file's endpoint lists (arguments win over MMBEV_ZENOH_LISTEN/_CONNECT);
-    `overrides` maps zenoh config paths ("transport/link/tx/lease") to JSON-able values.
+    `overrides` maps zenoh config paths ("transport/link/tx/lease") to JSON-able values; `certs` is the folder
+    relative TLS file names are in (default MMBEV_ZENOH_CERTS; the two-host profiles orin/laptop need one).
     """
-    cfg = zenoh.Config.from_file(str(config_path(profile)))
+    source = config_path(profile)
+    cfg = zenoh.Config.from_file(str(source))
     listen = _endpoints(listen) if listen is not None else _endpoints(os.environ.get(ENV_LISTEN))
     connect = _endpoints(connect) if connect is not None else _endpoints(os.environ.get(ENV_CONNECT))
     if mode is not None:
@@ -99,12 +136,28 @@ def zenoh_config(profile: Union[str, Path, None] = None, *, listen: Union[str, S
         cfg.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
     for key, value in (overrides or {}).items():
         cfg.insert_json5(key, json.dumps(value))
+    _tls_files(cfg, source, certs)
     return cfg
 
 
 def open_session(profile: Union[str, Path, None] = None, **kwargs) -> zenoh.Session:
     """Open a session (use it as a context manager so it is closed). kwargs as in zenoh_config."""
-    return zenoh.open(zenoh_config(profile, **kwargs))
+    cfg = zenoh_config(profile, **kwargs)
+    try:
+        return zenoh.open(cfg)
+    except zenoh.ZError:
+        # A refused TLS handshake reads like an unreachable router ("Unable to connect ... Timeout!"): say what to
+        # check.
+        endpoints = json.loads(cfg.get_json("connect/endpoints") or "[]")
+        if isinstance(endpoints, dict):  # zenoh also takes {mode: [endpoints]}
+            endpoints = [e for per_mode in endpoints.values() for e in per_mode]
+        tls = [e for e in endpoints if str(e).startswith("tls/")]
+        if tls:
+            cert = json.loads(cfg.get_json("transport/link/tls/connect_certificate"))
+            log.error("no zenoh session over TLS to %s: check that the router runs there, that its certificate's "
+                      "SANs name that host, and that this client's certificate comes from the router's CA (%s)",
+                      ", ".join(tls), cert or "this client presents none: transport.link.tls.connect_certificate")
+        raise
 
 
 _PRIORITY = {name: getattr(zenoh.Priority, name.upper()) for name in topics.PRIORITIES}
@@ -197,11 +250,16 @@ class TopicSubscriber:
         self.decode_errors: collections.Counter = collections.Counter()
         self.last_header: Optional[dict] = None
         self.valid = True
-        # "latest": the ring of one is kept here (the reader thread below), on a zenoh ring of LATEST_SLACK: a burst
-        # that arrives before the reader thread runs is then counted (received, skipped) instead of overwritten
-        # inside zenoh unseen. The reader pulls at once, so zenoh's ring holds one sample but for such bursts.
-        channel = zenoh.handlers.RingChannel(LATEST_SLACK) if self.queue == "latest" else \
-            zenoh.handlers.FifoChannel(self.depth)
+        # "latest": the ring of one is kept here (the reader thread below), so a burst that arrives before the reader
+        # thread runs is counted (received, skipped) instead of overwritten inside zenoh unseen. Below it, zenoh's
+        # own channel of LATEST_SLACK: a ring for a DROP topic (a starved reader never stalls the link; past
+        # LATEST_SLACK unread samples zenoh drops), a FIFO for a BLOCK topic (config/update: nothing of it is lost,
+        # a starved reader back-pressures the sender, as the FIFO of a BLOCK topic does).
+        if self.queue == "latest":
+            channel = (zenoh.handlers.FifoChannel(LATEST_SLACK) if topic.congestion == "block"
+                       else zenoh.handlers.RingChannel(LATEST_SLACK))
+        else:
+            channel = zenoh.handlers.FifoChannel(self.depth)
         self._subscriber = session.declare_subscriber(self.key, channel)
         self._reader = threading.Thread(target=self._read_loop, name=f"sub:{topic.name}", daemon=True)
         self._reader.start()
@@ -303,6 +361,11 @@ class TopicSubscriber:
         if self.decode_errors[err.reason] == 1:
             log.warning("%s: dropped a message (%s): %s — further '%s' errors are only counted",
                         self.key, err.reason, err.detail, err.reason)
+
+    @property
+    def pending(self) -> int:
+        """Samples received and not yet read (decoded) by the consumer."""
+        return len(self._pending)
 
     @property
     def alive(self) -> bool:
