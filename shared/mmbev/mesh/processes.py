@@ -23,6 +23,7 @@ import numpy as np
 from mmbev.core.classes import default_attribute
 from mmbev.core.geometry import yaw_to_quat
 from mmbev.evaluation.live import publication_of
+from mmbev.mesh import inputs
 from mmbev.mesh.supervisor import Child, StallWatch, Supervisor, python_argv
 
 log = logging.getLogger("mmbev.up")
@@ -88,7 +89,8 @@ class StatusWatch:
         self.sup = sup
         self.watch = watch or (StallWatch(wd.silent_s, wd.stuck_s, wd.grace_s, edges=PIPELINE_EDGES) if wd else
                                StallWatch(edges=PIPELINE_EDGES))
-        self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, **_up_queue(f"status/{name}"))
+        self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, **_up_queue(f"status/{name}"),
+                                           decoder=inputs.decode_status)
                      for name in (*PRIMARY_INPUT, *HEARTBEAT_ONLY, "ingest")}
         self.stalls: list = []  # {"service", "reason", "at_s", "restarted"}
         self.held: list = []  # silent stages found running (starved, not hung): not restarted then
@@ -219,11 +221,13 @@ class Recorder:
     def __init__(self, session, robot: str):
         from mmbev.transport import topics
         from mmbev.transport.runtime import TopicSubscriber
-        self.det_sub = TopicSubscriber(session, topics.topic("detections"), robot, **_up_queue("detections"))
+        self.det_sub = TopicSubscriber(session, topics.topic("detections"), robot, **_up_queue("detections"),
+                                       decoder=inputs.decode_detections)
         self.mandatory_sub = TopicSubscriber(session, topics.topic("detections/mandatory"), robot,
-                                             **_up_queue("detections/mandatory"))
+                                             **_up_queue("detections/mandatory"), decoder=inputs.decode_detections)
         self.truth_sub = TopicSubscriber(session, topics.topic("truth"), robot, **_up_queue("truth"))
-        self.source_sub = TopicSubscriber(session, topics.status_topic("ingest"), robot, **_up_queue("status/ingest"))
+        self.source_sub = TopicSubscriber(session, topics.status_topic("ingest"), robot, **_up_queue("status/ingest"),
+                                          decoder=inputs.decode_status)
         self.source_end: Optional[dict] = None  # ingest's end-of-source counters, once it has published them
         self.frames: list = []
         self.processed: list = []  # (sensor stamp ns, sample token or "", global boxes) per processed frame
