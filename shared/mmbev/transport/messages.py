@@ -159,7 +159,7 @@ def _short(value, limit: int = 120) -> str:
 
 
 def decode_header(header: Union[bytes, bytearray, memoryview, None]) -> dict:
-    """Parse and type-check a header; raises DecodeError('garbage' | 'schema_version')."""
+    """Parse and type-check a header; raises DecodeError('garbage' | 'schema_version' | 'range')."""
     if header is None or len(header) == 0:
         raise DecodeError("garbage", "no header (empty attachment)")
     try:
