@@ -147,8 +147,9 @@ services:
       <<: *mmbev-env
       MMBEV_CONTROL__TOKEN_FILE: ${MMBEV_CONTROL_TOKEN_FILE:+/run/secrets/mmbev_control_token}
       MMBEV_CONTROL__DATA_DIR: /var/lib/mmbev
-    volumes:
+    volumes:  # (a list replaces the anchor's: the cache and certificate mounts are repeated here)
       - mmbev-cache:/var/cache/mmbev
+      - ${MMBEV_ZENOH_CERTS:-./deploy/certs}:/etc/mmbev/certs:ro
       - mmbev-control:/var/lib/mmbev
     secrets:
       - mmbev_control_token

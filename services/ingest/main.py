@@ -1,11 +1,11 @@
 """ingest: streams a source at real sensor rates and clocks (mmbev.stages.ingest.replay), each sensor and the
 ground truth on its own topic, stamped `exposure_wall_ns` (its instant on the live timeline) and `ingest_wall_ns`
-(segment "ingest.late"); its status heartbeat feeds mmbev up's stall watch."""
+(segment "ingest.late"); its status heartbeat feeds mmbev up's stall watch. A restart stamps after the mesh's newest
+detections, so the stages take its sweeps instead of dropping them as out of order."""
 from __future__ import annotations
 
 import logging
 import time
-
 from mmbev.config.schema import ConfigError
 from mmbev.core.sensors import CameraFrame, EgoState, GroundTruth, LidarSweep, rig_to_dict
 from mmbev.mesh import servicekit
@@ -38,7 +38,7 @@ def main(args, node=None) -> int:
         node.publisher(topics.topic("calibration")).put(messages.Message(
             "calibration", servicekit.now_ns(), "ego", meta={"rig": rig_to_dict(source.rig)}))
         servicekit.wait_for_services(node, {s for s in args.wait_for.split(",") if s}, args.wait_timeout_s)
-        sent, sweeps = 0, out[LidarSweep][0]
+        sent, sweeps, _ = 0, out[LidarSweep][0], replay.start_after(servicekit.newest_stamp(node))
         for msg, exposure, extra in replay:
             delay = (exposure - time.time_ns()) * 1e-9
             if not node.ok() or (delay > 0 and node.wait(delay)):

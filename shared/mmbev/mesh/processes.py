@@ -265,7 +265,7 @@ class Recorder:
             while (st := self.source_sub.poll()) is not None:
                 counters = st.meta.get("counters", {})
                 if counters.get("done"):
-                    self.source_end = counters
+                    self.source_end = dict(counters, pid=st.meta.get("pid"))
             while (t := self.truth_sub.poll()) is not None:
                 if t.sample_token:
                     self.keyframes.append((t.sample_token, int(t.stamp_ns)))
@@ -487,7 +487,9 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                 next_status = time.monotonic()
                 log.info("%s", live_status_line(recorder, stall_watch.latest, next_status - started))
             # (a clean exit, not one the supervisor made restarting it: it leaves no process behind)
-            if not source_done and (recorder.source_end is not None or
+            # (the end of the running ingest's source: one stopped to be restarted also says "done" as it goes)
+            ended = recorder.source_end is not None and recorder.source_end.get("pid") in (None, sup.pid("ingest"))
+            if not source_done and (ended or
                                     (ingest.exit_codes and ingest.exit_codes[-1] == 0 and ingest.proc is None)):
                 source_done, done_at = True, time.monotonic()
             if source_done:

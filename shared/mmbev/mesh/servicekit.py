@@ -420,6 +420,21 @@ class Stage:
         return iter((self.cfg, self.counter, self.detector, self.node, self.live, self.status, self.rig))
 
 
+def newest_stamp(node, timeout_s: float = 1.0) -> Optional[int]:
+    """The newest sensor stamp the running mesh has published detections for (latest-value queries of the full
+    frame and of the mandatory set), or None on a fresh mesh."""
+    from mmbev.transport import topics
+    stamps = []
+    for name in ("detections", "detections/mandatory"):
+        try:
+            msg = node.get_latest(topics.topic(name), timeout=timeout_s)
+        except Exception:  # a query that fails is a mesh with nothing to say: start at the scene's own stamps
+            msg = None
+        if msg is not None and isinstance(getattr(msg, "stamp_ns", None), int):
+            stamps.append(msg.stamp_ns)
+    return max(stamps) if stamps else None
+
+
 def wait_for_services(node, wanted: set, timeout_s: float) -> None:
     """Block until every service in `wanted` holds its liveliness token (logged every 10 s), or timeout_s passed
     (then go on, with a warning naming who is missing); then let the subscribers' links settle."""

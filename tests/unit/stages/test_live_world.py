@@ -92,3 +92,26 @@ def test_a_source_rendering_slower_than_real_time_slips_the_clock():
     recorded = Replay(_SlowSource(clock, streaming=False), loop=1, clock=lambda: clock.now, lead_ns=0)
     list(recorded)
     assert recorded.slipped_s == 0.0
+
+
+class _PosedSource(_SlowSource):
+    def messages(self, decode_images=False):
+        from mmbev.core.sensors import EgoPose
+        for msg, extra in super().messages(decode_images):
+            pose = EgoPose(msg.stamp_ns, np.zeros(3), np.array([1.0, 0, 0, 0]))
+            yield EgoState(msg.stamp_ns, pose, msg.velocity, 0.0, 0.0, 0.0), extra
+
+
+def test_a_restarted_replay_carries_on_after_the_meshs_newest_stamp():
+    clock = SimpleNamespace(now=0)
+    _SlowSource = _PosedSource  # noqa: N806 (messages with poses, which a shifted stamp moves too)
+    fresh = [m.stamp_ns for m, _, _ in Replay(_SlowSource(clock, streaming=False), loop=2, clock=lambda: clock.now)]
+    assert fresh[0] == 1_000_000_000 and fresh == sorted(fresh)  # a fresh mesh: the scene's own stamps
+    restarted = Replay(_SlowSource(clock, streaming=False), loop=2, clock=lambda: clock.now)
+    restarted.start_after(fresh[-1])  # the mesh already published detections up to the old process's last sweep
+    stamps = [m.stamp_ns for m, _, _ in restarted]
+    assert stamps[0] == fresh[-1] + 1_000_000_000 and stamps == sorted(stamps) and len(stamps) == len(fresh)
+    assert [b - a for a, b in zip(stamps, stamps[1:])] == [b - a for a, b in zip(fresh, fresh[1:])]
+    early = Replay(_SlowSource(clock, streaming=False), loop=1, clock=lambda: clock.now)
+    early.start_after(0)  # an older stamp than the scene's: nothing to shift
+    assert [m.stamp_ns for m, _, _ in early][0] == 1_000_000_000

@@ -15,7 +15,7 @@ monotonic while the world restarts.
 from __future__ import annotations
 
 import time
-from typing import Callable, Iterator
+from typing import Optional, Callable, Iterator
 
 from mmbev.core.sensors import shifted
 from mmbev.transport import topics
@@ -36,6 +36,13 @@ class Replay:
         self.slip_tolerance_ns = slip_tolerance_ns
         self.passes = 0
         self.slipped_ns = 0  # how far the clock slipped behind a source rendering slower than real time
+        self.after_ns: Optional[int] = None  # start_after(): every stamp comes after this one
+
+    def start_after(self, stamp_ns: Optional[int], margin_ns: int = 1_000_000_000) -> None:
+        """Stamp the replay after `stamp_ns` (+ margin): a restarted ingest joining a mesh that has seen later
+        stamps (the newest detections) carries on its timeline instead of going back to the scene's start, which
+        every stage would drop as out of order."""
+        self.after_ns = None if stamp_ns is None else int(stamp_ns) + int(margin_ns)
 
     @property
     def slipped_s(self) -> float:
@@ -69,6 +76,8 @@ class Replay:
                 first = raw.stamp_ns if first is None else first
                 if self.duration_s > 0 and raw.stamp_ns - first > self.duration_s * 1e9:
                     break
+                if s0 is None and self.after_ns is not None and raw.stamp_ns + offset <= self.after_ns:
+                    offset = self.after_ns - raw.stamp_ns  # the first message of this process: after the mesh's newest
                 msg = shifted(raw, offset)
                 if s0 is None:
                     s0, t0 = msg.stamp_ns, self.clock() + self.lead_ns
