@@ -23,8 +23,8 @@ def test_a_stopped_then_killed_stage_is_replaced_by_its_spare_and_nothing_else_g
     until, box = threading.Event(), {}
 
     def on_run(handle):
-        inj = FaultInjector(handle, [("lidar_encoder", "stop"), ("lidar_encoder", "kill")], stop_s=6.0,
-                            window_s=15.0, warmup_s=240.0, baseline_s=4.0)
+        inj = FaultInjector(handle, [("lidar_encoder", "stop"), ("lidar_encoder", "kill")], stop_s=4.0,
+                            window_s=10.0, warmup_s=240.0, baseline_s=4.0)
         box["inj"] = inj
         threading.Thread(target=lambda: (inj.done.wait(), until.set()), daemon=True).start()
         inj.start()

@@ -488,7 +488,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                 log.info("%s", live_status_line(recorder, stall_watch.latest, next_status - started))
             # (a clean exit, not one the supervisor made restarting it: it leaves no process behind)
             # (the end of the running ingest's source: one stopped to be restarted also says "done" as it goes)
-            ended = recorder.source_end is not None and recorder.source_end.get("pid") in (None, sup.pid("ingest"))
+            ended = (recorder.source_end is not None and not ingest.restarting
+                     and recorder.source_end.get("pid") in (None, sup.pid("ingest")))
             if not source_done and (ended or
                                     (ingest.exit_codes and ingest.exit_codes[-1] == 0 and ingest.proc is None)):
                 source_done, done_at = True, time.monotonic()
