@@ -120,6 +120,7 @@ detector:
   score_threshold: 0.2
   mandatory_score_threshold: 0.1
   top_k: 100
+  memory_trim_s: 5.0
   proposer:
     cell_m: 0.3
     ground_z_m: 0.25

@@ -315,6 +315,10 @@ class DetectorConfig(_Section):
                                          "threshold applies (a miss in the braking cone costs more than a false "
                                          "alarm); at or above score_threshold: no difference")
     top_k: int = Field(100, ge=1, le=1000, description="At most this many boxes per frame before NMS")
+    memory_trim_s: float = Field(5.0, ge=0, le=3600, description="A model stage hands its heap's free pages back to "
+                                                                "the OS at most this often, between frames (glibc "
+                                                                "malloc_trim; 0: never): varying tensor shapes "
+                                                                "otherwise fragment the heap and RSS creeps up (s)")
     proposer: ProposerConfig = ProposerConfig()
 
 
