@@ -61,10 +61,13 @@ def run(args) -> int:
              f"{args.profile or 'default (mmbev)'}", "",
              f"{summary['frames']} full frames, {summary.get('lane_frames', 0)} mandatory-lane outputs; restarts "
              f"{summary['restarts']}; stalls {len(summary['stalls'])}.", "",
-             f"RSS growth from {args.warmup_s:g} s to the end (goal < 5%):", "",
-             "| process | RSS after warm-up (MB) | at the end (MB) | growth | restarted meanwhile |", "|---|---|---|---|---|"]
+             f"RSS growth after the {args.warmup_s:g} s warm-up (goal < 5%): the median and the peak of the samples "
+             f"of the last 5 minutes against the first 5, and the last sample against the first:", "",
+             "| process | median first 5 min (MB) | median last 5 min (MB) | median growth | peak growth | "
+             "first sample (MB) | last sample (MB) | growth | restarted meanwhile |", "|---|---|---|---|---|---|---|---|---|"]
     for n, g in result["rss"].items():
-        lines.append(f"| {n} | {g['start_mb']} | {g['end_mb']} | {g['growth_pct']:+.1f}% | "
+        lines.append(f"| {n} | {g['early_median_mb']} | {g['late_median_mb']} | {g['median_growth_pct']:+.1f}% | "
+                     f"{g['peak_growth_pct']:+.1f}% | {g['start_mb']} | {g['end_mb']} | {g['growth_pct']:+.1f}% | "
                      f"{'yes' if g['restarted'] else 'no'} |")
     d = result["e2e_p95_drift"]
     lines += ["", "e2e p95 drift (goal < 10%): " + (

@@ -73,19 +73,33 @@ def _pct(v: np.ndarray, q: float) -> Optional[float]:
 
 
 def summarise(samples: list, minutes_rows: list, warmup_s: float = 120.0, edge_minutes: int = 5) -> dict:
-    """RSS growth per process (%) from the first sample after warm-up to the last (a process restarted meanwhile
-    is flagged: its memory started over), and e2e p95 drift (%): the median of the last edge_minutes' p95 against
-    the first edge_minutes' after warm-up."""
+    """RSS growth per process (%) after warm-up three ways: the last sample against the first (what a glance at
+    two `ps` readings gives), and the median and the peak of the last edge_minutes' samples against those of the
+    first edge_minutes. A model stage's RSS swings by tens of MB within a minute (heap trims, transient crop
+    buffers), so one sample at each end measures where in a swing they fell; the window medians and peaks measure
+    a trend. A process restarted meanwhile is flagged (its memory started over). e2e p95 drift (%): the median of
+    the last edge_minutes' p95 against the first edge_minutes' after warm-up."""
     samples = [s for s in samples if s.get("rss_mb")]  # (one taken while the mesh was stopping has no processes)
     after = [s for s in samples if s["t_s"] >= warmup_s] or samples
     growth = {}
     if after:
         first, last = after[0], after[-1]
+        span = edge_minutes * 60.0
+        early = [s for s in after if s["t_s"] < after[0]["t_s"] + span]
+        late = [s for s in after if s["t_s"] > last["t_s"] - span]
+        pct = lambda a, b: round(100.0 * (b - a) / a, 1)
         for n, v in last["rss_mb"].items():
             base = first["rss_mb"].get(n)
-            if base:
-                growth[n] = {"start_mb": base, "end_mb": v, "growth_pct": round(100.0 * (v - base) / base, 1),
-                             "restarted": last["restarts"].get(n, 0) != first["restarts"].get(n, 0)}
+            if not base:
+                continue
+            e = [s["rss_mb"][n] for s in early if n in s["rss_mb"]]
+            l_ = [s["rss_mb"][n] for s in late if n in s["rss_mb"]]
+            em, lm, ep, lp = float(np.median(e)), float(np.median(l_)), max(e), max(l_)
+            growth[n] = {"start_mb": base, "end_mb": v, "growth_pct": pct(base, v),
+                         "early_median_mb": round(em, 1), "late_median_mb": round(lm, 1),
+                         "median_growth_pct": pct(em, lm), "early_peak_mb": ep, "late_peak_mb": lp,
+                         "peak_growth_pct": pct(ep, lp), "minutes_each": edge_minutes,
+                         "restarted": last["restarts"].get(n, 0) != first["restarts"].get(n, 0)}
     warm_min = int(np.ceil(warmup_s / 60.0))
     p95 = [r["e2e_p95_ms"] for r in minutes_rows[warm_min:] if r["e2e_p95_ms"] is not None]
     drift = None

@@ -116,6 +116,12 @@ def test_soak_growth_and_drift():
     samples[-1] = {"t_s": 600.0, "rss_mb": {"sync": 110.0}, "restarts": {"sync": 1}}
     out = summarise(samples, rows, warmup_s=120.0, edge_minutes=3)
     assert out["rss"]["sync"]["growth_pct"] == pytest.approx(100 * 6 / 104, abs=0.1) and out["rss"]["sync"]["restarted"]
+    # one high last sample moves the endpoint figure, not the window median; the peak shows it
+    assert out["rss"]["sync"]["median_growth_pct"] == pytest.approx(0.0) and out["rss"]["sync"]["late_peak_mb"] == 110.0
+    samples = [{"t_s": 10.0 * i, "rss_mb": {"sync": 100.0 + (i % 2) * 10 + i * 0.1}, "restarts": {"sync": 0}}
+               for i in range(120)]  # swings of 10 MB around a slow 1 MB-a-minute climb
+    g = summarise(samples, rows, warmup_s=120.0, edge_minutes=3)["rss"]["sync"]
+    assert 5 < g["median_growth_pct"] < 10 and 5 < g["peak_growth_pct"] < 10  # the climb, not the swings
     d = out["e2e_p95_drift"]
     assert d["early_p95_ms"] == pytest.approx(430.0) and d["late_p95_ms"] == pytest.approx(480.0)
 
