@@ -120,6 +120,11 @@ detector:
   score_threshold: 0.2
   mandatory_score_threshold: 0.1
   top_k: 100
+  device: auto
+  precision: auto
+  backend: torch
+  engine_dir: ''
+  gpu_memory_fraction: 0.0
   memory_trim_s: 5.0
   proposer:
     cell_m: 0.3

@@ -6,12 +6,14 @@ FROM ${BASE_IMAGE}
 
 ARG GIT_COMMIT=unknown
 ARG KEEP_BASE_TORCH=0
+ARG ORT_INDEX=
 ENV PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     MMBEV_GIT_COMMIT=${GIT_COMMIT} \
     MMBEV_SIM__CACHE_DIR=/var/cache/mmbev \
-    MMBEV_CONTROL__DATA_DIR=/var/lib/mmbev
+    MMBEV_CONTROL__DATA_DIR=/var/lib/mmbev \
+    MMBEV_DETECTOR__ENGINE_DIR=/var/cache/mmbev/engines
 
 # configs/ is copied beside shared/ because shared/mmbev/configs links to it; the install makes it package data.
 WORKDIR /opt/mmbev
@@ -21,9 +23,9 @@ COPY services ./services
 COPY configs ./configs
 COPY deploy/install.sh ./deploy/install.sh
 
-RUN KEEP_BASE_TORCH=${KEEP_BASE_TORCH} sh deploy/install.sh \
+RUN KEEP_BASE_TORCH=${KEEP_BASE_TORCH} ORT_INDEX=${ORT_INDEX} sh deploy/install.sh \
     && useradd --system --uid 10001 --home-dir /var/cache/mmbev --create-home mmbev \
-    && install -d -o mmbev -g mmbev -m 0700 /var/lib/mmbev \
+    && install -d -o mmbev -g mmbev -m 0700 /var/lib/mmbev /var/cache/mmbev/engines \
     && mmbev --help > /dev/null
 
 USER 10001

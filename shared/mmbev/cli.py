@@ -30,6 +30,7 @@ SUBCOMMANDS = {
     "train": ("mmbev.model.train", "train the fusion or LiDAR-only detector on synthetic worlds (resumable)"),
     "bench": ("mmbev.commands.bench", "all nine configurations side by side: latency, recall by criticality, e2e mesh"),
     "config": ("mmbev.commands.config", "the configuration schema: effective config, default.yaml, README table, drift check"),
+    "onnx": ("mmbev.commands.onnx", "export the detector to ONNX, check and time it against PyTorch, TensorRT builds"),
     "faults": ("mmbev.commands.faults", "the fault suite: kill, stop and restart every process of a running mesh in turn"),
     "soak": ("mmbev.commands.soak", "the mesh on a looping scene for N minutes: memory, latency, errors over time"),
     "status": ("mmbev.commands.status", "list the services alive on the Zenoh network and their counters"),

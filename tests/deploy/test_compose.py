@@ -148,6 +148,14 @@ def test_jetson_override_uses_l4t_nvidia_runtime_and_host_network():
         assert "l4t-pytorch" in s["build"]["args"]["BASE_IMAGE"] and s["build"]["args"]["KEEP_BASE_TORCH"] == "1"
     assert not any(services[s].get("deploy") for s in GPU_SERVICES)  # the runtime, not a device reservation
     assert services["router"]["command"] == ["--config", "orin"]
+    # the model stages on the GPU with TensorRT engines (issue 15), settings the config accepts
+    from mmbev.config.schema import load_config
+    for name in ("camera_encoder", "lidar_encoder", "fusion_head", "mandatory_lane"):
+        env = services[name]["environment"]
+        assert env["MMBEV_DETECTOR__DEVICE"] == "cuda" and env["MMBEV_DETECTOR__BACKEND"] == "tensorrt", name
+        dc = load_config(environ={k: str(v) for k, v in env.items() if k.startswith("MMBEV_DETECTOR__")}).detector
+        assert (dc.device, dc.backend, dc.precision) == ("cuda", "tensorrt", "fp16") and 0 < dc.gpu_memory_fraction < 1
+    assert "onnxruntime-gpu" in (REPO / "deploy/install.sh").read_text()
 
 
 @needs_compose

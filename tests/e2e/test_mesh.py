@@ -244,3 +244,32 @@ def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
         keys = [(ln.split(": dropped")[0].split()[-1], ln.split("(")[1].split(")")[0]) for ln in lines]
         assert len(keys) == len(set(keys)), f"{service} logged a reason twice: {lines}"
     assert "non_finite" in logs["sync"]
+
+
+def test_the_mesh_on_the_onnxruntime_backend_gives_the_torch_backends_detections(both_modes, cache_dir, tmp_path,
+                                                                                  monkeypatch):
+    """detector.backend onnxruntime in every model stage (issue 15): the three processes that load the fusion
+    model export it into one fresh engine folder at the same time (one wins, the others reuse it), and in sync mode
+    (every bundle, in order) the keyframes' detections match the PyTorch run's above."""
+    import glob
+    _, (s_sum, _, s_results), _ = both_modes
+    monkeypatch.setenv("MMBEV_DETECTOR__BACKEND", "onnxruntime")
+    monkeypatch.setenv("MMBEV_DETECTOR__ENGINE_DIR", str(tmp_path / "engines"))
+    summary, frames, results = _run(tmp_path, "onnx", profile="dense", mode="sync", rate=1.0)
+    assert abs(summary["frames"] - s_sum["frames"]) <= 1 and all(v == 0 for v in summary["restarts"].values())
+    logs = {p.rsplit("/", 1)[-1]: open(p).read() for p in glob.glob(str(tmp_path / "onnx-logs" / "*.log"))}
+    for stage in ("lidar_encoder", "camera_encoder", "fusion_head", "mandatory_lane"):
+        assert "onnxruntime (CPUExecutionProvider" in logs[f"{stage}.log"], stage
+    folders = [p for p in (tmp_path / "engines").iterdir() if not p.name.startswith(".")]
+    assert sorted(p.name.split("-")[0] for p in folders) == ["fusion", "lidar"]  # one export per model, no debris
+    assert not [p for p in (tmp_path / "engines").iterdir() if p.name.startswith(".")]
+    compared = 0
+    for token, want in s_results["results"].items():
+        got = results["results"].get(token)
+        assert got is not None, token
+        a = sorted((round(b["detection_score"], 2), b["detection_name"]) for b in want if b["detection_score"] > 0.3)
+        b = sorted((round(b["detection_score"], 2), b["detection_name"]) for b in got if b["detection_score"] > 0.3)
+        # the same confident boxes; a score on a rounding edge may land 0.01 to either side
+        assert len(a) == len(b) and all(x[1] == y[1] and abs(x[0] - y[0]) <= 0.011 for x, y in zip(a, b)), token
+        compared += len(a)
+    assert compared > 0

@@ -315,11 +315,31 @@ class DetectorConfig(_Section):
                                          "threshold applies (a miss in the braking cone costs more than a false "
                                          "alarm); at or above score_threshold: no difference")
     top_k: int = Field(100, ge=1, le=1000, description="At most this many boxes per frame before NMS")
+    device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:[0-9]{1,2})?)$",
+                        description="Where every model stage computes: auto (the first CUDA device when torch sees "
+                                    "one, else the CPU), cpu, cuda or cuda:N")
+    precision: Literal["auto", "fp32", "fp16", "int8"] = Field(
+        "auto", description="auto: fp16 on CUDA (autocast; the pools stay fp32), fp32 on the CPU; int8 needs "
+                            "backend tensorrt and `mmbev onnx --calibrate`")
+    backend: Literal["torch", "onnxruntime", "tensorrt"] = Field(
+        "torch", description="What runs the model's dense subgraphs: eager PyTorch, ONNX Runtime (exported once "
+                             "into engine_dir), or TensorRT engines built by ONNX Runtime's TensorRT provider and "
+                             "cached there (a Jetson); one that cannot run here falls back to torch, logged")
+    engine_dir: str = Field("", max_length=4096, description="Where the ONNX exports and TensorRT engines are kept "
+                                                             "('': $MMBEV_ENGINE_DIR or .cache/mmbev/engines)")
+    gpu_memory_fraction: float = Field(0.0, ge=0, le=1, description="On CUDA, each model process's cap on the GPU's "
+                                                                    "memory (several share one GPU); 0: no cap")
     memory_trim_s: float = Field(5.0, ge=0, le=3600, description="A model stage hands its heap's free pages back to "
                                                                 "the OS at most this often, between frames (glibc "
                                                                 "malloc_trim; 0: never): varying tensor shapes "
                                                                 "otherwise fragment the heap and RSS creeps up (s)")
     proposer: ProposerConfig = ProposerConfig()
+
+    @model_validator(mode="after")
+    def _int8_needs_tensorrt(self):
+        if self.precision == "int8" and self.backend != "tensorrt":
+            raise ValueError("precision int8 needs backend tensorrt (engines built from a calibration table)")
+        return self
 
 
 class TransportConfig(_Section):

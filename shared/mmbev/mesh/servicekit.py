@@ -412,8 +412,25 @@ def load_detector(cfg: Config, service: str, model: Optional[str] = None):
     if (service, model) in _preloaded:  # a standby that took over: loaded and warmed up already
         return _preloaded.pop((service, model))
     path = os.path.join(dc.weights_dir, f"{model}.pt") if dc.weights_dir else None
+    from mmbev.model.runtime import BackendError
+    # what the config asks for, then what still runs when that cannot here (each fallback logged with its reason):
+    # PyTorch instead of an unavailable backend, the CPU instead of a missing CUDA device
+    tries = [dict(device=dc.device, precision=dc.precision, backend=dc.backend)]
+    if dc.backend != "torch":
+        tries.append(dict(tries[-1], backend="torch", precision="auto" if dc.precision == "int8" else dc.precision))
+    if dc.device not in ("auto", "cpu"):
+        tries.append(dict(tries[-1], device="cpu", precision="fp32"))
     try:
-        det = Detector(model, path, threads=dc.threads)
+        for k, place in enumerate(tries):
+            try:
+                det = Detector(model, path, threads=dc.threads, engine_dir=dc.engine_dir,
+                               gpu_memory_fraction=dc.gpu_memory_fraction, **place)
+                break
+            except BackendError as err:
+                if k == len(tries) - 1:
+                    raise
+                log.error("%s: %s; trying %s", service, err, tries[k + 1])
+        log.info("%s: detector %s", service, det.describe())
     except (WeightsError, OSError, ValueError, RuntimeError) as err:
         log.error("%s: cannot load the learned %s detector (%s); falling back to the classical one",
                   service, model, err)

@@ -233,6 +233,7 @@ class LiftSplat(nn.Module):
 
         pixel_mask (B, N, h, w) bool: only these feature cells are lifted (the sparse path's ROI mask), so cells
         that held no real features contribute nothing, and cost nothing."""
+        depth_and_context = depth_and_context.float()  # the sum-pool stays fp32 when the convs run in half
         b, n, _, h, w = depth_and_context.shape
         d = self.cfg.depth_bins
         depth_logits = depth_and_context[:, :, :d]
@@ -269,6 +270,7 @@ class PillarEncoder(nn.Module):
         self.cfg = cfg
         self.pfn = nn.Sequential(nn.Linear(POINT_FEATURES + 5, cfg.lidar_channels, bias=False),
                                  nn.BatchNorm1d(cfg.lidar_channels), nn.ReLU(inplace=True))
+        self.engines: dict = {}  # the BEVFusion's (shared): an exported "pfn" replaces self.pfn (model.runtime)
 
     def voxelize(self, points: Sequence[torch.Tensor]):
         """-> point features (P, 5), pillar id of each point (P,) (compact 0..M-1), flattened cell of each
@@ -299,6 +301,7 @@ class PillarEncoder(nn.Module):
         c = self.cfg.lidar_channels
         # channel-major from the start: (c, cells) filled column-wise, so the (batch, c, nx, ny) map needs no
         # transposing copy of the whole grid for one sample (the mandatory lane's windows pay it on every sweep)
+        pts = pts.float()  # voxelization and the scatter stay fp32 under autocast
         dense = pts.new_zeros((c, batch * n * n))
         if m:
             # Intensity arrives in nuScenes units (0..255); the PFN sees it in 0..1 like the other channels.
@@ -311,7 +314,8 @@ class PillarEncoder(nn.Module):
             centers = torch.stack([center_x, center_y], dim=1)
             decorated = torch.cat([pts, pts[:, :3] - mean_xyz[pillar_of_point],
                                    pts[:, :2] - centers[pillar_of_point]], dim=1)
-            feats = self.pfn(decorated)
+            pfn = self.engines.get("pfn", self.pfn)
+            feats = pfn(decorated).to(pts.dtype)
             index = pillar_of_point[:, None].expand(-1, c)
             if self.cfg.pillar_pool == "max":
                 pooled = feats.new_zeros((m, c)).scatter_reduce(0, index, feats, reduce="amax", include_self=False)
@@ -403,6 +407,11 @@ class BEVFusion(nn.Module):
         self.fuser = ConvFuser(fused_in, cfg.bev_channels)
         self.bev_backbone = BevBackbone(cfg.bev_channels)
         self.head = CenterHead(self.bev_backbone.out_channels)
+        # The dense subgraphs by name (model.runtime.SUBGRAPHS: "camera", "pfn", "lidar_bev", "bev", "head"); an
+        # entry here (an ONNX Runtime / TensorRT session, model.runtime.attach) runs instead of the PyTorch module.
+        # Empty: eager PyTorch. Scatter, pooling and the lift-splat geometry stay in PyTorch either way.
+        self.engines: dict = {}
+        self.pillars.engines = self.engines
 
     # -- camera stages
     @staticmethod
@@ -410,9 +419,34 @@ class BEVFusion(nn.Module):
         x = images.float() / 255.0 if images.dtype == torch.uint8 else images
         return x - 0.5
 
+    def camera_net(self, x: torch.Tensor) -> torch.Tensor:
+        """The "camera" subgraph: normalized (M, 3, H, W) -> (M, D + C, H/s, W/s): backbone, neck, depth net."""
+        return self.depth_net(self.camera_neck(*self.camera_backbone(x)))
+
     def camera_features(self, images_flat: torch.Tensor) -> torch.Tensor:
-        """(M, 3, H, W) -> (M, D + C, H/s, W/s): backbone, neck, depth net."""
-        return self.depth_net(self.camera_neck(*self.camera_backbone(self.normalize_images(images_flat))))
+        """(M, 3, H, W) uint8 or 0..1 -> (M, D + C, H/s, W/s)."""
+        x = self.normalize_images(images_flat)
+        engine = self.engines.get("camera")
+        return self.camera_net(x) if engine is None else engine(x)
+
+    def lidar_block(self, x: torch.Tensor) -> torch.Tensor:
+        """The "lidar_bev" subgraph: the pillar map (B, C, nx, ny) -> the LiDAR BEV features, same shape."""
+        return self.engines.get("lidar_bev", self.lidar_bev)(x)
+
+    def bev_net(self, x: torch.Tensor) -> torch.Tensor:
+        """The "bev" subgraph: the concatenated branch maps (B, C_cam + C_lidar, X, Y) -> BEV backbone features."""
+        return self.bev_backbone(self.fuser.conv(x))
+
+    def bev_features(self, maps: Sequence[torch.Tensor]) -> torch.Tensor:
+        """Fuser + BEV backbone on the branch maps (camera first when present), any window of the grid."""
+        x = torch.cat(list(maps), dim=1)
+        engine = self.engines.get("bev")
+        return self.bev_net(x) if engine is None else engine(x)
+
+    def head_outputs(self, x: torch.Tensor) -> dict:
+        """The "head" subgraph: BEV backbone features -> the head's maps (fp32 whatever the precision ran)."""
+        out = self.engines.get("head", self.head)(x)
+        return {k: v.float() for k, v in out.items()}
 
     def camera_dense(self, images: torch.Tensor) -> tuple[torch.Tensor, None]:
         b, n = images.shape[:2]
@@ -439,7 +473,7 @@ class BEVFusion(nn.Module):
     # -- the whole model
     def forward(self, batch: dict, crop_plan=None) -> dict:
         points = batch["points"]
-        lidar = self.lidar_bev(self.pillars(points))
+        lidar = self.lidar_block(self.pillars(points))
         maps = [lidar]
         depth_logits = camera_mask = None
         if self.cfg.use_camera:
@@ -459,7 +493,7 @@ class BEVFusion(nn.Module):
                 # decode the fusion head falls back to when camera features are late or absent.
                 camera = camera * keep.to(camera.dtype).view(-1, 1, 1, 1)
             maps.insert(0, camera)
-        out = self.head(self.bev_backbone(self.fuser(maps)))
+        out = self.head_outputs(self.bev_features(maps))
         out["depth_logits"] = depth_logits
         out["camera_mask"] = camera_mask
         return out

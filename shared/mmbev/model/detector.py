@@ -7,6 +7,7 @@ out of the lift; with no camera features at all the fusion head decodes with an 
 """
 from __future__ import annotations
 
+import contextlib
 from typing import Optional
 
 import cv2
@@ -46,15 +47,42 @@ def window_span(window, grid_size: int, context_cells: int) -> tuple:
 
 
 class Detector:
-    def __init__(self, kind: str = "fusion", weights: Optional[str] = None, threads: Optional[int] = None):
+    """device: auto | cpu | cuda[:N]; precision: auto (fp16 on CUDA, fp32 on the CPU) | fp32 | fp16 | int8 (TensorRT
+    only); backend: torch | onnxruntime | tensorrt (mmbev.model.runtime: the dense subgraphs exported to ONNX once,
+    into engine_dir, and run by ONNX Runtime, or by TensorRT engines it builds and caches). A backend that cannot
+    run here raises runtime.BackendError with the reason."""
+
+    def __init__(self, kind: str = "fusion", weights: Optional[str] = None, threads: Optional[int] = None,
+                 device: str = "cpu", precision: str = "fp32", backend: str = "torch", engine_dir: str = "",
+                 gpu_memory_fraction: float = 0.0):
+        from mmbev.model import runtime
         from mmbev.model.weights import load_weights
         if threads:
             torch.set_num_threads(int(threads))
         self.kind = kind
         from mmbev.model.bevfusion import fold_batchnorm
+        self.device = runtime.resolve_device(device)
+        self.precision = runtime.resolve_precision(precision, self.device, backend)
+        runtime.share_gpu(self.device, gpu_memory_fraction)
         self.model, self.cfg = load_weights(kind, weights)
         self.model = fold_batchnorm(self.model.eval())  # inference only: BN folded into the convs
+        self.backend = runtime.attach(self.model, backend, self.device, self.precision,
+                                      runtime.engine_folder(engine_dir, kind, runtime.weights_id(weights, kind)),
+                                      kind, runtime.weights_id(weights, kind), threads or 1
+                                      ) if backend != "torch" else {"backend": "torch"}
+        self.model.to(self.device)
+        self._amp = (lambda: runtime.autocast(self.device, self.precision)) if backend == "torch" else contextlib.nullcontext
+        self.host = runtime.HostBuffers(self.device)
         self._net_hw = (self.cfg.image_height, self.cfg.image_width)
+
+    def amp(self):
+        """The context every stage computes in (autocast fp16 under the torch backend's half precision)."""
+        return self._amp()
+
+    def describe(self) -> str:
+        b = self.backend
+        return (f"{self.kind} on {self.device}, {self.precision}, {b['backend']}"
+                + (f" ({b['provider']}, {b['folder']})" if b.get("provider") else ""))
 
     def warm_up(self, rig: Optional[Rig] = None) -> None:
         """One pass of every stage on synthetic input, so the first real frame does not pay torch's first-call
@@ -77,9 +105,10 @@ class Detector:
     @torch.no_grad()
     def lidar_features(self, points_ego: np.ndarray) -> np.ndarray:
         """(N, 5) ego-frame x, y, z, intensity (0..255), dt -> (C, nx, ny) float16 LiDAR BEV features."""
-        pts = torch.from_numpy(np.ascontiguousarray(points_ego, dtype=np.float32))
-        bev = self.model.lidar_bev(self.model.pillars([pts]))
-        return bev[0].numpy().astype(np.float16)
+        pts = self.host.tensor("points", np.asarray(points_ego, dtype=np.float32))
+        with self.amp():
+            bev = self.model.lidar_block(self.model.pillars([pts]))
+        return bev[0].to(torch.float16).cpu().numpy()
 
     @torch.no_grad()
     def lidar_features_spans(self, points_ego: np.ndarray, spans: list) -> np.ndarray:
@@ -95,11 +124,12 @@ class Detector:
         keep = np.zeros(len(pts), dtype=bool)
         for x0, x1, y0, y1 in spans:
             keep |= (ix >= x0) & (ix < x1) & (iy >= y0) & (iy < y1)
-        pillars = self.model.pillars([torch.from_numpy(pts[keep])])
-        out = torch.zeros((self.cfg.lidar_channels, n, n))
-        for x0, x1, y0, y1 in spans:
-            out[:, x0:x1, y0:y1] = self.model.lidar_bev(pillars[:, :, x0:x1, y0:y1])[0]
-        return out.numpy()
+        with self.amp():
+            pillars = self.model.pillars([self.host.tensor("span_points", pts[keep])])
+            out = torch.zeros((self.cfg.lidar_channels, n, n), device=self.device)
+            for x0, x1, y0, y1 in spans:
+                out[:, x0:x1, y0:y1] = self.model.lidar_block(pillars[:, :, x0:x1, y0:y1])[0]
+        return out.float().cpu().numpy()
 
     # ----------------------------------------------------------------- camera encoder
     @torch.no_grad()
@@ -127,28 +157,29 @@ class Detector:
             present[i] = True
             small = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
             imgs[0, i] = cv2.cvtColor(small, cv2.COLOR_BGR2RGB).transpose(2, 0, 1)
-        m = self.model
-        images_t = torch.from_numpy(imgs)
-        if crop_plan is None:
-            feats, mask = m.camera_dense(images_t)
-        else:
-            feats, mask = m.camera_sparse(images_t, crop_plan)
-        if mask is None:
-            fh, fw = feats.shape[-2:]
-            mask = torch.ones((1, len(chans), fh, fw), dtype=torch.bool)
-        mask = mask & torch.from_numpy(present).view(1, -1, 1, 1)
-        bev, _ = m.view_transform(feats, torch.from_numpy(cam_to_ego).float(), torch.from_numpy(intrinsic).float(),
-                                  torch.from_numpy(transform).float(), mask)
-        return bev[0].numpy().astype(np.float16)
+        m, dev = self.model, self.device
+        images_t = self.host.tensor("images", imgs)
+        with self.amp():
+            if crop_plan is None:
+                feats, mask = m.camera_dense(images_t)
+            else:
+                feats, mask = m.camera_sparse(images_t, crop_plan)
+            if mask is None:
+                fh, fw = feats.shape[-2:]
+                mask = torch.ones((1, len(chans), fh, fw), dtype=torch.bool, device=dev)
+            mask = mask & torch.from_numpy(present).to(dev).view(1, -1, 1, 1)
+            calib = [torch.from_numpy(a).float().to(dev) for a in (cam_to_ego, intrinsic, transform)]
+            bev, _ = m.view_transform(feats, *calib, mask)
+        return bev[0].to(torch.float16).cpu().numpy()
 
     # -------------------------------------------------------------------- fusion head
     def _maps(self, lidar_bev: np.ndarray, camera_bev: Optional[np.ndarray]) -> list:
-        maps = [torch.from_numpy(np.asarray(lidar_bev, dtype=np.float32))[None]]
+        maps = [self.host.tensor("lidar_bev", np.asarray(lidar_bev, dtype=np.float32))[None]]
         if self.uses_camera:
             if camera_bev is None:
-                camera = torch.zeros((1, self.cfg.camera_bev_channels, *maps[0].shape[-2:]))
+                camera = torch.zeros((1, self.cfg.camera_bev_channels, *maps[0].shape[-2:]), device=self.device)
             else:
-                camera = torch.from_numpy(np.asarray(camera_bev, dtype=np.float32))[None]
+                camera = self.host.tensor("camera_bev", np.asarray(camera_bev, dtype=np.float32))[None]
             maps.insert(0, camera)
         return maps
 
@@ -166,7 +197,8 @@ class Detector:
         """BEV features -> boxes (Box3D, ego frame; velocity in ego axes). camera_bev None -> LiDAR-only decode."""
         from mmbev.model.targets import decode, to_box3d
         m = self.model
-        out = m.head(m.bev_backbone(m.fuser(self._maps(lidar_bev, camera_bev))))
+        with self.amp():
+            out = m.head_outputs(m.bev_features(self._maps(lidar_bev, camera_bev)))
         boxes, scores, labels = decode(out, self.cfg.grid, top_k=top_k, score_threshold=score_threshold)[0]
         return to_box3d(boxes, scores, labels)
 
@@ -205,7 +237,8 @@ class SparseDecoder:
     def add_dense(self) -> None:
         if not self.dense:
             m = self.det.model
-            self.out = m.head(m.bev_backbone(m.fuser(self.maps)))
+            with self.det.amp():
+                self.out = m.head_outputs(m.bev_features(self.maps))
             self.dense = True
 
     @torch.no_grad()
@@ -222,16 +255,18 @@ class SparseDecoder:
         m = self.det.model
         r = HEAD_RADIUS_CELLS
         for (x0, x1, y0, y1), (ex0, ex1, ey0, ey1) in zip(windows, spans):
-            feats = m.bev_backbone(m.fuser([t[:, :, ex0:ex1, ey0:ey1] for t in self.maps]))
+            with self.det.amp():
+                feats = m.bev_features([t[:, :, ex0:ex1, ey0:ey1] for t in self.maps])
             # paste one ring of context cells beyond the window too, so peak finding (3x3 max) at the window's
             # edge sees its real neighbours; boxes are then kept only inside the windows themselves
             px0, px1, py0, py1 = max(ex0, x0 - 1), min(ex1, x1 + 1), max(ey0, y0 - 1), min(ey1, y1 + 1)
             # the head only where it is pasted, plus its own receptive radius: the context cells feed the
             # backbone, but their head outputs would be thrown away (the head is ~40% of the decode per cell)
             hx0, hx1, hy0, hy1 = max(ex0, px0 - r), min(ex1, px1 + r), max(ey0, py0 - r), min(ey1, py1 + r)
-            part = m.head(feats[:, :, hx0 - ex0:hx1 - ex0, hy0 - ey0:hy1 - ey0])
+            with self.det.amp():
+                part = m.head_outputs(feats[:, :, hx0 - ex0:hx1 - ex0, hy0 - ey0:hy1 - ey0])
             if self.out is None:  # background everywhere the windows do not reach
-                self.out = {k: torch.zeros((1, v.shape[1], self.n, self.n)) for k, v in part.items()}
+                self.out = {k: torch.zeros((1, v.shape[1], self.n, self.n), device=v.device) for k, v in part.items()}
                 self.out["heatmap"].fill_(-30.0)
             for k, v in part.items():
                 self.out[k][:, :, px0:px1, py0:py1] = v[:, :, px0 - hx0:px1 - hx0, py0 - hy0:py1 - hy0]

@@ -365,14 +365,31 @@ def main(argv=None) -> int:
     p.add_argument("--exports", type=Path, default=DEFAULT_EXPORTS, help="where the worlds' exports are cached")
     p.add_argument("--out", type=Path, default=Path("out/model-eval"))
     p.add_argument("--no-devkit", action="store_true", help="skip the exports and the devkit mAP / NDS")
+    p.add_argument("--variants", nargs="+", default=["torch-fp32"],
+                   help="how each model runs, side by side on the same frames: torch-fp32, torch-fp16 (autocast, "
+                        "the GPU's half precision), onnxruntime-fp32 (the exported subgraphs, mmbev.model.runtime)")
     args = p.parse_args(argv)
+    bad = [v for v in args.variants if v not in ("torch-fp32", "torch-fp16", "onnxruntime-fp32")]
+    if bad:
+        p.error(f"unknown variant(s) {', '.join(bad)}: torch-fp32, torch-fp16, onnxruntime-fp32")
     torch.set_num_threads(args.threads)
     cfg = load_config()
     args.out.mkdir(parents=True, exist_ok=True)
     timing = {}
-    models = {k: load_weights(k, None if args.weights_dir is None else args.weights_dir / f"{k}.pt")[0]
-              for k in args.models}
-    model_cfg = next(iter(models.values())).cfg
+    from mmbev.model import runtime
+    models = {}  # label -> (kind, model, precision)
+    cpu = torch.device("cpu")
+    for k in args.models:
+        path = None if args.weights_dir is None else args.weights_dir / f"{k}.pt"
+        for variant in args.variants:
+            backend, precision = variant.split("-")
+            model = load_weights(k, path)[0]
+            if backend != "torch":
+                wid = runtime.weights_id(path, k)
+                runtime.attach(model, backend, cpu, precision, runtime.engine_folder("", k, wid) / "eval", k, wid,
+                               args.threads)
+            models[k if len(args.variants) == 1 else f"{k} {variant}"] = (k, model, precision)
+    model_cfg = next(iter(models.values()))[1].cfg
     dataroot, roots = None, {}
     if not args.no_devkit:
         t = time.perf_counter()
@@ -403,17 +420,18 @@ def main(argv=None) -> int:
               "frames": len(frames), "score_threshold": args.score_threshold,
               "match_distance_m": cfg.eval.match_distance_m, "max_range_m": cfg.eval.max_range_m,
               "sweeps_per_frame": [f["n_sweeps"] for f in frames], "models": {}}
-    for kind, model in models.items():
+    for label, (kind, model, precision) in models.items():
         t = time.perf_counter()
         # One pass, decoded down to DEVKIT_SCORE_FLOOR: the devkit ranks the low-score tail too (mAP integrates
         # over precision-recall), the recall figures keep the boxes at or above --score-threshold. Greedy NMS
         # never lets a lower box suppress a higher one, so filtering after it equals decoding at the threshold.
-        with Progress(f"{kind} inference", total=len(frames), unit="frames") as bar:
+        with Progress(f"{label} inference", total=len(frames), unit="frames") as bar:
             ranked = []
             for f in frames:
-                ranked.append(detect(model, f["sample"], min(DEVKIT_SCORE_FLOOR, args.score_threshold)))
+                with runtime.autocast(cpu, precision):
+                    ranked.append(detect(model, f["sample"], min(DEVKIT_SCORE_FLOOR, args.score_threshold)))
                 bar.update()
-        timing[f"{kind}_inference"] = round(time.perf_counter() - t, 1)
+        timing[f"{label}_inference"] = round(time.perf_counter() - t, 1)
         dets = [(b[s >= args.score_threshold], s[s >= args.score_threshold], lab[s >= args.score_threshold])
                 for b, s, lab in ranked]
         entry = {"recall": score_frames(frames, dets, cfg), "operating_points": {}}
@@ -428,10 +446,11 @@ def main(argv=None) -> int:
             t = time.perf_counter()
             results = {f["token"]: ego_boxes_to_results(*d, f["ego_state"].pose, f["token"])
                        for f, d in zip(frames, ranked)}
-            entry["devkit"] = devkit_metrics(dataroot, results, kind == "fusion", cfg, args.out / f"results-{kind}.json")
+            entry["devkit"] = devkit_metrics(dataroot, results, kind == "fusion", cfg,
+                                             args.out / f"results-{label.replace(' ', '-')}.json")
             entry["devkit"].get("nuscenes", {}).pop("devkit_summary", None)
-            timing[f"{kind}_devkit"] = round(time.perf_counter() - t, 1)
-        report["models"][kind] = entry
+            timing[f"{label}_devkit"] = round(time.perf_counter() - t, 1)
+        report["models"][label] = entry
     report["timing_s"] = timing
     (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float))
     md = markdown_report(report)
