@@ -258,10 +258,10 @@ def test_the_mesh_on_the_onnxruntime_backend_gives_the_torch_backends_detections
     summary, frames, results = _run(tmp_path, "onnx", profile="dense", mode="sync", rate=1.0)
     assert abs(summary["frames"] - s_sum["frames"]) <= 1 and all(v == 0 for v in summary["restarts"].values())
     logs = {p.rsplit("/", 1)[-1]: open(p).read() for p in glob.glob(str(tmp_path / "onnx-logs" / "*.log"))}
-    for stage in ("lidar_encoder", "camera_encoder", "fusion_head", "mandatory_lane"):
+    for stage in ("lidar_encoder", "camera_encoder", "fusion_head"):  # (the dense profile runs no lane)
         assert "onnxruntime (CPUExecutionProvider" in logs[f"{stage}.log"], stage
     folders = [p for p in (tmp_path / "engines").iterdir() if not p.name.startswith(".")]
-    assert sorted(p.name.split("-")[0] for p in folders) == ["fusion", "lidar"]  # one export per model, no debris
+    assert [p.name.split("-")[0] for p in folders] == ["fusion"]  # one export for the three processes, no debris
     assert not [p for p in (tmp_path / "engines").iterdir() if p.name.startswith(".")]
     compared = 0
     for token, want in s_results["results"].items():

@@ -232,8 +232,14 @@ class LiftSplat(nn.Module):
         """depth_and_context (B, N, D + C, h, w) from DepthNet -> (camera BEV (B, C, nx, ny), depth logits).
 
         pixel_mask (B, N, h, w) bool: only these feature cells are lifted (the sparse path's ROI mask), so cells
-        that held no real features contribute nothing, and cost nothing."""
-        depth_and_context = depth_and_context.float()  # the sum-pool stays fp32 when the convs run in half
+        that held no real features contribute nothing, and cost nothing. Always fp32, also under fp16 autocast:
+        the geometry's matmuls would put points 50 m out on a 3 cm fp16 grid, and the sum-pool adds thousands of
+        terms per cell."""
+        with torch.autocast(device_type=depth_and_context.device.type, enabled=False):
+            return self._lift_splat(depth_and_context.float(), cam_to_ego.float(), intrinsic.float(),
+                                    image_transform.float(), pixel_mask, pool)
+
+    def _lift_splat(self, depth_and_context, cam_to_ego, intrinsic, image_transform, pixel_mask, pool):
         b, n, _, h, w = depth_and_context.shape
         d = self.cfg.depth_bins
         depth_logits = depth_and_context[:, :, :d]

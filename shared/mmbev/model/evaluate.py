@@ -367,11 +367,13 @@ def main(argv=None) -> int:
     p.add_argument("--no-devkit", action="store_true", help="skip the exports and the devkit mAP / NDS")
     p.add_argument("--variants", nargs="+", default=["torch-fp32"],
                    help="how each model runs, side by side on the same frames: torch-fp32, torch-fp16 (autocast, "
-                        "the GPU's half precision), onnxruntime-fp32 (the exported subgraphs, mmbev.model.runtime)")
+                        "the GPU's half precision; ~100x slower on a CPU), torch-fp16emu (autocast's fp16 rounding "
+                        "emulated at fp32 speed, runtime.emulate_fp16), onnxruntime-fp32 (the exported subgraphs)")
     args = p.parse_args(argv)
-    bad = [v for v in args.variants if v not in ("torch-fp32", "torch-fp16", "onnxruntime-fp32")]
+    known = ("torch-fp32", "torch-fp16", "torch-fp16emu", "onnxruntime-fp32")
+    bad = [v for v in args.variants if v not in known]
     if bad:
-        p.error(f"unknown variant(s) {', '.join(bad)}: torch-fp32, torch-fp16, onnxruntime-fp32")
+        p.error(f"unknown variant(s) {', '.join(bad)}: {', '.join(known)}")
     torch.set_num_threads(args.threads)
     cfg = load_config()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -384,6 +386,8 @@ def main(argv=None) -> int:
         for variant in args.variants:
             backend, precision = variant.split("-")
             model = load_weights(k, path)[0]
+            if precision == "fp16emu":
+                model, precision = runtime.emulate_fp16(model), "fp32"
             if backend != "torch":
                 wid = runtime.weights_id(path, k)
                 runtime.attach(model, backend, cpu, precision, runtime.engine_folder("", k, wid) / "eval", k, wid,

@@ -91,6 +91,26 @@ def autocast(device: torch.device, precision: str):
     return torch.autocast(device_type=device.type, dtype=torch.float16)
 
 
+def emulate_fp16(model: nn.Module) -> nn.Module:
+    """fp16 autocast's numerics at fp32 speed on a CPU (where real half convolutions are ~100x slower), for checking
+    accuracy: every convolution's and linear layer's weights, inputs and outputs are rounded to fp16 (an input
+    beyond fp16's range becomes inf, as it would), and they accumulate in fp32 as tensor cores do. What autocast
+    also runs in half and this leaves in fp32: the elementwise adds and ReLUs between them (each one more fp16
+    rounding on the GPU). The lift-splat and the pools are fp32 under autocast too. In place; returns the model."""
+    def rounded(x):
+        return x.half().float() if torch.is_tensor(x) and x.is_floating_point() else x
+
+    for m in model.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d, nn.Linear)):
+            with torch.no_grad():
+                m.weight.copy_(rounded(m.weight))
+                if m.bias is not None:
+                    m.bias.copy_(rounded(m.bias))
+            m.register_forward_pre_hook(lambda _m, args: tuple(rounded(a) for a in args))
+            m.register_forward_hook(lambda _m, _args, out: rounded(out))
+    return model
+
+
 def share_gpu(device: torch.device, memory_fraction: float) -> None:
     """Several mesh processes on one GPU: each is its own CUDA context (~300-500 MB each); memory_fraction > 0 caps
     this process's caching allocator so one stage cannot starve the others (torch's per-process fraction)."""

@@ -205,3 +205,19 @@ def test_the_onnx_command_exports_checks_calibrates_and_prints_trtexec(tmp_path,
     cmds = [c for c in report["trtexec"] if "--fp16 --saveEngine" in c]
     assert len(cmds) == 4 and all("--minShapes=" in c and "--maxShapes=" in c for c in cmds)
     assert "| head.heatmap |" in capsys.readouterr().out
+
+
+def test_fp16_emulation_rounds_like_half_precision():
+    """runtime.emulate_fp16 (the held-out accuracy check of fp16 on a CPU): a convolution's output is what fp16
+    weights and inputs give, and an activation beyond fp16's range overflows as it would on the GPU."""
+    conv = torch.nn.Conv2d(3, 4, 3, padding=1)
+    x = torch.randn(1, 3, 8, 8)
+    want = torch.nn.functional.conv2d(x.half().float(), conv.weight.half().float(), conv.bias.half().float(),
+                                      padding=1).half().float()
+    runtime.emulate_fp16(conv)
+    assert torch.equal(conv(x), want)
+    lin = runtime.emulate_fp16(torch.nn.Linear(2, 1))
+    with torch.no_grad():
+        lin.weight.fill_(1.0)
+        lin.bias.zero_()
+    assert torch.isinf(lin(torch.tensor([[40000.0, 40000.0]]))).all()  # 80000 > 65504
