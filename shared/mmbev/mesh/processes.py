@@ -116,8 +116,12 @@ class StatusWatch:
                 if name in HEARTBEAT_ONLY:  # no pipeline input: judged on its heartbeat (and its loop) only
                     self.watch.observe(name, st.meta.get("counters") or {}, 0, now, st.meta.get("loop_age_s"))
                     continue
-                if name not in PRIMARY_INPUT:  # the source: a producer only (its heartbeat ends with the scene)
-                    self.watch.observe_producer(name, st.meta.get("counters") or {}, now)
+                if name not in PRIMARY_INPUT:  # the source (ingest): no input of its own
+                    counters = st.meta.get("counters") or {}
+                    if counters.get("done"):  # its scene has ended (its heartbeat may end with it): a producer only
+                        self.watch.observe_producer(name, counters, now)
+                    else:  # while it plays, a silent source is hung like any stage: judged on its heartbeat
+                        self.watch.observe(name, counters, 0, now, None)
                     continue
                 primary = (st.meta.get("inputs") or {}).get(PRIMARY_INPUT[name])
                 if primary is None:  # not subscribed to its input (an idle stage: lane off, LiDAR-only model)
