@@ -263,13 +263,19 @@ def test_the_mesh_on_the_onnxruntime_backend_gives_the_torch_backends_detections
     folders = [p for p in (tmp_path / "engines").iterdir() if not p.name.startswith(".")]
     assert [p.name.split("-")[0] for p in folders] == ["fusion"]  # one export for the three processes, no debris
     assert not [p for p in (tmp_path / "engines").iterdir() if p.name.startswith(".")]
+    def matched(box, others):  # the same class within 0.2 m, the score within 0.02
+        return any(o["detection_name"] == box["detection_name"] and abs(o["detection_score"] - box["detection_score"])
+                   <= 0.02 and np.hypot(*np.subtract(o["translation"][:2], box["translation"][:2])) < 0.2
+                   for o in others)
+
     compared = 0
     for token, want in s_results["results"].items():
         got = results["results"].get(token)
         assert got is not None, token
-        a = sorted((round(b["detection_score"], 2), b["detection_name"]) for b in want if b["detection_score"] > 0.3)
-        b = sorted((round(b["detection_score"], 2), b["detection_name"]) for b in got if b["detection_score"] > 0.3)
-        # the same confident boxes; a score on a rounding edge may land 0.01 to either side
-        assert len(a) == len(b) and all(x[1] == y[1] and abs(x[0] - y[0]) <= 0.011 for x, y in zip(a, b)), token
-        compared += len(a)
+        # every confident box of one run is in the other (0.35 against 0.3: a score on the edge may fall either side)
+        for a, b in ((want, got), (got, want)):
+            sure = [x for x in a if x["detection_score"] > 0.35]
+            missing = [x for x in sure if not matched(x, [y for y in b if y["detection_score"] > 0.3])]
+            assert not missing, (token, missing[:3])
+            compared += len(sure)
     assert compared > 0
