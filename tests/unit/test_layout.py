@@ -36,6 +36,8 @@ def test_each_package_keeps_to_what_it_may_import():
         "transport": {"core", "config"},
         "stages": {"core", "config", "transport", "coordinator", "model", "sim", "nuscenes_io"},  # ingest reads both
         "coordinator": {"core", "config", "transport", "model"},  # camera crops in the backbone's shapes
+        # recordings: the topics' decoders (mesh.inputs), criticality, and a nuScenes dataset to convert
+        "record": {"core", "config", "transport", "coordinator", "mesh", "nuscenes_io"},
     }
     bad = []
     for pkg, ok in allowed.items():
