@@ -34,6 +34,8 @@ SUBCOMMANDS = {
     "faults": ("mmbev.commands.faults", "the fault suite: kill, stop and restart every process of a running mesh in turn"),
     "soak": ("mmbev.commands.soak", "the mesh on a looping scene for N minutes: memory, latency, errors over time"),
     "status": ("mmbev.commands.status", "list the services alive on the Zenoh network and their counters"),
+    "record": ("mmbev.commands.record", "record a running mesh into an MCAP file (Foxglove channels + raw messages)"),
+    "mcap": ("mmbev.commands.mcap", "convert a nuScenes dataset (real or exported) into an MCAP file for Foxglove"),
 }
 
 

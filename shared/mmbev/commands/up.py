@@ -21,6 +21,8 @@ def add_arguments(p) -> None:
     p.add_argument("--port", type=int, default=None, help="local router port (default transport.router_port)")
     p.add_argument("--log-dir", default=None, help="per-service log files (default: inherit this terminal)")
     p.add_argument("--summary", default=None, help="write the run summary JSON here")
+    p.add_argument("--record", default=None, metavar="FILE.mcap",
+                   help="record the run into this MCAP file (Foxglove channels + every raw message; mmbev record)")
     p.add_argument("--status-every", type=float, default=5.0,
                    help="print a one-line live status this often (s; 0 = never)")
 
@@ -31,7 +33,8 @@ def run(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s up %(levelname)s: %(message)s")
     try:
         summary = run_up(args.source, args.seed, args.mode, args.profile, args.duration, args.rate, args.results,
-                         args.frames, args.port, args.log_dir, args.config, status_every_s=args.status_every)
+                         args.frames, args.port, args.log_dir, args.config, status_every_s=args.status_every,
+                         record_path=args.record)
     except (ConfigError, ValueError) as e:
         print(f"mmbev up: {e}", file=sys.stderr)
         return 2

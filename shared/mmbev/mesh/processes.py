@@ -405,10 +405,12 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
            results_path: Optional[str], frames_path: Optional[str], port: Optional[int], log_dir: Optional[str],
            config: Optional[str] = None, drain_timeout_s: float = 900.0, on_started=None,
            status_every_s: float = 5.0, loop: int = 1, until: Optional[threading.Event] = None,
-           on_run=None) -> dict:
+           on_run=None, record_path: Optional[str] = None, record_topics=None) -> dict:
     """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary.
     loop: passes of the source (0: until stopped); until: an event that ends the run early (no drain);
-    on_run(RunHandle): called once everything is started (the fault suite and the soak drive the run from it)."""
+    on_run(RunHandle): called once everything is started (the fault suite and the soak drive the run from it);
+    record_path: record the run into this MCAP file (mmbev.record.live; record_topics: its topics, default
+    mmbev.record.mcap_writer.DEFAULT_TOPICS), summary["recording"] says what it holds."""
     from mmbev.config.schema import load_config
     from mmbev.stages.ingest.sources import check_source, open_source
     from mmbev.transport.runtime import open_session
@@ -452,6 +454,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     config_owner = None
     stall_watch = None
     memory = None
+    live_recorder = None
     try:
         # The control plane first; then the source (a sim scene not cached yet: its world is built here once and
         # kept for ingest's render workers, seconds the control plane does not wait for); then the pipeline.
@@ -463,6 +466,10 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         session = open_session(cfg.transport.zenoh_profile, connect=[endpoint])
         recorder = Recorder(session, cfg.robot)
         recorder.start()
+        if record_path:  # before the source streams (it waits for every stage to load): the run from its start
+            from mmbev.record.live import LiveRecorder
+            from mmbev.record.mcap_writer import DEFAULT_TOPICS
+            live_recorder = LiveRecorder(session, cfg.robot, record_path, cfg, record_topics or DEFAULT_TOPICS).start()
         # The control plane owns the run's config; until it is alive (and whenever it is not), the supervisor
         # answers the config as a latest value: the one it loaded, then the last version the control plane announced.
         config_owner = ConfigFallback(session, cfg)
@@ -514,6 +521,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         codes = sup.stop()
         if recorder:
             recorder.stop()
+        recording = live_recorder.close() if live_recorder is not None else None
         if config_owner:
             config_owner.close()
         if stall_watch:
@@ -556,6 +564,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                    peak_rss_mb={n: round(v / 2**20, 1) for n, v in memory.rss.items()},
                    peak_pss_mb={n: round(v / 2**20, 1) for n, v in memory.pss.items()},
                    peak_pss_total_mb=round(memory.total / 2**20, 1))
+    if recording is not None:
+        summary["recording"] = recording
     if results_path:
         Path(results_path).parent.mkdir(parents=True, exist_ok=True)
         Path(results_path).write_text(json.dumps(document))

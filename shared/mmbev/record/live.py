@@ -1,0 +1,94 @@
+"""A recorder on a running mesh: FIFO subscribers to the topics to record (every message counts), one thread writing
+what arrives into an McapRecorder with its arrival instant as the log time. `mmbev record` runs one against a mesh
+it joins; `mmbev up --record` runs one inside the run. The network is reached only through
+mmbev.transport.runtime's subscribers (and the session's latest-value get for the calibration a late joiner missed).
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Optional
+
+from mmbev.record.mcap_writer import DEFAULT_TOPICS, McapRecorder, expand_topics
+from mmbev.transport import messages, topics
+
+log = logging.getLogger("mmbev.record")
+
+QUEUE_DEPTH = 256  # per topic: the writer falls behind for a moment (a chunk's compression) without losing any
+BUNDLE_DEPTH = 16  # a bundle arrives with its images and points (megabytes) though only its record is kept
+
+
+def _raw(header, payload) -> tuple:
+    """The subscriber's decoder: keep the bytes as they came (the subscriber checks the header itself)."""
+    return bytes(header), payload
+
+
+class LiveRecorder:
+    """Records `names` (project topics, family wildcards allowed) of robot `robot` on `session` into `path`."""
+
+    def __init__(self, session, robot: str, path, cfg, names=DEFAULT_TOPICS, depth: int = QUEUE_DEPTH):
+        from mmbev.transport.runtime import TopicSubscriber
+        self.path = Path(path)
+        self.names = expand_topics(names)
+        self.recorder = McapRecorder(self.path, cfg.criticality)
+        self._cond = threading.Condition()
+        self.subs = {name: TopicSubscriber(session, topics.topic(name), robot, queue="fifo",
+                                           depth=BUNDLE_DEPTH if name == "bundle" else depth, condition=self._cond,
+                                           decoder=_raw) for name in self.names}
+        self._session, self._robot = session, robot
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="mcap-recorder", daemon=True)
+        self.started_ns: Optional[int] = None
+
+    def start(self) -> "LiveRecorder":
+        self.started_ns = time.time_ns()
+        self._catch_up()
+        self._thread.start()
+        return self
+
+    def _catch_up(self) -> None:
+        """The latest values a late joiner missed that later messages need: the calibration (the sensor frames)."""
+        for name in ("calibration",):
+            if name not in self.subs:
+                continue
+            t = topics.topic(name)
+            for reply in self._session.get(t.key(self._robot), timeout=1.0):
+                sample = reply.ok
+                if sample is None:
+                    continue
+                header = sample.attachment.to_bytes() if sample.attachment is not None else b""
+                self.recorder.write(name, header, sample.payload.to_bytes())
+
+    def _loop(self) -> None:
+        from mmbev.transport.runtime import wait_any
+        subs = list(self.subs.items())
+        while not self._stop.is_set():
+            wait_any([s for _, s in subs], 0.2)
+            self._drain(subs)
+            self.recorder.maybe_flush()
+        self._drain(subs)
+
+    def _drain(self, subs) -> None:
+        for name, sub in subs:
+            while (got := sub.poll()) is not None:
+                self.recorder.write(name, got[0], got[1], sub.last_arrival_wall_ns)
+
+    def close(self) -> dict:
+        """Stop, finish the file (its summary) and return what was recorded."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=10)
+        for sub in self.subs.values():
+            sub.close()
+        self.recorder.close()
+        return self.summary()
+
+    def summary(self) -> dict:
+        skipped = {n: s.skipped for n, s in self.subs.items() if s.skipped}
+        bad = {n: dict(s.decode_errors) for n, s in self.subs.items() if s.decode_errors}
+        return {"path": str(self.path), "bytes": self.path.stat().st_size if self.path.exists() else 0,
+                "messages": dict(sorted(self.recorder.counts.items())), "queue_dropped": skipped,
+                "header_errors": bad, "conversion_errors": dict(self.recorder.errors),
+                "schema_version": messages.SCHEMA_VERSION}

@@ -1,0 +1,188 @@
+"""A BEV picture of one recorded instant, drawn from the recording's own Foxglove channels (matplotlib):
+
+    python -m mmbev.record.render run.mcap --out scene.png [--at SECONDS] [--range METRES]
+
+The instant: the LiDAR PointCloud logged nearest --at seconds after the recording's first message (default: the
+middle of the recording). Its points go into the ego frame through the /tf sensor frame (ego -> LIDAR_TOP); with
+them, each SceneUpdate topic's newest update for a sensor instant at or before the cloud's: the detections' boxes
+filled in their criticality bucket's colour (the mandatory set outlined over them), ground truth dashed grey, the
+plan's LiDAR ROI windows and the braking cone. Ego frame, x forward (up in the picture), y left.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from mmbev.record.foxglove import BUCKET_COLORS, CONE_COLOR, ROI_COLORS, sensor_points_in_ego
+from mmbev.record.mcap_writer import decode_foxglove, read_messages
+
+SCENE_TOPICS = ("/detections", "/detections/mandatory", "/truth", "/plan")
+
+
+def _meta(entity) -> dict:
+    return {kv.key: kv.value for kv in entity.metadata}
+
+
+def _yaw(q) -> float:
+    return 2.0 * math.atan2(q.z, q.w)
+
+
+def _transform(tf) -> np.ndarray:
+    q, t = tf.rotation, tf.translation
+    w, x, y, z = q.w, q.x, q.y, q.z
+    m = np.eye(4)
+    m[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                 [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                 [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    m[:3, 3] = [t.x, t.y, t.z]
+    return m
+
+
+def cube_outline(cube) -> np.ndarray:
+    """(5, 2) closed BEV outline of a CubePrimitive (size.x along its heading)."""
+    p, yaw = cube.pose.position, _yaw(cube.pose.orientation)
+    hl, hw = cube.size.x / 2, cube.size.y / 2
+    c, s = math.cos(yaw), math.sin(yaw)
+    corners = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw], [hl, hw]])
+    return corners @ np.array([[c, s], [-s, c]]) + np.array([p.x, p.y])
+
+
+def pick_instant(path, at_s: Optional[float] = None) -> dict:
+    """Which messages show the instant: {"cloud": (schema, channel, message), topic: (...) per SceneUpdate topic,
+    "lidar_tf": the ego -> sensor FrameTransform of the cloud's frame, "t_s": the cloud's time into the recording}."""
+    clouds, first = [], None
+    for _, ch, m in read_messages(path):
+        first = m.log_time if first is None else min(first, m.log_time)
+        if ch.topic.startswith("/lidar/"):
+            clouds.append((m.log_time, m.publish_time))
+    if not clouds:
+        raise ValueError(f"{path} holds no PointCloud (no /lidar/* channel)")
+    logs = np.array([c[0] for c in clouds], dtype=np.int64)
+    target = (first + int(at_s * 1e9)) if at_s is not None else int((logs.min() + logs.max()) // 2)
+    log_time, stamp = clouds[int(np.argmin(np.abs(logs - target)))]
+    picked: dict = {"t_s": (log_time - first) * 1e-9, "stamp_ns": int(stamp)}
+    tfs = {}
+    for schema, ch, m in read_messages(path):
+        if ch.topic.startswith("/lidar/") and m.log_time == log_time and "cloud" not in picked:
+            picked["cloud"] = decode_foxglove(schema, m.data)
+        elif ch.topic == "/tf":
+            tf = decode_foxglove(schema, m.data)
+            if tf.parent_frame_id == "ego":
+                tfs[tf.child_frame_id] = tf
+        elif ch.topic in SCENE_TOPICS and m.publish_time <= stamp:
+            best = picked.get(ch.topic)
+            if best is None or m.publish_time >= best[0]:
+                picked[ch.topic] = (m.publish_time, schema, m.data)
+    for topic in SCENE_TOPICS:
+        if topic in picked:
+            _, schema, data = picked[topic]
+            picked[topic] = decode_foxglove(schema, data)
+    frame = picked["cloud"].frame_id
+    picked["lidar_tf"] = tfs.get(frame)
+    return picked
+
+
+def cloud_points_ego(cloud, sensor_tf) -> np.ndarray:
+    """(N, 4) x, y, z, intensity of a PointCloud of this module's layout, in the ego frame."""
+    fields = {f.name: f.offset for f in cloud.fields}
+    raw = np.frombuffer(cloud.data, dtype=np.uint8).reshape(-1, cloud.point_stride)
+    cols = [raw[:, fields[n]:fields[n] + 4].copy().view("<f4").reshape(-1) for n in ("x", "y", "z", "intensity")]
+    pts = np.column_stack(cols).astype(float)
+    if sensor_tf is not None and cloud.frame_id != "ego":
+        pts[:, :3] = sensor_points_in_ego(pts[:, :3], _transform(sensor_tf))
+    return pts
+
+
+def render(path, out, at_s: Optional[float] = None, range_m: float = 50.0) -> dict:
+    """Draw the instant into `out` (PNG); returns what was drawn (boxes per bucket, ROIs, points, the instant)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch, Polygon
+
+    picked = pick_instant(path, at_s)
+    pts = cloud_points_ego(picked["cloud"], picked["lidar_tf"])
+    fig, ax = plt.subplots(figsize=(9, 9), dpi=100)
+    ax.set_facecolor("#101418")
+    near = (np.abs(pts[:, 0]) <= range_m) & (np.abs(pts[:, 1]) <= range_m)
+    ax.scatter(-pts[near, 1], pts[near, 0], s=0.3, c=np.clip(pts[near, 2], -2, 3), cmap="viridis", linewidths=0)
+
+    def xy(outline):  # ego (x forward, y left) -> picture (right, up)
+        return np.column_stack([-outline[:, 1], outline[:, 0]])
+
+    drawn = {"points": int(near.sum()), "t_s": round(picked["t_s"], 3), "stamp_ns": picked["stamp_ns"],
+             "buckets": {}, "mandatory_set": 0, "truth": 0, "rois": 0, "mandatory_rois": 0, "cone": False}
+    plan = picked.get("/plan")
+    if plan is not None:
+        for e in plan.entities:
+            line = np.array([[p.x, p.y] for p in e.lines[0].points]) if e.lines else np.zeros((0, 2))
+            kind = _meta(e).get("kind")
+            if kind == "braking_cone":
+                ax.plot(*xy(line).T, color=CONE_COLOR[:3], lw=2.0)
+                drawn["cone"] = True
+            elif kind == "lidar_roi":
+                mand = _meta(e).get("mandatory") == "true"
+                ax.plot(*xy(line).T, color=ROI_COLORS[mand][:3], lw=1.0, ls="--")
+                drawn["rois"] += 1
+                drawn["mandatory_rois"] += mand
+    truth = picked.get("/truth")
+    for e in truth.entities if truth is not None else ():
+        ax.plot(*xy(cube_outline(e.cubes[0])).T, color="#9a9a9a", lw=1.0, ls=":")
+        drawn["truth"] += 1
+    det = picked.get("/detections")
+    for e in det.entities if det is not None else ():
+        bucket = _meta(e).get("bucket", "optional")
+        ax.add_patch(Polygon(xy(cube_outline(e.cubes[0])), closed=True, fc=BUCKET_COLORS[bucket][:3], alpha=0.7,
+                             ec="white", lw=0.6))
+        drawn["buckets"][bucket] = drawn["buckets"].get(bucket, 0) + 1
+    mand = picked.get("/detections/mandatory")
+    for e in mand.entities if mand is not None else ():
+        ax.add_patch(Polygon(xy(cube_outline(e.cubes[0])), closed=True, fill=False, ec="#ff3df2", lw=1.6))
+        drawn["mandatory_set"] += 1
+    ax.plot([0], [0], marker="^", color="white", ms=9)
+    ax.set_xlim(-range_m, range_m)
+    ax.set_ylim(-range_m, range_m)
+    ax.set_aspect("equal")
+    ax.set_xlabel("-y (m, right)")
+    ax.set_ylabel("x (m, forward)")
+    handles = [Patch(color=BUCKET_COLORS[b][:3], label=f"{b.replace('_', ' ')} ({drawn['buckets'].get(b, 0)})")
+               for b in BUCKET_COLORS]
+    handles += [Line2D([], [], color="#ff3df2", label=f"mandatory set ({drawn['mandatory_set']})"),
+                Line2D([], [], color="#9a9a9a", ls=":", label=f"ground truth ({drawn['truth']})"),
+                Line2D([], [], color=ROI_COLORS[True][:3], ls="--", label=f"ROIs ({drawn['rois']}, "
+                                                                       f"{drawn['mandatory_rois']} mandatory)"),
+                Line2D([], [], color=CONE_COLOR[:3], label="braking cone")]
+    ax.legend(handles=handles, loc="lower left", fontsize=8, framealpha=0.8)
+    ax.set_title(f"{Path(path).name} at {picked['t_s']:.2f} s ({drawn['points']} points)")
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return drawn
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m mmbev.record.render", description=__doc__.splitlines()[0])
+    p.add_argument("recording", help="an MCAP file from mmbev record / up --record / mcap")
+    p.add_argument("--out", required=True, help="the PNG to write")
+    p.add_argument("--at", type=float, default=None, help="seconds into the recording (default: its middle)")
+    p.add_argument("--range", type=float, default=50.0, help="half-width of the picture (m)")
+    args = p.parse_args(argv)
+    try:
+        drawn = render(args.recording, args.out, args.at, args.range)
+    except (ValueError, OSError) as err:
+        print(f"render: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps(drawn))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
