@@ -17,6 +17,7 @@ from mmbev.transport import messages, topics
 log = logging.getLogger("mmbev.record")
 
 QUEUE_DEPTH = 256  # per topic: the writer falls behind for a moment (a chunk's compression) without losing any
+CATCH_UP_EVERY_S = 2.0
 BUNDLE_DEPTH = 16  # a bundle arrives with its images and points (megabytes) though only its record is kept
 
 
@@ -41,6 +42,7 @@ class LiveRecorder:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="mcap-recorder", daemon=True)
         self.started_ns: Optional[int] = None
+        self._last_catch_up = 0.0
 
     def start(self) -> "LiveRecorder":
         self.started_ns = time.time_ns()
@@ -49,9 +51,11 @@ class LiveRecorder:
         return self
 
     def _catch_up(self) -> None:
-        """The latest values a late joiner missed that later messages need: the calibration (the sensor frames)."""
+        """The latest values a late joiner missed that later messages need: the calibration (the sensor frames).
+        Asked again every CATCH_UP_EVERY_S until one is recorded (a recorder may start before the source)."""
+        self._last_catch_up = time.monotonic()
         for name in ("calibration",):
-            if name not in self.subs:
+            if name not in self.subs or self.recorder.counts[name]:
                 continue
             t = topics.topic(name)
             for reply in self._session.get(t.key(self._robot), timeout=1.0):
@@ -67,6 +71,8 @@ class LiveRecorder:
         while not self._stop.is_set():
             wait_any([s for _, s in subs], 0.2)
             self._drain(subs)
+            if time.monotonic() - self._last_catch_up >= CATCH_UP_EVERY_S:
+                self._catch_up()
             self.recorder.maybe_flush()
         self._drain(subs)
 

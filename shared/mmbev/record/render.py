@@ -2,8 +2,8 @@
 
     python -m mmbev.record.render run.mcap --out scene.png [--at SECONDS] [--range METRES]
 
-The instant: the LiDAR PointCloud logged nearest --at seconds after the recording's first message (default: the
-middle of the recording). Its points go into the ego frame through the /tf sensor frame (ego -> LIDAR_TOP); with
+The instant: the LiDAR PointCloud logged nearest --at seconds after the recording's first PointCloud (a live
+recording starts before the source streams; default: the middle of the clouds). Its points go into the ego frame through the /tf sensor frame (ego -> LIDAR_TOP); with
 them, each SceneUpdate topic's newest update for a sensor instant at or before the cloud's: the detections' boxes
 filled in their criticality bucket's colour (the mandatory set outlined over them), ground truth dashed grey, the
 plan's LiDAR ROI windows and the braking cone. Ego frame, x forward (up in the picture), y left.
@@ -55,15 +55,12 @@ def cube_outline(cube) -> np.ndarray:
 
 def pick_instant(path, at_s: Optional[float] = None) -> dict:
     """Which messages show the instant: {"cloud": (schema, channel, message), topic: (...) per SceneUpdate topic,
-    "lidar_tf": the ego -> sensor FrameTransform of the cloud's frame, "t_s": the cloud's time into the recording}."""
-    clouds, first = [], None
-    for _, ch, m in read_messages(path):
-        first = m.log_time if first is None else min(first, m.log_time)
-        if ch.topic.startswith("/lidar/"):
-            clouds.append((m.log_time, m.publish_time))
+    "lidar_tf": the ego -> sensor FrameTransform of the cloud's frame, "t_s": the cloud's time after the first}."""
+    clouds = [(m.log_time, m.publish_time) for _, ch, m in read_messages(path) if ch.topic.startswith("/lidar/")]
     if not clouds:
         raise ValueError(f"{path} holds no PointCloud (no /lidar/* channel)")
     logs = np.array([c[0] for c in clouds], dtype=np.int64)
+    first = int(logs.min())
     target = (first + int(at_s * 1e9)) if at_s is not None else int((logs.min() + logs.max()) // 2)
     log_time, stamp = clouds[int(np.argmin(np.abs(logs - target)))]
     picked: dict = {"t_s": (log_time - first) * 1e-9, "stamp_ns": int(stamp)}
@@ -172,7 +169,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m mmbev.record.render", description=__doc__.splitlines()[0])
     p.add_argument("recording", help="an MCAP file from mmbev record / up --record / mcap")
     p.add_argument("--out", required=True, help="the PNG to write")
-    p.add_argument("--at", type=float, default=None, help="seconds into the recording (default: its middle)")
+    p.add_argument("--at", type=float, default=None,
+                   help="seconds after the recording's first point cloud (default: the middle of its clouds)")
     p.add_argument("--range", type=float, default=50.0, help="half-width of the picture (m)")
     args = p.parse_args(argv)
     try:
