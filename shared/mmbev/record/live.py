@@ -43,6 +43,7 @@ class LiveRecorder:
         self._thread = threading.Thread(target=self._loop, name="mcap-recorder", daemon=True)
         self.started_ns: Optional[int] = None
         self._last_catch_up = 0.0
+        self.failed: Optional[str] = None  # why the recording stopped early, if it did
 
     def start(self) -> "LiveRecorder":
         self.started_ns = time.time_ns()
@@ -68,13 +69,17 @@ class LiveRecorder:
     def _loop(self) -> None:
         from mmbev.transport.runtime import wait_any
         subs = list(self.subs.items())
-        while not self._stop.is_set():
-            wait_any([s for _, s in subs], 0.2)
+        try:
+            while not self._stop.is_set():
+                wait_any([s for _, s in subs], 0.2)
+                self._drain(subs)
+                if time.monotonic() - self._last_catch_up >= CATCH_UP_EVERY_S:
+                    self._catch_up()
+                self.recorder.maybe_flush()
             self._drain(subs)
-            if time.monotonic() - self._last_catch_up >= CATCH_UP_EVERY_S:
-                self._catch_up()
-            self.recorder.maybe_flush()
-        self._drain(subs)
+        except OSError as err:  # the disk: the recording ends here, the run goes on (what was flushed stays)
+            self.failed = f"{type(err).__name__}: {err}"
+            log.error("recording into %s stopped: %s", self.path, self.failed)
 
     def _drain(self, subs) -> None:
         for name, sub in subs:
@@ -88,7 +93,10 @@ class LiveRecorder:
             self._thread.join(timeout=10)
         for sub in self.subs.values():
             sub.close()
-        self.recorder.close()
+        try:
+            self.recorder.close()
+        except OSError as err:
+            self.failed = self.failed or f"{type(err).__name__}: {err}"
         return self.summary()
 
     def summary(self) -> dict:
@@ -97,4 +105,4 @@ class LiveRecorder:
         return {"path": str(self.path), "bytes": self.path.stat().st_size if self.path.exists() else 0,
                 "messages": dict(sorted(self.recorder.counts.items())), "queue_dropped": skipped,
                 "header_errors": bad, "conversion_errors": dict(self.recorder.errors),
-                "schema_version": messages.SCHEMA_VERSION}
+                "schema_version": messages.SCHEMA_VERSION, "failed": self.failed}

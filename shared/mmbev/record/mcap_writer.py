@@ -120,7 +120,7 @@ class McapRecorder:
         if self.converter is not None and stamp:
             try:
                 converted = self.converter.convert(name, header, payload)
-            except messages.DecodeError as err:
+            except (ValueError, KeyError, TypeError) as err:  # DecodeError among them: refused, kept raw only
                 self._count(name, err)
                 converted = []
             for c in converted:
@@ -128,12 +128,15 @@ class McapRecorder:
                 self.counts[c.topic] += 1
         self.maybe_flush()
 
-    def _count(self, name: str, err: messages.DecodeError) -> None:
-        kind = f"{name}: {err.reason}"
+    def _count(self, name: str, err: Exception) -> None:
+        """A message with no Foxglove form: refused by its decoder (the reason), or by the conversion itself (a
+        value the decoder let through that a Foxglove form cannot hold: the exception's type)."""
+        reason = err.reason if isinstance(err, messages.DecodeError) else f"conversion {type(err).__name__}"
+        kind = f"{name}: {reason}"
         self.errors[kind] += 1
         if self.errors[kind] == 1:
-            log.warning("recording %s: a message its decoder refuses (%s) is kept raw only: %s — further ones are "
-                        "only counted", name, err.reason, err.detail)
+            log.warning("recording %s: a message without a Foxglove form (%s) is kept raw only: %s — further ones "
+                        "are only counted", name, reason, err)
 
     def maybe_flush(self) -> None:
         if time.monotonic() - self._last_flush >= self.flush_every_s:

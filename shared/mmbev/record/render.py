@@ -6,7 +6,8 @@ The instant: the LiDAR PointCloud logged nearest --at seconds after the recordin
 recording starts before the source streams; default: the middle of the clouds). Its points go into the ego frame through the /tf sensor frame (ego -> LIDAR_TOP); with
 them, each SceneUpdate topic's newest update for a sensor instant at or before the cloud's: the detections' boxes
 filled in their criticality bucket's colour (the mandatory set outlined over them), ground truth dashed grey, the
-plan's LiDAR ROI windows and the braking cone. Ego frame, x forward (up in the picture), y left.
+plan's LiDAR ROI windows and the braking cone. Ego frame of the cloud, x forward (up in the picture), y left: an update of an older sensor instant is moved into
+it through the recorded world -> ego poses (the title says how much older each is).
 """
 from __future__ import annotations
 
@@ -64,7 +65,7 @@ def pick_instant(path, at_s: Optional[float] = None) -> dict:
     target = (first + int(at_s * 1e9)) if at_s is not None else int((logs.min() + logs.max()) // 2)
     log_time, stamp = clouds[int(np.argmin(np.abs(logs - target)))]
     picked: dict = {"t_s": (log_time - first) * 1e-9, "stamp_ns": int(stamp)}
-    tfs = {}
+    tfs, ego_track = {}, []
     for schema, ch, m in read_messages(path):
         if ch.topic.startswith("/lidar/") and m.log_time == log_time and "cloud" not in picked:
             picked["cloud"] = decode_foxglove(schema, m.data)
@@ -72,6 +73,8 @@ def pick_instant(path, at_s: Optional[float] = None) -> dict:
             tf = decode_foxglove(schema, m.data)
             if tf.parent_frame_id == "ego":
                 tfs[tf.child_frame_id] = tf
+            elif tf.parent_frame_id == "world" and tf.child_frame_id == "ego":
+                ego_track.append((_stamp(tf.timestamp), _transform(tf)))
         elif ch.topic in SCENE_TOPICS and m.publish_time <= stamp:
             best = picked.get(ch.topic)
             if best is None or m.publish_time >= best[0]:
@@ -82,7 +85,36 @@ def pick_instant(path, at_s: Optional[float] = None) -> dict:
             picked[topic] = decode_foxglove(schema, data)
     frame = picked["cloud"].frame_id
     picked["lidar_tf"] = tfs.get(frame)
+    ego_track.sort(key=lambda st: st[0])
+    picked["ego_track"] = ego_track
     return picked
+
+
+def _stamp(ts) -> int:
+    return int(ts.seconds) * 1_000_000_000 + int(ts.nanos)
+
+
+def ego_pose_at(track: list, stamp_ns: int) -> Optional[np.ndarray]:
+    """The recorded world -> ego pose nearest `stamp_ns` (None without any)."""
+    if not track:
+        return None
+    stamps = np.array([st for st, _ in track], dtype=np.int64)
+    return track[int(np.argmin(np.abs(stamps - int(stamp_ns))))][1]
+
+
+def mover(track: list, to_stamp_ns: int):
+    """outline(xy, from_stamp_ns) -> the same ground outline moved from the ego frame at from_stamp_ns into the ego
+    frame at to_stamp_ns (the cloud's), through the recorded ego poses: boxes of an older frame are drawn where
+    they were, not where the ego was then."""
+    target = ego_pose_at(track, to_stamp_ns)
+
+    def move(xy: np.ndarray, from_stamp_ns: int) -> np.ndarray:
+        source = ego_pose_at(track, from_stamp_ns)
+        if target is None or source is None:
+            return xy
+        rel = np.linalg.inv(target) @ source
+        return xy @ rel[:2, :2].T + rel[:2, 3]
+    return move
 
 
 def cloud_points_ego(cloud, sensor_tf) -> np.ndarray:
@@ -111,37 +143,44 @@ def render(path, out, at_s: Optional[float] = None, range_m: float = 50.0) -> di
     near = (np.abs(pts[:, 0]) <= range_m) & (np.abs(pts[:, 1]) <= range_m)
     ax.scatter(-pts[near, 1], pts[near, 0], s=0.3, c=np.clip(pts[near, 2], -2, 3), cmap="viridis", linewidths=0)
 
-    def xy(outline):  # ego (x forward, y left) -> picture (right, up)
+    move = mover(picked["ego_track"], picked["stamp_ns"])
+
+    def xy(outline, entity):  # its ego frame -> the cloud's; ego (x forward, y left) -> picture (right, up)
+        outline = move(outline, _stamp(entity.timestamp))
         return np.column_stack([-outline[:, 1], outline[:, 0]])
 
     drawn = {"points": int(near.sum()), "t_s": round(picked["t_s"], 3), "stamp_ns": picked["stamp_ns"],
-             "buckets": {}, "mandatory_set": 0, "truth": 0, "rois": 0, "mandatory_rois": 0, "cone": False}
+             "buckets": {}, "mandatory_set": 0, "truth": 0, "rois": 0, "mandatory_rois": 0, "cone": False,
+             # how much older than the cloud each drawn update's sensor instant is (its boxes moved by the ego's
+             # motion meanwhile, not their own)
+             "age_ms": {t: round((picked["stamp_ns"] - _stamp(picked[t].entities[0].timestamp)) * 1e-6, 1)
+                        for t in SCENE_TOPICS if picked.get(t) is not None and picked[t].entities}}
     plan = picked.get("/plan")
     if plan is not None:
         for e in plan.entities:
             line = np.array([[p.x, p.y] for p in e.lines[0].points]) if e.lines else np.zeros((0, 2))
             kind = _meta(e).get("kind")
             if kind == "braking_cone":
-                ax.plot(*xy(line).T, color=CONE_COLOR[:3], lw=2.0)
+                ax.plot(*xy(line, e).T, color=CONE_COLOR[:3], lw=2.0)
                 drawn["cone"] = True
             elif kind == "lidar_roi":
                 mand = _meta(e).get("mandatory") == "true"
-                ax.plot(*xy(line).T, color=ROI_COLORS[mand][:3], lw=1.0, ls="--")
+                ax.plot(*xy(line, e).T, color=ROI_COLORS[mand][:3], lw=1.0, ls="--")
                 drawn["rois"] += 1
                 drawn["mandatory_rois"] += mand
     truth = picked.get("/truth")
     for e in truth.entities if truth is not None else ():
-        ax.plot(*xy(cube_outline(e.cubes[0])).T, color="#9a9a9a", lw=1.0, ls=":")
+        ax.plot(*xy(cube_outline(e.cubes[0]), e).T, color="#9a9a9a", lw=1.0, ls=":")
         drawn["truth"] += 1
     det = picked.get("/detections")
     for e in det.entities if det is not None else ():
         bucket = _meta(e).get("bucket", "optional")
-        ax.add_patch(Polygon(xy(cube_outline(e.cubes[0])), closed=True, fc=BUCKET_COLORS[bucket][:3], alpha=0.7,
+        ax.add_patch(Polygon(xy(cube_outline(e.cubes[0]), e), closed=True, fc=BUCKET_COLORS[bucket][:3], alpha=0.7,
                              ec="white", lw=0.6))
         drawn["buckets"][bucket] = drawn["buckets"].get(bucket, 0) + 1
     mand = picked.get("/detections/mandatory")
     for e in mand.entities if mand is not None else ():
-        ax.add_patch(Polygon(xy(cube_outline(e.cubes[0])), closed=True, fill=False, ec="#ff3df2", lw=1.6))
+        ax.add_patch(Polygon(xy(cube_outline(e.cubes[0]), e), closed=True, fill=False, ec="#ff3df2", lw=1.6))
         drawn["mandatory_set"] += 1
     ax.plot([0], [0], marker="^", color="white", ms=9)
     ax.set_xlim(-range_m, range_m)
@@ -157,7 +196,8 @@ def render(path, out, at_s: Optional[float] = None, range_m: float = 50.0) -> di
                                                                        f"{drawn['mandatory_rois']} mandatory)"),
                 Line2D([], [], color=CONE_COLOR[:3], label="braking cone")]
     ax.legend(handles=handles, loc="lower left", fontsize=8, framealpha=0.8)
-    ax.set_title(f"{Path(path).name} at {picked['t_s']:.2f} s ({drawn['points']} points)")
+    ages = ", ".join(f"{t.strip('/')} {-a:+.0f} ms" for t, a in drawn["age_ms"].items())
+    ax.set_title(f"{Path(path).name} at {picked['t_s']:.2f} s ({drawn['points']} points)\n{ages}", fontsize=10)
     fig.tight_layout()
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)

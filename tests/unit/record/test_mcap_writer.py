@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
@@ -130,3 +131,26 @@ def test_a_writer_killed_mid_run_leaves_a_file_readable_up_to_the_crash(tmp_path
     assert n >= flushed
     fox = [decode_foxglove(s, m.data) for s, ch, m in read_messages(path, ["/detections"])]
     assert fox and len(fox[-1].entities) == 3
+
+
+def test_hostile_bytes_never_stop_a_recording(tmp_path):
+    """Every message of an instant with bytes flipped, cut short or swapped onto another topic: each is recorded
+    raw, whatever has no Foxglove form is counted, nothing raises."""
+    rng = np.random.default_rng(3)
+    items = instant(points=200, image_hw=(30, 40))
+    hostile = []
+    for name, enc in items:
+        for _ in range(20):
+            header, payload = bytearray(enc.header), bytearray(enc.payload)
+            target = header if rng.random() < 0.6 or not payload else payload
+            for i in rng.integers(0, len(target), 3):
+                target[i] = int(rng.integers(0, 256))
+            if rng.random() < 0.2:
+                payload = payload[: int(rng.integers(0, len(payload) + 1))]
+            hostile.append((name, messages.Encoded(bytes(header), payload)))
+        other = items[int(rng.integers(0, len(items)))][1]
+        hostile.append((name, other))  # a message of another type on this topic
+    rec = record(tmp_path / "hostile.mcap", hostile)
+    assert sum(rec.errors.values()) > len(items)  # most were refused, none raised
+    raw = recording_summary(tmp_path / "hostile.mcap")
+    assert sum(v["messages"] for t, v in raw.items() if not t.startswith("/")) == len(hostile)

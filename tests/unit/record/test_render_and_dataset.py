@@ -27,7 +27,7 @@ def _recording(path, instants=3):
 def test_render_draws_points_boxes_by_bucket_rois_and_the_cone(tmp_path):
     path = _recording(tmp_path / "run.mcap")
     drawn = render.render(path, tmp_path / "scene.png", at_s=0.05)
-    assert drawn["stamp_ns"] == T0 + 50_000_000
+    assert drawn["stamp_ns"] == T0 + 50_000_000 and drawn["age_ms"]["/detections"] == 0.0
     assert drawn["buckets"] == {"safety_critical": 1, "geometry_critical": 1, "mandatory": 1}
     assert drawn["mandatory_set"] == 1 and drawn["truth"] == 3 and drawn["cone"]
     assert drawn["rois"] > 0 and drawn["mandatory_rois"] > 0
@@ -47,6 +47,18 @@ def test_lidar_points_reach_the_ego_frame_through_the_recorded_sensor_frame(tmp_
     sweep = np.frombuffer(picked["cloud"].data, "<f4").reshape(-1, 4).astype(float)
     want = sweep[:, :3] @ RIG["LIDAR_TOP"].sensor_to_ego[:3, :3].T + RIG["LIDAR_TOP"].translation
     np.testing.assert_allclose(pts[:, :3], want, atol=1e-4)
+
+
+def test_an_older_update_is_moved_into_the_clouds_ego_frame():
+    from mmbev.core.geometry import make_transform, yaw_to_quat
+    yaw = 0.7
+    before = make_transform([10.0, 5.0, 0.0], yaw_to_quat(yaw))
+    after = make_transform([10.0 + 8 * np.cos(yaw), 5.0 + 8 * np.sin(yaw), 0.0], yaw_to_quat(yaw + 0.1))
+    move = render.mover([(0, before), (10**9, after)], 10**9)
+    moved = move(np.array([[10.0, 0.0]]), 0)  # 10 m ahead a second ago; the ego has driven 8 m and turned
+    c, s = np.cos(0.1), np.sin(0.1)
+    np.testing.assert_allclose(moved[0], [c * 2.0, -s * 2.0], atol=1e-9)
+    np.testing.assert_allclose(render.mover([], 0)(np.ones((1, 2)), 5), np.ones((1, 2)))
 
 
 def test_render_cli_refuses_a_file_without_point_clouds(tmp_path, capsys):
