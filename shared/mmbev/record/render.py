@@ -150,7 +150,7 @@ def render(path, out, at_s: Optional[float] = None, range_m: float = 50.0) -> di
         return np.column_stack([-outline[:, 1], outline[:, 0]])
 
     drawn = {"points": int(near.sum()), "t_s": round(picked["t_s"], 3), "stamp_ns": picked["stamp_ns"],
-             "buckets": {}, "mandatory_set": 0, "truth": 0, "rois": 0, "mandatory_rois": 0, "cone": False,
+             "buckets": {}, "mandatory_buckets": {}, "mandatory_set": 0, "truth": 0, "rois": 0, "mandatory_rois": 0, "cone": False,
              # how much older than the cloud each drawn update's sensor instant is (its boxes moved by the ego's
              # motion meanwhile, not their own)
              "age_ms": {t: round((picked["stamp_ns"] - _stamp(picked[t].entities[0].timestamp)) * 1e-6, 1)
@@ -179,16 +179,20 @@ def render(path, out, at_s: Optional[float] = None, range_m: float = 50.0) -> di
                              ec="white", lw=0.6))
         drawn["buckets"][bucket] = drawn["buckets"].get(bucket, 0) + 1
     mand = picked.get("/detections/mandatory")
-    for e in mand.entities if mand is not None else ():
-        ax.add_patch(Polygon(xy(cube_outline(e.cubes[0]), e), closed=True, fill=False, ec="#ff3df2", lw=1.6))
+    for e in mand.entities if mand is not None else ():  # the newer mandatory set: its buckets, outlined
+        bucket = _meta(e).get("bucket", "mandatory")
+        ax.add_patch(Polygon(xy(cube_outline(e.cubes[0]), e), closed=True, fc=BUCKET_COLORS[bucket][:3], alpha=0.9,
+                             ec="#ff3df2", lw=1.6))
         drawn["mandatory_set"] += 1
+        drawn["mandatory_buckets"][bucket] = drawn["mandatory_buckets"].get(bucket, 0) + 1
     ax.plot([0], [0], marker="^", color="white", ms=9)
     ax.set_xlim(-range_m, range_m)
     ax.set_ylim(-range_m, range_m)
     ax.set_aspect("equal")
     ax.set_xlabel("-y (m, right)")
     ax.set_ylabel("x (m, forward)")
-    handles = [Patch(color=BUCKET_COLORS[b][:3], label=f"{b.replace('_', ' ')} ({drawn['buckets'].get(b, 0)})")
+    handles = [Patch(color=BUCKET_COLORS[b][:3], label=f"{b.replace('_', ' ')} ({drawn['buckets'].get(b, 0)} + "
+                                                       f"{drawn['mandatory_buckets'].get(b, 0)} in the mandatory set)")
                for b in BUCKET_COLORS]
     handles += [Line2D([], [], color="#ff3df2", label=f"mandatory set ({drawn['mandatory_set']})"),
                 Line2D([], [], color="#9a9a9a", ls=":", label=f"ground truth ({drawn['truth']})"),
