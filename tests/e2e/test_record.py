@@ -1,5 +1,6 @@
-"""A short mesh run recorded: `mmbev up --record` (inside the run) and `mmbev record` (a process joining the running
-mesh), both read back with the mcap reader: channels, schema names, message counts, decoded Foxglove messages."""
+"""A short mesh run recorded: `mmbev up --record` (the run's own recorder process) and `mmbev record` (a process
+joining the running mesh), both read back with the mcap reader: channels, schema names, message counts, decoded
+Foxglove messages."""
 from __future__ import annotations
 
 import json
@@ -61,6 +62,7 @@ def _read(path):
 def test_up_record_holds_foxglove_and_raw_channels_of_the_whole_run(recorded):
     tmp, summary, _ = recorded
     assert summary["frames"] > 0 and summary["recording"]["path"] == str(tmp / "run.mcap")
+    assert summary["recording"]["exit_code"] == 0 and summary["restarts"]["recorder"] == 0
     channels, counts, firsts = _read(tmp / "run.mcap")
     print(json.dumps({t: [*channels[t], counts.get(t, 0)] for t in sorted(channels)}, indent=1))
     assert channels["/lidar/LIDAR_TOP"] == ("foxglove.PointCloud", "protobuf")

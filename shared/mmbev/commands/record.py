@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import threading
@@ -18,6 +19,8 @@ def add_arguments(p) -> None:
     p.add_argument("--duration", type=float, default=0.0, help="seconds to record; 0 = until Ctrl-C / SIGTERM")
     p.add_argument("--connect", default=None, help="endpoint of the router (default tcp/127.0.0.1:<router_port>)")
     p.add_argument("--robot", default=None, help="robot id (default: the config's)")
+    p.add_argument("--summary", default=None, help="also write what was recorded (JSON) here")
+    p.add_argument("--nice", type=int, default=0, help="lower this process's CPU priority by N (beside a mesh)")
     p.add_argument("--config", default=None, help="config YAML (the criticality thresholds the boxes are coloured by)")
 
 
@@ -32,6 +35,8 @@ def run(args) -> int:
     except KeyError as err:
         print(f"mmbev record: {err.args[0]}", file=sys.stderr)
         return 2
+    if args.nice:
+        os.nice(args.nice)
     connect = args.connect or f"tcp/127.0.0.1:{cfg.transport.router_port}"
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -47,5 +52,9 @@ def run(args) -> int:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-    print(json.dumps(summary, indent=2))
-    return 0
+    text = json.dumps(summary, indent=2)
+    if args.summary:
+        with open(args.summary, "w") as f:
+            f.write(text)
+    print(text)
+    return 0 if summary.get("failed") is None else 1

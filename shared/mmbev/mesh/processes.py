@@ -12,6 +12,7 @@ import logging
 import os
 import signal
 import socket
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -55,6 +56,7 @@ PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("ingest", source=True),
 )
 SERVICE_MODULES = {p.name: f"services.{p.name}.main" for p in PROCESSES}
+RECORDER_NICE = 5  # `mmbev up --record`: the recorder yields the CPU to the stages (it queues, then drops, if starved)
 MEMORY_POLL_S = 2.0  # how often run_up samples the children's memory (peak RSS / PSS in the summary)
 # What the stall watch reads as each pipeline stage's own input (a stage whose input flows must make progress).
 PRIMARY_INPUT = {"sync": "sensor/lidar/LIDAR_TOP", "lidar_encoder": "bundle", "camera_encoder": "bundle",
@@ -409,7 +411,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary.
     loop: passes of the source (0: until stopped); until: an event that ends the run early (no drain);
     on_run(RunHandle): called once everything is started (the fault suite and the soak drive the run from it);
-    record_path: record the run into this MCAP file (mmbev.record.live; record_topics: its topics, default
+    record_path: record the run into this MCAP file (a `mmbev record` process of its own, at a lower CPU priority
+    than the stages, started before the source streams; record_topics: its topics, default
     mmbev.record.mcap_writer.DEFAULT_TOPICS), summary["recording"] says what it holds."""
     from mmbev.config.schema import load_config
     from mmbev.stages.ingest.sources import check_source, open_source
@@ -446,6 +449,16 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                      # declare liveliness), so the first seconds of a scene are not lost to start-up.
                      "--wait-for", ",".join(p.name for p in PROCESSES if not p.source)]
         children.append(Child(spec.name, argv, restart=spec.restart, standby=spec.name in cfg.watchdog.standby))
+    record_summary = None
+    if record_path:  # its own process (the run's measurements share no GIL or core time with it), not restarted: a
+        # second recorder would start the file anew; killed, the file still reads up to its last flush
+        fd, record_summary = tempfile.mkstemp(prefix="mmbev-record-", suffix=".json")
+        os.close(fd)
+        argv = python_argv("record", "--out", str(record_path), "--connect", endpoint, "--robot", cfg.robot,
+                           "--summary", record_summary, "--nice", str(RECORDER_NICE))
+        argv += ["--config", str(config)] if config else []
+        argv += ["--topics", *record_topics] if record_topics else []
+        children.insert(1, Child("recorder", argv, restart=False))
     sup = Supervisor(children, env=env, log_dir=log_dir, spare_delay_s=cfg.watchdog.standby_delay_s)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -454,7 +467,6 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     config_owner = None
     stall_watch = None
     memory = None
-    live_recorder = None
     try:
         # The control plane first; then the source (a sim scene not cached yet: its world is built here once and
         # kept for ingest's render workers, seconds the control plane does not wait for); then the pipeline.
@@ -466,10 +478,6 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         session = open_session(cfg.transport.zenoh_profile, connect=[endpoint])
         recorder = Recorder(session, cfg.robot)
         recorder.start()
-        if record_path:  # before the source streams (it waits for every stage to load): the run from its start
-            from mmbev.record.live import LiveRecorder
-            from mmbev.record.mcap_writer import DEFAULT_TOPICS
-            live_recorder = LiveRecorder(session, cfg.robot, record_path, cfg, record_topics or DEFAULT_TOPICS).start()
         # The control plane owns the run's config; until it is alive (and whenever it is not), the supervisor
         # answers the config as a latest value: the one it loaded, then the last version the control plane announced.
         config_owner = ConfigFallback(session, cfg)
@@ -521,7 +529,6 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         codes = sup.stop()
         if recorder:
             recorder.stop()
-        recording = live_recorder.close() if live_recorder is not None else None
         if config_owner:
             config_owner.close()
         if stall_watch:
@@ -564,8 +571,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                    peak_rss_mb={n: round(v / 2**20, 1) for n, v in memory.rss.items()},
                    peak_pss_mb={n: round(v / 2**20, 1) for n, v in memory.pss.items()},
                    peak_pss_total_mb=round(memory.total / 2**20, 1))
-    if recording is not None:
-        summary["recording"] = recording
+    if record_summary is not None:
+        summary["recording"] = _recording_summary(record_summary, record_path, codes.get("recorder"))
     if results_path:
         Path(results_path).parent.mkdir(parents=True, exist_ok=True)
         Path(results_path).write_text(json.dumps(document))
@@ -580,6 +587,21 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             for rec in recorder.lane_records:
                 f.write(json.dumps(rec) + "\n")
     return summary
+
+
+def _recording_summary(path: str, record_path: str, exit_code) -> dict:
+    """What the run's recorder process said it wrote (mmbev record --summary), and its exit code."""
+    try:
+        out = json.loads(Path(path).read_text() or "null")
+    except (OSError, ValueError):
+        out = None
+    finally:
+        Path(path).unlink(missing_ok=True)
+    if not isinstance(out, dict):
+        out = {"path": str(record_path), "failed": f"the recorder left no summary (exit code {exit_code}); the file "
+                                                   f"reads up to its last flush"}
+    out["exit_code"] = exit_code
+    return out
 
 
 class MemoryPeaks:
