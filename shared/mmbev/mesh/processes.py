@@ -56,7 +56,6 @@ PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("ingest", source=True),
 )
 SERVICE_MODULES = {p.name: f"services.{p.name}.main" for p in PROCESSES}
-RECORDER_NICE = 5  # `mmbev up --record`: the recorder yields the CPU to the stages (it queues, then drops, if starved)
 MEMORY_POLL_S = 2.0  # how often run_up samples the children's memory (peak RSS / PSS in the summary)
 # What the stall watch reads as each pipeline stage's own input (a stage whose input flows must make progress).
 PRIMARY_INPUT = {"sync": "sensor/lidar/LIDAR_TOP", "lidar_encoder": "bundle", "camera_encoder": "bundle",
@@ -411,9 +410,9 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary.
     loop: passes of the source (0: until stopped); until: an event that ends the run early (no drain);
     on_run(RunHandle): called once everything is started (the fault suite and the soak drive the run from it);
-    record_path: record the run into this MCAP file (a `mmbev record` process of its own, at a lower CPU priority
-    than the stages, started before the source streams; record_topics: its topics, default
-    mmbev.record.mcap_writer.DEFAULT_TOPICS), summary["recording"] says what it holds."""
+    record_path: record the run into this MCAP file (a `mmbev record` process of its own, at the full frame's nice
+    level (lane.optional_nice: the mandatory lane preempts it), started before the source streams; record_topics:
+    its topics, default mmbev.record.mcap_writer.DEFAULT_TOPICS), summary["recording"] says what it holds."""
     from mmbev.config.schema import load_config
     from mmbev.stages.ingest.sources import check_source, open_source
     from mmbev.transport.runtime import open_session
@@ -455,7 +454,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         fd, record_summary = tempfile.mkstemp(prefix="mmbev-record-", suffix=".json")
         os.close(fd)
         argv = python_argv("record", "--out", str(record_path), "--connect", endpoint, "--robot", cfg.robot,
-                           "--summary", record_summary, "--nice", str(RECORDER_NICE))
+                           "--summary", record_summary, "--nice", str(cfg.lane.optional_nice))
         argv += ["--config", str(config)] if config else []
         argv += ["--topics", *record_topics] if record_topics else []
         children.insert(1, Child("recorder", argv, restart=False))
@@ -539,6 +538,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             signal.signal(s, h)
     if sup.fatal:
         from mmbev.config.schema import ConfigError
+        if record_summary is not None:
+            Path(record_summary).unlink(missing_ok=True)
         raise ConfigError(f"a service refused its configuration: {sup.fatal}")
     summary = summarize(recorder.frames, recorder.mandatory_latency_s)
     end_wall = (recorder.source_end or {}).get("end_wall_ns")

@@ -242,10 +242,12 @@ def plan_scene(plan: dict, stamp_ns: int, criticality_cfg) -> SceneUpdate:
     speed = float(plan.get("ego_speed_mps") or 0.0)
     entities.insert(0, SceneEntity(
         timestamp=ts, frame_id=EGO, id="braking_cone",
-        metadata=[KeyValuePair(key="kind", value="braking_cone"), KeyValuePair(key="ego_speed_mps", value=f"{speed:.2f}"),
+        metadata=[KeyValuePair(key="kind", value="braking_cone"),
+                  KeyValuePair(key="ego_speed_mps", value=f"{speed:.2f}"),
                   KeyValuePair(key="keyframe", value=str(bool(plan.get("keyframe"))).lower())],
         lines=[LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.2,
-                             points=_points(cone_outline(max(speed, 0.0), criticality_cfg)), color=_color(CONE_COLOR))]))
+                             points=_points(cone_outline(max(speed, 0.0), criticality_cfg)),
+                             color=_color(CONE_COLOR))]))
     return SceneUpdate(deletions=[SceneEntityDeletion(timestamp=ts, type=SceneEntityDeletionType.All)],
                        entities=entities)
 

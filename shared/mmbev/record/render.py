@@ -3,11 +3,12 @@
     python -m mmbev.record.render run.mcap --out scene.png [--at SECONDS] [--range METRES]
 
 The instant: the LiDAR PointCloud logged nearest --at seconds after the recording's first PointCloud (a live
-recording starts before the source streams; default: the middle of the clouds). Its points go into the ego frame through the /tf sensor frame (ego -> LIDAR_TOP); with
-them, each SceneUpdate topic's newest update for a sensor instant at or before the cloud's: the detections' boxes
-filled in their criticality bucket's colour (the mandatory set outlined over them), ground truth dashed grey, the
-plan's LiDAR ROI windows and the braking cone. Ego frame of the cloud, x forward (up in the picture), y left: an update of an older sensor instant is moved into
-it through the recorded world -> ego poses (the title says how much older each is).
+recording starts before the source streams; default: the middle of the clouds). Its points go into the ego frame
+through the /tf sensor frame (ego -> LIDAR_TOP); with them, each SceneUpdate topic's newest update for a sensor
+instant at or before the cloud's: the detections' boxes filled in their criticality bucket's colour, the newer
+mandatory set in its own buckets' colours and outlined, ground truth dotted grey, the plan's LiDAR ROI windows and
+the braking cone. Ego frame of the cloud, x forward (up in the picture), y left: an update of another sensor instant
+is moved into it through the recorded world -> ego poses (the title says how much older or newer each is).
 """
 from __future__ import annotations
 
@@ -150,7 +151,8 @@ def render(path, out, at_s: Optional[float] = None, range_m: float = 50.0) -> di
         return np.column_stack([-outline[:, 1], outline[:, 0]])
 
     drawn = {"points": int(near.sum()), "t_s": round(picked["t_s"], 3), "stamp_ns": picked["stamp_ns"],
-             "buckets": {}, "mandatory_buckets": {}, "mandatory_set": 0, "truth": 0, "rois": 0, "mandatory_rois": 0, "cone": False,
+             "buckets": {}, "mandatory_buckets": {}, "mandatory_set": 0, "truth": 0, "rois": 0, "mandatory_rois": 0,
+             "cone": False,
              # how much older than the cloud each drawn update's sensor instant is (its boxes moved by the ego's
              # motion meanwhile, not their own)
              "age_ms": {t: round((picked["stamp_ns"] - _stamp(picked[t].entities[0].timestamp)) * 1e-6, 1)

@@ -59,7 +59,8 @@ def instant(stamp=T0, points=2000, image_hw=(90, 160)):
     rng = np.random.default_rng(0)
     pose = ego_pose(stamp)
     v = np.array([EGO_V * np.cos(EGO_YAW), EGO_V * np.sin(EGO_YAW), 0.0])
-    out = [("calibration", messages.encode_message(Message("calibration", stamp, "ego", meta={"rig": rig_to_dict(RIG)}))),
+    calib = Message("calibration", stamp, "ego", meta={"rig": rig_to_dict(RIG)})
+    out = [("calibration", messages.encode_message(calib)),
            ("sensor/ego", messages.encode_ego_state(EgoState(stamp, pose, v, EGO_V, 0.0, 0.0)))]
     pts = np.column_stack([rng.uniform(-30, 30, (points, 2)), rng.uniform(-1, 2, points),
                            rng.uniform(0, 1, points), np.zeros(points)]).astype(np.float32)
