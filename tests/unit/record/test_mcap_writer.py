@@ -119,6 +119,7 @@ def test_a_writer_killed_mid_run_leaves_a_file_readable_up_to_the_crash(tmp_path
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     assert flushed >= 200, "the writer did not get going"
+    assert not path.read_bytes().endswith(b"\x89MCAP0\r\n")  # cut off: no summary, no footer, no closing magic
     raw = [m for _, ch, m in read_messages(path) if not ch.topic.startswith("/")]
     assert len(raw) >= flushed  # everything flushed before the kill is there, perhaps more
     with open(path, "rb") as f:  # the mcap package's own linear reader gets them too, up to the torn tail
