@@ -12,6 +12,7 @@ import logging
 import os
 import signal
 import socket
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -405,10 +406,13 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
            results_path: Optional[str], frames_path: Optional[str], port: Optional[int], log_dir: Optional[str],
            config: Optional[str] = None, drain_timeout_s: float = 900.0, on_started=None,
            status_every_s: float = 5.0, loop: int = 1, until: Optional[threading.Event] = None,
-           on_run=None) -> dict:
+           on_run=None, record_path: Optional[str] = None, record_topics=None) -> dict:
     """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary.
     loop: passes of the source (0: until stopped); until: an event that ends the run early (no drain);
-    on_run(RunHandle): called once everything is started (the fault suite and the soak drive the run from it)."""
+    on_run(RunHandle): called once everything is started (the fault suite and the soak drive the run from it);
+    record_path: record the run into this MCAP file (a `mmbev record` process of its own, at the full frame's nice
+    level (lane.optional_nice: the mandatory lane preempts it), started before the source streams; record_topics:
+    its topics, default mmbev.record.mcap_writer.DEFAULT_TOPICS), summary["recording"] says what it holds."""
     from mmbev.config.schema import load_config
     from mmbev.stages.ingest.sources import check_source, open_source
     from mmbev.transport.runtime import open_session
@@ -444,6 +448,16 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                      # declare liveliness), so the first seconds of a scene are not lost to start-up.
                      "--wait-for", ",".join(p.name for p in PROCESSES if not p.source)]
         children.append(Child(spec.name, argv, restart=spec.restart, standby=spec.name in cfg.watchdog.standby))
+    record_summary = None
+    if record_path:  # its own process (the run's measurements share no GIL or core time with it), not restarted: a
+        # second recorder would start the file anew; killed, the file still reads up to its last flush
+        fd, record_summary = tempfile.mkstemp(prefix="mmbev-record-", suffix=".json")
+        os.close(fd)
+        argv = python_argv("record", "--out", str(record_path), "--connect", endpoint, "--robot", cfg.robot,
+                           "--summary", record_summary, "--nice", str(cfg.lane.optional_nice))
+        argv += ["--config", str(config)] if config else []
+        argv += ["--topics", *record_topics] if record_topics else []
+        children.insert(1, Child("recorder", argv, restart=False))
     sup = Supervisor(children, env=env, log_dir=log_dir, spare_delay_s=cfg.watchdog.standby_delay_s)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -524,6 +538,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             signal.signal(s, h)
     if sup.fatal:
         from mmbev.config.schema import ConfigError
+        if record_summary is not None:
+            Path(record_summary).unlink(missing_ok=True)
         raise ConfigError(f"a service refused its configuration: {sup.fatal}")
     summary = summarize(recorder.frames, recorder.mandatory_latency_s)
     end_wall = (recorder.source_end or {}).get("end_wall_ns")
@@ -556,6 +572,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                    peak_rss_mb={n: round(v / 2**20, 1) for n, v in memory.rss.items()},
                    peak_pss_mb={n: round(v / 2**20, 1) for n, v in memory.pss.items()},
                    peak_pss_total_mb=round(memory.total / 2**20, 1))
+    if record_summary is not None:
+        summary["recording"] = _recording_summary(record_summary, record_path, codes.get("recorder"))
     if results_path:
         Path(results_path).parent.mkdir(parents=True, exist_ok=True)
         Path(results_path).write_text(json.dumps(document))
@@ -570,6 +588,21 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             for rec in recorder.lane_records:
                 f.write(json.dumps(rec) + "\n")
     return summary
+
+
+def _recording_summary(path: str, record_path: str, exit_code) -> dict:
+    """What the run's recorder process said it wrote (mmbev record --summary), and its exit code."""
+    try:
+        out = json.loads(Path(path).read_text() or "null")
+    except (OSError, ValueError):
+        out = None
+    finally:
+        Path(path).unlink(missing_ok=True)
+    if not isinstance(out, dict):
+        out = {"path": str(record_path), "failed": f"the recorder left no summary (exit code {exit_code}); the file "
+                                                   f"reads up to its last flush"}
+    out["exit_code"] = exit_code
+    return out
 
 
 class MemoryPeaks:
