@@ -252,7 +252,7 @@ def test_the_mesh_on_the_onnxruntime_backend_gives_the_torch_backends_detections
     model export it into one fresh engine folder at the same time (one wins, the others reuse it), and in sync mode
     (every bundle, in order) the keyframes' detections match the PyTorch run's above."""
     import glob
-    _, (s_sum, _, s_results), _ = both_modes
+    _, (s_sum, s_frames, s_results), _ = both_modes
     monkeypatch.setenv("MMBEV_DETECTOR__BACKEND", "onnxruntime")
     monkeypatch.setenv("MMBEV_DETECTOR__ENGINE_DIR", str(tmp_path / "engines"))
     summary, frames, results = _run(tmp_path, "onnx", profile="dense", mode="sync", rate=1.0)
@@ -268,10 +268,19 @@ def test_the_mesh_on_the_onnxruntime_backend_gives_the_torch_backends_detections
                    <= 0.02 and np.hypot(*np.subtract(o["translation"][:2], box["translation"][:2])) < 0.2
                    for o in others)
 
+    # A keyframe is compared where both runs fed the model the same input: the mesh decides some of it at run
+    # time (a frame decoded before the camera features arrived is LiDAR-only; the first frames have fewer sweeps)
+    inputs = lambda f: (f["sweeps"], f["lidar_only"], tuple(sorted(f["cameras"] or [])), f["lidar_points_kept"])
+    same = {f["sample_token"] for f in frames if f["keyframe"]} & {
+        f["sample_token"] for f in s_frames if f["keyframe"] and any(
+            g["sample_token"] == f["sample_token"] and inputs(g) == inputs(f) for g in frames)}
+    assert len(same) >= len(s_results["results"]) // 2, (len(same), len(s_results["results"]))
     compared = 0
     for token, want in s_results["results"].items():
         got = results["results"].get(token)
         assert got is not None, token
+        if token not in same:
+            continue
         # every confident box of one run is in the other (0.35 against 0.3: a score on the edge may fall either side)
         for a, b in ((want, got), (got, want)):
             sure = [x for x in a if x["detection_score"] > 0.35]
