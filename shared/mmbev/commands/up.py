@@ -23,6 +23,8 @@ def add_arguments(p) -> None:
     p.add_argument("--summary", default=None, help="write the run summary JSON here")
     p.add_argument("--record", default=None, metavar="FILE.mcap",
                    help="record the run into this MCAP file (Foxglove channels + every raw message; mmbev record)")
+    p.add_argument("--view", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                   help="serve the run live to Foxglove on ws://127.0.0.1:PORT (default 8765; mmbev view)")
     p.add_argument("--status-every", type=float, default=5.0,
                    help="print a one-line live status this often (s; 0 = never)")
 
@@ -34,7 +36,7 @@ def run(args) -> int:
     try:
         summary = run_up(args.source, args.seed, args.mode, args.profile, args.duration, args.rate, args.results,
                          args.frames, args.port, args.log_dir, args.config, status_every_s=args.status_every,
-                         record_path=args.record)
+                         record_path=args.record, view_port=args.view)
     except (ConfigError, ValueError) as e:
         print(f"mmbev up: {e}", file=sys.stderr)
         return 2

@@ -406,13 +406,16 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
            results_path: Optional[str], frames_path: Optional[str], port: Optional[int], log_dir: Optional[str],
            config: Optional[str] = None, drain_timeout_s: float = 900.0, on_started=None,
            status_every_s: float = 5.0, loop: int = 1, until: Optional[threading.Event] = None,
-           on_run=None, record_path: Optional[str] = None, record_topics=None) -> dict:
+           on_run=None, record_path: Optional[str] = None, record_topics=None,
+           view_port: Optional[int] = None) -> dict:
     """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary.
     loop: passes of the source (0: until stopped); until: an event that ends the run early (no drain);
     on_run(RunHandle): called once everything is started (the fault suite and the soak drive the run from it);
     record_path: record the run into this MCAP file (a `mmbev record` process of its own, at the full frame's nice
     level (lane.optional_nice: the mandatory lane preempts it), started before the source streams; record_topics:
-    its topics, default mmbev.record.mcap_writer.DEFAULT_TOPICS), summary["recording"] says what it holds."""
+    its topics, default mmbev.record.mcap_writer.DEFAULT_TOPICS), summary["recording"] says what it holds;
+    view_port: serve the run live to Foxglove on ws://127.0.0.1:<view_port> (a `mmbev view` process of its own, at
+    the same nice level, not restarted)."""
     from mmbev.config.schema import load_config
     from mmbev.stages.ingest.sources import check_source, open_source
     from mmbev.transport.runtime import open_session
@@ -458,6 +461,11 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         argv += ["--config", str(config)] if config else []
         argv += ["--topics", *record_topics] if record_topics else []
         children.insert(1, Child("recorder", argv, restart=False))
+    if view_port is not None:  # like the recorder: its own process, before the source streams
+        argv = python_argv("view", "--port", str(view_port), "--connect", endpoint, "--robot", cfg.robot,
+                           "--nice", str(cfg.lane.optional_nice))
+        argv += ["--config", str(config)] if config else []
+        children.insert(1, Child("viewer", argv, restart=False))
     sup = Supervisor(children, env=env, log_dir=log_dir, spare_delay_s=cfg.watchdog.standby_delay_s)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}

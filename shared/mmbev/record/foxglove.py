@@ -22,6 +22,7 @@ mandatory_ids), else optional. Mandatory entities come first in each SceneUpdate
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Optional
@@ -39,6 +40,8 @@ from mmbev.core.geometry import make_transform, quat_to_yaw, wrap_angle
 from mmbev.core.sensors import Rig, rig_from_dict
 from mmbev.mesh import inputs
 from mmbev.transport import messages
+
+log = logging.getLogger("mmbev.record")
 
 WORLD, EGO = "world", "ego"
 FOXGLOVE_TF = "/tf"
@@ -299,6 +302,15 @@ class FoxgloveConverter:
             return [Converted("/plan", plan_scene(msg.meta, msg.stamp_ns, self.criticality_cfg), msg.stamp_ns)]
         return []
 
+    def convert_counted(self, name: str, header, payload, errors, consequence: str) -> list:
+        """convert(), a refusal counted in `errors` (count_refusal) instead of raised: the sinks' way (the recorder,
+        the live view), so bad input never stops them."""
+        try:
+            return self.convert(name, header, payload)
+        except (ValueError, KeyError, TypeError) as err:  # DecodeError among them
+            count_refusal(errors, name, err, consequence)
+            return []
+
     def _rig_once(self, stamp_ns: int) -> list:
         """The sensor frames, once per rig, stamped with the first instant they are known at."""
         if self.rig is None or self._rig_sent:
@@ -326,6 +338,18 @@ class FoxgloveConverter:
         centers, yaws, _ = boxes_in_ego(truth.boxes, p.translation, p.rotation, np.zeros(3))
         return [Converted("/truth", box_scene(truth.boxes, centers, yaws, None, truth.stamp_ns, "truth",
                                               labels=False), truth.stamp_ns)]
+
+
+def count_refusal(errors, name: str, err: Exception, consequence: str) -> None:
+    """A message with no Foxglove form, counted in `errors` ({"topic: reason": n}) and logged once per topic and
+    reason: refused by its decoder (the reason), or by the conversion itself (a value the decoder let through that a
+    Foxglove form cannot hold: the exception's type). `consequence` says what the sink does with it instead."""
+    reason = err.reason if isinstance(err, messages.DecodeError) else f"conversion {type(err).__name__}"
+    kind = f"{name}: {reason}"
+    errors[kind] += 1
+    if errors[kind] == 1:
+        log.warning("%s: a message without a Foxglove form (%s) %s: %s — further ones are only counted", name,
+                    reason, consequence, err)
 
 
 def sensor_points_in_ego(points: np.ndarray, sensor_to_ego: np.ndarray) -> np.ndarray:

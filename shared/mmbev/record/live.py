@@ -1,6 +1,7 @@
 """A recorder on a running mesh: FIFO subscribers to the topics to record (every message counts), one thread writing
 what arrives into an McapRecorder with its arrival instant as the log time. `mmbev record` runs one against a mesh
-it joins; `mmbev up --record` runs one inside the run. The network is reached only through
+it joins; `mmbev up --record` runs one inside the run. The same subscribers feed the live view (`mmbev view`:
+LiveRecorder with a sink of mmbev.record.view in place of the MCAP file). The network is reached only through
 mmbev.transport.runtime's subscribers (and the session's latest-value get for the calibration a late joiner missed).
 """
 from __future__ import annotations
@@ -27,13 +28,15 @@ def _raw(header, payload) -> tuple:
 
 
 class LiveRecorder:
-    """Records `names` (project topics, family wildcards allowed) of robot `robot` on `session` into `path`."""
+    """Records `names` (project topics, family wildcards allowed) of robot `robot` on `session` into `path`; or,
+    given a `sink` (write(name, header, payload, log_time_ns), maybe_flush(), close(), counts, errors, describe()),
+    feeds that instead (path None)."""
 
-    def __init__(self, session, robot: str, path, cfg, names=DEFAULT_TOPICS, depth: int = QUEUE_DEPTH):
+    def __init__(self, session, robot: str, path, cfg, names=DEFAULT_TOPICS, depth: int = QUEUE_DEPTH, sink=None):
         from mmbev.transport.runtime import TopicSubscriber
-        self.path = Path(path)
+        self.path = Path(path) if path is not None else None
         self.names = expand_topics(names)
-        self.recorder = McapRecorder(self.path, cfg.criticality)
+        self.recorder = sink if sink is not None else McapRecorder(self.path, cfg.criticality)
         self._cond = threading.Condition()
         self.subs = {name: TopicSubscriber(session, topics.topic(name), robot, queue="fifo",
                                            depth=BUNDLE_DEPTH if name == "bundle" else depth, condition=self._cond,
@@ -102,7 +105,8 @@ class LiveRecorder:
     def summary(self) -> dict:
         skipped = {n: s.skipped for n, s in self.subs.items() if s.skipped}
         bad = {n: dict(s.decode_errors) for n, s in self.subs.items() if s.decode_errors}
-        return {"path": str(self.path), "bytes": self.path.stat().st_size if self.path.exists() else 0,
-                "messages": dict(sorted(self.recorder.counts.items())), "queue_dropped": skipped,
+        where = ({"path": str(self.path), "bytes": self.path.stat().st_size if self.path.exists() else 0}
+                 if self.path is not None else self.recorder.describe())
+        return {**where, "messages": dict(sorted(self.recorder.counts.items())), "queue_dropped": skipped,
                 "header_errors": bad, "conversion_errors": dict(self.recorder.errors),
                 "schema_version": messages.SCHEMA_VERSION, "failed": self.failed}

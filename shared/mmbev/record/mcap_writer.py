@@ -29,7 +29,7 @@ from mcap.stream_reader import StreamReader
 from mcap.records import Channel, Message as McapMessage, Schema as McapSchema
 from mcap.writer import CompressionType, Writer
 
-from mmbev.record.foxglove import FoxgloveConverter, foxglove_schema
+from mmbev.record.foxglove import FoxgloveConverter, count_refusal, foxglove_schema
 from mmbev.transport import messages, topics
 
 log = logging.getLogger("mmbev.record")
@@ -41,6 +41,7 @@ RAW_SCHEMA_ENCODING = "mmbev-blob"
 RAW_SCHEMA_TEXT = (f"mm-bev message, schema version {messages.SCHEMA_VERSION}: b'MMBV', u32 little-endian header "
                    "length, msgpack header (the Zenoh attachment), payload (raw array bytes in header order). "
                    "mmbev.transport.messages.unpack_blob + decode_message read it.").encode()
+KEPT_RAW = "is kept raw only"  # what the recorder does with a message that has no Foxglove form
 HEADER_ONLY = ("bundle",)  # topics whose arrays are not recorded (the meta is)
 
 # The default set of `mmbev record` / `mmbev up --record`: sensors, bundles' metadata, plans, criticality,
@@ -118,25 +119,13 @@ class McapRecorder:
         self._writer.add_message(self._raw_channel(name), log_time, blob, stamp)
         self.counts[name] += 1
         if self.converter is not None and stamp:
-            try:
-                converted = self.converter.convert(name, header, payload)
-            except (ValueError, KeyError, TypeError) as err:  # DecodeError among them: refused, kept raw only
-                self._count(name, err)
-                converted = []
-            for c in converted:
+            for c in self.converter.convert_counted(name, header, payload, self.errors, KEPT_RAW):
                 self._writer.add_message(self._foxglove_channel(c.topic), log_time, c.message.encode(), int(c.stamp_ns))
                 self.counts[c.topic] += 1
         self.maybe_flush()
 
     def _count(self, name: str, err: Exception) -> None:
-        """A message with no Foxglove form: refused by its decoder (the reason), or by the conversion itself (a
-        value the decoder let through that a Foxglove form cannot hold: the exception's type)."""
-        reason = err.reason if isinstance(err, messages.DecodeError) else f"conversion {type(err).__name__}"
-        kind = f"{name}: {reason}"
-        self.errors[kind] += 1
-        if self.errors[kind] == 1:
-            log.warning("recording %s: a message without a Foxglove form (%s) is kept raw only: %s — further ones "
-                        "are only counted", name, reason, err)
+        count_refusal(self.errors, name, err, KEPT_RAW)
 
     def maybe_flush(self) -> None:
         if time.monotonic() - self._last_flush >= self.flush_every_s:
