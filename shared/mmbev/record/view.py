@@ -35,6 +35,7 @@ class FoxgloveServerSink:
         self.context = foxglove.Context()
         self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
         self.host = host
+        self._port = self.server.port  # the bound one (port 0 asks for a free one); kept for after stop()
         self.converter = FoxgloveConverter(criticality_cfg, rig)
         self._channels: dict = {}  # Foxglove topic -> foxglove.Channel
         self.counts: collections.Counter = collections.Counter()  # project topic / Foxglove topic -> messages
@@ -45,7 +46,7 @@ class FoxgloveServerSink:
 
     @property
     def port(self) -> int:
-        return self.server.port
+        return self._port
 
     @property
     def url(self) -> str:
