@@ -41,7 +41,7 @@ def run(args) -> int:
     if args.nice:
         os.nice(args.nice)
     try:
-        sink = FoxgloveServerSink(cfg.criticality, host=args.host, port=args.port)
+        sink = FoxgloveServerSink(cfg.criticality, host=args.host, port=args.port, names=names)
     except Exception as err:  # noqa: BLE001 - the SDK's own error type: the port taken, an address not ours
         print(f"mmbev view: cannot serve on {args.host}:{args.port}: {err}", file=sys.stderr)
         return 2

@@ -15,7 +15,7 @@ import time
 from typing import Optional
 
 from mmbev.record.foxglove import FOXGLOVE_TF, FoxgloveConverter, foxglove_schema, foxglove_topic, rig_transforms
-from mmbev.record.mcap_writer import DEFAULT_TOPICS
+from mmbev.record.mcap_writer import DEFAULT_TOPICS, expand_topics
 
 DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 8765
 NOT_SHOWN = "is not shown"  # what the view does with a message that has no Foxglove form
@@ -29,7 +29,7 @@ class FoxgloveServerSink:
     see .port). The sink LiveRecorder feeds: write(), maybe_flush(), close(), counts, errors, describe()."""
 
     def __init__(self, criticality_cfg, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, rig=None,
-                 name: str = "mmbev", rig_every_s: float = RIG_EVERY_S):
+                 name: str = "mmbev", rig_every_s: float = RIG_EVERY_S, names=VIEW_TOPICS):
         import foxglove
         self._foxglove = foxglove
         self.context = foxglove.Context()
@@ -43,6 +43,13 @@ class FoxgloveServerSink:
         self.rig_every_s = rig_every_s
         self._last_rig = time.monotonic()
         self.closed = False
+        # Every channel the project topics `names` convert to is declared now, before any client connects: a client
+        # learns them with its connection (and a viewer lists them before data flows). A channel declared later is
+        # advertised to connected clients as it appears, and a subscription sent right after that advertisement
+        # was seen refused as "unknown channel" (foxglove-sdk 0.30.3).
+        for n in expand_topics(names):
+            if foxglove_topic(n) is not None:
+                self.channel(foxglove_topic(n))
 
     @property
     def port(self) -> int:

@@ -44,7 +44,7 @@ def test_a_client_gets_server_info_channels_and_decodes_a_scene_update_and_an_im
             info = json.loads(_recv(ws, deadline))
             assert info["op"] == "serverInfo" and info["name"] == "mmbev"
             channels, subscribed, got = {}, {}, {}
-            _feed(sink, items)  # the first messages create (advertise) the channels; none is subscribed yet
+            _feed(sink, items)  # no subscription yet: these reach no client
             next_feed = time.monotonic() + 0.2
             while len(got) < len(WANTED) and time.monotonic() < deadline:
                 if time.monotonic() >= next_feed:  # the mesh goes on: the same instant again, now subscribed
@@ -73,7 +73,7 @@ def test_a_client_gets_server_info_channels_and_decodes_a_scene_update_and_an_im
                 got.setdefault(c["topic"], (c["schemaName"], decode_foxglove(schema, frame[13:])))
         advertised = sorted(c["topic"] for c in channels.values())
         assert set(got) == set(WANTED), f"nothing arrived on {set(WANTED) - set(got)}; advertised {advertised}"
-        # every topic the recorder writes is advertised under its own schema
+        # every Foxglove topic of the viewed project topics is advertised (declared before the client came)
         assert {c["topic"] for c in channels.values()} >= {"/tf", "/lidar/LIDAR_TOP", "/truth", "/plan",
                                                            "/detections", "/detections/mandatory"}
 
