@@ -271,9 +271,10 @@ def test_the_mesh_on_the_onnxruntime_backend_gives_the_torch_backends_detections
     # A keyframe is compared where both runs fed the model the same input: the mesh decides some of it at run
     # time (a frame decoded before the camera features arrived is LiDAR-only; the first frames have fewer sweeps)
     inputs = lambda f: (f["sweeps"], f["lidar_only"], tuple(sorted(f["cameras"] or [])), f["lidar_points_kept"])
-    same = {f["sample_token"] for f in frames if f["keyframe"]} & {
-        f["sample_token"] for f in s_frames if f["keyframe"] and any(
-            g["sample_token"] == f["sample_token"] and inputs(g) == inputs(f) for g in frames)}
+    # (and a frame published twice, LiDAR-only at the camera deadline and then fused, is left out: which of the
+    # two the results keep is a race)
+    fed = lambda fs, t: {inputs(f) for f in fs if f["keyframe"] and f["sample_token"] == t}
+    same = {t for t in s_results["results"] if len(fed(frames, t)) == 1 and fed(frames, t) == fed(s_frames, t)}
     assert len(same) >= len(s_results["results"]) // 2, (len(same), len(s_results["results"]))
     compared = 0
     for token, want in s_results["results"].items():
