@@ -140,7 +140,8 @@ def calibrate(det, folder: Path, n: int) -> dict:
         for f in tmp.iterdir():
             f.unlink()
         tmp.rmdir()
-        out[name] = {"samples": len(recorded[name]), "tensors": len(json.loads((trt / f"calibration-{name}.json").read_text()))}
+        tensors = json.loads((trt / f"calibration-{name}.json").read_text())
+        out[name] = {"samples": len(recorded[name]), "tensors": len(tensors)}
     return out
 
 
@@ -233,9 +234,9 @@ def run(args) -> int:
                 best = [{k: min(r[i][k] for r in rounds) for k in rounds[0][i]} for i in range(len(labels))]
                 entry["bench"]["calls"][name] = dict(zip(labels, best))
                 base = best[0]["median_ms"]
-                lines.append(f"| {name} | " + " | ".join(
-                    f"{b['median_ms']:.1f} / {b['p95_ms']:.1f}" + ("" if i == 0 else f" ({base / max(b['median_ms'], 1e-6):.2f}x)")
-                    for i, b in enumerate(best)) + " |")
+                cells = [f"{b['median_ms']:.1f} / {b['p95_ms']:.1f}"
+                         + ("" if i == 0 else f" ({base / max(b['median_ms'], 1e-6):.2f}x)") for i, b in enumerate(best)]
+                lines.append(f"| {name} | " + " | ".join(cells) + " |")
             lines.append("")
         if args.calibrate:
             entry["calibration"] = calibrate(eager, folder, args.calibrate)

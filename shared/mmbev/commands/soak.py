@@ -64,7 +64,7 @@ def run(args) -> int:
              f"RSS growth after the {args.warmup_s:g} s warm-up (goal < 5%): the median and the peak of the samples "
              f"of the last 5 minutes against the first 5, and the last sample against the first:", "",
              "| process | median first 5 min (MB) | median last 5 min (MB) | median growth | peak growth | "
-             "first sample (MB) | last sample (MB) | growth | restarted meanwhile |", "|---|---|---|---|---|---|---|---|---|"]
+             "first sample (MB) | last sample (MB) | growth | restarted meanwhile |", "|---" * 9 + "|"]
     for n, g in result["rss"].items():
         lines.append(f"| {n} | {g['early_median_mb']} | {g['late_median_mb']} | {g['median_growth_pct']:+.1f}% | "
                      f"{g['peak_growth_pct']:+.1f}% | {g['start_mb']} | {g['end_mb']} | {g['growth_pct']:+.1f}% | "

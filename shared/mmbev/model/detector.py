@@ -71,7 +71,8 @@ class Detector:
                                       kind, runtime.weights_id(weights, kind), threads or 1
                                       ) if backend != "torch" else {"backend": "torch"}
         self.model.to(self.device)
-        self._amp = (lambda: runtime.autocast(self.device, self.precision)) if backend == "torch" else contextlib.nullcontext
+        self._amp = ((lambda: runtime.autocast(self.device, self.precision)) if backend == "torch"
+                     else contextlib.nullcontext)
         self.host = runtime.HostBuffers(self.device)
         self._net_hw = (self.cfg.image_height, self.cfg.image_width)
 

@@ -367,7 +367,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-devkit", action="store_true", help="skip the exports and the devkit mAP / NDS")
     p.add_argument("--variants", nargs="+", default=["torch-fp32"],
                    help="how each model runs, side by side on the same frames: torch-fp32, torch-fp16 (autocast, "
-                        "the GPU's half precision; ~100x slower on a CPU), torch-fp16emu (autocast's fp16 rounding "
+                        "the GPU's half precision; ~200x slower on a CPU), torch-fp16emu (autocast's fp16 rounding "
                         "emulated at fp32 speed, runtime.emulate_fp16), onnxruntime-fp32 (the exported subgraphs)")
     args = p.parse_args(argv)
     known = ("torch-fp32", "torch-fp16", "torch-fp16emu", "onnxruntime-fp32")

@@ -92,7 +92,7 @@ def autocast(device: torch.device, precision: str):
 
 
 def emulate_fp16(model: nn.Module) -> nn.Module:
-    """fp16 autocast's numerics at fp32 speed on a CPU (where real half convolutions are ~100x slower), for checking
+    """fp16 autocast's numerics at fp32 speed on a CPU (where real half convolutions ran ~200x slower), for checking
     accuracy: every convolution's and linear layer's weights, inputs and outputs are rounded to fp16 (an input
     beyond fp16's range becomes inf, as it would), and they accumulate in fp32 as tensor cores do. What autocast
     also runs in half and this leaves in fp32: the elementwise adds and ReLUs between them (each one more fp16
