@@ -66,10 +66,11 @@ class Detector:
         runtime.share_gpu(self.device, gpu_memory_fraction)
         self.model, self.cfg = load_weights(kind, weights)
         self.model = fold_batchnorm(self.model.eval())  # inference only: BN folded into the convs
-        self.backend = runtime.attach(self.model, backend, self.device, self.precision,
-                                      runtime.engine_folder(engine_dir, kind, runtime.weights_id(weights, kind)),
-                                      kind, runtime.weights_id(weights, kind), threads or 1
-                                      ) if backend != "torch" else {"backend": "torch"}
+        self.backend = {"backend": "torch"}
+        if backend != "torch":
+            wid = runtime.weights_id(weights, kind)
+            self.backend = runtime.attach(self.model, backend, self.device, self.precision,
+                                          runtime.engine_folder(engine_dir, kind, wid), kind, wid, threads or 1)
         self.model.to(self.device)
         self._amp = ((lambda: runtime.autocast(self.device, self.precision)) if backend == "torch"
                      else contextlib.nullcontext)

@@ -267,7 +267,7 @@ class OrtEngine:
             for name in self.out_names:
                 binding.bind_output(name, "cuda", self.device.index or 0)
             self.session.run_with_iobinding(binding)
-            outs = [torch.from_dlpack(v.to_dlpack()) for v in binding.get_outputs()]
+            outs = [torch.from_dlpack(v) for v in binding.get_outputs()]  # OrtValue speaks __dlpack__
         else:
             outs = [torch.from_numpy(o) for o in self.session.run(self.out_names, {self.in_name: x.numpy()})]
         if self.as_dict:

@@ -36,7 +36,7 @@ from foxglove.messages import (Color, CompressedImage, CubePrimitive, FrameTrans
 
 from mmbev.coordinator.criticality import braking_range_m, classify, cone_half_angle_rad
 from mmbev.coordinator.stage import ego_frame_motion
-from mmbev.core.geometry import make_transform, quat_to_yaw, wrap_angle
+from mmbev.core.geometry import invert_transform, make_transform, quat_to_yaw, transform_points, wrap_angle
 from mmbev.core.sensors import Rig, rig_from_dict
 from mmbev.mesh import inputs
 from mmbev.transport import messages
@@ -154,8 +154,7 @@ def boxes_in_ego(boxes: list, t, q, ego_velocity_global) -> tuple:
     if not boxes:
         return np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2))
     centers = np.array([b.center for b in boxes], dtype=float).reshape(-1, 3)
-    pose = make_transform(t, q)
-    ego_centers = (centers - pose[:3, 3]) @ pose[:3, :3]
+    ego_centers = transform_points(invert_transform(make_transform(t, q)), centers)
     _, v_rel = ego_frame_motion(boxes, t, q, ego_velocity_global)
     yaw0 = quat_to_yaw(q)
     yaws = np.array([float(wrap_angle(b.yaw - yaw0)) for b in boxes])
@@ -354,5 +353,4 @@ def count_refusal(errors, name: str, err: Exception, consequence: str) -> None:
 
 def sensor_points_in_ego(points: np.ndarray, sensor_to_ego: np.ndarray) -> np.ndarray:
     """(N, 3) points of a sensor frame in the ego frame (sensor_to_ego: 4x4)."""
-    pts = np.asarray(points, dtype=float)[:, :3]
-    return pts @ sensor_to_ego[:3, :3].T + sensor_to_ego[:3, 3]
+    return transform_points(sensor_to_ego, np.asarray(points, dtype=float)[:, :3])

@@ -163,19 +163,19 @@ def test_a_corrupt_file_is_a_config_error_naming_it_and_is_left_alone(tmp_path, 
 
 
 def test_another_applications_database_or_a_newer_schema_is_refused(tmp_path):
+    def execute(path, statement):
+        c = sqlite3.connect(path)
+        c.execute(statement)
+        c.commit()
+        c.close()
+
     other = tmp_path / "other.sqlite3"
-    c = sqlite3.connect(other)
-    c.execute("CREATE TABLE t (x)")
-    c.commit()
-    c.close()
+    execute(other, "CREATE TABLE t (x)")
     with pytest.raises(StoreFileError, match="not an mm-bev config history"):
         open_store(other)
     newer = tmp_path / "newer.sqlite3"
     open_store(newer).close()
-    c = sqlite3.connect(newer)
-    c.execute("PRAGMA user_version = 99")
-    c.commit()
-    c.close()
+    execute(newer, "PRAGMA user_version = 99")
     with pytest.raises(StoreFileError, match="newer mm-bev"):
         open_store(newer)
 
