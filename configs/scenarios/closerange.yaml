@@ -56,3 +56,4 @@ clutter:
   buildings: {setback_m: [0.5, 3], length_m: [10, 26], depth_m: [8, 14], height_m: [6, 22], gap_m: [0, 5]}
   pole_spacing_m: [16, 28]
   tree_spacing_m: [10, 20]
+  furniture_spacing_m: [5, 14]

@@ -50,3 +50,4 @@ clutter:
   buildings: {setback_m: [0.5, 4], length_m: [12, 30], depth_m: [8, 16], height_m: [7, 26], gap_m: [0, 6]}
   pole_spacing_m: [18, 30]
   tree_spacing_m: [10, 22]
+  furniture_spacing_m: [5, 14]

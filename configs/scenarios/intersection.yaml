@@ -51,3 +51,4 @@ clutter:
   buildings: {setback_m: [2, 6], length_m: [12, 28], depth_m: [8, 14], height_m: [6, 20], gap_m: [2, 10]}
   pole_spacing_m: [20, 30]
   tree_spacing_m: [12, 20]
+  furniture_spacing_m: [8, 18]

@@ -44,3 +44,4 @@ clutter:
   roads: [0, 1]
   buildings: {setback_m: [10, 14], length_m: [15, 35], depth_m: [10, 20], height_m: [5, 14], gap_m: [3, 10]}
   tree_spacing_m: [8, 14]
+  furniture_spacing_m: [8, 18]

@@ -409,9 +409,18 @@ def match_greedy(gt_xy: np.ndarray, gt_classes: Sequence[str], pred_xy: np.ndarr
                  pred_scores: np.ndarray, max_distance_m: float) -> np.ndarray:
     """Bool (N_gt,): matched by some prediction. Predictions in descending score each take the nearest unmatched
     GT box of their class within max_distance_m (BEV centre distance)."""
+    return match_greedy_pairs(gt_xy, gt_classes, pred_xy, pred_classes, pred_scores, max_distance_m)[0]
+
+
+def match_greedy_pairs(gt_xy: np.ndarray, gt_classes: Sequence[str], pred_xy: np.ndarray,
+                       pred_classes: Sequence[str], pred_scores: np.ndarray,
+                       max_distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """match_greedy's rule, both sides: (GT matched (N_gt,), prediction matched a GT (N_pred,)); an unmatched
+    prediction is a false positive."""
     matched = np.zeros(len(gt_classes), dtype=bool)
+    used = np.zeros(len(pred_classes), dtype=bool)
     if len(gt_classes) == 0 or len(pred_classes) == 0:
-        return matched
+        return matched, used
     gt_cls = np.asarray(list(gt_classes), dtype=object)
     order = np.argsort(-np.asarray(pred_scores, dtype=float), kind="stable")
     for j in order:
@@ -422,8 +431,8 @@ def match_greedy(gt_xy: np.ndarray, gt_classes: Sequence[str], pred_xy: np.ndarr
         dist[~candidates] = np.inf
         best = int(np.argmin(dist))
         if dist[best] <= max_distance_m:
-            matched[best] = True
-    return matched
+            matched[best] = used[j] = True
+    return matched, used
 
 
 def _bucket_summary(matched: np.ndarray, in_bucket: np.ndarray) -> dict:

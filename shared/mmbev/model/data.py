@@ -16,6 +16,7 @@ image would be. Boxes with no LiDAR point are dropped (nuScenes' training filter
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -144,8 +145,14 @@ def build_sample(world, spec: SampleSpec, cfg: ModelConfig) -> dict:
             "stamp_ns": np.int64(t_ns)}
 
 
+@functools.lru_cache(maxsize=None)
+def _world_version(scenario: str) -> str:
+    from mmbev.nuscenes_io.cache import code_version
+    return code_version(scenario)
+
+
 class SampleCache:
-    """npz files under root/<scenario>-<seed>/, keyed by the sweep's index in the world's schedule (the file holds
+    """npz files under root/<scenario>-<seed>-<world code version>/, keyed by the sweep's index in the world's schedule (the file holds
     its stamp), the sweep count and the network size, so epochs do not re-render and a cached sample needs no
     world. Worlds are built lazily, at most `max_worlds` kept."""
 
@@ -165,7 +172,8 @@ class SampleCache:
 
     def path(self, spec: SampleSpec) -> Path:
         name = f"sweep{spec.sweep_index:05d}-s{spec.n_sweeps}-{self.cfg.image_width}x{self.cfg.image_height}.npz"
-        return self.root / f"{spec.scenario}-{spec.seed}" / name
+        # the world's code version in the folder: a sample rendered by an older simulator is never reused
+        return self.root / f"{spec.scenario}-{spec.seed}-{_world_version(spec.scenario)}" / name
 
     def labels(self, spec: SampleSpec) -> np.ndarray:
         """A sample's class labels, read alone from its cached file (no points or images decompressed)."""
@@ -233,4 +241,29 @@ def augment_sample(sample: dict, flip_y: bool, rotation_rad: float) -> dict:
         lift = np.eye(4)
         lift[:3, :3] = a
         out["cam_to_ego"] = lift @ np.asarray(sample["cam_to_ego"], dtype=np.float64)
+    return out
+
+
+def photometric_augment(images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Camera appearance randomised, so the camera branch does not learn the renderer: per sample an exposure
+    (gain 0.5..1.6 and a gamma 0.7..1.4), per camera a white balance (channel gains 0.85..1.15) and its own
+    exposure offset (auto-exposure differs between cameras), a smooth multiplicative texture field (0.8..1.2 over
+    a coarse grid: shading and surface texture the renderer lacks), a blur (Gaussian sigma up to 1.2 px, half the
+    samples) and sensor noise (std up to 6 levels). images: (N, H, W, 3) uint8; returns a new uint8 array."""
+    n, h, w, _ = images.shape
+    x = images.astype(np.float32) / 255.0
+    gain, gamma = rng.uniform(0.5, 1.6), rng.uniform(0.7, 1.4)
+    blur = rng.uniform(0.3, 1.2) if rng.random() < 0.5 else 0.0
+    noise = rng.uniform(0.0, 6.0 / 255.0)
+    out = np.empty_like(images)
+    for i in range(n):
+        img = np.power(x[i], gamma) * gain * rng.uniform(0.85, 1.15)
+        img *= rng.uniform(0.85, 1.15, 3)[None, None, :]
+        field = rng.uniform(0.8, 1.2, (rng.integers(3, 7), rng.integers(4, 10))).astype(np.float32)
+        img *= cv2.resize(field, (w, h), interpolation=cv2.INTER_CUBIC)[:, :, None]
+        if blur:
+            img = cv2.GaussianBlur(img, (0, 0), blur)
+        if noise:
+            img = img + rng.normal(0.0, noise, img.shape).astype(np.float32)
+        out[i] = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     return out

@@ -3,8 +3,8 @@
     python -m mmbev.model.realdata ../shared/data/nuscenes-mini-1
 
 A real keyframe becomes a model sample (the data.build_sample layout) like this:
-- LiDAR: the LIDAR_TOP keyframe sweep (x, y, z, intensity, ring; sensor frame) -> ego frame with the real
-  lidar calibration; the ring column is replaced by dt = 0 (one sweep: a dataset without sweeps/ has no history).
+- LiDAR: the LIDAR_TOP keyframe sweep (x, y, z, intensity, ring; sensor frame), its self-returns (within 1 m of
+  the sensor: the ego's roof) dropped as the sync stage does, -> ego frame with the real lidar calibration; the ring column is replaced by dt = 0 (one sweep: a dataset without sweeps/ has no history).
   Real intensity is 0..255 like the sim's, though the distributions differ (reported by `describe`).
 - Cameras: each 1600x900 JPEG is area-resized to the network size (RGB); its image transform maps the real
   pixels to the network's (pixel-centre convention of the intrinsic, as data.build_sample does for the sim's
@@ -25,6 +25,7 @@ from mmbev.core.geometry import transform_points
 from mmbev.core.sensors import LIDAR
 from mmbev.model.bevfusion import ModelConfig
 from mmbev.model.data import boxes_to_ego
+from mmbev.stages.sync.bundle import drop_self_returns
 
 
 def area_resize_transform(src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
@@ -51,7 +52,7 @@ def sample_from_nuscenes(reader, sample_token: str, cfg: ModelConfig) -> tuple[d
     rig = reader.rig
     truth = reader.ground_truth(sample_token)
     lidar_pose = lidar_sweep.ego_pose
-    pts = np.asarray(lidar_sweep.points, dtype=np.float32)[:, :5].copy()
+    pts = drop_self_returns(np.asarray(lidar_sweep.points, dtype=np.float32)[:, :5]).copy()
     pts[:, :3] = transform_points(rig[LIDAR].sensor_to_ego, pts[:, :3]).astype(np.float32)
     pts[:, 4] = 0.0  # ring index -> dt: the one keyframe sweep is the current one
     boxes, labels, npts = boxes_to_ego(truth.boxes, lidar_pose)
@@ -85,23 +86,31 @@ def describe_points(points: np.ndarray) -> dict:
 
 def recall_report(sample: dict, detections: tuple, match_distance_m: float = 2.0,
                   max_range_m: float = 50.0) -> dict:
-    """Recall (class + BEV centre distance) of the sample's GT within max_range_m, overall and per class."""
-    from mmbev.evaluation.nuscenes import match_greedy
+    """Recall (class + BEV centre distance) of the sample's GT within max_range_m, overall and per class, and the
+    false positives: detections within max_range_m that match no GT box of their class (per class)."""
+    from mmbev.evaluation.nuscenes import match_greedy_pairs
 
     boxes, scores, labels = detections
     gt, gl = np.asarray(sample["boxes"]).reshape(-1, 9), np.asarray(sample["labels"])
     near = np.hypot(gt[:, 0], gt[:, 1]) <= max_range_m
     gt, gl = gt[near], gl[near]
     names = [CLASSES[i] for i in gl]
-    matched = match_greedy(gt[:, :2], names, boxes[:, :2], [CLASSES[i] for i in labels], scores, match_distance_m)
-    per_class = {}
+    boxes, scores, labels = np.asarray(boxes).reshape(-1, 9), np.asarray(scores), np.asarray(labels)
+    near_det = np.hypot(boxes[:, 0], boxes[:, 1]) <= max_range_m
+    boxes, scores, labels = boxes[near_det], scores[near_det], labels[near_det]
+    pred_names = [CLASSES[i] for i in labels]
+    matched, used = match_greedy_pairs(gt[:, :2], names, boxes[:, :2], pred_names, scores, match_distance_m)
+    per_class, fp = {}, {}
     for c in CLASSES:
         m = np.array([n == c for n in names], dtype=bool)
         if m.any():
             per_class[c] = {"matched": int(matched[m].sum()), "objects": int(m.sum())}
+        k = int(sum(1 for n, u in zip(pred_names, used) if n == c and not u))
+        if k:
+            fp[c] = k
     return {"gt_objects": int(len(gl)), "matched": int(matched.sum()),
             "recall": float(matched.mean()) if len(gl) else None, "detections": int(len(scores)),
-            "per_class": per_class}
+            "per_class": per_class, "false_positives": int((~used).sum()), "false_positives_per_class": fp}
 
 
 def main(argv=None) -> int:
@@ -129,7 +138,8 @@ def main(argv=None) -> int:
             rep = recall_report(sample, dets)
             found = {CLASSES[c]: int((dets[2] == c).sum()) for c in np.unique(dets[2])}
             print(f"{kind}: {rep['detections']} detections {found}; recall {rep['matched']}/{rep['gt_objects']} "
-                  f"per class {rep['per_class']}")
+                  f"per class {rep['per_class']}; false positives {rep['false_positives']} "
+                  f"{rep['false_positives_per_class']}")
     return 0
 
 

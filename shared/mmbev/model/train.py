@@ -26,7 +26,7 @@ import torch
 
 from mmbev.core.classes import CLASSES
 from mmbev.model.bevfusion import BEVFusion, ModelConfig
-from mmbev.model.data import SampleCache, augment_sample, collate, training_specs
+from mmbev.model.data import SampleCache, augment_sample, collate, photometric_augment, training_specs
 from mmbev.model.targets import depth_loss, detection_loss
 
 HELP = "train the fusion or LiDAR-only detector on synthetic worlds (resumable checkpoints)"
@@ -56,7 +56,8 @@ class Trainer:
     def __init__(self, cfg: ModelConfig, get_sample: Callable[[int], dict], num_samples: int, seed: int = 0,
                  batch_size: int = 2, lr: float = 2e-3, device: str | torch.device = "cpu", grad_clip: float = 35.0,
                  augment: bool = False, total_steps: int | None = None, camera_dropout: float = 0.0,
-                 min_sweeps: int = 0, velocity_weight: float = 0.2, sample_weights=None, offset_radius: int = 0):
+                 min_sweeps: int = 0, velocity_weight: float = 0.2, sample_weights=None, offset_radius: int = 0,
+                 photometric: float = 0.0):
         """augment: random y-mirror and global rotation (augment_sample) per sample. total_steps: when given, the
         learning rate warms up linearly over WARMUP_STEPS and then follows a cosine down to FINAL_LR_FRACTION at
         total_steps (constant after); None keeps it constant. camera_dropout: the probability that a sample's
@@ -65,7 +66,9 @@ class Trainer:
         serves every sweep count the coordinator may choose. sample_weights: when given (one non-negative weight
         per sample, e.g. class_balanced_weights), each epoch draws num_samples indices with replacement in
         proportion to them instead of a permutation. offset_radius: also train the centre offset from the cells
-        within this many cells of each centre (encode_targets), 0: the centre cell only."""
+        within this many cells of each centre (encode_targets), 0: the centre cell only. photometric: the
+        probability that a sample's images get a random camera appearance (data.photometric_augment; with
+        augment only, fusion model only)."""
         if num_samples < 1:
             raise ValueError("need at least one training sample")
         if batch_size < 1:
@@ -89,6 +92,9 @@ class Trainer:
         if not 0 <= int(offset_radius) <= 4:
             raise ValueError(f"offset_radius must be in [0, 4] cells, got {offset_radius}")
         self.offset_radius = int(offset_radius)
+        if not 0.0 <= photometric <= 1.0:
+            raise ValueError(f"photometric must be in [0, 1], got {photometric}")
+        self.photometric = float(photometric) if cfg.use_camera else 0.0
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.augment_rng = np.random.default_rng([seed, 1])  # its own stream: augmenting leaves the order alone
         self.rng = np.random.default_rng(seed)  # the sample order
@@ -124,7 +130,10 @@ class Trainer:
             return sample
         flip = bool(self.augment_rng.random() < 0.5)
         angle = float(self.augment_rng.uniform(-MAX_ROTATION_RAD, MAX_ROTATION_RAD))
-        return augment_sample(sample, flip, angle)
+        out = augment_sample(sample, flip, angle)
+        if self.photometric and "images" in out and self.augment_rng.random() < self.photometric:
+            out["images"] = photometric_augment(out["images"], self.augment_rng)
+        return out
 
     def _next_indices(self) -> list[int]:
         out = []
@@ -273,6 +282,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="turn off the random y-mirror and global rotation")
     p.add_argument("--camera-dropout", type=float, default=0.2,
                    help="fusion model: probability of zeroing a sample's camera BEV (trains the LiDAR-only decode)")
+    p.add_argument("--photometric", type=float, default=0.8,
+                   help="probability that a sample's images get a random camera appearance (exposure, white "
+                        "balance, texture, blur, noise; fusion model only)")
     p.add_argument("--velocity-weight", type=float, default=0.2,
                    help="L1 weight of the velocity channels (CenterPoint's 0.2)")
     p.add_argument("--balance-classes", action="store_true",
@@ -327,7 +339,7 @@ def run(args) -> int:
                       total_steps=args.steps if args.schedule == "cosine" else None,
                       camera_dropout=args.camera_dropout, min_sweeps=args.min_sweeps,
                       velocity_weight=args.velocity_weight, sample_weights=weights,
-                      offset_radius=args.offset_radius)
+                      offset_radius=args.offset_radius, photometric=args.photometric)
     ckpt = args.out / CHECKPOINT_NAME
     log_path = args.out / "losses.jsonl"
     args.out.mkdir(parents=True, exist_ok=True)

@@ -564,10 +564,18 @@ def dropout_mask(rng_t, refl, canopy, u, base_dropout):
     return keep
 
 
+# The intensity a return reports: scale x reflectivity x (floor + (1 - floor) cos incidence) x a per-return gain
+# (lognormal, a few retro-reflective returns far brighter; mmbev.sim.lidar draws it), clipped to 0..255. Matched to
+# a real HDL-32E sweep (nuScenes LIDAR_TOP): median ~12, ground ~11 and upright surfaces ~15, p90 ~45, p99 ~90.
+INTENSITY_SCALE = 60.0
+INTENSITY_FLOOR = 0.6
+
+
 @njit(cache=True, nogil=True)
 def emit_points(p, d, refl, cos_inc, ring, keep, noise, noise_clip, gain, g2l):
     """The kept returns as nuScenes points (K, 5) float32 in the sensor frame at the sweep's stamp: the hit point
-    moved along its ray by the (clipped) range noise, intensity from reflectivity, incidence and a gain draw."""
+    moved along its ray by the (clipped) range noise, intensity from reflectivity, incidence and a gain draw
+    (INTENSITY_SCALE, INTENSITY_FLOOR)."""
     k_n = 0
     for i in range(keep.shape[0]):
         k_n += keep[i]
@@ -582,7 +590,8 @@ def emit_points(p, d, refl, cos_inc, ring, keep, noise, noise_clip, gain, g2l):
         z = p[i, 2] + d[i, 2] * e
         for q in range(3):
             out[k, q] = g2l[q, 0] * x + g2l[q, 1] * y + g2l[q, 2] * z + g2l[q, 3]
-        out[k, 3] = min(max(100.0 * refl[i] * (0.3 + 0.7 * cos_inc[i]) * gain[k], 0.0), 255.0)
+        out[k, 3] = min(max(INTENSITY_SCALE * refl[i] * (INTENSITY_FLOOR + (1.0 - INTENSITY_FLOOR) * cos_inc[i])
+                            * gain[k], 0.0), 255.0)
         out[k, 4] = ring[i]
         k += 1
     return out

@@ -23,9 +23,37 @@ RANGE_NOISE_STD_M = 0.012
 RANGE_NOISE_CLIP_M = 0.03  # truncated at 2.5 sigma so a return never lands deep inside or far off its surface
 GEOMETRY_INSET_M = 0.04  # solids are cast this much smaller than their annotated box (boxes are drawn snug)
 BASE_DROPOUT = 0.015
+# Per-beam ray drop, drawn once per world (a real unit's 32 lasers differ): every beam loses up to RING_DROP_MAX of
+# its returns, and each beam is a weak one with probability WEAK_BEAM_P, losing WEAK_BEAM_DROP more.
+RING_DROP_MAX = 0.04
+WEAK_BEAM_P = 0.1
+WEAK_BEAM_DROP = (0.1, 0.3)
+# Return intensity gain (kernels.emit_points): lognormal around 1, and a share of the returns off upright surfaces
+# retro-reflective (plates, signs, lamps: RETRO_GAIN x brighter), as in a real sweep's long bright tail.
+INTENSITY_GAIN_SIGMA = 0.75
+RETRO_P = 0.015
+RETRO_GAIN = (3.0, 8.0)
+GROUND_GAIN = 3.2  # road and grass return brighter than their camera-side reflectivity says (real ground: ~11)
 
 HIT_NONE = kernels.HIT_NONE
 HIT_GROUND = kernels.HIT_GROUND
+
+
+def ring_drop_rates(rng) -> np.ndarray:
+    """(N_RINGS,) extra drop probability of each beam of one unit (RING_DROP_MAX, WEAK_BEAM_*)."""
+    rates = rng.uniform(0.0, RING_DROP_MAX, N_RINGS)
+    weak = rng.random(N_RINGS) < WEAK_BEAM_P
+    rates[weak] += rng.uniform(*WEAK_BEAM_DROP, int(weak.sum()))
+    return rates
+
+
+def intensity_gain(rng, upright: np.ndarray) -> np.ndarray:
+    """Per-return intensity gains (N,) for returns off upright surfaces (`upright`, bool (N,)) or the ground."""
+    gain = rng.lognormal(0.0, INTENSITY_GAIN_SIGMA, len(upright))
+    gain[~upright] *= GROUND_GAIN
+    retro = upright & (rng.random(len(upright)) < RETRO_P)
+    gain[retro] *= rng.uniform(*RETRO_GAIN, int(retro.sum()))
+    return gain
 
 
 def beam_directions() -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -170,6 +170,9 @@ class Clutter(_Model):
     pole_spacing_m: Optional[Range] = None
     tree_spacing_m: Optional[Range] = None
     walls: bool = False  # a continuous wall / guard rail instead of buildings (highways)
+    # street furniture on the sidewalks, none of it annotated: bins, bollards, hydrants, sign posts, benches,
+    # bushes and fence runs -- the small upright clutter a real street has and a detector must learn to ignore
+    furniture_spacing_m: Optional[Range] = None
 
 
 class Environment(_Model):

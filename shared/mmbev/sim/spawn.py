@@ -7,6 +7,7 @@ out rather than squeezed in.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 from shapely.geometry import Polygon
@@ -159,6 +160,11 @@ def build_clutter(scenario: Scenario, rng, occupancy: _Occupancy) -> Solids:
                             rows.append((p[0], p[1], trunk_h + ch / 2, cw, cw, ch, heading + rng.uniform(0, 1.5),
                                          KIND_CANOPY, green, green * 0.6, 0.18))
                     s += draw(rng, spacing)
+    return _solids(rows)
+
+
+def _solids(rows) -> Solids:
+    """Rows (cx, cy, cz, w, l, h, yaw, kind, color, color2, refl) as Solids."""
     if not rows:
         return Solids.empty()
     arr = list(zip(*rows))
@@ -166,6 +172,38 @@ def build_clutter(scenario: Scenario, rng, occupancy: _Occupancy) -> Solids:
                   yaw=np.array(arr[6], float), kind=np.array(arr[7], int),
                   color=np.array(arr[8], np.float32), color2=np.array(arr[9], np.float32),
                   reflectivity=np.array(arr[10], np.float32))
+
+
+# Street furniture: (name, weight, (w, l, h) ranges, kind, reflectivity). Sizes overlap the small classes'
+# (a bin is pedestrian-sized, a bollard cone-sized, a fence run barrier-shaped) on purpose: the detector must tell
+# them apart by shape, context and appearance, as on a real street.
+FURNITURE = (
+    ("bin", 3, ((0.5, 0.7), (0.5, 0.7), (0.9, 1.2)), KIND_WALL, 0.3),
+    ("bollard", 3, ((0.15, 0.25), (0.15, 0.25), (0.7, 1.1)), KIND_POLE, 0.5),
+    ("hydrant", 1, ((0.25, 0.35), (0.25, 0.35), (0.6, 0.8)), KIND_POLE, 0.4),
+    ("sign", 2, ((0.08, 0.12), (0.08, 0.12), (2.2, 3.0)), KIND_POLE, 0.6),
+    ("bench", 1, ((0.45, 0.6), (1.4, 2.0), (0.75, 0.9)), KIND_WALL, 0.25),
+    ("bush", 3, ((0.6, 1.5), (0.8, 2.5), (0.5, 1.3)), KIND_CANOPY, 0.2),
+    ("fence", 2, ((0.05, 0.1), (2.0, 6.0), (0.9, 1.3)), KIND_WALL, 0.35),
+    ("box", 1, ((0.4, 1.0), (0.4, 1.2), (0.4, 1.2)), KIND_WALL, 0.3),
+)
+_FURNITURE_P = np.array([w for _, w, *_ in FURNITURE], float) / sum(w for _, w, *_ in FURNITURE)
+
+
+def _add_furniture(add, rows, rng, p, heading: float) -> None:
+    """One random piece of street furniture at ground point p (a sign gets its plate on top)."""
+    name, _, (wr, lr, hr), kind, refl = FURNITURE[rng.choice(len(FURNITURE), p=_FURNITURE_P)]
+    w, length, h = rng.uniform(*wr), rng.uniform(*lr), rng.uniform(*hr)
+    yaw = heading + (rng.uniform(-0.3, 0.3) if name in ("bench", "fence") else rng.uniform(0, np.pi))
+    grey = rng.uniform(0.15, 0.75)
+    color = np.clip(np.array([grey, grey, grey]) * rng.uniform(0.8, 1.2, 3), 0, 1)
+    if kind == KIND_CANOPY:
+        color = np.array([0.15, 0.42, 0.22]) * rng.uniform(0.6, 1.2)
+    refl = float(refl * rng.uniform(0.6, 1.5))
+    if add(p[0], p[1], h / 2, w, length, h, yaw, kind, color, color * 0.6, min(refl, 1.0)) and name == "sign":
+        pw = rng.uniform(0.5, 0.9)
+        rows.append((p[0], p[1], h + pw / 2, 0.05, pw, pw, heading + np.pi / 2, KIND_WALL,
+                     np.array([0.9, 0.9, 0.9]), np.array([0.2, 0.2, 0.7]), 0.95))  # retro-reflective plate
 
 
 def _appearance(rng, class_name: str):
@@ -225,7 +263,42 @@ def build_scene(scenario: Scenario, rng: np.random.Generator) -> Scene:
                         color=np.array([lk[0] for lk in looks], np.float32).reshape(n, 3),
                         color2=np.array([lk[1] for lk in looks], np.float32).reshape(n, 3),
                         reflectivity=np.array([lk[2] for lk in looks], np.float32))
+    furniture = build_furniture(scenario, rng.spawn(1)[0], occupancy)
+    if furniture is not None:
+        clutter = Solids.concat([clutter, furniture])
     return Scene(agents=agents, appearance=appearance, clutter=clutter, ego_start_s=ego_s)
+
+
+def build_furniture(scenario: Scenario, rng, occupancy: _Occupancy) -> Optional[Solids]:
+    """Street furniture (FURNITURE) along the sidewalks' outer strip, where nothing stands at the start (the
+    actors placed first). Placed last, from its own random stream (`rng`), so it leaves the rest of a seed's scene
+    as it was; not added to the occupancy."""
+    cl = scenario.clutter
+    if cl.furniture_spacing_m is None:
+        return None
+    rows = []
+
+    def add(cx, cy, cz, w, l, h, yaw, kind, color, color2, refl):
+        if not occupancy.free(footprint(cx, cy, yaw, w, l)):
+            return False
+        rows.append((cx, cy, cz, w, l, h, yaw, kind, color, color2, refl))
+        return True
+
+    for ri in cl.roads:
+        road = scenario.roads[ri]
+        if road.sidewalk_m < 1.0:
+            continue
+        o, f, left = road_frame(road)
+        heading = np.radians(road.heading_deg)
+        lo, hi = road_extent(road)
+        edge = {-1: lo - road.sidewalk_m, 1: hi + road.sidewalk_m}
+        for side in (-1, 1):
+            s = rng.uniform(0, draw(rng, cl.furniture_spacing_m))
+            while s < road.length_m:
+                _add_furniture(add, rows, rng, o + s * f + (edge[side] - side * rng.uniform(0.2, 0.8)) * left,
+                               heading)
+                s += draw(rng, cl.furniture_spacing_m)
+    return _solids(rows)
 
 
 def _place(rng, scenario: Scenario, group: ActorGroup, road, size, ego_s, k, line_start):

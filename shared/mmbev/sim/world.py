@@ -73,6 +73,8 @@ class World:
         self._beams, self._azimuths, self._rings = lidar_model.beam_directions()
         steps = lidar_model.N_AZIMUTH // N_SECTORS
         self._ring_of_ray = np.tile(self._rings, steps).astype(np.float32)  # within a sector, in firing order
+        self._ring_drop = lidar_model.ring_drop_rates(np.random.default_rng(_seed_of(self.scenario_name, self.seed,
+                                                                                 "beams")))
         self._schedule_cache: dict[float, list] = {}
         self._key_lookup: dict[tuple[str, int], Optional[int]] = {}
         self.schedule(self.duration_s)
@@ -200,9 +202,10 @@ class World:
             refl[on_ground] = self.ground.appearance(p[on_ground, 0], p[on_ground, 1])[1]
         canopy = ~on_ground & (solids.kind[np.maximum(hit, 0)] == KIND_CANOPY)
         keep = kernels.dropout_mask(rng_t, refl, canopy, rng.random(len(hit)), lidar_model.BASE_DROPOUT)
+        keep &= rng.random(len(hit)) >= self._ring_drop[ring.astype(np.int64)]  # this unit's weak beams
         n_keep = int(keep.sum())
         noise = rng.normal(0, lidar_model.RANGE_NOISE_STD_M, n_keep)
-        gain = rng.normal(1.0, 0.1, n_keep)
+        gain = lidar_model.intensity_gain(rng, ~on_ground[keep])
         g2l = invert_transform(self._lidar_to_global(stamp_ns))
         points = kernels.emit_points(p, dirs_ok, refl, cos_inc, ring, keep, noise, lidar_model.RANGE_NOISE_CLIP_M,
                                      gain, g2l)

@@ -32,7 +32,8 @@ def test_real_keyframe_becomes_a_model_sample(real_sample):
     assert sample["images"].shape == (6, cfg.image_height, cfg.image_width, 3) and sample["images"].dtype == np.uint8
     assert tuple(sample["source_image_wh"]) == (1600, 900)
     pts = sample["points"]
-    assert pts.shape == (34688, 5) and pts.dtype == np.float32
+    # 34688 returns, 8029 of them within 1 m of the sensor (the ego's roof): dropped as the sync stage drops them
+    assert pts.shape == (34688 - 8029, 5) and pts.dtype == np.float32
     assert np.all(pts[:, 4] == 0)  # one sweep: dt = 0, the ring column is gone
     assert 0 <= pts[:, 3].min() and pts[:, 3].max() <= 255  # real intensity, 0..255 like the sim's
     # ego frame: the ground lies near z = 0 (the LiDAR sits ~1.8 m up, so it would be near -1.8 in its own frame)

@@ -161,3 +161,21 @@ def test_reduced_resolution_scales_the_intrinsics():
     f = w.camera_frame("CAM_FRONT", w.start_ns)
     assert f.image.shape == (225, 400, 3)
     assert w.camera_intrinsic("CAM_FRONT")[0, 0] == pytest.approx(w.rig["CAM_FRONT"].intrinsic[0, 0] / 4)
+
+
+def test_lidar_intensity_and_beams_look_like_a_real_hdl32e():
+    """The simulated sweep's intensity follows a real nuScenes LIDAR_TOP sweep's (median 12, p90 ~45: the
+    simulator used to report ground returns near 4), each unit has its own per-beam ray drop, and street furniture
+    stands on the sidewalks."""
+    from mmbev.sim import World
+    from mmbev.sim import lidar as lidar_model
+    w = World("urban", 3)
+    pts, _, hit = w.cast_sweep(w.start_ns + int(2e9))
+    p10, p50, p90 = np.percentile(pts[:, 3], [10, 50, 90])
+    assert 2 <= p10 <= 7 and 9 <= p50 <= 16 and 30 <= p90 <= 60, (p10, p50, p90)
+    assert 8 <= np.median(pts[hit == -1, 3]) <= 15  # ground
+    rates = lidar_model.ring_drop_rates(np.random.default_rng(0))
+    assert rates.shape == (32,) and rates.min() >= 0 and rates.max() <= lidar_model.RING_DROP_MAX + 0.3
+    assert not np.allclose(rates, lidar_model.ring_drop_rates(np.random.default_rng(1)))
+    small = w._scene.clutter.size_wlh[:, 2] < 1.5  # bins, bollards, hydrants, benches, bushes, fences
+    assert small.sum() >= 10

@@ -38,8 +38,24 @@ class SweepBuffer:
         return len(self._sweeps)
 
 
+# A real roof-mounted LiDAR sees its own vehicle: nuScenes' LIDAR_TOP sweeps hold ~8000 returns (23%) within 1 m
+# of the sensor, mostly from the lower beams hitting the roof. They are no scene; like the devkit's
+# remove_close(1.0) they are dropped before anything else sees the sweep (the simulator casts none that close).
+SELF_RETURN_RADIUS_M = 1.0
+
+
+def drop_self_returns(points: np.ndarray, radius_m: float = SELF_RETURN_RADIUS_M) -> np.ndarray:
+    """The points (N, >= 3, sensor frame) farther than radius_m from the sensor."""
+    pts = np.asarray(points)
+    if not len(pts):
+        return pts
+    keep = np.einsum("ij,ij->i", pts[:, :3], pts[:, :3]) > radius_m * radius_m
+    return pts if keep.all() else pts[keep]
+
+
 def compensate_sweeps(sweeps: list[LidarSweep], lidar: SensorCalib) -> np.ndarray:
-    """All points of `sweeps` (newest last) in the newest sweep's LiDAR frame: p' = R p + T from the ego poses.
+    """All points of `sweeps` (newest last) in the newest sweep's LiDAR frame: p' = R p + T from the ego poses;
+    each sweep's self-returns (drop_self_returns) left out.
 
     Returns (M, 5) float32: x, y, z, intensity, dt where dt = sweep stamp - newest stamp in seconds (<= 0), the
     channel multi-sweep detectors use to tell old points from new.
@@ -51,7 +67,7 @@ def compensate_sweeps(sweeps: list[LidarSweep], lidar: SensorCalib) -> np.ndarra
     ego_to_lidar_now = lidar_from_ego @ target.ego_pose.global_to_ego
     out = []
     for s in sweeps:
-        pts = np.asarray(s.points, dtype=np.float32)
+        pts = drop_self_returns(np.asarray(s.points, dtype=np.float32))
         if s is target:
             xyz = pts[:, :3]
         else:
