@@ -2,7 +2,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup test demo up bench-sim bench-transport export-urban criticality clean
+.PHONY: setup test demo up bench-sim bench-transport bench-record export-urban criticality clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -20,6 +20,10 @@ demo: setup
 
 up: setup
 	$(BIN)/mmbev up --source sim:urban --seed 7 --results out/up/results.json --frames out/up/frames.jsonl
+
+# What recording costs the mesh: `mmbev up` with and without --record, alternated, e2e latency and rate per arm.
+bench-record: setup
+	$(BIN)/python -m mmbev.record.overhead --pairs 2 --duration 10 --out out/record-overhead
 
 bench-transport: setup
 	$(BIN)/python -m mmbev.transport.bench --rounds 50
