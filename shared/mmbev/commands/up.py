@@ -17,6 +17,9 @@ def add_arguments(p) -> None:
     p.add_argument("--duration", type=float, default=0.0, help="seconds of source time; 0 = until the source ends")
     p.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
     p.add_argument("--results", default=None, help="write nuScenes detection results JSON here")
+    p.add_argument("--tracking-results", default=None, metavar="FILE",
+                   help="write the same results in nuScenes tracking format here (tracking_id: the fusion head's "
+                        "track; mmbev eval --tracking scores it)")
     p.add_argument("--frames", default=None, help="write one JSON line per processed frame here")
     p.add_argument("--port", type=int, default=None, help="local router port (default transport.router_port)")
     p.add_argument("--log-dir", default=None, help="per-service log files (default: inherit this terminal)")
@@ -36,7 +39,8 @@ def run(args) -> int:
     try:
         summary = run_up(args.source, args.seed, args.mode, args.profile, args.duration, args.rate, args.results,
                          args.frames, args.port, args.log_dir, args.config, status_every_s=args.status_every,
-                         record_path=args.record, view_port=args.view)
+                         record_path=args.record, view_port=args.view,
+                         tracking_results_path=args.tracking_results)
     except (ConfigError, ValueError) as e:
         print(f"mmbev up: {e}", file=sys.stderr)
         return 2

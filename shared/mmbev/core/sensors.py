@@ -105,6 +105,7 @@ class Box3D:
     visibility: float = 1.0  # fraction of the object visible, 0..1
     score: float = 1.0
     attribute: str = ""
+    track_id: int = -1  # the fusion head's track (mmbev.stages.fusion.tracking); -1: none (ground truth, untracked)
 
 
 @dataclass

@@ -323,31 +323,45 @@ class Recorder:
         for s in (self.det_sub, self.mandatory_sub, self.truth_sub, self.source_sub):
             s.close()
 
-    def live_results_document(self, max_age_s: float) -> tuple[dict, dict]:
+    def used_camera(self) -> bool:
+        """Whether any full frame of the run fused camera features: False for a LiDAR-only model or profile, or a
+        run whose every frame fell back to LiDAR-only (the results' meta.use_camera)."""
+        return any(not f["lidar_only"] for f in self.frames)
+
+    def live_results_document(self, max_age_s: float) -> tuple[dict, dict, dict]:
         """The live score's results document (evaluation.live_detections): at each keyframe's exposure instant, the
-        newest full frame and mandatory set published by then, moved by v*dt, merged."""
+        newest full frame and mandatory set published by then, moved by v*dt, merged; the same boxes as a
+        tracking-results document; the coverage."""
         from mmbev.evaluation.nuscenes import live_detections
         kf = [(tok, stamp, self.keyframe_wall_ns.get(tok, 0)) for tok, stamp in self.keyframes]
         boxes, coverage = live_detections(kf, self.full_pubs, self.lane_pubs, max_age_s)
-        return _results_doc({t: [box_to_result(t, b) for b in bs] for t, bs in boxes.items()}), coverage
+        return (*results_documents(boxes, self.used_camera()), coverage)
 
-    def results_document(self, carry_max_age_s: float) -> tuple[dict, dict]:
-        """The nuScenes results document, one entry per keyframe sample the source published, and how each was
-        covered (evaluation.keyframe_detections). A keyframe whose own frame freshest-wins skipped is scored from
-        what the system knew then: the latest processed frame at most carry_max_age_s older, moved by v * dt;
-        with none, an empty list, and the score says so."""
+    def results_document(self, carry_max_age_s: float) -> tuple[dict, dict, dict]:
+        """The nuScenes results document, one entry per keyframe sample the source published, the same boxes as a
+        tracking-results document, and how each was covered (evaluation.keyframe_detections). A keyframe whose own
+        frame freshest-wins skipped is scored from what the system knew then: the latest processed frame at most
+        carry_max_age_s older, moved by v * dt; with none, an empty list, and the score says so."""
         from mmbev.evaluation.nuscenes import keyframe_detections
         boxes, coverage = keyframe_detections(self.keyframes, self.processed, carry_max_age_s)
         if coverage.own < len(self.keyframes):
             log.info("keyframes: %d processed themselves, %d carried from an earlier frame, %d with nothing",
                      coverage.own, coverage.carried, coverage.none)
-        out = {t: [box_to_result(t, b) for b in bs] for t, bs in boxes.items()}
-        return _results_doc(out), coverage.as_dict()
+        return (*results_documents(boxes, self.used_camera()), coverage.as_dict())
 
 
-def _results_doc(results: dict) -> dict:
-    return {"meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False,
+def _results_doc(results: dict, use_camera: bool) -> dict:
+    return {"meta": {"use_camera": bool(use_camera), "use_lidar": True, "use_radar": False, "use_map": False,
                      "use_external": False}, "results": results}
+
+
+def results_documents(boxes: dict, use_camera: bool) -> tuple[dict, dict]:
+    """{sample_token: tracked Box3D list (global)} -> (nuScenes detection results, nuScenes tracking results: the
+    same boxes with their track ids, evaluation.tracking.tracking_document)."""
+    from mmbev.evaluation.tracking import tracking_document, tracking_id_of
+    entries = {t: [(box_to_result(t, b), tracking_id_of(b)) for b in bs] for t, bs in boxes.items()}
+    detection = _results_doc({t: [e for e, _ in es] for t, es in entries.items()}, use_camera)
+    return detection, tracking_document(entries, detection["meta"])
 
 
 def lane_summary(records: list, duration_s: Optional[float]) -> dict:
@@ -407,7 +421,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
            config: Optional[str] = None, drain_timeout_s: float = 900.0, on_started=None,
            status_every_s: float = 5.0, loop: int = 1, until: Optional[threading.Event] = None,
            on_run=None, record_path: Optional[str] = None, record_topics=None,
-           view_port: Optional[int] = None) -> dict:
+           view_port: Optional[int] = None, tracking_results_path: Optional[str] = None) -> dict:
     """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary.
     loop: passes of the source (0: until stopped); until: an event that ends the run early (no drain);
     on_run(RunHandle): called once everything is started (the fault suite and the soak drive the run from it);
@@ -415,7 +429,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     level (lane.optional_nice: the mandatory lane preempts it), started before the source streams; record_topics:
     its topics, default mmbev.record.mcap_writer.DEFAULT_TOPICS), summary["recording"] says what it holds;
     view_port: serve the run live to Foxglove on ws://127.0.0.1:<view_port> (a `mmbev view` process of its own, at
-    the same nice level, not restarted)."""
+    the same nice level, not restarted); tracking_results_path: the results (both documents, like results_path)
+    in nuScenes tracking format too, each box's tracking_id its fusion-head track."""
     from mmbev.config.schema import load_config
     from mmbev.stages.ingest.sources import check_source, open_source
     from mmbev.transport.runtime import open_session
@@ -557,8 +572,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     # a scene rendered as it played: how far its clock slipped behind real time (0 when it kept up or was cached)
     summary["source_streamed"] = src.streaming
     summary["source_clock_slip_s"] = (recorder.source_end or {}).get("clock_slip_s")
-    frames_doc, coverage = recorder.results_document(cfg.eval.carry_max_age_s)
-    live_doc, live_coverage = recorder.live_results_document(cfg.eval.live_max_age_s)
+    frames_doc, frames_tracks, coverage = recorder.results_document(cfg.eval.carry_max_age_s)
+    live_doc, live_tracks, live_coverage = recorder.live_results_document(cfg.eval.live_max_age_s)
     # Live runs are scored the way a planner sees them; the sync baseline (every bundle, no time pressure) by each
     # keyframe's own frame, which is how offline accuracy is checked. Both documents are written.
     live_scored = cfg.pipeline.mode != "sync"
@@ -587,6 +602,12 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         Path(results_path).write_text(json.dumps(document))
         other = frames_doc if live_scored else live_doc
         Path(results_path).with_suffix(".frames.json" if live_scored else ".live.json").write_text(json.dumps(other))
+    if tracking_results_path:  # the same two documents in nuScenes tracking format (mmbev eval --tracking)
+        Path(tracking_results_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(tracking_results_path).write_text(json.dumps(live_tracks if live_scored else frames_tracks))
+        Path(tracking_results_path).with_suffix(".frames.json" if live_scored else ".live.json").write_text(
+            json.dumps(frames_tracks if live_scored else live_tracks))
+    summary["use_camera"] = recorder.used_camera()
     if frames_path:
         Path(frames_path).parent.mkdir(parents=True, exist_ok=True)
         with open(frames_path, "w") as f:

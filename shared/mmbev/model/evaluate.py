@@ -17,7 +17,12 @@ Reported per model (fusion and LiDAR-only side by side):
   and the precision of the detections at the same score threshold;
 - the devkit's mAP / NDS (and its own bucketed recall, a cross-check) from mmbev.evaluation.nuscenes.evaluate on one
   dataset that merges the worlds' exports, the detections written in the nuScenes results format (global frame:
-  ego-frame boxes moved with the keyframe's LIDAR_TOP ego pose, velocity rotated to global).
+  ego-frame boxes moved with the keyframe's LIDAR_TOP ego pose, velocity rotated to global);
+- with --tracking, the devkit's tracking metrics (AMOTA, AMOTP, MOTA, ID switches; mmbev.evaluation.tracking) of
+  offline tracks: each world's keyframe detections at the mesh's score threshold (detector.score_threshold) run
+  through the fusion head's tracker (mmbev.stages.fusion.tracking.Tracker) in time order, written as nuScenes
+  tracking results (tracking-results-<model>.json, tracking_id = the track). Keyframes are 0.5 s apart here, so
+  the tracker associates at 2 Hz, not at the mesh's frame rate.
 """
 from __future__ import annotations
 
@@ -271,6 +276,39 @@ def merge_exports(roots: Sequence[Path], out_root: Path, version: str = "v1.0-mm
     return out_root
 
 
+def offline_tracks(frames: Sequence[dict], results: dict, score_threshold: float) -> dict:
+    """{sample_token: [(detection-results box, tracking id), ...]}: each world's keyframe detections (the results
+    entries, global frame) at or above score_threshold through the fusion head's tracker, in time order; a box's
+    velocity becomes its track's."""
+    from mmbev.core.sensors import Box3D
+    from mmbev.evaluation.tracking import track_boxes
+
+    by_world: dict = {}
+    for f in frames:
+        by_world.setdefault((f["scenario"], f["seed"]), []).append(f)
+    out = {}
+    for world_frames in by_world.values():
+        kept = {f["token"]: [r for r in results[f["token"]] if r["detection_score"] >= score_threshold]
+                for f in world_frames}
+        boxes = [(f["stamp_ns"], [Box3D(r["detection_name"], np.array(r["translation"], float), np.array(r["size"], float),
+                                        quat_to_yaw(np.array(r["rotation"], float)), np.array(r["velocity"], float),
+                                        score=r["detection_score"]) for r in kept[f["token"]]])
+                 for f in world_frames]
+        for f, tracked in zip(world_frames, track_boxes(boxes)):
+            out[f["token"]] = [(dict(r, velocity=[float(v) for v in np.asarray(b.velocity, float)[:2]]),
+                                str(b.track_id)) for r, b in zip(kept[f["token"]], tracked)]
+    return out
+
+
+def devkit_tracking_metrics(dataroot: Path, tracks: dict, use_camera: bool, out_path: Path) -> dict:
+    from mmbev.evaluation.tracking import evaluate_tracking, tracking_document
+
+    doc = tracking_document(tracks, {"use_camera": use_camera, "use_lidar": True, "use_radar": False,
+                                     "use_map": False, "use_external": False})
+    out_path.write_text(json.dumps(doc))
+    return evaluate_tracking(dataroot, out_path)
+
+
 def devkit_metrics(dataroot: Path, results: dict, use_camera: bool, cfg: Config, out_path: Path) -> dict:
     from mmbev.evaluation.nuscenes import evaluate
 
@@ -318,7 +356,11 @@ def markdown_report(report: dict) -> str:
                              ("mAOE", ("devkit", "nuscenes", "tp_errors", "mAOE"), _num),
                              ("mAVE", ("devkit", "nuscenes", "tp_errors", "mAVE"), _num),
                              ("devkit-side recall all", ("devkit", "criticality_recall", "buckets", "all", "recall"),
-                              _pct)):
+                              _pct),
+                             ("AMOTA (offline tracks)", ("tracking", "tracking", "overall", "amota"), _num),
+                             ("AMOTP (offline tracks)", ("tracking", "tracking", "overall", "amotp"), _num),
+                             ("MOTA (offline tracks)", ("tracking", "tracking", "overall", "mota"), _num),
+                             ("ID switches (offline tracks)", ("tracking", "tracking", "overall", "ids"), _count)):
         lines.append(f"| {label} | " + " | ".join(fmt(get(m, *path)) for m in models) + " |")
     lines.extend(["", "## Score threshold trade-off (recall all / geometry-critical / safety-critical, precision)", "",
                   "| threshold | " + " | ".join(models) + " |", "|---|" + "---|" * len(models)])
@@ -340,6 +382,10 @@ def markdown_report(report: dict) -> str:
 
 def _num(v) -> str:
     return "-" if v is None else f"{v:.3f}"
+
+
+def _count(v) -> str:
+    return "-" if v is None else f"{v:.0f}"
 
 
 def _dig(d, path):
@@ -365,11 +411,16 @@ def main(argv=None) -> int:
     p.add_argument("--exports", type=Path, default=DEFAULT_EXPORTS, help="where the worlds' exports are cached")
     p.add_argument("--out", type=Path, default=Path("out/model-eval"))
     p.add_argument("--no-devkit", action="store_true", help="skip the exports and the devkit mAP / NDS")
+    p.add_argument("--tracking", action="store_true",
+                   help="also track each world's keyframe detections with the fusion head's tracker and report the "
+                        "devkit's tracking metrics (AMOTA, AMOTP, ID switches); writes tracking-results-<model>.json")
     p.add_argument("--variants", nargs="+", default=["torch-fp32"],
                    help="how each model runs, side by side on the same frames: torch-fp32, torch-fp16 (autocast, "
                         "the GPU's half precision; ~200x slower on a CPU), torch-fp16emu (autocast's fp16 rounding "
                         "emulated at fp32 speed, runtime.emulate_fp16), onnxruntime-fp32 (the exported subgraphs)")
     args = p.parse_args(argv)
+    if args.tracking and args.no_devkit:
+        p.error("--tracking needs the exports and the devkit (drop --no-devkit)")
     known = ("torch-fp32", "torch-fp16", "torch-fp16emu", "onnxruntime-fp32")
     bad = [v for v in args.variants if v not in known]
     if bad:
@@ -454,6 +505,14 @@ def main(argv=None) -> int:
                                              args.out / f"results-{label.replace(' ', '-')}.json")
             entry["devkit"].get("nuscenes", {}).pop("devkit_summary", None)
             timing[f"{label}_devkit"] = round(time.perf_counter() - t, 1)
+            if args.tracking:
+                t = time.perf_counter()
+                tracks = offline_tracks(frames, results, cfg.detector.score_threshold)
+                entry["tracking"] = devkit_tracking_metrics(
+                    dataroot, tracks, kind == "fusion", args.out / f"tracking-results-{label.replace(' ', '-')}.json")
+                entry["tracking"]["tracking"].pop("devkit_summary", None)
+                entry["tracking"]["score_threshold"] = cfg.detector.score_threshold
+                timing[f"{label}_tracking"] = round(time.perf_counter() - t, 1)
         report["models"][label] = entry
     report["timing_s"] = timing
     (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float))

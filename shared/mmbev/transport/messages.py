@@ -35,7 +35,9 @@ import numpy as np
 from mmbev.core.classes import CLASSES
 from mmbev.core.sensors import Box3D, CameraFrame, EgoPose, EgoState, GroundTruth, LidarSweep, jpeg_size
 
-SCHEMA_VERSION = 1
+# 2: boxes carry box_track_id (int64, the fusion head's track id; -1 none). A reader takes its own version only (a
+# header of another one is refused as "schema_version"), so every process of a mesh runs the same build.
+SCHEMA_VERSION = 2
 
 # Reason categories a DecodeError carries (a service's drop counters are keyed by these).
 REASONS: tuple[str, ...] = (
@@ -525,6 +527,7 @@ _BOX_ARRAYS = (  # name, dtype, trailing shape, must be finite
     ("box_num_lidar_pts", np.int32, (), False),
     ("box_visibility", np.float32, (), True),
     ("box_score", np.float32, (), True),
+    ("box_track_id", np.int64, (), True),  # the fusion head's track id (Box3D.track_id, >= 0); -1: not tracked
 )
 
 
@@ -539,6 +542,7 @@ def _boxes_to_arrays(boxes: list) -> tuple[dict, dict]:
         arrays["box_num_lidar_pts"][i] = b.num_lidar_pts
         arrays["box_visibility"][i] = b.visibility
         arrays["box_score"][i] = b.score
+        arrays["box_track_id"][i] = b.track_id
     strings = {"class_name": [b.class_name for b in boxes], "instance_id": [b.instance_id for b in boxes],
                "attribute": [b.attribute for b in boxes]}
     return arrays, strings
@@ -558,13 +562,16 @@ def _boxes_from_message(msg: Message) -> list:
         raise DecodeError("range", f"{msg.message_type} boxes of unknown classes {_short(unknown)}")
     for name in ("box_center", "box_size_wlh"):
         _bounded_array(msg, name, cols[name], MAX_COORD_M)
+    if cols["box_track_id"].size and int(cols["box_track_id"].min()) < -1:
+        raise DecodeError("range", f"{msg.message_type}.box_track_id holds ids below -1 (-1: not tracked)")
     vel = cols["box_velocity"]
     if vel.size and not np.all(np.isnan(vel) | (np.abs(vel) <= MAX_SPEED_MPS)):  # NaN: unknown; inf is not
         raise DecodeError("range", f"{msg.message_type}.box_velocity holds values beyond +-{MAX_SPEED_MPS:g}")
     return [Box3D(class_name=names[i], center=cols["box_center"][i], size_wlh=cols["box_size_wlh"][i],
                   yaw=float(cols["box_yaw"][i]), velocity=cols["box_velocity"][i], instance_id=ids[i],
                   num_lidar_pts=int(cols["box_num_lidar_pts"][i]), visibility=float(cols["box_visibility"][i]),
-                  score=float(cols["box_score"][i]), attribute=attrs[i]) for i in range(n)]
+                  score=float(cols["box_score"][i]), attribute=attrs[i], track_id=int(cols["box_track_id"][i]))
+            for i in range(n)]
 
 
 def encode_ground_truth(truth: GroundTruth, meta: Optional[dict] = None) -> Encoded:

@@ -168,3 +168,28 @@ def test_coasting_keeps_what_a_frame_did_not_look_at_and_drops_what_it_looked_at
     assert tr.coasting(t1, outside, max_age_s=0.5) == []
     moved = outside_windows([(ix - 4, ix + 4, iy - 4, iy + 4)], grid, [30.0, 0, 0], [1, 0, 0, 0])
     assert moved(np.array([[-20.0, 5.0], [10.0, 5.0]])).tolist() == [True, False]
+
+
+def test_track_ids_stay_stable_for_a_moving_object_and_survive_the_wire():
+    """A car crossing at 8 m/s beside a parked one, 2 Hz (the keyframe rate the offline tracks run at) and 10 Hz
+    with noise: each keeps one integer track id from first to last frame, ids differ, instance_id names the same
+    track, a coasted box keeps its track's id, and the id travels on the detections topic (box_track_id)."""
+    from mmbev.transport import messages
+    rng = np.random.default_rng(4)
+    for hz in (2.0, 10.0):
+        tr = Tracker()
+        seen = []
+        for k in range(int(4 * hz)):
+            t = k / hz
+            noise = rng.normal(0, 0.15, size=(2, 2))
+            boxes = [_box(-20 + 8.0 * t + noise[0, 0], 5 + noise[0, 1]), _box(3 + noise[1, 0], -6 + noise[1, 1])]
+            out = tr.update(boxes, int(round(t * 1e9)))
+            assert all(b.instance_id == f"track-{b.track_id}" for b in out)
+            seen.append([b.track_id for b in out])
+            det = messages.decode_detections(*messages.encode_detections(messages.Detections(int(t * 1e9), out)))
+            assert [b.track_id for b in det.boxes] == seen[-1]
+        assert all(s == seen[0] for s in seen) and seen[0][0] != seen[0][1] and min(seen[0]) >= 0
+        coasted = tr.coasting(int(round(4 * 1e9)), lambda xy: np.ones(len(xy), bool), 1.0)
+        assert sorted(b.track_id for b in coasted) == sorted(seen[0])
+    # a box nothing tracked is -1 (ground truth, the classical proposer before the head)
+    assert _box(0, 0).track_id == -1

@@ -1,4 +1,6 @@
 """Wire format: round trips for every type, each malformation rejected with its reason."""
+from dataclasses import replace
+
 import msgpack
 import numpy as np
 import pytest
@@ -153,3 +155,30 @@ def test_encode_rejects_what_cannot_travel():
         m.encode("plan", m.Message("config", 1))
     with pytest.raises(ValueError, match="unknown decode-error reason"):
         m.DecodeError("bad luck", "x")
+
+
+def test_box_track_ids_travel_as_an_int64_array_and_bad_ones_are_refused():
+    """box_track_id (schema 2): the fusion head's track ids round-trip on detections and ground truth (-1: not
+    tracked); an id below -1, a float column or a message without the column is refused with its reason; a header
+    of schema 1 (before the column) is refused as schema_version, the project's rule for another version."""
+    assert m.SCHEMA_VERSION == 2
+    tracked = [replace(b, track_id=i) for b, i in zip(boxes(), (7, -1))]
+    header, payload = m.encode_detections(m.Detections(12, tracked))
+    h = msgpack.unpackb(header)
+    layout = {name: (dtype, shape) for name, dtype, shape in h["a"]}
+    assert layout["box_track_id"] == ("<i8", [2])
+    assert [b.track_id for b in m.decode_detections(header, payload).boxes] == [7, -1]
+    gt = m.decode_ground_truth(*m.encode_ground_truth(GroundTruth(1, tracked)))
+    assert [b.track_id for b in gt.boxes] == [7, -1]
+
+    def with_ids(ids):
+        arrays, strings = m.boxes_to_arrays(tracked)
+        arrays["box_track_id"] = ids
+        return m.encode_message(m.Message("detections", 1, "global", arrays, strings))
+    assert reason(*with_ids(np.array([7, -2], np.int64)), decode=m.decode_detections) == "range"
+    assert reason(*with_ids(np.array([7.0, 1.0])), decode=m.decode_detections) == "dtype"
+    arrays, strings = m.boxes_to_arrays(tracked)
+    del arrays["box_track_id"]
+    assert reason(*m.encode_message(m.Message("detections", 1, "global", arrays, strings)),
+                  decode=m.decode_detections) == "shape"
+    assert reason(msgpack.packb({**h, "v": 1}), payload, decode=m.decode_detections) == "schema_version"

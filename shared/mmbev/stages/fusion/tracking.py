@@ -14,6 +14,10 @@ the classical proposer) starts at rest. Static classes (mmbev.core.classes.STATI
 speeds are clamped to what the class can plausibly do (MAX_SPEED_MPS). Associations are gated around each track's
 prediction from its fitted line.
 
+Track ids: every returned box carries its track's id (Box3D.track_id, an int >= 0, and instance_id "track-<id>"),
+the same on every frame the track is associated (and coasted) on; a new track takes the next id, never reused. They
+travel on the detections topic (messages: box_track_id) and become the tracking_id of nuScenes tracking results.
+
 A frame stamped at or before the last one the tracker took (duplicated or out of order) changes no track: its boxes
 are labelled from the tracks as they stand (see Tracker.update).
 
@@ -107,7 +111,8 @@ class Tracker:
             t = self._tracks[j]
             if fresh:
                 self._observe(t, boxes[i], stamp_ns)
-            out[i] = replace(boxes[i], velocity=t.velocity.copy(), instance_id=f"track-{t.track_id}")
+            out[i] = replace(boxes[i], velocity=t.velocity.copy(), instance_id=f"track-{t.track_id}",
+                             track_id=t.track_id)
         for i, b in enumerate(boxes):
             if out[i] is not None:
                 continue
@@ -120,7 +125,8 @@ class Tracker:
             else:  # not taken into the tracks: the prior alone (measured, else zero)
                 tr.measured.append(_measured(b))
                 tr.velocity = self._velocity(tr, b.class_name)
-            out[i] = replace(b, velocity=tr.velocity.copy(), instance_id=f"track-{tr.track_id}")
+            out[i] = replace(b, velocity=tr.velocity.copy(), instance_id=f"track-{tr.track_id}",
+                             track_id=tr.track_id)
         return out
 
     def coasting(self, stamp_ns: int, outside, max_age_s: float) -> list[Box3D]:
@@ -139,7 +145,7 @@ class Tracker:
             if k:
                 center = np.array([p[0], p[1], float(np.asarray(t.box.center, float)[2])])
                 out.append(replace(t.box, center=center, velocity=t.velocity.copy(),
-                                   instance_id=f"track-{t.track_id}"))
+                                   instance_id=f"track-{t.track_id}", track_id=t.track_id))
         return out
 
     # ------------------------------------------------------------------------------------------------ internals

@@ -11,7 +11,10 @@ its ego pose, and decodes only the mandatory region of that instant:
 The LiDAR-only model's branch runs on those windows' spans only (Detector.lidar_features_spans), the fuser + BEV
 backbone + heads on the windows (SparseDecoder), and the boxes whose centre lies in the mandatory region leave,
 with the lower mandatory score threshold. Velocities come from the lane's own tracker (one sweep carries no motion),
-seeded with the full frame's tracked velocity of the object a box continues.
+seeded with the full frame's tracked velocity of the object a box continues. Track ids: a box that continues a
+full-frame object (the same gate) carries that object's track id (Box3D.track_id: the fusion head's tracker, so the
+mandatory set and the full frame name one object alike); a box the full frame does not hold (yet) carries -1, and its
+instance_id is the lane's own track ("track-<n>" of the lane's tracker, a namespace of its own).
 
 Pure: numpy + the detector; the service (services/mandatory_lane) wires it to Zenoh.
 """
@@ -67,12 +70,14 @@ class MandatoryLane:
         self.cache = ObjectCache.empty()
         self.tracker = tracker or Tracker()
         self._own = ObjectCache.empty()  # the lane's last output: followed too while the full frame lags
+        self._cache_ids = np.zeros(0, dtype=np.int64)  # the full frame's track ids, row by row of self.cache
 
     def observe(self, boxes_global: Sequence, stamp_ns: int) -> None:
         """The newest full-frame detections (global frame, tracked velocities). Older than what is held: ignored."""
         if stamp_ns <= self.cache.stamp_ns and len(self.cache):
             return
         self.cache = ObjectCache.from_boxes(list(boxes_global), int(stamp_ns))
+        self._cache_ids = np.array([int(getattr(b, "track_id", -1)) for b in boxes_global], dtype=np.int64)
 
     def _followed(self, ego_to_global, stamp_ns: int, v_ego, max_age_s: float):
         """Caches (full frame, own output) young enough to extrapolate to stamp_ns, as target-ego objects."""
@@ -97,25 +102,33 @@ class MandatoryLane:
                 n_mand += int(crit.mandatory.sum())
         return np.vstack(rows), n_mand
 
-    def _with_priors(self, boxes_global: list, stamp_ns: int) -> list:
+    def _with_priors(self, boxes_global: list, stamp_ns: int) -> tuple[list, list]:
         """Each box's velocity: the followed object's it continues (same class, within PRIOR_GATE_M of its
-        extrapolated centre), else unknown (NaN) — the single sweep's regressed velocity means nothing."""
+        extrapolated centre), else unknown (NaN) — the single sweep's regressed velocity means nothing; and the
+        full-frame track id of that object (-1 without one; an object's id goes to its nearest box only)."""
         # only the full frame's tracks: the lane's own velocities are its tracker's already (no feedback loop)
-        cands = [c for c in (self.cache,) if len(c) and c.stamp_ns <= stamp_ns]
-        out = []
-        for b in boxes_global:
+        c = self.cache
+        usable = len(c) > 0 and c.stamp_ns <= stamp_ns
+        out, nearest = [], []
+        for i, b in enumerate(boxes_global):
             prior = np.full(2, np.nan)
-            for c in cands:
+            if usable:
                 dt = (stamp_ns - c.stamp_ns) * 1e-9
                 pred = c.centers[:, :2] + c.velocities * dt
                 d = np.hypot(*(pred - np.asarray(b.center[:2])).T)
                 same = np.array([n == b.class_name for n in c.class_names])
                 d[~same] = np.inf
-                if len(d) and d.min() <= PRIOR_GATE_M:
-                    prior = c.velocities[int(np.argmin(d))].copy()
-                    break
+                if d.min() <= PRIOR_GATE_M:
+                    j = int(np.argmin(d))
+                    prior = c.velocities[j].copy()
+                    nearest.append((float(d[j]), i, j))
             out.append(replace(b, velocity=prior))
-        return out
+        ids, taken = [-1] * len(boxes_global), set()
+        for _, i, j in sorted(nearest):
+            if j not in taken and j < len(self._cache_ids):
+                taken.add(j)
+                ids[i] = int(self._cache_ids[j])
+        return out, ids
 
     @staticmethod
     def _mandatory_by_motion(tracked: list, centres_ego: np.ndarray, q, v_ego_global, speed_mps: float, cfg):
@@ -146,7 +159,9 @@ class MandatoryLane:
         # every decoded box is tracked (velocities for the next steps); a box leaves when its centre lies in the
         # mandatory region, or when it is mandatory itself by its own motion (tracked velocity, unknown: standing
         # still) — a pedestrian stepping towards the path from beside the cone, seen in the decoded window
-        tracked = self.tracker.update(self._with_priors(boxes_to_global(boxes, t, q), stamp_ns), stamp_ns)
+        seeded, full_ids = self._with_priors(boxes_to_global(boxes, t, q), stamp_ns)
+        # the lane's tracker gives velocities (and the lane's own instance ids); the track id is the full frame's
+        tracked = [replace(b, track_id=i) for b, i in zip(self.tracker.update(seeded, stamp_ns), full_ids)]
         if tracked:
             centres = np.array([b.center[:2] for b in boxes], dtype=float)
             keep = points_in_lidar_rois(centres, rois) | self._mandatory_by_motion(tracked, centres, q,

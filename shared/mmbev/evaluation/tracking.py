@@ -1,0 +1,277 @@
+"""nuScenes tracking results and the devkit's tracking metrics (AMOTA, AMOTP, MOTA, ID switches, per class).
+
+Results side: the nuScenes tracking-results JSON (`{"meta": {...}, "results": {sample_token: [box, ...]}}`, each box
+with sample_token, translation, size, rotation, velocity, tracking_id, tracking_name, tracking_score), written from
+tracked boxes (Box3D.track_id: the fusion head's tracker, mmbev.stages.fusion.tracking) by tracking_entry /
+tracking_document, and validated here so a malformed file (a detection-results file above all: no tracking ids) is
+refused with what is wrong instead of an assertion deep in the devkit. Only the tracking challenge's seven classes
+(the devkit's tracking_nips_2019 config: bicycle, bus, car, motorcycle, pedestrian, trailer, truck) are tracked; a
+box of another class is left out of a tracking document.
+
+Metrics: nuscenes.eval.tracking.evaluate.TrackingEval itself (config tracking_nips_2019), run on the split's samples;
+it needs motmetrics (pinned in pyproject.toml) and scenes of several samples (a track is a sequence of keyframes:
+every sample of a scene must be in the results, and a single-sample scene gives MOTA but no meaningful ID switches).
+The numbers reported are the devkit's, not recomputed here. Pure: no transport.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence
+
+import numpy as np
+
+from mmbev.evaluation.nuscenes import (META_KEYS, EvaluationError, _check_vector, _is_number, _json_safe,
+                                       _refuse_constant, default_eval_set, load_nuscenes, split_sample_tokens)
+
+TRACKING_CONFIG = "tracking_nips_2019"
+TRACK_BOX_KEYS = ("sample_token", "translation", "size", "rotation", "velocity", "tracking_id", "tracking_name",
+                  "tracking_score")
+# the per-class figures `mmbev eval --tracking` prints (devkit label_metrics keys)
+CLASS_METRICS = ("amota", "amotp", "mota", "motp", "recall", "ids", "frag", "tp", "fp", "fn")
+
+
+def tracking_config():
+    """The devkit's tracking config (constructing it also sets the devkit's TRACKING_NAMES, which TrackingBox
+    checks names against)."""
+    from nuscenes.eval.common.config import config_factory
+    return config_factory(TRACKING_CONFIG)
+
+
+def tracking_names() -> tuple:
+    return tuple(tracking_config().tracking_names)
+
+
+def tracking_id_of(box) -> Optional[str]:
+    """The tracking id of a tracked Box3D: its track_id (the fusion head's track), else, for a mandatory-lane box the
+    full frame does not hold, "lane-" + the lane's own instance id; None for a box that was never tracked."""
+    track_id = int(getattr(box, "track_id", -1))
+    if track_id >= 0:
+        return str(track_id)
+    return f"lane-{box.instance_id}" if box.instance_id else None
+
+
+def tracking_entry(sample_token: str, detection_entry: Mapping, tracking_id: str) -> Optional[dict]:
+    """A detection-results box (mesh.processes.box_to_result, model.evaluate.ego_boxes_to_results) as a
+    tracking-results box; None for a class the tracking challenge does not track."""
+    name = detection_entry["detection_name"]
+    if name not in tracking_names():
+        return None
+    return {"sample_token": sample_token, "translation": list(detection_entry["translation"]),
+            "size": list(detection_entry["size"]), "rotation": list(detection_entry["rotation"]),
+            "velocity": list(detection_entry["velocity"]), "tracking_id": str(tracking_id), "tracking_name": name,
+            "tracking_score": float(detection_entry["detection_score"])}
+
+
+def tracking_document(entries: Mapping[str, Sequence[tuple]], meta: Mapping) -> dict:
+    """{sample_token: [(detection-results box, tracking id or None), ...]} -> the tracking-results document. Boxes
+    without a tracking id or of an untracked class are left out; one box per track per sample (the devkit's
+    accumulator takes each id once per frame): the first one listed is kept (the live merge lists the mandatory
+    set first)."""
+    results = {}
+    for token, boxes in entries.items():
+        seen, out = set(), []
+        for det, tid in boxes:
+            if tid is None or tid in seen:
+                continue
+            entry = tracking_entry(token, det, tid)
+            if entry is not None:
+                seen.add(tid)
+                out.append(entry)
+        results[token] = out
+    return {"meta": dict(meta), "results": results}
+
+
+def ground_truth_tracking_results(nusc, sample_tokens) -> dict:
+    """The ground truth as a tracking-results document (tracking_id = the annotation's instance token, score 1):
+    perfect tracks, the self-check of the tracking metrics (AMOTA 1). Boxes without LiDAR or radar points are left
+    out, as the devkit drops them from the ground truth."""
+    names = set(tracking_names())
+    results = {}
+    for token in sample_tokens:
+        boxes = []
+        for ann_token in nusc.get("sample", token)["anns"]:
+            ann = nusc.get("sample_annotation", ann_token)
+            name = _tracking_class(ann["category_name"])
+            if name not in names or ann["num_lidar_pts"] + ann["num_radar_pts"] == 0:
+                continue
+            velocity = nusc.box_velocity(ann_token)[:2]
+            boxes.append({"sample_token": token, "translation": list(ann["translation"]), "size": list(ann["size"]),
+                          "rotation": list(ann["rotation"]),
+                          "velocity": [0.0, 0.0] if np.isnan(velocity).any() else [float(v) for v in velocity],
+                          "tracking_id": ann["instance_token"], "tracking_name": name, "tracking_score": 1.0})
+        results[token] = boxes
+    return {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
+                     "use_external": False}, "results": results}
+
+
+# ------------------------------------------------------------------------------------------------ validation
+def validate_tracking_results(data: Any, dataset_sample_tokens: set, max_boxes_per_sample: int = 500) -> None:
+    """Raise EvaluationError naming the first problem in a parsed tracking-results document."""
+    if not isinstance(data, dict):
+        raise EvaluationError(f"results must be a JSON object with 'meta' and 'results', got {type(data).__name__}")
+    for key in ("meta", "results"):
+        if key not in data:
+            raise EvaluationError(f"results file has no '{key}' key")
+    meta = data["meta"]
+    if not isinstance(meta, dict):
+        raise EvaluationError(f"'meta' must be an object, got {type(meta).__name__}")
+    for key in META_KEYS:
+        if key in meta and not isinstance(meta[key], bool):
+            raise EvaluationError(f"'meta.{key}' must be true or false, got {meta[key]!r}")
+    results = data["results"]
+    if not isinstance(results, dict):
+        raise EvaluationError(f"'results' must map sample tokens to box lists, got {type(results).__name__}")
+    unknown = [t for t in results if t not in dataset_sample_tokens]
+    if unknown:
+        raise EvaluationError(f"{len(unknown)} sample token(s) in results are not in the dataset, e.g. {unknown[0]!r}")
+    names = set(tracking_names())
+    for token, boxes in results.items():
+        if not isinstance(boxes, list):
+            raise EvaluationError(f"results[{token!r}] must be a list of boxes, got {type(boxes).__name__}")
+        if len(boxes) > max_boxes_per_sample:
+            raise EvaluationError(f"results[{token!r}] has {len(boxes)} boxes; at most {max_boxes_per_sample} "
+                                  "are allowed per sample")
+        ids = set()
+        for i, box in enumerate(boxes):
+            where = f"results[{token!r}][{i}]"
+            if not isinstance(box, dict):
+                raise EvaluationError(f"{where} must be an object, got {type(box).__name__}")
+            if "tracking_id" not in box:
+                raise EvaluationError(f"{where} has no tracking_id: these are not tracking results (write them with "
+                                      "mmbev up --tracking-results or python -m mmbev.model.evaluate --tracking)")
+            missing = [k for k in TRACK_BOX_KEYS if k not in box]
+            if missing:
+                raise EvaluationError(f"{where} lacks {missing}")
+            if box["sample_token"] != token:
+                raise EvaluationError(f"{where}: sample_token {box['sample_token']!r} differs from its key")
+            _check_vector(where, "translation", box["translation"], 3)
+            _check_vector(where, "size", box["size"], 3)
+            if min(box["size"]) < 0:
+                raise EvaluationError(f"{where}: 'size' must not be negative, got {box['size']!r}")
+            _check_vector(where, "rotation", box["rotation"], 4)
+            if math.sqrt(sum(v * v for v in box["rotation"])) < 1e-6:
+                raise EvaluationError(f"{where}: 'rotation' is not a quaternion (zero norm)")
+            _check_vector(where, "velocity", box["velocity"], 2)
+            if not isinstance(box["tracking_id"], str) or not box["tracking_id"]:
+                raise EvaluationError(f"{where}: 'tracking_id' must be a non-empty string, got {box['tracking_id']!r}")
+            if box["tracking_id"] in ids:
+                raise EvaluationError(f"{where}: tracking_id {box['tracking_id']!r} appears twice in the sample")
+            ids.add(box["tracking_id"])
+            if box["tracking_name"] not in names:
+                raise EvaluationError(f"{where}: unknown tracking_name {box['tracking_name']!r} "
+                                      f"(expected one of {sorted(names)})")
+            score = box["tracking_score"]
+            if not _is_number(score) or not math.isfinite(score):
+                raise EvaluationError(f"{where}: 'tracking_score' must be a finite number, got {score!r}")
+
+
+def load_tracking_results(path, dataset_sample_tokens: set, split_tokens: Sequence[str]) -> dict:
+    """Parse and validate a tracking-results file; every split sample must be present (the devkit requires it)."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise EvaluationError(f"cannot read results file {p}: {e}") from e
+    try:
+        data = json.loads(text, parse_constant=_refuse_constant)
+    except json.JSONDecodeError as e:
+        raise EvaluationError(f"results file {p} is not valid JSON: {e}") from e
+    validate_tracking_results(data, dataset_sample_tokens)
+    missing = [t for t in split_tokens if t not in data["results"]]
+    if missing:
+        raise EvaluationError(f"results lack {len(missing)} of the split's {len(split_tokens)} samples, "
+                              f"e.g. {missing[0]!r} (list every sample, with [] where nothing was tracked)")
+    return data
+
+
+# ------------------------------------------------------------------------------------------------- metrics
+def tracking_metrics(nusc, results_doc: Mapping, eval_set: str, split_tokens: Sequence[str]) -> dict:
+    """The devkit's TrackingEval (tracking_nips_2019, no curves) on the split's samples of results_doc: its
+    metrics summary (label_metrics per class, amota, amotp, mota, ids, ...)."""
+    from nuscenes.eval.tracking.evaluate import TrackingEval
+
+    names = tracking_names()
+    has_gt = any(_tracking_class(nusc.get("sample_annotation", a)["category_name"]) in names
+                 for t in split_tokens for a in nusc.get("sample", t)["anns"])
+    if not has_gt:
+        raise EvaluationError(f"split {eval_set!r} has no ground-truth boxes of the tracking classes {list(names)}; "
+                              "tracking metrics are undefined")
+    split_doc = {"meta": {k: bool(results_doc["meta"].get(k, False)) for k in META_KEYS},
+                 "results": {t: results_doc["results"][t] for t in split_tokens}}
+    with tempfile.TemporaryDirectory(prefix="mmbev-track-") as tmp:
+        result_path = os.path.join(tmp, "results.json")
+        with open(result_path, "w") as f:
+            json.dump(split_doc, f)
+        captured = io.StringIO()
+        try:
+            with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
+                evaluator = TrackingEval(tracking_config(), result_path, eval_set, os.path.join(tmp, "out"),
+                                         nusc.version, nusc.dataroot, verbose=False)
+                summary = evaluator.main(render_curves=False)
+        except Exception as e:  # results are validated above: a dataset or a case the devkit cannot score
+            raise EvaluationError(f"the devkit's tracking eval failed: {type(e).__name__}: {e}") from e
+    summary.pop("meta", None)
+    return summary
+
+
+def _tracking_class(category_name: str) -> Optional[str]:
+    from nuscenes.eval.detection.utils import category_to_detection_name
+    return category_to_detection_name(category_name)
+
+
+def summarize_tracking_metrics(summary: Mapping) -> dict:
+    """The headline numbers of a devkit tracking summary (overall and per class), NaN -> null."""
+    overall = ("amota", "amotp", "recall", "motar", "mota", "motp", "ids", "frag", "tp", "fp", "fn", "mt", "ml",
+               "faf", "tid", "lgd", "gt")
+    per_class = {}
+    labels = summary.get("label_metrics", {})
+    for name in tracking_names():
+        per_class[name] = {m: labels.get(m, {}).get(name) for m in CLASS_METRICS}
+        per_class[name]["gt"] = labels.get("gt", {}).get(name)
+    return _json_safe({"overall": {k: summary.get(k) for k in overall}, "per_class": per_class,
+                       "devkit_summary": dict(summary)})
+
+
+def evaluate_tracking(dataroot, results_path, eval_set: Optional[str] = None, version: Optional[str] = None,
+                      progress=None) -> dict:
+    """`mmbev eval --tracking`: the devkit's tracking metrics of a tracking-results file, JSON-ready. Raises
+    EvaluationError on bad input (no tracking ids, unknown samples, missing samples, ...)."""
+    def phase(k: int, what: str) -> None:
+        if progress is not None:
+            progress(k, 3, what)
+    phase(1, f"loading the dataset {dataroot}")
+    nusc = load_nuscenes(dataroot, version)
+    eval_set = eval_set or default_eval_set(nusc.version, dataroot)
+    split_tokens = split_sample_tokens(nusc, eval_set)
+    phase(2, f"reading the tracking results {results_path}")
+    doc = load_tracking_results(results_path, {s["token"] for s in nusc.sample}, split_tokens)
+    phase(3, f"the devkit's tracking metrics over {len(split_tokens)} samples")
+    scenes = {nusc.get("sample", t)["scene_token"] for t in split_tokens}
+    metrics = summarize_tracking_metrics(tracking_metrics(nusc, doc, eval_set, split_tokens))
+    in_split = set(split_tokens)
+    return _json_safe({
+        "dataset": str(dataroot), "version": nusc.version, "eval_set": eval_set, "samples": len(split_tokens),
+        "scenes": len(scenes), "results_samples_outside_split": len([t for t in doc["results"] if t not in in_split]),
+        "tracking_config": TRACKING_CONFIG, "tracking": metrics,
+    })
+
+
+def track_boxes(frames: Sequence[tuple], tracker_factory=None) -> list:
+    """Offline tracks: frames (stamp_ns, global-frame Box3D list) of one scene, in any order, through the fusion
+    head's tracker (mmbev.stages.fusion.tracking.Tracker) in time order; returns the tracked box lists in the
+    order given."""
+    from mmbev.stages.fusion.tracking import Tracker
+
+    tracker = tracker_factory() if tracker_factory is not None else Tracker()
+    order = np.argsort([int(s) for s, _ in frames], kind="stable")
+    out: list = [None] * len(frames)
+    for i in order:
+        stamp, boxes = frames[int(i)]
+        out[int(i)] = tracker.update(list(boxes), int(stamp))
+    return out
