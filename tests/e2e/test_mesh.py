@@ -37,7 +37,8 @@ def _frames(path):
 def _run(tmp_path, tag, **kw):
     results, frames = tmp_path / f"{tag}-results.json", tmp_path / f"{tag}-frames.jsonl"
     summary = run_up(SCENE, SEED, kw.pop("mode", None), kw.pop("profile", None), DURATION_S, kw.pop("rate", 1.0),
-                     str(results), str(frames), free_port(), str(tmp_path / f"{tag}-logs"), **kw)
+                     str(results), str(frames), free_port(), str(tmp_path / f"{tag}-logs"),
+                     tracking_results_path=str(tmp_path / f"{tag}-tracks.json"), **kw)
     return summary, _frames(frames), json.loads(results.read_text())
 
 
@@ -99,6 +100,22 @@ def test_live_results_score_against_the_export(both_modes):
     assert metrics["samples"] == s_sum["keyframes"]
     assert metrics["criticality_recall"]["buckets"]["all"]["objects"] > 0
     assert metrics["criticality_recall"]["buckets"]["all"]["recall"] > 0.2
+
+
+def test_the_runs_tracks_score_in_the_devkits_tracking_eval(both_modes):
+    """The sync run's tracking results (mmbev up --tracking-results): the fusion head's track ids recur from one
+    keyframe to the next, meta.use_camera says the run fused cameras, and the devkit's tracking eval scores them."""
+    from mmbev.evaluation.tracking import evaluate_tracking
+    tmp, (s_sum, s_frames, s_results), _ = both_modes
+    tracks = json.loads((tmp / "sync-tracks.json").read_text())
+    assert s_results["meta"]["use_camera"] is True and tracks["meta"]["use_camera"] is True
+    assert s_sum["use_camera"] is True and any(not f["lidar_only"] for f in s_frames)
+    assert set(tracks["results"]) == set(s_results["results"])
+    ids = [{b["tracking_id"] for b in bs} for bs in tracks["results"].values()]
+    assert sum(len(a & b) for a, b in zip(ids, ids[1:])) >= 3, "no track continues from one keyframe to the next"
+    report = evaluate_tracking(s_sum["dataset"], tmp / "sync-tracks.json")
+    overall = report["tracking"]["overall"]
+    assert report["samples"] == s_sum["keyframes"] and 0.0 <= overall["amota"] <= 1.0 and overall["ids"] >= 0
 
 
 def test_camera_encoder_killed_then_restarted(cache_dir, tmp_path, monkeypatch):

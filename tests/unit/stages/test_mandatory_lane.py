@@ -91,12 +91,18 @@ def test_lane_tracks_give_velocities_and_take_the_full_frames_as_prior(lidar_mod
     assert first.boxes
     # the full frame knew this object moving at 2 m/s along x: a box continuing it takes that as its prior
     cached = [b for b in first.boxes]
-    lane.observe([Box3D(b.class_name, b.center, b.size_wlh, b.yaw, velocity=np.array([2.0, 0.0]), score=b.score)
-                  for b in cached], 10 * SEC)
+    assert all(b.track_id == -1 for b in first.boxes)  # nothing from the full frame yet: no fusion-head track
+    lane.observe([Box3D(b.class_name, b.center, b.size_wlh, b.yaw, velocity=np.array([2.0, 0.0]), score=b.score,
+                        track_id=40 + i) for i, b in enumerate(cached)], 10 * SEC)
     second = lane.step(_clusters([(6.2, 0.0)]), int(10.1 * SEC), [0.0, 0.0, 0.0], q, np.zeros(3), 0.0, cfg)
     moving = [b for b in second.boxes if np.linalg.norm(np.asarray(b.velocity)) > 0.5]
     assert moving, "a tracked object should carry a non-zero velocity"
     assert all(np.all(np.isfinite(b.velocity)) for b in second.boxes)
+    # a box continuing a full-frame object carries that object's track id (once per object), the lane's own
+    # track stays its instance_id
+    ids = [b.track_id for b in moving]
+    assert ids and all(i >= 40 for i in ids) and len(set(ids)) == len(ids)
+    assert all(b.instance_id.startswith("track-") for b in second.boxes)
 
 
 def test_sweep_points_ego_moves_points_and_zeroes_dt():
