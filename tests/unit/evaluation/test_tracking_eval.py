@@ -158,3 +158,19 @@ def test_the_tracking_metrics_import_no_transport():
     code = ("import sys, mmbev.evaluation.tracking, mmbev.stages.fusion.tracking; "
             "sys.exit(any(m == 'zenoh' or m.startswith('zenoh.') for m in sys.modules))")
     assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
+
+
+@pytest.mark.realdata
+def test_real_keyframe_perfect_tracks_in_the_devkit(tmp_path):
+    """The real nuScenes keyframe (../shared/data/nuscenes-mini-1, one sample of scene-0061, split mini_train): the
+    devkit's tracking eval runs on it and perfect tracks score AMOTA 1 (one keyframe: no track continuity)."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "nuscenes-mini-1"
+    if not (root / "v1.0-mini" / "sample.json").is_file():
+        pytest.skip(f"no real nuScenes keyframe at {root}")
+    nusc = load_nuscenes(root)
+    path = tmp_path / "gt.json"
+    path.write_text(json.dumps(ground_truth_tracking_results(nusc, split_sample_tokens(nusc, "mini_train"))))
+    report = evaluate_tracking(root, path, eval_set="mini_train")
+    assert report["samples"] == 1 and report["tracking"]["overall"]["amota"] == pytest.approx(1.0)
+    assert report["tracking"]["per_class"]["car"]["gt"] > 0
