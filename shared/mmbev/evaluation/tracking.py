@@ -171,8 +171,9 @@ def validate_tracking_results(data: Any, dataset_sample_tokens: set, max_boxes_p
                 raise EvaluationError(f"{where}: 'tracking_score' must be a finite number, got {score!r}")
 
 
-def load_tracking_results(path, dataset_sample_tokens: set, split_tokens: Sequence[str]) -> dict:
-    """Parse and validate a tracking-results file; every split sample must be present (the devkit requires it)."""
+def read_tracking_results(path) -> dict:
+    """Parse a tracking-results file and check it is one (an object whose boxes carry tracking ids) before any
+    dataset is loaded: a detection-results file is refused at once. Full validation: validate_tracking_results."""
     p = Path(path)
     try:
         text = p.read_text()
@@ -182,6 +183,19 @@ def load_tracking_results(path, dataset_sample_tokens: set, split_tokens: Sequen
         data = json.loads(text, parse_constant=_refuse_constant)
     except json.JSONDecodeError as e:
         raise EvaluationError(f"results file {p} is not valid JSON: {e}") from e
+    if isinstance(data, dict) and isinstance(data.get("results"), dict):
+        for token, boxes in data["results"].items():
+            for i, box in enumerate(boxes if isinstance(boxes, list) else []):
+                if isinstance(box, dict) and "tracking_id" not in box:
+                    raise EvaluationError(
+                        f"results[{token!r}][{i}] has no tracking_id: {p} holds no tracking results (write them with "
+                        "mmbev up --tracking-results or python -m mmbev.model.evaluate --tracking)")
+    return data
+
+
+def load_tracking_results(path, dataset_sample_tokens: set, split_tokens: Sequence[str]) -> dict:
+    """Parse and validate a tracking-results file; every split sample must be present (the devkit requires it)."""
+    data = read_tracking_results(path)
     validate_tracking_results(data, dataset_sample_tokens)
     missing = [t for t in split_tokens if t not in data["results"]]
     if missing:
@@ -245,6 +259,7 @@ def evaluate_tracking(dataroot, results_path, eval_set: Optional[str] = None, ve
     def phase(k: int, what: str) -> None:
         if progress is not None:
             progress(k, 3, what)
+    read_tracking_results(results_path)  # not tracking results at all: said before the dataset loads
     phase(1, f"loading the dataset {dataroot}")
     nusc = load_nuscenes(dataroot, version)
     eval_set = eval_set or default_eval_set(nusc.version, dataroot)

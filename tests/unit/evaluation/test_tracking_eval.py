@@ -149,9 +149,9 @@ def test_eval_tracking_cli_reports_and_refuses_detection_results(export, nusc, t
     det.write_text(json.dumps(ground_truth_results(nusc, _split(nusc))))
     proc = subprocess.run([sys.executable, "-m", "mmbev.cli", "eval", "--tracking", "--dataset", str(export),
                            "--results", str(det)], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2
-    errors = [line for line in proc.stderr.splitlines() if line.startswith("mmbev eval:")]
-    assert len(errors) == 1 and "no tracking_id" in errors[0] and proc.stdout == ""
+    assert proc.returncode == 2 and proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mmbev eval: ") and "no tracking_id" in lines[0], proc.stderr
 
 
 def test_the_tracking_metrics_import_no_transport():
