@@ -174,3 +174,26 @@ def test_real_keyframe_perfect_tracks_in_the_devkit(tmp_path):
     report = evaluate_tracking(root, path, eval_set="mini_train")
     assert report["samples"] == 1 and report["tracking"]["overall"]["amota"] == pytest.approx(1.0)
     assert report["tracking"]["per_class"]["car"]["gt"] > 0
+
+
+def test_offline_tracks_follow_each_world_in_time_order_at_the_threshold():
+    """model.evaluate --tracking: each world's keyframe detections through the tracker in time order (frames given
+    out of order), one tracker per world, boxes under the score threshold left out, the velocity the track's."""
+    from mmbev.model.evaluate import offline_tracks
+
+    def entry(tok, x, score):
+        return {"sample_token": tok, "translation": [x, 3.0, 0.8], "size": [1.9, 4.6, 1.7],
+                "rotation": [1.0, 0.0, 0.0, 0.0], "velocity": [0.0, 0.0], "detection_name": "car",
+                "detection_score": score, "attribute_name": "vehicle.moving"}
+    frames, results = [], {}
+    for world in ("a", "b"):
+        for k in (3, 0, 2, 1):  # out of order
+            tok = f"{world}{k}"
+            frames.append({"scenario": world, "seed": 0, "token": tok, "stamp_ns": int(k * 0.5e9)})
+            results[tok] = [entry(tok, 5.0 * k, 0.9), entry(tok, 40.0, 0.05)]  # a car at 10 m/s, a weak box
+    tracks = offline_tracks(frames, results, 0.2)
+    for world in ("a", "b"):
+        ids = {tracks[f"{world}{k}"][0][1] for k in range(4)}
+        assert len(ids) == 1 and all(len(tracks[f"{world}{k}"]) == 1 for k in range(4))
+        assert tracks[f"{world}3"][0][0]["velocity"][0] == pytest.approx(10.0, abs=0.5)
+    assert tracks["a0"][0][1] == tracks["b0"][0][1] == "0"  # a tracker of its own per world
