@@ -17,7 +17,8 @@ HELP = ("nuScenes mAP/NDS (devkit) and criticality-bucketed recall of a detectio
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True, type=Path, help="nuScenes-format dataroot (ground truth)")
-    parser.add_argument("--results", type=Path, help="nuScenes detection-results JSON (with --tracking: tracking-results)")
+    parser.add_argument("--results", type=Path,
+                        help="nuScenes detection-results JSON (with --tracking: tracking-results JSON)")
     parser.add_argument("--tracking", action="store_true",
                         help="score a nuScenes tracking-results JSON (mmbev up --tracking-results, python -m "
                              "mmbev.model.evaluate --tracking) with the devkit's tracking eval (tracking_nips_2019)")

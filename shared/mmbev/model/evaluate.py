@@ -290,9 +290,10 @@ def offline_tracks(frames: Sequence[dict], results: dict, score_threshold: float
     for world_frames in by_world.values():
         kept = {f["token"]: [r for r in results[f["token"]] if r["detection_score"] >= score_threshold]
                 for f in world_frames}
-        boxes = [(f["stamp_ns"], [Box3D(r["detection_name"], np.array(r["translation"], float), np.array(r["size"], float),
-                                        quat_to_yaw(np.array(r["rotation"], float)), np.array(r["velocity"], float),
-                                        score=r["detection_score"]) for r in kept[f["token"]]])
+        boxes = [(f["stamp_ns"], [Box3D(r["detection_name"], np.array(r["translation"], float),
+                                        np.array(r["size"], float), quat_to_yaw(np.array(r["rotation"], float)),
+                                        np.array(r["velocity"], float), score=r["detection_score"])
+                                  for r in kept[f["token"]]])
                  for f in world_frames]
         for f, tracked in zip(world_frames, track_boxes(boxes)):
             out[f["token"]] = [(dict(r, velocity=[float(v) for v in np.asarray(b.velocity, float)[:2]]),
