@@ -191,16 +191,17 @@ class SampleCache:
 
 
 def collate(samples: Sequence[dict], cfg: ModelConfig, device: torch.device | str = "cpu",
-            offset_radius: int = 0) -> tuple[dict, dict]:
+            offset_radius: int = 0, peak_gap: int = 0) -> tuple[dict, dict]:
     """Samples -> (model batch, targets), tensors on device. offset_radius: encode_targets' centre-offset
-    targets around each centre (0: none)."""
+    targets around each centre (0: none); peak_gap: encode_targets' peak_gap (0: peaks at the centre cells)."""
     dev = torch.device(device)
     batch = {"points": [torch.from_numpy(s["points"]).float().to(dev) for s in samples]}
     if cfg.use_camera:
         batch["images"] = torch.from_numpy(np.stack([s["images"] for s in samples])).permute(0, 1, 4, 2, 3).to(dev)
         for k in ("cam_to_ego", "intrinsic", "image_transform"):
             batch[k] = torch.from_numpy(np.stack([s[k] for s in samples])).float().to(dev)
-    enc = [encode_targets(s["boxes"], s["labels"], cfg.grid, offset_radius=offset_radius) for s in samples]
+    enc = [encode_targets(s["boxes"], s["labels"], cfg.grid, offset_radius=offset_radius, peak_gap=peak_gap)
+           for s in samples]
     targets = {k: torch.from_numpy(np.stack([e[k] for e in enc])).to(dev) for k in enc[0]}
     if cfg.use_camera and all("depth" in s for s in samples):  # inference samples (real data) have no depth
         depth = torch.from_numpy(np.stack([s["depth"] for s in samples]).astype(np.float32)).to(dev)

@@ -25,6 +25,7 @@ import argparse
 import hashlib
 import json
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Optional, Sequence
@@ -271,13 +272,29 @@ def merge_exports(roots: Sequence[Path], out_root: Path, version: str = "v1.0-mm
     return out_root
 
 
-def devkit_metrics(dataroot: Path, results: dict, use_camera: bool, cfg: Config, out_path: Path) -> dict:
+def devkit_metrics(dataroot: Path, results: dict, use_camera: bool, cfg: Config, out_path: Path,
+                   eval_set: Optional[str] = None, version: Optional[str] = None) -> dict:
     from mmbev.evaluation.nuscenes import evaluate
 
     doc = {"meta": {"use_camera": use_camera, "use_lidar": True, "use_radar": False, "use_map": False,
                     "use_external": False}, "results": results}
     out_path.write_text(json.dumps(doc))
-    return evaluate(dataroot, out_path, cfg)
+    return evaluate(dataroot, out_path, cfg, eval_set=eval_set, version=version)
+
+
+def real_frames(reader, tokens: Sequence[str], cfg: ModelConfig, n_sweeps: int) -> list[dict]:
+    """The keyframes of a real nuScenes split as heldout_frames' dicts (realdata.sample_from_nuscenes: up to
+    n_sweeps LIDAR_TOP sweeps; the ego state from the dataset's ego poses). "scenario" is the scene name."""
+    from mmbev.model.realdata import sample_from_nuscenes
+
+    frames = []
+    for k, tok in enumerate(tokens):
+        sample, _ = sample_from_nuscenes(reader, tok, cfg, n_sweeps)
+        frames.append({"scenario": reader._scene[reader._get_sample(tok)["scene_token"]]["name"], "seed": None,
+                       "k": k, "token": tok, "stamp_ns": int(sample["stamp_ns"]),
+                       "n_sweeps": int(len(np.unique(sample["points"][:, 4]))), "sample": sample,
+                       "ego_state": reader.ego_state(tok)})
+    return frames
 
 
 # ------------------------------------------------------------------------------------------------- reporting
@@ -287,9 +304,14 @@ def _pct(v) -> str:
 
 def markdown_report(report: dict) -> str:
     models = list(report["models"])
-    lines = ["# Detector evaluation on held-out synthetic worlds", "",
-             f"{report['frames']} keyframes: scenarios {', '.join(report['scenarios'])}, seeds {report['seeds']}, "
-             f"{report['duration_s']:g} s each; score threshold {report['score_threshold']}; match = same class, "
+    if "dataset" in report:
+        what = (f"# Detector evaluation on nuScenes {report['version']}, split {report['split']}", "",
+                f"{report['frames']} keyframes of {len(report['scenes'])} scenes of {report['dataset']}")
+    else:
+        what = ("# Detector evaluation on held-out synthetic worlds", "",
+                f"{report['frames']} keyframes: scenarios {', '.join(report['scenarios'])}, seeds {report['seeds']}, "
+                f"{report['duration_s']:g} s each")
+    lines = [*what[:2], f"{what[2]}; score threshold {report['score_threshold']}; match = same class, "
              f"BEV centre within {report['match_distance_m']} m; GT within {report['max_range_m']} m with >= 1 "
              "LiDAR point.", ""]
 
@@ -307,7 +329,8 @@ def markdown_report(report: dict) -> str:
     table("Recall by criticality bucket", "buckets")
     table("Recall per class", "per_class")
     table("Recall per range bucket", "per_range")
-    table("Recall per scenario", "per_scenario")
+    if "dataset" not in report:
+        table("Recall per scenario", "per_scenario")
     lines.extend(["## Precision and devkit metrics", "",
                   "| | " + " | ".join(models) + " |", "|---|" + "---|" * len(models)])
     get = lambda m, *path: _dig(report["models"][m], path)
@@ -338,6 +361,10 @@ def markdown_report(report: dict) -> str:
     return "\n".join(lines)
 
 
+def _file_label(label: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "-" for c in label)
+
+
 def _num(v) -> str:
     return "-" if v is None else f"{v:.3f}"
 
@@ -350,10 +377,90 @@ def _dig(d, path):
     return d
 
 
+def score_models(report: dict, models: dict, frames: list, args, cfg: Config, timing: dict,
+                 dataroot: Optional[Path], eval_set: Optional[str] = None, version: Optional[str] = None) -> None:
+    """Run each model on the frames and put its recall, operating points and (with dataroot) devkit metrics into
+    report["models"]."""
+    cpu = torch.device("cpu")
+    from mmbev.model import runtime
+    for label, (kind, model, precision) in models.items():
+        t = time.perf_counter()
+        # One pass, decoded down to DEVKIT_SCORE_FLOOR: the devkit ranks the low-score tail too (mAP integrates
+        # over precision-recall), the recall figures keep the boxes at or above --score-threshold. Greedy NMS
+        # never lets a lower box suppress a higher one, so filtering after it equals decoding at the threshold.
+        with Progress(f"{label} inference", total=len(frames), unit="frames") as bar:
+            ranked = []
+            for f in frames:
+                with runtime.autocast(cpu, precision):
+                    ranked.append(detect(model, f["sample"], min(DEVKIT_SCORE_FLOOR, args.score_threshold)))
+                bar.update()
+        timing[f"{label}_inference"] = round(time.perf_counter() - t, 1)
+        dets = [(b[s >= args.score_threshold], s[s >= args.score_threshold], lab[s >= args.score_threshold])
+                for b, s, lab in ranked]
+        entry = {"recall": score_frames(frames, dets, cfg), "operating_points": {}}
+        for thr in OPERATING_POINTS:  # the recall / precision trade-off of the same detections
+            at = [(b[sc >= thr], sc[sc >= thr], lab[sc >= thr]) for b, sc, lab in ranked]
+            rep = score_frames(frames, at, cfg)
+            entry["operating_points"][f"{thr:g}"] = {
+                "all": rep["buckets"]["all"]["recall"], "geometry_critical": rep["buckets"]["geometry_critical"]["recall"],
+                "safety_critical": rep["buckets"]["safety_critical"]["recall"],
+                "precision": rep["precision"]["precision"]}
+        if dataroot is not None:
+            t = time.perf_counter()
+            results = {f["token"]: ego_boxes_to_results(*d, f["ego_state"].pose, f["token"])
+                       for f, d in zip(frames, ranked)}
+            entry["devkit"] = devkit_metrics(dataroot, results, kind == "fusion", cfg,
+                                             args.out / f"results-{_file_label(label)}.json", eval_set, version)
+            entry["devkit"].get("nuscenes", {}).pop("devkit_summary", None)
+            timing[f"{label}_devkit"] = round(time.perf_counter() - t, 1)
+        report["models"][label] = entry
+
+
+def _evaluate_real(args, cfg: Config, reader, scenes: list, models: dict, model_cfg: ModelConfig) -> int:
+    """evaluate's --dataset path: the split's real keyframes, scored like the held-out worlds; the devkit's
+    mAP / NDS when the split is a nuScenes split (the devkit resolves only those), else skipped with a note."""
+    from mmbev.model.realdata import split_tokens
+
+    timing: dict = {}
+    tokens = split_tokens(reader, scenes)
+    t = time.perf_counter()
+    with Progress("build real keyframes", total=len(tokens), unit="frames") as bar:
+        frames = []
+        for tok in tokens:
+            frames.extend(real_frames(reader, [tok], model_cfg, args.sweeps))
+            bar.update()
+    timing["build_inputs"] = round(time.perf_counter() - t, 1)
+    from nuscenes.utils.splits import create_splits_scenes
+
+    devkit = not args.no_devkit and args.split in create_splits_scenes()
+    if not args.no_devkit and not devkit:
+        print(f"note: split {args.split!r} is not a nuScenes split, so the devkit's mAP / NDS is skipped "
+              "(recall is scored)")
+    report = {"dataset": str(reader.dataroot), "version": reader.version, "split": args.split, "scenes": scenes,
+              "frames": len(frames), "score_threshold": args.score_threshold,
+              "match_distance_m": cfg.eval.match_distance_m, "max_range_m": cfg.eval.max_range_m,
+              "sweeps_per_frame": [f["n_sweeps"] for f in frames], "models": {}}
+    score_models(report, models, frames, args, cfg, timing, reader.dataroot if devkit else None,
+                 eval_set=args.split, version=reader.version)
+    report["timing_s"] = timing
+    (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    md = markdown_report(report)
+    (args.out / "report.md").write_text(md)
+    print(md)
+    return 0
+
+
 def main(argv=None) -> int:
     from mmbev.model.weights import load_weights
 
     p = argparse.ArgumentParser(prog="python -m mmbev.model.evaluate", description=__doc__.splitlines()[0])
+    p.add_argument("--dataset", default=None, metavar="nuscenes:DIR",
+                   help="score a real nuScenes-format dataset's split instead of held-out synthetic worlds")
+    p.add_argument("--split", default="val", help="with --dataset: a nuScenes split (val, mini_val, ...), 'all' "
+                                                  "or a comma-separated scene list")
+    p.add_argument("--version", default=None, help="with --dataset: the version folder (default: the only one)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="score this training checkpoint (mmbev train's OUT/checkpoint.pt) instead of --models")
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="evaluation seeds (0..99)")
     p.add_argument("--duration", type=float, default=2.0, help="seconds of each world (a keyframe every 0.5 s)")
@@ -376,12 +483,29 @@ def main(argv=None) -> int:
         p.error(f"unknown variant(s) {', '.join(bad)}: {', '.join(known)}")
     torch.set_num_threads(args.threads)
     cfg = load_config()
+    reader = scenes = None
+    if args.dataset is not None:
+        from mmbev.model.realdata import open_dataset, split_scenes
+        from mmbev.nuscenes_io.reader import DatasetError
+
+        try:
+            reader = open_dataset(args.dataset, args.version)
+            scenes = split_scenes(reader, args.split)
+        except DatasetError as e:
+            print(f"python -m mmbev.model.evaluate: {e}", file=sys.stderr)
+            return 2
     args.out.mkdir(parents=True, exist_ok=True)
     timing = {}
     from mmbev.model import runtime
     models = {}  # label -> (kind, model, precision)
     cpu = torch.device("cpu")
-    for k in args.models:
+    if args.checkpoint is not None:
+        from mmbev.model.train import load_model
+
+        model = load_model(args.checkpoint)
+        kind = "fusion" if model.cfg.use_camera else "lidar"
+        models[f"{kind} {args.checkpoint}"] = (kind, model, "fp32")
+    for k in ([] if args.checkpoint is not None else args.models):
         path = None if args.weights_dir is None else args.weights_dir / f"{k}.pt"
         for variant in args.variants:
             backend, precision = variant.split("-")
@@ -395,6 +519,8 @@ def main(argv=None) -> int:
             models[k if len(args.variants) == 1 else f"{k} {variant}"] = (k, model, precision)
     model_cfg = next(iter(models.values()))[1].cfg
     dataroot, roots = None, {}
+    if reader is not None:
+        return _evaluate_real(args, cfg, reader, scenes, models, model_cfg)
     if not args.no_devkit:
         t = time.perf_counter()
         with Progress("export held-out scenes (no cameras)", total=len(args.scenarios) * len(args.seeds),
@@ -424,37 +550,7 @@ def main(argv=None) -> int:
               "frames": len(frames), "score_threshold": args.score_threshold,
               "match_distance_m": cfg.eval.match_distance_m, "max_range_m": cfg.eval.max_range_m,
               "sweeps_per_frame": [f["n_sweeps"] for f in frames], "models": {}}
-    for label, (kind, model, precision) in models.items():
-        t = time.perf_counter()
-        # One pass, decoded down to DEVKIT_SCORE_FLOOR: the devkit ranks the low-score tail too (mAP integrates
-        # over precision-recall), the recall figures keep the boxes at or above --score-threshold. Greedy NMS
-        # never lets a lower box suppress a higher one, so filtering after it equals decoding at the threshold.
-        with Progress(f"{label} inference", total=len(frames), unit="frames") as bar:
-            ranked = []
-            for f in frames:
-                with runtime.autocast(cpu, precision):
-                    ranked.append(detect(model, f["sample"], min(DEVKIT_SCORE_FLOOR, args.score_threshold)))
-                bar.update()
-        timing[f"{label}_inference"] = round(time.perf_counter() - t, 1)
-        dets = [(b[s >= args.score_threshold], s[s >= args.score_threshold], lab[s >= args.score_threshold])
-                for b, s, lab in ranked]
-        entry = {"recall": score_frames(frames, dets, cfg), "operating_points": {}}
-        for thr in OPERATING_POINTS:  # the recall / precision trade-off of the same detections
-            at = [(b[sc >= thr], sc[sc >= thr], lab[sc >= thr]) for b, sc, lab in ranked]
-            rep = score_frames(frames, at, cfg)
-            entry["operating_points"][f"{thr:g}"] = {
-                "all": rep["buckets"]["all"]["recall"], "geometry_critical": rep["buckets"]["geometry_critical"]["recall"],
-                "safety_critical": rep["buckets"]["safety_critical"]["recall"],
-                "precision": rep["precision"]["precision"]}
-        if dataroot is not None:
-            t = time.perf_counter()
-            results = {f["token"]: ego_boxes_to_results(*d, f["ego_state"].pose, f["token"])
-                       for f, d in zip(frames, ranked)}
-            entry["devkit"] = devkit_metrics(dataroot, results, kind == "fusion", cfg,
-                                             args.out / f"results-{label.replace(' ', '-')}.json")
-            entry["devkit"].get("nuscenes", {}).pop("devkit_summary", None)
-            timing[f"{label}_devkit"] = round(time.perf_counter() - t, 1)
-        report["models"][label] = entry
+    score_models(report, models, frames, args, cfg, timing, dataroot)
     report["timing_s"] = timing
     (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float))
     md = markdown_report(report)

@@ -101,9 +101,29 @@ def _offset_cells(box, fx: float, fy: float, ix: int, iy: int, radius: int, offs
                     w.tolist()))
 
 
+def _free_peak_cell(fx: float, fy: float, ix: int, iy: int, peaks: list, taken: set, gap: int,
+                    n: int) -> tuple[int, int]:
+    """The centre cell when no same-class peak lies within gap - 1 cells of it, else the cell nearest (fx, fy)
+    (within 2 * gap cells) at least gap cells from every such peak and holding no other box; the centre cell when
+    there is none."""
+    def clear(jx, jy):
+        return all(max(abs(jx - px), abs(jy - py)) >= gap for px, py in peaks)
+
+    if clear(ix, iy):
+        return ix, iy
+    r = 2 * gap
+    cand = [(jx, jy) for jx in range(max(0, ix - r), min(n, ix + r + 1))
+            for jy in range(max(0, iy - r), min(n, iy + r + 1))]
+    cand.sort(key=lambda c: ((c[0] + 0.5 - fx) ** 2 + (c[1] + 0.5 - fy) ** 2, c))
+    for jx, jy in cand:
+        if jx * n + jy not in taken and clear(jx, jy):
+            return jx, jy
+    return ix, iy
+
+
 def encode_targets(boxes: np.ndarray, labels: np.ndarray, grid: BevGrid, max_objects: int = 256,
                    min_radius: int = 1, min_overlap: float = 0.1, offset_radius: int = 0,
-                   max_offset_cells: int = AUX_OFFSET_CELLS) -> dict:
+                   max_offset_cells: int = AUX_OFFSET_CELLS, peak_gap: int = 0) -> dict:
     """Ego-frame boxes (M, 9) + labels (M,) -> {"heatmap": (C, n, n), "index": (K,), "mask": (K,),
     "regression": (K, 10), "vel_mask": (K,)} numpy arrays, K = max_objects. Boxes whose centre falls outside the
     grid are skipped; two boxes in one cell keep the first.
@@ -113,7 +133,13 @@ def encode_targets(boxes: np.ndarray, labels: np.ndarray, grid: BevGrid, max_obj
     min(offset_radius, max(its Gaussian radius, half its length)) cells of the centre cell, other than a centre
     cell, regresses the offset from itself to the true centre (which may then lie cells away), weighted by a
     Gaussian of its distance. The decode reads the offset at the heatmap peak, so a peak a few cells off the
-    centre (a long vehicle seen only from one end) still places the box on it."""
+    centre (a long vehicle seen only from one end) still places the box on it.
+
+    peak_gap >= 2: a box whose centre cell lies within peak_gap - 1 cells (Chebyshev) of an earlier same-class
+    box's peak cell gets its peak (Gaussian, index and regression) at the free cell nearest its centre that keeps
+    that gap, its offset then pointing beyond the cell to the true centre. The decode's 3x3 peak rule keeps one
+    peak per 3x3 window, so without it two pedestrians or barriers 0.8 m apart (adjacent 0.8 m cells, common in
+    nuScenes crowds) decode to one box whatever the training; 0 (default): the centre cell always."""
     b, lab = _check_boxes(boxes, labels)
     n = grid.size
     heatmap = np.zeros((len(CLASSES), n, n), dtype=np.float32)
@@ -122,6 +148,7 @@ def encode_targets(boxes: np.ndarray, labels: np.ndarray, grid: BevGrid, max_obj
     vel_mask = np.zeros(max_objects, dtype=bool)
     regression = np.zeros((max_objects, REGRESSION_WIDTH), dtype=np.float32)
     taken = set()
+    peaks: dict = {}  # class -> peak cells (ix, iy) so far (peak_gap)
     k = 0
     aux = []  # (cell, dx, dy, weight) candidates, filtered against the centre cells at the end
     for box, cls in zip(b, lab):
@@ -129,6 +156,9 @@ def encode_targets(boxes: np.ndarray, labels: np.ndarray, grid: BevGrid, max_obj
         ix, iy = int(np.floor(fx)), int(np.floor(fy))
         if not (0 <= ix < n and 0 <= iy < n):
             continue
+        if peak_gap >= 2:
+            ix, iy = _free_peak_cell(fx, fy, ix, iy, peaks.setdefault(int(cls), []), taken, int(peak_gap), n)
+            peaks[int(cls)].append((ix, iy))
         radius = max(min_radius, int(gaussian_radius(box[4] / grid.cell_m, box[3] / grid.cell_m, min_overlap)))
         draw_gaussian(heatmap[cls], ix, iy, radius)
         if offset_radius > 0:

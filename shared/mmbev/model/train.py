@@ -1,6 +1,12 @@
 """Train the fusion or LiDAR-only detector on synthetic worlds (training seeds 1000+, never the evaluation seeds).
 
     python -m mmbev.model.train --model fusion --steps 2000 --out out/train-fusion     (later: mmbev train)
+    mmbev train --dataset nuscenes:DIR [--version v1.0-trainval] [--split train] --out out/train-nuscenes
+
+With --dataset, the samples are the split's real keyframes (realdata.sample_from_nuscenes: up to --sweeps LIDAR_TOP
+sweeps ego-motion compensated into the keyframe's frame, the devkit's boxes and velocities, the keyframe's LiDAR
+projected into the cameras as depth supervision), cached as npz like the sim's; the targets, augmentations,
+checkpoints and provenance are the same.
 
 Loss = heatmap focal loss + 0.25 x L1 box regression (+ 0.25 x L1 of the centre offsets from the cells around each
 centre with --offset-radius; + depth cross-entropy for the fusion model). AdamW, gradient
@@ -17,9 +23,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -29,10 +36,11 @@ from mmbev.model.bevfusion import BEVFusion, ModelConfig
 from mmbev.model.data import SampleCache, augment_sample, collate, training_specs
 from mmbev.model.targets import depth_loss, detection_loss
 
-HELP = "train the fusion or LiDAR-only detector on synthetic worlds (resumable checkpoints)"
+HELP = "train the fusion or LiDAR-only detector on synthetic worlds or a nuScenes dataset (resumable checkpoints)"
 REGRESSION_WEIGHT = 0.25
 DEPTH_WEIGHT = 1.0
 CHECKPOINT_NAME = "checkpoint.pt"
+PROVENANCE_NAME = "provenance.json"
 MAX_ROTATION_RAD = np.pi / 8  # global-rotation augmentation range, +-22.5 degrees
 WARMUP_STEPS = 50
 FINAL_LR_FRACTION = 0.05  # the cosine schedule ends at this fraction of the peak learning rate
@@ -56,7 +64,8 @@ class Trainer:
     def __init__(self, cfg: ModelConfig, get_sample: Callable[[int], dict], num_samples: int, seed: int = 0,
                  batch_size: int = 2, lr: float = 2e-3, device: str | torch.device = "cpu", grad_clip: float = 35.0,
                  augment: bool = False, total_steps: int | None = None, camera_dropout: float = 0.0,
-                 min_sweeps: int = 0, velocity_weight: float = 0.2, sample_weights=None, offset_radius: int = 0):
+                 min_sweeps: int = 0, velocity_weight: float = 0.2, sample_weights=None, offset_radius: int = 0,
+                 peak_gap: int = 0):
         """augment: random y-mirror and global rotation (augment_sample) per sample. total_steps: when given, the
         learning rate warms up linearly over WARMUP_STEPS and then follows a cosine down to FINAL_LR_FRACTION at
         total_steps (constant after); None keeps it constant. camera_dropout: the probability that a sample's
@@ -65,7 +74,8 @@ class Trainer:
         serves every sweep count the coordinator may choose. sample_weights: when given (one non-negative weight
         per sample, e.g. class_balanced_weights), each epoch draws num_samples indices with replacement in
         proportion to them instead of a permutation. offset_radius: also train the centre offset from the cells
-        within this many cells of each centre (encode_targets), 0: the centre cell only."""
+        within this many cells of each centre (encode_targets), 0: the centre cell only. peak_gap: encode_targets'
+        peak_gap (same-class peaks kept this many cells apart; 0: always the centre cell)."""
         if num_samples < 1:
             raise ValueError("need at least one training sample")
         if batch_size < 1:
@@ -89,6 +99,9 @@ class Trainer:
         if not 0 <= int(offset_radius) <= 4:
             raise ValueError(f"offset_radius must be in [0, 4] cells, got {offset_radius}")
         self.offset_radius = int(offset_radius)
+        if int(peak_gap) not in (0, 2, 3):
+            raise ValueError(f"peak_gap must be 0, 2 or 3 cells, got {peak_gap}")
+        self.peak_gap = int(peak_gap)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.augment_rng = np.random.default_rng([seed, 1])  # its own stream: augmenting leaves the order alone
         self.rng = np.random.default_rng(seed)  # the sample order
@@ -150,7 +163,7 @@ class Trainer:
     def step(self) -> dict:
         self.model.train()
         batch, targets = collate([self._sample(i) for i in self._next_indices()], self.cfg, self.device,
-                                 offset_radius=self.offset_radius)
+                                 offset_radius=self.offset_radius, peak_gap=self.peak_gap)
         if self.camera_dropout:
             keep = self.augment_rng.random(len(batch["points"])) >= self.camera_dropout
             batch["camera_keep"] = torch.from_numpy(keep).to(self.device)
@@ -258,6 +271,14 @@ def load_model(path: Path, device: str | torch.device = "cpu") -> BEVFusion:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", choices=("fusion", "lidar"), default="fusion")
+    p.add_argument("--dataset", default=None, metavar="nuscenes:DIR",
+                   help="train on a real nuScenes-format dataset instead of synthetic worlds (--scenarios, --seeds, "
+                        "--frames-per-scene and --sweep-step are then unused; --sweeps counts LIDAR_TOP sweeps)")
+    p.add_argument("--version", default=None, help="with --dataset: v1.0-trainval | v1.0-mini | ... (default: the "
+                                                   "one version folder in DIR)")
+    p.add_argument("--split", default="train",
+                   help="with --dataset: a nuScenes split (train, val, mini_train, mini_val, ...), 'all' (every "
+                        "scene of the dataset) or a comma-separated scene list")
     p.add_argument("--scenarios", nargs="+", default=["urban", "highway", "intersection", "parking"])
     p.add_argument("--seeds", type=int, default=10, help="training worlds per scenario (seeds 1000, 1001, ...)")
     p.add_argument("--frames-per-scene", type=int, default=8, help="sweeps taken from each world")
@@ -280,6 +301,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--offset-radius", type=int, default=0,
                    help="also regress the centre offset from the cells within this many cells of each centre "
                         "(0: the centre cell only, CenterPoint's targets)")
+    p.add_argument("--peak-gap", type=int, default=0, choices=(0, 2, 3),
+                   help="keep same-class heatmap peaks this many cells apart, moving a crowded box's peak to the "
+                        "nearest free cell with its offset pointing to the true centre (2: two pedestrians in "
+                        "adjacent cells both decode; 0: CenterPoint's centre cell)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -300,15 +325,81 @@ def _append_log(path: Path, row: dict) -> None:
         f.write(json.dumps(row) + "\n")
 
 
+def _git_commit() -> Optional[str]:
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=Path(__file__).resolve().parent)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def write_provenance(args, data_info: dict, trainer: "Trainer", log_path: Path, steps_this_run: int,
+                     seconds_this_run: float, device) -> Path:
+    """OUT/provenance.json: the command, commit, data, steps, time and the loss at the start and end of the log
+    (what `python -m mmbev.model.weights --meta` writes beside exported weights). Rewritten at the end of every
+    run; a resumed run keeps the earlier runs' wall time in "runs"."""
+    path = Path(args.out) / PROVENANCE_NAME
+    earlier = []
+    if path.is_file():
+        try:
+            earlier = json.loads(path.read_text()).get("runs", [])
+        except (ValueError, AttributeError):
+            earlier = []
+    rows = []
+    if log_path.is_file():
+        rows = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+
+    def mean_total(part):
+        return float(np.mean([r["total"] for r in part])) if part else None
+
+    k = min(10, len(rows))
+    doc = {"kind": args.model, "command": "mmbev train " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["train"]
+                                                                      else sys.argv[1:]),
+           "commit": _git_commit(), "data": data_info, "steps": trainer.step_count, "total_steps": args.steps,
+           "batch_size": args.batch_size, "lr": args.lr, "schedule": args.schedule, "augment": args.augment,
+           "camera_dropout": args.camera_dropout, "min_sweeps": args.min_sweeps, "peak_gap": args.peak_gap,
+           "init_from": str(args.init_from) if args.init_from else None,
+           "loss_first_10_mean": mean_total(rows[:k]), "loss_last_10_mean": mean_total(rows[-k:] if k else []),
+           "runs": earlier + [{"steps": steps_this_run, "seconds": round(seconds_this_run, 1), "device": str(device),
+                               "threads": torch.get_num_threads()}]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    return path
+
+
 def run(args) -> int:
     from mmbev.core.progress import Progress
 
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = model_config(args.model)
-    specs = training_specs(args.scenarios, range(1000, 1000 + args.seeds), args.frames_per_scene, args.sweeps,
-                           sweep_step=args.sweep_step)
-    cache = SampleCache(cfg, args.cache, max_worlds=1)
+    data_info = {}
+    if args.dataset is not None:
+        from mmbev.model.realdata import NuScenesSampleCache, open_dataset, split_scenes, split_tokens
+        from mmbev.nuscenes_io.reader import DatasetError
+
+        try:
+            reader = open_dataset(args.dataset, args.version)
+            scenes = split_scenes(reader, args.split)
+        except DatasetError as e:
+            print(f"mmbev train: {e}", file=sys.stderr)
+            return 2
+        specs = split_tokens(reader, scenes)  # one sample per keyframe token
+        cache = NuScenesSampleCache(reader, cfg, args.sweeps, args.cache)
+        data_info = {"dataset": str(reader.dataroot), "version": reader.version, "split": args.split,
+                     "scenes": len(scenes), "samples": len(specs), "sweeps": args.sweeps}
+        print(f"nuScenes {reader.dataroot} ({reader.version}), split {args.split}: {len(scenes)} scenes, "
+              f"{len(specs)} keyframes, up to {args.sweeps} LIDAR_TOP sweeps each")
+    else:
+        specs = training_specs(args.scenarios, range(1000, 1000 + args.seeds), args.frames_per_scene, args.sweeps,
+                               sweep_step=args.sweep_step)
+        cache = SampleCache(cfg, args.cache, max_worlds=1)
+        data_info = {"scenarios": args.scenarios, "seeds": [1000, 1000 + args.seeds - 1],
+                     "frames_per_scene": args.frames_per_scene, "sweep_step": args.sweep_step,
+                     "samples": len(specs), "sweeps": args.sweeps}
     if args.prepare_only:
         t0 = time.perf_counter()
         with Progress("render samples", total=len(specs), unit="samples") as bar:
@@ -327,7 +418,7 @@ def run(args) -> int:
                       total_steps=args.steps if args.schedule == "cosine" else None,
                       camera_dropout=args.camera_dropout, min_sweeps=args.min_sweeps,
                       velocity_weight=args.velocity_weight, sample_weights=weights,
-                      offset_radius=args.offset_radius)
+                      offset_radius=args.offset_radius, peak_gap=args.peak_gap)
     ckpt = args.out / CHECKPOINT_NAME
     log_path = args.out / "losses.jsonl"
     args.out.mkdir(parents=True, exist_ok=True)
@@ -357,8 +448,9 @@ def run(args) -> int:
             break
     bar.close()
     done = trainer.step_count - start
+    took = time.perf_counter() - t0
+    write_provenance(args, data_info, trainer, log_path, done, took, device)
     if done:
-        took = time.perf_counter() - t0
         print(f"{done} steps in {took:.1f} s ({took / done:.2f} s/step on {device}); checkpoint {ckpt}")
     if stopped_early:
         print(f"stopped at step {trainer.step_count} of {args.steps} (--max-minutes); --resume continues")

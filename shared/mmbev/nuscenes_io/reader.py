@@ -150,6 +150,10 @@ class NuScenesReader:
         return rows
 
     @cached_property
+    def _sample_data_by_token(self) -> dict:
+        return {row["token"]: row for row in self._sample_data}
+
+    @cached_property
     def _scene_of_sample(self) -> dict:
         return {tok: s["scene_token"] for tok, s in self._sample.items()}
 
@@ -287,6 +291,12 @@ class NuScenesReader:
         times, trans, _ = self._scene_ego_track[sample["scene_token"]]
         return _fit_slope(times, trans, sample["timestamp"] * 1e-6, SAMPLE_VELOCITY_HALF_WINDOW_S)
 
+    def ego_state(self, sample_token: str) -> EgoState:
+        """The EgoState (pose, velocity, speed, yaw rate) at the sample's LIDAR_TOP keyframe, as the stream emits it."""
+        pose = self.ego_pose_at(sample_token)
+        times, trans, yaws = self._scene_ego_track[self._get_sample(sample_token)["scene_token"]]
+        return self._ego_state(pose, times, trans, yaws)
+
     def _box_velocity(self, ann: dict) -> np.ndarray:
         sidecar = self._sidecar_velocities
         if sidecar is not None and ann["token"] in sidecar:
@@ -347,6 +357,57 @@ class NuScenesReader:
         for name in scene_names:
             yield from self._stream_scene(self._scene_token(name), cameras, decode_images)
 
+    def keyframe_rows(self, sample_token: str) -> dict:
+        """{channel: sample_data row} of the sample's camera and LiDAR keyframes."""
+        self._get_sample(sample_token)
+        return dict(self._keyframes_of_sample.get(sample_token, {}))
+
+    def read_sample_data(self, row: dict, decode_images: bool = True) -> Optional[SensorMessage]:
+        """The LidarSweep or CameraFrame of one sample_data row (None: its file is missing and strict=False)."""
+        data = self._read_file(row)
+        if data is None:
+            return None
+        pose = self._pose(row["ego_pose_token"])
+        key = bool(row["is_key_frame"])
+        index = self._sample_index.get(row["sample_token"]) if key else None
+        stamp_ns = int(row["timestamp"]) * 1000
+        if row["modality"] == "lidar":
+            if len(data) % 20:
+                raise DatasetError(f"{self.dataroot / row['filename']}: {len(data)} bytes is not N x 5 float32")
+            points = np.frombuffer(data, dtype=np.float32).reshape(-1, 5)
+            return LidarSweep(channel=row["channel"], stamp_ns=stamp_ns, points=points, ego_pose=pose,
+                              is_key_frame=key, sample_index=index)
+        image = None
+        if decode_images:
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            if image is None:
+                raise DatasetError(f"{self.dataroot / row['filename']} is not a decodable image")
+        return CameraFrame(channel=row["channel"], stamp_ns=stamp_ns, image=image, ego_pose=pose,
+                           is_key_frame=key, sample_index=index, jpeg=data)
+
+    def lidar_history(self, sample_token: str, n_sweeps: int, channel: str = "LIDAR_TOP") -> list:
+        """The sample's keyframe sweep and up to n_sweeps - 1 sweeps before it (the sample_data prev chain, sweeps
+        and earlier keyframes alike, within the scene), oldest first. A dataset without a sweeps/<channel> folder
+        (keyframes only) gives the keyframe alone; a sweep row whose file is missing in one that has it is an
+        error (strict) or ends the history there (strict=False)."""
+        if n_sweeps < 1:
+            raise ValueError("n_sweeps must be >= 1")
+        row = self.keyframe_rows(sample_token).get(channel)
+        if row is None:
+            raise DatasetError(f"sample {sample_token} has no {channel} keyframe")
+        limit = n_sweeps if (self.dataroot / "sweeps" / channel).is_dir() else 1
+        out = []
+        while row is not None and len(out) < limit:
+            sweep = self.read_sample_data(row)
+            if sweep is None:
+                break
+            out.append(sweep)
+            prev = row.get("prev") or ""
+            row = self._sample_data_by_token.get(prev) if prev else None
+            if prev and row is None:
+                raise DatasetError(f"sample_data {out[-1].channel} row links to unknown prev {prev}")
+        return out[::-1]
+
     def _stream_scene(self, scene_token: str, cameras: bool, decode_images: bool) -> Iterator[SensorMessage]:
         rows = [r for r in self._rows_of_scene.get(scene_token, []) if cameras or r["modality"] != "camera"]
         times, trans, yaws = self._scene_ego_track.get(scene_token, (np.zeros(0), np.zeros((0, 3)), np.zeros(0)))
@@ -356,30 +417,14 @@ class NuScenesReader:
             if pose.stamp_ns not in emitted_pose_stamps:
                 emitted_pose_stamps.add(pose.stamp_ns)
                 yield self._ego_state(pose, times, trans, yaws)
-            data = self._read_file(row)
-            if data is None:
+            msg = self.read_sample_data(row, decode_images)
+            if msg is None:
                 continue
-            key = bool(row["is_key_frame"])
-            index = self._sample_index.get(row["sample_token"]) if key else None
-            stamp_ns = int(row["timestamp"]) * 1000
-            if row["modality"] == "lidar":
-                if len(data) % 20:
-                    raise DatasetError(f"{self.dataroot / row['filename']}: {len(data)} bytes is not N x 5 float32")
-                points = np.frombuffer(data, dtype=np.float32).reshape(-1, 5)
-                yield LidarSweep(channel=row["channel"], stamp_ns=stamp_ns, points=points, ego_pose=pose,
-                                 is_key_frame=key, sample_index=index)
-                if key:
-                    truth = self.ground_truth(row["sample_token"])
-                    truth.stamp_ns = stamp_ns
-                    yield truth
-            else:
-                image = None
-                if decode_images:
-                    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-                    if image is None:
-                        raise DatasetError(f"{self.dataroot / row['filename']} is not a decodable image")
-                yield CameraFrame(channel=row["channel"], stamp_ns=stamp_ns, image=image, ego_pose=pose,
-                                  is_key_frame=key, sample_index=index, jpeg=data)
+            yield msg
+            if row["modality"] == "lidar" and msg.is_key_frame:
+                truth = self.ground_truth(row["sample_token"])
+                truth.stamp_ns = msg.stamp_ns
+                yield truth
 
     def _ego_state(self, pose: EgoPose, times, trans, yaws) -> EgoState:
         t0 = pose.stamp_ns * 1e-9
