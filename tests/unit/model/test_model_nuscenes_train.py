@@ -150,5 +150,34 @@ def test_overfitting_the_real_keyframe_finds_95_percent_of_its_scored_objects(tm
     assert list((tmp_path / next(p.name for p in tmp_path.iterdir() if p.name.startswith("nuscenes-"))).glob("*.npz"))
     model = load_model(out / "checkpoint.pt")
     after = recall_report(sample, detect(model, sample, 0.1))
+    print(f"real keyframe recall: shipped {before['matched']}/50, after 40 steps {after['matched']}/50 "
+          f"({after['detections']} detections) {after['per_class']}")
     assert after["gt_objects"] == 50
     assert after["recall"] >= 0.95, after
+
+
+@pytest.mark.realdata
+def test_evaluate_scores_a_real_split(tmp_path):
+    """python -m mmbev.model.evaluate --dataset nuscenes:DATA --split mini_train: the real keyframe scored with the
+    held-out worlds' tables and the devkit, agreeing with realdata's recall; a split with no scene: exit 2."""
+    if not DATA.is_dir():
+        pytest.skip(f"real nuScenes keyframe not found at {DATA}")
+    from mmbev.model.evaluate import detect, main
+    from mmbev.model.realdata import open_dataset, recall_report, sample_from_nuscenes
+    from mmbev.model.weights import load_weights
+
+    out = tmp_path / "eval"
+    assert main(["--dataset", f"nuscenes:{DATA}", "--split", "mini_train", "--models", "lidar", "--threads", "1",
+                 "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["frames"] == 1 and report["split"] == "mini_train" and report["scenes"] == ["scene-0061"]
+    rec = report["models"]["lidar"]["recall"]["buckets"]["all"]
+    model, cfg = load_weights("lidar")
+    reader = open_dataset(f"nuscenes:{DATA}")
+    sample, _ = sample_from_nuscenes(reader, reader.sample_tokens()[0], cfg)
+    want = recall_report(sample, detect(model, sample, 0.1))
+    assert (rec["matched"], rec["objects"]) == (want["matched"], want["gt_objects"]) == (want["matched"], 50)
+    devkit = report["models"]["lidar"]["devkit"]
+    assert devkit["samples"] == 1 and 0 <= devkit["nuscenes"]["mAP"] < 0.5
+    assert json.loads((out / "results-lidar.json").read_text())["results"]
+    assert main(["--dataset", f"nuscenes:{DATA}", "--split", "val", "--out", str(out)]) == 2
