@@ -371,6 +371,16 @@ def write_provenance(args, data_info: dict, trainer: "Trainer", log_path: Path, 
 
 
 def run(args) -> int:
+    from mmbev.nuscenes_io.reader import DatasetError
+
+    try:
+        return _run(args)
+    except DatasetError as e:  # a real dataset missing a file or inconsistent: say which, one line
+        print(f"mmbev train: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(args) -> int:
     from mmbev.core.progress import Progress
 
     if args.threads:
@@ -379,14 +389,9 @@ def run(args) -> int:
     data_info = {}
     if args.dataset is not None:
         from mmbev.model.realdata import NuScenesSampleCache, open_dataset, split_scenes, split_tokens
-        from mmbev.nuscenes_io.reader import DatasetError
 
-        try:
-            reader = open_dataset(args.dataset, args.version)
-            scenes = split_scenes(reader, args.split)
-        except DatasetError as e:
-            print(f"mmbev train: {e}", file=sys.stderr)
-            return 2
+        reader = open_dataset(args.dataset, args.version)  # DatasetError: one line, exit 2 (run)
+        scenes = split_scenes(reader, args.split)
         specs = split_tokens(reader, scenes)  # one sample per keyframe token
         cache = NuScenesSampleCache(reader, cfg, args.sweeps, args.cache)
         data_info = {"dataset": str(reader.dataroot), "version": reader.version, "split": args.split,

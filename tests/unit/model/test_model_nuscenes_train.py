@@ -148,6 +148,14 @@ def test_overfitting_the_real_keyframe_finds_95_percent_of_its_scored_objects(tm
     prov = json.loads((out / "provenance.json").read_text())
     assert prov["data"]["samples"] == 1 and prov["data"]["split"] == "all" and prov["steps"] == 40
     assert list((tmp_path / next(p.name for p in tmp_path.iterdir() if p.name.startswith("nuscenes-"))).glob("*.npz"))
+    # --resume at the last step continues from the checkpoint: no step, a second run in the provenance
+    argv = ["--model", "lidar", "--dataset", f"nuscenes:{DATA}", "--split", "all", "--steps", "40", "--batch-size",
+            "1", "--no-augment", "--min-sweeps", "0", "--peak-gap", "2", "--out", str(out), "--cache", str(tmp_path),
+            "--threads", "1", "--resume"]
+    assert _train(argv) == 0
+    prov = json.loads((out / "provenance.json").read_text())
+    assert [r["steps"] for r in prov["runs"]] == [40, 0] and prov["steps"] == 40
+    assert len((out / "losses.jsonl").read_text().splitlines()) == 40
     model = load_model(out / "checkpoint.pt")
     after = recall_report(sample, detect(model, sample, 0.1))
     print(f"real keyframe recall: shipped {before['matched']}/50, after 40 steps {after['matched']}/50 "
@@ -181,3 +189,17 @@ def test_evaluate_scores_a_real_split(tmp_path):
     assert devkit["samples"] == 1 and 0 <= devkit["nuscenes"]["mAP"] < 0.5
     assert json.loads((out / "results-lidar.json").read_text())["results"]
     assert main(["--dataset", f"nuscenes:{DATA}", "--split", "val", "--out", str(out)]) == 2
+
+
+def test_a_missing_sensor_file_is_one_line(tmp_path, capsys):
+    """A dataset whose keyframe LiDAR file is gone: mmbev train says which file, exit 2."""
+    if not DATA.is_dir():
+        pytest.skip(f"real nuScenes keyframe not found at {DATA}")
+    import shutil
+
+    copy = tmp_path / "ds"
+    shutil.copytree(DATA / "v1.0-mini", copy / "v1.0-mini")
+    assert _train(["--model", "lidar", "--dataset", f"nuscenes:{copy}", "--split", "all", "--steps", "1",
+                   "--out", str(tmp_path / "o"), "--cache", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "LIDAR_TOP" in err and "is missing" in err and "\n" not in err
