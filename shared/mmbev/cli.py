@@ -36,6 +36,7 @@ SUBCOMMANDS = {
     "status": ("mmbev.commands.status", "list the services alive on the Zenoh network and their counters"),
     "record": ("mmbev.commands.record", "record a running mesh into an MCAP file (Foxglove channels + raw messages)"),
     "view": ("mmbev.commands.view", "show a running mesh live in Foxglove (WebSocket server, ws://127.0.0.1:8765)"),
+    "replay": ("mmbev.commands.replay", "replay an MCAP recording through the mesh (mmbev up --source mcap:FILE)"),
     "mcap": ("mmbev.commands.mcap", "convert a nuScenes dataset (real or exported) into an MCAP file for Foxglove"),
 }
 

@@ -9,13 +9,14 @@ HELP = "start the whole mesh locally (synthetic urban by default), supervise it,
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--source", default="sim:urban", help="sim:SCENARIO | nuscenes:DIR")
+    p.add_argument("--source", default="sim:urban", help="sim:SCENARIO | nuscenes:DIR | mcap:RUN.mcap")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--mode", choices=("sync", "lockstep", "async"), default=None, help="override the profile's mode")
     p.add_argument("--profile", default=None, help="configs/profiles/NAME.yaml (e.g. dense)")
     p.add_argument("--config", default=None, help="config YAML (default configs/default.yaml)")
     p.add_argument("--duration", type=float, default=0.0, help="seconds of source time; 0 = until the source ends")
     p.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
+    p.add_argument("--loop", type=int, default=1, help="play the source this many times (0 = until stopped)")
     p.add_argument("--results", default=None, help="write nuScenes detection results JSON here")
     p.add_argument("--frames", default=None, help="write one JSON line per processed frame here")
     p.add_argument("--port", type=int, default=None, help="local router port (default transport.router_port)")
@@ -36,9 +37,9 @@ def run(args) -> int:
     try:
         summary = run_up(args.source, args.seed, args.mode, args.profile, args.duration, args.rate, args.results,
                          args.frames, args.port, args.log_dir, args.config, status_every_s=args.status_every,
-                         record_path=args.record, view_port=args.view)
+                         record_path=args.record, view_port=args.view, loop=args.loop)
     except (ConfigError, ValueError) as e:
-        print(f"mmbev up: {e}", file=sys.stderr)
+        print(f"mmbev {getattr(args, 'command', 'up')}: {e}", file=sys.stderr)
         return 2
     text = json.dumps(summary, indent=2)
     if args.summary:

@@ -51,7 +51,7 @@ class Replay:
     @staticmethod
     def add_arguments(p) -> None:
         """The replay's command-line options (`mmbev service ingest`)."""
-        p.add_argument("--source", default="sim:urban", help="sim:SCENARIO | nuscenes:DIR")
+        p.add_argument("--source", default="sim:urban", help="sim:SCENARIO | nuscenes:DIR | mcap:RUN.mcap")
         p.add_argument("--seed", type=int, default=7)
         p.add_argument("--duration", type=float, default=0.0, help="seconds of source time; 0 = until the source ends")
         p.add_argument("--rate", type=float, default=1.0, help="replay speed factor (2 = twice real time)")

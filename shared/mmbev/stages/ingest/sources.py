@@ -1,4 +1,5 @@
-"""Data sources for the ingest service: the synthetic world or any nuScenes-format dataset on disk.
+"""Data sources for the ingest service: the synthetic world, any nuScenes-format dataset on disk, or an MCAP
+recording of a run (mcap:RUN.mcap, mcap_source.McapSource: the recorded sensor messages, stamps kept).
 
 A sim source whose scene (scenario, seed, duration, live image size) is in the cache replays the cached export
 through NuScenesReader; one that is not streams from the world as it renders (live_world.LiveWorld) and leaves the
@@ -77,18 +78,24 @@ class Source:
 
 def parse_source(spec: str) -> tuple[str, str]:
     kind, sep, arg = spec.partition(":")
-    if not sep or kind not in ("sim", "nuscenes") or not arg:
-        raise ValueError(f"source must be sim:SCENARIO or nuscenes:DIR, got {spec!r}")
+    if not sep or kind not in ("sim", "nuscenes", "mcap") or not arg:
+        raise ValueError(f"source must be sim:SCENARIO, nuscenes:DIR or mcap:FILE.mcap, got {spec!r}")
     return kind, arg
 
 
 def check_source(spec: str) -> None:
-    """ValueError when the source does not exist (an unknown scenario, a missing folder), without opening it."""
+    """ValueError when the source does not exist (an unknown scenario, a missing folder), without opening it (a
+    recording is read through once: one without LiDAR or calibration is refused here)."""
     kind, arg = parse_source(spec)
     if kind == "sim":
         from mmbev.sim.scenario import list_scenarios
         if arg not in list_scenarios():
             raise ValueError(f"unknown scenario {arg!r}; scenarios: {', '.join(list_scenarios())}")
+    elif kind == "mcap":
+        if not Path(arg).is_file():
+            raise ValueError(f"recording {arg} does not exist")
+        from mmbev.stages.ingest.mcap_source import McapSource
+        McapSource(arg)  # reads it through: no LiDAR or no calibration is a ValueError now, not in ingest
     elif not Path(arg).is_dir():
         raise ValueError(f"nuScenes dataset folder {arg} does not exist")
 
@@ -116,6 +123,9 @@ def open_source(spec: str, seed: int, duration_s: float, cache_dir: str, sim=Non
         root = cached_export(arg, seed, duration_s, cache_dir, sim=live)
         reader = NuScenesReader(root)
         return Source("sim", reader.rig, root, reader.scenes[0], desc + " (cached)", reader=reader)
+    if kind == "mcap":  # a recording: its own stamps and rig (duration_s cuts it in Replay)
+        from mmbev.stages.ingest.mcap_source import McapSource
+        return McapSource(arg)
     root = Path(arg)
     reader = NuScenesReader(root)
     return Source("nuscenes", reader.rig, root, None, f"nuscenes:{root} ({len(reader.scenes)} scenes)", reader=reader)
