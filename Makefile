@@ -2,7 +2,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup test demo up bench-sim bench-transport export-urban criticality clean
+.PHONY: setup test demo up bench-sim bench-transport export-urban criticality replay-refs replay-test clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -36,6 +36,14 @@ export-urban: setup
 
 criticality: export-urban
 	$(BIN)/mmbev criticality --dataset out/urban-7 --out out/urban-7-criticality.png
+
+# The process replay tests' references (tests/replay/refs), re-made from the committed inputs after an intended
+# change (SERVICE=coordinator: that one and what reads its outputs; INPUTS=1: recut the inputs from a fresh run).
+replay-refs: setup
+	OMP_NUM_THREADS=1 MMBEV_DETECTOR__THREADS=1 $(BIN)/python -m tests.replay.regen $(if $(SERVICE),--service $(SERVICE)) $(if $(INPUTS),--inputs)
+
+replay-test: setup
+	OMP_NUM_THREADS=1 MMBEV_DETECTOR__THREADS=1 $(BIN)/python -m pytest tests/replay -q
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
