@@ -45,7 +45,7 @@ class McapSource:
     streaming = False
 
     def __init__(self, path, reorder_ns: int = REORDER_NS):
-        self.path = Path(path)
+        self.path = self.dataroot = Path(path)  # dataroot: what a run summary names as its data
         self.reorder_ns = int(reorder_ns)
         self.errors: collections.Counter = collections.Counter()  # "topic: reason" -> messages skipped
         self.rig, counts = self._scan()
