@@ -34,9 +34,9 @@ DATA, REFS = HERE / "data", HERE / "refs"
 
 # metadata keys that hold wall-clock instants or durations measured on this run (never compared)
 WALL_KEYS = frozenset({
-    "exposure_wall_ns", "ingest_wall_ns", "bundle_wall_ns", "output_wall_ns", "received_wall_ns", "walls",
-    "stage_s", "timings", "e2e_latency_s", "mandatory_latency_s", "camera_wait_s", "queue_s", "compute_s",
-    "arrival_wall_ns", "publish_wall_ns", "decode_s", "age_s", "camera_age_wall_s",
+    "exposure_wall_ns", "ingest_wall_ns",  # ingest's instants (the harness re-stamps them at send time)
+    "bundle_wall_ns", "output_wall_ns", "walls",  # sync's and the fusion head's / lane's instants
+    "stage_s", "e2e_latency_s", "mandatory_latency_s",  # durations measured on this run
 })
 BOX_ARRAYS = ("box_center", "box_size_wlh", "box_yaw", "box_velocity", "box_num_lidar_pts", "box_visibility",
               "box_score")
