@@ -44,7 +44,7 @@ def main(args, node=None) -> int:
             if not node.ok() or (delay > 0 and node.wait(delay)):
                 break
             status.maybe_publish({"messages": sent, "lidar_sweeps": sweeps.published, "pass": replay.passes,
-                                  "clock_slip_s": replay.slipped_s})
+                                  **replay.status})
             meta = {"exposure_wall_ns": exposure, "ingest_wall_ns": time.time_ns(), **extra}
             if isinstance(msg, CameraFrame):
                 cams[msg.channel].put_encoded(messages.encode_camera_frame(msg, cfg.pipeline.image_encoding, meta=meta))
@@ -54,7 +54,7 @@ def main(args, node=None) -> int:
             sent += 1
         log.info("source finished: %d messages, %d sweeps, clock slip %.1fs", sent, sweeps.published, replay.slipped_s)
         status.maybe_publish({"done": True, "messages": sent, "lidar_sweeps": sweeps.published,  # what mmbev up awaits
-                              "end_wall_ns": time.time_ns(), "clock_slip_s": replay.slipped_s}, force=True)
+                              "end_wall_ns": time.time_ns(), **replay.status}, force=True)
         source.close()
         node.wait(args.linger_s)  # samples still queued downstream may live in this process's shared memory
     return 0

@@ -31,6 +31,7 @@ def test_mmbev_replay_runs_a_recording_through_the_mesh(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((tmp_path / "summary.json").read_text())
     frames = [json.loads(line) for line in (tmp_path / "frames.jsonl").read_text().splitlines()]
+    assert summary["source_errors"] == {}
     assert summary["frames"] == len(sweeps) == 3  # --fast is sync mode: every recorded sweep, none dropped
     assert sorted(f["sensor_stamp_ns"] for f in frames) == sorted(sweeps)  # the recorded stamps
     assert sum(f["objects"] for f in frames) > 0

@@ -4,6 +4,7 @@ calibration and sample tokens, stamps kept) with up's other arguments; --fast pl
 (sync mode: every sweep queued and each frame waits for its detections, nothing dropped)."""
 from __future__ import annotations
 
+import argparse
 import sys
 
 from mmbev.commands import up
@@ -15,6 +16,9 @@ FAST_RATE = 1000.0  # --fast: ingest publishes at once; sync mode's FIFOs and lo
 def add_arguments(p) -> None:
     p.add_argument("recording", help="the MCAP file to replay (its sensor, ego, truth and calibration channels)")
     up.add_arguments(p)
+    for action in p._actions:  # the recording is the source (and its stamps the clock): up's own are not taken
+        if action.dest in ("source", "seed"):
+            action.help = argparse.SUPPRESS
     p.set_defaults(source=None)
     p.add_argument("--fast", action="store_true",
                    help=f"as fast as the mesh goes: --rate {FAST_RATE:g} in sync mode unless --mode says otherwise")

@@ -557,6 +557,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     # a scene rendered as it played: how far its clock slipped behind real time (0 when it kept up or was cached)
     summary["source_streamed"] = src.streaming
     summary["source_clock_slip_s"] = (recorder.source_end or {}).get("clock_slip_s")
+    summary["source_errors"] = (recorder.source_end or {}).get("source_errors", {})  # a recording's skipped messages
     frames_doc, coverage = recorder.results_document(cfg.eval.carry_max_age_s)
     live_doc, live_coverage = recorder.live_results_document(cfg.eval.live_max_age_s)
     # Live runs are scored the way a planner sees them; the sync baseline (every bundle, no time pressure) by each

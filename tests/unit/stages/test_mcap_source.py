@@ -96,6 +96,7 @@ def test_a_malformed_recorded_message_is_counted_logged_once_and_skipped(tmp_pat
         got = [m.stamp_ns for m, _ in src.messages()]
     assert got == [T0, T0 + 50 * MS]
     assert src.errors == {"sensor/lidar/LIDAR_TOP: garbage": 3}
+    assert Replay(src).status["source_errors"] == src.errors  # on ingest's status record and the run summary
     assert len([r for r in caplog.records if "skipped a recorded" in r.message]) == 1
 
 

@@ -48,6 +48,13 @@ class Replay:
     def slipped_s(self) -> float:
         return self.slipped_ns / 1e9
 
+    @property
+    def status(self) -> dict:
+        """What ingest's status record says of the replay: the clock slip, and the recorded messages a recording
+        source skipped ({"topic: reason": n}, mcap_source), when there were any."""
+        errors = dict(getattr(self.source, "errors", None) or {})
+        return {"clock_slip_s": self.slipped_s, **({"source_errors": errors} if errors else {})}
+
     @staticmethod
     def add_arguments(p) -> None:
         """The replay's command-line options (`mmbev service ingest`)."""
