@@ -110,7 +110,7 @@ class McapSource:
     def messages(self, decode_images: bool = False) -> Iterator[tuple]:
         """One pass: (message, extra) in stamp order; extra holds a keyframe sweep's recorded sample_token."""
         heap: list = []
-        seen: set = set()
+        seen: dict = {}  # (topic, stamp) -> stamp of what was played lately
         seq = 0
         newest = None
         for _, ch, rec in read_messages(self.path, SENSOR_TOPICS):
@@ -123,7 +123,9 @@ class McapSource:
             if key in seen:
                 self.errors[f"{ch.topic}: duplicate"] += 1
                 continue
-            seen.add(key)
+            seen[key] = obj.stamp_ns
+            if len(seen) > 4096 and newest is not None:  # a duplicate comes within the reorder window: keep that
+                seen = {k: s for k, s in seen.items() if newest - s <= 2 * self.reorder_ns}
             heapq.heappush(heap, (obj.stamp_ns, seq, obj, extra))
             seq += 1
             newest = obj.stamp_ns if newest is None else max(newest, obj.stamp_ns)
