@@ -12,6 +12,19 @@ service's logic. Inputs are re-stamped when sent: exposure_wall_ns and ingest_wa
 (as ingest stamps a live run), so a stage computing an age from them sees a fresh message, not one recorded
 hours ago. Measured stage times the NEXT stage reads (the coordinator's latency model learns from the
 detections' stage_s) are not re-stamped: they are the recorded ones, so its plans replay deterministically.
+
+What depends on wall time, and how the replay keeps it out of the outputs compared:
+- the coordinator's latency-aware planner learns from the detections' measured stage_s: recorded values
+  (detections.mcap), so the same on every run; its live scorer's wall-time due dates feed only its status record;
+- the fusion head waits a wall-clock window (0.25 s) for a frame's camera features before going LiDAR-only: the
+  replay sends the camera features first, so the wait never expires;
+- sync takes the images that arrived when a sweep is bundled, the coordinator and the lane poll the ego states
+  that arrived: the side inputs are sent 0.3 s before the message that triggers the frame (lockstep);
+- the mandatory lane's 10 Hz gate compares sensor stamps (every other 20 Hz sweep passes), not wall time;
+- stage_s, walls, latencies and the wall instants are measured anew on every run: excluded (WALL_KEYS).
+Found by running each replay and the whole regeneration twice: the references came out identical (arrays
+bit-identical) apart from WALL_KEYS. Before the 0.3 s gap the coordinator's second frame differed in the 4th
+digit now and then (an ego state on the express topic overtaken by the detections).
 """
 from __future__ import annotations
 
