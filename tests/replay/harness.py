@@ -23,8 +23,8 @@ What depends on wall time, and how the replay keeps it out of the outputs compar
 - the mandatory lane's 10 Hz gate compares sensor stamps (every other 20 Hz sweep passes), not wall time;
 - stage_s, walls, latencies and the wall instants are measured anew on every run: excluded (WALL_KEYS).
 Found by running each replay and the whole regeneration twice: the references came out identical (arrays
-bit-identical) apart from WALL_KEYS. Before the 0.3 s gap the coordinator's second frame differed in the 4th
-digit now and then (an ego state on the express topic overtaken by the detections).
+bit-identical) apart from WALL_KEYS. Before the 0.3 s gap, one run of the coordinator differed at frame 1 in the 4th
+digit (ego speed 8.3904 vs 8.3918: an ego state on the express topic overtaken by the detections).
 """
 from __future__ import annotations
 
