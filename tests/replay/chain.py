@@ -51,7 +51,8 @@ def frames_of(outputs: list, name: str) -> list:
 # ------------------------------------------------------------------------------------------------ services
 def run_sync(sensors: list) -> list:
     """Per sweep: the images up to its slop window not sent yet, then the sweep; its bundle; then the detections
-    sync (sync mode) waits for before the next frame (an empty set of that frame: sync reads only its id)."""
+    sync (sync mode) waits for before the next frame (an empty set under that frame's record: sync reads only its
+    frame id, but its decoder checks the record)."""
     sweeps = [(h, p) for t, h, p in sensors if t == LIDAR]
     cams = sorted(((stamp(h), t, h, p) for t, h, p in sensors if t in CAMS), key=lambda c: (c[0], c[1]))
     outputs, sent = [], 0
@@ -65,8 +66,9 @@ def run_sync(sensors: list) -> list:
             svc.send(LIDAR, h, p)
             bundle = svc.wait("bundle", k)
             outputs.append({"bundle": bundle})
+            # the fusion head's answer: no boxes, the frame record it copies from the bundle (all sync reads of it)
             svc.pubs["detections"].put_encoded(messages.encode_detections(messages.Detections(
-                stamp(h), [], meta={"frame": k})))
+                stamp(h), [], meta=header_meta(bundle.header))))
     return outputs
 
 
