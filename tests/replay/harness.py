@@ -160,6 +160,29 @@ class ServiceReplay:
         raise AssertionError(f"{self.service}: no {name} for frame {frame} / stamp {stamp} within {timeout} s; "
                              f"output: {self.proc.drain()[-15:]}")
 
+    def check_status(self, timeout_s: float = 10.0) -> dict:
+        """The service's first status record after the last input: AssertionError when it refused an input
+        (decode_errors: a replay input its decoder rejects would only show as a slow or skipped frame) or waited
+        one out (a counter named *timeout*). Returns its inputs."""
+        from mmbev.mesh import inputs as decoders
+        after, deadline = time.time_ns(), time.monotonic() + timeout_s
+        key = topics.status_topic(self.service).key(self.robot)
+        while time.monotonic() < deadline:
+            for reply in self.node.session.get(key, timeout=1.0):
+                if reply.ok is None:
+                    continue
+                sample = reply.ok
+                st = decoders.decode_status(sample.attachment.to_bytes() if sample.attachment is not None else b"",
+                                            sample.payload.to_bytes())
+                if st.stamp_ns > after:
+                    ins, counters = st.meta.get("inputs") or {}, st.meta.get("counters") or {}
+                    refused = {n: r["decode_errors"] for n, r in ins.items() if n in self.pubs and r["decode_errors"]}
+                    waited = {k: v for k, v in counters.items() if "timeout" in k}
+                    assert not refused and not waited, f"{self.service} refused inputs {refused} / waited {waited}"
+                    return ins
+            time.sleep(0.2)
+        raise AssertionError(f"{self.service}: no status record within {timeout_s} s")
+
     def close(self) -> None:
         for x in [*self.pubs.values(), *self.subs.values(), *([self.calib] if self.calib else [])]:
             x.close()
@@ -171,8 +194,12 @@ class ServiceReplay:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, exc_type, *_):
+        try:
+            if exc_type is None:
+                self.check_status()
+        finally:
+            self.close()
 
 
 # --------------------------------------------------------------------------------- normalise and compare

@@ -7,6 +7,8 @@ its outputs compared with tests/replay/refs/<service>.json (+ arrays) by harness
 - boxes: matched by centre (within 5 cm), then size, yaw, velocity, score, visibility, point count within
   atol/rtol 1e-4 and class, instance id (track id) and attribute exactly;
 - metadata: strings, ints, bools, lists exactly, floats within rtol 1e-6;
+- and the service's status record after the last frame: no replay input refused (decode_errors), no wait timed
+  out (a counter named *timeout*), so a frame that only came through late is a failure too;
 - excluded: the wall-clock fields harness.WALL_KEYS (exposure/ingest/bundle/output instants, walls, stage_s,
   latencies) and the header's publish stamp: they measure this run's machine.
 
