@@ -48,10 +48,17 @@ class Replay:
     def slipped_s(self) -> float:
         return self.slipped_ns / 1e9
 
+    @property
+    def status(self) -> dict:
+        """What ingest's status record says of the replay: the clock slip, and the recorded messages a recording
+        source skipped ({"topic: reason": n}, mcap_source), when there were any."""
+        errors = dict(getattr(self.source, "errors", None) or {})
+        return {"clock_slip_s": self.slipped_s, **({"source_errors": errors} if errors else {})}
+
     @staticmethod
     def add_arguments(p) -> None:
         """The replay's command-line options (`mmbev service ingest`)."""
-        p.add_argument("--source", default="sim:urban", help="sim:SCENARIO | nuscenes:DIR")
+        p.add_argument("--source", default="sim:urban", help="sim:SCENARIO | nuscenes:DIR | mcap:RUN.mcap")
         p.add_argument("--seed", type=int, default=7)
         p.add_argument("--duration", type=float, default=0.0, help="seconds of source time; 0 = until the source ends")
         p.add_argument("--rate", type=float, default=1.0, help="replay speed factor (2 = twice real time)")
