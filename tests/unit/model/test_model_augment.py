@@ -85,3 +85,23 @@ def test_resume_reproduces_an_augmented_scheduled_run(tmp_path):
     got += [resumed.step() for _ in range(2)]
     assert np.allclose([g["total"] for g in got], [e["total"] for e in expected], rtol=1e-5, atol=1e-6)
     assert [g["lr"] for g in got] == pytest.approx([e["lr"] for e in expected])
+
+
+def test_photometric_augment_changes_appearance_not_geometry():
+    """Camera appearance randomisation: same shape and dtype, brightness and colour balance moved, each camera its
+    own white balance, the same draw for the same seed, and the geometry (where an edge is) unchanged."""
+    from mmbev.model.data import photometric_augment
+    rng = np.random.default_rng(0)
+    imgs = np.full((6, 36, 64, 3), 120, np.uint8)
+    imgs[:, :, 32:] = 200  # a vertical edge at x = 32
+    outs = [photometric_augment(imgs, np.random.default_rng(s)) for s in range(8)]
+    for out in outs:
+        assert out.shape == imgs.shape and out.dtype == np.uint8
+        edge = np.abs(np.diff(out.astype(float).mean(axis=(0, 1, 3))))
+        assert int(np.argmax(edge)) in (30, 31, 32)  # blur spreads it by a pixel at most
+    means = [o.mean() for o in outs]
+    assert max(means) - min(means) > 20  # exposure varies between samples
+    per_cam = outs[0].reshape(6, -1, 3).mean(axis=1)
+    assert np.ptp(per_cam[:, 0] / per_cam[:, 2]) > 0.01  # white balance differs between the cameras
+    assert np.array_equal(photometric_augment(imgs, np.random.default_rng(3)), outs[3])
+    assert not np.array_equal(imgs, photometric_augment(imgs, rng))

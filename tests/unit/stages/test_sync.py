@@ -32,6 +32,19 @@ def test_compensation_maps_a_static_point_onto_itself():
     assert np.allclose(pts[:, 3], 10.0)
 
 
+def test_compensation_drops_each_sweeps_self_returns():
+    """Returns within 1 m of the sensor (a real roof-mounted LiDAR's own vehicle: 23% of a nuScenes sweep) are no
+    scene: every sweep loses them before compensation, the old sweeps' too."""
+    near = np.array([[0.3, -0.2, -0.1, 13.0, 2.0], [0.0, 0.0, 0.0, 0.0, 0.0]], np.float32)
+    far = np.array([[5.0, 1.0, -1.8, 11.0, 20.0]], np.float32)
+    s0 = LidarSweep("LIDAR_TOP", 0, np.vstack([near, far]), _pose(0, 0.0, 0.0, 0.0))
+    s1 = LidarSweep("LIDAR_TOP", 50_000_000, np.vstack([far, near]), _pose(50_000_000, 1.0, 0.0, 0.0))
+    pts = compensate_sweeps([s0, s1], LIDAR)
+    assert pts.shape == (2, 5)
+    assert np.all(np.linalg.norm(pts[:, :3], axis=1) > 1.0)
+    assert np.allclose(pts[:, 4], [-0.05, 0.0])
+
+
 def test_sweep_buffer_refuses_out_of_order_and_keeps_capacity():
     buf = SweepBuffer(3)
     for t in (1, 2, 3, 4):
