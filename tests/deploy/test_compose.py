@@ -205,8 +205,11 @@ def test_install_script_keeps_every_pin_but_torch():
     program = script.split("<<'PY'", 1)[1].split("\nPY\n", 1)[0].split("\n", 1)[1]
     out = subprocess.run([sys.executable, "-c", program], cwd=REPO, capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
-    reqs = out.stdout.split()
-    import tomllib
+    reqs = out.stdout.splitlines()  # one requirement a line: a pin may carry a marker (python_version, with spaces)
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10 (the Jetson image): tomllib is 3.11+, pytest brings tomli there
+        import tomli as tomllib
     pinned = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
     assert reqs == [d for d in pinned if not d.startswith("torch==")]
     assert reqs and all("==" in r for r in reqs)
