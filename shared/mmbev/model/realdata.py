@@ -18,6 +18,7 @@ A real keyframe becomes a model sample (the data.build_sample layout) like this:
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 from typing import Optional
 
@@ -252,11 +253,14 @@ def main(argv=None) -> int:
     p.add_argument("dataroot", type=Path)
     p.add_argument("--score-threshold", type=float, default=0.1)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--weights-dir", type=Path, default=None, help="fusion.pt and lidar.pt (default: the shipped)")
+    p.add_argument("--json", type=Path, default=None, help="also write the reports (per model) here")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     reader = NuScenesReader(args.dataroot)
+    reports = {}
     for kind in ("fusion", "lidar"):
-        model, cfg = load_weights(kind)
+        model, cfg = load_weights(kind, args.weights_dir / f"{kind}.pt" if args.weights_dir else None)
         for token in reader.sample_tokens():
             sample, _ = sample_from_nuscenes(reader, token, cfg)
             if kind == "fusion":
@@ -268,6 +272,9 @@ def main(argv=None) -> int:
             print(f"{kind}: {rep['detections']} detections {found}; recall {rep['matched']}/{rep['gt_objects']} "
                   f"per class {rep['per_class']}; false positives {rep['false_positives']} "
                   f"{rep['false_positives_per_class']}")
+            reports.setdefault(kind, {})[token] = rep
+    if args.json:
+        args.json.write_text(json.dumps(reports, indent=2))
     return 0
 
 
