@@ -33,6 +33,14 @@ WEAK_BEAM_DROP = (0.1, 0.3)
 INTENSITY_GAIN_SIGMA = 0.75
 RETRO_P = 0.015
 RETRO_GAIN = (3.0, 8.0)
+# What a real sweep sees of an actor is less than its annotation box: a pedestrian's body is narrower than the box
+# drawn around its swinging limbs, a cone tapers, cars have glass and dark paint that return nothing. Per class
+# (mmbev.sim.layout.KIND_OF_CLASS kinds): the footprint scale the LiDAR casts (width, length; height kept) and the
+# range each actor's return probability is drawn from (once per actor). Matched to the real nuScenes keyframe:
+# pedestrians at 12-18 m show 7-14 returns there against ~50 from a full box.
+BODY_SCALE = {8: (0.55, 0.55), 9: (0.65, 0.65), 6: (0.8, 1.0), 7: (0.7, 1.0)}
+RETURN_PROB = {0: (0.6, 1.0), 1: (0.7, 1.0), 2: (0.7, 1.0), 3: (0.7, 1.0), 4: (0.75, 1.0), 5: (0.6, 1.0),
+               6: (0.5, 0.9), 7: (0.45, 0.9), 8: (0.35, 0.85), 9: (0.6, 1.0)}
 GROUND_GAIN = 3.2  # road and grass return brighter than their camera-side reflectivity says (real ground: ~11)
 
 HIT_NONE = kernels.HIT_NONE
@@ -54,6 +62,24 @@ def intensity_gain(rng, upright: np.ndarray) -> np.ndarray:
     retro = upright & (rng.random(len(upright)) < RETRO_P)
     gain[retro] *= rng.uniform(*RETRO_GAIN, int(retro.sum()))
     return gain
+
+
+def body_scale(kinds) -> np.ndarray:
+    """(N, 3) factors on each actor's (w, l, h) as the LiDAR casts it (BODY_SCALE; 1 for other kinds)."""
+    out = np.ones((len(kinds), 3))
+    for i, k in enumerate(kinds):
+        if int(k) in BODY_SCALE:
+            out[i, :2] = BODY_SCALE[int(k)]
+    return out
+
+
+def return_probabilities(rng, kinds) -> np.ndarray:
+    """(N,) the probability that a ray hitting each actor returns (RETURN_PROB by kind; 1 for other kinds)."""
+    out = np.ones(len(kinds))
+    for i, k in enumerate(kinds):
+        if int(k) in RETURN_PROB:
+            out[i] = rng.uniform(*RETURN_PROB[int(k)])
+    return out
 
 
 def beam_directions() -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -73,6 +73,10 @@ class World:
         self._beams, self._azimuths, self._rings = lidar_model.beam_directions()
         steps = lidar_model.N_AZIMUTH // N_SECTORS
         self._ring_of_ray = np.tile(self._rings, steps).astype(np.float32)  # within a sector, in firing order
+        kinds = self._scene.appearance.kind
+        self._body_scale = lidar_model.body_scale(kinds)
+        self._return_prob = lidar_model.return_probabilities(
+            np.random.default_rng(_seed_of(self.scenario_name, self.seed, "materials")), kinds)
         self._ring_drop = lidar_model.ring_drop_rates(np.random.default_rng(_seed_of(self.scenario_name, self.seed,
                                                                                  "beams")))
         self._schedule_cache: dict[float, list] = {}
@@ -150,10 +154,13 @@ class World:
                                attribute=default_attribute(agent.class_name, v > 0.2)))
         return boxes
 
-    def _solids(self, t_s: float, inset: float = 0.0) -> tuple[Solids, int]:
-        """Actors (first, in agent order) plus static clutter, as boxes at time t_s; returns (solids, n_actors)."""
+    def _solids(self, t_s: float, inset: float = 0.0, lidar: bool = False) -> tuple[Solids, int]:
+        """Actors (first, in agent order) plus static clutter, as boxes at time t_s; returns (solids, n_actors).
+        lidar: the actors as the LiDAR sees them (lidar_model.body_scale: a pedestrian narrower than its box)."""
         centers, sizes, yaws, _ = self._actor_geometry(self._state(t_s))
         app = self._scene.appearance
+        if lidar:
+            sizes = np.asarray(sizes, float) * self._body_scale
         actors = Solids(center=centers, size_wlh=np.maximum(sizes - 2 * inset, 0.02), yaw=np.asarray(yaws, float),
                         kind=app.kind, color=app.color, color2=app.color2, reflectivity=app.reflectivity)
         return Solids.concat([actors, self._scene.clutter]), len(yaws)
@@ -184,7 +191,7 @@ class World:
         dirs = np.ascontiguousarray(np.matmul(blocks, l2g[:, :3, :3].transpose(0, 2, 1)))
         mid = dirs[:, dirs.shape[1] // 2 - 16]
         mid_az = np.arctan2(mid[:, 1], mid[:, 0])
-        solids, n_actors = self._solids(float(t_s[-1]), inset=lidar_model.GEOMETRY_INSET_M)  # sizes, appearance
+        solids, n_actors = self._solids(float(t_s[-1]), inset=lidar_model.GEOMETRY_INSET_M, lidar=True)
         centers = np.repeat(solids.center[None], N_SECTORS, axis=0)
         yaws = np.repeat(solids.yaw[None], N_SECTORS, axis=0)
         centers[:, :n_actors, 0], centers[:, :n_actors, 1] = st["x"][:, 1:], st["y"][:, 1:]
@@ -203,6 +210,8 @@ class World:
         canopy = ~on_ground & (solids.kind[np.maximum(hit, 0)] == KIND_CANOPY)
         keep = kernels.dropout_mask(rng_t, refl, canopy, rng.random(len(hit)), lidar_model.BASE_DROPOUT)
         keep &= rng.random(len(hit)) >= self._ring_drop[ring.astype(np.int64)]  # this unit's weak beams
+        on_actor = (hit >= 0) & (hit < n_actors)  # glass, dark paint, clothes: an actor's own return probability
+        keep[on_actor] &= rng.random(int(on_actor.sum())) < self._return_prob[hit[on_actor]]
         n_keep = int(keep.sum())
         noise = rng.normal(0, lidar_model.RANGE_NOISE_STD_M, n_keep)
         gain = lidar_model.intensity_gain(rng, ~on_ground[keep])
