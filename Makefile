@@ -23,7 +23,7 @@ up: setup
 
 # What recording costs the mesh: `mmbev up` with and without --record, alternated, e2e latency and rate per arm.
 bench-record: setup
-	$(BIN)/python -m mmbev.record.overhead --pairs 2 --duration 10 --out out/record-overhead
+	$(BIN)/python -m mmbev.mesh.record_bench --pairs 2 --duration 10 --out out/record-overhead
 
 bench-transport: setup
 	$(BIN)/python -m mmbev.transport.bench --rounds 50

@@ -34,7 +34,8 @@ def test_each_package_keeps_to_what_it_may_import():
         "core": set(),
         "config": {"core"},
         "transport": {"core", "config"},
-        "stages": {"core", "config", "transport", "coordinator", "model", "sim", "nuscenes_io"},  # ingest reads both
+        # ingest reads the sim, nuScenes and recordings (the mcap: source reads record.mcap_writer's raw channels)
+        "stages": {"core", "config", "transport", "coordinator", "model", "sim", "nuscenes_io", "record"},
         "coordinator": {"core", "config", "transport", "model"},  # camera crops in the backbone's shapes
         # recordings: the topics' decoders (mesh.inputs), criticality, and a nuScenes dataset to convert
         "record": {"core", "config", "transport", "coordinator", "mesh", "nuscenes_io"},

@@ -56,6 +56,10 @@ PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("ingest", source=True),
 )
 SERVICE_MODULES = {p.name: f"services.{p.name}.main" for p in PROCESSES}
+# `mmbev up --record` / `--view`: the recorder and the live viewer at the lowest priority, below the optional full
+# frame (lane.optional_nice), so they take only the CPU the mesh leaves and catch up from their queues (at the full
+# frame's level they slowed a 2-core machine's mesh: e2e p50 x1.16, p95 x1.32; `make bench-record`)
+RECORDER_NICE = 19
 MEMORY_POLL_S = 2.0  # how often run_up samples the children's memory (peak RSS / PSS in the summary)
 # What the stall watch reads as each pipeline stage's own input (a stage whose input flows must make progress).
 PRIMARY_INPUT = {"sync": "sensor/lidar/LIDAR_TOP", "lidar_encoder": "bundle", "camera_encoder": "bundle",
@@ -425,8 +429,9 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     """Run the mesh until the source ends (or duration_s of source time), drain, stop; return the summary.
     loop: passes of the source (0: until stopped); until: an event that ends the run early (no drain);
     on_run(RunHandle): called once everything is started (the fault suite and the soak drive the run from it);
-    record_path: record the run into this MCAP file (a `mmbev record` process of its own, at the full frame's nice
-    level (lane.optional_nice: the mandatory lane preempts it), started before the source streams; record_topics:
+    record_path: record the run into this MCAP file (a `mmbev record` process of its own at RECORDER_NICE: every
+    stage preempts it, it takes what the mesh leaves and catches up from its queues), started before the source
+    streams; record_topics:
     its topics, default mmbev.record.mcap_writer.DEFAULT_TOPICS), summary["recording"] says what it holds;
     view_port: serve the run live to Foxglove on ws://127.0.0.1:<view_port> (a `mmbev view` process of its own, at
     the same nice level, not restarted); tracking_results_path: the results (both documents, like results_path)
@@ -472,13 +477,13 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         fd, record_summary = tempfile.mkstemp(prefix="mmbev-record-", suffix=".json")
         os.close(fd)
         argv = python_argv("record", "--out", str(record_path), "--connect", endpoint, "--robot", cfg.robot,
-                           "--summary", record_summary, "--nice", str(cfg.lane.optional_nice))
+                           "--summary", record_summary, "--nice", str(RECORDER_NICE))
         argv += ["--config", str(config)] if config else []
         argv += ["--topics", *record_topics] if record_topics else []
         children.insert(1, Child("recorder", argv, restart=False))
     if view_port is not None:  # like the recorder: its own process, before the source streams
         argv = python_argv("view", "--port", str(view_port), "--connect", endpoint, "--robot", cfg.robot,
-                           "--nice", str(cfg.lane.optional_nice))
+                           "--nice", str(RECORDER_NICE))
         argv += ["--config", str(config)] if config else []
         children.insert(1, Child("viewer", argv, restart=False))
     sup = Supervisor(children, env=env, log_dir=log_dir, spare_delay_s=cfg.watchdog.standby_delay_s)

@@ -268,3 +268,14 @@ def photometric_augment(images: np.ndarray, rng: np.random.Generator) -> np.ndar
             img = img + rng.normal(0.0, noise, img.shape).astype(np.float32)
         out[i] = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     return out
+
+
+@torch.no_grad()
+def detect(model, sample: dict, score_threshold: float = 0.1, top_k: int = 200,
+           device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One sample (build_sample layout) through a BEVFusion model -> ego-frame (boxes (M, 9), scores (M,),
+    labels (M,)), best first (at most top_k before NMS)."""
+    from mmbev.model.targets import decode
+    batch, _ = collate([dict(sample, boxes=np.zeros((0, 9)), labels=np.zeros(0, np.int64))], model.cfg, device)
+    out = model(batch)
+    return decode(out, model.cfg.grid, top_k=top_k, score_threshold=score_threshold)[0]

@@ -46,8 +46,7 @@ from mmbev.core.geometry import quat_to_rotmat, quat_to_yaw, rotmat_to_quat, yaw
 from mmbev.core.sensors import LIDAR, EgoPose
 from mmbev.core.tokens import sample_token
 from mmbev.model.bevfusion import BEVFusion, ModelConfig
-from mmbev.model.data import EVAL_SEEDS, SampleSpec, build_sample, collate, lidar_stamps, make_world
-from mmbev.model.targets import decode
+from mmbev.model.data import EVAL_SEEDS, SampleSpec, build_sample, collate, detect, lidar_stamps, make_world  # noqa: F401
 
 SCENARIOS = ("urban", "highway", "intersection", "parking", "closerange", "crossing")  # crossing: never in training
 RANGE_BUCKETS_M = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0))
@@ -59,15 +58,6 @@ OPERATING_POINTS = (0.1, 0.2, 0.3, 0.4, 0.5)
 
 
 # --------------------------------------------------------------------------------------------- running a model
-@torch.no_grad()
-def detect(model: BEVFusion, sample: dict, score_threshold: float = 0.1, top_k: int = 200,
-           device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One sample (data.build_sample layout) -> ego-frame (boxes (M, 9), scores (M,), labels (M,)), best first."""
-    batch, _ = collate([dict(sample, boxes=np.zeros((0, 9)), labels=np.zeros(0, np.int64))], model.cfg, device)
-    out = model(batch)
-    return decode(out, model.cfg.grid, top_k=top_k, score_threshold=score_threshold)[0]
-
-
 def ego_boxes_to_results(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, ego_pose: EgoPose,
                          token: str) -> list[dict]:
     """Ego-frame detections -> nuScenes results entries (global frame, velocity rotated to global)."""

@@ -246,7 +246,7 @@ def main(argv=None) -> int:
     import torch
 
     from mmbev.nuscenes_io.reader import NuScenesReader
-    from mmbev.model.evaluate import detect
+    from mmbev.model.data import detect
     from mmbev.model.weights import load_weights
 
     p = argparse.ArgumentParser(prog="python -m mmbev.model.realdata", description=__doc__.splitlines()[0])

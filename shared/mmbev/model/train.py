@@ -21,7 +21,6 @@ dominated by the BEV backbone + head at 128x128 and its backward, then the camer
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -35,6 +34,7 @@ from mmbev.core.classes import CLASSES
 from mmbev.model.bevfusion import BEVFusion, ModelConfig
 from mmbev.model.data import SampleCache, augment_sample, collate, photometric_augment, training_specs
 from mmbev.model.targets import depth_loss, detection_loss
+from mmbev.model.weights import config_to_dict  # noqa: F401 - re-exported: train.config_to_dict
 
 HELP = "train the fusion or LiDAR-only detector on synthetic worlds or a nuScenes dataset (resumable checkpoints)"
 REGRESSION_WEIGHT = 0.25
@@ -257,12 +257,6 @@ def keep_newest_sweeps(sample: dict, rng: np.random.Generator, min_sweeps: int) 
     if k == len(dts):
         return sample
     return dict(sample, points=pts[pts[:, 4] >= dts[k - 1]])
-
-
-def config_to_dict(cfg: ModelConfig) -> dict:
-    d = dataclasses.asdict(cfg)
-    d["grid"] = {"cell_m": cfg.grid.cell_m, "range_m": cfg.grid.range_m}
-    return d
 
 
 def load_model(path: Path, device: str | torch.device = "cpu") -> BEVFusion:

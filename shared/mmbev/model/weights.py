@@ -3,13 +3,14 @@
     python -m mmbev.model.weights --kind fusion --checkpoint out/train-fusion/checkpoint.pt   (writes weights/)
 
 A weights file is a plain torch.save dict, loadable with weights_only=True (no pickled code):
-    {"format": WEIGHTS_FORMAT, "kind": "fusion" | "lidar", "config": ModelConfig as a dict (train.config_to_dict),
+    {"format": WEIGHTS_FORMAT, "kind": "fusion" | "lidar", "config": ModelConfig as a dict (config_to_dict),
      "state_dict": the model's tensors (floating point ones stored as fp16, restored to fp32 on load)}
 Training provenance (command, commit, steps, data, time, losses) sits beside it in <kind>.json and in README.md.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 from typing import Optional
@@ -35,6 +36,12 @@ def default_weights_path(kind: str) -> Path:
     return WEIGHTS_DIR / f"{kind}.pt"
 
 
+def config_to_dict(cfg: ModelConfig) -> dict:
+    d = dataclasses.asdict(cfg)
+    d["grid"] = {"cell_m": cfg.grid.cell_m, "range_m": cfg.grid.range_m}
+    return d
+
+
 def config_from_dict(d: dict) -> ModelConfig:
     d = dict(d)
     d["grid"] = BevGrid(**d["grid"])
@@ -43,7 +50,6 @@ def config_from_dict(d: dict) -> ModelConfig:
 
 def export_weights(checkpoint: Path, kind: str, out_path: Optional[Path] = None, half: bool = True) -> Path:
     """A training checkpoint (train.Trainer.save) -> a model-only weights file. Returns the path written."""
-    from mmbev.model.train import config_to_dict
 
     out_path = Path(out_path) if out_path is not None else default_weights_path(kind)
     state = torch.load(Path(checkpoint), map_location="cpu", weights_only=False)

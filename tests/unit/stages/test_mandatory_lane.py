@@ -98,10 +98,11 @@ def test_lane_tracks_give_velocities_and_take_the_full_frames_as_prior(lidar_mod
     moving = [b for b in second.boxes if np.linalg.norm(np.asarray(b.velocity)) > 0.5]
     assert moving, "a tracked object should carry a non-zero velocity"
     assert all(np.all(np.isfinite(b.velocity)) for b in second.boxes)
-    # a box continuing a full-frame object carries that object's track id (once per object), the lane's own
-    # track stays its instance_id
-    ids = [b.track_id for b in moving]
+    # a box continuing a full-frame object carries that object's track id, each id on its nearest box only (a
+    # second lane box near the same object keeps -1), the lane's own track stays its instance_id
+    ids = [b.track_id for b in moving if b.track_id != -1]
     assert ids and all(i >= 40 for i in ids) and len(set(ids)) == len(ids)
+    assert all(b.track_id == -1 or b.track_id >= 40 for b in second.boxes)
     assert all(b.instance_id.startswith("track-") for b in second.boxes)
 
 

@@ -2,7 +2,7 @@
 (plain, recorded, plain, recorded, ...) on the same warm machine, so both see the same load; the end-to-end latency
 (sensor exposure -> detections published) and the output rate of every run, pooled per arm, and their ratio.
 
-    python -m mmbev.record.overhead --pairs 2 --duration 10 --out out/record-overhead
+    python -m mmbev.mesh.record_bench --pairs 2 --duration 10 --out out/record-overhead
 
 A benchmark, not a test: on a shared machine the absolute figures move from run to run; the ratio of the two arms
 measured side by side is the figure to read.
@@ -65,7 +65,7 @@ def summarise(runs: list) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m mmbev.record.overhead", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m mmbev.mesh.record_bench", description=__doc__.splitlines()[0])
     p.add_argument("--source", default="sim:urban")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--duration", type=float, default=10.0, help="seconds of scene per run")
