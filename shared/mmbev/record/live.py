@@ -19,6 +19,8 @@ log = logging.getLogger("mmbev.record")
 
 QUEUE_DEPTH = 256  # per topic: the writer falls behind for a moment (a chunk's compression) without losing any
 CATCH_UP_EVERY_S = 2.0
+QUIET_S = 0.5  # close(): recording goes on until nothing arrived for this long ...
+CLOSE_WAIT_S = 3.0  # ... or this long at most (mmbev up SIGKILLs a child 5 s after its SIGTERM)
 BUNDLE_DEPTH = 16  # a bundle arrives with its images and points (megabytes) though only its record is kept
 
 
@@ -89,8 +91,20 @@ class LiveRecorder:
             while (got := sub.poll()) is not None:
                 self.recorder.write(name, got[0], got[1], sub.last_arrival_wall_ns)
 
-    def close(self) -> dict:
-        """Stop, finish the file (its summary) and return what was recorded."""
+    def close(self, quiet_s: float = QUIET_S, max_wait_s: float = CLOSE_WAIT_S) -> dict:
+        """Stop, finish the file (its summary) and return what was recorded. Until nothing has arrived for quiet_s
+        (at most max_wait_s) it keeps recording first: a recorder at a low priority may be behind the mesh when it
+        is told to stop, with the run's last messages still on their way to it."""
+        deadline = time.monotonic() + max_wait_s
+        last = sum(self.recorder.counts.values())
+        quiet_since = time.monotonic()
+        while self._thread.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.05)
+            now = sum(self.recorder.counts.values())
+            if now != last:
+                last, quiet_since = now, time.monotonic()
+            elif time.monotonic() - quiet_since >= quiet_s:
+                break
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=10)
