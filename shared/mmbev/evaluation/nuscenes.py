@@ -353,19 +353,7 @@ def validate_results(data: Any, dataset_sample_tokens: set, max_boxes_per_sample
             where = f"results[{token!r}][{i}]"
             if not isinstance(box, dict):
                 raise EvaluationError(f"{where} must be an object, got {type(box).__name__}")
-            missing = [k for k in BOX_KEYS if k not in box]
-            if missing:
-                raise EvaluationError(f"{where} lacks {missing}")
-            if box["sample_token"] != token:
-                raise EvaluationError(f"{where}: sample_token {box['sample_token']!r} differs from its key")
-            _check_vector(where, "translation", box["translation"], 3)
-            _check_vector(where, "size", box["size"], 3)
-            if min(box["size"]) < 0:
-                raise EvaluationError(f"{where}: 'size' must not be negative, got {box['size']!r}")
-            _check_vector(where, "rotation", box["rotation"], 4)
-            if math.sqrt(sum(v * v for v in box["rotation"])) < 1e-6:
-                raise EvaluationError(f"{where}: 'rotation' is not a quaternion (zero norm)")
-            _check_vector(where, "velocity", box["velocity"], 2)
+            check_box_geometry(where, box, token, BOX_KEYS)
             if box["detection_name"] not in DETECTION_NAMES:
                 raise EvaluationError(f"{where}: unknown detection_name {box['detection_name']!r} "
                                       f"(expected one of {sorted(DETECTION_NAMES)})")
@@ -404,6 +392,24 @@ def _refuse_constant(name: str):
 # ----------------------------------------------------------------------------------------------------------------
 # Bucketed recall
 # ----------------------------------------------------------------------------------------------------------------
+
+def check_box_geometry(where: str, box: dict, token: str, keys) -> None:
+    """EvaluationError unless a results box has every key in `keys`, its sample_token is `token`, and its
+    translation, size (non-negative), rotation (a non-zero quaternion) and velocity are finite vectors."""
+    missing = [k for k in keys if k not in box]
+    if missing:
+        raise EvaluationError(f"{where} lacks {missing}")
+    if box["sample_token"] != token:
+        raise EvaluationError(f"{where}: sample_token {box['sample_token']!r} differs from its key")
+    _check_vector(where, "translation", box["translation"], 3)
+    _check_vector(where, "size", box["size"], 3)
+    if min(box["size"]) < 0:
+        raise EvaluationError(f"{where}: 'size' must not be negative, got {box['size']!r}")
+    _check_vector(where, "rotation", box["rotation"], 4)
+    if math.sqrt(sum(v * v for v in box["rotation"])) < 1e-6:
+        raise EvaluationError(f"{where}: 'rotation' is not a quaternion (zero norm)")
+    _check_vector(where, "velocity", box["velocity"], 2)
+
 
 def match_greedy(gt_xy: np.ndarray, gt_classes: Sequence[str], pred_xy: np.ndarray, pred_classes: Sequence[str],
                  pred_scores: np.ndarray, max_distance_m: float) -> np.ndarray:

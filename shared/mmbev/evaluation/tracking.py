@@ -26,7 +26,7 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
-from mmbev.evaluation.nuscenes import (META_KEYS, EvaluationError, _check_vector, _is_number, _json_safe,
+from mmbev.evaluation.nuscenes import (META_KEYS, EvaluationError, _is_number, check_box_geometry, _json_safe,
                                        _refuse_constant, default_eval_set, load_nuscenes, split_sample_tokens)
 
 TRACKING_CONFIG = "tracking_nips_2019"
@@ -145,19 +145,7 @@ def validate_tracking_results(data: Any, dataset_sample_tokens: set, max_boxes_p
             if "tracking_id" not in box:
                 raise EvaluationError(f"{where} has no tracking_id: these are not tracking results (write them with "
                                       "mmbev up --tracking-results or python -m mmbev.model.evaluate --tracking)")
-            missing = [k for k in TRACK_BOX_KEYS if k not in box]
-            if missing:
-                raise EvaluationError(f"{where} lacks {missing}")
-            if box["sample_token"] != token:
-                raise EvaluationError(f"{where}: sample_token {box['sample_token']!r} differs from its key")
-            _check_vector(where, "translation", box["translation"], 3)
-            _check_vector(where, "size", box["size"], 3)
-            if min(box["size"]) < 0:
-                raise EvaluationError(f"{where}: 'size' must not be negative, got {box['size']!r}")
-            _check_vector(where, "rotation", box["rotation"], 4)
-            if math.sqrt(sum(v * v for v in box["rotation"])) < 1e-6:
-                raise EvaluationError(f"{where}: 'rotation' is not a quaternion (zero norm)")
-            _check_vector(where, "velocity", box["velocity"], 2)
+            check_box_geometry(where, box, token, TRACK_BOX_KEYS)
             if not isinstance(box["tracking_id"], str) or not box["tracking_id"]:
                 raise EvaluationError(f"{where}: 'tracking_id' must be a non-empty string, got {box['tracking_id']!r}")
             if box["tracking_id"] in ids:

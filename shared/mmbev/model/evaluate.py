@@ -414,6 +414,16 @@ def _dig(d, path):
     return d
 
 
+def write_report(out: Path, report: dict, timing: dict) -> int:
+    """report.json and report.md (also printed) under `out`, with the timings; exit code 0."""
+    report["timing_s"] = timing
+    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    md = markdown_report(report)
+    (out / "report.md").write_text(md)
+    print(md)
+    return 0
+
+
 def score_models(report: dict, models: dict, frames: list, args, cfg: Config, timing: dict,
                  dataroot: Optional[Path], eval_set: Optional[str] = None, version: Optional[str] = None) -> None:
     """Run each model on the frames and put its recall, operating points and (with dataroot) devkit metrics into
@@ -487,12 +497,7 @@ def _evaluate_real(args, cfg: Config, reader, scenes: list, models: dict, model_
               "sweeps_per_frame": [f["n_sweeps"] for f in frames], "models": {}}
     score_models(report, models, frames, args, cfg, timing, reader.dataroot if devkit else None,
                  eval_set=args.split, version=reader.version)
-    report["timing_s"] = timing
-    (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float))
-    md = markdown_report(report)
-    (args.out / "report.md").write_text(md)
-    print(md)
-    return 0
+    return write_report(args.out, report, timing)
 
 
 def main(argv=None) -> int:
@@ -601,12 +606,7 @@ def main(argv=None) -> int:
               "match_distance_m": cfg.eval.match_distance_m, "max_range_m": cfg.eval.max_range_m,
               "sweeps_per_frame": [f["n_sweeps"] for f in frames], "models": {}}
     score_models(report, models, frames, args, cfg, timing, dataroot)
-    report["timing_s"] = timing
-    (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float))
-    md = markdown_report(report)
-    (args.out / "report.md").write_text(md)
-    print(md)
-    return 0
+    return write_report(args.out, report, timing)
 
 
 if __name__ == "__main__":
