@@ -37,7 +37,7 @@ sim:
   cache_dir: .cache/mmbev
 # How frames flow through the mesh (DESIGN sections 1.4 and 2).
 pipeline:
-  mode: async
+  mode: lockstep
   sweeps: 10
   slop_s: 0.09
   camera_deadline_s: 0.25
@@ -49,6 +49,7 @@ pipeline:
   pace: true
   pace_timeout_s: 1.0
   pace_jit: false
+  pace_overlap: 1.0
   sync_backlog: 20000
   roi: true
   adaptive: true
@@ -65,6 +66,7 @@ roi:
   max_optional_rois: 32
   max_lidar_area_m2: 2000.0
   camera_area_fraction: 0.5
+  decode_budget_fraction: 0.2
   cone_rois: true
   cone_margin_m: 2.0
   coast_max_s: 2.0
@@ -96,6 +98,7 @@ keyframe:
   k_max: 10
   speed_for_k_min_mps: 20.0
   shift_for_k_min: 0.5
+  max_coast_age_s: 1.8
 # ROI-guided sync groups: the camera-to-LiDAR slop window from ego speed and minimum TTC (mmbev.coordinator.planner.slop_window_s). Used when pipeline.roi is on; otherwise pipeline.slop_s.
 sync_group:
   slop_max_s: 0.09

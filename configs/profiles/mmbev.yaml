@@ -1,9 +1,11 @@
-# MM-BEV: every mechanism. Freshest-wins scheduler, temporal ROIs, the budget planner choosing sweeps and (on slow,
+# MM-BEV: every mechanism. Freshest-wins admission by the bottleneck (lockstep: the next frame starts from the newest
+# sweep when the pipeline is free; async overlapped the stages, which on a 2-core CPU only slowed each other), temporal
+# ROIs under the decode budget, the budget planner choosing sweeps and (on slow,
 # sparse scenes, or when the budget needs it) reduced optional-crop resolution, LiDAR-only as the last resort,
 # keyframes at the interval, mandatory detections first.
-# Toggles: scheduler async; ROI on; adaptive budget; low-res adaptive; interval keyframes; fusion model.
+# Toggles: scheduler lockstep; ROI on; adaptive budget; low-res adaptive; interval keyframes; fusion model.
 pipeline:
-  mode: async
+  mode: lockstep
   sweeps: 10
   roi: true
   adaptive: true

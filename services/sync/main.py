@@ -24,7 +24,7 @@ def main(args, node=None) -> int:
         det_sub = sub("detections") if mode == "sync" else None  # lockstep waits on it
         # the pacer needs only the frame ids of what the later stages publish
         subs = {k: sub(t, decoder=inputs.decode_frame_header) for k, t in Pacer.TOPICS} if mode != "sync" else {}
-        pacer = Pacer(subs, mode == "lockstep", pc.pace_jit, 0.5 / st.cfg.sim.lidar_hz) if subs else None
+        pacer = Pacer(subs, mode == "lockstep", pc.pace_jit, 0.5 / st.cfg.sim.lidar_hz, pc.pace_overlap) if subs else None
         stage, bundle_pub = SyncStage(st.rig, cam_subs, counter), n.publisher(topics.topic("bundle"), mode)
         every = [lidar_sub, *cam_subs.values(), plan_sub, *([det_sub] if det_sub else []), *subs.values()]
         beat = lambda: st.status.maybe_publish(counter.counts, every)  # noqa: E731

@@ -1,3 +1,4 @@
+import os
 import sys
 import time
 
@@ -126,3 +127,39 @@ def test_a_hot_spare_takes_over_a_crashed_child_and_a_new_spare_follows(tmp_path
         spares = [c.spare] if c.spare is not None else []
         sup.stop(timeout_s=5)
     assert all(p.poll() is not None for p in spares), "a waiting spare must stop with the supervisor"
+
+
+READY_CHILD = """
+import os, sys, time
+if "--standby" in sys.argv:
+    time.sleep(float(sys.argv[1]))  # loading its model
+    open(os.path.join(os.environ["MMBEV_STANDBY_READY_DIR"], f"{os.getpid()}.ready"), "w").close()
+end, x = time.time() + (3.0 if "--standby" not in sys.argv else 0.0), 0
+while time.time() < end:
+    x += 1  # some CPU to meter
+time.sleep(60)
+"""
+
+
+def test_spares_load_before_the_source_and_each_process_cpu_is_metered(tmp_path):
+    """mmbev up starts every hot spare before the source plays and waits until each says it is loaded
+    (servicekit.standby writes <ready_dir>/<pid>.ready): processes.warm_spares; the run's CpuMeter reads each
+    process's CPU from /proc."""
+    from mmbev.mesh.processes import CpuMeter, warm_spares
+    c = Child("stage", [sys.executable, "-c", READY_CHILD, "0.6"], standby=True)
+    sup = Supervisor([c], backoff_s=0.05, spare_delay_s=3600.0)
+    sup.start()
+    meter = CpuMeter(sup, period_s=0.0)
+    try:
+        assert warm_spares(sup, timeout_s=30.0) == []  # long before spare_delay_s: started at once, then loaded
+        assert c.spare is not None and c.spare.poll() is None and sup.spares_pending() == []
+        meter.poll()
+        t0 = time.time_ns()
+        time.sleep(0.5)
+        meter.poll()
+        cores = meter.cores(t0, time.time_ns())
+        assert cores["stage"] > 0.05 and "stage.standby" in cores
+        assert cores["stage.standby"] < cores["stage"]
+    finally:
+        sup.stop(timeout_s=5)
+    assert not os.path.exists(sup.ready_dir)

@@ -98,8 +98,10 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
     """One configuration over one scene's frames: per-frame records (timings, plan, matches per bucket)."""
     from mmbev.config.schema import load_config
     from mmbev.model.detector import SparseDecoder, decode_plan
-    from mmbev.coordinator.coordination import (CoordinatorCore, camera_crops, fast_points_in_rois, is_roi_frame, lidar_keep_mask,
-                               pose_matrix, select_sweeps)
+    from mmbev.coordinator.coordination import (CoordinatorCore, camera_crops, fast_points_in_rois, is_roi_frame,
+                                                lidar_keep_mask, mandatory_first_decode, outside_windows,
+                                                plan_spans, pose_matrix, select_sweeps, span_point_mask)
+    from dataclasses import replace
     from mmbev.evaluation.nuscenes import match_greedy
     from mmbev.model.evaluate import frame_ground_truth
     from mmbev.core.geometry import boxes_to_global as to_global
@@ -108,7 +110,7 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
     cfg = load_config(profile=profile, environ={})
     det = detectors[cfg.detector.model]
     core = CoordinatorCore(cfg, rig)
-    tracker = Tracker()
+    tracker = Tracker(max_age_s=max(1.0, cfg.roi.coast_max_s))
     net_hw = (det.cfg.image_height, det.cfg.image_width)
     out = []
     for k, fr in enumerate(frames):
@@ -117,9 +119,17 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
         step = core.plan(fr["stamp_ns"], pose, ego.velocity, float(ego.speed), source_frame=k - 1)
         plan = step.meta
         pts = select_sweeps(s["points"], step.plan.sweeps)
-        keep, roi_frac = lidar_keep_mask(pts, plan, np.random.default_rng(k))
+        first = mandatory_first_decode(cfg)
+        spans = (plan_spans(plan, det.cfg.grid, cfg.pipeline.decode_context_cells, first)
+                 if cfg.pipeline.roi and cfg.pipeline.sparse_decode else None)
         t0 = time.perf_counter()
-        lidar = det.lidar_features(pts[keep])
+        if spans is not None:  # as the LiDAR encoder runs an ROI frame decoded on windows: its spans only
+            keep = span_point_mask(pts, spans, det.cfg.grid)
+            roi_frac = float(keep.mean()) if len(keep) else 0.0
+            lidar = det.lidar_features_spans(pts[keep], spans)
+        else:
+            keep, roi_frac = lidar_keep_mask(pts, plan, np.random.default_rng(k))
+            lidar = det.lidar_features(pts[keep])
         t1 = time.perf_counter()
         camera, cam_frac = None, 0.0
         if det.uses_camera and not step.plan.lidar_only and step.plan.cameras:
@@ -138,15 +148,27 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
         dec = SparseDecoder(det, lidar, camera, cfg.pipeline.decode_context_cells)
         mand_at = []
         boxes = decode_plan(dec, plan, cfg.pipeline, cfg.detector, cfg.criticality,
-                            lambda _: mand_at.append(time.perf_counter()))
+                            (lambda _: mand_at.append(time.perf_counter())) if first else None)
         decode_fraction = dec.fraction
         t3 = time.perf_counter()
         t_mand = mand_at[0] if mand_at else t3  # without mandatory ROIs the set is out with the whole frame
         tracked = tracker.update(to_global(boxes, ego.pose.translation, ego.pose.rotation), fr["stamp_ns"])
+        coasted = []
+        if not dec.dense and dec.windows and cfg.roi.coast_max_s > 0:  # as the fusion head: the shed ones coast
+            coasted = tracker.coasting(fr["stamp_ns"], outside_windows(dec.windows, det.cfg.grid,
+                                                                       ego.pose.translation, ego.pose.rotation),
+                                       cfg.roi.coast_max_s)
+            tracked = tracked + coasted
+            g2e = np.linalg.inv(pose)
+            boxes = boxes + [replace(b, center=(g2e[:3, :3] @ np.asarray(b.center, float) + g2e[:3, 3]))
+                             for b in coasted]
         stage_s = {"lidar_encoder": t1 - t0, "fusion": t3 - t2}
         if camera is not None:
             stage_s["camera_encoder"] = t2 - t1
+        seen = tracker.last_seen_ns() if coasted else {}
+        ages = [(fr["stamp_ns"] - seen.get(b.track_id, fr["stamp_ns"])) * 1e-9 for b in coasted]
         core.observe({"plan_id": plan["plan_id"], "sweeps": step.plan.sweeps, "lidar_points": int(len(pts)),
+                      "coasted_age_max_s": max(ages) if ages else None,
                       "roi_point_fraction": roi_frac, "stage_s": stage_s, "lidar_only": camera is None})
         core.update_cache(tracked, fr["stamp_ns"])
         gt = frame_ground_truth(fr, cfg)
@@ -235,7 +257,8 @@ def aggregate(records: list) -> dict:
 # ------------------------------------------------------------------------------------------------ mesh
 MESH_KEYS = ("frames", "frames_live", "e2e_mean_s", "e2e_p95_s", "roi_frames", "lidar_only_frames", "mandatory_mean_s",
              "mandatory_p95_s", "restarts", "lane_frames", "lane_rate_hz", "lane_latency_mean_s",
-             "lane_latency_p50_s", "lane_latency_p95_s", "full_rate_hz", "stalls")
+             "lane_latency_p50_s", "lane_latency_p95_s", "full_rate_hz", "stalls", "cpu_cores_total",
+             "cpu_full_frame_cores", "cpu_s_per_full_frame", "keyframes_before_output")
 DEFAULT_MESH_SCENES = "urban:7:30,crossing:2:20,highway:7:20"
 
 
@@ -307,6 +330,9 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
                            restarts=int(sum(dict(summary.get("restarts", {})).values())),
                            stalls=len(summary.get("stalls", [])),
                            full_rate_hz=(summary.get("frames_live") or 0) / dur,
+                           # keyframe instants with nothing published yet (start-up): the strict recall counts them
+                           keyframes_before_output=(summary.get("live_coverage") or {}).get("without_any"),
+                           cpu_cores=summary.get("cpu_cores") or {},
                            breakdown={k: v["mean_s"] for k, v in (summary.get("breakdown") or {}).items()},
                            live_recall=_live_recall(summary, f"{stem}.json") if "dataset" in summary else {})
                 if summary.get("lane_frames"):  # the lane is the mandatory set's publisher
@@ -326,10 +352,12 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
             n = sum((x.get("live_recall") or {}).get(b, {}).get("objects") or 0 for x in rs)
             recall[b] = {"matched": m, "objects": n, "recall": m / n if n else None}
         segs = sorted({k for x in rs for k in x.get("breakdown", {})})
+        procs = sorted({k for x in rs for k in x.get("cpu_cores", {}) if not k.endswith(".standby")})
         table[prof] = {**{k: _median(x.get(k) for x in rs) for k in MESH_KEYS}, "scene_s": duration_s,
                        "scenes": [f"{a}:{b}:{c:g}" for a, b, c in scenes], "repeats": int(repeats),
                        "live_recall": recall,
                        "breakdown": {k: _median(x.get("breakdown", {}).get(k) for x in rs) for k in segs},
+                       "cpu_cores": {k: _median(x.get("cpu_cores", {}).get(k) for x in rs) for k in procs},
                        "runs": rs}
     return table
 
@@ -387,6 +415,10 @@ def headlines(agg: dict, mesh: dict) -> dict:
         h["frames_ratio_all"] = m["frames"] / max(d["frames"], 1)
         if m["mandatory_mean_s"]:
             h["mandatory_latency_fraction"] = m["mandatory_mean_s"] / m["e2e_mean_s"]
+        d_all = ((d.get("live_recall") or {}).get("all") or {}).get("recall")
+        m_all = ((m.get("live_recall") or {}).get("all") or {}).get("recall")
+        h["live_recall_all_drop_pp_vs_dense"] = 100 * (d_all - m_all) if d_all is not None and m_all is not None \
+            else None
         so = mesh.get("scheduler-only")
         if so and so["e2e_mean_s"]:  # the ROI mechanisms alone, both sides freshest-wins
             h["e2e_mean_speedup_vs_scheduler_only"] = so["e2e_mean_s"] / m["e2e_mean_s"]
@@ -410,7 +442,8 @@ def headlines(agg: dict, mesh: dict) -> dict:
               "e2e_p95_speedup_vs_scheduler_only", "e2e_mean_speedup_vs_scheduler_only_paired",
               "e2e_p95_speedup_vs_scheduler_only_paired", "frames_live_ratio_vs_scheduler_only", "lane_rate_hz",
               "lane_latency_p95_s", "live_recall_all_mmbev", "live_recall_geometry_critical_mmbev",
-              "live_recall_safety_critical_mmbev", "live_recall_all_drop_pp_vs_scheduler_only"):
+              "live_recall_safety_critical_mmbev", "live_recall_all_drop_pp_vs_scheduler_only",
+              "live_recall_all_drop_pp_vs_dense"):
         h.setdefault(k, None)
     return h
 
@@ -473,6 +506,18 @@ def markdown(h: dict, agg: dict, mesh: dict, args_desc: str) -> str:
                          f"{_f(m['mandatory_mean_s'] and m['mandatory_mean_s'] * 1e3, '{:.0f}')} | "
                          f"{_f(m.get('mandatory_p95_s') and m['mandatory_p95_s'] * 1e3, '{:.0f}')} | "
                          + " | ".join(cells) + f" | {m['lidar_only_frames']} | {m.get('stalls')} |")
+        lines += ["", "CPU while the scene plays, from the first full frame out to the source's end (cores per process, "
+                  "median over runs; the four full-frame stages' CPU per full frame out beside the same frame "
+                  "offline in section 2):", ""]
+        procs = sorted({k for m in mesh.values() for k in (m.get("cpu_cores") or {})})
+        lines += ["| config | " + " | ".join(procs) + " | total | full frame cores | full frame CPU ms / frame | "
+                  "keyframes before any output |", "|" + "---|" * (len(procs) + 5)]
+        for p, m in mesh.items():
+            cc = m.get("cpu_cores") or {}
+            lines.append(f"| {p} | " + " | ".join(_f(cc.get(k), "{:.2f}") for k in procs)
+                         + f" | {_f(m.get('cpu_cores_total'), '{:.2f}')} | {_f(m.get('cpu_full_frame_cores'), '{:.2f}')}"
+                         f" | {_f(m.get('cpu_s_per_full_frame') and m['cpu_s_per_full_frame'] * 1e3, '{:.0f}')} | "
+                         f"{_f(m.get('keyframes_before_output'), '{:d}')} |")
         lines += ["", "Where a full frame's time goes (mean ms per segment, median over runs; breakdown.png):", "",
                   "| config | " + " | ".join(BREAKDOWN_SEGMENTS) + " |", "|" + "---|" * (len(BREAKDOWN_SEGMENTS) + 1)]
         for p, m in mesh.items():

@@ -97,10 +97,12 @@ class SimConfig(_Section):
 class PipelineConfig(_Section):
     """How frames flow through the mesh (DESIGN sections 1.4 and 2)."""
     mode: Literal["sync", "lockstep", "async"] = Field(
-        "async", description="sync: every bundle through every stage in order, nothing skipped (offline accuracy of a "
-                             "replay); lockstep: one frame in the pipeline at a time, the next built from the newest "
-                             "sweep once it is out (the live synchronous baseline); async: freshest-wins single "
-                             "slots, stages overlapping")
+        "lockstep", description="sync: every bundle through every stage in order, nothing skipped (offline accuracy "
+                                "of a replay); lockstep: one frame in the pipeline at a time, the next built from "
+                                "the newest sweep once it is out (admission by the bottleneck: MM-BEV's default, "
+                                "and with ROIs off the live synchronous baseline); async: freshest-wins single "
+                                "slots, stages overlapping (on a 2-core CPU the overlapped stages only slow each "
+                                "other: e2e p95 1.4-1.8x lockstep's)")
     sweeps: int = Field(10, ge=1, le=20, description="LiDAR sweeps per frame (current + compensated past ones): the "
                                                       "count without the budget planner, the most it may choose "
                                                       "with it (pipeline.adaptive); sync bounds every bundle by it",
@@ -131,6 +133,11 @@ class PipelineConfig(_Section):
                            "do not age in the fusion head's queue; off: it leaves as soon as the encoders are free "
                            "(2-core CPU, 3 interleaved pairs: fusion queue 72 -> 51 ms, e2e mean 394 -> 387 ms, but "
                            "11% fewer frames, so off by default)")
+    pace_overlap: float = Field(
+        1.0, ge=0, le=1, description="pace_jit: the share of the encoders' time the next frame may overlap the fusion "
+                                     "head's current one (1: its features arrive as that frame ends; 0: it starts "
+                                     "when that frame is predicted to end, lockstep's admission without the round "
+                                     "trip)")
     sync_backlog: int = Field(20000, ge=10, le=100000, description="Sync mode: FIFO depth of queued sensor messages")
     # --- MM-BEV switches (DESIGN section 1): which mechanisms a configuration runs. Every profile in
     # configs/profiles/ is a combination of these, the scheduler mode above and detector.model.
@@ -171,8 +178,16 @@ class RoiConfig(_Section):
     max_optional_rois: int = Field(32, ge=0, le=1000, description="Optional objects kept at most (mandatory ones not counted)")
     max_lidar_area_m2: float = Field(2000.0, ge=0, le=1e5, description="Summed LiDAR ROI area optional ROIs may fill (m^2)")
     camera_area_fraction: float = Field(0.5, ge=0, le=1, description="Per camera, the image share optional ROIs may fill")
+    decode_budget_fraction: float = Field(
+        0.2, gt=0, le=1, description="With pipeline.sparse_decode, the share of the BEV grid an ROI frame's decode "
+                                      "windows (with their context) may cover: mandatory ROIs first, then optional "
+                                      "ones in rank order while they fit; the rest are not decoded, cropped or "
+                                      "voxelised that frame and stay in the output as coasted tracks "
+                                      "(roi.coast_max_s). 1: no budget")
     cone_rois: bool = Field(True, description="Cover the braking cone itself with mandatory LiDAR ROIs, so an object "
-                                              "entering it is decoded before any cache or keyframe knows of it")
+                                              "entering it is decoded before any cache or keyframe knows of it "
+                                              "(with the mandatory lane on, the lane decodes the cone and the full "
+                                              "frame's ROIs leave it out)")
     cone_margin_m: float = Field(2.0, ge=0, le=10, description="Padding of the braking-cone ROIs (m)")
     coast_max_s: float = Field(
         2.0, ge=0, le=10, description="An ROI frame keeps, moved by v*dt, the tracked objects it did not look at "
@@ -229,6 +244,10 @@ class KeyframeConfig(_Section):
     k_max: int = Field(10, ge=1, le=100, description="speed_cluster: longest interval")
     speed_for_k_min_mps: float = Field(20.0, gt=0, le=80, description="speed_cluster: speed at which K = k_min (m/s)")
     shift_for_k_min: float = Field(0.5, gt=0, le=1, description="speed_cluster: cluster change at which K = k_min")
+    max_coast_age_s: float = Field(
+        1.8, ge=0, le=10, description="Any policy: a keyframe as soon as the newest full frame coasts a track not "
+                                      "observed for longer than this (objects shed by the decode budget are seen "
+                                      "again before their extrapolation goes stale; s, 0: off)")
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -413,9 +432,11 @@ class WatchdogConfig(_Section):
         ["sync", "camera_encoder", "lidar_encoder", "fusion_head", "coordinator", "mandatory_lane"],
         description="Stages `mmbev up` keeps a hot spare of (loaded, warmed up, off the network): a crashed or stalled "
                     "one is replaced at once instead of after a cold start; [] saves their memory")
-    standby_delay_s: float = Field(20.0, ge=0, le=3600, description="A spare starts this long after the process it "
-                                                                     "stands in for (s), so the two do not share "
-                                                                     "the CPU while it warms up")
+    standby_delay_s: float = Field(20.0, ge=0, le=3600, description="A replacement spare (after a takeover) starts "
+                                                                     "this long after the process it stands in "
+                                                                     "for (s), so the two do not share the CPU "
+                                                                     "while it warms up; the first spares load "
+                                                                     "before the source plays")
 
     @model_validator(mode="after")
     def _silent_above_heartbeat(self):

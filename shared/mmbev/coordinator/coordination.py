@@ -25,10 +25,11 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 
 from mmbev.coordinator.criticality import classify
-from mmbev.core.geometry import invert_transform, make_transform, quat_to_yaw, rotmat_to_quat, transform_points
+from mmbev.core.geometry import (BevGrid, invert_transform, make_transform, quat_to_yaw, rotmat_to_quat,
+                                 transform_points)
 from mmbev.config.schema import PlannerConfig
 from mmbev.coordinator.planner import SWEEP_PERIOD_S, BudgetPlanner, KeyframeScheduler, LatencyModel, Plan
-from mmbev.coordinator.roi import (ObjectCache, RoiSet, bev_footprints, braking_cone_rois, camera_roi_change, full_frame_rois,
+from mmbev.coordinator.roi import (DecodeBudget, ObjectCache, RoiSet, bev_footprints, braking_cone_rois, camera_roi_change, full_frame_rois,
                   lidar_roi_change, points_in_lidar_rois, roi_windows, select_rois, transform_lidar_rois)
 from mmbev.core.sensors import Rig
 
@@ -53,6 +54,18 @@ def effective_planner_params(cfg) -> PlannerConfig:
         # the cap needs the movers' speeds, which only the temporal-ROI cache knows; the dense and
         # scheduler-only baselines keep BEVFusion's fixed sweep count
         max_smear_m=pl.max_smear_m if pc.roi else 0.0))
+
+
+def effective_roi_params(cfg):
+    """The config's roi section as the selector applies it: with the mandatory lane on, the full frame's ROIs hold
+    no braking-cone pieces. The lane decodes the cone at sensor rate and publishes what is in it; decoding the
+    empty cone again on every ROI frame spent most of the decode budget at speed (at 30 m/s the cone's windows
+    cover a quarter of the grid). The mandatory objects the cache knows keep their ROIs, and keyframes decode
+    the whole grid."""
+    lane_on = cfg.lane.enabled and cfg.detector.kind == "learned"
+    if lane_on and cfg.roi.cone_rois:
+        return cfg.roi.model_copy(update={"cone_rois": False})
+    return cfg.roi
 
 
 def mover_speed(cache: ObjectCache, ego_speed_mps: float) -> float:
@@ -81,6 +94,10 @@ def pose_tq(m: np.ndarray) -> tuple:
     return [float(v) for v in m[:3, 3]], [float(v) for v in rotmat_to_quat(m[:3, :3])]
 
 
+# The learned model's BEV grid (mmbev.model.bevfusion.ModelConfig.grid of the shipped weights): the cells the
+# decode budget counts. The coordinator loads no model; CoordinatorCore.decode_grid takes another where one runs.
+MODEL_BEV_GRID = BevGrid(cell_m=0.8, range_m=51.2)
+
 STAGE_KEYS = {"lidar": "lidar_encoder", "camera": "camera_encoder", "fusion": "fusion"}
 
 
@@ -97,7 +114,7 @@ class CoordinatorCore:
     def __init__(self, cfg, rig: Rig, latency: Optional[LatencyModel] = None):
         self.cfg = cfg
         self.rig = rig
-        self.roi_params = cfg.roi
+        self.roi_params = effective_roi_params(cfg)
         self.planner = BudgetPlanner(effective_planner_params(cfg), cfg.sync_group,
                                      latency if latency is not None else LatencyModel(cfg.planner))
         self.keyframes = KeyframeScheduler(cfg.keyframe)
@@ -109,6 +126,8 @@ class CoordinatorCore:
         self.points_per_sweep: Optional[float] = None
         self.roi_point_fraction: Optional[float] = None
         self.observed = 0
+        self.decode_grid = MODEL_BEV_GRID
+        self.coast_age_s: Optional[float] = None  # the newest full frame's oldest coasted track (observe)
 
     def configure(self, cfg) -> bool:
         """Take the config in force now (servicekit.LiveConfig.poll() of this frame): everything built from the old
@@ -118,11 +137,19 @@ class CoordinatorCore:
             self.cfg = cfg
             return False
         self.cfg = cfg
-        self.roi_params = cfg.roi
+        self.roi_params = effective_roi_params(cfg)
         self.planner.params, self.planner.sync = effective_planner_params(cfg), cfg.sync_group
         self.keyframes.params = cfg.keyframe
         self.reconfigured += 1
         return True
+
+    def decode_budget(self) -> Optional[DecodeBudget]:
+        """The ROI frames' decode budget (roi.decode_budget_fraction of the model's BEV grid, with the decode's own
+        context), or None when ROI frames decode densely or the budget is the whole grid."""
+        cfg = self.cfg
+        if not (cfg.pipeline.roi and cfg.pipeline.sparse_decode) or cfg.roi.decode_budget_fraction >= 1.0:
+            return None
+        return DecodeBudget(self.decode_grid, cfg.pipeline.decode_context_cells, cfg.roi.decode_budget_fraction)
 
     # ---------------------------------------------------------------- inputs
     def update_cache(self, boxes_global: Sequence, stamp_ns: int) -> None:
@@ -138,6 +165,8 @@ class CoordinatorCore:
         if pts and sweeps:
             pps = float(pts) / max(int(sweeps), 1)
             self.points_per_sweep = pps if self.points_per_sweep is None else 0.7 * self.points_per_sweep + 0.3 * pps
+        age = meta.get("coasted_age_max_s")  # the keyframe policy's coverage check (KeyframeScheduler.decide)
+        self.coast_age_s = float(age) if isinstance(age, (int, float)) and math.isfinite(age) else None
         frac = meta.get("roi_point_fraction")
         if frac is not None and 0 <= frac <= 1:
             self.roi_point_fraction = frac if self.roi_point_fraction is None else \
@@ -170,7 +199,7 @@ class CoordinatorCore:
             if len(self.cache) and target_stamp_ns < self.cache.stamp_ns:
                 target_stamp_ns = self.cache.stamp_ns
             rois = select_rois(self.cache, ego_to_global, target_stamp_ns, v_ego, self.rig, cfg.criticality,
-                               self.roi_params)
+                               self.roi_params, self.decode_budget())
             d_l = d_c = shift = 0.0
             policy = cfg.keyframe.policy
             if self._prev is not None and policy != "interval":
@@ -183,7 +212,7 @@ class CoordinatorCore:
                                              bev_footprints(self.cache, ego_to_global))
             decision = self.keyframes.decide(cache_empty=len(self.cache) == 0 or rois.full_frame,
                                              delta_roi_lidar=d_l, delta_roi_camera=d_c, ego_speed_mps=speed,
-                                             cluster_shift=shift)
+                                             cluster_shift=shift, coast_age_s=self.coast_age_s)
             keyframe, key_reason = decision.keyframe, decision.reason
             self._prev = {"pose": np.array(ego_to_global, dtype=float), "lidar": rois.lidar_boxes(),
                           "camera": _camera_boxes(rois), "cache": self.cache}
@@ -236,7 +265,7 @@ class CoordinatorCore:
             "roi_enabled": bool(cfg.pipeline.roi), "cached_objects": len(self.cache),
             # the padded braking cone is a mandatory region on every frame (coordination.mandatory_mask), in every
             # configuration alike, so the mandatory score threshold applies there before any cache exists
-            "cone_margin_m": float(self.roi_params.cone_margin_m) if self.roi_params.cone_rois else None,
+            "cone_margin_m": float(cfg.roi.cone_margin_m) if cfg.roi.cone_rois else None,
             "lidar_roi_count": len(plan.lidar_rois), "mandatory_roi_count": int(sum(plan.lidar_roi_mandatory)),
             "camera_roi_count": int(sum(len(v) for v in plan.camera_rois.values())) if not plan.full_frame else 0,
             # the metrics' names for the knobs
@@ -382,6 +411,14 @@ def mandatory_mask(boxes_ego: Sequence, plan: Optional[Mapping], criticality_cfg
     return out | crit.mandatory
 
 
+def mandatory_first_decode(cfg) -> bool:
+    """Whether the fusion head decodes each frame's mandatory windows first and publishes that set before the full
+    frame: pipeline.mandatory_first, and only where the mandatory lane (which publishes it at sensor rate from
+    its own decode) is off."""
+    lane_on = cfg.lane.enabled and cfg.detector.kind == "learned"
+    return bool(cfg.pipeline.mandatory_first) and not lane_on
+
+
 def plan_record(plan: Optional[Mapping]) -> dict:
     """The plan fields a frame record carries (mesh Recorder, bench)."""
     if not plan:
@@ -393,6 +430,45 @@ def plan_record(plan: Optional[Mapping]) -> dict:
             "mandatory_roi_count": int(plan.get("mandatory_roi_count", 0)),
             "camera_roi_count": int(plan.get("camera_roi_count", 0)),
             "roi_cameras": list(plan.get("cameras") or [])}
+
+
+def window_span(window, grid_size: int, context_cells: int) -> tuple:
+    """The cells a window (ix0, ix1, iy0, iy1) is decoded over: the window plus context_cells on every side,
+    clipped to the grid, with even starts and ends (the BEV backbone's stride 2)."""
+    x0, x1, y0, y1 = window
+    n, m = int(grid_size), int(context_cells)
+    ex0, ey0 = max(0, x0 - m) & ~1, max(0, y0 - m) & ~1
+    ex1, ey1 = min(n, (x1 + m + 1) & ~1), min(n, (y1 + m + 1) & ~1)
+    return ex0, ex1, ey0, ey1
+
+
+def span_point_mask(points: np.ndarray, spans: list, grid) -> np.ndarray:
+    """(N,) bool: the points whose BEV cell lies in one of the cell spans (ex0, ex1, ey0, ey1) of the grid."""
+    pts = np.asarray(points)
+    ix = np.floor((pts[:, 0] + grid.range_m) / grid.cell_m)
+    iy = np.floor((pts[:, 1] + grid.range_m) / grid.cell_m)
+    keep = np.zeros(len(pts), dtype=bool)
+    for x0, x1, y0, y1 in spans:
+        keep |= (ix >= x0) & (ix < x1) & (iy >= y0) & (iy < y1)
+    return keep
+
+
+def plan_spans(plan, grid, context_cells: int, mandatory_first: bool) -> Optional[list]:
+    """The cell spans an ROI frame's decode reads (window_span of each decode window: the windows the fusion head's
+    decode_plan adds, mandatory first or all at once), or None when the frame decodes densely (keyframe, full
+    pass, no LiDAR ROIs). The LiDAR encoder computes its features on these spans only."""
+    if not windowed_frame(plan):
+        return None
+    wins = None
+    if mandatory_first:
+        mand = plan_windows(plan, grid, context_cells, "mandatory")
+        if mand:
+            wins = mand + (plan_windows(plan, grid, context_cells, "optional") or [])
+    if wins is None:
+        wins = plan_windows(plan, grid, context_cells, "all")
+    if not wins:
+        return None
+    return [window_span(w, grid.size, context_cells) for w in wins]
 
 
 def outside_windows(windows: Sequence, grid, t, q):

@@ -260,7 +260,9 @@ class KeyframeScheduler:
         self.frames_since_keyframe: Optional[int] = None  # None: no frame yet
 
     def decide(self, *, cache_empty: bool = False, delta_roi_lidar: float = 0.0, delta_roi_camera: float = 0.0,
-               ego_speed_mps: float = 0.0, cluster_shift: float = 0.0) -> KeyframeDecision:
+               ego_speed_mps: float = 0.0, cluster_shift: float = 0.0,
+               coast_age_s: Optional[float] = None) -> KeyframeDecision:
+        """coast_age_s: the age of the oldest track the newest full frame coasted (None: none)."""
         p = self.params
         k = p.interval
         if p.policy == "speed_cluster":
@@ -270,6 +272,9 @@ class KeyframeScheduler:
         if cache_empty:
             return self._key(k, "empty detection cache")
         since = self.frames_since_keyframe + 1
+        if p.max_coast_age_s > 0 and coast_age_s is not None and coast_age_s > p.max_coast_age_s:
+            return self._key(k, f"a coasted track is {coast_age_s:.2f} s old (> keyframe.max_coast_age_s "
+                                f"{p.max_coast_age_s:g} s)")
         if since >= k:
             label = "speed/cluster-shift interval" if p.policy == "speed_cluster" else "interval"
             return self._key(k, f"{since} frames since the last keyframe ({label} K={k})")

@@ -19,8 +19,9 @@ meets the image. Rows (u0, v0, u1, v1), pixels of the full-resolution image.
 
 Ranking. Mandatory (criticality.classify on the extrapolated position and the velocity relative to the ego) first,
 then by TTC ascending, then by distance ascending. Mandatory ROIs are always kept at full size; optional ROIs are
-kept in rank order while they fit the budgets (a count limit, a LiDAR area budget, a per-camera pixel budget),
-first shrunk (margin / padding removed), then dropped.
+kept in rank order while they fit the budgets (a count limit, a LiDAR area budget, the decode budget, a per-camera
+pixel budget on the bounding box of the camera's ROIs, which is what its crop covers), first shrunk (margin /
+padding removed), then dropped.
 
 Empty (or stale) cache -> a full-frame pass: no ROIs, every camera in full.
 """
@@ -224,6 +225,15 @@ def swept_corners(center_now, center_next, size_wlh, yaw) -> np.ndarray:
     return np.vstack([box_corners(center_now, size_wlh, yaw), box_corners(center_next, size_wlh, yaw)])
 
 
+def bbox_area(rects) -> float:
+    """Area of the bounding box of axis-aligned rectangles (u0, v0, u1, v1): what a camera's crop covers, since
+    the sparse camera path crops the bounding box of each camera's ROIs (coordination.camera_crops)."""
+    r = np.asarray(rects, dtype=float).reshape(-1, 4)
+    if r.shape[0] == 0:
+        return 0.0
+    return float(max(0.0, r[:, 2].max() - r[:, 0].min()) * max(0.0, r[:, 3].max() - r[:, 1].min()))
+
+
 def rect_union_area(rects) -> float:
     """Exact area of the union of axis-aligned rectangles (u0, v0, u1, v1) by coordinate compression."""
     r = np.asarray(rects, dtype=float).reshape(-1, 4)
@@ -268,7 +278,7 @@ class RoiSet:
     cameras: Mapping = field(default_factory=dict)  # camera -> tuple of CameraRoi (only cameras that hold one)
     criticality: Optional[Criticality] = None
     ranking: tuple = ()  # object indices, most critical first
-    dropped: tuple = ()  # optional objects dropped by the count limit
+    dropped: tuple = ()  # optional objects dropped by the count limit or the decode budget
     dt_s: float = 0.0
 
     def lidar_boxes(self, mandatory_only: bool = False) -> np.ndarray:
@@ -336,9 +346,38 @@ def full_frame_rois(rig: Rig, reason: str, dt_s: float = 0.0) -> RoiSet:
     return RoiSet(full_frame=True, reason=reason, image_sizes=_image_sizes(rig), dt_s=dt_s)
 
 
+@dataclass(frozen=True)
+class DecodeBudget:
+    """What an ROI frame's sparse decode may cost: the BEV cells its windows' spans (each window plus context_cells
+    on every side, coordination.window_span) may cover, as a share of the model's grid (`grid`: any object
+    with size and to_cell(xy), e.g. stages.camera.ipm.BevGrid). The decode, the LiDAR encoder's span-only branch
+    and the camera crops all follow the ROIs this admits, so each stage's cost follows the decoded area."""
+    grid: object
+    context_cells: int
+    fraction: float
+
+    @property
+    def cells(self) -> int:
+        return int(self.fraction * self.grid.size * self.grid.size)
+
+    def span_mask(self, roi_row) -> np.ndarray:
+        """(size, size) bool: the cells one LiDAR ROI's window span covers (roi_windows' window of the row, pad 1,
+        plus the context, clipped to the grid)."""
+        n, m = self.grid.size, int(self.context_cells)
+        out = np.zeros((n, n), dtype=bool)
+        for x0, x1, y0, y1 in roi_windows(np.asarray(roi_row, float).reshape(1, 5), self.grid, context_cells=m):
+            out[max(0, x0 - m):min(n, x1 + m), max(0, y0 - m):min(n, y1 + m)] = True
+        return out
+
+
 def select_rois(cache: ObjectCache, ego_to_global, target_stamp_ns: int, ego_velocity_global, rig: Rig,
-                criticality_cfg: CriticalityConfig, params: RoiConfig) -> RoiSet:
-    """The ROIs of the frame at target_stamp_ns, whose ego pose (ego -> global) is ego_to_global."""
+                criticality_cfg: CriticalityConfig, params: RoiConfig,
+                decode: Optional[DecodeBudget] = None) -> RoiSet:
+    """The ROIs of the frame at target_stamp_ns, whose ego pose (ego -> global) is ego_to_global. decode: the
+    sparse decode's cell budget (DecodeBudget; None: none). Mandatory ROIs (the braking cone, mandatory objects)
+    are always kept and spend it first; optional ones are admitted in rank order while their window spans' union
+    fits (shrunk first), the rest dropped: not decoded, not cropped, coasted by the fusion head's tracker until a
+    keyframe or a later ROI frame sees them (roi.coast_max_s)."""
     sizes = _image_sizes(rig)
     if len(cache) == 0:
         return full_frame_rois(rig, "empty detection cache: full-frame pass")
@@ -366,21 +405,42 @@ def select_rois(cache: ObjectCache, ego_to_global, target_stamp_ns: int, ego_vel
     full_rois = swept_bev_rois(objs.centers_now, objs.centers_next, objs.sizes_wlh, objs.yaws,
                                params.lidar_margin_m)
     tight_rois = swept_bev_rois(objs.centers_now, objs.centers_next, objs.sizes_wlh, objs.yaws, 0.0)
-    lidar, area_used = [], 0.0
+    cone = braking_cone_rois(speed, criticality_cfg, params.cone_margin_m) if params.cone_rois else np.zeros((0, 5))
+    covered = None
+    if decode is not None:  # the mandatory spans first: always decoded, they spend the budget before any optional
+        covered = np.zeros((decode.grid.size,) * 2, dtype=bool)
+        for row in list(cone) + [full_rois[i] for i in kept if mandatory[i]]:
+            covered |= decode.span_mask(row)
+
+    def fits(row) -> bool:
+        nonlocal covered
+        if covered is None:
+            return True
+        grown = covered | decode.span_mask(row)
+        if int(grown.sum()) > decode.cells:
+            return False
+        covered = grown
+        return True
+
+    lidar, area_used, over_budget = [], 0.0, []
     for i in kept:
         area_full = full_rois[i, 2] * full_rois[i, 3]
-        if mandatory[i] or area_used + area_full <= params.max_lidar_area_m2:
+        if mandatory[i] or (area_used + area_full <= params.max_lidar_area_m2 and fits(full_rois[i])):
             lidar.append(LidarRoi(tuple(float(v) for v in full_rois[i]), int(i), rank_of[int(i)], bool(mandatory[i])))
             area_used += area_full
             continue
         area_tight = tight_rois[i, 2] * tight_rois[i, 3]
-        if area_used + area_tight <= params.max_lidar_area_m2:
+        if area_used + area_tight <= params.max_lidar_area_m2 and fits(tight_rois[i]):
             lidar.append(LidarRoi(tuple(float(v) for v in tight_rois[i]), int(i), rank_of[int(i)], False, True))
             area_used += area_tight
+        elif decode is not None:
+            over_budget.append(int(i))
+    if over_budget:  # not decoded this frame: no camera crop either (the fusion head coasts their tracks)
+        kept = [i for i in kept if int(i) not in set(over_budget)]
+        dropped += over_budget
 
-    if params.cone_rois:  # the cone itself, last in rank: mandatory, never shed, index -1 (no cached object)
-        for row in braking_cone_rois(speed, criticality_cfg, params.cone_margin_m):
-            lidar.append(LidarRoi(tuple(float(v) for v in row), -1, len(order), True))
+    for row in cone:  # the cone itself, last in rank: mandatory, never shed, index -1 (no cached object)
+        lidar.append(LidarRoi(tuple(float(v) for v in row), -1, len(order), True))
 
     cameras = {}
     corners = [swept_corners(objs.centers_now[i], objs.centers_next[i], objs.sizes_wlh[i], objs.yaws[i])
@@ -402,9 +462,9 @@ def select_rois(cache: ObjectCache, ego_to_global, target_stamp_ns: int, ego_vel
                                min(tight[2] + eps, width), min(tight[3] + eps, height)])
             if mandatory[i]:
                 choice, shrunk = padded, False
-            elif rect_union_area(boxes_kept + [padded]) <= budget_px:
+            elif bbox_area(boxes_kept + [padded]) <= budget_px:
                 choice, shrunk = padded, False
-            elif rect_union_area(boxes_kept + [tight]) <= budget_px:
+            elif bbox_area(boxes_kept + [tight]) <= budget_px:
                 choice, shrunk = tight, True
             else:
                 continue
@@ -417,7 +477,10 @@ def select_rois(cache: ObjectCache, ego_to_global, target_stamp_ns: int, ego_vel
     n_mand = int(mandatory.sum())
     reason = (f"{len(cache)} cached objects, {n_mand} mandatory; {len(lidar)} LiDAR ROIs, "
               f"{sum(len(v) for v in cameras.values())} camera ROIs on {len(cameras)} cameras"
-              + (f"; {len(dropped)} optional objects over the count limit dropped" if dropped else ""))
+              + (f"; {len(dropped) - len(over_budget)} optional objects over the count limit dropped"
+                 if len(dropped) > len(over_budget) else "")
+              + (f"; {len(over_budget)} over the decode budget ({decode.fraction:.0%} of the grid) shed"
+                 if over_budget else ""))
     return RoiSet(full_frame=False, reason=reason, image_sizes=sizes, lidar=tuple(lidar), cameras=cameras,
                   criticality=crit, ranking=tuple(int(i) for i in order), dropped=tuple(dropped), dt_s=objs.dt_s)
 

@@ -5,6 +5,8 @@ Quaternions are (w, x, y, z), as nuScenes stores them. Box size is (w, l, h) wit
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 
@@ -128,3 +130,21 @@ def boxes_to_global(boxes: list, t, q) -> list:
     return [replace(b, center=pose[:3, :3] @ np.asarray(b.center) + pose[:3, 3],
                     yaw=float(wrap_angle(b.yaw + yaw0)),
                     velocity=rot2 @ np.asarray(b.velocity, float)[:2]) for b in boxes]
+
+
+@dataclass(frozen=True)
+class BevGrid:
+    """A square BEV grid centred on the ego: cells of cell_m over [-range_m, range_m) in x and y (ego frame)."""
+    cell_m: float = 0.5
+    range_m: float = 50.0  # the grid covers [-range, range) in x and y, ego frame
+
+    @property
+    def size(self) -> int:
+        return int(round(2 * self.range_m / self.cell_m))
+
+    def cell_centers(self) -> tuple[np.ndarray, np.ndarray]:
+        c = -self.range_m + (np.arange(self.size) + 0.5) * self.cell_m
+        return np.meshgrid(c, c, indexing="ij")  # [ix, iy] -> x, y
+
+    def to_cell(self, xy: np.ndarray) -> np.ndarray:
+        return np.floor((np.asarray(xy) + self.range_m) / self.cell_m).astype(np.int64)

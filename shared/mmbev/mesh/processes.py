@@ -305,6 +305,8 @@ class Recorder:
                 "lidar_points": m.get("lidar_points"), "lidar_points_kept": m.get("lidar_points_kept"),
                 "camera_pixels_fraction": m.get("camera_pixels_fraction"), "slop_s": m.get("slop_s"),
                 "decode_fraction": m.get("decode_fraction"), "coasted": m.get("coasted", 0),
+                "coasted_age_max_s": m.get("coasted_age_max_s"), "lidar_cell_fraction": m.get("lidar_cell_fraction"),
+                "roi_point_fraction": m.get("roi_point_fraction"),
                 "walls": m.get("walls", {}),  # stage -> [arrival, pickup, publish] (mmbev.evaluation.latency)
             })
             self.processed.append((int(det.stamp_ns), m.get("sample_token") or "", list(det.boxes)))
@@ -420,6 +422,78 @@ def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
     return out
 
 
+FULL_FRAME_STAGES = ("sync", "camera_encoder", "lidar_encoder", "fusion_head")  # the full frame's CPU
+
+
+class CpuMeter:
+    """Every process's CPU over the run (Supervisor.cpu_ticks every period_s, from the run's loop): cores(t0, t1)
+    gives each process's mean cores between two wall instants, from the samples nearest them (a process counts
+    only where the same pid spans the interval)."""
+
+    def __init__(self, sup, period_s: float = 1.0):
+        self.sup, self.period_s = sup, period_s
+        self.samples: list = []  # (wall_ns, {name: (pid, ticks)})
+        self._due = 0.0
+        self.tick_s = 1.0 / os.sysconf("SC_CLK_TCK")
+
+    def poll(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now >= self._due:
+            self._due = now + self.period_s
+            self.samples.append((time.time_ns(), self.sup.cpu_ticks()))
+
+    def cores(self, t0_ns: Optional[int], t1_ns: Optional[int]) -> dict:
+        if not isinstance(t0_ns, int) or not isinstance(t1_ns, int) or len(self.samples) < 2:
+            return {}
+        a = min(self.samples, key=lambda x: abs(x[0] - t0_ns))
+        b = min(self.samples, key=lambda x: abs(x[0] - t1_ns))
+        span = (b[0] - a[0]) * 1e-9
+        if span <= 0:
+            return {}
+        return {n: round((tb - a[1][n][1]) * self.tick_s / span, 3) for n, (pid, tb) in sorted(b[1].items())
+                if n in a[1] and a[1][n][0] == pid}
+
+
+def cpu_summary(meter: "CpuMeter", frames: list, end_wall_ns: Optional[int]) -> dict:
+    """Per-process CPU (cores) from the first full frame out to the source's end (the steady state the planner
+    sees), and the full frame's CPU per frame out in that window (its four stages' CPU seconds / frames)."""
+    if not frames or not isinstance(end_wall_ns, int):
+        return {}
+    t0 = min(f["arrival_wall_ns"] for f in frames)
+    cores = meter.cores(t0, end_wall_ns)
+    if not cores:
+        return {}
+    window_s = (end_wall_ns - t0) * 1e-9
+    n = sum(1 for f in frames if t0 <= f["arrival_wall_ns"] <= end_wall_ns)
+    full = sum(cores.get(k, 0.0) for k in FULL_FRAME_STAGES)
+    return {"cpu_cores": cores, "cpu_cores_total": round(sum(cores.values()), 3), "cpu_window_s": round(window_s, 2),
+            "cpu_full_frame_cores": round(full, 3),
+            "cpu_s_per_full_frame": round(full * window_s / n, 4) if n else None}
+
+
+SPARE_WAIT_S = 240.0  # the longest a run waits for its hot spares to load before the source plays
+
+
+def warm_spares(sup, timeout_s: float, poll_s: float = 0.2) -> list:
+    """Start every hot spare now and wait until each has loaded its model (or timeout_s passed; logged, the run
+    goes on). Restarts the supervisor does meanwhile are handled (sup.poll). Returns the spares still loading."""
+    if not sup.start_spares():
+        return []
+    t0 = time.monotonic()
+    log.info("hot spares loading before the source plays: %s", ", ".join(sup.spares_pending()))
+    while (pending := sup.spares_pending()) and time.monotonic() - t0 < timeout_s:
+        sup.poll()
+        if sup.fatal:
+            return pending
+        time.sleep(poll_s)
+    if pending:
+        log.warning("hot spares of %s not loaded after %.0f s: the source plays anyway", ", ".join(pending),
+                    timeout_s)
+    else:
+        log.info("hot spares loaded in %.1f s", time.monotonic() - t0)
+    return pending
+
+
 def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], duration_s: float, rate: float,
            results_path: Optional[str], frames_path: Optional[str], port: Optional[int], log_dir: Optional[str],
            config: Optional[str] = None, drain_timeout_s: float = 900.0, on_started=None,
@@ -501,6 +575,10 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         src = open_source(source, seed, duration_s, cfg.sim.cache_dir, sim=cfg.sim, stream=True)
         src.close()
         log.info("source: %s", src.description)
+        sup.start([c for c in sup.children if c != "ingest"])
+        # the hot spares load now, before the source plays (ingest waits for the stages' liveliness), so none
+        # takes CPU from the running stages while the scene is live: the first seconds are the steady state
+        warm_spares(sup, SPARE_WAIT_S)
         sup.start()
         session = open_session(cfg.transport.zenoh_profile, connect=[endpoint])
         recorder = Recorder(session, cfg.robot)
@@ -517,10 +595,12 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         source_done = False
         memory = MemoryPeaks(sup)
         memory.start()
+        cpu = CpuMeter(sup)
         started = next_status = time.monotonic()
         slow_steps: dict = {}  # step -> the longest it took (s), when over a second: the watch was blind meanwhile
         while not stop.is_set() and not (until is not None and until.is_set()):
             t_step = time.monotonic()
+            cpu.poll(force=not source_done and recorder.source_end is not None)
             sup.poll()
             t_step = _timed(slow_steps, "supervisor.poll", t_step)
             if sup.fatal:  # a service refused its configuration: the run cannot be what was asked for
@@ -574,6 +654,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     # frames out while the scene was still playing: what a consumer gets live, not after the drive is over
     summary["frames_live"] = (sum(1 for f in recorder.frames if f["arrival_wall_ns"] <= end_wall)
                               if isinstance(end_wall, int) else None)
+    summary.update(cpu_summary(cpu, recorder.frames, end_wall))
     # a scene rendered as it played: how far its clock slipped behind real time (0 when it kept up or was cached)
     summary["source_streamed"] = src.streaming
     summary["source_clock_slip_s"] = (recorder.source_end or {}).get("clock_slip_s")

@@ -368,6 +368,13 @@ def standby(service: str, cfg: Config, poll_s: float = 0.5) -> bool:
     old = {s: _signal.signal(s, on_signal) for s in (_signal.SIGUSR1, _signal.SIGTERM, _signal.SIGINT)}
     parent = os.getppid()
     log.info("%s: standby ready (%s), waiting to take over", service, model or "no model")
+    ready_dir = os.environ.get("MMBEV_STANDBY_READY_DIR")
+    if ready_dir:  # the supervisor holds the source until every spare is loaded (Supervisor.spares_pending)
+        try:
+            with open(os.path.join(ready_dir, f"{os.getpid()}.ready"), "w"):
+                pass
+        except OSError as err:
+            log.warning("%s: could not mark the standby ready in %s: %s", service, ready_dir, err)
     while not woken.wait(poll_s):
         if os.getppid() != parent:  # the supervisor is gone: nobody will ever wake this spare
             return False

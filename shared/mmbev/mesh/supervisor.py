@@ -11,8 +11,10 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -58,6 +60,9 @@ class Supervisor:
         # own start or a restarted stage's warm-up), and spares start spare_stagger_s apart
         self.spare_delay_s, self.spare_stagger_s = spare_delay_s, spare_stagger_s
         self._next_spare = 0.0
+        # each spare writes <ready_dir>/<pid>.ready once its model is loaded (servicekit.standby), so a run can
+        # hold its source until every spare is warm (spares_ready)
+        self.ready_dir = tempfile.mkdtemp(prefix="mmbev-spares-")
         self.env = dict(os.environ if env is None else env)
         self.log_dir = log_dir
         self.backoff_s = backoff_s
@@ -67,11 +72,12 @@ class Supervisor:
         self._lock = threading.RLock()
 
     def _popen(self, c: Child, argv: list) -> subprocess.Popen:
+        env = self.env if "--standby" not in argv else dict(self.env, MMBEV_STANDBY_READY_DIR=self.ready_dir)
         out = None
         if self.log_dir:
             os.makedirs(self.log_dir, exist_ok=True)
             out = open(os.path.join(self.log_dir, f"{c.name}.log"), "ab")
-        return subprocess.Popen(argv, env=self.env, stdout=out or None, stderr=subprocess.STDOUT if out else None,
+        return subprocess.Popen(argv, env=env, stdout=out or None, stderr=subprocess.STDOUT if out else None,
                                 start_new_session=True)
 
     def _spawn(self, c: Child) -> None:
@@ -100,6 +106,41 @@ class Supervisor:
                 c.spare = self._popen(c, [*c.argv, "--standby"])
                 self._next_spare = now + self.spare_stagger_s
                 log.info("%s: standby started (pid %d)", c.name, c.spare.pid)
+
+    def start_spares(self) -> list:
+        """Start every standby child's spare now (due or not, none staggered): before the source plays, so no spare
+        loads its model while the scene runs. Returns the names whose spare started."""
+        started = []
+        with self._lock:
+            for c in self.children.values():
+                if c.standby and c.proc is not None and c.proc.poll() is None and c.spare is None:
+                    c.spare = self._popen(c, [*c.argv, "--standby"])
+                    log.info("%s: standby started (pid %d)", c.name, c.spare.pid)
+                    started.append(c.name)
+        return started
+
+    def spares_pending(self) -> list:
+        """The standby children whose spare is running but has not said it is loaded yet."""
+        return [c.name for c in self.children.values()
+                if c.spare is not None and c.spare.poll() is None
+                and not os.path.exists(os.path.join(self.ready_dir, f"{c.spare.pid}.ready"))]
+
+    def cpu_ticks(self) -> dict:
+        """{child (and "<child>.standby"): CPU ticks (utime + stime) used so far} of every running process: sampled
+        twice, the difference is each process's CPU over the interval (os.sysconf("SC_CLK_TCK") ticks a second)."""
+        out = {}
+        procs = [(n, c.proc) for n, c in self.children.items()]
+        procs += [(f"{n}.standby", c.spare) for n, c in self.children.items() if c.spare is not None]
+        for n, proc in procs:
+            if proc is None:
+                continue
+            try:
+                with open(f"/proc/{proc.pid}/stat") as f:
+                    rest = f.read().rsplit(")", 1)[1].split()
+                out[n] = (proc.pid, int(rest[11]) + int(rest[12]))
+            except (OSError, IndexError, ValueError):
+                continue
+        return out
 
     def start(self, names=None) -> None:
         """Start the children named (default: every one not started yet)."""
@@ -276,6 +317,7 @@ class Supervisor:
                 except subprocess.TimeoutExpired:
                     c.spare.kill()
                     c.spare.wait()
+        shutil.rmtree(self.ready_dir, ignore_errors=True)
         return codes
 
 

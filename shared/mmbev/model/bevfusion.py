@@ -20,6 +20,7 @@ scaled by 0.16), features at stride 8 (32x18), 32 depth bins of 1.6 m from 1 m, 
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
@@ -217,6 +218,27 @@ class LiftSplat(nn.Module):
         ego = cam @ cam_to_ego[..., :3, :3].transpose(-1, -2) + cam_to_ego[..., None, :3, 3]
         return ego.reshape(b, n, *frustum.shape)
 
+    GEOMETRY_CACHE = 8  # calibrations kept (a rig's sub-rigs of ROI cameras, at inference only)
+
+    def _geometry_cached(self, h: int, w: int, stride: int, cam_to_ego, intrinsic, image_transform) -> torch.Tensor:
+        """geometry() of the canvas, memoised at inference on the calibration's values: a rig's cameras do not move,
+        so every frame of a sub-rig lifts through the same frustum points (the matmuls and inverses were a fixed
+        share of every sparse camera pass, whatever its crop)."""
+        if self.training or torch.is_grad_enabled() or torch.jit.is_tracing():
+            return self.geometry(self.frustum(h, w, stride), cam_to_ego, intrinsic, image_transform)
+        key = (h, w, stride, str(cam_to_ego.device), *(t.detach().cpu().numpy().tobytes()
+                                                       for t in (cam_to_ego, intrinsic, image_transform)))
+        cache = self.__dict__.setdefault("_geom_cache", OrderedDict())
+        geom = cache.get(key)
+        if geom is None:
+            geom = self.geometry(self.frustum(h, w, stride), cam_to_ego, intrinsic, image_transform)
+            cache[key] = geom
+            while len(cache) > self.GEOMETRY_CACHE:
+                cache.popitem(last=False)
+        else:
+            cache.move_to_end(key)
+        return geom
+
     def cell_index(self, points: torch.Tensor, batch_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Flattened BEV cell (b * nx*ny + ix*ny + iy) of (P, 3) ego points and the mask of points inside the grid."""
         g = self.cfg.grid
@@ -245,7 +267,7 @@ class LiftSplat(nn.Module):
         depth_logits = depth_and_context[:, :, :d]
         context = depth_and_context[:, :, d:]
         stride = self.cfg.feature_stride  # the canvas is always at the feature stride, crops included
-        geom = self.geometry(self.frustum(h, w, stride), cam_to_ego, intrinsic, image_transform)
+        geom = self._geometry_cached(h, w, stride, cam_to_ego, intrinsic, image_transform)
         # Per feature cell: its D frustum points, its depth distribution and its context vector.
         geom = geom.permute(0, 1, 3, 4, 2, 5)  # (B, N, h, w, D, 3)
         prob = depth_logits.softmax(dim=2).permute(0, 1, 3, 4, 2)  # (B, N, h, w, D)

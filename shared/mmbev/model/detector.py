@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import torch
 
+from mmbev.coordinator.coordination import plan_spans, span_point_mask, window_span  # noqa: F401 (re-exported)
 from mmbev.stages.camera.ipm import BevGrid
 from mmbev.core.sensors import Rig
 
@@ -34,16 +35,6 @@ def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1) -> list:
     """The decode windows of BEV ROIs for this model (mmbev.coordinator.roi.roi_windows with its receptive-field margin)."""
     from mmbev.coordinator.roi import roi_windows as windows
     return windows(rois, grid, pad_cells=pad_cells, context_cells=HEAD_MARGIN_CELLS)
-
-
-def window_span(window, grid_size: int, context_cells: int) -> tuple:
-    """The cells a window (ix0, ix1, iy0, iy1) is decoded over: the window plus context_cells on every side,
-    clipped to the grid, with even starts and ends (the BEV backbone's stride 2)."""
-    x0, x1, y0, y1 = window
-    n, m = int(grid_size), int(context_cells)
-    ex0, ey0 = max(0, x0 - m) & ~1, max(0, y0 - m) & ~1
-    ex1, ey1 = min(n, (x1 + m + 1) & ~1), min(n, (y1 + m + 1) & ~1)
-    return ex0, ex1, ey0, ey1
 
 
 class Detector:
@@ -118,14 +109,9 @@ class Detector:
         lies in a span are pillarised, and the LiDAR BEV block runs on each span; everywhere else the map is zero.
         Returns (C, nx, ny) float32, for SparseDecoder over windows whose spans (window_span) these are: inside
         them it matches lidar_features up to the spans' edges (points beyond a span do not reach it)."""
-        g = self.cfg.grid
-        n = g.size
+        n = self.cfg.grid.size
         pts = np.ascontiguousarray(points_ego, dtype=np.float32)
-        ix = np.floor((pts[:, 0] + g.range_m) / g.cell_m)
-        iy = np.floor((pts[:, 1] + g.range_m) / g.cell_m)
-        keep = np.zeros(len(pts), dtype=bool)
-        for x0, x1, y0, y1 in spans:
-            keep |= (ix >= x0) & (ix < x1) & (iy >= y0) & (iy < y1)
+        keep = span_point_mask(pts, spans, self.cfg.grid)
         with self.amp():
             pillars = self.model.pillars([self.host.tensor("span_points", pts[keep])])
             out = torch.zeros((self.cfg.lidar_channels, n, n), device=self.device)
@@ -321,9 +307,10 @@ def _square_crop(lo: int, hi: int, side: int, n: int) -> int:
 
 
 def decode_plan(dec: SparseDecoder, plan, pipeline, detector_cfg, criticality_cfg, on_mandatory=None) -> list:
-    """Decode one frame the way its plan says, as the fusion head does. With pipeline.mandatory_first and mandatory
-    ROIs, their windows decode first and on_mandatory(boxes) gets that set before anything else runs; then an ROI
-    frame with pipeline.sparse_decode adds the other ROIs' windows, and any other frame decodes the whole grid.
+    """Decode one frame the way its plan says, as the fusion head does. With pipeline.mandatory_first, mandatory
+    ROIs and an on_mandatory, their windows decode first and on_mandatory(boxes) gets that set before anything else
+    runs; then an ROI frame with pipeline.sparse_decode adds the other ROIs' windows, and any other frame decodes
+    the whole grid.
     Boxes pass detector_cfg.score_threshold, or the lower mandatory_score_threshold when they are mandatory
     (coordination.mandatory_mask: inside a mandatory ROI, or by criticality). Returns the frame's boxes (ego
     frame); dec.fraction tells how much of the grid was computed."""
@@ -338,7 +325,11 @@ def decode_plan(dec: SparseDecoder, plan, pipeline, detector_cfg, criticality_cf
         return [b for b, m in zip(boxes, mand) if b.score >= thr or m]
 
     grid, ctx, top_k = dec.det.cfg.grid, dec.context_cells, detector_cfg.top_k
-    mwin = plan_windows(plan, grid, ctx, "mandatory") if pipeline.mandatory_first else None
+    # mandatory windows first only where this decode publishes the mandatory set (the lane off): with the lane on,
+    # the lane has published it already, and a keyframe decoding its mandatory windows and then the whole grid paid
+    # for them twice
+    first = pipeline.mandatory_first and on_mandatory is not None
+    mwin = plan_windows(plan, grid, ctx, "mandatory") if first else None
     if mwin:
         dec.add(mwin)
         if on_mandatory is not None:

@@ -67,7 +67,7 @@ def test_the_default_config_runs_mmbev():
     """The main job runs the product: the MM-BEV mechanisms are on without a profile, and the mmbev profile
     changes nothing the default does not already do."""
     cfg = load_config(environ={})
-    assert cfg.pipeline.mode == "async" and cfg.pipeline.roi and cfg.pipeline.adaptive
+    assert cfg.pipeline.mode == "lockstep" and cfg.pipeline.roi and cfg.pipeline.adaptive
     assert cfg.pipeline.lowres == "adaptive" and cfg.lane.enabled
     assert load_config(environ={}, profile="mmbev").model_dump() == cfg.model_dump()
     with pytest.raises(ConfigError, match="unknown profile"):

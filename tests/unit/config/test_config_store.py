@@ -234,7 +234,7 @@ def test_live_config_takes_live_values_only():
     before = live.config
     cfg = live.poll()
     assert cfg is not before and before.criticality.tau_motorized_s == 2.5  # swapped, never mutated
-    assert cfg.criticality.tau_motorized_s == 1.0 and cfg.pipeline.slop_s == 0.05 and cfg.pipeline.mode == "async"
+    assert cfg.criticality.tau_motorized_s == 1.0 and cfg.pipeline.slop_s == 0.05 and cfg.pipeline.mode == "lockstep"
     assert live.version == 2 and live.status()["applied"] == 1
 
 

@@ -54,7 +54,7 @@ def test_the_history_survives_a_reopen(tmp_path):
     assert again.current.version == 3 and again.resumed == {  # the same startup config: the PATCHes stay
         "from_version": 3, "startup_version": None, "changes": [], "fallback": None,
         "kept": [{"path": "criticality.d_min_m", "old": 10.0, "new": 13.0},
-                 {"path": "pipeline.mode", "old": "async", "new": "sync"}]}
+                 {"path": "pipeline.mode", "old": "lockstep", "new": "sync"}]}
     assert again.history() == before  # actor, time, changes, kind, restart_required: all kept
     assert before[1]["actor"] == "alice" and before[1]["restart_required"] == ["pipeline.mode"]
     assert again.parse_if_match(etag) == 3

@@ -56,10 +56,14 @@ def test_empty_cache_is_a_full_frame_keyframe_then_roi_frames_until_the_interval
     # a keyframe every `interval` plans
     assert sum(keyframes) == 2 and keyframes.index(True) == interval - 1
     roi = kinds[0]
-    # the two objects' ROIs, then the braking cone's three slices (mandatory, roi.cone_rois)
-    assert roi.rho_out == core.cfg.planner.rho_out and len(roi.lidar_rois) == 2 + 3
-    assert roi.lidar_roi_mandatory[2:] == [True] * 3
+    # the two objects' ROIs; the braking cone is the mandatory lane's (it decodes it at sensor rate)
+    assert roi.rho_out == core.cfg.planner.rho_out and len(roi.lidar_rois) == 2
     assert set(roi.cameras) < set(RIG.cameras)  # only the cameras that hold an ROI are in the sync group
+    # with the lane off, the full frame covers the cone itself: its three slices after the objects (mandatory)
+    off = core_for(lane={"enabled": False})
+    step(off, 0, [])
+    roi = step(off, 1, boxes).plan
+    assert len(roi.lidar_rois) == 2 + 3 and roi.lidar_roi_mandatory[2:] == [True] * 3
 
 
 def test_roi_off_profiles_plan_full_frames_with_their_fixed_sweeps():
@@ -71,7 +75,8 @@ def test_roi_off_profiles_plan_full_frames_with_their_fixed_sweeps():
 
 
 def test_a_mandatory_object_is_never_outside_the_rois_even_with_no_optional_budget():
-    core = core_for(roi={"max_optional_rois": 0, "max_lidar_area_m2": 0.0, "camera_area_fraction": 0.0})
+    core = core_for(roi={"max_optional_rois": 0, "max_lidar_area_m2": 0.0, "camera_area_fraction": 0.0,
+                         "decode_budget_fraction": 0.01}, lane={"enabled": False})
     step(core, 0, [])
     ahead = box("car", 12.0, 0.5, vx=-2.0)  # in the braking cone, closing: mandatory
     far = box("car", -40.0, 30.0)  # behind, far: optional
@@ -89,7 +94,9 @@ def test_a_mandatory_object_is_never_outside_the_rois_even_with_no_optional_budg
 
 
 def test_new_object_entering_the_braking_cone_is_inside_the_rois_at_once():
-    core = core_for()
+    """With the mandatory lane off, the full frame's ROIs hold the braking cone (with it on, the lane decodes the
+    cone: tests/unit/stages/test_mandatory_lane.py)."""
+    core = core_for(lane={"enabled": False})
     step(core, 0, [])
     known = [box("car", -25.0, 10.0, 8.0)]
     newcomer = np.array([[6.0 + dx, -2.0 + dy, 0.5, 10, 0] for dx in np.linspace(-1, 1, 5)
@@ -99,7 +106,7 @@ def test_new_object_entering_the_braking_cone_is_inside_the_rois_at_once():
         assert not s.plan.full_frame
         keep, _ = lidar_keep_mask(newcomer, dict(s.meta, rho_out=0.0), np.random.default_rng(f))
         assert keep.all()
-    off = core_for(roi={"cone_rois": False})
+    off = core_for(roi={"cone_rois": False}, lane={"enabled": False})
     step(off, 0, [])
     s = step(off, 1, known)
     keep, _ = lidar_keep_mask(newcomer, dict(s.meta, rho_out=0.0), np.random.default_rng(0))

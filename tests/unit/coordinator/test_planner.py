@@ -369,3 +369,17 @@ def test_smear_cap_is_one_plus_the_sweeps_a_mover_takes_to_streak_the_limit():
     assert BudgetPlanner(PlannerConfig(max_smear_m=0.0), SyncGroupConfig()).smear_cap(30.0)[0] is None  # 0: off
     with pytest.raises(ValueError, match="max_smear_m"):
         PlannerConfig(max_smear_m=-1.0)
+
+
+def test_a_stale_coasted_track_forces_a_keyframe():
+    from mmbev.config.schema import KeyframeConfig
+    from mmbev.coordinator.planner import KeyframeScheduler
+    ks = KeyframeScheduler(KeyframeConfig(interval=10, max_coast_age_s=1.0))
+    assert ks.decide().keyframe  # the first frame
+    assert not ks.decide(coast_age_s=0.4).keyframe
+    assert not ks.decide(coast_age_s=None).keyframe
+    d = ks.decide(coast_age_s=1.2)
+    assert d.keyframe and "coasted" in d.reason
+    off = KeyframeScheduler(KeyframeConfig(interval=10, max_coast_age_s=0.0))
+    off.decide()
+    assert not off.decide(coast_age_s=5.0).keyframe

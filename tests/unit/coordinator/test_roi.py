@@ -311,3 +311,36 @@ def test_decode_windows_cover_every_roi_and_merge_only_where_one_span_costs_no_m
         ix, iy = grid.to_cell(np.array([cx, cy]))
         assert any(x0 <= ix < x1 and y0 <= iy < y1 for x0, x1, y0, y1 in wins)
     assert roi_windows(np.zeros((0, 5)), grid) == []
+
+
+def test_the_decode_budget_admits_optional_rois_in_rank_order_and_sheds_the_rest_from_every_stage():
+    from mmbev.coordinator.coordination import window_span
+    from mmbev.coordinator.roi import DecodeBudget, roi_windows
+    from mmbev.core.geometry import BevGrid
+    grid = BevGrid(cell_m=0.8, range_m=51.2)
+    # ten optional cars spread out (no shared windows) and one pedestrian in the braking cone (mandatory)
+    boxes = [box("car", -40 + 9 * k, 25 if k % 2 else -25, size=(2.0, 4.0, 1.5)) for k in range(10)]
+    boxes.append(box("pedestrian", 6.0, 0.0, size=(0.7, 0.7, 1.8)))
+    cache = ObjectCache.from_boxes(boxes, 0)
+    params = RoiConfig(cone_rois=True)
+    free = select_rois(cache, pose(), int(0.1e9), [8.0, 0, 0], RIG, CRIT, params)
+    budget = DecodeBudget(grid, 8, 0.2)  # the cone's spans take 9% of the grid, each car's about 4%
+    held = select_rois(cache, pose(), int(0.1e9), [8.0, 0, 0], RIG, CRIT, params, budget)
+    assert len(free.lidar) == 10 + 1 + 3 and not free.dropped  # ten cars, the pedestrian, three cone pieces
+    kept = [r for r in held.lidar if not r.mandatory]
+    assert 0 < len(kept) < 10 and len(held.dropped) == 10 - len(kept)
+    assert all(r.mandatory for r in held.lidar if r.object_index == 10 or r.object_index == -1)
+    assert {r.object_index for r in held.lidar if r.object_index >= 0} >= {10}  # the mandatory one is never shed
+    ranks = sorted(r.rank for r in kept)
+    assert ranks == sorted(free_r.rank for free_r in free.lidar if not free_r.mandatory)[:len(kept)]
+    # what is decoded fits the budget: the union of the admitted ROIs' window spans
+    cover = np.zeros((grid.size, grid.size), bool)
+    for w in roi_windows(held.lidar_boxes(), grid, context_cells=8):
+        x0, x1, y0, y1 = window_span(w, grid.size, 8)
+        cover[x0:x1, y0:y1] = True
+    assert cover.mean() <= 0.2 + 0.03  # (window_span rounds its edges to the backbone's stride)
+    # a shed object gets no camera crop either
+    shed = set(held.dropped)
+    assert all(r.object_index not in shed for rs in held.cameras.values() for r in rs)
+    assert any(r.object_index in shed for rs in free.cameras.values() for r in rs)
+    assert "decode budget" in held.reason

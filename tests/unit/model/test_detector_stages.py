@@ -205,3 +205,81 @@ def test_decode_plan_keeps_low_scores_only_where_they_are_mandatory(fusion):
     behind = type(weak)("pedestrian", np.array([-30.0, 0.0, 0.9]), np.array([0.7, 0.7, 1.8]), 0.0,
                         np.array([0.0, 0.0]), score=weak.score)
     assert not mandatory_mask([behind], cold, crit)[0]
+
+
+def test_an_roi_frame_encodes_lidar_on_its_decode_spans_only_and_decodes_what_the_full_map_gives_there(fusion):
+    """The LiDAR encoder on an ROI frame decoded on windows (coordination.plan_spans): the map is zero outside the
+    spans the fusion head's decode reads, so the branch's cost follows the decoded area; inside the windows the
+    boxes are the ones the full LiDAR map gives (up to the spans' edges)."""
+    from mmbev.config.schema import load_config
+    from mmbev.coordinator.coordination import plan_spans, plan_windows
+    from mmbev.model.detector import SparseDecoder
+    from mmbev.stages.lidar.encode import LidarEncoder
+    cfg = load_config(environ={})
+    rig = load_rig()
+    ctx = cfg.pipeline.decode_context_cells
+    rng = np.random.default_rng(3)
+    centers = np.array([[12.0, 4.0], [-20.0, -15.0]])
+    pts = np.vstack([np.hstack([c + rng.normal(0, 0.8, (200, 2)), rng.uniform(0, 1.8, (200, 1)),
+                                rng.uniform(0, 255, (200, 1)), np.zeros((200, 1))]) for c in centers]
+                    + [_points(8000, seed=4)]).astype(np.float32)
+    plan = {"full_frame": False, "keyframe": False, "lidar_roi_mandatory": [False, False],
+            "lidar_rois": [[12.0, 4.0, 6.0, 4.0, 0.0], [-20.0, -15.0, 6.0, 4.0, 0.0]]}
+    grid = fusion.cfg.grid
+    spans = plan_spans(plan, grid, ctx, mandatory_first=False)
+    assert spans and plan_spans(dict(plan, keyframe=True), grid, ctx, False) is None  # keyframes: dense
+    assert plan_spans(dict(plan, full_frame=True), grid, ctx, False) is None
+    # the encoder's message for a bundle under that plan (points in the LiDAR frame: the rig's inverse)
+    to_sensor = np.linalg.inv(rig["LIDAR_TOP"].sensor_to_ego)
+    sensor = np.hstack([pts[:, :3] @ to_sensor[:3, :3].T + to_sensor[:3, 3], pts[:, 3:]]).astype(np.float32)
+    bundle = Message("bundle", 1, "0", {"points": sensor}, {"frame": 0, "plan": plan, "walls": {}, "stage_s": {}})
+    msg = LidarEncoder(rig, fusion, FrameCounter("lidar_encoder")).encode(bundle, cfg, [0, 0, 0])
+    bev = msg.arrays["bev"]
+    inside = np.zeros(bev.shape[1:], bool)
+    for x0, x1, y0, y1 in spans:
+        inside[x0:x1, y0:y1] = True
+    assert not np.any(bev[:, ~inside]) and np.any(bev[:, inside])
+    assert msg.meta["lidar_cell_fraction"] == pytest.approx(inside.mean(), abs=0.05) and inside.mean() < 0.3
+    assert msg.meta["lidar_points_kept"] < msg.meta["lidar_points"]
+    wins = plan_windows(plan, grid, ctx, "all")
+    sparse = SparseDecoder(fusion, bev, None, ctx)
+    sparse.add(wins)
+    full = SparseDecoder(fusion, fusion.lidar_features(pts), None, ctx)
+    full.add(wins)
+    near = lambda boxes: sorted((b.class_name, round(float(b.center[0])), round(float(b.center[1])))  # noqa: E731
+                                for b in boxes if np.min(np.hypot(*(np.asarray(b.center[:2]) - centers).T)) < 3)
+    assert near(sparse.boxes(0.2)) == near(full.boxes(0.2)) and near(full.boxes(0.2))
+
+
+def test_with_the_lane_on_a_keyframe_decodes_the_grid_once(fusion):
+    """The lane publishes the mandatory set, so the fusion head's keyframe does not decode its mandatory windows
+    first and then the whole grid again (on_mandatory None); with the lane off it still goes mandatory first."""
+    from mmbev.config.schema import CriticalityConfig, DetectorConfig, load_config
+    from mmbev.coordinator.coordination import mandatory_first_decode
+    from mmbev.model.detector import SparseDecoder, decode_plan
+    _, lidar = _clustered(fusion, seed=5, half_range=30)
+    plan = {"full_frame": True, "keyframe": True, "lidar_rois": [[10.0, 0.0, 6.0, 4.0, 0.0]],
+            "lidar_roi_mandatory": [True]}
+    on = load_config(environ={})
+    assert on.lane.enabled and not mandatory_first_decode(on)
+    assert mandatory_first_decode(load_config(profile="dense", environ={}))
+    dec = SparseDecoder(fusion, lidar, None)
+    decode_plan(dec, plan, on.pipeline, DetectorConfig(), CriticalityConfig(), None)
+    assert dec.dense and dec.windows == [] and dec.cells == 0
+    staged, seen = SparseDecoder(fusion, lidar, None), []
+    decode_plan(staged, plan, on.pipeline, DetectorConfig(), CriticalityConfig(), seen.append)
+    assert seen and staged.windows and staged.dense  # lane off: mandatory windows first, then the grid
+
+
+def test_the_lift_geometry_is_memoised_per_calibration_and_matches_a_fresh_one(fusion):
+    rig = load_rig()
+    images = _images(fusion, rig, seed=2)
+    first = fusion.camera_features(images, rig)
+    lift = fusion.model.view_transform
+    assert len(lift.__dict__.get("_geom_cache", {})) >= 1
+    lift.__dict__["_geom_cache"].clear()
+    again = fusion.camera_features(images, rig)
+    np.testing.assert_array_equal(first, again)
+    sub = type(rig)({c: rig[c] for c in rig.cameras[:2]}, rig.vehicle)  # another calibration: its own entry
+    fusion.camera_features({c: images[c] for c in sub.cameras}, sub)
+    assert len(lift.__dict__["_geom_cache"]) == 2

@@ -8,32 +8,13 @@ Pure numpy / OpenCV.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
-from mmbev.core.geometry import project_to_image, transform_points
+from mmbev.core.geometry import BevGrid, project_to_image, transform_points  # BevGrid: re-exported
 from mmbev.core.sensors import Rig
 
 FEATURES = ("intensity", "gradient", "coverage")
-
-
-@dataclass(frozen=True)
-class BevGrid:
-    cell_m: float = 0.5
-    range_m: float = 50.0  # the grid covers [-range, range) in x and y, ego frame
-
-    @property
-    def size(self) -> int:
-        return int(round(2 * self.range_m / self.cell_m))
-
-    def cell_centers(self) -> tuple[np.ndarray, np.ndarray]:
-        c = -self.range_m + (np.arange(self.size) + 0.5) * self.cell_m
-        return np.meshgrid(c, c, indexing="ij")  # [ix, iy] -> x, y
-
-    def to_cell(self, xy: np.ndarray) -> np.ndarray:
-        return np.floor((np.asarray(xy) + self.range_m) / self.cell_m).astype(np.int64)
 
 
 class IpmEncoder:

@@ -3,7 +3,8 @@ conv fuser, BEV backbone and CenterPoint-style heads (top-k, per-class NMS); wit
 re-weighting the proposer's boxes. When the camera features are late past the deadline or absent, it decodes
 LiDAR-only (the fusion model with an empty camera map, which it was trained for) and marks the frame so. Boxes leave
 in the global frame with tracked velocities and the frame's latency record (per stage and end to end). An ROI frame
-also carries the tracked objects it did not look at, moved by v*dt (roi.coast_max_s; meta "coasted" counts them).
+also carries the tracked objects it did not look at, moved by v*dt (roi.coast_max_s; meta "coasted" counts them,
+"coasted_tracks" gives each one's age by track id, "coasted_age_max_s" the oldest).
 
 With the mandatory lane on (lane.enabled, the default), services/mandatory_lane publishes detections/mandatory at
 sensor rate and this stage publishes full frames only. Mandatory first (pipeline.mandatory_first, lane off): right
@@ -226,6 +227,11 @@ class FusionHead:
                                                                          lf.meta["t"], lf.meta["q"]),
                                             cfg.roi.coast_max_s)
             boxes = boxes + coasted
+        seen = self.tracker.last_seen_ns() if coasted else {}
+        # each coasted box marked with its age (s since its track was last observed), so a consumer tells a
+        # measured box from an extrapolated one; the coordinator's keyframe policy reads the oldest
+        coasted_ages = {str(b.track_id): round((lf.stamp_ns - seen.get(b.track_id, lf.stamp_ns)) * 1e-9, 3)
+                        for b in coasted}
         stage["fusion"] = time.perf_counter() - t0
         now = time.time_ns()
         meta = frame_meta(lf.meta, stage_s=stage, lidar_only=lidar_only, output_wall_ns=now,
@@ -234,7 +240,9 @@ class FusionHead:
                           mandatory_latency_s=mandatory_latency_s, lidar_points=lf.meta.get("lidar_points"),
                           lidar_points_kept=lf.meta.get("lidar_points_kept"),
                           roi_point_fraction=lf.meta.get("roi_point_fraction"), decode_fraction=decode_fraction,
-                          coasted=len(coasted),
+                          coasted=len(coasted), coasted_tracks=coasted_ages,
+                          coasted_age_max_s=max(coasted_ages.values()) if coasted_ages else None,
+                          lidar_cell_fraction=lf.meta.get("lidar_cell_fraction"),
                           **plan_record(plan), **extra_cam)
         meta.pop("plan", None)  # the record keeps the plan's summary, not its ROI lists
         walls[2] = now

@@ -129,6 +129,11 @@ class Tracker:
                              track_id=tr.track_id)
         return out
 
+    def last_seen_ns(self) -> dict:
+        """{track id: stamp of its last observation} of the live tracks (a coasted box's age is the frame's stamp
+        minus its track's)."""
+        return {t.track_id: t.stamp_ns for t in self._tracks}
+
     def coasting(self, stamp_ns: int, outside, max_age_s: float) -> list[Box3D]:
         """Boxes of the tracks the frame at stamp_ns did not observe, moved to stamp_ns along their fitted line,
         last seen at most max_age_s before it, and whose moved centre outside(xy: (N, 2) global) -> (N,) bool says

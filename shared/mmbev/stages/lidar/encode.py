@@ -8,6 +8,10 @@ newest sweep.
 ROI-aware voxelization (the bundle's plan, mmbev.coordinator.coordination.lidar_keep_mask): on an ROI frame the
 points inside the LiDAR ROIs are kept (the mandatory ones among them always), the others with probability rho_out,
 before pillarisation; a keyframe or full-frame plan keeps every point. The draw is seeded by the frame number.
+An ROI frame that the fusion head decodes on windows (pipeline.sparse_decode) runs the branch on those windows'
+spans only (coordinator.coordination.plan_spans, Detector.lidar_features_spans): the points in them are pillarised, the
+LiDAR block runs per span and the map is zero elsewhere, so the encoder's cost follows the decoded area
+(lidar_cell_fraction in the frame record).
 """
 from __future__ import annotations
 
@@ -15,7 +19,9 @@ import time
 
 import numpy as np
 
-from mmbev.coordinator.coordination import lidar_keep_mask
+from typing import Optional
+
+from mmbev.coordinator.coordination import lidar_keep_mask, mandatory_first_decode, plan_spans, span_point_mask
 from mmbev.core.health import InputHealth
 from mmbev.stages.record import frame_meta
 from mmbev.stages.lidar.proposer import propose
@@ -48,6 +54,18 @@ class LidarEncoder:
         health.upstream(b.valid, b.meta, "the bundle")
         pts = b.arrays["points"]
         xyz = pts[:, :3] @ self.to_ego[:3, :3].T + self.to_ego[:3, 3]
+        spans = self.spans(b.meta.get("plan"), cfg, b.meta.get("frame"), health)
+        if spans is not None:  # an ROI frame decoded on windows: the branch runs on their spans only
+            keep = span_point_mask(xyz, spans, self.detector.cfg.grid)
+            pts_in = np.hstack([xyz[keep], pts[keep, 3:5]])
+            bev = self.detector.lidar_features_spans(pts_in, spans).astype(np.float16)
+            cells = sum((x1 - x0) * (y1 - y0) for x0, x1, y0, y1 in spans)
+            meta = frame_meta(b.meta, stage_s={"lidar_encoder": time.perf_counter() - t0},
+                              lidar_points=int(len(keep)), lidar_points_kept=int(keep.sum()),
+                              roi_point_fraction=float(keep.mean()) if len(keep) else 0.0,
+                              lidar_cell_fraction=min(1.0, cells / float(self.detector.cfg.grid.size ** 2)),
+                              detector=self.detector.kind)
+            return self._message(b, {"bev": bev}, meta, health, walls)
         try:
             keep, roi_fraction = lidar_keep_mask(xyz, b.meta.get("plan"), np.random.default_rng(int(b.meta["frame"])))
         except (ValueError, TypeError) as err:  # a malformed plan: counted once-logged, the frame runs dense
@@ -65,6 +83,22 @@ class LidarEncoder:
         meta = frame_meta(b.meta, stage_s={"lidar_encoder": time.perf_counter() - t0}, lidar_points=int(len(keep)),
                           lidar_points_kept=int(len(pts)), roi_point_fraction=roi_fraction,
                           detector="classical" if self.detector is None else self.detector.kind, **strings)
+        return self._message(b, arrays, meta, health, walls)
+
+    def spans(self, plan, cfg, frame, health) -> Optional[list]:
+        """The BEV cell spans the fusion head's sparse decode will read on this frame (coordinator.coordination.plan_spans),
+        or None: a dense pass (keyframe, full frame, classical detector, sparse decode off)."""
+        pc = cfg.pipeline
+        if self.detector is None or not (pc.roi and pc.sparse_decode) or not plan:
+            return None
+        try:
+            return plan_spans(plan, self.detector.cfg.grid, pc.decode_context_cells, mandatory_first_decode(cfg))
+        except (ValueError, TypeError) as err:  # a malformed plan: counted once-logged, the frame runs dense
+            self.counter.count("bad_plan", f"frame {frame}: {err}")
+            health.require(False, f"malformed plan ({err}): dense pass")
+            return None
+
+    def _message(self, b, arrays: dict, meta: dict, health, walls: list) -> messages.Message:
         walls[2] = time.time_ns()
         meta["walls"]["lidar_encoder"] = walls
         if not health.valid:

@@ -67,7 +67,10 @@ class Pacer:
     fusion, started when both its features and frame N-1's output were in, is predicted to end within the
     encoders' time (medians of the last JIT_HISTORY frames as this pacer saw the topics), less lead_s (half a sweep
     period: a bundle can only leave when a sweep arrives). Fresher inputs, but a frame can lose up to a sweep period
-    to those release points (live, 11% fewer frames: off by default)."""
+    to those release points. overlap (pipeline.pace_overlap) is the share of the encoders' time that may run
+    beside frame N's fusion: 1 releases N+1 so its features arrive as N ends; 0 releases it when N's fusion is
+    predicted to end (lockstep's admission, without waiting for N's output to come back). On a CPU with no idle
+    core, overlapping stages only slows both, so MM-BEV admits at 0."""
 
     ACTIVE_S = 3.0
     JIT_HISTORY = 9
@@ -75,7 +78,8 @@ class Pacer:
 
     TOPICS = (("lidar", "feature/lidar"), ("camera", "feature/camera"), ("fusion", "detections"))
 
-    def __init__(self, subscribers: dict, strict: bool = False, jit: bool = False, lead_s: float = 0.025):
+    def __init__(self, subscribers: dict, strict: bool = False, jit: bool = False, lead_s: float = 0.025,
+                 overlap: float = 1.0):
         """subscribers: {"lidar", "camera", "fusion"} -> poll() of the decoded headers of the feature/lidar,
         feature/camera and detections topics (the frame id is all that is needed). strict (lockstep mode): the
         next bundle waits for the fusion head to answer this one, not the one before (one frame in the whole
@@ -83,6 +87,7 @@ class Pacer:
         self.strict = strict
         self.jit = bool(jit) and not strict
         self.lead_s = float(lead_s)
+        self.overlap = min(1.0, max(0.0, float(overlap)))
         self._subs = subscribers
         self._last = {name: -1 for name in self._subs}  # newest frame each stage answered
         self._seen = {name: -1e9 for name in self._subs}  # when
@@ -151,7 +156,7 @@ class Pacer:
             return False
         enc_s, fus_s = t
         start = max(feats, self._at["fusion"].get(f - 1, feats))
-        return time.monotonic() < start + fus_s - enc_s - self.lead_s
+        return time.monotonic() < start + fus_s - self.overlap * enc_s - self.lead_s
 
     def ready(self, timeout_s: float) -> bool:
         if self.frame is None:
