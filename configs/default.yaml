@@ -66,6 +66,7 @@ roi:
   max_optional_rois: 32
   max_lidar_area_m2: 2000.0
   camera_area_fraction: 0.5
+  miss_coast_s: 0.35
   decode_budget_fraction: 0.2
   cone_rois: true
   cone_margin_m: 2.0
@@ -84,7 +85,7 @@ planner:
   grow_headroom: 0.1
   rho_out: 0.25
   points_per_sweep: 34000.0
-  max_smear_m: 1.0
+  max_smear_m: 6.0
   forgetting: 0.9
   min_samples: 3
   outlier_factor: 4.0

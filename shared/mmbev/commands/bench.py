@@ -157,7 +157,7 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
         if not dec.dense and dec.windows and cfg.roi.coast_max_s > 0:  # as the fusion head: the shed ones coast
             coasted = tracker.coasting(fr["stamp_ns"], outside_windows(dec.windows, det.cfg.grid,
                                                                        ego.pose.translation, ego.pose.rotation),
-                                       cfg.roi.coast_max_s)
+                                       cfg.roi.coast_max_s, cfg.roi.miss_coast_s)
             tracked = tracked + coasted
             g2e = np.linalg.inv(pose)
             boxes = boxes + [replace(b, center=(g2e[:3, :3] @ np.asarray(b.center, float) + g2e[:3, 3]))

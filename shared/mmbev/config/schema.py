@@ -178,6 +178,10 @@ class RoiConfig(_Section):
     max_optional_rois: int = Field(32, ge=0, le=1000, description="Optional objects kept at most (mandatory ones not counted)")
     max_lidar_area_m2: float = Field(2000.0, ge=0, le=1e5, description="Summed LiDAR ROI area optional ROIs may fill (m^2)")
     camera_area_fraction: float = Field(0.5, ge=0, le=1, description="Per camera, the image share optional ROIs may fill")
+    miss_coast_s: float = Field(
+        0.35, ge=0, le=2, description="An ROI frame also coasts a track its windows looked at but did not detect, when "
+                                      "it was last seen at most this long before (one missed detection of a sparse "
+                                      "or far object does not drop it from the output; s, 0: off)")
     decode_budget_fraction: float = Field(
         0.2, gt=0, le=1, description="With pipeline.sparse_decode, the share of the BEV grid an ROI frame's decode "
                                       "windows (with their context) may cover: mandatory ROIs first, then optional "
@@ -211,7 +215,7 @@ class PlannerConfig(_Section):
     grow_headroom: float = Field(0.1, ge=0, le=0.9, description="Raising a knob needs predicted <= (1 - this) x budget")
     rho_out: float = Field(0.25, ge=0, le=1, description="Keep-probability of LiDAR points outside the ROIs on ROI frames")
     points_per_sweep: float = Field(34000.0, gt=0, le=1e7, description="LiDAR work per sweep until measured (points)")
-    max_smear_m: float = Field(1.0, ge=0, le=50, description="ROI configurations: cap the sweeps so the fastest mover (cache, at least the ego's speed) streaks at most this far over them (m); 0: no cap")
+    max_smear_m: float = Field(6.0, ge=0, le=50, description="ROI configurations: cap the sweeps so the fastest mover (cache, at least the ego's speed) streaks at most this far over them (m); 0: no cap. The model reads the streak (its dt channel): at 1 m the highway's full frames ran on 1 sweep and found 52-55% of all objects live against dense's 67% on 10; at 6 m (5 sweeps at 30 m/s, 10 in town) 66%")
     forgetting: float = Field(0.9, ge=0.5, le=0.999, description="Latency model: weight old samples keep per new one")
     min_samples: int = Field(3, ge=1, le=100, description="Latency model: samples before a stage predicts")
     outlier_factor: float = Field(4.0, ge=1, le=100, description="Latency model: residuals clipped at this many mean absolute residuals")

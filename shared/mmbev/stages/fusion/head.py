@@ -225,7 +225,7 @@ class FusionHead:
             # an ROI frame saw only its windows: what it did not look at is not gone (tracking.Tracker.coasting)
             coasted = self.tracker.coasting(lf.stamp_ns, outside_windows(dec.windows, detector.cfg.grid,
                                                                          lf.meta["t"], lf.meta["q"]),
-                                            cfg.roi.coast_max_s)
+                                            cfg.roi.coast_max_s, cfg.roi.miss_coast_s)
             boxes = boxes + coasted
         seen = self.tracker.last_seen_ns() if coasted else {}
         # each coasted box marked with its age (s since its track was last observed), so a consumer tells a

@@ -134,10 +134,12 @@ class Tracker:
         minus its track's)."""
         return {t.track_id: t.stamp_ns for t in self._tracks}
 
-    def coasting(self, stamp_ns: int, outside, max_age_s: float) -> list[Box3D]:
+    def coasting(self, stamp_ns: int, outside, max_age_s: float, miss_age_s: float = 0.0) -> list[Box3D]:
         """Boxes of the tracks the frame at stamp_ns did not observe, moved to stamp_ns along their fitted line,
         last seen at most max_age_s before it, and whose moved centre outside(xy: (N, 2) global) -> (N,) bool says
-        the frame did not look at. Their velocity and id are the track's, their score its last detection's."""
+        the frame did not look at -- or, looked at but missed, last seen at most miss_age_s before it (a track
+        survives one missed detection, as trackers keep a track through a few misses). Their velocity and id are
+        the track's, their score its last detection's."""
         stamp_ns = int(stamp_ns)
         max_age_ns = int(max_age_s * 1e9)
         cand = [t for t in self._tracks if 0 < stamp_ns - t.stamp_ns <= max_age_ns]
@@ -145,6 +147,7 @@ class Tracker:
             return []
         xy = np.array([t.position + t.velocity * ((stamp_ns - t.stamp_ns) * 1e-9) for t in cand])
         keep = np.asarray(outside(xy), dtype=bool).reshape(-1)
+        keep |= np.array([stamp_ns - t.stamp_ns <= miss_age_s * 1e9 for t in cand])
         out = []
         for t, p, k in zip(cand, xy, keep):
             if k:
