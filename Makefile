@@ -14,9 +14,10 @@ setup: $(BIN)/python
 test: setup
 	$(BIN)/python -m pytest -q
 
-# The main job: a 30 s synthetic scene through the whole six-process mesh, summary in out/demo/.
+# The main job: a 30 s synthetic scene through the whole six-process mesh (MM-BEV, the default config), then the
+# same scene under the two baselines it replaces (dense lockstep, scheduler-only), side by side in out/demo/summary.md.
 demo: setup
-	$(BIN)/mmbev demo --out out/demo
+	$(BIN)/mmbev demo --out out/demo --baselines dense,scheduler-only
 
 up: setup
 	$(BIN)/mmbev up --source sim:urban --seed 7 --results out/up/results.json --frames out/up/frames.jsonl

@@ -1,6 +1,6 @@
 """The mmbev profile through the whole mesh over real Zenoh (short scene): the coordinator's plans reach every
-stage, ROI frames run between keyframes (fewer LiDAR points, camera crops of the ROI cameras only, the braking cone
-as mandatory ROIs), and the mandatory lane publishes the mandatory set beside the full frames at its own rate,
+stage, ROI frames run between keyframes (the LiDAR encoder on the decode spans only, camera crops of the ROI cameras
+only, the decode within its budget), and the mandatory lane publishes the mandatory set beside the full frames at its own rate,
 whatever theirs."""
 from __future__ import annotations
 
@@ -47,11 +47,13 @@ def test_plans_flow_and_roi_frames_happen(mmbev_run):
     assert any(f["plan_keyframe"] for f in planned), "no keyframe plan"
     roi = [f for f in planned if not f["plan_full_frame"]]
     assert roi, "no ROI frame"
+    from mmbev.config.schema import RoiConfig
     for f in roi:
-        assert f["lidar_points_kept"] < f["lidar_points"]  # points outside the ROIs thinned by rho_out
+        assert f["lidar_points_kept"] < f["lidar_points"]  # only the points in the decode spans are pillarised
         assert len(f["roi_cameras"]) < 6 or f["camera_roi_count"] > 0
-        # the braking cone rides along as mandatory ROIs on every ROI frame (roi.cone_rois), decoded first
-        assert f["mandatory_roi_count"] >= 3
+        # the LiDAR encoder ran on the spans the decode reads, and the decode stayed near its budget (the merged
+        # windows' bounding boxes cover a little more than the union the selector budgets)
+        assert 0 < f["lidar_cell_fraction"] < 1 and 0 < f["decode_fraction"] <= RoiConfig().decode_budget_fraction + 0.15
     for f in planned:
         if f["plan_full_frame"]:
             assert f["lidar_points_kept"] == f["lidar_points"]

@@ -285,7 +285,7 @@ def parse_mesh_scenes(text: str, default_duration_s: float) -> list:
 def _live_recall(summary: dict, results_path: str) -> dict:
     """The live results (what the mesh had published at each keyframe instant) scored by bucket."""
     from mmbev.config.schema import load_config
-    from mmbev.evaluation.nuscenes import EvaluationError, evaluate
+    from mmbev.evaluation.nuscenes import EvaluationError, evaluate, recall_timeline
     try:
         metrics = evaluate(summary["dataset"], results_path, load_config())
     except (EvaluationError, ValueError, KeyError, OSError) as err:
@@ -295,6 +295,10 @@ def _live_recall(summary: dict, results_path: str) -> dict:
     out = {b: {"matched": buckets[b].get("matched"), "objects": buckets[b].get("objects")} for b in BUCKETS
            if b in buckets}
     out["mAP"], out["mAVE"] = metrics["nuscenes"].get("mAP"), metrics["nuscenes"]["tp_errors"].get("mAVE")
+    try:  # the same, from the first keyframe with anything published on (start-up apart)
+        out["from_first_output"] = recall_timeline(summary["dataset"], results_path, load_config())["from_first_output"]
+    except (EvaluationError, ValueError, KeyError, OSError) as err:
+        log.warning("the from-first-output scoring of %s failed: %s", results_path, err)
     return out
 
 
@@ -351,6 +355,11 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
             m = sum((x.get("live_recall") or {}).get(b, {}).get("matched") or 0 for x in rs)
             n = sum((x.get("live_recall") or {}).get(b, {}).get("objects") or 0 for x in rs)
             recall[b] = {"matched": m, "objects": n, "recall": m / n if n else None}
+            fm = sum(((x.get("live_recall") or {}).get("from_first_output") or {}).get(b, {}).get("matched") or 0
+                     for x in rs)
+            fn = sum(((x.get("live_recall") or {}).get("from_first_output") or {}).get(b, {}).get("objects") or 0
+                     for x in rs)
+            recall[b]["from_first_output"] = {"matched": fm, "objects": fn, "recall": fm / fn if fn else None}
         segs = sorted({k for x in rs for k in x.get("breakdown", {})})
         procs = sorted({k for x in rs for k in x.get("cpu_cores", {}) if not k.endswith(".standby")})
         table[prof] = {**{k: _median(x.get(k) for x in rs) for k in MESH_KEYS}, "scene_s": duration_s,
@@ -493,12 +502,16 @@ def markdown(h: dict, agg: dict, mesh: dict, args_desc: str) -> str:
                   "then, moved by v*dt. Every run is in bench.json under mesh.<config>.runs.", "",
                   "| config | full frames out while playing | full-frame rate Hz | e2e mean ms | e2e p95 ms | "
                   "mandatory out: rate Hz | mandatory mean ms | mandatory p95 ms | live recall all | geometry | "
-                  "safety | LiDAR-only | stalls |", "|" + "---|" * 13]
+                  "safety | geometry from the first output on | safety from the first output on | LiDAR-only | "
+                  "stalls |", "|" + "---|" * 15]
         for p, m in mesh.items():
             rec = m.get("live_recall") or {}
             cells = [_f((rec.get(b) or {}).get("recall") and 100 * rec[b]["recall"])
                      + f" ({(rec.get(b) or {}).get('matched')}/{(rec.get(b) or {}).get('objects')})"
                      for b in ("all", "geometry_critical", "safety_critical")]
+            cells += [f"{(rec.get(b) or {}).get('from_first_output', {}).get('matched')}/"
+                      f"{(rec.get(b) or {}).get('from_first_output', {}).get('objects')}"
+                      for b in ("geometry_critical", "safety_critical")]
             lines.append(f"| {p} | {_f(m.get('frames_live'), '{:d}')} | {_f(m.get('full_rate_hz'), '{:.2f}')} | "
                          f"{_f(m['e2e_mean_s'] and m['e2e_mean_s'] * 1e3, '{:.0f}')} | "
                          f"{_f(m['e2e_p95_s'] and m['e2e_p95_s'] * 1e3, '{:.0f}')} | "

@@ -17,7 +17,7 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--duration", type=float, default=30.0)
     p.add_argument("--mode", choices=("sync", "lockstep", "async"), default=None,
-                   help="override the profile's scheduler (default: the config's, async)")
+                   help="override the profile's scheduler (default: the config's, lockstep)")
     p.add_argument("--profile", default=None)
     p.add_argument("--out", default="out/demo", help="folder for summary.md, summary.json and the plots")
     p.add_argument("--port", type=int, default=None)
@@ -26,6 +26,9 @@ def add_arguments(p) -> None:
     p.add_argument("--min-frame-rate", type=float, default=0.5,
                    help="exit non-zero when fewer full frames per second of scene came out while it played (an idle "
                         "2-core CPU gives 2-4)")
+    p.add_argument("--baselines", default="",
+                   help="also run these profiles on the same scene afterwards (e.g. dense,scheduler-only) and add a "
+                        "side-by-side table of the live figures (summary.md, baselines/)")
     p.add_argument("--min-lane-rate", type=float, default=5.0,
                    help="exit non-zero when the mandatory lane published at a lower rate (Hz; it runs at lane.rate_hz)")
 
@@ -51,7 +54,7 @@ def health_problems(summary: dict, duration_s: float, min_frame_rate: float, min
     return problems
 
 
-def _plots(frames: list, out: Path) -> list:
+def _plots(frames: list, out: Path, lane: list = ()) -> list:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -63,12 +66,17 @@ def _plots(frames: list, out: Path) -> list:
     lat = np.array([f["e2e_latency_s"] * 1e3 for f in frames])
     lidar_only = np.array([f["lidar_only"] for f in frames])
     fig, ax = plt.subplots(figsize=(9, 3.5))
-    ax.plot(t, lat, ".-", lw=0.8, ms=3, label="fused")
+    lane = [r for r in lane if isinstance(r.get("exposure_wall_ns"), int) and r.get("mandatory_latency_s") is not None]
+    if lane:  # the mandatory lane's outputs: the braking cone and the mandatory objects at sensor rate
+        tl = np.array([(r["exposure_wall_ns"] - t0) * 1e-9 for r in lane])
+        ax.plot(tl, [r["mandatory_latency_s"] * 1e3 for r in lane], ".", ms=2, color="tab:green", alpha=0.7,
+                label=f"mandatory lane ({len(lane)} outputs)")
+    ax.plot(t, lat, ".-", lw=0.8, ms=3, label="full frame, fused")
     if lidar_only.any():
-        ax.plot(t[lidar_only], lat[lidar_only], "rx", label="LiDAR-only")
+        ax.plot(t[lidar_only], lat[lidar_only], "rx", label="full frame, LiDAR-only")
     ax.set_xlabel("sensor time (s)")
-    ax.set_ylabel("end-to-end latency (ms)")
-    ax.set_title(f"{len(frames)} frames processed")
+    ax.set_ylabel("sensor exposure -> published (ms)")
+    ax.set_title(f"{len(frames)} full frames, {len(lane)} mandatory-lane outputs")
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -93,6 +101,67 @@ def _plots(frames: list, out: Path) -> list:
     return files
 
 
+def side_by_side(args, out: Path, summary: dict, baselines: list) -> list:
+    """The demo's run beside the baseline profiles, each run on the same cached scene right after it: the live
+    figures (frames out while playing, e2e, the lane, live recall by bucket, CPU per full frame)."""
+    from mmbev.commands.bench import _live_recall
+    from mmbev.mesh.processes import run_up
+    rows = [(args.profile or "mmbev (default)", summary, _live_recall(summary, str(out / "results.json")))]
+    for prof in baselines:
+        d = out / "baselines" / prof
+        d.mkdir(parents=True, exist_ok=True)
+        s = run_up(f"sim:{args.scenario}", args.seed, None, prof, args.duration, 1.0, str(d / "results.json"),
+                   str(d / "frames.jsonl"), None, str(d / "logs"), status_every_s=0)
+        rows.append((prof, s, _live_recall(s, str(d / "results.json"))))
+    lines = ["", f"## Side by side: the same {args.duration:g} s scene, run one after another", "",
+             "| config | full frames out while playing | e2e mean / p95 (ms) | mandatory set: rate, p95 (ms) | "
+             "live recall all | geometry-critical | safety-critical | full-frame CPU per frame (ms) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, s, rec in rows:
+        def cell(b):
+            r = rec.get(b) or {}
+            n = r.get("objects") or 0
+            return f"{100 * r['matched'] / n:.1f}% ({r['matched']}/{n})" if n else "n/a"
+        lane = (f"{_hz(s.get('lane_rate_hz'))}, {_ms(s.get('lane_latency_p95_s'))}" if s.get("lane_frames")
+                else f"with each frame, {_ms(s.get('mandatory_p95_s'))}")
+        lines.append(f"| {name} | {s.get('frames_live')} | {_ms(s.get('e2e_mean_s'))} / {_ms(s.get('e2e_p95_s'))} | "
+                     f"{lane} | {cell('all')} | {cell('geometry_critical')} | {cell('safety_critical')} | "
+                     f"{_ms(s.get('cpu_s_per_full_frame'))} |")
+    return lines
+
+
+def _recall_plot(timeline: dict, out: Path) -> str:
+    """recall.png: live recall per bucket over the scene, keyframe by keyframe (cumulative), and each keyframe's own."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = timeline["keyframes"]
+    t = np.array([r["t_s"] for r in rows])
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    for b, c in (("all", "tab:blue"), ("geometry_critical", "tab:red"), ("safety_critical", "tab:orange")):
+        m = np.cumsum([r[b][0] for r in rows])
+        n = np.cumsum([r[b][1] for r in rows])
+        if n[-1] == 0:
+            continue
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ax.plot(t, 100 * m / n, "-", color=c, label=f"{b}, cumulative ({m[-1]}/{n[-1]})")
+            own = np.array([100 * r[b][0] / r[b][1] if r[b][1] else np.nan for r in rows])
+        ax.plot(t, own, ".", color=c, ms=4, alpha=0.5)
+    none = [r["t_s"] for r in rows if not r["output"]]
+    if none:
+        ax.plot(none, [0] * len(none), "kx", label="keyframe with nothing published yet")
+    ax.set_xlabel("scene time (s)")
+    ax.set_ylabel("live recall (%)")
+    ax.set_ylim(-3, 103)
+    ax.set_title("live recall by criticality bucket (dots: each keyframe alone)")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "recall.png", dpi=110)
+    plt.close(fig)
+    return "recall.png"
+
+
 def _ms(v):
     return "n/a" if v is None else f"{v * 1e3:.1f}"
 
@@ -107,7 +176,7 @@ def _num(v):
 
 def run(args) -> int:
     from mmbev.config.schema import ConfigError, load_config
-    from mmbev.evaluation.nuscenes import EvaluationError, evaluate
+    from mmbev.evaluation.nuscenes import EvaluationError, evaluate, recall_timeline
     from mmbev.mesh.processes import run_up
     logging.basicConfig(level=logging.INFO, format="%(asctime)s demo %(levelname)s: %(message)s")
     out = Path(args.out)
@@ -122,7 +191,17 @@ def run(args) -> int:
         print(f"mmbev demo: {e}", file=sys.stderr)
         return 2
     frames = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines() if line.strip()]
-    plots = _plots(frames, out)
+    try:
+        timeline = recall_timeline(summary["dataset"], out / "results.json", cfg)
+    except (EvaluationError, ValueError) as e:
+        print(f"mmbev demo: no recall timeline: {e}", file=sys.stderr)
+        timeline = None
+    lane_path = out / "frames.lane.jsonl"
+    lane = [json.loads(line) for line in lane_path.read_text().splitlines() if line.strip()] \
+        if lane_path.exists() else []
+    plots = _plots(frames, out, lane)
+    if timeline and timeline["keyframes"]:
+        plots.append(_recall_plot(timeline, out))
     recall = metrics["criticality_recall"]["buckets"]
     lc = summary.get("live_coverage") or {}
     problems = health_problems(summary, args.duration, args.min_frame_rate, args.min_lane_rate)
@@ -181,16 +260,27 @@ def run(args) -> int:
     for bucket, r in recall.items():
         val = "n/a" if r.get("recall") is None else f"{r['recall']:.3f}"
         lines.append(f"| {bucket} | {val} | {r.get('matched')} / {r.get('objects')} |")
+    if timeline:
+        lines += ["", f"From the first published output on ({timeline['keyframes_before_first_output']} keyframe(s) "
+                  "before it, which the strict figures above count as missed):", "",
+                  "| recall bucket | strict | from the first output on |", "|---|---|---|"]
+        for b in ("all", "geometry_critical", "safety_critical", "mandatory", "optional"):
+            a, f = timeline["strict"][b], timeline["from_first_output"][b]
+            lines.append(f"| {b} | {a['matched']} / {a['objects']} | {f['matched']} / {f['objects']} |")
     lines += ["", "| service | peak RSS (MB) | peak PSS (MB) |", "|---|---|---|"]
     lines += [f"| {n} | {v} | {summary['peak_pss_mb'].get(n, 0)} |" for n, v in summary["peak_rss_mb"].items()]
     lines += ["", "RSS counts shared pages (Zenoh shared-memory pools, libraries) in every process that maps them; "
               "PSS divides them among their users, so PSS adds up to what the mesh holds."]
     lines += [""] + [f"![{p}]({p})" for p in plots]
+    baselines = [b for b in args.baselines.split(",") if b.strip()] if args.baselines else []
+    if baselines:
+        lines += side_by_side(args, out, summary, baselines)
     if problems:
         lines += ["", "## Problems", ""] + [f"- {p}" for p in problems]
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
-    (out / "summary.json").write_text(json.dumps({"run": summary, "metrics": metrics, "problems": problems},
+    (out / "summary.json").write_text(json.dumps({"run": summary, "metrics": metrics, "problems": problems,
+                                                  "recall_timeline": timeline},
                                                  indent=2, default=str))
     print(text)
     print(f"wrote {out}/summary.md, summary.json, {', '.join(plots)}")

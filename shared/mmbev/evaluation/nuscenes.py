@@ -603,6 +603,35 @@ def evaluate(dataroot, results_path, cfg: Config, eval_set: Optional[str] = None
     })
 
 
+def recall_timeline(dataroot, results_path, cfg: Config, eval_set: Optional[str] = None) -> dict:
+    """Recall by criticality bucket keyframe by keyframe, in time order (bucketed_recall of each sample alone), and
+    pooled two ways: over every keyframe (strict: a keyframe before the mesh published anything counts as missed)
+    and from the first keyframe whose results hold any box on ("from_first_output")."""
+    nusc = load_nuscenes(dataroot)
+    eval_set = eval_set or default_eval_set(nusc.version, dataroot)
+    tokens = split_sample_tokens(nusc, eval_set)
+    doc = load_results(results_path, {s["token"] for s in nusc.sample}, tokens)
+    results, sidecar, ego_index = doc["results"], load_velocity_sidecar(dataroot), EgoPoseIndex(nusc)
+    tokens = sorted(tokens, key=lambda t: nusc.get("sample", t)["timestamp"])
+    t0 = nusc.get("sample", tokens[0])["timestamp"] if tokens else 0
+    rows = []
+    for token in tokens:
+        r = bucketed_recall(nusc, [token], results, cfg, sidecar, ego_index)["buckets"]
+        rows.append({"token": token, "t_s": (nusc.get("sample", token)["timestamp"] - t0) * 1e-6,
+                     "output": bool(results.get(token)),
+                     **{b: [int(v.get("matched") or 0), int(v.get("objects") or 0)] for b, v in r.items()}})
+    first = next((i for i, row in enumerate(rows) if row["output"]), len(rows))
+
+    def pooled(rs):
+        out = {}
+        for b in BUCKETS:
+            m, n = sum(x[b][0] for x in rs), sum(x[b][1] for x in rs)
+            out[b] = {"matched": m, "objects": n, "recall": m / n if n else None}
+        return out
+    return {"keyframes": rows, "strict": pooled(rows), "from_first_output": pooled(rows[first:]),
+            "keyframes_before_first_output": first}
+
+
 def ground_truth_results(nusc, sample_tokens, keep=None, score: float = 1.0) -> dict:
     """The ground truth written as a detection-results document: the self-check of a dataset and of the scoring.
     Boxes without LiDAR or radar points are left out, as the devkit drops them from the ground truth (kept, they

@@ -410,3 +410,22 @@ def test_skipped_keyframes_are_scored_from_the_latest_earlier_frame_moved_by_vel
     assert cov0.as_dict() == {"own": 1, "carried": 0, "none": 3}
     with pytest.raises(ValueError, match="max_age_s"):
         keyframe_detections(keyframes, processed, max_age_s=float("nan"))
+
+
+def test_the_recall_timeline_scores_each_keyframe_and_counts_from_the_first_output(synthetic, tmp_path):
+    """evaluation.nuscenes.recall_timeline (the demo's recall.png, the bench's from-first-output columns): per
+    keyframe in time order, pooled strictly and from the first keyframe whose results hold anything."""
+    from mmbev.evaluation.nuscenes import recall_timeline
+    root, facts, nusc = synthetic
+    doc = gt_as_results(nusc, facts["sample_tokens"])
+    order = sorted(facts["sample_tokens"], key=lambda t: nusc.get("sample", t)["timestamp"])
+    doc["results"][order[0]] = []  # nothing published yet at the first keyframe
+    tl = recall_timeline(root, _write(tmp_path / "late.json", doc), CFG, eval_set=SYNTH_SPLIT)
+    assert [r["token"] for r in tl["keyframes"]] == order and not tl["keyframes"][0]["output"]
+    assert tl["keyframes_before_first_output"] == 1
+    per = len(OBJECTS)
+    assert tl["strict"]["all"] == {"matched": per * (N_SAMPLES - 1), "objects": per * N_SAMPLES,
+                                   "recall": (N_SAMPLES - 1) / N_SAMPLES}
+    assert tl["from_first_output"]["all"]["recall"] == 1.0
+    assert tl["from_first_output"]["geometry_critical"]["objects"] == N_SAMPLES - 1
+    assert [r["all"] for r in tl["keyframes"]][1:] == [[per, per]] * (N_SAMPLES - 1)
