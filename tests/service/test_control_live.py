@@ -424,8 +424,9 @@ def test_the_fusion_heads_live_values_apply_at_its_next_frame(mesh):
     from mmbev.core.sensors import load_rig, rig_to_dict
     from mmbev.transport import messages
     start, url = mesh
-    start("-m", "mmbev.cli", "service", "control")
-    start("-m", "mmbev.cli", "service", "fusion_head", MMBEV_DETECTOR__KIND="classical")
+    # camera reuse is freshest-wins' (async): lockstep, the default, fuses a frame's own camera features only
+    start("-m", "mmbev.cli", "service", "control", MMBEV_PIPELINE__MODE="async")
+    start("-m", "mmbev.cli", "service", "fusion_head", MMBEV_DETECTOR__KIND="classical", MMBEV_PIPELINE__MODE="async")
     with Node("lidar_encoder") as node, httpx.Client(base_url=url, timeout=10.0) as client:
         node.publisher(topics.topic("calibration")).put(
             messages.Message("calibration", 1, "ego", meta={"rig": rig_to_dict(load_rig())}))
