@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 
+from mmbev.coordinator.coordination import lane_active, mandatory_first_decode
 from mmbev.mesh import inputs, servicekit
 from mmbev.stages.fusion.head import FusionHead
 from mmbev.transport import topics
@@ -22,10 +23,9 @@ def main(args, node=None) -> int:
         cfg, n = st.cfg, st.node
         # With the mandatory lane on it publishes detections/mandatory at sensor rate and this stage sends full
         # frames only (one publisher per topic, so the newest mandatory message is always the freshest one).
-        lane_on = cfg.lane.enabled and cfg.detector.kind == "learned"
-        mandatory = n.publisher(topics.topic("detections/mandatory")) if not lane_on else None
+        mandatory = n.publisher(topics.topic("detections/mandatory")) if not lane_active(cfg) else None
         head = FusionHead(cfg, st.rig, st.detector, st.counter,
-                          mandatory.put if mandatory is not None and cfg.pipeline.mandatory_first else None)
+                          mandatory.put if mandatory is not None and mandatory_first_decode(cfg) else None)
         lidar_sub = inputs.subscriber(n, "feature/lidar", cfg.pipeline.mode)
         cam_sub = inputs.subscriber(n, "feature/camera", cfg.pipeline.mode)
         out = n.publisher(topics.topic("detections"))

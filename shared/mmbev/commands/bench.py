@@ -126,7 +126,7 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
         if spans is not None:  # as the LiDAR encoder runs an ROI frame decoded on windows: its spans only
             keep = span_point_mask(pts, spans, det.cfg.grid)
             roi_frac = float(keep.mean()) if len(keep) else 0.0
-            lidar = det.lidar_features_spans(pts[keep], spans)
+            lidar = det.lidar_features_spans(pts, spans, keep)
         else:
             keep, roi_frac = lidar_keep_mask(pts, plan, np.random.default_rng(k))
             lidar = det.lidar_features(pts[keep])
@@ -165,8 +165,7 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
         stage_s = {"lidar_encoder": t1 - t0, "fusion": t3 - t2}
         if camera is not None:
             stage_s["camera_encoder"] = t2 - t1
-        seen = tracker.last_seen_ns() if coasted else {}
-        ages = [(fr["stamp_ns"] - seen.get(b.track_id, fr["stamp_ns"])) * 1e-9 for b in coasted]
+        ages = list(tracker.ages_s(coasted, fr["stamp_ns"]).values())
         core.observe({"plan_id": plan["plan_id"], "sweeps": step.plan.sweeps, "lidar_points": int(len(pts)),
                       "coasted_age_max_s": max(ages) if ages else None,
                       "roi_point_fraction": roi_frac, "stage_s": stage_s, "lidar_only": camera is None})

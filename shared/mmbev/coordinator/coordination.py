@@ -56,14 +56,19 @@ def effective_planner_params(cfg) -> PlannerConfig:
         max_smear_m=pl.max_smear_m if pc.roi else 0.0))
 
 
+def lane_active(cfg) -> bool:
+    """Whether the mandatory lane runs (lane.enabled with the learned detector): it then publishes the mandatory set
+    and decodes the braking cone at sensor rate, so the full frame does neither."""
+    return bool(cfg.lane.enabled and cfg.detector.kind == "learned")
+
+
 def effective_roi_params(cfg):
     """The config's roi section as the selector applies it: with the mandatory lane on, the full frame's ROIs hold
     no braking-cone pieces. The lane decodes the cone at sensor rate and publishes what is in it; decoding the
     empty cone again on every ROI frame spent most of the decode budget at speed (at 30 m/s the cone's windows
     cover a quarter of the grid). The mandatory objects the cache knows keep their ROIs, and keyframes decode
     the whole grid."""
-    lane_on = cfg.lane.enabled and cfg.detector.kind == "learned"
-    if lane_on and cfg.roi.cone_rois:
+    if lane_active(cfg) and cfg.roi.cone_rois:
         return cfg.roi.model_copy(update={"cone_rois": False})
     return cfg.roi
 
@@ -415,8 +420,7 @@ def mandatory_first_decode(cfg) -> bool:
     """Whether the fusion head decodes each frame's mandatory windows first and publishes that set before the full
     frame: pipeline.mandatory_first, and only where the mandatory lane (which publishes it at sensor rate from
     its own decode) is off."""
-    lane_on = cfg.lane.enabled and cfg.detector.kind == "learned"
-    return bool(cfg.pipeline.mandatory_first) and not lane_on
+    return bool(cfg.pipeline.mandatory_first) and not lane_active(cfg)
 
 
 def plan_record(plan: Optional[Mapping]) -> dict:
@@ -444,10 +448,9 @@ def window_span(window, grid_size: int, context_cells: int) -> tuple:
 
 def span_point_mask(points: np.ndarray, spans: list, grid) -> np.ndarray:
     """(N,) bool: the points whose BEV cell lies in one of the cell spans (ex0, ex1, ey0, ey1) of the grid."""
-    pts = np.asarray(points)
-    ix = np.floor((pts[:, 0] + grid.range_m) / grid.cell_m)
-    iy = np.floor((pts[:, 1] + grid.range_m) / grid.cell_m)
-    keep = np.zeros(len(pts), dtype=bool)
+    cells = grid.to_cell(np.asarray(points)[:, :2])
+    ix, iy = cells[:, 0], cells[:, 1]
+    keep = np.zeros(len(cells), dtype=bool)
     for x0, x1, y0, y1 in spans:
         keep |= (ix >= x0) & (ix < x1) & (iy >= y0) & (iy < y1)
     return keep

@@ -436,7 +436,8 @@ def select_rois(cache: ObjectCache, ego_to_global, target_stamp_ns: int, ego_vel
         elif decode is not None:
             over_budget.append(int(i))
     if over_budget:  # not decoded this frame: no camera crop either (the fusion head coasts their tracks)
-        kept = [i for i in kept if int(i) not in set(over_budget)]
+        shed = set(over_budget)
+        kept = [i for i in kept if int(i) not in shed]
         dropped += over_budget
 
     for row in cone:  # the cone itself, last in rank: mandatory, never shed, index -1 (no cached object)

@@ -104,14 +104,16 @@ class Detector:
         return bev[0].to(torch.float16).cpu().numpy()
 
     @torch.no_grad()
-    def lidar_features_spans(self, points_ego: np.ndarray, spans: list) -> np.ndarray:
+    def lidar_features_spans(self, points_ego: np.ndarray, spans: list,
+                             keep: Optional[np.ndarray] = None) -> np.ndarray:
         """The LiDAR branch on cell spans (ex0, ex1, iy0, iy1) only (the mandatory lane): the points whose BEV cell
         lies in a span are pillarised, and the LiDAR BEV block runs on each span; everywhere else the map is zero.
         Returns (C, nx, ny) float32, for SparseDecoder over windows whose spans (window_span) these are: inside
         them it matches lidar_features up to the spans' edges (points beyond a span do not reach it)."""
         n = self.cfg.grid.size
         pts = np.ascontiguousarray(points_ego, dtype=np.float32)
-        keep = span_point_mask(pts, spans, self.cfg.grid)
+        if keep is None:  # keep: the caller's span_point_mask of these points, when it has one
+            keep = span_point_mask(pts, spans, self.cfg.grid)
         with self.amp():
             pillars = self.model.pillars([self.host.tensor("span_points", pts[keep])])
             out = torch.zeros((self.cfg.lidar_channels, n, n), device=self.device)

@@ -227,11 +227,9 @@ class FusionHead:
                                                                          lf.meta["t"], lf.meta["q"]),
                                             cfg.roi.coast_max_s, cfg.roi.miss_coast_s)
             boxes = boxes + coasted
-        seen = self.tracker.last_seen_ns() if coasted else {}
         # each coasted box marked with its age (s since its track was last observed), so a consumer tells a
         # measured box from an extrapolated one; the coordinator's keyframe policy reads the oldest
-        coasted_ages = {str(b.track_id): round((lf.stamp_ns - seen.get(b.track_id, lf.stamp_ns)) * 1e-9, 3)
-                        for b in coasted}
+        coasted_ages = self.tracker.ages_s(coasted, lf.stamp_ns)
         stage["fusion"] = time.perf_counter() - t0
         now = time.time_ns()
         meta = frame_meta(lf.meta, stage_s=stage, lidar_only=lidar_only, output_wall_ns=now,

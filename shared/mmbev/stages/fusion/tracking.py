@@ -129,10 +129,12 @@ class Tracker:
                              track_id=tr.track_id)
         return out
 
-    def last_seen_ns(self) -> dict:
-        """{track id: stamp of its last observation} of the live tracks (a coasted box's age is the frame's stamp
-        minus its track's)."""
-        return {t.track_id: t.stamp_ns for t in self._tracks}
+    def ages_s(self, boxes, stamp_ns: int) -> dict:
+        """{str(track id): seconds from its track's last observation to stamp_ns} of tracked boxes (a coasted box's
+        age; 0 for a track observed at stamp_ns or not known)."""
+        seen = {t.track_id: t.stamp_ns for t in self._tracks}
+        return {str(b.track_id): round((int(stamp_ns) - seen.get(b.track_id, int(stamp_ns))) * 1e-9, 3)
+                for b in boxes}
 
     def coasting(self, stamp_ns: int, outside, max_age_s: float, miss_age_s: float = 0.0) -> list[Box3D]:
         """Boxes of the tracks the frame at stamp_ns did not observe, moved to stamp_ns along their fitted line,

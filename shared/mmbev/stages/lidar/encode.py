@@ -57,8 +57,7 @@ class LidarEncoder:
         spans = self.spans(b.meta.get("plan"), cfg, b.meta.get("frame"), health)
         if spans is not None:  # an ROI frame decoded on windows: the branch runs on their spans only
             keep = span_point_mask(xyz, spans, self.detector.cfg.grid)
-            pts_in = np.hstack([xyz[keep], pts[keep, 3:5]])
-            bev = self.detector.lidar_features_spans(pts_in, spans).astype(np.float16)
+            bev = self.detector.lidar_features_spans(np.hstack([xyz, pts[:, 3:5]]), spans, keep).astype(np.float16)
             cells = sum((x1 - x0) * (y1 - y0) for x0, x1, y0, y1 in spans)
             meta = frame_meta(b.meta, stage_s={"lidar_encoder": time.perf_counter() - t0},
                               lidar_points=int(len(keep)), lidar_points_kept=int(keep.sum()),
