@@ -99,6 +99,7 @@ keyframe:
   k_max: 10
   speed_for_k_min_mps: 20.0
   shift_for_k_min: 0.5
+  rolling_parts: 0
   max_coast_age_s: 1.8
 # ROI-guided sync groups: the camera-to-LiDAR slop window from ego speed and minimum TTC (mmbev.coordinator.planner.slop_window_s). Used when pipeline.roi is on; otherwise pipeline.slop_s.
 sync_group:

@@ -18,13 +18,14 @@ def main(args, node=None) -> int:
         if st.rig is None:
             return 0
         n, pc, counter, mode = st.node, st.cfg.pipeline, st.counter, st.cfg.pipeline.mode
+        lockstep = mode == "lockstep"
         sub = lambda name, **kw: inputs.subscriber(n, name, mode, backlog=pc.sync_backlog, **kw)  # noqa: E731
         lidar_sub, plan_sub = sub(topics.lidar_topic().name), sub("plan")
         cam_subs = {ch: sub(topics.camera_topic(ch).name) for ch in st.rig.cameras}
-        det_sub = sub("detections") if mode == "sync" else None  # lockstep waits on it
-        # the pacer needs only the frame ids of what the later stages publish
-        subs = {k: sub(t, decoder=inputs.decode_frame_header) for k, t in Pacer.TOPICS} if mode != "sync" else {}
-        pacer = Pacer(subs, mode == "lockstep", pc.pace_jit, 0.5 / st.cfg.sim.lidar_hz, pc.pace_overlap) if subs else None
+        det_sub = sub("detections") if mode == "sync" else None
+        frame_ids = inputs.decode_frame_header  # all the pacer reads of what the later stages publish
+        subs = {k: sub(t, decoder=frame_ids) for k, t in Pacer.TOPICS} if mode != "sync" else {}
+        pacer = Pacer(subs, lockstep, pc.pace_jit, 0.5 / st.cfg.sim.lidar_hz, pc.pace_overlap, counter)
         stage, bundle_pub = SyncStage(st.rig, cam_subs, counter), n.publisher(topics.topic("bundle"), mode)
         every = [lidar_sub, *cam_subs.values(), plan_sub, *([det_sub] if det_sub else []), *subs.values()]
         beat = lambda: st.status.maybe_publish(counter.counts, every)  # noqa: E731
@@ -40,16 +41,15 @@ def main(args, node=None) -> int:
                 stage.offer_plan(p.meta)
             if (use_plan := stage.push(sweep)) is None:
                 continue
-            timeout = max(pc.pace_timeout_s, LOCKSTEP_TIMEOUT_S) if mode == "lockstep" else pc.pace_timeout_s
-            if pacer is not None and (pc.pace or mode == "lockstep") and not pacer.ready(timeout):
+            timeout = max(pc.pace_timeout_s, LOCKSTEP_TIMEOUT_S) if lockstep else pc.pace_timeout_s
+            if subs and (pc.pace or lockstep) and not pacer.ready(timeout, lockstep and pc.pace_timeout_s):
                 stage.hold(use_plan)
                 continue
             frame = stage.frame
             bundle = stage.bundle(sweep, lidar_sub.last_header["m"], lidar_sub.valid, use_plan, pc, walls, t_start)
             bundle_pub.put(bundle)
             counter.count("bundles")
-            if pacer is not None:
-                pacer.sent(frame, camera_planned=stage.last_camera_planned)
+            pacer.sent(frame, camera_planned=stage.last_camera_planned)
             if mode == "sync":  # the first bundle goes again if nothing came back (a peer link up just after it)
                 resend = lambda: (bundle_pub.put(bundle), counter.count("bundle_resent", "no detections for the first "  # noqa: E731
                                                                         "bundle yet; sent again"))

@@ -248,6 +248,12 @@ class KeyframeConfig(_Section):
     k_max: int = Field(10, ge=1, le=100, description="speed_cluster: longest interval")
     speed_for_k_min_mps: float = Field(20.0, gt=0, le=80, description="speed_cluster: speed at which K = k_min (m/s)")
     shift_for_k_min: float = Field(0.5, gt=0, le=1, description="speed_cluster: cluster change at which K = k_min")
+    rolling_parts: int = Field(
+        0, ge=0, le=16, description="Rolling scan: each ROI frame also decodes one of this many stripes of the BEV "
+                                    "grid (along the ego's x axis, in turn), LiDAR features and decode only, so "
+                                    "the whole grid is looked at every rolling_parts frames without a full pass; "
+                                    "then only the first frame and an empty cache are keyframes (the interval, ROI-"
+                                    "change and coast-age keyframes become rolling ROI frames). 0 or 1: off")
     max_coast_age_s: float = Field(
         1.8, ge=0, le=10, description="Any policy: a keyframe as soon as the newest full frame coasts a track not "
                                       "observed for longer than this (objects shed by the decode budget are seen "

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping, Optional, Sequence
 
 import numpy as np
@@ -29,7 +29,7 @@ from mmbev.core.geometry import (BevGrid, invert_transform, make_transform, quat
                                  transform_points)
 from mmbev.config.schema import PlannerConfig
 from mmbev.coordinator.planner import SWEEP_PERIOD_S, BudgetPlanner, KeyframeScheduler, LatencyModel, Plan
-from mmbev.coordinator.roi import (DecodeBudget, ObjectCache, RoiSet, bev_footprints, braking_cone_rois, camera_roi_change, full_frame_rois,
+from mmbev.coordinator.roi import (SCAN_ROI_INDEX, DecodeBudget, LidarRoi, ObjectCache, RoiSet, bev_footprints, braking_cone_rois, camera_roi_change, full_frame_rois,
                   lidar_roi_change, points_in_lidar_rois, roi_windows, select_rois, transform_lidar_rois)
 from mmbev.core.sensors import Rig
 
@@ -102,6 +102,7 @@ def pose_tq(m: np.ndarray) -> tuple:
 # The learned model's BEV grid (mmbev.model.bevfusion.ModelConfig.grid of the shipped weights): the cells the
 # decode budget counts. The coordinator loads no model; CoordinatorCore.decode_grid takes another where one runs.
 MODEL_BEV_GRID = BevGrid(cell_m=0.8, range_m=51.2)
+COLD_START = ("first frame", "empty detection cache")  # KeyframeScheduler reasons that stay full passes
 
 STAGE_KEYS = {"lidar": "lidar_encoder", "camera": "camera_encoder", "fusion": "fusion"}
 
@@ -133,6 +134,7 @@ class CoordinatorCore:
         self.observed = 0
         self.decode_grid = MODEL_BEV_GRID
         self.coast_age_s: Optional[float] = None  # the newest full frame's oldest coasted track (observe)
+        self.scan_part = 0  # the rolling scan's next stripe (keyframe.rolling_parts)
 
     def configure(self, cfg) -> bool:
         """Take the config in force now (servicekit.LiveConfig.poll() of this frame): everything built from the old
@@ -221,6 +223,14 @@ class CoordinatorCore:
             keyframe, key_reason = decision.keyframe, decision.reason
             self._prev = {"pose": np.array(ego_to_global, dtype=float), "lidar": rois.lidar_boxes(),
                           "camera": _camera_boxes(rois), "cache": self.cache}
+            parts = cfg.keyframe.rolling_parts
+            if parts >= 2 and not rois.full_frame and len(self.cache) and decision.reason not in COLD_START:
+                # the rolling scan stands in for the full pass: only a cold start is a keyframe
+                if keyframe:
+                    key_reason = f"{key_reason}: a rolling ROI frame instead (keyframe.rolling_parts {parts})"
+                    keyframe = False
+                rois = with_scan_part(rois, self.scan_part, parts, self.decode_grid)
+                self.scan_part += 1
         context = dict(ego_speed_mps=speed, n_objects=len(self.cache), points_per_sweep=self.points_per_sweep,
                        roi_point_fraction=None if rois.full_frame else self.roi_point_fraction,
                        mover_speed_mps=mover_speed(self.cache, speed) if cfg.pipeline.roi else None)
@@ -284,6 +294,25 @@ def _camera_boxes(rois: RoiSet) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------ sync side
+def scan_part_box(part: int, parts: int, grid) -> tuple:
+    """Stripe `part` of `parts` of the BEV grid (BevGrid), along the ego's x axis across its whole width, as a
+    LiDAR ROI box (cx, cy, length, width, yaw) in the ego frame; the middle stripes (ahead and behind the ego)
+    first, alternating, then outwards."""
+    order = sorted(range(parts), key=lambda k: (abs(k + 0.5 - parts / 2.0), -k))
+    k = order[part % parts]
+    length = 2.0 * grid.range_m / parts
+    return (-grid.range_m + length * (k + 0.5), 0.0, length, 2.0 * grid.range_m, 0.0)
+
+
+def with_scan_part(rois: RoiSet, part: int, parts: int, grid) -> RoiSet:
+    """The frame's ROIs with the rolling scan's stripe added as the last, optional LiDAR ROI (no camera ROI: the
+    stripe decodes on LiDAR features, with camera features only where the frame's crops reach)."""
+    scan = LidarRoi(scan_part_box(part, parts, grid), object_index=SCAN_ROI_INDEX, rank=len(rois.lidar),
+                    mandatory=False)
+    return replace(rois, lidar=tuple(rois.lidar) + (scan,),
+                   reason=f"{rois.reason}; rolling scan stripe {part % parts + 1} of {parts}")
+
+
 def plan_for_bundle(plan_meta: Optional[Mapping], bundle_ego_to_global: np.ndarray) -> Optional[dict]:
     """The published plan with its LiDAR ROIs moved from the predicted ego frame into the bundle's actual one."""
     if not plan_meta:

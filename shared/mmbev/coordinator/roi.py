@@ -253,10 +253,13 @@ def rect_union_area(rects) -> float:
 @dataclass(frozen=True)
 class LidarRoi:
     box: tuple  # (cx, cy, length, width, yaw), target ego frame
-    object_index: int  # row in the cache; -1: a braking-cone ROI (braking_cone_rois)
+    object_index: int  # row in the cache; -1: a braking-cone ROI (braking_cone_rois); SCAN_ROI_INDEX: a scan stripe
     rank: int  # 0 = most critical
     mandatory: bool
     shrunk: bool = False  # optional ROI whose margin was removed to hold the area budget
+
+
+SCAN_ROI_INDEX = -2  # LidarRoi.object_index of the rolling scan's stripe (coordination.with_scan_part)
 
 
 @dataclass(frozen=True)

@@ -454,6 +454,9 @@ def _last_frame(sub) -> Optional[int]:
     return frame if isinstance(frame, int) else None
 
 
+RIG_RETRY_S = 1.0  # how often a stage asks for the calibration until a source answers
+
+
 def wait_for_rig(node):
     """The sensor rig from the calibration topic's latest value (asked again every second until a source answers),
     or None when the node is stopped first."""
@@ -461,9 +464,13 @@ def wait_for_rig(node):
     from mmbev.transport import topics
     from mmbev.mesh.inputs import decode_calibration
     while node.ok():
+        t0 = time.monotonic()
         calib = node.get_latest(topics.topic("calibration"), timeout=1.0, decoder=decode_calibration)
         if calib is not None:  # a reply that is not a rig was counted and dropped (Node.query_errors)
             return rig_from_dict(calib.meta["rig"])
+        # with no queryable on the key yet, zenoh answers "no reply" at once: without this wait every stage spun
+        # on queries (0.2-0.3 of a core each) while the hot spares loaded and ingest waited to stream
+        node.wait(max(0.0, RIG_RETRY_S - (time.monotonic() - t0)))
     return None
 
 

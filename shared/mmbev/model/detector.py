@@ -77,18 +77,42 @@ class Detector:
         return (f"{self.kind} on {self.device}, {self.precision}, {b['backend']}"
                 + (f" ({b['provider']}, {b['folder']})" if b.get("provider") else ""))
 
-    def warm_up(self, rig: Optional[Rig] = None) -> None:
-        """One pass of every stage on synthetic input, so the first real frame does not pay torch's first-call
-        allocations (hundreds of ms on a small CPU)."""
+    def warm_up(self, rig: Optional[Rig] = None, rounds: int = 2) -> None:
+        """Every path a stage runs live, on synthetic input of live sizes, `rounds` times, so the first real frames
+        do not pay torch's first-call allocations and oneDNN's primitive creation (0.4-2 s each on a 2-core CPU
+        while the other stages start too): the dense LiDAR branch on a 10-sweep-sized cloud and its span-only form;
+        the camera branch dense and on shared-shape crops at both downsamples (with a rig); the dense decode fused
+        (an all-zero camera map) and LiDAR-only, and the sparse decoder on windows of the sizes ROIs take."""
+        from mmbev.model.sparse import plan_camera_crops
         rng = np.random.default_rng(0)
-        pts = np.hstack([rng.uniform(-40, 40, (2000, 2)), rng.uniform(-1, 2, (2000, 1)),
-                         rng.uniform(0, 255, (2000, 1)), np.zeros((2000, 1))]).astype(np.float32)
-        lidar = self.lidar_features(pts)
-        camera = None
-        if self.uses_camera and rig is not None:
-            h, w = self._net_hw
-            camera = self.camera_features({ch: np.zeros((h, w, 3), np.uint8) for ch in rig.cameras}, rig)
-        self.decode(lidar, camera)
+        n_cells, r = self.cfg.grid.size, self.cfg.grid.range_m
+        n_pts = 30000
+        pts = np.hstack([rng.uniform(-r, r, (n_pts, 2)), rng.uniform(-1, 2, (n_pts, 1)),
+                         rng.uniform(0, 255, (n_pts, 1)), rng.uniform(0, 0.5, (n_pts, 1))]).astype(np.float32)
+        c = n_cells // 2
+        windows = [(c - 4, c + 4, c - 4, c + 4), (c + 10, c + 22, c - 6, c + 6), (c - 30, c - 14, c + 8, c + 24)]
+        spans = [window_span(w, n_cells, HEAD_MARGIN_CELLS) for w in windows]
+        for _ in range(max(1, int(rounds))):
+            lidar = self.lidar_features(pts)
+            self.lidar_features_spans(pts, spans)
+            camera = None
+            if self.uses_camera and rig is not None:
+                h, w = self._net_hw
+                images = {ch: np.zeros((h, w, 3), np.uint8) for ch in rig.cameras}
+                camera = self.camera_features(images, rig)
+                sub = Rig({ch: rig[ch] for ch in rig.cameras[:3]}, rig.vehicle)
+                for down in (1, 2):
+                    cp = plan_camera_crops([(w * 0.25, h * 0.3, w * 0.75, h * 0.8)] * len(sub.cameras), (h, w),
+                                           self.cfg.feature_stride, down)
+                    self.camera_features({ch: images[ch] for ch in sub.cameras}, sub, crop_plan=cp)
+            if self.uses_camera and camera is None:  # the fusion head: features of the camera map's shape
+                camera = np.zeros((self.cfg.camera_bev_channels, n_cells, n_cells), np.float16)
+            self.decode(lidar, camera)
+            if self.uses_camera:
+                self.decode(lidar, None)  # the LiDAR-only fallback
+            dec = SparseDecoder(self, lidar, camera)
+            dec.add(windows)
+            dec.boxes()
 
     @property
     def uses_camera(self) -> bool:

@@ -313,3 +313,33 @@ def test_sync_runs_a_keyframe_plan_once_then_its_roi_plan_until_a_newer_plan():
     stage.offer_plan(newer.meta)
     assert stage.push(sweep(4))["plan_id"] == key.meta["plan_id"]
     assert stage.push(sweep(5))["plan_id"] == newer.meta["plan_id"]
+
+
+def test_rolling_scan_covers_the_grid_in_turn_and_replaces_the_interval_keyframes():
+    from mmbev.coordinator.coordination import MODEL_BEV_GRID, plan_windows
+    parts = 5
+    core = core_for(keyframe={"rolling_parts": parts})
+    assert step(core, 0, []).plan.keyframe  # a cold start is still a full pass
+    boxes = [box("car", 15.0, 0.0, 8.0), box("pedestrian", 25.0, 8.0)]
+    plans = [step(core, f, boxes) for f in range(1, 1 + 3 * parts)]
+    assert not any(s.plan.keyframe for s in plans)  # the interval (5) passed three times: no full pass
+    assert all(len(s.plan.lidar_rois) == 3 and not s.plan.lidar_roi_mandatory[-1] for s in plans)
+    covered = np.zeros((MODEL_BEV_GRID.size,) * 2, dtype=bool)
+    stripes = []
+    for s in plans[:parts]:
+        cx, cy, length, width, yaw = s.plan.lidar_rois[-1]
+        stripes.append(cx)
+        assert width == pytest.approx(2 * MODEL_BEV_GRID.range_m) and length == pytest.approx(width / parts)
+        for x0, x1, y0, y1 in plan_windows(s.meta, MODEL_BEV_GRID, 0):
+            covered[x0:x1, y0:y1] = True
+    assert covered.all()  # every cell decoded once in `parts` frames
+    assert abs(stripes[0]) < abs(stripes[-1])  # the middle stripe (around the ego) first
+    assert [s.plan.lidar_rois[-1][0] for s in plans[parts:2 * parts]] == pytest.approx(stripes)  # and again
+    # the stripe's points are all kept (no rho_out thinning inside it)
+    rng = np.random.default_rng(0)
+    cx = stripes[1]
+    pts = np.array([[cx, y, 0.5, 10, 0] for y in np.linspace(-45, 45, 50)], dtype=np.float32)
+    keep, _ = lidar_keep_mask(pts, plans[1].meta, rng)
+    assert keep.all()
+    # off (the default), the interval keyframes run as before
+    assert cfg().keyframe.rolling_parts == 0

@@ -73,3 +73,44 @@ def test_just_in_time_never_waits_when_the_encoders_are_the_slower_stage(clock):
 def test_lockstep_is_never_just_in_time(clock):
     pacer = Pacer({k: FakeTopic() for k in ("lidar", "camera", "fusion")}, strict=True, jit=True)
     assert not pacer.jit
+
+
+def test_the_first_bundle_is_awaited_like_any_other(clock):
+    """No stage has answered yet: the sweeps after the first bundle are held until it is answered (they used to all
+    leave at once, three frames competing for the CPU at start-up), and released after the timeout when a stage
+    never answers (a LiDAR-only model's idle camera encoder)."""
+    topics = {k: FakeTopic() for k in ("lidar", "camera", "fusion")}
+    pacer = Pacer(topics, strict=True)
+    assert pacer.ready(timeout_s=1.0)
+    pacer.sent(0, camera_planned=True)
+    clock[0] += 0.1
+    assert not pacer.ready(timeout_s=1.0)
+    topics["lidar"].answer(0)
+    topics["fusion"].answer(0)
+    clock[0] += 0.1
+    assert not pacer.ready(timeout_s=1.0)  # the camera is awaited too
+    clock[0] += 1.0
+    assert pacer.ready(timeout_s=1.0)  # it never answered within the timeout
+    pacer.sent(1, camera_planned=True)
+    topics["lidar"].answer(1)
+    topics["fusion"].answer(1)
+    clock[0] += 0.1
+    assert pacer.ready(timeout_s=1.0)  # a camera that never answered is not awaited after that
+
+
+def test_lockstep_lets_a_lost_bundle_go_after_lost_s_not_the_whole_timeout(clock):
+    topics = {k: FakeTopic() for k in ("lidar", "camera", "fusion")}
+    pacer = Pacer(topics, strict=True)
+    pacer.ready(timeout_s=5.0, lost_s=1.0)
+    pacer.sent(0, camera_planned=False)
+    clock[0] += 0.9
+    assert not pacer.ready(timeout_s=5.0, lost_s=1.0)
+    clock[0] += 0.2
+    assert pacer.ready(timeout_s=5.0, lost_s=1.0)  # no LiDAR features for 1.1 s: lost
+    assert pacer.lost == 1 and pacer.frame_lost == 0
+    pacer.sent(1, camera_planned=False)
+    topics["lidar"].answer(1)
+    clock[0] += 2.0
+    assert not pacer.ready(timeout_s=5.0, lost_s=1.0)  # encoded: the fusion head gets the whole timeout
+    clock[0] += 3.1
+    assert pacer.ready(timeout_s=5.0, lost_s=1.0) and pacer.lost == 1

@@ -58,9 +58,9 @@ class Pacer:
     in the encoders and one in the fusion head); then the next bundle is built from the newest sweep. Without it
     each stage grabs the newest input it sees: the faster encoder works on frames the slower one skips, the fusion
     head gets features of different frames and skips encoder output it has no time for (wasted work, LiDAR-only
-    frames). A stage is awaited only once it has answered at all (the first bundles may go out before every
-    subscriber is up), the camera only while its encoder is publishing (a LiDAR-only model or a dead encoder must
-    not stall the LiDAR), and pace_timeout_s bounds every wait.
+    frames). Each stage is awaited from the first bundle on (ingest streams only once every stage is up), but one that
+    has not answered within the timeout, or has been silent for ACTIVE_S, is not (a LiDAR-only model or a dead encoder
+    must not stall the LiDAR); the camera only when the frame asks for it; and pace_timeout_s bounds every wait.
 
     Just in time (jit, pipeline.pace_jit): when the encoders are faster than the fusion head, bundle N+1's features
     would wait in the fusion head's queue for frame N to finish, ageing there. So N+1 leaves only once frame N's
@@ -79,7 +79,7 @@ class Pacer:
     TOPICS = (("lidar", "feature/lidar"), ("camera", "feature/camera"), ("fusion", "detections"))
 
     def __init__(self, subscribers: dict, strict: bool = False, jit: bool = False, lead_s: float = 0.025,
-                 overlap: float = 1.0):
+                 overlap: float = 1.0, counter=None):
         """subscribers: {"lidar", "camera", "fusion"} -> poll() of the decoded headers of the feature/lidar,
         feature/camera and detections topics (the frame id is all that is needed). strict (lockstep mode): the
         next bundle waits for the fusion head to answer this one, not the one before (one frame in the whole
@@ -91,12 +91,17 @@ class Pacer:
         self._subs = subscribers
         self._last = {name: -1 for name in self._subs}  # newest frame each stage answered
         self._seen = {name: -1e9 for name in self._subs}  # when
+        self._first_sent: Optional[float] = None  # when the first bundle left
+        self._first_timeout_s = self._timeout_s = 1.0  # ready() sets them (the waits for a first answer)
         self._at: dict = {name: OrderedDict() for name in self._subs}  # frame -> when its answer was first seen
         self._sent_at: OrderedDict = OrderedDict()  # frame -> when its bundle left
         self.frame = None
         self._since = 0.0
         self._need_camera = False
         self.held_jit = 0  # sweeps held back only by the just-in-time rule
+        self.lost = 0  # bundles the LiDAR encoder never answered within ready's lost_s
+        self.frame_lost: Optional[int] = None  # the newest of them
+        self.counter = counter  # a FrameCounter: lost bundles are counted (and the first logged) there too
 
     def _drain(self) -> None:
         for name, sub in self._subs.items():
@@ -112,11 +117,21 @@ class Pacer:
                         at.popitem(last=False)
 
     def _active(self, name: str) -> bool:
-        return time.monotonic() - self._seen[name] < self.ACTIVE_S
+        now = time.monotonic()
+        if self._seen[name] < 0 and self._first_sent is not None:
+            # never answered yet. ingest streams only once every stage is up, so the LiDAR encoder and the fusion
+            # head owe an answer from the first bundle on (each wait bounded by lost_s and the timeout; without this
+            # the first sweeps all left at once, 3 frames in 150 ms competing for the CPU with e2e 0.9-1.6 s), up to
+            # ACTIVE_S past the timeout; the camera encoder up to the timeout (a LiDAR-only model's may never answer)
+            grace = self._first_timeout_s + (0.0 if name == "camera" else self.ACTIVE_S + self._timeout_s)
+            return now - self._first_sent < grace
+        return now - self._seen[name] < self.ACTIVE_S
 
     def sent(self, frame: int, camera_planned: bool) -> None:
         self._drain()
         self.frame, self._since = frame, time.monotonic()
+        if self._first_sent is None:
+            self._first_sent = self._since
         self._need_camera = camera_planned
         self._sent_at[frame] = self._since
         while len(self._sent_at) > 4 * self.JIT_HISTORY:
@@ -158,11 +173,23 @@ class Pacer:
         start = max(feats, self._at["fusion"].get(f - 1, feats))
         return time.monotonic() < start + fus_s - self.overlap * enc_s - self.lead_s
 
-    def ready(self, timeout_s: float) -> bool:
+    def ready(self, timeout_s: float, lost_s: Optional[float] = None) -> bool:
+        """Whether the next bundle may leave. timeout_s bounds the wait for the current frame; lost_s (shorter, in
+        lockstep): a bundle the LiDAR encoder has not answered by then was lost on the way (a DROP topic under a
+        starved CPU can lose one, at start-up mostly) and is not waited for further (counted in `lost`)."""
         if self.frame is None:
             return True
         self._drain()
+        self._first_timeout_s = min(timeout_s, lost_s) if lost_s else timeout_s
+        self._timeout_s = timeout_s
         f = self.frame
+        if lost_s and self._last["lidar"] < f and time.monotonic() - self._since > lost_s:
+            self.lost, self.frame_lost = self.lost + 1, f
+            if self.counter is not None:
+                self.counter.count("lost_bundle", f"frame {f}: no LiDAR features within {lost_s:g} s (lost on "
+                                                  f"the way): the next bundle goes")
+            self.frame = None
+            return True
         done = ((self._last["lidar"] >= f or not self._active("lidar"))
                 and (self._last["camera"] >= f or not self._need_camera or not self._active("camera"))
                 and (self._last["fusion"] >= f - (0 if self.strict else 1) or not self._active("fusion")))
