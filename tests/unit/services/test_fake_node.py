@@ -84,3 +84,29 @@ def test_the_lidar_encoder_loop_runs_on_an_injected_node(monkeypatch):
     assert out.message_type == "lidar_features" and out.meta["frame"] == 0 and out.meta["lidar_points"] == 400
     assert messages.boxes_from_message(out), "the proposer found no box in a dense cluster"
     assert out.valid is False and out.meta["invalid_inputs"] == ["sync: the LiDAR sweep was marked invalid"]
+
+
+def test_a_stage_waiting_for_the_calibration_asks_about_once_a_second_not_in_a_busy_loop():
+    """With no queryable on the key, zenoh answers "no reply" at once: the wait between asks is what keeps every
+    stage from spinning on queries (0.2-0.3 of a core each) while the hot spares load."""
+    from mmbev.mesh import servicekit
+
+    class Unanswered:
+        def __init__(self):
+            self.asked, self.waited, self.t_end = 0, 0.0, time.monotonic() + 0.5
+
+        def get_latest(self, topic, timeout=1.0, decoder=None):
+            self.asked += 1
+            return None  # nobody holds the calibration yet: an immediate empty answer
+
+        def ok(self):
+            return time.monotonic() < self.t_end
+
+        def wait(self, timeout):
+            self.waited += timeout
+            time.sleep(min(timeout, max(0.0, self.t_end - time.monotonic())))
+            return not self.ok()
+
+    node = Unanswered()
+    assert servicekit.wait_for_rig(node) is None
+    assert node.asked <= 2 and node.waited >= 0.9 * servicekit.RIG_RETRY_S
