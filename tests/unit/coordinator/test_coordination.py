@@ -343,3 +343,18 @@ def test_rolling_scan_covers_the_grid_in_turn_and_replaces_the_interval_keyframe
     assert keep.all()
     # off (the default), the interval keyframes run as before
     assert cfg().keyframe.rolling_parts == 0
+
+
+def test_span_point_mask_keeps_exactly_the_points_whose_cell_is_in_a_span():
+    from mmbev.coordinator.coordination import MODEL_BEV_GRID, span_point_mask
+    g = MODEL_BEV_GRID
+    rng = np.random.default_rng(3)
+    pts = np.hstack([rng.uniform(-60, 60, (5000, 2)), rng.uniform(-1, 2, (5000, 1))])  # some beyond the grid
+    spans = [(0, 10, 0, 128), (40, 62, 50, 80), (60, 70, 70, 90), (120, 128, 126, 128)]
+    cells = g.to_cell(pts[:, :2])
+    want = np.zeros(len(pts), dtype=bool)
+    for x0, x1, y0, y1 in spans:
+        want |= (cells[:, 0] >= x0) & (cells[:, 0] < x1) & (cells[:, 1] >= y0) & (cells[:, 1] < y1)
+    got = span_point_mask(pts, spans, g)
+    assert want.any() and (~want).any() and np.array_equal(got, want)
+    assert not span_point_mask(pts, [], g).any()
