@@ -42,7 +42,7 @@ def main(args, node=None) -> int:
             if (use_plan := stage.push(sweep)) is None:
                 continue
             timeout = max(pc.pace_timeout_s, LOCKSTEP_TIMEOUT_S) if lockstep else pc.pace_timeout_s
-            if subs and (pc.pace or lockstep) and not pacer.ready(timeout, lockstep and pc.pace_timeout_s):
+            if subs and (pc.pace or lockstep) and not pacer.ready(timeout, lost_s=pc.pace_timeout_s):
                 stage.hold(use_plan)
                 continue
             frame = stage.frame

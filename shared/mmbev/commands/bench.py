@@ -301,6 +301,13 @@ def _live_recall(summary: dict, results_path: str) -> dict:
     return out
 
 
+def _pooled(recalls: list, bucket: str) -> dict:
+    """One bucket's recall pooled over runs ({bucket: {"matched", "objects"}} each, a missing one counting 0)."""
+    m = sum((r.get(bucket) or {}).get("matched") or 0 for r in recalls)
+    n = sum((r.get(bucket) or {}).get("objects") or 0 for r in recalls)
+    return {"matched": m, "objects": n, "recall": m / n if n else None}
+
+
 def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profiles=MESH_PROFILES) -> dict:
     """Each profile's mesh run on each scene `repeats` times, the profiles interleaved (dense, scheduler-only,
     mmbev, lidar-mmbev, dense, ...) so a slow spell of the machine hits them alike. Every run is scored live (the
@@ -349,16 +356,9 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
                          {k: run[k] for k in ("frames_live", "e2e_mean_s", "e2e_p95_s", "lane_rate_hz")})
     table = {}
     for prof, rs in runs.items():
-        recall = {}
-        for b in BUCKETS:
-            m = sum((x.get("live_recall") or {}).get(b, {}).get("matched") or 0 for x in rs)
-            n = sum((x.get("live_recall") or {}).get(b, {}).get("objects") or 0 for x in rs)
-            recall[b] = {"matched": m, "objects": n, "recall": m / n if n else None}
-            fm = sum(((x.get("live_recall") or {}).get("from_first_output") or {}).get(b, {}).get("matched") or 0
-                     for x in rs)
-            fn = sum(((x.get("live_recall") or {}).get("from_first_output") or {}).get(b, {}).get("objects") or 0
-                     for x in rs)
-            recall[b]["from_first_output"] = {"matched": fm, "objects": fn, "recall": fm / fn if fn else None}
+        strict = [x.get("live_recall") or {} for x in rs]
+        recall = {b: {**_pooled(strict, b), "from_first_output": _pooled(
+            [r.get("from_first_output") or {} for r in strict], b)} for b in BUCKETS}
         segs = sorted({k for x in rs for k in x.get("breakdown", {})})
         procs = sorted({k for x in rs for k in x.get("cpu_cores", {}) if not k.endswith(".standby")})
         table[prof] = {**{k: _median(x.get(k) for x in rs) for k in MESH_KEYS}, "scene_s": duration_s,

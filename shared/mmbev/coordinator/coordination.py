@@ -102,7 +102,6 @@ def pose_tq(m: np.ndarray) -> tuple:
 # The learned model's BEV grid (mmbev.model.bevfusion.ModelConfig.grid of the shipped weights): the cells the
 # decode budget counts. The coordinator loads no model; CoordinatorCore.decode_grid takes another where one runs.
 MODEL_BEV_GRID = BevGrid(cell_m=0.8, range_m=51.2)
-COLD_START = ("first frame", "empty detection cache")  # KeyframeScheduler reasons that stay full passes
 
 STAGE_KEYS = {"lidar": "lidar_encoder", "camera": "camera_encoder", "fusion": "fusion"}
 
@@ -224,7 +223,7 @@ class CoordinatorCore:
             self._prev = {"pose": np.array(ego_to_global, dtype=float), "lidar": rois.lidar_boxes(),
                           "camera": _camera_boxes(rois), "cache": self.cache}
             parts = cfg.keyframe.rolling_parts
-            if parts >= 2 and not rois.full_frame and len(self.cache) and decision.reason not in COLD_START:
+            if parts >= 2 and not decision.cold:  # (a full-frame ROI set or an empty cache is a cold start)
                 # the rolling scan stands in for the full pass: only a cold start is a keyframe
                 if keyframe:
                     key_reason = f"{key_reason}: a rolling ROI frame instead (keyframe.rolling_parts {parts})"

@@ -241,6 +241,7 @@ class KeyframeDecision:
     keyframe: bool
     interval: int  # the K in force this frame
     reason: str
+    cold: bool = False  # a cold start (the first frame, an empty cache): a full pass under any policy
 
 
 def speed_cluster_interval(ego_speed_mps: float, cluster_shift: float, params: KeyframeConfig) -> int:
@@ -268,9 +269,9 @@ class KeyframeScheduler:
         if p.policy == "speed_cluster":
             k = speed_cluster_interval(ego_speed_mps, cluster_shift, p)
         if self.frames_since_keyframe is None:
-            return self._key(k, "first frame")
+            return self._key(k, "first frame", cold=True)
         if cache_empty:
-            return self._key(k, "empty detection cache")
+            return self._key(k, "empty detection cache", cold=True)
         since = self.frames_since_keyframe + 1
         if p.max_coast_age_s > 0 and coast_age_s is not None and coast_age_s > p.max_coast_age_s:
             return self._key(k, f"a coasted track is {coast_age_s:.2f} s old (> keyframe.max_coast_age_s "
@@ -287,9 +288,9 @@ class KeyframeScheduler:
         self.frames_since_keyframe = since
         return KeyframeDecision(False, k, f"{since} of {k} frames since the last keyframe")
 
-    def _key(self, k: int, reason: str) -> KeyframeDecision:
+    def _key(self, k: int, reason: str, cold: bool = False) -> KeyframeDecision:
         self.frames_since_keyframe = 0
-        return KeyframeDecision(True, k, reason)
+        return KeyframeDecision(True, k, reason, cold)
 
 
 # ----------------------------------------------------------------------------------------- budget planner

@@ -465,7 +465,7 @@ def wait_for_rig(node):
     from mmbev.mesh.inputs import decode_calibration
     while node.ok():
         t0 = time.monotonic()
-        calib = node.get_latest(topics.topic("calibration"), timeout=1.0, decoder=decode_calibration)
+        calib = node.get_latest(topics.topic("calibration"), timeout=RIG_RETRY_S, decoder=decode_calibration)
         if calib is not None:  # a reply that is not a rig was counted and dropped (Node.query_errors)
             return rig_from_dict(calib.meta["rig"])
         # with no queryable on the key yet, zenoh answers "no reply" at once: without this wait every stage spun

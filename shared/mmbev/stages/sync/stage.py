@@ -92,7 +92,6 @@ class Pacer:
         self._last = {name: -1 for name in self._subs}  # newest frame each stage answered
         self._seen = {name: -1e9 for name in self._subs}  # when
         self._first_sent: Optional[float] = None  # when the first bundle left
-        self._first_timeout_s = self._timeout_s = 1.0  # ready() sets them (the waits for a first answer)
         self._at: dict = {name: OrderedDict() for name in self._subs}  # frame -> when its answer was first seen
         self._sent_at: OrderedDict = OrderedDict()  # frame -> when its bundle left
         self.frame = None
@@ -116,14 +115,15 @@ class Pacer:
                     while len(at) > 4 * self.JIT_HISTORY:
                         at.popitem(last=False)
 
-    def _active(self, name: str) -> bool:
+    def _active(self, name: str, first_wait_s: float, timeout_s: float) -> bool:
+        """Whether a stage is awaited: it answered within ACTIVE_S, or it has never answered and the first bundle
+        left less than a grace ago. Ingest streams only once every stage is up, so the LiDAR encoder and the fusion
+        head owe an answer from the first bundle on (grace first_wait_s + ACTIVE_S + timeout_s; without this the
+        first sweeps all left at once, 3 frames in 150 ms competing for the CPU with e2e 0.9-1.6 s); the camera
+        encoder for first_wait_s (a LiDAR-only model's may never answer)."""
         now = time.monotonic()
         if self._seen[name] < 0 and self._first_sent is not None:
-            # never answered yet. ingest streams only once every stage is up, so the LiDAR encoder and the fusion
-            # head owe an answer from the first bundle on (each wait bounded by lost_s and the timeout; without this
-            # the first sweeps all left at once, 3 frames in 150 ms competing for the CPU with e2e 0.9-1.6 s), up to
-            # ACTIVE_S past the timeout; the camera encoder up to the timeout (a LiDAR-only model's may never answer)
-            grace = self._first_timeout_s + (0.0 if name == "camera" else self.ACTIVE_S + self._timeout_s)
+            grace = first_wait_s + (0.0 if name == "camera" else self.ACTIVE_S + timeout_s)
             return now - self._first_sent < grace
         return now - self._seen[name] < self.ACTIVE_S
 
@@ -174,14 +174,14 @@ class Pacer:
         return time.monotonic() < start + fus_s - self.overlap * enc_s - self.lead_s
 
     def ready(self, timeout_s: float, lost_s: Optional[float] = None) -> bool:
-        """Whether the next bundle may leave. timeout_s bounds the wait for the current frame; lost_s (shorter, in
-        lockstep): a bundle the LiDAR encoder has not answered by then was lost on the way (a DROP topic under a
+        """Whether the next bundle may leave. timeout_s bounds the wait for the current frame; lost_s (lockstep only,
+        shorter): a bundle the LiDAR encoder has not answered by then was lost on the way (a DROP topic under a
         starved CPU can lose one, at start-up mostly) and is not waited for further (counted in `lost`)."""
         if self.frame is None:
             return True
         self._drain()
-        self._first_timeout_s = min(timeout_s, lost_s) if lost_s else timeout_s
-        self._timeout_s = timeout_s
+        lost_s = lost_s if self.strict else None
+        first_wait_s = min(timeout_s, lost_s) if lost_s else timeout_s
         f = self.frame
         if lost_s and self._last["lidar"] < f and time.monotonic() - self._since > lost_s:
             self.lost, self.frame_lost = self.lost + 1, f
@@ -190,11 +190,12 @@ class Pacer:
                                                   f"the way): the next bundle goes")
             self.frame = None
             return True
-        done = ((self._last["lidar"] >= f or not self._active("lidar"))
-                and (self._last["camera"] >= f or not self._need_camera or not self._active("camera"))
-                and (self._last["fusion"] >= f - (0 if self.strict else 1) or not self._active("fusion")))
+        active = lambda name: self._active(name, first_wait_s, timeout_s)  # noqa: E731
+        done = ((self._last["lidar"] >= f or not active("lidar"))
+                and (self._last["camera"] >= f or not self._need_camera or not active("camera"))
+                and (self._last["fusion"] >= f - (0 if self.strict else 1) or not active("fusion")))
         timed_out = time.monotonic() - self._since > timeout_s
-        if done and self.jit and not timed_out and self._active("fusion") and self._jit_wait():
+        if done and self.jit and not timed_out and active("fusion") and self._jit_wait():
             self.held_jit += 1
             return False
         if done or timed_out:
