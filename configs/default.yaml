@@ -67,7 +67,7 @@ roi:
   max_lidar_area_m2: 2000.0
   camera_area_fraction: 0.5
   miss_coast_s: 0.35
-  decode_budget_fraction: 0.2
+  decode_budget_fraction: 0.3
   cone_rois: true
   cone_margin_m: 2.0
   coast_max_s: 2.0
@@ -75,7 +75,7 @@ roi:
 planner:
   budget_ms: 600.0
   sweeps_max: 10
-  sweeps_min: 5
+  sweeps_min: 3
   slow_speed_mps: 3.0
   fast_speed_mps: 10.0
   sparse_objects: 10
@@ -85,6 +85,7 @@ planner:
   grow_headroom: 0.1
   rho_out: 0.25
   points_per_sweep: 34000.0
+  far_range_m: 20.0
   max_smear_m: 6.0
   forgetting: 0.9
   min_samples: 3

@@ -118,7 +118,7 @@ def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
         pose = pose_matrix(ego.pose.translation, ego.pose.rotation)
         step = core.plan(fr["stamp_ns"], pose, ego.velocity, float(ego.speed), source_frame=k - 1)
         plan = step.meta
-        pts = select_sweeps(s["points"], step.plan.sweeps)
+        pts = select_sweeps(s["points"], step.plan.sweeps, step.plan.far_sweeps, step.plan.far_range_m)
         first = mandatory_first_decode(cfg)
         spans = (plan_spans(plan, det.cfg.grid, cfg.pipeline.decode_context_cells, first)
                  if cfg.pipeline.roi and cfg.pipeline.sparse_decode else None)

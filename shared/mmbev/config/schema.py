@@ -183,11 +183,13 @@ class RoiConfig(_Section):
                                       "it was last seen at most this long before (one missed detection of a sparse "
                                       "or far object does not drop it from the output; s, 0: off)")
     decode_budget_fraction: float = Field(
-        0.2, gt=0, le=1, description="With pipeline.sparse_decode, the share of the BEV grid an ROI frame's decode "
+        0.3, gt=0, le=1, description="With pipeline.sparse_decode, the share of the BEV grid an ROI frame's decode "
                                       "windows (with their context) may cover: mandatory ROIs first, then optional "
                                       "ones in rank order while they fit; the rest are not decoded, cropped or "
                                       "voxelised that frame and stay in the output as coasted tracks "
-                                      "(roi.coast_max_s). 1: no budget")
+                                      "(roi.coast_max_s). 1: no budget. Bench at a live frame rate (every 6th "
+                                      "sweep, 3.3 Hz): at 0.2 the ROI frames missed 75 optional objects, 70 of them "
+                                      "outside their windows; at 0.3, 48 (40 outside)")
     cone_rois: bool = Field(True, description="Cover the braking cone itself with mandatory LiDAR ROIs, so an object "
                                               "entering it is decoded before any cache or keyframe knows of it "
                                               "(with the mandatory lane on, the lane decodes the cone and the full "
@@ -204,7 +206,7 @@ class PlannerConfig(_Section):
     """The coordinator's budget planner (mmbev.coordinator.planner.BudgetPlanner) and its latency model."""
     budget_ms: float = Field(600.0, gt=0, le=10000, description="Per-frame latency budget, critical path max(LiDAR, camera) + fusion (ms)")
     sweeps_max: int = Field(10, ge=1, le=20, description="Sweeps on a fast, sparse scene")
-    sweeps_min: int = Field(5, ge=1, le=20, description="Sweeps on a slow or dense scene; the floor budget shedding goes down to")
+    sweeps_min: int = Field(3, ge=1, le=20, description="Sweeps on a slow or dense scene; the floor budget shedding goes down to. With far_range_m, the near field's: the far field keeps sweeps_max (bench, 3.3 Hz offline, with decode_budget_fraction 0.3: 3 near / 10 far found 96.7% of all objects against 5 everywhere's 95.8%, at the same ROI-frame critical path)")
     slow_speed_mps: float = Field(3.0, ge=0, lt=80, description="At or below: slow ego (m/s)")
     fast_speed_mps: float = Field(10.0, gt=0, le=80, description="At or above: fast ego (m/s)")
     sparse_objects: int = Field(10, ge=0, lt=10000, description="At or below this many cached objects: sparse scene")
@@ -215,6 +217,7 @@ class PlannerConfig(_Section):
     grow_headroom: float = Field(0.1, ge=0, le=0.9, description="Raising a knob needs predicted <= (1 - this) x budget")
     rho_out: float = Field(0.25, ge=0, le=1, description="Keep-probability of LiDAR points outside the ROIs on ROI frames")
     points_per_sweep: float = Field(34000.0, gt=0, le=1e7, description="LiDAR work per sweep until measured (points)")
+    far_range_m: float = Field(20.0, ge=0, le=200, description="Range-split sweeps: beyond this range from the LiDAR (m) a frame keeps the most sweeps the context and the motion-smear cap allow (far_sweeps in the plan), within it the planner's choice; the near field holds most points, so far objects get a dense cloud for a few percent more points. 0: one sweep count for the whole cloud")
     max_smear_m: float = Field(6.0, ge=0, le=50, description="ROI configurations: cap the sweeps so the fastest mover (cache, at least the ego's speed) streaks at most this far over them (m); 0: no cap. The model reads the streak (its dt channel): at 1 m the highway's full frames ran on 1 sweep and found 52-55% of all objects live against dense's 67% on 10; at 6 m (5 sweeps at 30 m/s, 10 in town) 66%")
     forgetting: float = Field(0.9, ge=0.5, le=0.999, description="Latency model: weight old samples keep per new one")
     min_samples: int = Field(3, ge=1, le=100, description="Latency model: samples before a stage predicts")

@@ -13,7 +13,8 @@ offline benchmark runs through the same functions. No transport here.
 - camera_crops: the plan's camera ROIs as one shared crop shape (model.sparse.plan_camera_crops) over a sub-rig of
   the ROI cameras, so the backbone batch holds only cameras that have work.
 - mandatory_mask: which decoded boxes form the mandatory set (inside a mandatory LiDAR ROI, or mandatory now).
-- select_sweeps: the newest k sweeps of a compensated multi-sweep cloud (dt column).
+- select_sweeps: the newest k sweeps of a compensated multi-sweep cloud (dt column), and the far points of older ones
+  (range-split sweeps: the plan's far_sweeps beyond far_range_m).
 """
 from __future__ import annotations
 
@@ -371,9 +372,19 @@ def fast_points_in_rois(points: np.ndarray, rois: np.ndarray) -> np.ndarray:
     return out
 
 
-def select_sweeps(points: np.ndarray, n_sweeps: int) -> np.ndarray:
-    """The newest n sweeps of a compensated cloud whose column 4 is dt (0 for the newest, -0.05 per sweep)."""
-    return points[points[:, 4] > -(n_sweeps - 0.5) * SWEEP_PERIOD_S]
+def select_sweeps(points: np.ndarray, n_sweeps: int, far_sweeps: Optional[int] = None,
+                  far_range_m: float = 0.0) -> np.ndarray:
+    """The newest n sweeps of a compensated cloud whose column 4 is dt (0 for the newest, -0.05 per sweep); with
+    far_sweeps > n and far_range_m > 0, the points beyond far_range_m (x, y from the LiDAR) of the newest far_sweeps
+    (the plan's range-split sweeps, planner.far_range_m)."""
+    dt = points[:, 4]
+    keep = dt > -(n_sweeps - 0.5) * SWEEP_PERIOD_S
+    if far_sweeps is not None and far_sweeps > n_sweeps and far_range_m > 0:
+        far = ~keep & (dt > -(far_sweeps - 0.5) * SWEEP_PERIOD_S)
+        xy = points[far, :2]
+        far[far] = np.einsum("ij,ij->i", xy, xy) > far_range_m * far_range_m
+        keep |= far
+    return points if keep.all() else points[keep]
 
 
 # ----------------------------------------------------------------------------------------------- camera side

@@ -142,6 +142,8 @@ class Plan:
     predicted_ms: Optional[float]  # None while the latency model is still learning
     work: dict  # stage -> work units (what the measured stage times are attributed to)
     reasons: dict = field(default_factory=dict)  # knob -> why it is where it is
+    far_sweeps: Optional[int] = None  # sweeps beyond far_range_m (>= sweeps); None: sweeps everywhere
+    far_range_m: float = 0.0  # planner.far_range_m when far_sweeps > sweeps
 
     _FIELDS = ("frame", "sweeps", "resolution_scale", "cameras", "camera_rois", "camera_roi_mandatory",
                "camera_roi_scales", "lidar_rois", "lidar_roi_mandatory", "rho_out", "keyframe", "full_frame",
@@ -162,6 +164,8 @@ class Plan:
             "predicted_ms": None if self.predicted_ms is None else float(self.predicted_ms),
             "work": {k: float(v) for k, v in self.work.items()},
             "reasons": {k: str(v) for k, v in self.reasons.items()},
+            "far_sweeps": int(self.sweeps if self.far_sweeps is None else self.far_sweeps),
+            "far_range_m": float(self.far_range_m),
         }
 
     @classmethod
@@ -187,7 +191,9 @@ class Plan:
                        slop_s=float(data["slop_s"]), budget_ms=float(data["budget_ms"]),
                        predicted_ms=None if data["predicted_ms"] is None else float(data["predicted_ms"]),
                        work={str(k): float(v) for k, v in data["work"].items()},
-                       reasons={str(k): str(v) for k, v in data["reasons"].items()})
+                       reasons={str(k): str(v) for k, v in data["reasons"].items()},
+                       far_sweeps=int(data.get("far_sweeps", data["sweeps"])),  # both absent in older recordings
+                       far_range_m=float(data.get("far_range_m", 0.0)))
         except (TypeError, ValueError, AttributeError) as e:
             raise ValueError(f"malformed plan: {e}") from e
         if any(len(b) != 4 for boxes in camera_rois.values() for b in boxes):
@@ -202,6 +208,9 @@ class Plan:
         if plan.sweeps < 1 or not 0 <= plan.rho_out <= 1 or plan.resolution_scale <= 0:
             raise ValueError(f"malformed plan: sweeps={plan.sweeps}, rho_out={plan.rho_out}, "
                              f"resolution_scale={plan.resolution_scale}")
+        if plan.far_sweeps < plan.sweeps or not (math.isfinite(plan.far_range_m) and plan.far_range_m >= 0):
+            raise ValueError(f"malformed plan: far_sweeps={plan.far_sweeps} (sweeps={plan.sweeps}), "
+                             f"far_range_m={plan.far_range_m}")
         return plan
 
 
@@ -447,15 +456,19 @@ class BudgetPlanner:
             reasons["cameras"] = f"ROI cameras only: {rois.reason}"
         reasons["lidar_only"] = ("camera pass dropped: even the minimum camera configuration runs long; "
                                  "mandatory objects covered by LiDAR ROIs" if chosen.lidar_only else "camera runs")
+        # range-split sweeps: beyond far_range_m the most the context allows (the near field holds most points)
+        far = chosen.sweeps if p.far_range_m <= 0 else max(chosen.sweeps, p.sweeps_max if cap is None else cap)
+        if far > chosen.sweeps:
+            reasons["far_sweeps"] = f"beyond {p.far_range_m:g} m: {far} sweeps" + (f" ({why_cap})" if cap else "")
         rho = 1.0 if full_frame else p.rho_out
         reasons["rho_out"] = "full pass: all points" if full_frame else f"ROI frame: outside points kept with {rho:g}"
         if commit:
             self._previous = chosen
         return self._build(frame, rois, chosen, keyframe, full_frame, rho, t_pred,
-                           self.work(rois, chosen, full_frame, pps, roi_point_fraction), speed, reasons)
+                           self.work(rois, chosen, full_frame, pps, roi_point_fraction), speed, reasons, far)
 
     def _build(self, frame, rois: RoiSet, knobs: _Knobs, keyframe: bool, full_frame: bool, rho: float,
-               t_pred, work, speed, reasons) -> Plan:
+               t_pred, work, speed, reasons, far_sweeps: int) -> Plan:
         scale = self.params.resolution_levels[knobs.level]
         cam_rois, cam_mand, cam_scale = {}, {}, {}
         if knobs.lidar_only:
@@ -481,7 +494,8 @@ class BudgetPlanner:
                     camera_rois=cam_rois, camera_roi_mandatory=cam_mand, camera_roi_scales=cam_scale,
                     lidar_rois=[list(r.box) for r in rois.lidar], lidar_roi_mandatory=[r.mandatory for r in rois.lidar],
                     rho_out=rho, keyframe=bool(keyframe), full_frame=full_frame, lidar_only=knobs.lidar_only,
-                    slop_s=slop, budget_ms=self.params.budget_ms, predicted_ms=t_pred, work=work, reasons=reasons)
+                    slop_s=slop, budget_ms=self.params.budget_ms, predicted_ms=t_pred, work=work, reasons=reasons,
+                    far_sweeps=int(far_sweeps), far_range_m=float(self.params.far_range_m))
 
     def observe(self, plan: Plan, measured_ms: Mapping[str, float]) -> None:
         """Feed the stage times measured for a frame run under `plan` (stages absent from measured_ms, e.g. the

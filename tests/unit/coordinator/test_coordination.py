@@ -262,6 +262,14 @@ def test_select_sweeps_and_full_frame_keeps_everything():
     pts = np.zeros((10, 5), np.float32)
     pts[:, 4] = -0.05 * np.arange(10)
     assert len(select_sweeps(pts, 5)) == 5 and len(select_sweeps(pts, 10)) == 10
+    # range-split sweeps: the older sweeps add only their points beyond far_range_m
+    far = np.zeros((20, 5), np.float32)
+    far[:, 4] = -0.05 * np.repeat(np.arange(10), 2)
+    far[::2, 0], far[1::2, 0] = 5.0, 30.0  # each sweep: one point at 5 m, one at 30 m
+    kept = select_sweeps(far, 3, 8, 20.0)
+    got = sorted((float(x), int(round(-dt / 0.05))) for x, dt in kept[:, [0, 4]])
+    assert got == sorted([(5.0, k) for k in range(3)] + [(30.0, k) for k in range(8)])
+    assert len(select_sweeps(far, 3, 8, 0.0)) == 6 and len(select_sweeps(far, 3, 3, 20.0)) == 6
     keep, frac = lidar_keep_mask(pts, {"full_frame": True}, np.random.default_rng(0))
     assert keep.all() and frac is None
 

@@ -9,7 +9,8 @@ import pytest
 from mmbev.config.schema import CriticalityConfig, KeyframeConfig, PlannerConfig, RoiConfig, SyncGroupConfig
 from mmbev.coordinator.planner import (BudgetPlanner, KeyframeScheduler, LatencyModel, Plan, StageLatencyModel, slop_window_s,
                            speed_cluster_interval, sync_cameras)
-from mmbev.coordinator.roi import ObjectCache, camera_roi_change, lidar_roi_change, points_in_lidar_rois, select_rois
+from mmbev.coordinator.roi import (ObjectCache, camera_roi_change, full_frame_rois, lidar_roi_change, points_in_lidar_rois,
+                                   select_rois)
 from mmbev.core.sensors import Box3D, load_rig
 
 RIG = load_rig()
@@ -94,7 +95,7 @@ def test_untrained_planner_runs_the_preferred_configuration():
 
 
 def test_context_preferences_sweeps_and_resolution():
-    planner = BudgetPlanner(PlannerConfig(), SyncGroupConfig())
+    planner = BudgetPlanner(PlannerConfig(sweeps_min=5), SyncGroupConfig())
     assert planner.preferred_sweeps(15.0, 3)[0] == 10  # fast, sparse
     assert planner.preferred_sweeps(1.0, 3)[0] == 5  # slow
     assert planner.preferred_sweeps(15.0, 40)[0] == 5  # dense
@@ -383,3 +384,26 @@ def test_a_stale_coasted_track_forces_a_keyframe():
     off = KeyframeScheduler(KeyframeConfig(interval=10, max_coast_age_s=0.0))
     off.decide()
     assert not off.decide(coast_age_s=5.0).keyframe
+
+
+def test_far_field_keeps_the_most_sweeps_the_smear_cap_allows():
+    """planner.far_range_m: a slow, dense scene plans few sweeps near and sweeps_max beyond far_range_m; a fast mover's
+    smear cap bounds the far field too; far_range_m 0 (and a non-adaptive sweep count) plans one count everywhere."""
+    rois = full_frame_rois(RIG, "test")
+    slow = BudgetPlanner(PlannerConfig(), SyncGroupConfig()).plan(0, rois, keyframe=True, ego_speed_mps=1.0,
+                                                                  n_objects=40)
+    assert slow.sweeps == PlannerConfig().sweeps_min and slow.far_sweeps == 10 and slow.far_range_m == 20.0
+    assert "beyond 20 m" in slow.reasons["far_sweeps"]
+    assert Plan.from_dict(slow.to_dict()).far_sweeps == 10
+    capped = BudgetPlanner(PlannerConfig(), SyncGroupConfig()).plan(0, rois, keyframe=True, ego_speed_mps=1.0,
+                                                                    n_objects=40, mover_speed_mps=20.0)
+    assert capped.far_sweeps == 1 + int(6.0 / (20.0 * 0.05)) < 10
+    off = BudgetPlanner(PlannerConfig(far_range_m=0.0), SyncGroupConfig()).plan(0, rois, keyframe=True,
+                                                                               ego_speed_mps=1.0, n_objects=40)
+    assert off.far_sweeps == off.sweeps and "far_sweeps" not in off.reasons
+    old = slow.to_dict()
+    del old["far_sweeps"], old["far_range_m"]  # a plan recorded before range-split sweeps
+    assert Plan.from_dict(old).far_sweeps == slow.sweeps
+    bad = dict(slow.to_dict(), far_sweeps=1)
+    with pytest.raises(ValueError, match="far_sweeps"):
+        Plan.from_dict(bad)

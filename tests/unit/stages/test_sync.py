@@ -66,3 +66,22 @@ def test_bundle_takes_nearest_camera_in_slop_and_never_waits():
     assert b.frame_id == 7 and b.stamp_ns == 1_000_000_000 and b.sweeps == 1
     assert b.cameras["CAM_FRONT"].stamp_ns == 990_000_000
     assert set(b.missing_cameras) == {"CAM_BACK", "CAM_FRONT_LEFT"}
+
+
+def test_range_split_bundle_keeps_the_near_field_of_the_newest_sweeps_and_the_far_field_of_all():
+    """planner.far_range_m: a plan with sweeps=2, far_sweeps=4 bundles every point of the newest two sweeps and only
+    the points beyond far_range_m of the two before them (the near field holds most points; far objects get the
+    denser cloud)."""
+    buf = SweepBuffer()
+    for k in range(5):
+        t = k * 50_000_000
+        pose = _pose(t, 0.0, 0.0, 0.0)
+        near = _sweep_seeing([5.0, 0.0, 1.0], pose, t).points
+        far = _sweep_seeing([30.0, 0.0, 1.0], pose, t).points
+        buf.push(LidarSweep("LIDAR_TOP", t, np.vstack([near, far]), pose))
+    b = assemble_bundle(0, buf, CameraBuffer(), LIDAR, 2, [], 0.05, far_sweeps=4, far_range_m=20.0)
+    assert b.sweeps == 2 and b.far_sweeps == 4
+    rows = sorted((float(np.hypot(*p[:2])) > 20.0, int(round(-p[4] / 0.05))) for p in b.points)  # (far?, age)
+    assert rows == [(False, 0), (False, 1), (True, 0), (True, 1), (True, 2), (True, 3)]
+    plain = assemble_bundle(0, buf, CameraBuffer(), LIDAR, 2, [], 0.05)
+    assert plain.sweeps == 2 and len(plain.points) == 4  # no far split: the newest two sweeps, both points each

@@ -53,9 +53,13 @@ def drop_self_returns(points: np.ndarray, radius_m: float = SELF_RETURN_RADIUS_M
     return pts if keep.all() else pts[keep]
 
 
-def compensate_sweeps(sweeps: list[LidarSweep], lidar: SensorCalib) -> np.ndarray:
+def compensate_sweeps(sweeps: list[LidarSweep], lidar: SensorCalib, near_sweeps: Optional[int] = None,
+                      far_range_m: float = 0.0) -> np.ndarray:
     """All points of `sweeps` (newest last) in the newest sweep's LiDAR frame: p' = R p + T from the ego poses;
-    each sweep's self-returns (drop_self_returns) left out.
+    each sweep's self-returns (drop_self_returns) left out. near_sweeps with far_range_m > 0 (range-split sweeps):
+    the sweeps older than the newest near_sweeps keep only their points beyond far_range_m, measured in their own
+    LiDAR frame before the transform (so only those are moved; coordination.select_sweeps is the same cut on an
+    already compensated cloud).
 
     Returns (M, 5) float32: x, y, z, intensity, dt where dt = sweep stamp - newest stamp in seconds (<= 0), the
     channel multi-sweep detectors use to tell old points from new.
@@ -66,8 +70,11 @@ def compensate_sweeps(sweeps: list[LidarSweep], lidar: SensorCalib) -> np.ndarra
     lidar_from_ego = lidar.ego_to_sensor
     ego_to_lidar_now = lidar_from_ego @ target.ego_pose.global_to_ego
     out = []
-    for s in sweeps:
+    far_only = len(sweeps) - max(1, int(near_sweeps)) if near_sweeps is not None and far_range_m > 0 else 0
+    for i, s in enumerate(sweeps):
         pts = drop_self_returns(np.asarray(s.points, dtype=np.float32))
+        if i < far_only:
+            pts = pts[np.einsum("ij,ij->i", pts[:, :2], pts[:, :2]) > far_range_m * far_range_m]
         if s is target:
             xyz = pts[:, :3]
         else:
@@ -106,21 +113,26 @@ class Bundle:
     frame_id: int
     stamp_ns: int  # the LiDAR sweep's stamp: the frame's sensor time
     points: np.ndarray  # (M, 5) compensated multi-sweep points, LiDAR frame
-    sweeps: int
+    sweeps: int  # all points of the newest `sweeps` sweeps ...
     cameras: dict = field(default_factory=dict)  # channel -> CameraFrame
     missing_cameras: tuple = ()
     is_key_frame: bool = False
     sample_index: Optional[int] = None
     ego_pose: object = None
+    far_sweeps: int = 0  # ... and the far points (beyond far_range_m) of the newest far_sweeps (>= sweeps)
 
 
 def assemble_bundle(frame_id: int, sweeps: SweepBuffer, cameras: CameraBuffer, lidar: SensorCalib,
-                    n_sweeps: int, wanted_cameras: Iterable[str], slop_s: float) -> Bundle:
+                    n_sweeps: int, wanted_cameras: Iterable[str], slop_s: float, far_sweeps: int = 0,
+                    far_range_m: float = 0.0) -> Bundle:
     """Bundle the newest sweep (plus n_sweeps - 1 compensated past sweeps) with the nearest frame of each wanted
-    camera within +-slop_s. Never waits: missing cameras are listed, not awaited."""
+    camera within +-slop_s. Never waits: missing cameras are listed, not awaited. far_sweeps > n_sweeps with
+    far_range_m > 0: the older sweeps up to far_sweeps add their points beyond far_range_m (range-split sweeps,
+    compensate_sweeps)."""
     if len(sweeps) == 0:
         raise ValueError("no sweep buffered")
-    used = sweeps.latest(n_sweeps)
+    far = far_range_m > 0 and far_sweeps > n_sweeps
+    used = sweeps.latest(far_sweeps if far else n_sweeps)
     target = used[-1]
     slop_ns = int(slop_s * 1e9)
     matched, missing = {}, []
@@ -130,6 +142,8 @@ def assemble_bundle(frame_id: int, sweeps: SweepBuffer, cameras: CameraBuffer, l
             missing.append(ch)
         else:
             matched[ch] = f
-    return Bundle(frame_id=frame_id, stamp_ns=target.stamp_ns, points=compensate_sweeps(used, lidar),
-                  sweeps=len(used), cameras=matched, missing_cameras=tuple(missing),
-                  is_key_frame=target.is_key_frame, sample_index=target.sample_index, ego_pose=target.ego_pose)
+    near = min(len(used), n_sweeps)
+    points = compensate_sweeps(used, lidar, near if far else None, far_range_m if far else 0.0)
+    return Bundle(frame_id=frame_id, stamp_ns=target.stamp_ns, points=points, sweeps=near, cameras=matched,
+                  missing_cameras=tuple(missing), is_key_frame=target.is_key_frame, sample_index=target.sample_index,
+                  ego_pose=target.ego_pose, far_sweeps=len(used))

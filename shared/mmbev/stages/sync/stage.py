@@ -255,7 +255,9 @@ class SyncStage:
         wanted = [c for c in use_plan.get("cameras", self.rig.cameras) if c in self.rig.cameras]
         slop_s = min(float(use_plan.get("slop_s", pc.slop_s)), pc.slop_s) if pc.roi and use_plan else pc.slop_s
         self.intake.fill_until(sweep.stamp_ns + int(slop_s * 1e9))
-        bundle = assemble_bundle(frame, self.sweeps, self.intake.buffer, self.lidar_cal, n_sweeps, wanted, slop_s)
+        far_sweeps = min(int(use_plan.get("far_sweeps", n_sweeps)), pc.sweeps)  # range-split sweeps (planner)
+        bundle = assemble_bundle(frame, self.sweeps, self.intake.buffer, self.lidar_cal, n_sweeps, wanted, slop_s,
+                                 far_sweeps, float(use_plan.get("far_range_m", 0.0)))
         bundle_plan = plan_for_bundle(use_plan, pose_matrix(sweep.ego_pose.translation, sweep.ego_pose.rotation))
         arrays = {"points": bundle.points}
         for ch, f in bundle.cameras.items():
@@ -265,7 +267,7 @@ class SyncStage:
             "keyframe": bool(sweep.is_key_frame), "sample_index": sweep.sample_index,
             "sample_token": meta_in.get("sample_token", ""),
             "t": [float(v) for v in sweep.ego_pose.translation], "q": [float(v) for v in sweep.ego_pose.rotation],
-            "sweeps": bundle.sweeps, "cameras": {ch: int(f.stamp_ns) for ch, f in bundle.cameras.items()},
+            "sweeps": bundle.sweeps, "far_sweeps": bundle.far_sweeps, "cameras": {ch: int(f.stamp_ns) for ch, f in bundle.cameras.items()},
             "missing_cameras": list(bundle.missing_cameras),
             "resolution": float((bundle_plan or {}).get("resolution_scale", 1.0)) / pc.image_reduce,
             "plan": bundle_plan, "slop_s": slop_s, "bundle_wall_ns": time.time_ns(),
