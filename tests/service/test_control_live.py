@@ -405,9 +405,10 @@ def test_every_live_value_applies_in_the_running_coordinator_within_two_frames(m
         parked = (0.0, "car", (30.0, 10.0), (0.0, 0.0))
         _, plan = step(*parked)
         _, plan = step(*parked)
-        assert plan["sweeps"] > 3 and plan["slop_s"] > 0.02, plan
-        version = patch({"pipeline": {"sweeps": 3}})
-        within_two_frames(version, parked, lambda rec, plan: plan is not None and plan["sweeps"] == 3)
+        assert plan["sweeps"] > 2 and plan["far_sweeps"] > 2 and plan["slop_s"] > 0.02, plan
+        version = patch({"pipeline": {"sweeps": 2}})  # it bounds the far field's sweeps too (planner.far_range_m)
+        within_two_frames(version, parked, lambda rec, plan: plan is not None and plan["sweeps"] == 2
+                          and plan["far_sweeps"] == 2)
         covered.add("pipeline.sweeps")
         version = patch({"pipeline": {"slop_s": 0.02}})
         within_two_frames(version, parked, lambda rec, plan: plan is not None and plan["slop_s"] == 0.02)
