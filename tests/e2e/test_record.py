@@ -86,7 +86,9 @@ def test_up_record_holds_foxglove_and_raw_channels_of_the_whole_run(recorded):
     assert update.deletions and all(e.frame_id == "ego" and e.cubes for e in update.entities)
     h, msg = decode_raw(firsts["bundle"][1].data)  # the bundle's frame record, without its arrays
     assert "frame" in msg.meta and not msg.arrays
-    drawn = render.render(tmp / "run.mcap", tmp / "scene.png")
+    # the newest cloud: by then a plan (its cone) is out even when a loaded machine's first frame takes 2-3 s of the
+    # 4 s scene (the default mid-run instant then precedes every plan's sensor stamp)
+    drawn = render.render(tmp / "run.mcap", tmp / "scene.png", at_s=DURATION_S)
     assert drawn["points"] > 1000 and drawn["cone"]
 
 
