@@ -23,8 +23,11 @@ def test_a_stopped_then_killed_stage_is_replaced_by_its_spare_and_nothing_else_g
     until, box = threading.Event(), {}
 
     def on_run(handle):
+        # window_s: one fresh-clone run under load (the killed process reloading its model beside the new spare's
+        # load, the planner over budget) first showed the spare's own work 10.5 s after the kill; recovery is what
+        # this checks, so the window leaves room for it
         inj = FaultInjector(handle, [("lidar_encoder", "stop"), ("lidar_encoder", "kill")], stop_s=4.0,
-                            window_s=10.0, warmup_s=240.0, baseline_s=4.0)
+                            window_s=16.0, warmup_s=240.0, baseline_s=4.0)
         box["inj"] = inj
         threading.Thread(target=lambda: (inj.done.wait(), until.set()), daemon=True).start()
         inj.start()
