@@ -206,7 +206,7 @@ class PlannerConfig(_Section):
     """The coordinator's budget planner (mmbev.coordinator.planner.BudgetPlanner) and its latency model."""
     budget_ms: float = Field(600.0, gt=0, le=10000, description="Per-frame latency budget, critical path max(LiDAR, camera) + fusion (ms)")
     sweeps_max: int = Field(10, ge=1, le=20, description="Sweeps on a fast, sparse scene")
-    sweeps_min: int = Field(3, ge=1, le=20, description="Sweeps on a slow or dense scene; the floor budget shedding goes down to. With far_range_m, the near field's: the far field keeps sweeps_max (bench, 3.3 Hz offline, with decode_budget_fraction 0.3: 3 near / 10 far found 96.7% of all objects against 5 everywhere's 95.8%, at the same ROI-frame critical path)")
+    sweeps_min: int = Field(3, ge=1, le=20, description="Sweeps on a slow or dense scene; the floor budget shedding goes down to. With far_range_m, the near field's: the far field keeps sweeps_max (bench, 3.3 Hz offline, with decode_budget_fraction 0.3: 3 near / 10 far found 96.7% of all objects against 5 near / 10 far's 95.8%; dense 97.2%)")
     slow_speed_mps: float = Field(3.0, ge=0, lt=80, description="At or below: slow ego (m/s)")
     fast_speed_mps: float = Field(10.0, gt=0, le=80, description="At or above: fast ego (m/s)")
     sparse_objects: int = Field(10, ge=0, lt=10000, description="At or below this many cached objects: sparse scene")

@@ -26,7 +26,7 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 
 from mmbev.coordinator.criticality import classify
-from mmbev.core.geometry import (BevGrid, invert_transform, make_transform, quat_to_yaw, rotmat_to_quat,
+from mmbev.core.geometry import (BevGrid, beyond_range, invert_transform, make_transform, quat_to_yaw, rotmat_to_quat,
                                  transform_points)
 from mmbev.config.schema import PlannerConfig
 from mmbev.coordinator.planner import SWEEP_PERIOD_S, BudgetPlanner, KeyframeScheduler, LatencyModel, Plan
@@ -381,8 +381,7 @@ def select_sweeps(points: np.ndarray, n_sweeps: int, far_sweeps: Optional[int] =
     keep = dt > -(n_sweeps - 0.5) * SWEEP_PERIOD_S
     if far_sweeps is not None and far_sweeps > n_sweeps and far_range_m > 0:
         far = ~keep & (dt > -(far_sweeps - 0.5) * SWEEP_PERIOD_S)
-        xy = points[far, :2]
-        far[far] = np.einsum("ij,ij->i", xy, xy) > far_range_m * far_range_m
+        far[far] = beyond_range(points[far], far_range_m)
         keep |= far
     return points if keep.all() else points[keep]
 

@@ -103,6 +103,12 @@ def points_in_box(points: np.ndarray, center, size_wlh, yaw: float) -> np.ndarra
     return (np.abs(lx) <= l / 2) & (np.abs(ly) <= w / 2) & (np.abs(d[:, 2]) <= h / 2)
 
 
+def beyond_range(points: np.ndarray, range_m: float) -> np.ndarray:
+    """(N,) bool: points whose x, y lie farther than range_m from the origin (the range-split sweeps' far cut)."""
+    xy = np.asarray(points)[:, :2]
+    return np.einsum("ij,ij->i", xy, xy) > float(range_m) ** 2
+
+
 def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 

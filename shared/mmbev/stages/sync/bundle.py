@@ -13,6 +13,7 @@ from typing import Iterable, Optional
 
 import numpy as np
 
+from mmbev.core.geometry import beyond_range
 from mmbev.core.sensors import CameraFrame, LidarSweep, SensorCalib
 
 
@@ -74,7 +75,7 @@ def compensate_sweeps(sweeps: list[LidarSweep], lidar: SensorCalib, near_sweeps:
     for i, s in enumerate(sweeps):
         pts = drop_self_returns(np.asarray(s.points, dtype=np.float32))
         if i < far_only:
-            pts = pts[np.einsum("ij,ij->i", pts[:, :2], pts[:, :2]) > far_range_m * far_range_m]
+            pts = pts[beyond_range(pts, far_range_m)]
         if s is target:
             xyz = pts[:, :3]
         else:
