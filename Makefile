@@ -2,7 +2,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup test demo up bench-sim bench-transport bench-record export-urban criticality replay-refs replay-test clean
+.PHONY: setup test demo up bench-threats bench-sim bench-transport bench-record export-urban criticality replay-refs replay-test clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -21,6 +21,14 @@ demo: setup
 
 up: setup
 	$(BIN)/mmbev up --source sim:urban --seed 7 --results out/up/results.json --frames out/up/frames.jsonl
+
+# The threat suite (configs/scenarios/threat-*.yaml, non-reactive ego, none in training): four scenarios x three seeds,
+# MM-BEV beside dense lockstep and scheduler-only interleaved on each, live recall per bucket with every missed
+# mandatory instance named.
+THREAT_SCENES := $(shell for s in stepout cutin leftturn highway; do for k in 0 1 2; do printf 'threat-%s:%s:14,' $$s $$k; done; done)
+bench-threats: setup
+	$(BIN)/mmbev bench --out out/bench-threats --mesh-only --mesh-profiles dense,scheduler-only,mmbev --mesh-repeats 1 \
+		--mesh-scenes $(THREAT_SCENES)
 
 # What recording costs the mesh: `mmbev up` with and without --record, alternated, e2e latency and rate per arm.
 bench-record: setup

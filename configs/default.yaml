@@ -13,6 +13,11 @@ criticality:
   tau_vulnerable_s: 1.5
   tau_motorized_s: 2.5
   collision_radius_m: 2.5
+  corridor_enabled: true
+  corridor_vulnerable_lateral_mps: 3.0
+  corridor_vulnerable_longitudinal_mps: 8.0
+  corridor_motorized_lateral_mps: 2.0
+  corridor_motorized_longitudinal_mps: 40.0
 eval:
   match_distance_m: 2.0
   max_range_m: 50.0
@@ -114,6 +119,7 @@ lane:
   rate_hz: 10.0
   model: lidar
   context_cells: 4
+  corridor_revisit_steps: 2
   optional_nice: 10
   realtime_priority: 10
   optional_policy: nice

@@ -89,7 +89,7 @@ def test_up_record_holds_foxglove_and_raw_channels_of_the_whole_run(recorded):
     # the newest cloud: by then a plan (its cone) is out even when a loaded machine's first frame takes 2-3 s of the
     # 4 s scene (the default mid-run instant then precedes every plan's sensor stamp)
     drawn = render.render(tmp / "run.mcap", tmp / "scene.png", at_s=DURATION_S)
-    assert drawn["points"] > 1000 and drawn["cone"]
+    assert drawn["points"] > 1000 and drawn["cone"] and drawn["corridor"]
 
 
 def test_mmbev_record_joins_a_running_mesh(recorded):

@@ -320,6 +320,14 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
     sim = load_config().sim
     for scenario, seed, dur in scenes:  # every profile replays the same cached scene: none pays for its rendering
         open_source(f"sim:{scenario}", int(seed), dur, sim.cache_dir, sim=sim, stream=False).close()
+    census = {}  # what each scene holds, by the criticality model on its ground truth
+    try:
+        from mmbev.sim.threats import census as threat_census
+        from mmbev.sim.world import World
+        for scenario, seed, dur in scenes:
+            census[f"{scenario}:{seed}"] = threat_census(World(scenario, int(seed), sim=sim), load_config()).as_dict()
+    except (ValueError, OSError) as err:  # a recorded source, not a sim scene
+        log.info("no threat census: %s", err)
     runs = {prof: [] for prof in profiles}
     total, done = len(scenes) * int(repeats) * len(profiles), 0
     for scenario, seed, dur in scenes:
@@ -344,7 +352,8 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
                            keyframes_before_output=(summary.get("live_coverage") or {}).get("without_any"),
                            cpu_cores=summary.get("cpu_cores") or {},
                            breakdown={k: v["mean_s"] for k, v in (summary.get("breakdown") or {}).items()},
-                           live_recall=_live_recall(summary, f"{stem}.json") if "dataset" in summary else {})
+                           live_recall=_live_recall(summary, f"{stem}.json") if "dataset" in summary else {},
+                           live_misses=summary.get("live_misses"))
                 if summary.get("lane_frames"):  # the lane is the mandatory set's publisher
                     run["mandatory_mean_s"] = summary.get("lane_latency_mean_s")
                     run["mandatory_p95_s"] = summary.get("lane_latency_p95_s")
@@ -361,8 +370,17 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
             [r.get("from_first_output") or {} for r in strict], b)} for b in BUCKETS}
         segs = sorted({k for x in rs for k in x.get("breakdown", {})})
         procs = sorted({k for x in rs for k in x.get("cpu_cores", {}) if not k.endswith(".standby")})
+        misses = [dict(m, scene=x["scene"], repeat=x["repeat"]) for x in rs
+                  for m in ((x.get("live_misses") or {}).get("misses") or [])]
+        delays = [d for x in rs for d in (((x.get("live_misses") or {}).get("threat_latency_s") or {})
+                                          .get("delays_s") or [])]
         table[prof] = {**{k: _median(x.get(k) for x in rs) for k in MESH_KEYS}, "scene_s": duration_s,
+                       "misses": misses,
+                       "threat_latency_s": {"threats_published": len(delays),
+                                            "median_s": float(np.median(delays)) if delays else None,
+                                            "max_s": float(np.max(delays)) if delays else None},
                        "scenes": [f"{a}:{b}:{c:g}" for a, b, c in scenes], "repeats": int(repeats),
+                       "census": census,
                        "live_recall": recall,
                        "breakdown": {k: _median(x.get("breakdown", {}).get(k) for x in rs) for k in segs},
                        "cpu_cores": {k: _median(x.get("cpu_cores", {}).get(k) for x in rs) for k in procs},
@@ -518,6 +536,37 @@ def markdown(h: dict, agg: dict, mesh: dict, args_desc: str) -> str:
                          f"{_f(m['mandatory_mean_s'] and m['mandatory_mean_s'] * 1e3, '{:.0f}')} | "
                          f"{_f(m.get('mandatory_p95_s') and m['mandatory_p95_s'] * 1e3, '{:.0f}')} | "
                          + " | ".join(cells) + f" | {m['lidar_only_frames']} | {m.get('stalls')} |")
+        census = first.get("census") or {}
+        if census:
+            lines += ["", "What each scene holds, by the criticality model on its ground truth (mmbev.sim.threats: "
+                      "keyframe instances scored as the live recall scores them):", "",
+                      "| scene | keyframes | scored objects | safety-critical | geometry-critical | threat objects | "
+                      "safety-critical by class |", "|---|---|---|---|---|---|---|"]
+            for sc, c in census.items():
+                lines.append(f"| {sc} | {c['keyframes']} | {c['scored']} | {c['safety_critical']} | "
+                             f"{c['geometry_critical']} | {c['threat_objects']} | "
+                             + ", ".join(f"{k} {v}" for k, v in sorted(c["safety_by_class"].items())) + " |")
+        lines += ["", "Every mandatory instance missed live, named (evaluation.misses; position in the ego frame, "
+                  "the nearest box of the lane's and of the full frame's newest output, its distance and age):", ""]
+        for p, m in mesh.items():
+            ms = m.get("misses") or []
+            tl = m.get("threat_latency_s") or {}
+            causes = {}
+            for x in ms:
+                causes[x["cause"]] = causes.get(x["cause"], 0) + 1
+            lines.append(f"- **{p}**: {len(ms)} missed; by cause: "
+                         + (", ".join(f"{k} {v}" for k, v in sorted(causes.items())) or "none")
+                         + (f". From a threat's first lane observation to its first publication as mandatory: "
+                            f"median {_f(tl.get('median_s') and tl['median_s'] * 1e3, '{:.0f}')} ms, max "
+                            f"{_f(tl.get('max_s') and tl['max_s'] * 1e3, '{:.0f}')} ms over "
+                            f"{tl.get('threats_published')} threats" if tl.get("threats_published") else ""))
+            for x in ms:
+                near = "; ".join(f"{k}: " + (f"{v['nearest'][0]} {v['nearest'][1]} m, {v['age_s']} s old"
+                                             if v and v.get("nearest") else "nothing")
+                                 for k, v in (("lane", x.get("lane")), ("full frame", x.get("full"))))
+                lines.append(f"  - {x['scene']} run {x['repeat']}, t {x['t_s']} s: {x['class']} at "
+                             f"({x['x_m']}, {x['y_m']}) m, TTC {x['ttc_s']} s, {x['bucket']}: **{x['cause']}** "
+                             f"({near})")
         lines += ["", "CPU while the scene plays, from the first full frame out to the source's end (cores per process, "
                   "median over runs; the four full-frame stages' CPU per full frame out beside the same frame "
                   "offline in section 2):", ""]

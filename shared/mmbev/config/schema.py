@@ -43,6 +43,21 @@ class CriticalityConfig(_Section):
     tau_vulnerable_s: float = Field(1.5, ge=0, le=20, description="TTC threshold, pedestrians and cycles (s)")
     tau_motorized_s: float = Field(2.5, ge=0, le=20, description="TTC threshold, motorized classes (s)")
     collision_radius_m: float = Field(2.5, gt=0, le=20, description="R_coll: closest approach that counts as a collision (m)")
+    corridor_enabled: bool = Field(
+        True, description="The mandatory lane also decodes the threat corridor: wherever a road user at its group's "
+                          "plausible speeds could come within R_coll of the ego within its tau (ego state and these "
+                          "thresholds alone: no detections), so a threat enters the lane before any full frame saw it")
+    corridor_vulnerable_lateral_mps: float = Field(3.0, ge=0, le=15, description="Corridor: plausible speed across "
+                                                   "the ego's path, pedestrians and cycles (a child running out, a "
+                                                   "cyclist swerving) (m/s)")
+    corridor_vulnerable_longitudinal_mps: float = Field(8.0, ge=0, le=20, description="Corridor: plausible speed "
+                                                        "along the ego's path, pedestrians and cycles (m/s)")
+    corridor_motorized_lateral_mps: float = Field(2.0, ge=0, le=20, description="Corridor: plausible speed across "
+                                                  "the ego's path, motorized classes (a cut-in: 1-2 m/s; 3 m/s "
+                                                  "cost the lane 88 ms a step against 68 ms at city speed) (m/s)")
+    corridor_motorized_longitudinal_mps: float = Field(40.0, ge=0, le=80, description="Corridor: plausible speed "
+                                                       "along the ego's path, motorized classes (oncoming, "
+                                                       "overtaking) (m/s)")
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -296,6 +311,12 @@ class LaneConfig(_Section):
     model: Literal["lidar"] = Field("lidar", description="Weights the lane runs (the LiDAR-only model: no camera to wait for)")
     context_cells: int = Field(4, ge=0, le=32, description="BEV cells of context decoded around the lane's windows "
                                                           "(its windows are already padded by roi.cone_margin_m)")
+    corridor_revisit_steps: int = Field(
+        2, ge=1, le=4, description="The threat corridor's motorized part (criticality.corridor_*) is cut into this "
+                                   "many bands along x, one decoded per lane step, front first: each place is "
+                                   "revisited at least every this many steps (0.2 s at 10 Hz with 2); the "
+                                   "pedestrians' and cycles' part is decoded every step. 1: all of it every step",
+        json_schema_extra=LIVE)
     optional_nice: int = Field(
         10, ge=0, le=19, description="With the lane on, the full frame's stages (sync, camera_encoder, "
                                      "lidar_encoder, fusion_head, coordinator) run at this nice level, so the lane (nice 0) preempts them on a "

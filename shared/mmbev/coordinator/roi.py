@@ -330,6 +330,50 @@ def braking_cone_rois(ego_speed_mps: float, cfg: CriticalityConfig, margin_m: fl
     return np.asarray(rows, dtype=float)
 
 
+def threat_corridor_rois(ego_speed_mps: float, cfg: CriticalityConfig, margin_m: float, pieces: int = 4,
+                         reach_m: float = np.inf, phase: int = 0, revisit: int = 1) -> np.ndarray:
+    """(M, 5) LiDAR ROI rows (cx, cy, length, width, yaw; ego frame) covering the threat corridor: every position
+    from which a road user of either class group, moving at most its plausible lateral / longitudinal speed
+    (cfg.corridor_*), could come within R_coll of the ego -- going straight on at its speed -- within the group's
+    tau. That is the union over t in [0, tau] of |x - v t| <= R + u t, |y| <= R + w t; each of `pieces` time slices
+    [t_a, t_b] is bounded by its rectangle at t_b, so the rows cover the union. Computed from the ego speed and
+    the thresholds alone (no detections): an object the full frame never saw lies in it before it can be
+    safety-critical. Rows are clipped to |x| <= reach_m (the BEV grid) and padded by margin_m. Empty when
+    cfg.corridor_enabled is off.
+
+    Scheduled (revisit > 1): the vulnerable group's part (tau 1.5 s, the short horizon) is in every phase; the
+    motorized group's (tau 2.5 s, as long as the grid) is cut into `revisit` equal bands along x, front first,
+    and phase k holds band k % revisit -- so each place of the corridor is decoded at least every `revisit`
+    steps (0.2 s at the lane's 10 Hz with 2), at about half the cost."""
+    v = max(float(ego_speed_mps), 0.0)
+    if not cfg.corridor_enabled:
+        return np.zeros((0, 5))
+    rows = []
+    r = cfg.collision_radius_m
+    for tau, lat, lon in ((cfg.tau_vulnerable_s, cfg.corridor_vulnerable_lateral_mps,
+                           cfg.corridor_vulnerable_longitudinal_mps),
+                          (cfg.tau_motorized_s, cfg.corridor_motorized_lateral_mps,
+                           cfg.corridor_motorized_longitudinal_mps)):
+        if tau <= 0:
+            continue
+        edges = np.linspace(0.0, tau, pieces + 1)
+        group = []
+        for ta, tb in zip(edges[:-1], edges[1:]):
+            x0 = max(min(v * ta, v * tb) - r - lon * tb, -reach_m)
+            x1 = min(max(v * ta, v * tb) + r + lon * tb, reach_m)
+            if x1 > x0:
+                group.append((x0, x1, r + lat * tb))
+        if revisit > 1 and tau == cfg.tau_motorized_s and group:
+            lo, hi = min(g[0] for g in group), max(g[1] for g in group)
+            k = int(phase) % int(revisit)
+            b1 = hi - k * (hi - lo) / revisit  # band k, counted from the front
+            b0 = b1 - (hi - lo) / revisit
+            group = [(max(x0, b0), min(x1, b1), half) for x0, x1, half in group if min(x1, b1) > max(x0, b0)]
+        rows += [[(x0 + x1) / 2, 0.0, (x1 - x0) + 2 * margin_m, 2 * (half + margin_m), 0.0]
+                 for x0, x1, half in group]
+    return np.asarray(rows, dtype=float).reshape(-1, 5)
+
+
 def rank_objects(criticality: Criticality, distances_m: np.ndarray) -> np.ndarray:
     """Object indices: mandatory first, then TTC ascending (inf last), then distance ascending."""
     return np.lexsort((np.asarray(distances_m, dtype=float), criticality.ttc_s, ~criticality.mandatory))

@@ -250,6 +250,7 @@ class Recorder:
         self.full_pubs: list = []  # evaluation.Publication of every full frame (live scoring)
         self.lane_pubs: list = []  # evaluation.Publication of every mandatory-lane output
         self.lane_records: list = []  # one dict per mandatory-lane output: stamps, latency, stages, objects
+        self.lane_regions: dict = {}  # lane output stamp -> its pose, decoded region rows, first_seen_ns (misses)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
 
@@ -316,6 +317,9 @@ class Recorder:
         now = time.time_ns()
         meta = m.meta
         self.lane_pubs.append(publication_of(m, time.time_ns()))
+        self.lane_regions[int(m.stamp_ns)] = {
+            "t": meta.get("t"), "q": meta.get("q"), "rows": list(meta.get("region") or []) + list(meta.get("corridor") or []),
+            "first_seen_ns": meta.get("first_seen_ns") if isinstance(meta.get("first_seen_ns"), dict) else {}}
         self.lane_records.append({
             "sensor_stamp_ns": int(m.stamp_ns), "exposure_wall_ns": meta.get("exposure_wall_ns"),
             "output_wall_ns": meta.get("output_wall_ns"), "arrival_wall_ns": now,
@@ -682,6 +686,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                    peak_rss_mb={n: round(v / 2**20, 1) for n, v in memory.rss.items()},
                    peak_pss_mb={n: round(v / 2**20, 1) for n, v in memory.pss.items()},
                    peak_pss_total_mb=round(memory.total / 2**20, 1))
+    if live_scored and src.dataroot:
+        summary["live_misses"] = _live_misses(recorder, str(src.dataroot), cfg)
     if record_summary is not None:
         summary["recording"] = _recording_summary(record_summary, record_path, codes.get("recorder"))
     if results_path:
@@ -704,6 +710,21 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
             for rec in recorder.lane_records:
                 f.write(json.dumps(rec) + "\n")
     return summary
+
+
+def _live_misses(recorder, dataroot: str, cfg) -> Optional[dict]:
+    """Every mandatory instance the live run missed, named with its cause (evaluation.misses); None when the
+    dataset cannot be read (logged)."""
+    from mmbev.evaluation.misses import live_misses
+    from mmbev.evaluation.nuscenes import EvaluationError, load_nuscenes, load_velocity_sidecar
+    try:
+        nusc = load_nuscenes(dataroot)
+        kf = [(tok, stamp, recorder.keyframe_wall_ns.get(tok, 0)) for tok, stamp in recorder.keyframes]
+        return live_misses(nusc, kf, recorder.full_pubs, recorder.lane_pubs, cfg, recorder.lane_regions,
+                           load_velocity_sidecar(dataroot))
+    except (EvaluationError, OSError, ValueError, KeyError) as err:
+        log.warning("naming the live misses failed: %s", err)
+        return None
 
 
 def _recording_summary(path: str, record_path: str, exit_code) -> dict:

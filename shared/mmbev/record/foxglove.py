@@ -13,7 +13,8 @@ in the ego frame.
     detections                  /detections                 foxglove.SceneUpdate (a cube and a label per box)
     detections/mandatory        /detections/mandatory       foxglove.SceneUpdate
     truth                       /truth                      foxglove.SceneUpdate
-    plan                        /plan                       foxglove.SceneUpdate (LiDAR ROI windows, braking cone)
+    plan                        /plan                       foxglove.SceneUpdate (LiDAR ROI windows, braking cone,
+                                                                                  the lane's threat corridor)
 
 Boxes are coloured by criticality bucket (BUCKET_COLORS), judged here as the coordinator judges them
 (coordinator.criticality.classify at the ego-frame position, relative to the newest ego velocity): safety-critical,
@@ -57,6 +58,7 @@ BUCKET_COLORS = {
 TRUTH_COLOR = (0.6, 0.6, 0.6, 0.25)
 ROI_COLORS = {True: (1.0, 0.2, 0.6, 0.9), False: (0.3, 0.9, 0.9, 0.7)}  # mandatory ROI?
 CONE_COLOR = (1.0, 0.35, 0.0, 0.9)
+CORRIDOR_COLOR = (1.0, 0.85, 0.1, 0.8)  # the mandatory lane's threat corridor
 JPEG_QUALITY = 85  # a raw camera image is encoded at this quality for the viewer (the raw channel keeps it as sent)
 CONE_ARC_POINTS = 24
 
@@ -226,6 +228,20 @@ def cone_outline(ego_speed: float, criticality_cfg) -> np.ndarray:
     return np.vstack([[0.0, 0.0], arc, [0.0, 0.0]])
 
 
+def corridor_outlines(ego_speed: float, criticality_cfg, reach_m: float = 51.2) -> list:
+    """Closed (K, 2) outlines (ego frame) of the threat corridor the mandatory lane decodes at this ego speed
+    (coordinator.roi.threat_corridor_rois: the union of its rectangles); empty when it is off."""
+    from shapely.geometry import MultiPolygon, Polygon as ShapelyPolygon
+    from shapely.ops import unary_union
+    from mmbev.coordinator.roi import threat_corridor_rois
+    rows = threat_corridor_rois(ego_speed, criticality_cfg, 0.0, reach_m=reach_m)
+    if not len(rows):
+        return []
+    union = unary_union([ShapelyPolygon(roi_outline(r)[:4]) for r in rows])
+    parts = union.geoms if isinstance(union, MultiPolygon) else [union]
+    return [np.asarray(p.exterior.coords, dtype=float) for p in parts]
+
+
 def plan_scene(plan: dict, stamp_ns: int, criticality_cfg) -> SceneUpdate:
     """The plan's LiDAR ROI windows (line loops on the ground; mandatory ones in their own colour) and the braking
     cone of the plan's ego speed, in the ego frame the plan targets."""
@@ -250,6 +266,13 @@ def plan_scene(plan: dict, stamp_ns: int, criticality_cfg) -> SceneUpdate:
         lines=[LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.2,
                              points=_points(cone_outline(max(speed, 0.0), criticality_cfg)),
                              color=_color(CONE_COLOR))]))
+    for i, outline in enumerate(corridor_outlines(max(speed, 0.0), criticality_cfg)):
+        entities.insert(1 + i, SceneEntity(
+            timestamp=ts, frame_id=EGO, id=f"threat_corridor/{i}",
+            metadata=[KeyValuePair(key="kind", value="threat_corridor"),
+                      KeyValuePair(key="ego_speed_mps", value=f"{speed:.2f}")],
+            lines=[LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.15, points=_points(outline),
+                                 color=_color(CORRIDOR_COLOR))]))
     return SceneUpdate(deletions=[SceneEntityDeletion(timestamp=ts, type=SceneEntityDeletionType.All)],
                        entities=entities)
 

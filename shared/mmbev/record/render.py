@@ -21,7 +21,7 @@ from typing import Optional
 
 import numpy as np
 
-from mmbev.record.foxglove import BUCKET_COLORS, CONE_COLOR, ROI_COLORS, sensor_points_in_ego
+from mmbev.record.foxglove import BUCKET_COLORS, CONE_COLOR, CORRIDOR_COLOR, ROI_COLORS, sensor_points_in_ego
 from mmbev.record.mcap_writer import decode_foxglove, read_messages
 
 SCENE_TOPICS = ("/detections", "/detections/mandatory", "/truth", "/plan")
@@ -152,7 +152,7 @@ def render(path, out, at_s: Optional[float] = None, range_m: float = 50.0) -> di
 
     drawn = {"points": int(near.sum()), "t_s": round(picked["t_s"], 3), "stamp_ns": picked["stamp_ns"],
              "buckets": {}, "mandatory_buckets": {}, "mandatory_set": 0, "truth": 0, "rois": 0, "mandatory_rois": 0,
-             "cone": False,
+             "cone": False, "corridor": False,
              # how much older than the cloud each drawn update's sensor instant is (its boxes moved by the ego's
              # motion meanwhile, not their own)
              "age_ms": {t: round((picked["stamp_ns"] - _stamp(picked[t].entities[0].timestamp)) * 1e-6, 1)
@@ -165,6 +165,9 @@ def render(path, out, at_s: Optional[float] = None, range_m: float = 50.0) -> di
             if kind == "braking_cone":
                 ax.plot(*xy(line, e).T, color=CONE_COLOR[:3], lw=2.0)
                 drawn["cone"] = True
+            elif kind == "threat_corridor":
+                ax.plot(*xy(line, e).T, color=CORRIDOR_COLOR[:3], lw=1.4, ls="-.")
+                drawn["corridor"] = True
             elif kind == "lidar_roi":
                 mand = _meta(e).get("mandatory") == "true"
                 ax.plot(*xy(line, e).T, color=ROI_COLORS[mand][:3], lw=1.0, ls="--")
@@ -200,7 +203,8 @@ def render(path, out, at_s: Optional[float] = None, range_m: float = 50.0) -> di
                 Line2D([], [], color="#9a9a9a", ls=":", label=f"ground truth ({drawn['truth']})"),
                 Line2D([], [], color=ROI_COLORS[True][:3], ls="--", label=f"ROIs ({drawn['rois']}, "
                                                                        f"{drawn['mandatory_rois']} mandatory)"),
-                Line2D([], [], color=CONE_COLOR[:3], label="braking cone")]
+                Line2D([], [], color=CONE_COLOR[:3], label="braking cone"),
+                Line2D([], [], color=CORRIDOR_COLOR[:3], ls="-.", label="threat corridor (the lane decodes it)")]
     ax.legend(handles=handles, loc="lower left", fontsize=8, framealpha=0.8)
     ages = ", ".join(f"{t.strip('/')} {-a:+.0f} ms" for t, a in drawn["age_ms"].items())
     ax.set_title(f"{Path(path).name} at {picked['t_s']:.2f} s ({drawn['points']} points)\n{ages}", fontsize=10)

@@ -2,7 +2,10 @@
 
 Vehicles (ego included) follow the Intelligent Driver Model (IDM) toward their desired speed and brake for whatever
 is in their corridor ahead (other vehicles, cyclists, crossing pedestrians), so any seed gives a scene where nothing
-drives through anything in its path. Scripted maneuvers add: hard braking (an acceleration cap until a speed), speed
+drives through anything in its path -- unless the scenario says otherwise, as logged drives do: a non-reactive agent
+(`reactive: false`: a recorded ego that never reacts to what our perception sees, a driver who misjudges) keeps its
+scripted speed profile and brakes for nothing; an agent with a reaction time (`reaction_s`) acts on the gap and the
+leader's speed as they were that long ago, so it brakes late, and hard (up to MAX_BRAKE_MPS2). Scripted maneuvers add: hard braking (an acceleration cap until a speed), speed
 changes (a new desired speed), smooth turns (raised-cosine yaw rate) and lane changes (a smooth heading excursion).
 Pedestrians and cyclists on sidewalks/crossings are "free" agents: scripted speed only, and they stop after a set
 walking distance (the far kerb). Positions are integrated at 100 Hz; paths are C1-smooth.
@@ -30,6 +33,7 @@ class ResolvedManeuver:
     angle_rad: float = 0.0
     lateral_m: float = 0.0
     after_m: float = -1.0  # >= 0: starts when the agent has travelled this far (start_s is then set in flight)
+    ego_within_m: float = -1.0  # >= 0: starts when the ego (agent 0) comes this close (BEV centre distance)
     # Set when a turn / lane change starts: the path geometry is laid out over distance, not time, so slowing down
     # mid-turn (for traffic) keeps the same curve.
     start_walk_m: float = float("nan")
@@ -50,6 +54,8 @@ class AgentSpec:
     stop_after_m: float = float("inf")  # free agents stop after walking this far
     maneuvers: list = field(default_factory=list)
     ref_offset_m: float = 0.0  # the tracked point sits this far behind the box centre (ego: rear axle)
+    reactive: bool = True  # an IDM agent that brakes for what is in its path (False: its scripted profile only)
+    reaction_s: float = 0.0  # an IDM agent acts on its leader as it was this long ago
 
 
 @dataclass
@@ -121,6 +127,12 @@ def simulate(agents: list[AgentSpec], duration_s: float) -> Tracks:
     started = [set() for _ in range(n)]
     scripted = [(i, ag) for i, ag in enumerate(agents) if ag.maneuvers]  # the only ones with events / yaw rate
     idm_rows = np.nonzero(idm)[0]
+    reacts = np.array([a.reactive for a in agents], bool)[idm_rows]
+    delay = np.array([int(round(max(a.reaction_s, 0.0) / DT_S)) for a in agents], np.int64)[idm_rows]
+    delayed = bool(delay.any())
+    if delayed:  # what each IDM agent perceived, step by step: the gap to its leader and the leader's speed
+        seen_gap = np.full((steps, len(idm_rows)), np.inf)
+        seen_v = np.zeros((steps, len(idm_rows)))
     for k in range(steps):
         t = k * DT_S
         # Scripted speed events start.
@@ -129,6 +141,9 @@ def simulate(agents: list[AgentSpec], duration_s: float) -> Tracks:
                 if m.after_m >= 0 and walked[i] >= m.after_m:
                     m.start_s = t
                     m.after_m = -1.0
+                if m.ego_within_m >= 0 and i > 0 and np.hypot(x[i] - x[0], y[i] - y[0]) <= m.ego_within_m:
+                    m.start_s = t
+                    m.ego_within_m = -1.0
                 if m.kind != "accel" and t >= m.start_s and not np.isfinite(m.start_walk_m):
                     m.start_walk_m = walked[i]
                     if not np.isfinite(m.arc_m):
@@ -165,6 +180,11 @@ def simulate(agents: list[AgentSpec], duration_s: float) -> Tracks:
             lead = np.argmin(gap, axis=1)
             s_gap = gap[np.arange(m), lead]
             v_lead = v[lead] * np.cos(rel[np.arange(m), lead])
+            if delayed:  # act on the scene as it was reaction_s ago
+                seen_gap[k], seen_v[k] = s_gap, v_lead
+                past = np.maximum(k - delay, 0)
+                s_gap, v_lead = seen_gap[past, np.arange(m)], seen_v[past, np.arange(m)]
+            s_gap = np.where(reacts, s_gap, np.inf)  # a non-reactive agent brakes for nothing
             vi = v[ri]
             dv = vi - v_lead
             s_star = IDM_S0_M + np.maximum(0.0, vi * IDM_T_S + vi * dv / (2 * np.sqrt(amax[ri] * IDM_B_MPS2)))

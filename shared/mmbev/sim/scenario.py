@@ -73,6 +73,8 @@ class Maneuver(_Model):
     kind: Literal["accel", "turn", "lane_change"]
     at_s: Range = 0.0
     after_m: Optional[Range] = Field(None, description="start once the agent has travelled this far (not at_s)")
+    ego_within_m: Optional[Range] = Field(None, description="start once the ego comes this close (not at_s): a "
+                                                            "threat timed to the ego, whatever its speed")
     accel_mps2: Range = 0.0
     until_speed_mps: Range = 0.0
     duration_s: Range = 3.0
@@ -80,7 +82,7 @@ class Maneuver(_Model):
     angle_deg: Range = 0.0
     lanes: int = 0
 
-    _r = field_validator("at_s", "after_m", "arc_m", "accel_mps2", "until_speed_mps", "duration_s", "angle_deg")(_check_range)
+    _r = field_validator("at_s", "after_m", "ego_within_m", "arc_m", "accel_mps2", "until_speed_mps", "duration_s", "angle_deg")(_check_range)
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -100,8 +102,22 @@ class Ego(_Model):
     speed_mps: Range = 8.0
     desired_speed_mps: Optional[Range] = None  # defaults to the start speed
     maneuvers: tuple[Maneuver, ...] = ()
+    reactive: bool = Field(True, description="brake for what is in the ego's path (IDM); false: keep the scripted "
+                                             "speed profile whatever comes, as a logged drive's ego never reacts "
+                                             "to what our perception sees")
+    reaction_s: Range = Field(0.0, description="the ego acts on its leader as it was this long ago (late, hard "
+                                               "braking)")
 
-    _r = field_validator("start_s_m", "speed_mps", "desired_speed_mps")(_check_range)
+    _r = field_validator("start_s_m", "speed_mps", "desired_speed_mps", "reaction_s")(_check_range)
+
+    @field_validator("reaction_s")
+    @classmethod
+    def _reaction(cls, v):
+        lo = v[0] if isinstance(v, tuple) else v
+        hi = v[1] if isinstance(v, tuple) else v
+        if lo < 0 or hi > 5:
+            raise ValueError(f"reaction_s must lie in 0..5 s, got {v}")
+        return v
 
 
 Placement = Literal["lane", "ahead", "parked", "sidewalk", "crossing", "roadside", "lot"]
@@ -126,13 +142,33 @@ class ActorGroup(_Model):
     s_range_m: tuple[float, float] = (-30.0, 80.0)
     speed_mps: Range = 0.0
     start_walk_s: Optional[Range] = None
+    start_walk_ego_m: Optional[Range] = Field(None, description="crossing placement: step out once the ego comes "
+                                                                "this close (not start_walk_s)")
     spacing_m: Range = 4.0
     lot: int = 0
     maneuvers: tuple[Maneuver, ...] = ()
+    reactive: bool = Field(True, description="vehicles: brake for what is in their path (false: the scripted "
+                                             "profile only -- a driver who misjudges)")
+    reaction_s: Range = Field(0.0, description="vehicles: act on the leader as it was this long ago")
+    lateral_m: Range = Field(0.0, description="lane / ahead placement: offset from the lane centre, + to the "
+                                              "left (a motorcycle filtering on the lane line: half a lane)")
+    mid_block: bool = Field(False, description="crossing placement: step out anywhere in s_range_m, never at a "
+                                               "zebra, from between the parked cars (the parking strip) when the "
+                                               "road has one")
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
-    _r = field_validator("gap_m", "speed_mps", "start_walk_s", "spacing_m")(_check_range)
+    _r = field_validator("gap_m", "speed_mps", "start_walk_s", "spacing_m", "reaction_s", "lateral_m",
+                         "start_walk_ego_m")(_check_range)
+
+    @field_validator("reaction_s")
+    @classmethod
+    def _reaction(cls, v):
+        lo = v[0] if isinstance(v, tuple) else v
+        hi = v[1] if isinstance(v, tuple) else v
+        if lo < 0 or hi > 5:
+            raise ValueError(f"reaction_s must lie in 0..5 s, got {v}")
+        return v
 
     @field_validator("class_name")
     @classmethod

@@ -68,11 +68,18 @@ def sample_size(rng, class_name: str) -> np.ndarray:
     return mean * np.clip(rng.normal(1.0, 0.06, 3), 0.85, 1.15)
 
 
+def _draw_set(rng, value) -> float:
+    """draw() of a field that defaults to 0: no random draw when it is unset, so adding such a field to the schema
+    leaves every existing scenario's seeds the scenes they were."""
+    return 0.0 if value == 0.0 else draw(rng, value)
+
+
 def resolve_maneuvers(rng, maneuvers: tuple[Maneuver, ...], lane_width: float) -> list[ResolvedManeuver]:
-    return [ResolvedManeuver(kind=m.kind, start_s=draw(rng, m.at_s) if m.after_m is None else float("inf"), accel_mps2=draw(rng, m.accel_mps2),
+    return [ResolvedManeuver(kind=m.kind, start_s=draw(rng, m.at_s) if m.after_m is None and m.ego_within_m is None else float("inf"), accel_mps2=draw(rng, m.accel_mps2),
                              until_speed_mps=draw(rng, m.until_speed_mps), duration_s=max(draw(rng, m.duration_s), 0.2),
                              angle_rad=np.radians(draw(rng, m.angle_deg)), lateral_m=m.lanes * lane_width,
                              after_m=draw(rng, m.after_m) if m.after_m is not None else -1.0,
+                             ego_within_m=draw(rng, m.ego_within_m) if m.ego_within_m is not None else -1.0,
                              arc_m=draw(rng, m.arc_m) if m.arc_m is not None else float("nan"))
             for m in maneuvers]
 
@@ -231,7 +238,8 @@ def build_scene(scenario: Scenario, rng: np.random.Generator) -> Scene:
     ego = AgentSpec("car", EGO_SIZE_WLH.copy(), rear[0], rear[1], heading, ego_speed, "idm",
                     desired_speed=ego_desired, max_accel=2.0,
                     maneuvers=resolve_maneuvers(rng, scenario.ego.maneuvers, ego_road.lane_width_m),
-                    ref_offset_m=EGO_REAR_AXLE_TO_CENTER_M)
+                    ref_offset_m=EGO_REAR_AXLE_TO_CENTER_M, reactive=scenario.ego.reactive,
+                    reaction_s=_draw_set(rng, scenario.ego.reaction_s))
     occupancy.add(footprint(centre[0], centre[1], heading, EGO_SIZE_WLH[0], EGO_SIZE_WLH[1], 0.5))
     agents = [ego]
     looks = []
@@ -330,11 +338,13 @@ def _place(rng, scenario: Scenario, group: ActorGroup, road, size, ego_s, k, lin
             lane = group.lane if group.lane is not None else int(rng.integers(n_lanes))
             lane = min(lane, n_lanes - 1)
             s = ego_s + rng.uniform(*group.s_range_m)
-        lat = lane_offset(road, lane, forward) + rng.normal(0, 0.15)
+        shift = _draw_set(rng, group.lateral_m)  # + to the driver's left
+        lat = lane_offset(road, lane, forward) + rng.normal(0, 0.15) + (shift if forward else -shift)
         yaw = heading if forward else heading + np.pi
         p = road_point(road, s, lat)
         return AgentSpec(cls, size, p[0], p[1], yaw, speed, "idm" if vehicle else "free", desired_speed=speed,
-                         max_accel=1.5, maneuvers=maneuvers), None
+                         max_accel=1.5, maneuvers=maneuvers, reactive=group.reactive,
+                         reaction_s=_draw_set(rng, group.reaction_s)), None
     if group.placement == "parked":
         s = ego_s + rng.uniform(*group.s_range_m)
         if any(abs(s - c) < 5.0 for c in road.crosswalks_at_m):
@@ -360,11 +370,13 @@ def _place(rng, scenario: Scenario, group: ActorGroup, road, size, ego_s, k, lin
             return AgentSpec(cls, size, p[0], p[1], yaw, speed, "free", desired_speed=speed), None
         return AgentSpec(cls, size, p[0], p[1], rng.uniform(-np.pi, np.pi), 0.0, "static"), None
     if group.placement == "crossing":
-        if road.crosswalks_at_m and rng.random() < 0.8:
+        if road.crosswalks_at_m and not group.mid_block and rng.random() < 0.8:
             s = road.crosswalks_at_m[int(rng.integers(len(road.crosswalks_at_m)))] + rng.uniform(-1.5, 1.5)
         else:
             s = ego_s + rng.uniform(*group.s_range_m)
         kerb_gap = rng.uniform(0.4, 1.2)
+        if group.mid_block and road.parking_strip_m > 0:  # between the parked cars, at the strip's lane edge
+            kerb_gap = -road.parking_strip_m + rng.uniform(0.4, 0.8)
         if side == "right":
             lat, yaw = lo - kerb_gap, heading + np.pi / 2
         else:
@@ -372,7 +384,11 @@ def _place(rng, scenario: Scenario, group: ActorGroup, road, size, ego_s, k, lin
         p = road_point(road, s, lat)
         far = road_point(road, s, hi + 0.8 if side == "right" else lo - 0.8)
         dist = float(np.hypot(*(far - p)))
-        if group.start_walk_s is None:
+        if group.start_walk_ego_m is not None:
+            v0 = 0.0
+            mans = maneuvers + [ResolvedManeuver("accel", float("inf"), accel_mps2=1.5, until_speed_mps=speed,
+                                                 ego_within_m=draw(rng, group.start_walk_ego_m))]
+        elif group.start_walk_s is None:
             v0, mans = speed, maneuvers
         else:
             v0 = 0.0

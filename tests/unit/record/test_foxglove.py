@@ -96,8 +96,15 @@ def test_plan_shows_its_lidar_rois_mandatory_first_and_the_braking_cone():
     items = instant()
     plan = messages.decode_message(*dict(items)["plan"], "plan").meta
     (_, scene), = converted(items)["/plan"]
-    cone, rois = scene.entities[0], scene.entities[1:]
-    assert cone.id == "braking_cone"
+    cone = scene.entities[0]
+    kinds = [{kv.key: kv.value for kv in e.metadata}["kind"] for e in scene.entities]
+    corridor = [e for e, k in zip(scene.entities, kinds) if k == "threat_corridor"]
+    rois = [e for e, k in zip(scene.entities, kinds) if k == "lidar_roi"]
+    assert cone.id == "braking_cone" and len(corridor) == 1  # the lane's threat corridor: one outline
+    c_xy = np.array([[p.x, p.y] for p in corridor[0].lines[0].points])
+    # wider than R_coll, within the grid, and behind the ego too (a motorcycle closing from behind)
+    assert c_xy[:, 1].max() > cfg().criticality.collision_radius_m and c_xy[:, 0].min() < 0
+    assert np.abs(c_xy).max() <= 51.2 + 1e-6
     xy = np.array([[p.x, p.y] for p in cone.lines[0].points])
     assert np.hypot(*xy.T).max() == pytest.approx(braking_range_m(plan["ego_speed_mps"], cfg().criticality))
     assert len(rois) == len(plan["lidar_rois"]) > 0

@@ -30,7 +30,7 @@ def test_render_draws_points_boxes_by_bucket_rois_and_the_cone(tmp_path):
     assert drawn["stamp_ns"] == T0 + 50_000_000 and drawn["age_ms"]["/detections"] == 0.0
     assert drawn["buckets"] == {"safety_critical": 1, "geometry_critical": 1, "mandatory": 1}
     assert drawn["mandatory_set"] == 1 and drawn["mandatory_buckets"] == {"geometry_critical": 1}
-    assert drawn["truth"] == 3 and drawn["cone"]
+    assert drawn["truth"] == 3 and drawn["cone"] and drawn["corridor"]
     assert drawn["rois"] > 0 and drawn["mandatory_rois"] > 0
     assert drawn["points"] == 2000  # every point of the sweep within +-50 m
     img = mpimg.imread(tmp_path / "scene.png")

@@ -72,6 +72,7 @@ def test_lane_decodes_what_the_dense_model_finds_in_the_region(lidar_model):
     res = lane.step(pts, 10 * SEC, [0.0, 0.0, 0.0], yaw_to_quat(0.0), np.zeros(3), 0.0, cfg)
     assert 0 < res.fraction < 0.5 and res.windows
     thr = cfg.detector.mandatory_score_threshold
+    assert len(res.corridor)  # decoded too, but standing still beside a standing ego none of its boxes is mandatory
     dense = [b for b in lidar_model.decode(lidar_model.lidar_features(pts), None, thr, cfg.detector.top_k)
              if points_in_lidar_rois(np.array([b.center[:2]]), res.rois)[0]]
     assert dense, "the clusters in the cone should give the model something to find"
@@ -255,3 +256,50 @@ def test_a_consumer_that_waited_for_the_pipeline_to_start_is_not_starved():
         w.observe("fusion_head", {}, 0, float(t))
     stalled = dict(w.stalled(29.5))
     assert set(stalled) == {"fusion_head"} and "lidar_encoder kept publishing (frames)" in stalled["fusion_head"]
+
+
+def test_the_threat_corridor_covers_where_a_threat_can_come_from_and_no_more():
+    from mmbev.coordinator.roi import threat_corridor_rois
+    crit = load_config(environ={}).criticality
+    rows = threat_corridor_rois(10.5, crit, 0.0, reach_m=51.2)
+    # a child 14 m ahead, 3.3 m right of the path, running out at 2.4 m/s: TTC 1.3 s (threat-stepout), outside
+    # the braking cone (10 m at 10.5 m/s) but inside the corridor; a motorcycle 13 m behind, on the lane line
+    assert points_in_lidar_rois(np.array([[14.0, -3.3], [-13.0, -1.8], [45.0, 6.0]]), rows).all()
+    # 11-12 m to the side: no plausible lateral speed brings it within R_coll in tau (2.5 + 2 m/s x 2.5 s = 7.5 m)
+    assert not points_in_lidar_rois(np.array([[10.0, 12.0], [0.0, -11.0]]), rows).any()
+    assert (np.abs(rows[:, 0]) + rows[:, 2] / 2 <= 51.2 + 1e-9).all()  # clipped to the grid
+    crit.corridor_motorized_lateral_mps = 6.0  # live-tunable: wider
+    assert points_in_lidar_rois(np.array([[10.0, 12.0]]), threat_corridor_rois(10.5, crit, 0.0, reach_m=51.2)).all()
+    crit.corridor_enabled = False
+    assert threat_corridor_rois(10.5, crit, 0.0).shape == (0, 5)
+
+
+def test_a_corridor_object_no_full_frame_saw_is_published_and_gets_its_own_velocity(lidar_model):
+    """The ego at 10 m/s. A car 20 m ahead, 6 m to the left (outside the braking cone, 10 m at this speed; inside
+    the corridor), moving towards the path at 4 m/s (TTC ~1.9 s), and one standing 30 m ahead, 7 m to the right:
+    at their first observation neither is mandatory (motion unknown: standing still, beside the path); from the
+    second on the lane's own sweeps give their velocities, and the one closing in on the ego is published as
+    mandatory, with the stamp the lane first saw it. No full frame was ever observed."""
+    from mmbev.stages.lane.lane import MandatoryLane
+    cfg = _cfg(context_cells=14)
+    lane = MandatoryLane(lidar_model)
+    out = []
+    for k in range(4):
+        t = k * 0.1
+        ego_x = 10.0 * t
+        pts = _clusters([(20.0 - ego_x, 6.0 - 4.0 * t), (30.0 - ego_x, -7.0)], seed=k)
+        res = lane.step(pts, int((10 + t) * SEC), [ego_x, 0.0, 0.0], yaw_to_quat(0.0), np.array([10.0, 0, 0]),
+                        10.0, cfg)
+        assert not points_in_lidar_rois(np.array([[20.0 - ego_x, 6.0 - 4 * t], [30.0 - ego_x, -7.0]]),
+                                        res.rois).any()  # neither is in the cone
+        out.append(res)
+
+    def near(boxes, x, y):
+        return [b for b in boxes if np.hypot(b.center[0] - x, b.center[1] - y) < 2.0]
+    assert not out[0].boxes
+    last = out[-1].boxes
+    moving = near(last, 20.0, 6.0 - 1.2)
+    assert moving and moving[0].velocity[1] < -1.5  # its own velocity, towards the path
+    assert moving[0].track_id == -1  # no full frame holds it
+    assert not any(near(r.boxes, 30.0, -7.0) for r in out)  # standing beside the path: never mandatory
+    assert min(out[-1].first_seen_ns.values()) == int(10 * SEC)  # first seen on the first sweep

@@ -53,6 +53,7 @@ class _Track:
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
     position: np.ndarray = field(default_factory=lambda: np.zeros(2))  # the fitted line at stamp_ns
     hits: int = 1
+    first_ns: int = 0  # the stamp of its first observation
 
 
 class Tracker:
@@ -116,7 +117,7 @@ class Tracker:
         for i, b in enumerate(boxes):
             if out[i] is not None:
                 continue
-            tr = _Track(self._next_id, b, stamp_ns)
+            tr = _Track(self._next_id, b, stamp_ns, first_ns=stamp_ns)
             self._next_id += 1
             xy = np.asarray(b.center, float)[:2]
             if fresh and np.isfinite(xy).all():
@@ -128,6 +129,12 @@ class Tracker:
             out[i] = replace(b, velocity=tr.velocity.copy(), instance_id=f"track-{tr.track_id}",
                              track_id=tr.track_id)
         return out
+
+    def history(self, track_ids) -> dict:
+        """{track id: (observations, stamp of the first)} of the live tracks among track_ids: how much of its own
+        motion a track has seen (1: a new track, whose velocity is only its prior)."""
+        want = {int(i) for i in track_ids}
+        return {t.track_id: (t.hits, t.first_ns) for t in self._tracks if t.track_id in want}
 
     def ages_s(self, boxes, stamp_ns: int) -> dict:
         """{str(track id): seconds from its track's last observation to stamp_ns} of tracked boxes (a coasted box's

@@ -8,10 +8,17 @@ its ego pose, and decodes only the mandatory region of that instant:
 - every object of the newest full-frame detections (and of the lane's own tracks) that is mandatory once moved by
   v*dt to this sweep: geometry-critical or under its TTC threshold (mmbev.coordinator.criticality.classify), as its swept BEV box
   padded by roi.lidar_margin_m — so a car closing from 60 m at 25 m/s stays covered.
+- the threat corridor (mmbev.coordinator.roi.threat_corridor_rois, criticality.corridor_*): wherever a road user
+  at its group's plausible speeds could come within R_coll of the ego within its tau -- from the ego speed and
+  the thresholds alone, so a pedestrian stepping out between parked cars or a car cutting in is decoded (and
+  tracked, at 10 Hz) before any full frame has seen it.
 The LiDAR-only model's branch runs on those windows' spans only (Detector.lidar_features_spans), the fuser + BEV
 backbone + heads on the windows (SparseDecoder), and the boxes whose centre lies in the mandatory region leave,
-with the lower mandatory score threshold. Velocities come from the lane's own tracker (one sweep carries no motion),
-seeded with the full frame's tracked velocity of the object a box continues. Track ids: a box that continues a
+with the lower mandatory score threshold, and so do the corridor's boxes that are mandatory by their own motion
+(the lane's tracked velocity; a track's first observation, whose motion is not known yet, counts as standing
+still -- its second, 0.1 s later, gives it a velocity). Velocities come from the lane's own tracker (one sweep carries no motion; two give a
+line), seeded with the full frame's tracked velocity of the object a box continues while that full frame is fresh
+(PRIOR_MAX_AGE_S). Track ids: a box that continues a
 full-frame object (the same gate) carries that object's track id (Box3D.track_id: the fusion head's tracker, so the
 mandatory set and the full frame name one object alike); a box the full frame does not hold (yet) carries -1, and its
 instance_id is the lane's own track ("track-<n>" of the lane's tracker, a namespace of its own).
@@ -28,7 +35,8 @@ import numpy as np
 
 from mmbev.coordinator.criticality import classify
 from mmbev.core.geometry import boxes_to_global, make_transform, quat_to_rotmat
-from mmbev.coordinator.roi import ObjectCache, braking_cone_rois, points_in_lidar_rois, roi_windows, swept_bev_rois, to_target_ego
+from mmbev.coordinator.roi import (ObjectCache, braking_cone_rois, points_in_lidar_rois, roi_windows, swept_bev_rois,
+                                   threat_corridor_rois, to_target_ego)
 from mmbev.stages.fusion.tracking import Tracker
 
 # Points of a single sweep carry dt = 0 (the model's fifth point feature: time before the frame's newest sweep).
@@ -36,6 +44,9 @@ SINGLE_SWEEP_DT = 0.0
 # A lane box continues a cached full-frame object (and takes its velocity as the tracker's prior) within this
 # distance of the object's extrapolated centre, same class.
 PRIOR_GATE_M = 2.5
+# A full frame older than this gives no velocity priors (its velocities are of another instant; the lane's own
+# 10 Hz history is fresher).
+PRIOR_MAX_AGE_S = 0.6
 
 
 @dataclass
@@ -46,6 +57,8 @@ class LaneResult:
     fraction: float  # share of the BEV grid the decode computed
     mandatory_objects: int  # cached objects mandatory at this instant (besides the cone)
     stage_s: dict = field(default_factory=dict)  # lane_lidar, lane_decode, lane_total
+    corridor: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))  # (K, 5) the threat corridor decoded
+    first_seen_ns: dict = field(default_factory=dict)  # {instance_id: the lane's first observation} of the boxes
 
 
 def sweep_points_ego(points_sensor: np.ndarray, sensor_to_ego: np.ndarray) -> np.ndarray:
@@ -71,6 +84,7 @@ class MandatoryLane:
         self.tracker = tracker or Tracker()
         self._own = ObjectCache.empty()  # the lane's last output: followed too while the full frame lags
         self._cache_ids = np.zeros(0, dtype=np.int64)  # the full frame's track ids, row by row of self.cache
+        self._phase = 0  # the threat corridor's schedule: steps taken
 
     def observe(self, boxes_global: Sequence, stamp_ns: int) -> None:
         """The newest full-frame detections (global frame, tracked velocities). Older than what is held: ignored."""
@@ -87,6 +101,14 @@ class MandatoryLane:
                 continue
             out.append((cache, to_target_ego(cache, ego_to_global, stamp_ns, v_ego)))
         return out
+
+    def corridor(self, speed_mps: float, cfg) -> np.ndarray:
+        """(K, 5) the threat corridor of this step (ego frame), clipped to the BEV grid: this step's phase of its
+        schedule (lane.corridor_revisit_steps)."""
+        self._phase += 1
+        return threat_corridor_rois(max(speed_mps, 0.0), cfg.criticality, cfg.roi.cone_margin_m,
+                                    reach_m=self.grid.range_m, phase=self._phase - 1,
+                                    revisit=cfg.lane.corridor_revisit_steps)
 
     def region(self, ego_to_global, stamp_ns: int, v_ego_global, speed_mps: float, cfg) -> tuple:
         """(rois (M, 5) in the sweep's ego frame, number of followed objects mandatory now)."""
@@ -108,7 +130,7 @@ class MandatoryLane:
         full-frame track id of that object (-1 without one; an object's id goes to its nearest box only)."""
         # only the full frame's tracks: the lane's own velocities are its tracker's already (no feedback loop)
         c = self.cache
-        usable = len(c) > 0 and c.stamp_ns <= stamp_ns
+        usable = len(c) > 0 and c.stamp_ns <= stamp_ns and (stamp_ns - c.stamp_ns) * 1e-9 <= PRIOR_MAX_AGE_S
         out, nearest = [], []
         for i, b in enumerate(boxes_global):
             prior = np.full(2, np.nan)
@@ -147,8 +169,9 @@ class MandatoryLane:
         t_start = time.perf_counter()
         ego_to_global = make_transform(t, q)
         rois, n_mand = self.region(ego_to_global, stamp_ns, v_ego_global, speed_mps, cfg)
+        corridor = self.corridor(speed_mps, cfg)
         ctx = cfg.lane.context_cells
-        windows = roi_windows(rois, self.grid, pad_cells=1, context_cells=ctx)
+        windows = roi_windows(np.vstack([rois, corridor]), self.grid, pad_cells=1, context_cells=ctx)
         spans = [window_span(w, self.grid.size, ctx) for w in windows]
         bev = self.det.lidar_features_spans(points_ego, spans)
         t_lidar = time.perf_counter()
@@ -161,11 +184,16 @@ class MandatoryLane:
         # still) — a pedestrian stepping towards the path from beside the cone, seen in the decoded window
         seeded, full_ids = self._with_priors(boxes_to_global(boxes, t, q), stamp_ns)
         # the lane's tracker gives velocities (and the lane's own instance ids); the track id is the full frame's
-        tracked = [replace(b, track_id=i) for b, i in zip(self.tracker.update(seeded, stamp_ns), full_ids)]
+        own = self.tracker.update(seeded, stamp_ns)
+        history = self.tracker.history(b.track_id for b in own)  # the lane's own track ids, before renaming
+        tracked = [replace(b, track_id=i) for b, i in zip(own, full_ids)]
+        first_seen = {}
         if tracked:
             centres = np.array([b.center[:2] for b in boxes], dtype=float)
             keep = points_in_lidar_rois(centres, rois) | self._mandatory_by_motion(tracked, centres, q,
                                                                                    v_ego_global, speed_mps, cfg)
+            first_seen = {b.instance_id: int(history.get(o.track_id, (1, stamp_ns))[1])
+                          for b, o, k in zip(tracked, own, keep) if k}
             tracked = [b for b, k in zip(tracked, keep) if k]
         if tracked:
             self._own = ObjectCache.from_boxes(tracked, stamp_ns)
@@ -174,5 +202,5 @@ class MandatoryLane:
         t_end = time.perf_counter()
         return LaneResult(tracked, rois, windows, dec.fraction, n_mand,
                           {"lane_lidar": t_lidar - t_start, "lane_decode": t_end - t_lidar,
-                           "lane_total": t_end - t_start})
+                           "lane_total": t_end - t_start}, corridor, first_seen)
 

@@ -57,6 +57,9 @@ class LaneStage:
                 "t": [float(v) for v in pose.translation], "q": [float(v) for v in pose.rotation],
                 "windows": len(result.windows), "decode_fraction": result.fraction,
                 "mandatory_objects_followed": result.mandatory_objects,
+                "region": [[round(float(v), 2) for v in r] for r in result.rois],
+                "corridor": [[round(float(v), 2) for v in r] for r in result.corridor],
+                "first_seen_ns": result.first_seen_ns,
                 "full_frame_stamp_ns": self.lane.cache.stamp_ns, "sample_token": header_meta.get("sample_token", "")}
         health = InputHealth("mandatory_lane")
         health.upstream(valid, header_meta, "the LiDAR sweep")
