@@ -119,7 +119,7 @@ lane:
   rate_hz: 10.0
   model: lidar
   context_cells: 4
-  corridor_revisit_steps: 2
+  corridor_revisit_steps: 3
   optional_nice: 10
   realtime_priority: 10
   optional_policy: nice

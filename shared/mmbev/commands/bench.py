@@ -372,13 +372,19 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
         procs = sorted({k for x in rs for k in x.get("cpu_cores", {}) if not k.endswith(".standby")})
         misses = [dict(m, scene=x["scene"], repeat=x["repeat"]) for x in rs
                   for m in ((x.get("live_misses") or {}).get("misses") or [])]
-        delays = [d for x in rs for d in (((x.get("live_misses") or {}).get("threat_latency_s") or {})
-                                          .get("delays_s") or [])]
+        tls = [((x.get("live_misses") or {}).get("threat_latency_s") or {}) for x in rs]
+        delays = [d for t in tls for d in (t.get("delays_s") or [])]
+        leads = [d for t in tls for d in (t.get("leads_s") or [])]
         table[prof] = {**{k: _median(x.get(k) for x in rs) for k in MESH_KEYS}, "scene_s": duration_s,
                        "misses": misses,
                        "threat_latency_s": {"threats_published": len(delays),
                                             "median_s": float(np.median(delays)) if delays else None,
-                                            "max_s": float(np.max(delays)) if delays else None},
+                                            "max_s": float(np.max(delays)) if delays else None,
+                                            "threats": sum(int((x.get("live_misses") or {}).get("threats") or 0)
+                                                           for x in rs),
+                                            "late": sum(int(t.get("not_published_by_first_critical_keyframe")
+                                                            or 0) for t in tls),
+                                            "lead_median_s": float(np.median(leads)) if leads else None},
                        "scenes": [f"{a}:{b}:{c:g}" for a, b, c in scenes], "repeats": int(repeats),
                        "census": census,
                        "live_recall": recall,
@@ -556,10 +562,13 @@ def markdown(h: dict, agg: dict, mesh: dict, args_desc: str) -> str:
                 causes[x["cause"]] = causes.get(x["cause"], 0) + 1
             lines.append(f"- **{p}**: {len(ms)} missed; by cause: "
                          + (", ".join(f"{k} {v}" for k, v in sorted(causes.items())) or "none")
-                         + (f". From a threat's first lane observation to its first publication as mandatory: "
-                            f"median {_f(tl.get('median_s') and tl['median_s'] * 1e3, '{:.0f}')} ms, max "
-                            f"{_f(tl.get('max_s') and tl['max_s'] * 1e3, '{:.0f}')} ms over "
-                            f"{tl.get('threats_published')} threats" if tl.get("threats_published") else ""))
+                         + (f". Threats: {tl.get('threats')}; published by the lane as mandatory by their first "
+                            f"safety-critical keyframe: {tl.get('threats', 0) - tl.get('late', 0)} (median lead "
+                            f"{_f(tl.get('lead_median_s') and tl['lead_median_s'] * 1e3, '{:.0f}')} ms); from the "
+                            f"lane's first observation to that publication: median "
+                            f"{_f(tl.get('median_s') is not None and tl['median_s'] * 1e3, '{:.0f}')} ms, max "
+                            f"{_f(tl.get('max_s') is not None and tl['max_s'] * 1e3, '{:.0f}')} ms"
+                            if tl.get("threats_published") else ""))
             for x in ms:
                 near = "; ".join(f"{k}: " + (f"{v['nearest'][0]} {v['nearest'][1]} m, {v['age_s']} s old"
                                              if v and v.get("nearest") else "nothing")

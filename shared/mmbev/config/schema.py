@@ -312,10 +312,11 @@ class LaneConfig(_Section):
     context_cells: int = Field(4, ge=0, le=32, description="BEV cells of context decoded around the lane's windows "
                                                           "(its windows are already padded by roi.cone_margin_m)")
     corridor_revisit_steps: int = Field(
-        2, ge=1, le=4, description="The threat corridor's motorized part (criticality.corridor_*) is cut into this "
+        3, ge=1, le=4, description="The threat corridor's motorized part (criticality.corridor_*) is cut into this "
                                    "many bands along x, one decoded per lane step, front first: each place is "
-                                   "revisited at least every this many steps (0.2 s at 10 Hz with 2); the "
-                                   "pedestrians' and cycles' part is decoded every step. 1: all of it every step",
+                                   "revisited at least every this many steps (0.3 s at 10 Hz with 3, a tenth of "
+                                   "tau); the pedestrians' and cycles' part is decoded every step. 1: all of it every "
+                                   "step. One core, offline: 3 bands 59/84 ms a step (city/highway), 2 bands 68/99",
         json_schema_extra=LIVE)
     optional_nice: int = Field(
         10, ge=0, le=19, description="With the lane on, the full frame's stages (sync, camera_encoder, "

@@ -28,6 +28,7 @@ from mmbev.core.geometry import make_transform
 from mmbev.evaluation.nuscenes import (EgoPoseIndex, Publication, _newest_published, carry_boxes, live_detections,
                                        match_greedy, sample_objects)
 
+LATE_S = 1.0  # a threat's first publication is looked for up to this long after its first safety-critical keyframe
 OFF_M = 5.0  # a same-class box this close (beyond the match distance) is a box too far off, not a missed object
 CAUSES = ("before_first_output", "outside_decoded_region", "wrong_class", "too_far_off", "decoded_not_detected")
 
@@ -129,14 +130,16 @@ def live_misses(nusc, keyframes: Sequence[tuple], full: Sequence[Publication], m
 
 def threat_latency(nusc, first_threat: Mapping, mandatory: Sequence[Publication], lane_regions: Mapping,
                    cfg: Config) -> dict:
-    """Per threat: the first lane output (sensor stamp up to its first safety-critical keyframe) holding a box of
-    its class within the match distance of it, and that box's track's first observation by the lane; the
-    seconds between the two (0: published on the sweep that first saw it). Median and max over the threats the
-    lane published; how many it never published before their first safety-critical keyframe."""
+    """Per threat: the first lane output (sensor stamp up to LATE_S after its first safety-critical keyframe)
+    holding a box of its class within the match distance of it, and that box's track's first observation by the
+    lane. delays_s: the seconds between the two (0: published on the sweep that first saw it; long for an object
+    seen while harmless, a pedestrian waiting at the kerb); leads_s: how long before its first safety-critical
+    keyframe it was published (negative: after). Median and max of the delays; how many threats were not
+    published by their first safety-critical keyframe."""
     inst_of = {}
     for ann in nusc.sample_annotation:
         inst_of.setdefault(ann["instance_token"], []).append(ann)
-    delays, unpublished = [], 0
+    delays, leads, unpublished = [], [], 0
     pubs = sorted(mandatory, key=lambda p: p.stamp_ns)
     for inst, (stamp, cls) in first_threat.items():
         anns = sorted(inst_of.get(inst, []), key=lambda a: nusc.get("sample", a["sample_token"])["timestamp"])
@@ -144,7 +147,7 @@ def threat_latency(nusc, first_threat: Mapping, mandatory: Sequence[Publication]
         xy = np.array([a["translation"][:2] for a in anns], dtype=float)
         found = None  # (publication stamp, the box's first observation or None)
         for p in pubs:
-            if p.stamp_ns > stamp:
+            if p.stamp_ns > stamp + LATE_S * 1e9:
                 break
             if p.stamp_ns < times[0] - 0.5e9:
                 continue
@@ -155,10 +158,12 @@ def threat_latency(nusc, first_threat: Mapping, mandatory: Sequence[Publication]
                 first = (lane_regions.get(p.stamp_ns) or {}).get("first_seen_ns", {}).get(box.instance_id)
                 found = (p.stamp_ns, first if isinstance(first, int) else None)
                 break
-        if found is None:
+        if found is None or found[0] > stamp:
             unpublished += 1
-        elif found[1] is not None:
-            delays.append((found[0] - found[1]) * 1e-9)
+        if found is not None:
+            leads.append((stamp - found[0]) * 1e-9)
+            if found[1] is not None:
+                delays.append((found[0] - found[1]) * 1e-9)
     return {"published": len(delays), "not_published_by_first_critical_keyframe": unpublished,
-            "delays_s": [round(d, 3) for d in delays],
+            "delays_s": [round(d, 3) for d in delays], "leads_s": [round(d, 3) for d in leads],
             "median_s": float(np.median(delays)) if delays else None, "max_s": float(np.max(delays)) if delays else None}
