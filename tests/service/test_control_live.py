@@ -413,8 +413,11 @@ def test_every_live_value_applies_in_the_running_coordinator_within_two_frames(m
         version = patch({"pipeline": {"slop_s": 0.02}})
         within_two_frames(version, parked, lambda rec, plan: plan is not None and plan["slop_s"] == 0.02)
         covered.add("pipeline.slop_s")
-    # the fusion head's live values: the next test
-    assert live_fields - covered == {"pipeline.camera_deadline_s", "pipeline.camera_reuse_s"}, live_fields - covered
+    # the fusion head's live values: the next test; the threat corridor's, read by the mandatory lane:
+    # tests/service/test_lane_corridor.py
+    corridor = {f for f in live_fields if "corridor" in f}
+    assert live_fields - covered - corridor == {"pipeline.camera_deadline_s", "pipeline.camera_reuse_s"}, \
+        live_fields - covered - corridor
 
 
 def test_the_fusion_heads_live_values_apply_at_its_next_frame(mesh):

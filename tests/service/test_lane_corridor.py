@@ -1,7 +1,10 @@
 """The threat corridor over real Zenoh (issue 25): ingest plays the threat-stepout scene and the mandatory lane runs
 alone beside it -- no fusion head, so no full frame ever exists. A child running out between parked cars becomes
 safety-critical 14 m ahead, beyond the braking cone (10 m at the ego's 11 m/s): the lane, which decodes the
-corridor every sweep, publishes it as mandatory on detections/mandatory by then, with its own velocity."""
+corridor every sweep, publishes it as mandatory on detections/mandatory by then, with its own velocity. Then the
+corridor's live values (criticality.corridor_*, lane.corridor_revisit_steps), announced on config/update as the
+control plane announces a PATCH, apply in the running lane: its corridor widens and is decoded whole every step,
+then it is switched off."""
 from __future__ import annotations
 
 import os
@@ -17,6 +20,7 @@ from mmbev.mesh import inputs
 from mmbev.mesh.processes import free_port
 from mmbev.sim.world import World
 from mmbev.transport import topics
+from mmbev.transport.messages import Message
 from mmbev.transport.runtime import Node
 from service_procs import Proc
 
@@ -63,18 +67,42 @@ def test_a_threat_no_full_frame_saw_is_published_by_the_lane_as_mandatory(tmp_pa
                            str(SEED), "--duration", str(DURATION_S), "--rate", str(RATE),
                            "--wait-for", "mandatory_lane", "--linger-s", "2"], env)
             procs.append(ingest)
-            ingest.wait_line("source finished", 240, anywhere=True)
-            got, deadline = [], time.monotonic() + 8
-            while time.monotonic() < deadline:
+            got, deadline = [], time.monotonic() + 240
+            while time.monotonic() < deadline:  # until the child's moment has passed
                 m = mand.recv(timeout=0.5)
-                if m is None and got:
-                    break
                 if m is not None:
                     got.append(m)
+                    if m.stamp_ns > t_crit + 500_000_000:
+                        break
+            updates = node.publisher(topics.topic("config/update"))
+            wide = cfg.model_copy(deep=True)
+            wide.criticality.corridor_motorized_lateral_mps = 4.0
+            wide.criticality.corridor_vulnerable_lateral_mps = 4.0
+            wide.lane.corridor_revisit_steps = 1
+            off = wide.model_copy(deep=True)
+            off.criticality.corridor_enabled = False
+            phases = []
+            for version, c in ((2, wide), (3, off)):
+                meta = {"version": version, "store": "test", "config": c.model_dump(mode="json")}
+                updates.put(Message("config_update", time.time_ns(), "", meta=meta))
+                after, deadline = [], time.monotonic() + 20
+                while time.monotonic() < deadline and len(after) < 4:
+                    m = mand.recv(timeout=0.5)
+                    if m is not None:
+                        after.append(m)
+                phases.append(after)
+            ingest.wait_line("source finished", 240, anywhere=True)
             assert full.poll() is None, "no full frame runs in this mesh"
     finally:
         for p in reversed(procs):
             p.stop(timeout=10, strict=False)
+    # the live values: two steps on, the corridor is whole every step (both ends of the grid) and as wide as
+    # R_coll + 4 m/s x tau_motorized; then it is gone
+    wide_rows = [np.asarray(m.meta["corridor"], float) for m in phases[0][2:]]
+    half = cfg.criticality.collision_radius_m + 4.0 * cfg.criticality.tau_motorized_s + cfg.roi.cone_margin_m
+    assert wide_rows and all(np.isclose(r[:, 3].max() / 2, half, atol=0.05) for r in wide_rows), wide_rows
+    assert all((r[:, 0] - r[:, 2] / 2).min() < -40 and (r[:, 0] + r[:, 2] / 2).max() > 40 for r in wide_rows)
+    assert all(not m.meta["corridor"] for m in phases[1][2:]), [m.meta["corridor"] for m in phases[1]]
     lane = [m for m in got if m.meta.get("lane") == "mandatory"]
     assert len(lane) >= 10, [p.drain()[-10:] for p in procs]
     assert all(m.meta.get("full_frame_stamp_ns", 0) == 0 for m in lane)  # it never followed a full frame

@@ -31,6 +31,14 @@ def _check_range(value, name: str = "range"):
     return value
 
 
+def _check_reaction(value):
+    """A reaction time (or range of them) within 0..5 s."""
+    lo, hi = value if isinstance(value, tuple) else (value, value)
+    if lo < 0 or hi > 5:
+        raise ValueError(f"reaction_s must lie in 0..5 s, got {value}")
+    return value
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -110,14 +118,7 @@ class Ego(_Model):
 
     _r = field_validator("start_s_m", "speed_mps", "desired_speed_mps", "reaction_s")(_check_range)
 
-    @field_validator("reaction_s")
-    @classmethod
-    def _reaction(cls, v):
-        lo = v[0] if isinstance(v, tuple) else v
-        hi = v[1] if isinstance(v, tuple) else v
-        if lo < 0 or hi > 5:
-            raise ValueError(f"reaction_s must lie in 0..5 s, got {v}")
-        return v
+    _reaction = field_validator("reaction_s")(_check_reaction)
 
 
 Placement = Literal["lane", "ahead", "parked", "sidewalk", "crossing", "roadside", "lot"]
@@ -161,14 +162,7 @@ class ActorGroup(_Model):
     _r = field_validator("gap_m", "speed_mps", "start_walk_s", "spacing_m", "reaction_s", "lateral_m",
                          "start_walk_ego_m")(_check_range)
 
-    @field_validator("reaction_s")
-    @classmethod
-    def _reaction(cls, v):
-        lo = v[0] if isinstance(v, tuple) else v
-        hi = v[1] if isinstance(v, tuple) else v
-        if lo < 0 or hi > 5:
-            raise ValueError(f"reaction_s must lie in 0..5 s, got {v}")
-        return v
+    _reaction = field_validator("reaction_s")(_check_reaction)
 
     @field_validator("class_name")
     @classmethod
