@@ -45,10 +45,10 @@ def _nearest(boxes: Sequence, xy: np.ndarray, cls: Optional[str] = None):
     return best
 
 
-def _newest(pubs: Sequence[Publication], instant: int, stamp: int, max_age_s: float):
+def _by_output(pubs: Sequence[Publication]) -> tuple:
+    """Publications in output order and their output instants: what _newest_published looks through."""
     ordered = sorted(pubs, key=lambda p: p.output_wall_ns)
-    walls = np.array([p.output_wall_ns for p in ordered], dtype=np.int64)
-    return _newest_published(ordered, walls, instant, stamp, max_age_s)
+    return ordered, np.array([p.output_wall_ns for p in ordered], dtype=np.int64)
 
 
 def live_misses(nusc, keyframes: Sequence[tuple], full: Sequence[Publication], mandatory: Sequence[Publication],
@@ -63,6 +63,7 @@ def live_misses(nusc, keyframes: Sequence[tuple], full: Sequence[Publication], m
     first_out = min((p.output_wall_ns for p in list(full) + list(mandatory)), default=None)
     t0 = min((s for _, s, _ in keyframes), default=0)
     misses, first_threat = [], {}
+    lane_stream, full_stream = _by_output(mandatory), _by_output(full)  # sorted once, not per keyframe
     for tok, stamp, instant in keyframes:
         objs = sample_objects(nusc, tok, ego_index, velocity_sidecar)
         if not objs.class_names:
@@ -75,8 +76,8 @@ def live_misses(nusc, keyframes: Sequence[tuple], full: Sequence[Publication], m
         hit = match_greedy(objs.centers_global[idx, :2], [objs.class_names[i] for i in idx], pred_xy,
                            [b.class_name for b in boxes], np.array([b.score for b in boxes]),
                            cfg.eval.match_distance_m)
-        lane_pub = _newest(mandatory, instant, stamp, max_age)
-        full_pub = _newest(full, instant, stamp, max_age)
+        lane_pub = _newest_published(*lane_stream, instant, stamp, max_age)
+        full_pub = _newest_published(*full_stream, instant, stamp, max_age)
         for k, i in enumerate(idx):
             inst = nusc.get("sample_annotation", objs.annotation_tokens[i])["instance_token"]
             if crit.safety_critical[i] and inst not in first_threat:
