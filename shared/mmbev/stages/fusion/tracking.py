@@ -130,11 +130,10 @@ class Tracker:
                              track_id=tr.track_id)
         return out
 
-    def history(self, track_ids) -> dict:
-        """{track id: (observations, stamp of the first)} of the live tracks among track_ids: how much of its own
-        motion a track has seen (1: a new track, whose velocity is only its prior)."""
+    def first_seen_ns(self, track_ids) -> dict:
+        """{track id: the stamp of its first observation} of the live tracks among track_ids."""
         want = {int(i) for i in track_ids}
-        return {t.track_id: (t.hits, t.first_ns) for t in self._tracks if t.track_id in want}
+        return {t.track_id: t.first_ns for t in self._tracks if t.track_id in want}
 
     def ages_s(self, boxes, stamp_ns: int) -> dict:
         """{str(track id): seconds from its track's last observation to stamp_ns} of tracked boxes (a coasted box's

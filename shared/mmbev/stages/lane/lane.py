@@ -185,14 +185,14 @@ class MandatoryLane:
         seeded, full_ids = self._with_priors(boxes_to_global(boxes, t, q), stamp_ns)
         # the lane's tracker gives velocities (and the lane's own instance ids); the track id is the full frame's
         own = self.tracker.update(seeded, stamp_ns)
-        history = self.tracker.history(b.track_id for b in own)  # the lane's own track ids, before renaming
+        seen_ns = self.tracker.first_seen_ns(b.track_id for b in own)  # the lane's own track ids, before renaming
         tracked = [replace(b, track_id=i) for b, i in zip(own, full_ids)]
         first_seen = {}
         if tracked:
             centres = np.array([b.center[:2] for b in boxes], dtype=float)
             keep = points_in_lidar_rois(centres, rois) | self._mandatory_by_motion(tracked, centres, q,
                                                                                    v_ego_global, speed_mps, cfg)
-            first_seen = {b.instance_id: int(history.get(o.track_id, (1, stamp_ns))[1])
+            first_seen = {b.instance_id: int(seen_ns.get(o.track_id, stamp_ns))
                           for b, o, k in zip(tracked, own, keep) if k}
             tracked = [b for b, k in zip(tracked, keep) if k]
         if tracked:
