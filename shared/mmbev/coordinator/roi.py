@@ -336,7 +336,9 @@ def threat_corridor_rois(ego_speed_mps: float, cfg: CriticalityConfig, margin_m:
     from which a road user of either class group, moving at most its plausible lateral / longitudinal speed
     (cfg.corridor_*), could come within R_coll of the ego -- going straight on at its speed -- within the group's
     tau. That is the union over t in [0, tau] of |x - v t| <= R + u t, |y| <= R + w t; each of `pieces` time slices
-    [t_a, t_b] is bounded by its rectangle at t_b, so the rows cover the union. Computed from the ego speed and
+    [t_a, t_b] is bounded by the x range that union spans over the slice, (v - u) t - R to (v + u) t + R at its
+    ends, and by its half-width at t_b, so the rows cover the union (and no more along x: at 27 m/s a car at
+    40 m/s reaches 35 m back, not the grid's 51). Computed from the ego speed and
     the thresholds alone (no detections): an object the full frame never saw lies in it before it can be
     safety-critical. Rows are clipped to |x| <= reach_m (the BEV grid) and padded by margin_m. Empty when
     cfg.corridor_enabled is off.
@@ -359,8 +361,9 @@ def threat_corridor_rois(ego_speed_mps: float, cfg: CriticalityConfig, margin_m:
         edges = np.linspace(0.0, tau, pieces + 1)
         group = []
         for ta, tb in zip(edges[:-1], edges[1:]):
-            x0 = max(min(v * ta, v * tb) - r - lon * tb, -reach_m)
-            x1 = min(max(v * ta, v * tb) + r + lon * tb, reach_m)
+            # the union over t in [ta, tb] of [(v - u) t - R, (v + u) t + R]: each end is linear in t
+            x0 = max(min((v - lon) * ta, (v - lon) * tb) - r, -reach_m)
+            x1 = min(max((v + lon) * ta, (v + lon) * tb) + r, reach_m)
             if x1 > x0:
                 group.append((x0, x1, r + lat * tb))
         if revisit > 1 and tau == cfg.tau_motorized_s and group:
@@ -605,12 +608,37 @@ def bev_footprints(cache: ObjectCache, ego_to_global) -> np.ndarray:
 WINDOW_OVERHEAD_CELLS = 128
 
 
+def _disjoint_cover(wins: list) -> list:
+    """Cell rectangles [x0, x1, y0, y1) -> disjoint rectangles whose union is theirs: x strips between every
+    rectangle's x edges, each the union of the y intervals crossing it, then equal neighbouring strips joined."""
+    xs = sorted({v for w in wins for v in w[:2]})
+    strips = []
+    for a, b in zip(xs[:-1], xs[1:]):
+        ivs = sorted((w[2], w[3]) for w in wins if w[0] <= a and w[1] >= b)
+        run: list = []
+        for y0, y1 in ivs:
+            if run and y0 <= run[-1][1]:
+                run[-1][1] = max(run[-1][1], y1)
+            else:
+                run.append([y0, y1])
+        strips += [[a, b, y0, y1] for y0, y1 in run]
+    out: list = []
+    for st in sorted(strips, key=lambda r: (r[2], r[3], r[0])):
+        if out and out[-1][2:] == st[2:] and out[-1][1] == st[0]:
+            out[-1][1] = st[1]
+        else:
+            out.append(st)
+    return out
+
+
 def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1, context_cells: int = 14) -> list:
     """BEV ROIs (M, 5: cx, cy, length, width, yaw; ego frame) -> cell windows (ix0, ix1, iy0, iy1) covering them
     (axis-aligned bounds of each rotated rectangle plus pad_cells), clipped to the grid. Empty when there are no
-    ROIs. Each window is decoded with context_cells of context around it, so what a window costs is the area of
-    that span, plus WINDOW_OVERHEAD_CELLS; two windows merge into their bounding window whenever its span costs no
-    more than their two (overlapping contexts, neighbours in a row), the biggest saving first. `grid` is any object
+    ROIs. The rectangles' union is first cut into disjoint rectangles (_disjoint_cover: a wedge such as the braking
+    cone, or the cone under the wider corridor, is not decoded as its bounding box, and no cell twice). Each window
+    is decoded with context_cells of context around it, so what a window costs is the area of that span, plus
+    WINDOW_OVERHEAD_CELLS; two windows merge into their bounding window whenever its span costs no more than their
+    two (overlapping contexts, neighbours in a row), the biggest saving first. `grid` is any object
     with `size` and `to_cell(xy)` (camera_bev.BevGrid)."""
     rois = np.asarray(rois, dtype=float).reshape(-1, 5)
     n = grid.size
@@ -625,7 +653,7 @@ def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1, context_cells: int =
             wins.append([int(x0), int(x1), int(y0), int(y1)])
     if len(wins) < 2:
         return [tuple(w) for w in wins]
-    w = np.array(wins, dtype=np.int64)
+    w = np.array(_disjoint_cover(wins), dtype=np.int64)
     m = int(context_cells)
 
     def span_area(a):  # a: (..., 4) windows -> the cells their decode computes

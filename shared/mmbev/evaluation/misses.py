@@ -4,8 +4,9 @@ moved by v*dt, merged) did not match -- each with its class, ego-frame position,
 the full frame had nearest (class, distance, age), and why:
 
 - before_first_output: nothing had been published yet (start-up);
-- outside_decoded_region: not inside the region the newest lane output decoded (its cone, followed objects and
-  threat corridor), and the full frame had no box of its class near it;
+- outside_decoded_region: not inside the region any of the newest lane.corridor_revisit_steps lane outputs decoded
+  (their cones, followed objects and threat corridor: the corridor's bands take turns, so a place is decoded once per
+  that many steps), and the full frame had no box of its class near it;
 - wrong_class: a box of another class lay within the match distance;
 - too_far_off: a box of its class lay within OFF_M, beyond the match distance (moved by v*dt with a wrong or
   missing velocity, or a stale position);
@@ -51,6 +52,28 @@ def _by_output(pubs: Sequence[Publication]) -> tuple:
     return ordered, np.array([p.output_wall_ns for p in ordered], dtype=np.int64)
 
 
+def _in_recent_regions(stream: tuple, instant_wall_ns: int, stamp_ns: int, max_age_s: float, k: int,
+                       lane_regions: Mapping, xy: np.ndarray) -> Optional[bool]:
+    """Whether the global point xy lay in the region of any of the k newest lane outputs (sensor stamp at or
+    before stamp_ns, at most max_age_s older) published by instant_wall_ns; None when none of them has a region."""
+    pubs, walls = stream
+    n = int(np.searchsorted(walls, int(instant_wall_ns), side="right"))
+    recent = sorted((p for p in pubs[:n] if p.stamp_ns <= stamp_ns and (stamp_ns - p.stamp_ns) * 1e-9 <= max_age_s
+                     and p.stamp_ns in lane_regions), key=lambda p: p.stamp_ns)[-k:]
+    if not recent:
+        return None
+    for p in recent:
+        reg = lane_regions[p.stamp_ns]
+        rows = np.asarray(reg.get("rows") or [], float).reshape(-1, 5)
+        if not len(rows):
+            continue
+        to_ego = np.linalg.inv(make_transform(reg["t"], reg["q"]))
+        p_ego = to_ego[:2, :2] @ np.asarray(xy, float) + to_ego[:2, 3]
+        if points_in_lidar_rois(p_ego[None], rows)[0]:
+            return True
+    return False
+
+
 def live_misses(nusc, keyframes: Sequence[tuple], full: Sequence[Publication], mandatory: Sequence[Publication],
                 cfg: Config, lane_regions: Optional[Mapping] = None, velocity_sidecar=None) -> dict:
     """keyframes: (sample_token, stamp_ns, instant_wall_ns); lane_regions: {lane output stamp_ns: {"t", "q",
@@ -64,6 +87,7 @@ def live_misses(nusc, keyframes: Sequence[tuple], full: Sequence[Publication], m
     t0 = min((s for _, s, _ in keyframes), default=0)
     misses, first_threat = [], {}
     lane_stream, full_stream = _by_output(mandatory), _by_output(full)  # sorted once, not per keyframe
+    revisit = max(1, int(cfg.lane.corridor_revisit_steps))
     for tok, stamp, instant in keyframes:
         objs = sample_objects(nusc, tok, ego_index, velocity_sidecar)
         if not objs.class_names:
@@ -96,13 +120,7 @@ def live_misses(nusc, keyframes: Sequence[tuple], full: Sequence[Publication], m
                 near[name] = {"age_s": round((int(stamp) - pub.stamp_ns) * 1e-9, 3),
                               "nearest": None if any_cls is None else [any_cls[0], round(any_cls[1], 2)],
                               "nearest_same_class_m": None if same is None else round(same[1], 2)}
-            in_region = None
-            if lane_pub is not None and lane_pub.stamp_ns in lane_regions:
-                reg = lane_regions[lane_pub.stamp_ns]
-                to_ego = np.linalg.inv(make_transform(reg["t"], reg["q"]))
-                p_ego = to_ego[:2, :2] @ xy + to_ego[:2, 3]
-                rows = np.asarray(reg.get("rows") or [], float).reshape(-1, 5)
-                in_region = bool(len(rows)) and bool(points_in_lidar_rois(p_ego[None], rows)[0])
+            in_region = _in_recent_regions(lane_stream, instant, stamp, max_age, revisit, lane_regions, xy)
             near_any = min([n["nearest"][1] for n in near.values() if n and n["nearest"]], default=np.inf)
             near_same = min([n["nearest_same_class_m"] for n in near.values()
                              if n and n["nearest_same_class_m"] is not None], default=np.inf)

@@ -344,3 +344,39 @@ def test_the_decode_budget_admits_optional_rois_in_rank_order_and_sheds_the_rest
     assert all(r.object_index not in shed for rs in held.cameras.values() for r in rs)
     assert any(r.object_index in shed for rs in free.cameras.values() for r in rs)
     assert "decode budget" in held.reason
+
+
+def test_decode_windows_cut_overlapping_regions_into_disjoint_pieces_before_merging():
+    """The braking cone at highway speed under the threat corridor: a wedge with narrower rectangles across it. Its
+    windows cover every cell of the region, decode no more than its bounding window, and less here."""
+    from mmbev.config.schema import load_config
+    from mmbev.coordinator.roi import (WINDOW_OVERHEAD_CELLS, _disjoint_cover, braking_cone_rois, roi_windows,
+                                       threat_corridor_rois)
+    from mmbev.core.geometry import BevGrid
+    grid, ctx = BevGrid(cell_m=0.8, range_m=51.2), 4
+    cfg = load_config(environ={})
+    rois = np.vstack([braking_cone_rois(27.0, cfg.criticality, 1.0),
+                      threat_corridor_rois(27.0, cfg.criticality, 1.0, reach_m=51.2, phase=1, revisit=3)])
+    n = grid.size
+
+    def cost(ws):
+        return sum((min(n, w[1] + ctx) - max(0, w[0] - ctx)) * (min(n, w[3] + ctx) - max(0, w[2] - ctx))
+                   + WINDOW_OVERHEAD_CELLS for w in ws)
+    wins = roi_windows(rois, grid, context_cells=ctx)
+    for cx, cy, length, width, _ in rois:
+        for x in np.linspace(cx - length / 2, cx + length / 2, 7):
+            for y in np.linspace(cy - width / 2, cy + width / 2, 7):
+                ix, iy = grid.to_cell(np.array([x, y]))
+                if 0 <= ix < n and 0 <= iy < n:
+                    assert any(x0 <= ix < x1 and y0 <= iy < y1 for x0, x1, y0, y1 in wins), (x, y)
+    bound = [(min(w[0] for w in wins), max(w[1] for w in wins), min(w[2] for w in wins), max(w[3] for w in wins))]
+    assert cost(wins) < cost(bound)
+    # the cover itself: disjoint, and the same cells as the rectangles it was cut from
+    rects = [(0, 10, 0, 10), (5, 15, 5, 20), (12, 14, 0, 3)]
+    cover = _disjoint_cover(rects)
+    mask_in, mask_out = np.zeros((20, 20), int), np.zeros((20, 20), int)
+    for x0, x1, y0, y1 in rects:
+        mask_in[x0:x1, y0:y1] = 1
+    for x0, x1, y0, y1 in cover:
+        mask_out[x0:x1, y0:y1] += 1
+    assert mask_out.max() == 1 and (mask_out == mask_in).all()

@@ -96,3 +96,40 @@ def test_each_mandatory_miss_is_named_with_its_cause(export, nusc):
     assert out["by_cause"]["wrong_class"] == 1
     lat = out["threat_latency_s"]
     assert out["threats"] >= 1 and lat["published"] >= 1 and lat["median_s"] == pytest.approx(0.1)
+
+
+def test_a_place_decoded_by_a_recent_band_is_not_outside_the_region(export, nusc):
+    """The corridor's bands take turns (lane.corridor_revisit_steps): a miss the newest lane output did not decode
+    but one of the outputs just before it did is decoded_not_detected; only a place none of the last
+    revisit_steps outputs decoded is outside_decoded_region."""
+    from pyquaternion import Quaternion
+    sidecar = load_velocity_sidecar(export)
+    ego_index = EgoPoseIndex(nusc)
+    base = load_config(environ={})
+    samples = sorted(nusc.sample, key=lambda s: s["timestamp"])
+    tok, objs = None, None
+    for s in samples[1:]:
+        o = sample_objects(nusc, s["token"], ego_index, sidecar)
+        scored = (o.ranges_m <= base.eval.max_range_m) & (o.num_points > 0)
+        if (scored & o.criticality(base.criticality).mandatory).any():
+            tok, objs = s, o
+            break
+    assert tok is not None
+    stamp = int(tok["timestamp"]) * 1000
+    instant = 10**18 + stamp
+    e = ego_index.ego_motion(tok["token"])
+    pose = {"t": list(e.translation), "q": [float(v) for v in Quaternion(matrix=e.rotation).elements]}
+    everywhere, nowhere = [[0.0, 0.0, 200.0, 200.0, 0.0]], [[0.0, -90.0, 1.0, 1.0, 0.0]]
+    # three lane outputs, 0.1 s apart, none holding a box; only the oldest decoded the whole grid
+    lane = [Publication(stamp - k * SEC // 10, instant - SEC // 100 - k * SEC // 10, ()) for k in (2, 1, 0)]
+    regions = {p.stamp_ns: dict(pose, rows=everywhere if p.stamp_ns == stamp - 2 * SEC // 10 else nowhere,
+                                first_seen_ns={}) for p in lane}
+    causes = {}
+    for revisit in (3, 1):
+        cfg = base.model_copy(deep=True)
+        cfg.lane.corridor_revisit_steps = revisit
+        out = live_misses(nusc, [(tok["token"], stamp, instant)], [], lane, cfg, regions, sidecar)
+        assert out["misses"], "the keyframe's mandatory objects were published by nobody"
+        causes[revisit] = {m["cause"] for m in out["misses"]}
+    assert causes[3] == {"decoded_not_detected"}
+    assert causes[1] == {"outside_decoded_region"}

@@ -303,3 +303,35 @@ def test_a_corridor_object_no_full_frame_saw_is_published_and_gets_its_own_veloc
     assert moving[0].track_id == -1  # no full frame holds it
     assert not any(near(r.boxes, 30.0, -7.0) for r in out)  # standing beside the path: never mandatory
     assert min(out[-1].first_seen_ns.values()) == int(10 * SEC)  # first seen on the first sweep
+
+
+@pytest.mark.parametrize("speed", [0.0, 5.0, 10.5, 27.0])
+def test_the_threat_corridor_holds_every_road_user_that_can_reach_the_ego_within_tau(speed):
+    """Monte Carlo over the bound itself: road users placed anywhere, each moving straight at a random speed within
+    its group's corridor limits (longitudinal either way, lateral towards the path); every one that comes within
+    R_coll of the ego (going straight on at `speed`) within its tau started inside the corridor. And the corridor
+    is no longer than that: at highway speed it ends where the fastest motorized user from behind can just reach."""
+    from mmbev.coordinator.roi import threat_corridor_rois
+    crit = load_config(environ={}).criticality
+    rows = threat_corridor_rois(speed, crit, 0.0, reach_m=51.2)
+    rng = np.random.default_rng(7)
+    r = crit.collision_radius_m
+    t = np.linspace(0.0, 1.0, 41)
+    for tau, lat, lon in ((crit.tau_vulnerable_s, crit.corridor_vulnerable_lateral_mps,
+                           crit.corridor_vulnerable_longitudinal_mps),
+                          (crit.tau_motorized_s, crit.corridor_motorized_lateral_mps,
+                           crit.corridor_motorized_longitudinal_mps)):
+        n = 20000
+        p0 = rng.uniform([-51.2, -20.0], [51.2, 20.0], (n, 2))
+        u = rng.uniform(-lon, lon, n)
+        w = -np.sign(p0[:, 1]) * rng.uniform(0.0, lat, n)
+        ts = t[None, :] * tau
+        rel_x = p0[:, :1] + (u[:, None] - speed) * ts
+        rel_y = p0[:, 1:] + w[:, None] * ts
+        reaches = (np.hypot(rel_x, np.maximum(np.abs(rel_y) - 0.0, 0.0)) <= r).any(axis=1)
+        assert reaches.sum() > 50
+        assert points_in_lidar_rois(p0[reaches], rows).all()
+    if speed >= 20.0:
+        back = (speed - crit.corridor_motorized_longitudinal_mps) * crit.tau_motorized_s - r
+        assert not points_in_lidar_rois(np.array([[back - 2.0, 0.0]]), rows).any()
+        assert points_in_lidar_rois(np.array([[back + 0.5, 0.0]]), rows).all()
