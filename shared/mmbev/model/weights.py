@@ -1,6 +1,7 @@
 """The shipped detector weights: export a training checkpoint to a small model-only file, and load it back.
 
     python -m mmbev.model.weights --kind fusion --checkpoint out/train-fusion/checkpoint.pt   (writes weights/)
+    ... --average-with shared/mmbev/model/weights/fusion.pt   (the mean of the fine-tune and the weights it started from)
 
 A weights file is a plain torch.save dict, loadable with weights_only=True (no pickled code):
     {"format": WEIGHTS_FORMAT, "kind": "fusion" | "lidar", "config": ModelConfig as a dict (config_to_dict),
@@ -48,8 +49,13 @@ def config_from_dict(d: dict) -> ModelConfig:
     return ModelConfig(**d)
 
 
-def export_weights(checkpoint: Path, kind: str, out_path: Optional[Path] = None, half: bool = True) -> Path:
-    """A training checkpoint (train.Trainer.save) -> a model-only weights file. Returns the path written."""
+def export_weights(checkpoint: Path, kind: str, out_path: Optional[Path] = None, half: bool = True,
+                   average_with: Optional[Path] = None) -> Path:
+    """A training checkpoint (train.Trainer.save) -> a model-only weights file. Returns the path written.
+    average_with: a weights file of the same kind and config (typically the one the fine-tune started from); the
+    floating-point tensors written are the mean of the two (a weight-space ensemble, as WiSE-FT: a fine-tune on a
+    narrow mix keeps most of its gains there and gives back most of what it lost elsewhere). Integer tensors
+    (BatchNorm's batch counts) are the checkpoint's."""
 
     out_path = Path(out_path) if out_path is not None else default_weights_path(kind)
     state = torch.load(Path(checkpoint), map_location="cpu", weights_only=False)
@@ -57,8 +63,15 @@ def export_weights(checkpoint: Path, kind: str, out_path: Optional[Path] = None,
     if cfg.use_camera != (kind == "fusion"):
         raise WeightsError(f"checkpoint {checkpoint} holds a {'fusion' if cfg.use_camera else 'lidar'} model, "
                            f"not {kind!r}")
-    tensors = {k: (v.half() if half and v.is_floating_point() else v).contiguous()
-               for k, v in state["model"].items()}
+    model = dict(state["model"])
+    if average_with is not None:
+        other, other_cfg = _read_weights(Path(average_with), kind)
+        if other_cfg != config_to_dict(cfg):
+            raise WeightsError(f"{average_with} holds a model of another configuration than {checkpoint}")
+        if set(other) != set(model):
+            raise WeightsError(f"{average_with} and {checkpoint} hold different tensors")
+        model = {k: ((v.float() + other[k].float()) / 2 if v.is_floating_point() else v) for k, v in model.items()}
+    tensors = {k: (v.half() if half and v.is_floating_point() else v).contiguous() for k, v in model.items()}
     doc = {"format": WEIGHTS_FORMAT, "kind": kind, "config": config_to_dict(cfg), "state_dict": tensors}
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_suffix(".tmp")
@@ -93,6 +106,17 @@ def load_weights(kind: str, path: Optional[Path] = None, device: str | torch.dev
     return model.to(device).eval(), cfg
 
 
+def _read_weights(path: Path, kind: str) -> tuple[dict, dict]:
+    """(state_dict, config dict) of a weights file of `kind`; WeightsError when it is not one."""
+    try:
+        doc = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise WeightsError(f"cannot read weights file {path}: {type(e).__name__}: {e}") from e
+    if not isinstance(doc, dict) or doc.get("format") != WEIGHTS_FORMAT or doc.get("kind") != kind:
+        raise WeightsError(f"{path} is not an mmbev {kind} weights file (format {WEIGHTS_FORMAT})")
+    return doc["state_dict"], doc["config"]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m mmbev.model.weights", description=__doc__.splitlines()[0])
     p.add_argument("--kind", choices=KINDS, required=True)
@@ -100,8 +124,14 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=None, help="default model/weights/<kind>.pt")
     p.add_argument("--fp32", action="store_true", help="keep fp32 tensors (default: fp16)")
     p.add_argument("--meta", type=Path, default=None, help="a JSON of provenance to write beside as <kind>.json")
+    p.add_argument("--average-with", type=Path, default=None, metavar="WEIGHTS",
+                   help="write the mean of the checkpoint and this weights file (same kind and config)")
     args = p.parse_args(argv)
-    out = export_weights(args.checkpoint, args.kind, args.out, half=not args.fp32)
+    try:
+        out = export_weights(args.checkpoint, args.kind, args.out, half=not args.fp32, average_with=args.average_with)
+    except WeightsError as err:
+        print(f"error: {err}")
+        return 2
     if args.meta is not None:
         meta = json.loads(Path(args.meta).read_text())
         out.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")

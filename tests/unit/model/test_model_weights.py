@@ -97,3 +97,27 @@ def test_export_round_trips_a_checkpoint_in_fp16(tmp_path):
     with torch.no_grad():
         assert torch.allclose(a, load_weights("lidar", fp32)[0](batch)["heatmap"], atol=1e-6)
     assert isinstance(reference, BEVFusion)
+
+
+def test_export_can_average_a_fine_tune_with_the_weights_it_started_from(tmp_path):
+    """--average-with: the exported tensors are the mean of the checkpoint's and the given weights' (a weight-space
+    ensemble); a file of another config or kind is refused with the reason."""
+    cfg = dataclasses.replace(TINY, use_camera=False)
+    Trainer(cfg, lambda i: None, 1, seed=0).save(tmp_path / "a.pt")
+    Trainer(cfg, lambda i: None, 1, seed=1).save(tmp_path / "b.pt")
+    wa = export_weights(tmp_path / "a.pt", "lidar", tmp_path / "wa.pt", half=False)
+    mean = export_weights(tmp_path / "b.pt", "lidar", tmp_path / "mean.pt", half=False, average_with=wa)
+    sa = torch.load(wa, weights_only=True)["state_dict"]
+    sb = torch.load(tmp_path / "b.pt", weights_only=False)["model"]
+    sm = torch.load(mean, weights_only=True)["state_dict"]
+    k = next(k for k, v in sm.items() if v.is_floating_point() and v.numel() > 1 and not torch.equal(sa[k], sb[k]))
+    assert torch.allclose(sm[k], (sa[k] + sb[k]) / 2)
+    other = dataclasses.replace(cfg, lidar_channels=cfg.lidar_channels * 2)
+    Trainer(other, lambda i: None, 1).save(tmp_path / "c.pt")
+    with pytest.raises(WeightsError, match="another configuration"):
+        export_weights(tmp_path / "c.pt", "lidar", tmp_path / "bad.pt", average_with=wa)
+    torch.save({"state_dict": {}}, tmp_path / "foreign.pt")
+    with pytest.raises(WeightsError, match="not an mmbev lidar weights file"):
+        export_weights(tmp_path / "b.pt", "lidar", tmp_path / "bad.pt", average_with=tmp_path / "foreign.pt")
+    with pytest.raises(WeightsError, match="cannot read weights file"):  # a checkpoint is not a weights file
+        export_weights(tmp_path / "b.pt", "lidar", tmp_path / "bad.pt", average_with=tmp_path / "a.pt")
