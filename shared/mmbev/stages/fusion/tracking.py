@@ -135,6 +135,11 @@ class Tracker:
         want = {int(i) for i in track_ids}
         return {t.track_id: t.first_ns for t in self._tracks if t.track_id in want}
 
+    def hits(self, track_ids) -> dict:
+        """{track id: how many frames observed it} of the live tracks among track_ids."""
+        want = {int(i) for i in track_ids}
+        return {t.track_id: t.hits for t in self._tracks if t.track_id in want}
+
     def ages_s(self, boxes, stamp_ns: int) -> dict:
         """{str(track id): seconds from its track's last observation to stamp_ns} of tracked boxes (a coasted box's
         age; 0 for a track observed at stamp_ns or not known)."""

@@ -15,8 +15,8 @@ its ego pose, and decodes only the mandatory region of that instant:
 The LiDAR-only model's branch runs on those windows' spans only (Detector.lidar_features_spans), the fuser + BEV
 backbone + heads on the windows (SparseDecoder), and the boxes whose centre lies in the mandatory region leave,
 with the lower mandatory score threshold, and so do the corridor's boxes that are mandatory by their own motion
-(the lane's tracked velocity; a track's first observation, whose motion is not known yet, counts as standing
-still -- its second, 0.1 s later, gives it a velocity). Velocities come from the lane's own tracker (one sweep carries no motion; two give a
+(the lane's tracked velocity; until a track has MOTION_MIN_OBSERVATIONS observations, 0.2 s, its motion is not
+known and it counts as standing still -- unless it continues a fresh full-frame track, whose velocity it takes). Velocities come from the lane's own tracker (one sweep carries no motion; two give a
 line), seeded with the full frame's tracked velocity of the object a box continues while that full frame is fresh
 (PRIOR_MAX_AGE_S). Track ids: a box that continues a
 full-frame object (the same gate) carries that object's track id (Box3D.track_id: the fusion head's tracker, so the
@@ -47,6 +47,10 @@ PRIOR_GATE_M = 2.5
 # A full frame older than this gives no velocity priors (its velocities are of another instant; the lane's own
 # 10 Hz history is fresher).
 PRIOR_MAX_AGE_S = 0.6
+# A lane track's own velocity makes it mandatory (beside the region) from this many observations on: two sweeps 0.1 s
+# apart turn the detector's centre jitter (~0.3 m) into ~4 m/s, so a car standing beside the path reads as one
+# stepping towards it; three (0.2 s) halve that. A box continuing a fresh full-frame track has its prior at once.
+MOTION_MIN_OBSERVATIONS = 3
 
 
 @dataclass
@@ -153,10 +157,14 @@ class MandatoryLane:
         return out, ids
 
     @staticmethod
-    def _mandatory_by_motion(tracked: list, centres_ego: np.ndarray, q, v_ego_global, speed_mps: float, cfg):
-        """Mandatory by criticality (geometry or TTC) at the box's ego-frame position with its tracked velocity."""
+    def _mandatory_by_motion(tracked: list, centres_ego: np.ndarray, q, v_ego_global, speed_mps: float, cfg,
+                             known: Optional[np.ndarray] = None):
+        """Mandatory by criticality (geometry or TTC) at the box's ego-frame position with its tracked velocity;
+        standing still where `known` is False (a motion not yet measured)."""
         r = quat_to_rotmat(q)
         v_obj = np.array([np.nan_to_num(np.asarray(b.velocity, dtype=float)[:2]) for b in tracked]).reshape(-1, 2)
+        if known is not None:
+            v_obj[~np.asarray(known, dtype=bool)] = 0.0
         v_ego = np.asarray(v_ego_global, dtype=float).reshape(-1)[:2]
         v_rel = (np.column_stack([v_obj - v_ego, np.zeros(len(tracked))]) @ r)[:, :2]
         return classify(centres_ego, v_rel, [b.class_name for b in tracked], max(speed_mps, 0.0),
@@ -186,12 +194,17 @@ class MandatoryLane:
         # the lane's tracker gives velocities (and the lane's own instance ids); the track id is the full frame's
         own = self.tracker.update(seeded, stamp_ns)
         seen_ns = self.tracker.first_seen_ns(b.track_id for b in own)  # the lane's own track ids, before renaming
+        hits = self.tracker.hits(b.track_id for b in own)
+        known = np.array([hits.get(o.track_id, 1) >= MOTION_MIN_OBSERVATIONS
+                          or bool(np.isfinite(np.asarray(s.velocity, dtype=float)[:2]).all())
+                          for o, s in zip(own, seeded)], dtype=bool)
         tracked = [replace(b, track_id=i) for b, i in zip(own, full_ids)]
         first_seen = {}
         if tracked:
             centres = np.array([b.center[:2] for b in boxes], dtype=float)
             keep = points_in_lidar_rois(centres, rois) | self._mandatory_by_motion(tracked, centres, q,
-                                                                                   v_ego_global, speed_mps, cfg)
+                                                                                   v_ego_global, speed_mps, cfg,
+                                                                                   known)
             first_seen = {b.instance_id: int(seen_ns.get(o.track_id, stamp_ns))
                           for b, o, k in zip(tracked, own, keep) if k}
             tracked = [b for b, k in zip(tracked, keep) if k]
