@@ -92,17 +92,10 @@ def load_weights(kind: str, path: Optional[Path] = None, device: str | torch.dev
     if not path.is_file():
         raise WeightsError(f"no {kind} weights at {path}; train with `mmbev train --model {kind}` and export with "
                            f"`python -m mmbev.model.weights --kind {kind} --checkpoint <checkpoint.pt>`")
-    try:
-        doc = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # a truncated or foreign file: say which one
-        raise WeightsError(f"cannot read weights file {path}: {type(e).__name__}: {e}") from e
-    if not isinstance(doc, dict) or doc.get("format") != WEIGHTS_FORMAT:
-        raise WeightsError(f"{path} is not an mmbev weights file (format {WEIGHTS_FORMAT})")
-    if doc["kind"] != kind:
-        raise WeightsError(f"{path} holds {doc['kind']!r} weights, asked for {kind!r}")
-    cfg = config_from_dict(doc["config"])
+    state_dict, config = _read_weights(path, kind)
+    cfg = config_from_dict(config)
     model = BEVFusion(cfg)
-    model.load_state_dict({k: (v.float() if v.is_floating_point() else v) for k, v in doc["state_dict"].items()})
+    model.load_state_dict({k: (v.float() if v.is_floating_point() else v) for k, v in state_dict.items()})
     return model.to(device).eval(), cfg
 
 
@@ -112,8 +105,10 @@ def _read_weights(path: Path, kind: str) -> tuple[dict, dict]:
         doc = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise WeightsError(f"cannot read weights file {path}: {type(e).__name__}: {e}") from e
-    if not isinstance(doc, dict) or doc.get("format") != WEIGHTS_FORMAT or doc.get("kind") != kind:
-        raise WeightsError(f"{path} is not an mmbev {kind} weights file (format {WEIGHTS_FORMAT})")
+    if not isinstance(doc, dict) or doc.get("format") != WEIGHTS_FORMAT:
+        raise WeightsError(f"{path} is not an mmbev weights file (format {WEIGHTS_FORMAT})")
+    if doc["kind"] != kind:
+        raise WeightsError(f"{path} holds {doc['kind']!r} weights, asked for {kind!r}")
     return doc["state_dict"], doc["config"]
 
 

@@ -117,7 +117,7 @@ def test_export_can_average_a_fine_tune_with_the_weights_it_started_from(tmp_pat
     with pytest.raises(WeightsError, match="another configuration"):
         export_weights(tmp_path / "c.pt", "lidar", tmp_path / "bad.pt", average_with=wa)
     torch.save({"state_dict": {}}, tmp_path / "foreign.pt")
-    with pytest.raises(WeightsError, match="not an mmbev lidar weights file"):
+    with pytest.raises(WeightsError, match="not an mmbev weights file"):
         export_weights(tmp_path / "b.pt", "lidar", tmp_path / "bad.pt", average_with=tmp_path / "foreign.pt")
     with pytest.raises(WeightsError, match="cannot read weights file"):  # a checkpoint is not a weights file
         export_weights(tmp_path / "b.pt", "lidar", tmp_path / "bad.pt", average_with=tmp_path / "a.pt")
