@@ -203,6 +203,19 @@ def live_status_line(recorder, latest: dict, elapsed_s: float, window_s: float =
     return " | ".join(parts)
 
 
+def observer_session(profile, endpoint: str):
+    """The supervisor's own zenoh session (recorder, config fallback, stall watch), without shared memory.
+
+    Zenoh maps a peer's SHM pool (transport.shared_memory, 256 MiB in the workstation profile) into every process
+    that receives a buffer from it, and keeps it mapped for the life of the process, after the peer is gone. A
+    supervisor outlives the services of many runs (a bench, a soak with restarts), so each run's publishers would
+    add their pools to its memory and keep their /dev/shm segments alive: a 72-run bench filled the 24 GB tmpfs
+    and was OOM-killed. What the supervisor takes (detections, status, lane meta) is small; over TCP it costs
+    nothing that matters."""
+    from mmbev.transport.runtime import open_session
+    return open_session(profile, connect=[endpoint], shared_memory=False)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -516,7 +529,6 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
     in nuScenes tracking format too, each box's tracking_id its fusion-head track."""
     from mmbev.config.schema import load_config
     from mmbev.stages.ingest.sources import check_source, open_source
-    from mmbev.transport.runtime import open_session
 
     overrides = {"pipeline": {"mode": mode}} if mode else {}
     cfg = load_config(config, profile=profile, overrides=overrides)
@@ -584,7 +596,7 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
         # takes CPU from the running stages while the scene is live: the first seconds are the steady state
         warm_spares(sup, SPARE_WAIT_S)
         sup.start()
-        session = open_session(cfg.transport.zenoh_profile, connect=[endpoint])
+        session = observer_session(cfg.transport.zenoh_profile, endpoint)
         recorder = Recorder(session, cfg.robot)
         recorder.start()
         # The control plane owns the run's config; until it is alive (and whenever it is not), the supervisor

@@ -335,3 +335,34 @@ def test_the_threat_corridor_holds_every_road_user_that_can_reach_the_ego_within
         back = (speed - crit.corridor_motorized_longitudinal_mps) * crit.tau_motorized_s - r
         assert not points_in_lidar_rois(np.array([[back - 2.0, 0.0]]), rows).any()
         assert points_in_lidar_rois(np.array([[back + 0.5, 0.0]]), rows).all()
+
+
+@pytest.mark.parametrize("gate_fraction, published", [(0.25, False), (1.0, True)],
+                         ids=["quarter-gate", "lane-gate"])
+def test_a_car_closing_from_behind_at_highway_speed_is_published_though_its_band_comes_round_every_third_step(
+        lidar_model, gate_fraction, published):
+    """The ego at 27 m/s; a car in the next lane (3.5 m to the right, outside the cone) closing from 30 m behind at
+    37 m/s (10 m/s relative: TTC 3 s, under the motorized 2.5 s from 25 m). It lies in the corridor's rear band,
+    decoded every corridor_revisit_steps (3) steps, and is 11.1 m on (global) at each visit. With the lane's
+    tracker (a track seen once gates by its class's whole top speed) the second visit continues the track, the
+    third gives its velocity and the lane publishes it; with the default quarter each visit starts a new track
+    (no velocity: standing still, beside the path) and it is never published. No full frame was ever observed."""
+    from mmbev.stages.fusion.tracking import Tracker
+    from mmbev.stages.lane.lane import MandatoryLane
+    cfg = _cfg(context_cells=4)
+    assert cfg.lane.corridor_revisit_steps == 3
+    lane = MandatoryLane(lidar_model, tracker=Tracker(unmeasured_gate_fraction=gate_fraction))
+    found = []
+    for k in range(12):
+        t = k * 0.1
+        rel = (-30.0 + 10.0 * t, -3.5)
+        res = lane.step(_clusters([rel], seed=k), int((10 + t) * SEC), [27.0 * t, 0.0, 0.0], yaw_to_quat(0.0),
+                        np.array([27.0, 0, 0]), 27.0, cfg)
+        assert not points_in_lidar_rois(np.array([rel]), res.rois).any()  # never in the cone
+        found.append([b for b in res.boxes if np.hypot(b.center[0] - 27.0 * t - rel[0], b.center[1] - rel[1]) < 2.5])
+    assert any(found) is published
+    if published:
+        first = next(k for k, f in enumerate(found) if f)
+        # visits at steps 2, 5, 8, 11: the third gives its motion (TTC 2.6 s, ~22 m back), the fourth publishes it
+        assert first <= 11
+        assert found[first][0].velocity[0] > 30.0  # its own velocity, from the visits 0.3 s apart

@@ -193,3 +193,24 @@ def test_track_ids_stay_stable_for_a_moving_object_and_survive_the_wire():
         assert sorted(b.track_id for b in coasted) == sorted(seen[0])
     # a box nothing tracked is -1 (ground truth, the classical proposer before the head)
     assert _box(0, 0).track_id == -1
+
+
+def test_a_track_seen_once_is_found_again_where_its_top_speed_can_take_it():
+    """The mandatory lane sees the threat corridor's rear band every 0.3 s: a motorcycle at 37 m/s is 11.1 m on. A
+    track seen once (no velocity, predicted at rest) gets the class's whole top speed as its gate's widening
+    (unmeasured_gate_fraction=1.0) and so a second observation and a velocity; the default quarter starts a new
+    track each time. Once a track has a line, its gate is the default's again."""
+    for fraction, same in ((0.25, False), (1.0, True)):
+        tr = Tracker(unmeasured_gate_fraction=fraction)
+        a = tr.update([_box(-30.0, 1.8, "motorcycle")], 0)[0]
+        b = tr.update([_box(-18.9, 1.8, "motorcycle")], 300_000_000)[0]
+        assert (b.instance_id == a.instance_id) is same
+        if same:
+            assert np.allclose(b.velocity, [37.0, 0.0], atol=0.5)
+            # seen twice: the gate is 2.5 m + a quarter of 40 m/s * 0.3 s around the line's prediction, not 14.5 m
+            c = tr.update([_box(-18.9 + 11.1 + 7.0, 1.8, "motorcycle")], 600_000_000)[0]
+            assert c.instance_id != a.instance_id
+    # a box that carried a measured velocity is not 'unmeasured': the default widening stands
+    tr = Tracker(unmeasured_gate_fraction=1.0)
+    a = tr.update([replace(_box(-30.0, 1.8, "motorcycle"), velocity=np.array([0.0, 0.0]))], 0)[0]
+    assert tr.update([_box(-18.9, 1.8, "motorcycle")], 300_000_000)[0].instance_id != a.instance_id

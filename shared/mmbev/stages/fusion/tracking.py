@@ -59,14 +59,20 @@ class _Track:
 class Tracker:
     def __init__(self, gate_m: float = 2.5, max_speed_mps: float = 40.0, max_age_s: float = 1.0,
                  history_s: float = 1.5, max_history: int = 32, recency_s: float = 1.0,
-                 position_sigma_m: float = 0.3, measured_sigma_mps: float = 3.0):
+                 position_sigma_m: float = 0.3, measured_sigma_mps: float = 3.0,
+                 unmeasured_gate_fraction: float = 0.25):
         """gate_m: association radius around a track's prediction, widened by a quarter of the class's top speed
         per second since the track was last seen (its velocity may be wrong by that much).
         max_age_s: a track not seen for longer is dropped.
         history_s, max_history: the position history of a track (seconds before its last hit, sample count).
         recency_s: time constant of the fit's weights exp(-age / recency_s); None or inf: uniform weights.
         position_sigma_m: the detector's centre noise the fit's variance assumes.
-        measured_sigma_mps: the error of the model's regressed velocity, the prior's standard deviation."""
+        measured_sigma_mps: the error of the model's regressed velocity, the prior's standard deviation.
+        unmeasured_gate_fraction: the share of the class's top speed the gate widens by, per second, around a track
+        seen once and without a measured velocity (it is predicted at rest, so it may have gone anywhere its speed
+        takes it): 0.25 like every other track by default; the mandatory lane takes 1.0 -- it sees a track in the
+        threat corridor's rear band again 0.3 s later, and a motorcycle at 37 m/s has moved 11 m by then, past the
+        5.5 m the default gives."""
         self.gate_m = gate_m
         self.max_speed_mps = max_speed_mps
         self.max_age_ns = int(max_age_s * 1e9)
@@ -75,6 +81,7 @@ class Tracker:
         self.recency_s = recency_s if recency_s is not None and np.isfinite(recency_s) and recency_s > 0 else None
         self.position_var = float(position_sigma_m) ** 2
         self.measured_var = float(measured_sigma_mps) ** 2
+        self.unmeasured_gate_fraction = float(unmeasured_gate_fraction)
         self._tracks: list[_Track] = []
         self._next_id = 0
         self._last_stamp_ns: Optional[int] = None
@@ -100,7 +107,9 @@ class Tracker:
                     continue
                 dt = (stamp_ns - t.stamp_ns) * 1e-9
                 d = float(np.linalg.norm(xy - (t.position + t.velocity * dt)))
-                if d <= self.gate_m + 0.25 * self._max_speed(b.class_name) * abs(dt):
+                widen = (self.unmeasured_gate_fraction if t.hits == 1 and not any(m is not None for m in t.measured)
+                         else 0.25)
+                if d <= self.gate_m + widen * self._max_speed(b.class_name) * abs(dt):
                     pairs.append((d, i, j))
         pairs.sort()
         used_b, used_t, out = set(), set(), [None] * len(boxes)

@@ -85,7 +85,10 @@ class MandatoryLane:
         self.det = detector
         self.grid = detector.cfg.grid
         self.cache = ObjectCache.empty()
-        self.tracker = tracker or Tracker()
+        # A track seen once is predicted at rest, and the corridor's band it lies in comes round again only after
+        # corridor_revisit_steps: its gate widens by the class's whole top speed per second (0.3 s: 12 m), not a
+        # quarter -- a motorcycle closing from behind at 37 m/s is 11 m on when it is next decoded.
+        self.tracker = tracker or Tracker(unmeasured_gate_fraction=1.0)
         self._own = ObjectCache.empty()  # the lane's last output: followed too while the full frame lags
         self._cache_ids = np.zeros(0, dtype=np.int64)  # the full frame's track ids, row by row of self.cache
         self._phase = 0  # the threat corridor's schedule: steps taken
