@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+log = logging.getLogger("mmbev.demo")
+
 HELP = "run a 30 s synthetic scene through the whole mesh and summarise latency, recall and memory"
 
 
@@ -181,7 +183,16 @@ def run(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s demo %(levelname)s: %(message)s")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    baselines = [b for b in args.baselines.split(",") if b.strip()] if args.baselines else []
     try:
+        if baselines:
+            # A scene not cached yet renders as it plays, on the CPU the mesh runs on (on 2 cores its clock fell
+            # 11.6 s behind over 30 s): only the first run would pay for it. Render it first, so MM-BEV and the
+            # baselines all play the same cached scene at real time.
+            from mmbev.stages.ingest.sources import open_source
+            cfg = load_config(profile=args.profile)
+            log.info("rendering the scene into the cache first, so every configuration plays it alike")
+            open_source(f"sim:{args.scenario}", args.seed, args.duration, cfg.sim.cache_dir, sim=cfg.sim).close()
         summary = run_up(f"sim:{args.scenario}", args.seed, args.mode, args.profile, args.duration, 1.0,
                          str(out / "results.json"), str(out / "frames.jsonl"), args.port, str(out / "logs"),
                          status_every_s=args.status_every)
@@ -272,7 +283,6 @@ def run(args) -> int:
     lines += ["", "RSS counts shared pages (Zenoh shared-memory pools, libraries) in every process that maps them; "
               "PSS divides them among their users, so PSS adds up to what the mesh holds."]
     lines += [""] + [f"![{p}]({p})" for p in plots]
-    baselines = [b for b in args.baselines.split(",") if b.strip()] if args.baselines else []
     if baselines:
         lines += side_by_side(args, out, summary, baselines)
     if problems:
