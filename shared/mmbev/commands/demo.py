@@ -185,18 +185,17 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     baselines = [b for b in args.baselines.split(",") if b.strip()] if args.baselines else []
     try:
+        cfg = load_config(profile=args.profile)
         if baselines:
             # A scene not cached yet renders as it plays, on the CPU the mesh runs on (on 2 cores its clock fell
             # 11.6 s behind over 30 s): only the first run would pay for it. Render it first, so MM-BEV and the
             # baselines all play the same cached scene at real time.
             from mmbev.stages.ingest.sources import open_source
-            cfg = load_config(profile=args.profile)
             log.info("rendering the scene into the cache first, so every configuration plays it alike")
             open_source(f"sim:{args.scenario}", args.seed, args.duration, cfg.sim.cache_dir, sim=cfg.sim).close()
         summary = run_up(f"sim:{args.scenario}", args.seed, args.mode, args.profile, args.duration, 1.0,
                          str(out / "results.json"), str(out / "frames.jsonl"), args.port, str(out / "logs"),
                          status_every_s=args.status_every)
-        cfg = load_config(profile=args.profile)
         metrics = evaluate(summary["dataset"], out / "results.json", cfg)
     except (ConfigError, EvaluationError, ValueError) as e:
         print(f"mmbev demo: {e}", file=sys.stderr)

@@ -353,16 +353,17 @@ def test_a_car_closing_from_behind_at_highway_speed_is_published_though_its_band
     assert cfg.lane.corridor_revisit_steps == 3
     lane = MandatoryLane(lidar_model, tracker=Tracker(unmeasured_gate_fraction=gate_fraction))
     found = []
-    for k in range(12):
+    for k in range(15):  # five visits of the rear band: steps 2, 5, 8, 11, 14
         t = k * 0.1
         rel = (-30.0 + 10.0 * t, -3.5)
         res = lane.step(_clusters([rel], seed=k), int((10 + t) * SEC), [27.0 * t, 0.0, 0.0], yaw_to_quat(0.0),
                         np.array([27.0, 0, 0]), 27.0, cfg)
-        assert not points_in_lidar_rois(np.array([rel]), res.rois).any()  # never in the cone
+        if not any(found):  # not in the cone (once published, the region follows the car itself)
+            assert not points_in_lidar_rois(np.array([rel]), res.rois).any()
         found.append([b for b in res.boxes if np.hypot(b.center[0] - 27.0 * t - rel[0], b.center[1] - rel[1]) < 2.5])
     assert any(found) is published
     if published:
         first = next(k for k, f in enumerate(found) if f)
-        # visits at steps 2, 5, 8, 11: the third gives its motion (TTC 2.6 s, ~22 m back), the fourth publishes it
+        # the third visit gives its motion (TTC 2.6 s, ~22 m back), the fourth (step 11) publishes it at the latest
         assert first <= 11
         assert found[first][0].velocity[0] > 30.0  # its own velocity, from the visits 0.3 s apart

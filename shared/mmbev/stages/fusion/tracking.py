@@ -40,6 +40,9 @@ from mmbev.core.sensors import Box3D
 
 # The most a class plausibly moves, m/s (capped further by Tracker's max_speed_mps). Classes not listed use the cap.
 MAX_SPEED_MPS = {"pedestrian": 6.0, "bicycle": 15.0, "construction_vehicle": 20.0}
+# The share of a class's top speed a track's gate widens by per second since it was last seen: its fitted
+# velocity may be wrong by that much.
+GATE_SPEED_FRACTION = 0.25
 
 
 @dataclass
@@ -60,7 +63,7 @@ class Tracker:
     def __init__(self, gate_m: float = 2.5, max_speed_mps: float = 40.0, max_age_s: float = 1.0,
                  history_s: float = 1.5, max_history: int = 32, recency_s: float = 1.0,
                  position_sigma_m: float = 0.3, measured_sigma_mps: float = 3.0,
-                 unmeasured_gate_fraction: float = 0.25):
+                 unmeasured_gate_fraction: float = GATE_SPEED_FRACTION):
         """gate_m: association radius around a track's prediction, widened by a quarter of the class's top speed
         per second since the track was last seen (its velocity may be wrong by that much).
         max_age_s: a track not seen for longer is dropped.
@@ -70,7 +73,7 @@ class Tracker:
         measured_sigma_mps: the error of the model's regressed velocity, the prior's standard deviation.
         unmeasured_gate_fraction: the share of the class's top speed the gate widens by, per second, around a track
         seen once and without a measured velocity (it is predicted at rest, so it may have gone anywhere its speed
-        takes it): 0.25 like every other track by default; the mandatory lane takes 1.0 -- it sees a track in the
+        takes it): GATE_SPEED_FRACTION like every other track by default; the mandatory lane takes 1.0 -- it sees a track in the
         threat corridor's rear band again 0.3 s later, and a motorcycle at 37 m/s has moved 11 m by then, past the
         5.5 m the default gives."""
         self.gate_m = gate_m
@@ -98,6 +101,9 @@ class Tracker:
             self._last_stamp_ns = stamp_ns
             self._tracks = [t for t in self._tracks if stamp_ns - t.stamp_ns <= self.max_age_ns]
         pairs = []
+        # per track, once: seen once without a measured velocity (predicted at rest) or not
+        widen = [self.unmeasured_gate_fraction if t.hits == 1 and all(m is None for m in t.measured)
+                 else GATE_SPEED_FRACTION for t in self._tracks]
         for i, b in enumerate(boxes):
             xy = np.asarray(b.center, float)[:2]
             if not np.isfinite(xy).all():
@@ -107,9 +113,7 @@ class Tracker:
                     continue
                 dt = (stamp_ns - t.stamp_ns) * 1e-9
                 d = float(np.linalg.norm(xy - (t.position + t.velocity * dt)))
-                widen = (self.unmeasured_gate_fraction if t.hits == 1 and not any(m is not None for m in t.measured)
-                         else 0.25)
-                if d <= self.gate_m + widen * self._max_speed(b.class_name) * abs(dt):
+                if d <= self.gate_m + widen[j] * self._max_speed(b.class_name) * abs(dt):
                     pairs.append((d, i, j))
         pairs.sort()
         used_b, used_t, out = set(), set(), [None] * len(boxes)
