@@ -20,7 +20,7 @@ import time
 import zenoh
 
 from mmbev.transport import messages, topics
-from mmbev.transport.runtime import TopicPublisher, _endpoints, zenoh_config
+from mmbev.transport.runtime import TopicPublisher, _endpoints, declare_prime_sink, shared_memory_on, zenoh_config
 
 
 def main(argv=None) -> int:
@@ -45,6 +45,8 @@ def main(argv=None) -> int:
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
     with zenoh.open(cfg) as session:
+        # the services of this host set up their shared-memory pools against it as they start (runtime.PRIME_BYTES)
+        sink = declare_prime_sink(session) if shared_memory_on(cfg) else None  # noqa: F841 (kept while it runs)
         print(f"mmbev router listening on {', '.join(listen)}", flush=True)
         beat = TopicPublisher(session, topics.topic("status/router"), args.robot) if args.heartbeat_s > 0 else None
         period = args.heartbeat_s if beat is not None else 0.5

@@ -142,7 +142,15 @@ def zenoh_config(profile: Union[str, Path, None] = None, *, listen: Union[str, S
 
 def open_session(profile: Union[str, Path, None] = None, **kwargs) -> zenoh.Session:
     """Open a session (use it as a context manager so it is closed). kwargs as in zenoh_config."""
-    cfg = zenoh_config(profile, **kwargs)
+    return _open(zenoh_config(profile, **kwargs))
+
+
+def shared_memory_on(cfg: zenoh.Config) -> bool:
+    """Whether sessions of this config send big payloads to the peers of their host through shared memory."""
+    return bool(json.loads(cfg.get_json("transport/shared_memory/enabled") or "false"))
+
+
+def _open(cfg: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(cfg)
     except zenoh.ZError:
@@ -480,6 +488,48 @@ def collect_alive(session: zenoh.Session, robot: str, timeout: float = 1.0, sett
         watcher.close()
 
 
+# ------------------------------------------------------------------------------------------- shared memory
+
+# Zenoh sets up a session's shared-memory pool (transport.shared_memory.transport_optimization.pool_size) when the
+# session first sends a payload through it, and that costs time in proportion to the pool: measured on this 2-core
+# VM, idle, 25 ms for 16 MiB, 57 ms for 64 MiB, 220-290 ms for the workstation profile's 256 MiB, whatever the
+# payload's size; 0.8 s for sync's first bundle at the mesh's start-up, when every stage starts at once. Paid inside
+# a service's first big put, it stalled that service's loop then: sync's pacer declared bundle 0 lost in 16 of 36
+# MM-BEV runs. prime_shared_memory pays it before a service of topics.BULK_PAYLOADS says it is alive, with one payload
+# of PRIME_BYTES to a peer of this host that subscribes to topics.shm_prime_key (every node does, and the rendezvous
+# router). On zenoh 1.10 a payload of 100 kB did not set the pool up, one of 140 kB did. The pool is written whole
+# then (it shows in the process's RssShmem); sometimes the put returns at once and zenoh finishes that in the
+# background, well before the source streams (it waits for every stage).
+PRIME_BYTES = 1 << 20
+PRIME_WAIT_S = 2.0  # how long to wait for a peer to prime against (the router is up before any service)
+
+
+def declare_prime_sink(session: zenoh.Session, robot: str = "*"):
+    """A subscriber of the priming key that drops what it gets: what other sessions prime their pools against."""
+    return session.declare_subscriber(topics.shm_prime_key(robot), lambda _sample: None)
+
+
+def prime_shared_memory(session: zenoh.Session, robot: str, wait_s: float = PRIME_WAIT_S,
+                        stop: Optional[threading.Event] = None) -> Optional[float]:
+    """Set up this session's shared-memory pool now (see PRIME_BYTES): one put of PRIME_BYTES to another session's
+    prime sink, once one matches (up to wait_s). The seconds that put took, or None when no peer matched in time
+    (the session's first big message pays for the pool then)."""
+    pub = session.declare_publisher(topics.shm_prime_key(robot), allowed_destination=zenoh.Locality.REMOTE,
+                                    congestion_control=zenoh.CongestionControl.BLOCK,
+                                    priority=zenoh.Priority.BACKGROUND)
+    try:
+        deadline = time.monotonic() + wait_s
+        while not pub.matching_status.matching:
+            if time.monotonic() > deadline or (stop is not None and stop.is_set()):
+                return None
+            time.sleep(0.01)
+        t0 = time.perf_counter()
+        pub.put(bytes(PRIME_BYTES))
+        return time.perf_counter() - t0
+    finally:
+        pub.undeclare()
+
+
 # ---------------------------------------------------------------------------------------------------- node
 
 class Node:
@@ -498,10 +548,14 @@ class Node:
         self._previous_handlers: dict = {}
         self.query_errors: collections.Counter = collections.Counter()  # get_latest replies dropped, per topic+reason
         alive_key = topics.alive_key(service, robot)  # validates both names before anything opens
-        self.session = open_session(profile, listen=listen, connect=connect, overrides=overrides,
-                                    shared_memory=shared_memory)
+        cfg = zenoh_config(profile, listen=listen, connect=connect, overrides=overrides, shared_memory=shared_memory)
+        self.session = _open(cfg)
         self._alive_key = alive_key
         self._token = None
+        self.shared_memory = shared_memory_on(cfg)
+        self.shm_prime_s: Optional[float] = None  # what setting up the shared-memory pool took (announce)
+        # every node is a peer the others prime their pools against
+        self._prime_sink = declare_prime_sink(self.session, robot) if self.shared_memory else None
         if announce:
             self.announce()
         if handle_signals and threading.current_thread() is threading.main_thread():
@@ -509,8 +563,16 @@ class Node:
                 self._previous_handlers[signum] = signal.signal(signum, self._on_signal)
 
     def announce(self) -> None:
-        """Declare this service's liveliness token (once)."""
+        """Declare this service's liveliness token (once), its shared-memory pool set up first (PRIME_BYTES), so
+        the first message after it is not the one that pays for the pool."""
         if self._token is None:
+            if self.shared_memory and topics.publishes_bulk(self.service):
+                self.shm_prime_s = prime_shared_memory(self.session, self.robot, stop=self.stop_event)
+                if self.shm_prime_s is None:
+                    log.info("%s: no peer of this host answered within %g s to set up the shared-memory pool "
+                             "against; the first big message will", self.service, PRIME_WAIT_S)
+                else:
+                    log.info("%s: shared-memory pool set up in %.0f ms", self.service, self.shm_prime_s * 1e3)
             self._token = self.session.liveliness().declare_token(self._alive_key)
 
     def _on_signal(self, signum, _frame) -> None:
@@ -596,6 +658,8 @@ class Node:
                 log.debug("closing %r: %s", entity, err)
         self._entities.clear()
         if not self.session.is_closed():
+            if self._prime_sink is not None:
+                self._prime_sink.undeclare()
             if self._token is not None:
                 self._token.undeclare()
             self.session.close()

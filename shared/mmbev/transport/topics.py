@@ -232,6 +232,26 @@ def alive_key(service: str, robot: str = DEFAULT_ROBOT) -> str:
     return f"{ROOT}/{_check_robot(robot)}/alive/{service}"
 
 
+# Not a topic: the one payload a service of BULK_PAYLOADS sends as it starts, to set up its shared-memory pool before
+# its first real message (transport.runtime.prime_shared_memory); every node and the router subscribe and drop it. A
+# verbatim chunk ("@..."): no `*` or `**` subscription (a recorder, a viewer, a laptop client) matches it, only the
+# sinks that name it.
+SHM_PRIME = "@shm_prime"
+# Payloads of hundreds of kB to MB: the only ones zenoh sends through shared memory, so the services that publish them
+# are the ones whose first message would otherwise set the pool up (the others never make one).
+BULK_PAYLOADS = frozenset({"lidar_sweep", "camera_frame", "bundle", "camera_features", "lidar_features"})
+
+
+def publishes_bulk(service: str) -> bool:
+    """Whether `service` publishes a topic of BULK_PAYLOADS (per the table's publishers)."""
+    return any(service in t.publishers and t.payload in BULK_PAYLOADS for t in TOPICS.values())
+
+
+def shm_prime_key(robot: str = DEFAULT_ROBOT) -> str:
+    """Key of the shared-memory priming payload; `shm_prime_key("*")`: every robot's (the router's sink)."""
+    return f"{ROOT}/{'*' if robot == '*' else _check_robot(robot)}/{SHM_PRIME}"
+
+
 def service_of_alive_key(key_expr: str, robot: str = DEFAULT_ROBOT) -> str:
     prefix = f"{ROOT}/{_check_robot(robot)}/alive/"
     key_expr = str(key_expr)
