@@ -38,6 +38,23 @@ def test_child_ignoring_sigterm_is_killed():
     assert sup.stop(timeout_s=1.0)["stubborn"] == -9
 
 
+def test_a_child_that_ignores_sigterm_writes_where_it_hangs_to_its_log_before_it_is_killed(tmp_path):
+    """`mmbev service` registers faulthandler for STACK_SIGNAL, as this child does: stop() asks for the stacks."""
+    code = ("import faulthandler, signal, time\n"
+            "from mmbev.mesh.supervisor import STACK_SIGNAL\n"
+            "faulthandler.register(STACK_SIGNAL, all_threads=True)\n"
+            "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+            "def stuck_in_a_forward_pass():\n"
+            "    time.sleep(60)\n"
+            "stuck_in_a_forward_pass()\n")
+    sup = Supervisor([Child("stubborn", _py(code), dumps_stacks=True)], log_dir=str(tmp_path))
+    sup.start()
+    time.sleep(1.5)
+    assert sup.stop(timeout_s=1.0)["stubborn"] == -9
+    logged = (tmp_path / "stubborn.log").read_text()
+    assert "stuck_in_a_forward_pass" in logged and "thread" in logged.lower(), logged
+
+
 @pytest.mark.parametrize("spec", ["urban", "sim:", "kitti:/data", ""])
 def test_bad_source_spec_is_a_clear_error(spec):
     with pytest.raises(ValueError, match="source must be"):

@@ -1,6 +1,7 @@
 """`mmbev service NAME`: run one service process (services/<NAME>/main.py)."""
 from __future__ import annotations
 
+import faulthandler
 import importlib
 import sys
 
@@ -21,6 +22,8 @@ def run(args) -> int:
     from mmbev.config.schema import ConfigError
     from mmbev.mesh.processes import SERVICE_MODULES
     servicekit.setup_logging(args.name)
+    from mmbev.mesh.supervisor import STACK_SIGNAL
+    faulthandler.register(STACK_SIGNAL, all_threads=True)  # a service that ignores SIGTERM: where it hangs
     module = importlib.import_module(SERVICE_MODULES[args.name])
     try:
         cfg = servicekit.service_config(args)

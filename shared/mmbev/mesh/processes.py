@@ -560,7 +560,8 @@ def run_up(source: str, seed: int, mode: Optional[str], profile: Optional[str], 
                      # Stream only once every stage is up (the model services load their weights before they
                      # declare liveliness), so the first seconds of a scene are not lost to start-up.
                      "--wait-for", ",".join(p.name for p in PROCESSES if not p.source)]
-        children.append(Child(spec.name, argv, restart=spec.restart, standby=spec.name in cfg.watchdog.standby))
+        children.append(Child(spec.name, argv, restart=spec.restart, standby=spec.name in cfg.watchdog.standby,
+                              dumps_stacks=True))
     record_summary = None
     if record_path:  # its own process (the run's measurements share no GIL or core time with it), not restarted: a
         # second recorder would start the file anew; killed, the file still reads up to its last flush

@@ -22,6 +22,11 @@ from typing import Optional
 
 log = logging.getLogger("mmbev.supervisor")
 
+# `mmbev service` registers faulthandler for this signal (SIGUSR1 is a hot spare's go): a service that does not stop
+# within its timeout writes every thread's stack to its log before it is killed, so a hang says where it hung.
+STACK_SIGNAL = signal.SIGUSR2
+STACK_DUMP_S = 0.5
+
 EXIT_CONFIG = 2  # `mmbev service` exits 2 on a ConfigError, argparse on a usage error
 
 
@@ -42,6 +47,7 @@ class Child:
     spare: Optional[subprocess.Popen] = None
     spare_due: float = 0.0  # monotonic instant the next spare may be started
     takeovers: int = 0  # restarts a spare took
+    dumps_stacks: bool = False  # an `mmbev service` process: STACK_SIGNAL writes its threads' stacks (else kills it)
 
     def may_restart(self, now: float) -> bool:
         self.restart_times = [t for t in self.restart_times if now - t < self.restart_window_s]
@@ -251,7 +257,8 @@ class Supervisor:
                     proc.send_signal(signal.SIGTERM)
                     code = proc.wait(timeout_s)
                 except subprocess.TimeoutExpired:
-                    log.error("%s did not stop within %.1f s; killing", name, timeout_s)
+                    log.error("%s did not stop within %.1f s; killing%s", name, timeout_s,
+                              self._dump_stacks(c, proc))
                 except ProcessLookupError:
                     pass
             if code is None:
@@ -286,6 +293,20 @@ class Supervisor:
         c = self.children[name]
         return c.proc.pid if c.proc is not None else None
 
+    def _dump_stacks(self, c: Child, proc) -> str:
+        """Ask a service process that ignored SIGTERM to write its threads' stacks (STACK_SIGNAL: faulthandler, set
+        up by `mmbev service`) before it is killed; what to add to the log line about where they went."""
+        if not c.dumps_stacks:
+            return ""
+        name = c.name
+        try:
+            proc.send_signal(STACK_SIGNAL)
+            proc.wait(STACK_DUMP_S)  # the dump is written at once; this only gives it the time
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            pass
+        return f" (its threads' stacks are at the end of {os.path.join(self.log_dir, name + '.log')})" \
+            if self.log_dir else " (its threads' stacks went to its stderr)"
+
     def stop(self, timeout_s: float = 5.0) -> dict:
         """SIGTERM every child, then SIGKILL what is left after timeout_s. Returns exit codes."""
         with self._lock:
@@ -307,7 +328,8 @@ class Supervisor:
             try:
                 codes[c.name] = c.proc.wait(max(0.05, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                log.error("%s did not stop within %.1fs; killing", c.name, timeout_s)
+                log.error("%s did not stop within %.1fs; killing%s", c.name, timeout_s,
+                          self._dump_stacks(c, c.proc))
                 c.proc.kill()
                 codes[c.name] = c.proc.wait()
         for c in self.children.values():
