@@ -59,3 +59,13 @@ class Proc:
             if strict:
                 raise AssertionError(f"process {self.popen.args} ignored SIGTERM for {timeout} s")
             return code
+
+
+def shmem_kb() -> int:
+    """This process's resident shared memory (RssShmem, kB): the zenoh SHM pools it maps and has touched."""
+    import pytest
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("RssShmem:"):
+                return int(line.split()[1])
+    pytest.skip("no RssShmem in /proc/self/status")

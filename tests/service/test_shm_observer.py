@@ -17,6 +17,7 @@ import pytest
 
 from mmbev.mesh.processes import free_port, observer_session
 from mmbev.transport.runtime import open_session
+from service_procs import shmem_kb
 
 PUBLISHER = textwrap.dedent('''
     import sys, time, numpy as np
@@ -31,12 +32,6 @@ PUBLISHER = textwrap.dedent('''
 ''')
 
 
-def _shmem_kb() -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("RssShmem:"):
-                return int(line.split()[1])
-    pytest.skip("no RssShmem in /proc/self/status")
 
 
 def _receive(session, n: int = 10, timeout_s: float = 20.0) -> int:
@@ -55,13 +50,13 @@ def test_observer_session_takes_no_shm_pool():
     pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, endpoint], stdout=subprocess.PIPE, text=True)
     try:
         assert pub.stdout.readline().strip() == "ready"
-        before = _shmem_kb()
+        before = shmem_kb()
         with observer_session("workstation", endpoint) as s:
             assert _receive(s) >= 10
-        observer_growth = _shmem_kb() - before
+        observer_growth = shmem_kb() - before
         with open_session("workstation", connect=[endpoint]) as s:  # the control: SHM on, as the services have it
             assert _receive(s) >= 10
-        control_growth = _shmem_kb() - before - observer_growth
+        control_growth = shmem_kb() - before - observer_growth
     finally:
         pub.kill()
         pub.wait()

@@ -17,18 +17,12 @@ import pytest
 
 from mmbev.mesh.processes import free_port
 from mmbev.transport import runtime, topics
-from service_procs import Proc
+from service_procs import Proc, shmem_kb
 
 POOL_KB = json.loads(runtime.zenoh_config("workstation").get_json(
     "transport/shared_memory/transport_optimization/pool_size")) // 1024
 
 
-def _shmem_kb() -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("RssShmem:"):
-                return int(line.split()[1])
-    pytest.skip("no RssShmem in /proc/self/status")
 
 
 @pytest.fixture
@@ -45,7 +39,7 @@ def router():
 def _grown_kb(before: int, at_least: int, within_s: float = 10.0) -> int:
     """RssShmem growth since `before`, waited for up to within_s (zenoh may finish the pool in the background)."""
     deadline = time.monotonic() + within_s
-    while (grown := _shmem_kb() - before) < at_least and time.monotonic() < deadline:
+    while (grown := shmem_kb() - before) < at_least and time.monotonic() < deadline:
         time.sleep(0.05)
     return grown
 
@@ -53,11 +47,11 @@ def _grown_kb(before: int, at_least: int, within_s: float = 10.0) -> int:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RssShmem is Linux's")
 def test_a_bulk_publisher_sets_up_its_shared_memory_pool_when_it_announces_itself(router):
     assert topics.publishes_bulk("sync")
-    before = _shmem_kb()
+    before = shmem_kb()
     with runtime.Node("sync", connect=[router], handle_signals=False, announce=False) as node:
         assert node.shared_memory, "the workstation profile sends big payloads through shared memory"
         time.sleep(0.5)
-        opened = _shmem_kb() - before
+        opened = shmem_kb() - before
         assert opened < 8 * 1024, f"{opened} kB of shared memory before anything was sent"
         node.announce()
         assert node.shm_prime_s is not None, "no peer to prime against: the router's prime sink is missing"
@@ -70,7 +64,7 @@ def test_a_bulk_publisher_sets_up_its_shared_memory_pool_when_it_announces_itsel
 def test_a_service_of_small_messages_makes_no_pool(router):
     """The coordinator publishes plans and status only: no pool, so none is primed (256 MiB saved per service)."""
     assert not topics.publishes_bulk("coordinator")
-    before = _shmem_kb()
+    before = shmem_kb()
     with runtime.Node("coordinator", connect=[router], handle_signals=False) as node:
         assert node.shared_memory and node.shm_prime_s is None
         grown = _grown_kb(before, 8 * 1024, within_s=1.0)

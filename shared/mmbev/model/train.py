@@ -65,7 +65,7 @@ class Trainer:
                  batch_size: int = 2, lr: float = 2e-3, device: str | torch.device = "cpu", grad_clip: float = 35.0,
                  augment: bool = False, total_steps: int | None = None, camera_dropout: float = 0.0,
                  min_sweeps: int = 0, velocity_weight: float = 0.2, sample_weights=None, offset_radius: int = 0,
-                 photometric: float = 0.0, peak_gap: int = 0):
+                 photometric: float = 0.0, peak_gap: int = 0, max_sweeps: int = 0):
         """augment: random y-mirror and global rotation (augment_sample) per sample. total_steps: when given, the
         learning rate warms up linearly over WARMUP_STEPS and then follows a cosine down to FINAL_LR_FRACTION at
         total_steps (constant after); None keeps it constant. camera_dropout: the probability that a sample's
@@ -77,7 +77,8 @@ class Trainer:
         within this many cells of each centre (encode_targets), 0: the centre cell only. photometric: the
         probability that a sample's images get a random camera appearance (data.photometric_augment; with
         augment only, fusion model only). peak_gap: encode_targets' peak_gap (same-class peaks kept this many
-        cells apart; 0: always the centre cell)."""
+        cells apart; 0: always the centre cell). max_sweeps: with min_sweeps, k is drawn from [min_sweeps,
+        max_sweeps] (0: up to the sample's count): the mandatory lane's one-sweep regime from 10-sweep samples."""
         if num_samples < 1:
             raise ValueError("need at least one training sample")
         if batch_size < 1:
@@ -95,6 +96,9 @@ class Trainer:
             raise ValueError(f"camera_dropout must be in [0, 1), got {camera_dropout}")
         self.camera_dropout = camera_dropout if cfg.use_camera else 0.0
         self.min_sweeps = int(min_sweeps)
+        self.max_sweeps = int(max_sweeps)
+        if self.max_sweeps and not 0 < self.min_sweeps <= self.max_sweeps:
+            raise ValueError(f"max_sweeps {max_sweeps} needs 0 < min_sweeps <= max_sweeps (min_sweeps {min_sweeps})")
         if not 0.0 <= velocity_weight <= 10.0:
             raise ValueError(f"velocity_weight must be in [0, 10], got {velocity_weight}")
         self.velocity_weight = float(velocity_weight)
@@ -137,7 +141,7 @@ class Trainer:
     def _sample(self, index: int) -> dict:
         sample = self.get_sample(index)
         if self.min_sweeps > 0:
-            sample = keep_newest_sweeps(sample, self.augment_rng, self.min_sweeps)
+            sample = keep_newest_sweeps(sample, self.augment_rng, self.min_sweeps, self.max_sweeps)
         if not self.augment:
             return sample
         flip = bool(self.augment_rng.random() < 0.5)
@@ -246,14 +250,16 @@ def class_balanced_weights(labels_per_sample, num_classes: int) -> np.ndarray:
     return np.array([float(sum(1.0 / counts[c] for c in p)) if len(p) else floor for p in present])
 
 
-def keep_newest_sweeps(sample: dict, rng: np.random.Generator, min_sweeps: int) -> dict:
-    """A sample with only its newest k sweeps (k uniform in [min_sweeps, the sample's sweep count]); a sweep is the
-    set of points sharing one dt (0 for the newest, negative for older ones)."""
+def keep_newest_sweeps(sample: dict, rng: np.random.Generator, min_sweeps: int, max_sweeps: int = 0) -> dict:
+    """A sample with only its newest k sweeps (k uniform in [min_sweeps, the sample's sweep count, or max_sweeps
+    when that is lower and > 0]); a sweep is the set of points sharing one dt (0 for the newest, negative for older
+    ones)."""
     pts = sample["points"]
     dts = np.unique(pts[:, 4])[::-1]  # newest (0) first
     if len(dts) <= min_sweeps:
         return sample
-    k = int(rng.integers(min_sweeps, len(dts) + 1))
+    top = min(len(dts), max_sweeps) if max_sweeps > 0 else len(dts)
+    k = int(rng.integers(min_sweeps, max(min_sweeps, top) + 1))
     if k == len(dts):
         return sample
     return dict(sample, points=pts[pts[:, 4] >= dts[k - 1]])
@@ -288,6 +294,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sweeps", type=int, default=10, help="LiDAR sweeps per sample (ego-motion compensated)")
     p.add_argument("--min-sweeps", type=int, default=2,
                    help="train on the newest k sweeps, k uniform in [min, --sweeps] (0: always all)")
+    p.add_argument("--max-sweeps", type=int, default=0,
+                   help="with --min-sweeps: k at most this (0: --sweeps); e.g. 1-2 for the mandatory lane's one sweep")
     p.add_argument("--steps", type=int, default=2000, help="total steps; also the length of the cosine schedule")
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
@@ -365,7 +373,8 @@ def write_provenance(args, data_info: dict, trainer: "Trainer", log_path: Path, 
                                                                       else sys.argv[1:]),
            "commit": _git_commit(), "data": data_info, "steps": trainer.step_count, "total_steps": args.steps,
            "batch_size": args.batch_size, "lr": args.lr, "schedule": args.schedule, "augment": args.augment,
-           "camera_dropout": args.camera_dropout, "min_sweeps": args.min_sweeps, "peak_gap": args.peak_gap,
+           "camera_dropout": args.camera_dropout, "min_sweeps": args.min_sweeps, "max_sweeps": args.max_sweeps,
+           "peak_gap": args.peak_gap,
            "init_from": str(args.init_from) if args.init_from else None,
            "loss_first_10_mean": mean_total(rows[:k]), "loss_last_10_mean": mean_total(rows[-k:] if k else []),
            "runs": earlier + [{"steps": steps_this_run, "seconds": round(seconds_this_run, 1), "device": str(device),
@@ -426,7 +435,7 @@ def _run(args) -> int:
     trainer = Trainer(cfg, lambda i: cache.get(specs[i]), len(specs), seed=args.seed, batch_size=args.batch_size,
                       lr=args.lr, device=device, augment=args.augment,
                       total_steps=args.steps if args.schedule == "cosine" else None,
-                      camera_dropout=args.camera_dropout, min_sweeps=args.min_sweeps,
+                      camera_dropout=args.camera_dropout, min_sweeps=args.min_sweeps, max_sweeps=args.max_sweeps,
                       velocity_weight=args.velocity_weight, sample_weights=weights,
                       offset_radius=args.offset_radius, photometric=args.photometric, peak_gap=args.peak_gap)
     ckpt = args.out / CHECKPOINT_NAME

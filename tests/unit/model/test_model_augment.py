@@ -105,3 +105,21 @@ def test_photometric_augment_changes_appearance_not_geometry():
     assert np.ptp(per_cam[:, 0] / per_cam[:, 2]) > 0.01  # white balance differs between the cameras
     assert np.array_equal(photometric_augment(imgs, np.random.default_rng(3)), outs[3])
     assert not np.array_equal(imgs, photometric_augment(imgs, rng))
+
+
+def test_newest_sweeps_stay_within_min_and_max():
+    """--min-sweeps 1 --max-sweeps 2 trains the lane's regime (one sweep, sometimes two) from 10-sweep samples."""
+    from mmbev.model.train import keep_newest_sweeps
+    dts = -0.05 * np.arange(10)
+    pts = np.zeros((1000, 5), np.float32)
+    pts[:, 4] = np.repeat(dts, 100)
+    rng = np.random.default_rng(0)
+    kept = [len(np.unique(keep_newest_sweeps({"points": pts}, rng, 1, 2)["points"][:, 4])) for _ in range(200)]
+    assert set(kept) == {1, 2}
+    for k in (1, 2):  # always the newest ones
+        out = keep_newest_sweeps({"points": pts}, np.random.default_rng(k), k, k)["points"]
+        assert np.allclose(np.unique(out[:, 4])[::-1], dts[:k])
+    everything = [len(np.unique(keep_newest_sweeps({"points": pts}, rng, 1)["points"][:, 4])) for _ in range(300)]
+    assert max(everything) == 10 and min(everything) == 1
+    with pytest.raises(ValueError, match="max_sweeps"):
+        Trainer(TINY, lambda i: synthetic_sample(i), 1, min_sweeps=3, max_sweeps=2)
