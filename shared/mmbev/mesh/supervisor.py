@@ -23,7 +23,8 @@ from typing import Optional
 log = logging.getLogger("mmbev.supervisor")
 
 # `mmbev service` registers faulthandler for this signal (SIGUSR1 is a hot spare's go): a service that does not stop
-# within its timeout writes every thread's stack to its log before it is killed, so a hang says where it hung.
+# within its timeout is asked to write every thread's stack to its log before it is killed (a hang past where
+# faulthandler reaches, as in the 4 kills of the issue-25 threat bench, writes nothing).
 STACK_SIGNAL = signal.SIGUSR2
 STACK_DUMP_S = 0.5
 
@@ -298,14 +299,13 @@ class Supervisor:
         up by `mmbev service`) before it is killed; what to add to the log line about where they went."""
         if not c.dumps_stacks:
             return ""
-        name = c.name
         try:
             proc.send_signal(STACK_SIGNAL)
             proc.wait(STACK_DUMP_S)  # the dump is written at once; this only gives it the time
         except (ProcessLookupError, subprocess.TimeoutExpired):
             pass
-        return f" (its threads' stacks are at the end of {os.path.join(self.log_dir, name + '.log')})" \
-            if self.log_dir else " (its threads' stacks went to its stderr)"
+        return f" (asked for its threads' stacks: the end of {os.path.join(self.log_dir, c.name + '.log')})" \
+            if self.log_dir else " (asked for its threads' stacks, on its stderr)"
 
     def stop(self, timeout_s: float = 5.0) -> dict:
         """SIGTERM every child, then SIGKILL what is left after timeout_s. Returns exit codes."""
