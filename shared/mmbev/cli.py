@@ -27,7 +27,7 @@ SUBCOMMANDS = {
     "up": ("mmbev.commands.up", "start the whole mesh locally, supervised; results and frame records out"),
     "service": ("mmbev.commands.service", "run one service process"),
     "demo": ("mmbev.commands.demo", "a 30 s synthetic scene through the whole mesh: latency, recall, memory summary"),
-    "train": ("mmbev.model.train", "train the fusion or LiDAR-only detector on sim worlds or nuScenes (resumable)"),
+    "train": ("mmbev.training.train", "train the fusion or LiDAR-only detector on sim worlds or nuScenes (resumable)"),
     "bench": ("mmbev.commands.bench", "all nine configurations side by side: latency, recall by criticality, e2e mesh"),
     "config": ("mmbev.commands.config", "the configuration schema: effective config, default.yaml, README table, drift check"),
     "onnx": ("mmbev.commands.onnx", "export the detector to ONNX, check and time it against PyTorch, TensorRT builds"),

@@ -77,8 +77,13 @@ def test_the_mandatory_lane_publishes_beside_the_full_frames(mmbev_run):
     # Where two consecutive full frames are further apart than two lane periods (wall time at the replay rate),
     # the lane has published between them: it does not wait for them.
     outs = sorted(f["output_stamp_ns"] for f in frames)
-    lane_out = [r["output_wall_ns"] for r in lane]
-    gaps = [(a, b) for a, b in zip(outs, outs[1:]) if b - a > 2 * lane_period_ns / REPLAY_RATE]
-    assert sum(any(a < t < b for t in lane_out) for a, b in gaps) >= 0.8 * len(gaps)
+    lane_out = np.array([r["output_wall_ns"] for r in lane])
+    wall_period_ns = lane_period_ns / REPLAY_RATE
+    assert len(outs) >= 2 and outs[-1] - outs[0] >= 4 * wall_period_ns, "too few full frames to compare with"
+    # over the span of the full frames the lane kept its own rate (not one output per full frame)
+    inside = ((lane_out > outs[0]) & (lane_out < outs[-1])).sum()
+    assert inside >= 0.7 * (outs[-1] - outs[0]) / wall_period_ns, (inside, len(outs))
+    gaps = [(a, b) for a, b in zip(outs, outs[1:]) if b - a > 2 * wall_period_ns]
+    assert sum(bool(((lane_out > a) & (lane_out < b)).any()) for a, b in gaps) >= 0.8 * len(gaps)
     # live scoring: every keyframe instant had the newest mandatory set and full frame to look at
     assert summary["scoring"] == "live" and summary["live_coverage"]["keyframes"] == summary["keyframes"]

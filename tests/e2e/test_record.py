@@ -12,7 +12,8 @@ import pytest
 from mcap.reader import make_reader
 
 from mmbev.mesh.processes import free_port, run_up
-from mmbev.record.mcap_writer import decode_foxglove, decode_raw
+from mmbev.record.mcap_writer import decode_foxglove
+from mmbev.transport.mcap_raw import decode_raw
 from mmbev.record import render
 
 SCENE, SEED, DURATION_S = "sim:urban", 11, 4.0

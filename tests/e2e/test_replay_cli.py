@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from mmbev.mesh.processes import free_port
-from mmbev.record.mcap_writer import decode_raw, read_messages
+from mmbev.transport.mcap_raw import decode_raw, read_messages
 
 RECORDING = Path(__file__).resolve().parents[1] / "replay" / "data" / "sensors.mcap"
 pytestmark = pytest.mark.slow

@@ -3,7 +3,7 @@ Zenoh router at 127.0.0.1:<free port>, fed recorded inputs frame by frame in loc
 wait for its outputs, then frame k+1), its outputs normalised and compared with committed references.
 
 Data (tests/replay/data/*.mcap): raw project channels in the recorder's framing (mcap_writer: topic = project
-topic, each message messages.pack_blob(header, payload)), read with mcap_writer.read_messages / decode_raw.
+topic, each message messages.pack_blob(header, payload)), read with transport.mcap_raw.read_messages / decode_raw.
 References (tests/replay/refs/<service>.json + .npz): per frame and output topic the message type, stamp, frame
 id, validity, its metadata without the wall-clock fields, and its arrays.
 
@@ -39,7 +39,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from mmbev.mesh.processes import free_port
-from mmbev.record.mcap_writer import RAW_SCHEMA_ENCODING, RAW_SCHEMA_TEXT, read_messages
+from mmbev.transport.mcap_raw import RAW_SCHEMA_ENCODING, RAW_SCHEMA_TEXT, read_messages
 from mmbev.transport import messages, runtime, topics
 
 HERE = Path(__file__).resolve().parent

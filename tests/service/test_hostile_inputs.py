@@ -35,7 +35,7 @@ import hostile_payloads as hp
 from mmbev.core.sensors import LidarSweep, rig_to_dict
 from mmbev.mesh import inputs
 from mmbev.mesh.processes import free_port
-from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.geometry import BevGrid
 from mmbev.transport import messages as m
 from mmbev.transport import runtime, topics
 from service_procs import Proc

@@ -81,7 +81,7 @@ def add_arguments(p) -> None:
 
 # ------------------------------------------------------------------------------------------------ offline
 def render_frames(scenario: str, seed: int, n_frames: int, step: int, mcfg, first: int = FIRST_SWEEP):
-    from mmbev.model.data import EVAL_SEEDS, SampleSpec, build_sample, lidar_stamps, make_world
+    from mmbev.training.data import EVAL_SEEDS, SampleSpec, build_sample, lidar_stamps, make_world
     if int(seed) not in EVAL_SEEDS:
         raise ValueError(f"seed {seed} is not an evaluation seed (0..99): the bench never runs on training scenes")
     world = make_world(scenario, seed, mcfg)
@@ -97,13 +97,14 @@ def render_frames(scenario: str, seed: int, n_frames: int, step: int, mcfg, firs
 def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
     """One configuration over one scene's frames: per-frame records (timings, plan, matches per bucket)."""
     from mmbev.config.schema import load_config
-    from mmbev.model.detector import SparseDecoder, decode_plan
+    from mmbev.model.detector import SparseDecoder
+    from mmbev.stages.fusion.decode import decode_plan
     from mmbev.coordinator.coordination import (CoordinatorCore, camera_crops, fast_points_in_rois, is_roi_frame,
                                                 lidar_keep_mask, mandatory_first_decode, outside_windows,
                                                 plan_spans, pose_matrix, select_sweeps, span_point_mask)
     from dataclasses import replace
     from mmbev.evaluation.nuscenes import match_greedy
-    from mmbev.model.evaluate import frame_ground_truth
+    from mmbev.training.evaluate import frame_ground_truth
     from mmbev.core.geometry import boxes_to_global as to_global
     from mmbev.stages.fusion.tracking import Tracker
 

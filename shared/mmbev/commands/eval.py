@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="nuScenes detection-results JSON (with --tracking: tracking-results JSON)")
     parser.add_argument("--tracking", action="store_true",
                         help="score a nuScenes tracking-results JSON (mmbev up --tracking-results, python -m "
-                             "mmbev.model.evaluate --tracking) with the devkit's tracking eval (tracking_nips_2019)")
+                             "mmbev.training.evaluate --tracking) with the devkit's tracking eval (tracking_nips_2019)")
     parser.add_argument("--write-gt-results", type=Path, metavar="FILE",
                         help="write the dataset's ground truth as a results file here and score that (self-check; "
                              "with --tracking: perfect tracks, tracking_id = instance token)")

@@ -1,4 +1,4 @@
-"""`mmbev onnx`: export the detector's dense subgraphs to ONNX (mmbev.model.runtime), check them against PyTorch with
+"""`mmbev onnx`: export the detector's dense subgraphs to ONNX (mmbev.model.backends), check them against PyTorch with
 ONNX Runtime, time both side by side, print the trtexec builds for a Jetson, and write the INT8 calibration tables.
 
     mmbev onnx --model fusion                  # export into the engine folder the services use, and check
@@ -45,7 +45,7 @@ def _timed(fn, n: int) -> dict:
 
 def _inputs(det, seed: int = 0):
     """A realistic frame for the stage calls: a rendered training-world sample (points and six cameras)."""
-    from mmbev.model.data import SampleSpec, TRAIN_SEED_START, build_sample, make_world
+    from mmbev.training.data import SampleSpec, TRAIN_SEED_START, build_sample, make_world
     world = make_world("urban", TRAIN_SEED_START + seed, det.cfg)
     sample = build_sample(world, SampleSpec("urban", TRAIN_SEED_START + seed, 40, 10), det.cfg)
     return sample
@@ -55,7 +55,7 @@ def _stage_calls(det, sample, rig):
     """The calls the mesh makes per frame, on this sample: name -> zero-argument callable."""
     import numpy as np
     from mmbev.model.detector import SparseDecoder
-    from mmbev.model.sparse import CropPlan
+    from mmbev.coordinator.crops import CropPlan
     pts = np.asarray(sample["points"], np.float32)
     calls = {"lidar_encoder (10 sweeps)": lambda: det.lidar_features(pts)}
     lid = det.lidar_features(pts)
@@ -85,14 +85,14 @@ def _stage_calls(det, sample, rig):
 def calibrate(det, folder: Path, n: int) -> dict:
     """Run the PyTorch model on n training-world frames recording every subgraph's inputs, then ONNX Runtime's
     MinMax calibrator per subgraph; writes trt/calibration-<name>.flatbuffers (what the TensorRT provider reads,
-    runtime.providers) and a .json beside it."""
+    backends.providers) and a .json beside it."""
     import numpy as np
     import torch
     from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, create_calibrator
     from onnxruntime.quantization.quant_utils import write_calibration_table
     from mmbev.core.sensors import load_rig
-    from mmbev.model import runtime
-    manifest = json.loads((folder / runtime.MANIFEST).read_text())
+    from mmbev.model import backends
+    manifest = json.loads((folder / backends.MANIFEST).read_text())
     recorded = {name: [] for name in manifest["subgraphs"]}
     model = det.model
     saved = dict(model.engines)
@@ -146,8 +146,8 @@ def calibrate(det, folder: Path, n: int) -> dict:
 
 
 def trtexec_commands(folder: Path) -> list[str]:
-    from mmbev.model import runtime
-    manifest = json.loads((folder / runtime.MANIFEST).read_text())
+    from mmbev.model import backends
+    manifest = json.loads((folder / backends.MANIFEST).read_text())
     lines = []
     for name, sub in manifest["subgraphs"].items():
         p = manifest["trt_profiles"][name]
@@ -165,7 +165,7 @@ def bench_detectors(kind, weights, args, eager, onnx) -> dict:
     """The variants timed side by side: on the CPU eager and onnxruntime; on CUDA eager fp32 and fp16, onnxruntime's
     CUDA provider and TensorRT fp16 where this onnxruntime has them (a variant that cannot run is left out, said)."""
     from mmbev.model.detector import Detector
-    from mmbev.model.runtime import BackendError
+    from mmbev.model.backends import BackendError
     if args.device == "cpu":
         return {"eager fp32": eager, "onnxruntime fp32": onnx}
     out = {}
@@ -184,7 +184,7 @@ def bench_detectors(kind, weights, args, eager, onnx) -> dict:
 def run(args) -> int:
     import torch
     from mmbev.core.sensors import load_rig
-    from mmbev.model import runtime
+    from mmbev.model import backends
     from mmbev.model.detector import Detector
     try:
         import onnxruntime as ort
@@ -202,15 +202,15 @@ def run(args) -> int:
     rig = load_rig()
     for kind in kinds:
         weights = str(Path(args.weights_dir) / f"{kind}.pt") if args.weights_dir else None
-        wid = runtime.weights_id(weights, kind)
-        folder = runtime.engine_folder(args.engine_dir, kind, wid)
+        wid = backends.weights_id(weights, kind)
+        folder = backends.engine_folder(args.engine_dir, kind, wid)
         t0 = time.perf_counter()
         eager = Detector(kind, weights, threads=args.threads)
         onnx = Detector(kind, weights, threads=args.threads, backend="onnxruntime", engine_dir=args.engine_dir)
         entry = {"folder": str(folder), "weights": wid, "export_and_load_s": round(time.perf_counter() - t0, 1),
                  "files": {p.name: p.stat().st_size for p in sorted(folder.glob("*.onnx"))}, "max_abs_diff": {}}
         with torch.no_grad():
-            for name, (module, x, _, outs, _) in runtime.subgraph_specs(eager.model).items():
+            for name, (module, x, _, outs, _) in backends.subgraph_specs(eager.model).items():
                 want = module(x)
                 got = onnx.model.engines[name](x)
                 pairs = zip(outs, want) if name == "head" else [(outs[0], want)]

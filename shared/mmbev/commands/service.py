@@ -5,11 +5,14 @@ import faulthandler
 import importlib
 import sys
 
+from mmbev.mesh.processes import PROCESSES
+
 HELP = "run one service process: control, ingest, sync, camera_encoder, lidar_encoder, fusion_head, coordinator"
+# the services stand above the library (mmbev.LAYERS): the command line is what imports one, by its process name
+SERVICE_MODULES = {p.name: f"services.{p.name}.main" for p in PROCESSES}
 
 
 def add_arguments(p) -> None:
-    from mmbev.mesh.processes import SERVICE_MODULES
     sub = p.add_subparsers(dest="name", metavar="NAME", required=True)
     for name, module_name in SERVICE_MODULES.items():
         module = importlib.import_module(module_name)
@@ -20,7 +23,6 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from mmbev.mesh import servicekit
     from mmbev.config.schema import ConfigError
-    from mmbev.mesh.processes import SERVICE_MODULES
     servicekit.setup_logging(args.name)
     from mmbev.mesh.supervisor import STACK_SIGNAL
     faulthandler.register(STACK_SIGNAL, all_threads=True)  # a service that ignores SIGTERM: where it hangs

@@ -10,7 +10,7 @@ offline benchmark runs through the same functions. No transport here.
   pipeline.roi off: every plan is a full-frame pass (the knobs still come from the planner).
 - plan_for_bundle: the plan moved from the predicted ego frame into the bundle's actual ego frame (sync).
 - lidar_keep_mask: ROI-aware point selection (points in LiDAR ROIs kept, outside ones with rho_out).
-- camera_crops: the plan's camera ROIs as one shared crop shape (model.sparse.plan_camera_crops) over a sub-rig of
+- camera_crops: the plan's camera ROIs as one shared crop shape (crops.plan_camera_crops) over a sub-rig of
   the ROI cameras, so the backbone batch holds only cameras that have work.
 - mandatory_mask: which decoded boxes form the mandatory set (inside a mandatory LiDAR ROI, or mandatory now).
 - select_sweeps: the newest k sweeps of a compensated multi-sweep cloud (dt column), and the far points of older ones
@@ -26,6 +26,7 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 
 from mmbev.coordinator.criticality import classify
+from mmbev.coordinator.crops import CropPlan, plan_camera_crops
 from mmbev.core.geometry import (BevGrid, beyond_range, invert_transform, make_transform, quat_to_yaw, rotmat_to_quat,
                                  transform_points)
 from mmbev.config.schema import PlannerConfig
@@ -390,7 +391,7 @@ def select_sweeps(points: np.ndarray, n_sweeps: int, far_sweeps: Optional[int] =
 @dataclass(frozen=True)
 class CameraCrops:
     rig: Rig  # the ROI cameras only (the backbone batch)
-    crop_plan: object  # model.sparse.CropPlan
+    crop_plan: CropPlan
     downsample: int
     pixels_fraction: float  # backbone pixels relative to a dense six-camera pass
 
@@ -400,7 +401,6 @@ def camera_crops(plan: Mapping, rig: Rig, cameras_present: Sequence[str], net_hw
     """The ROI frame's crops: per ROI camera the union of its ROI boxes (full-resolution pixels of the rig's
     calibration) in network-input pixels; one shared shape; half resolution when the plan's scale asks for it and no
     crop of the frame holds a mandatory ROI (mandatory crops stay at full fidelity). None: nothing to encode."""
-    from mmbev.model.sparse import plan_camera_crops
     h, w = net_hw
     chans, rois = [], []
     any_mandatory = False

@@ -400,7 +400,7 @@ def full_frame_rois(rig: Rig, reason: str, dt_s: float = 0.0) -> RoiSet:
 class DecodeBudget:
     """What an ROI frame's sparse decode may cost: the BEV cells its windows' spans (each window plus context_cells
     on every side, coordination.window_span) may cover, as a share of the model's grid (`grid`: any object
-    with size and to_cell(xy), e.g. stages.camera.ipm.BevGrid). The decode, the LiDAR encoder's span-only branch
+    with size and to_cell(xy), e.g. core.geometry.BevGrid). The decode, the LiDAR encoder's span-only branch
     and the camera crops all follow the ROIs this admits, so each stage's cost follows the decoded area."""
     grid: object
     context_cells: int

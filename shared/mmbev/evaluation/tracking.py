@@ -57,7 +57,7 @@ def tracking_id_of(box) -> Optional[str]:
 
 
 def tracking_entry(sample_token: str, detection_entry: Mapping, tracking_id: str) -> Optional[dict]:
-    """A detection-results box (mesh.processes.box_to_result, model.evaluate.ego_boxes_to_results) as a
+    """A detection-results box (mesh.processes.box_to_result, training.evaluate.ego_boxes_to_results) as a
     tracking-results box; None for a class the tracking challenge does not track."""
     name = detection_entry["detection_name"]
     if name not in tracking_names():
@@ -144,7 +144,7 @@ def validate_tracking_results(data: Any, dataset_sample_tokens: set, max_boxes_p
                 raise EvaluationError(f"{where} must be an object, got {type(box).__name__}")
             if "tracking_id" not in box:
                 raise EvaluationError(f"{where} has no tracking_id: these are not tracking results (write them with "
-                                      "mmbev up --tracking-results or python -m mmbev.model.evaluate --tracking)")
+                                      "mmbev up --tracking-results or python -m mmbev.training.evaluate --tracking)")
             check_box_geometry(where, box, token, TRACK_BOX_KEYS)
             if not isinstance(box["tracking_id"], str) or not box["tracking_id"]:
                 raise EvaluationError(f"{where}: 'tracking_id' must be a non-empty string, got {box['tracking_id']!r}")
@@ -177,7 +177,7 @@ def read_tracking_results(path) -> dict:
                 if isinstance(box, dict) and "tracking_id" not in box:
                     raise EvaluationError(
                         f"results[{token!r}][{i}] has no tracking_id: {p} holds no tracking results (write them with "
-                        "mmbev up --tracking-results or python -m mmbev.model.evaluate --tracking)")
+                        "mmbev up --tracking-results or python -m mmbev.training.evaluate --tracking)")
     return data
 
 

@@ -55,7 +55,6 @@ PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("sync"),
     ProcessSpec("ingest", source=True),
 )
-SERVICE_MODULES = {p.name: f"services.{p.name}.main" for p in PROCESSES}
 # `mmbev up --record` / `--view`: the recorder and the live viewer at the lowest priority, below the optional full
 # frame (lane.optional_nice), so they take only the CPU the mesh leaves and catch up from their queues (at the full
 # frame's level they slowed a 2-core machine's mesh: e2e p50 x1.16, p95 x1.32; `make bench-record`)

@@ -419,7 +419,7 @@ def load_detector(cfg: Config, service: str, model: Optional[str] = None):
     if (service, model) in _preloaded:  # a standby that took over: loaded and warmed up already
         return _preloaded.pop((service, model))
     path = os.path.join(dc.weights_dir, f"{model}.pt") if dc.weights_dir else None
-    from mmbev.model.runtime import BackendError
+    from mmbev.model.backends import BackendError
     # what the config asks for, then what still runs when that cannot here (each fallback logged with its reason):
     # PyTorch instead of an unavailable backend, the CPU instead of a missing CUDA device
     tries = [dict(device=dc.device, precision=dc.precision, backend=dc.backend)]

@@ -9,7 +9,7 @@ Conventions (the whole model package):
 - Everything geometric is in the EGO frame (x forward, y left, z up, ground near z = 0). Points arrive ego-frame
   as (x, y, z, intensity, dt), dt <= 0 the sweep age in seconds (mmbev.stages.sync.bundle.compensate_sweeps, then lidar->ego).
 - BEV tensors are (B, C, nx, ny): dim -2 indexes x, dim -1 indexes y, cell (ix, iy) covers
-  [-range + ix*cell, -range + (ix+1)*cell) in x, the same in y (mmbev.stages.camera.ipm.BevGrid.to_cell).
+  [-range + ix*cell, -range + (ix+1)*cell) in x, the same in y (mmbev.core.geometry.BevGrid.to_cell).
 - Pixels: the convention of the calibrated intrinsic (pixel (0, 0)'s centre at (0, 0)). A camera's
   `image_transform` (3x3 affine) maps original-image pixels to the pixels of the tensor the backbone sees
   (resize, crop, downsample); a feature cell j at stride s sits at input pixel j*s + (s - 1)/2. Keeping every
@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.geometry import BevGrid
 from mmbev.core.classes import CLASSES
 
 HEAD_CHANNELS = {"heatmap": len(CLASSES), "offset": 2, "z": 1, "size": 3, "rot": 2, "vel": 2}
@@ -298,7 +298,7 @@ class PillarEncoder(nn.Module):
         self.cfg = cfg
         self.pfn = nn.Sequential(nn.Linear(POINT_FEATURES + 5, cfg.lidar_channels, bias=False),
                                  nn.BatchNorm1d(cfg.lidar_channels), nn.ReLU(inplace=True))
-        self.engines: dict = {}  # the BEVFusion's (shared): an exported "pfn" replaces self.pfn (model.runtime)
+        self.engines: dict = {}  # the BEVFusion's (shared): an exported "pfn" replaces self.pfn (model.backends)
 
     def voxelize(self, points: Sequence[torch.Tensor]):
         """-> point features (P, 5), pillar id of each point (P,) (compact 0..M-1), flattened cell of each
@@ -435,8 +435,8 @@ class BEVFusion(nn.Module):
         self.fuser = ConvFuser(fused_in, cfg.bev_channels)
         self.bev_backbone = BevBackbone(cfg.bev_channels)
         self.head = CenterHead(self.bev_backbone.out_channels)
-        # The dense subgraphs by name (model.runtime.SUBGRAPHS: "camera", "pfn", "lidar_bev", "bev", "head"); an
-        # entry here (an ONNX Runtime / TensorRT session, model.runtime.attach) runs instead of the PyTorch module.
+        # The dense subgraphs by name (model.backends.SUBGRAPHS: "camera", "pfn", "lidar_bev", "bev", "head"); an
+        # entry here (an ONNX Runtime / TensorRT session, model.backends.attach) runs instead of the PyTorch module.
         # Empty: eager PyTorch. Scatter, pooling and the lift-splat geometry stay in PyTorch either way.
         self.engines: dict = {}
         self.pillars.engines = self.engines

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from mmbev.coordinator.coordination import plan_spans, span_point_mask, window_span  # noqa: F401 (re-exported)
-from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.geometry import BevGrid
 from mmbev.core.sensors import Rig
 
 # Receptive-field radius of fuser + BEV backbone + head in BEV cells (3x3 fuser 1, stage 1 2, the stride-2 stage
@@ -39,33 +39,33 @@ def roi_windows(rois: np.ndarray, grid, pad_cells: int = 1) -> list:
 
 class Detector:
     """device: auto | cpu | cuda[:N]; precision: auto (fp16 on CUDA, fp32 on the CPU) | fp32 | fp16 | int8 (TensorRT
-    only); backend: torch | onnxruntime | tensorrt (mmbev.model.runtime: the dense subgraphs exported to ONNX once,
+    only); backend: torch | onnxruntime | tensorrt (mmbev.model.backends: the dense subgraphs exported to ONNX once,
     into engine_dir, and run by ONNX Runtime, or by TensorRT engines it builds and caches). A backend that cannot
-    run here raises runtime.BackendError with the reason."""
+    run here raises backends.BackendError with the reason."""
 
     def __init__(self, kind: str = "fusion", weights: Optional[str] = None, threads: Optional[int] = None,
                  device: str = "cpu", precision: str = "fp32", backend: str = "torch", engine_dir: str = "",
                  gpu_memory_fraction: float = 0.0):
-        from mmbev.model import runtime
+        from mmbev.model import backends
         from mmbev.model.weights import load_weights
         if threads:
             torch.set_num_threads(int(threads))
         self.kind = kind
         from mmbev.model.bevfusion import fold_batchnorm
-        self.device = runtime.resolve_device(device)
-        self.precision = runtime.resolve_precision(precision, self.device, backend)
-        runtime.share_gpu(self.device, gpu_memory_fraction)
+        self.device = backends.resolve_device(device)
+        self.precision = backends.resolve_precision(precision, self.device, backend)
+        backends.share_gpu(self.device, gpu_memory_fraction)
         self.model, self.cfg = load_weights(kind, weights)
         self.model = fold_batchnorm(self.model.eval())  # inference only: BN folded into the convs
         self.backend = {"backend": "torch"}
         if backend != "torch":
-            wid = runtime.weights_id(weights, kind)
-            self.backend = runtime.attach(self.model, backend, self.device, self.precision,
-                                          runtime.engine_folder(engine_dir, kind, wid), kind, wid, threads or 1)
+            wid = backends.weights_id(weights, kind)
+            self.backend = backends.attach(self.model, backend, self.device, self.precision,
+                                          backends.engine_folder(engine_dir, kind, wid), kind, wid, threads or 1)
         self.model.to(self.device)
-        self._amp = ((lambda: runtime.autocast(self.device, self.precision)) if backend == "torch"
+        self._amp = ((lambda: backends.autocast(self.device, self.precision)) if backend == "torch"
                      else contextlib.nullcontext)
-        self.host = runtime.HostBuffers(self.device)
+        self.host = backends.HostBuffers(self.device)
         self._net_hw = (self.cfg.image_height, self.cfg.image_width)
 
     def amp(self):
@@ -83,7 +83,7 @@ class Detector:
         while the other stages start too): the dense LiDAR branch on a 10-sweep-sized cloud and its span-only form;
         the camera branch dense and on shared-shape crops at both downsamples (with a rig); the dense decode fused
         (an all-zero camera map) and LiDAR-only, and the sparse decoder on windows of the sizes ROIs take."""
-        from mmbev.model.sparse import plan_camera_crops
+        from mmbev.coordinator.crops import plan_camera_crops
         rng = np.random.default_rng(0)
         n_cells, r = self.cfg.grid.size, self.cfg.grid.range_m
         n_pts = 30000
@@ -330,39 +330,3 @@ class SparseDecoder:
 def _square_crop(lo: int, hi: int, side: int, n: int) -> int:
     """Start of a side-long crop of [0, n) that holds [lo, hi)."""
     return int(min(max(0, lo - (side - (hi - lo)) // 2), n - side))
-
-
-def decode_plan(dec: SparseDecoder, plan, pipeline, detector_cfg, criticality_cfg, on_mandatory=None) -> list:
-    """Decode one frame the way its plan says, as the fusion head does. With pipeline.mandatory_first, mandatory
-    ROIs and an on_mandatory, their windows decode first and on_mandatory(boxes) gets that set before anything else
-    runs; then an ROI frame with pipeline.sparse_decode adds the other ROIs' windows, and any other frame decodes
-    the whole grid.
-    Boxes pass detector_cfg.score_threshold, or the lower mandatory_score_threshold when they are mandatory
-    (coordination.mandatory_mask: inside a mandatory ROI, or by criticality). Returns the frame's boxes (ego
-    frame); dec.fraction tells how much of the grid was computed."""
-    from mmbev.coordinator.coordination import mandatory_mask, plan_windows, windowed_frame
-    thr = detector_cfg.score_threshold
-    low = min(detector_cfg.mandatory_score_threshold, thr)
-
-    def passing(boxes):
-        if low >= thr or all(b.score >= thr for b in boxes):
-            return boxes
-        mand = mandatory_mask(boxes, plan, criticality_cfg)
-        return [b for b, m in zip(boxes, mand) if b.score >= thr or m]
-
-    grid, ctx, top_k = dec.det.cfg.grid, dec.context_cells, detector_cfg.top_k
-    # mandatory windows first only where this decode publishes the mandatory set (the lane off): with the lane on,
-    # the lane has published it already, and a keyframe decoding its mandatory windows and then the whole grid paid
-    # for them twice
-    first = pipeline.mandatory_first and on_mandatory is not None
-    mwin = plan_windows(plan, grid, ctx, "mandatory") if first else None
-    if mwin:
-        dec.add(mwin)
-        if on_mandatory is not None:
-            on_mandatory(passing(dec.boxes(low, top_k)))
-    if pipeline.roi and pipeline.sparse_decode and windowed_frame(plan):
-        # the mandatory windows are in already when they went first
-        dec.add(plan_windows(plan, grid, ctx, "optional" if mwin else "all") or [])
-    else:
-        dec.add_dense()
-    return passing(dec.boxes(low, top_k))

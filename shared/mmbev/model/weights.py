@@ -18,7 +18,7 @@ from typing import Optional
 
 import torch
 
-from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.geometry import BevGrid
 from mmbev.model.bevfusion import BEVFusion, ModelConfig
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"

@@ -12,7 +12,7 @@ publish_time the sensor stamp the message shows (its header's "s").
 
 Crash safety: small chunks (CHUNK_BYTES) and a flush (the chunk in progress finished, the stream flushed) at least
 every FLUSH_EVERY_S, so a writer killed with SIGKILL leaves a file whose records up to the last flush read back with
-the mcap reader (read_messages below reads a file cut off anywhere, summary or not). close() writes the summary.
+the mcap reader (transport.mcap_raw.read_messages reads a file cut off anywhere, summary or not). close() writes the summary.
 
 Bad input never stops a recording: a message its topic's decoder refuses is still recorded raw, counted in
 `errors` ({"topic: reason": n}) and logged once per topic and reason; it just has no Foxglove form.
@@ -23,24 +23,19 @@ import collections
 import logging
 import time
 from pathlib import Path
-from typing import Iterator, Optional, Union
+from typing import Optional, Union
 
-from mcap.stream_reader import StreamReader
-from mcap.records import Channel, Message as McapMessage, Schema as McapSchema
 from mcap.writer import CompressionType, Writer
 
 from mmbev.record.foxglove import FoxgloveConverter, count_refusal, foxglove_schema
 from mmbev.transport import messages, topics
+from mmbev.transport.mcap_raw import RAW_SCHEMA_ENCODING, RAW_SCHEMA_TEXT
 
 log = logging.getLogger("mmbev.record")
 
 PROFILE = "mmbev"
 CHUNK_BYTES = 256 * 1024
 FLUSH_EVERY_S = 0.5
-RAW_SCHEMA_ENCODING = "mmbev-blob"
-RAW_SCHEMA_TEXT = (f"mm-bev message, schema version {messages.SCHEMA_VERSION}: b'MMBV', u32 little-endian header "
-                   "length, msgpack header (the Zenoh attachment), payload (raw array bytes in header order). "
-                   "mmbev.transport.messages.unpack_blob + decode_message read it.").encode()
 KEPT_RAW = "is kept raw only"  # what the recorder does with a message that has no Foxglove form
 HEADER_ONLY = ("bundle",)  # topics whose arrays are not recorded (the meta is)
 
@@ -147,55 +142,6 @@ class McapRecorder:
 
     def __exit__(self, *_exc) -> None:
         self.close()
-
-
-# --------------------------------------------------------------------------------------------------- reading
-def read_messages(path: Union[str, Path], topics_wanted=None) -> Iterator[tuple]:
-    """(schema or None, channel, message) of every message of an MCAP file in file order, read sequentially: a file
-    cut off anywhere (a writer killed mid-record) yields everything before the cut-off record and stops there."""
-    wanted = None if topics_wanted is None else set(topics_wanted)
-    schemas, channels = {}, {}
-    with open(path, "rb") as f:
-        reader = StreamReader(f, skip_magic=False)
-        records = reader.records
-        while True:
-            try:
-                record = next(records)
-            except StopIteration:
-                return
-            except Exception as err:  # noqa: BLE001 - the torn tail of a killed writer: EndOfFile, a short struct,
-                # an LZ4 frame cut short (lz4's own error types); whatever it is, the file ends there
-                log.debug("%s: read up to a torn record (%s: %s)", path, type(err).__name__, err)
-                return
-            if isinstance(record, McapSchema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, McapMessage):
-                ch = channels.get(record.channel_id)
-                if ch is None or (wanted is not None and ch.topic not in wanted):
-                    continue
-                yield schemas.get(ch.schema_id), ch, record
-
-
-def recording_summary(path: Union[str, Path]) -> dict:
-    """{topic: {"schema": name, "encoding": message encoding, "messages": n}} of a (possibly cut-off) recording."""
-    out: dict = {}
-    for schema, ch, _ in read_messages(path):
-        entry = out.setdefault(ch.topic, {"schema": schema.name if schema else "", "encoding": ch.message_encoding,
-                                          "messages": 0})
-        entry["messages"] += 1
-    return out
-
-
-def decode_raw(data: bytes):
-    """A raw channel's message -> (header dict, messages.Message); a message recorded without its arrays
-    (HEADER_ONLY) comes back with none. DecodeError when it is not one."""
-    header, payload = messages.unpack_blob(data)
-    h = messages.decode_header(header)
-    if h["a"] and not len(payload):
-        return h, messages.Message(h["t"], h["s"], h["f"], {}, h["m"], h["p"], h["e"], h["ok"])
-    return h, messages.decode_message(header, payload)
 
 
 _PROTO_CLASSES: dict = {}

@@ -22,7 +22,8 @@ from typing import Optional
 import numpy as np
 
 from mmbev.record.foxglove import BUCKET_COLORS, CONE_COLOR, CORRIDOR_COLOR, ROI_COLORS, sensor_points_in_ego
-from mmbev.record.mcap_writer import decode_foxglove, read_messages
+from mmbev.record.mcap_writer import decode_foxglove
+from mmbev.transport.mcap_raw import read_messages
 
 SCENE_TOPICS = ("/detections", "/detections/mandatory", "/truth", "/plan")
 

@@ -285,7 +285,7 @@ def test_the_cone_rois_are_mandatory_and_catch_an_object_no_cache_knows():
 
 
 def test_decode_windows_cover_every_roi_and_merge_only_where_one_span_costs_no_more_than_two():
-    from mmbev.stages.camera.ipm import BevGrid
+    from mmbev.core.geometry import BevGrid
     from mmbev.coordinator.roi import WINDOW_OVERHEAD_CELLS, roi_windows
     grid = BevGrid(cell_m=0.8, range_m=51.2)
     ctx = 8

@@ -19,7 +19,7 @@ SEC = 1_000_000_000
 
 @pytest.fixture(scope="module")
 def export(tmp_path_factory):
-    from mmbev.model.evaluate import export_for_eval
+    from mmbev.training.evaluate import export_for_eval
     return export_for_eval("threat-stepout", 0, 7.0, tmp_path_factory.mktemp("exports"))
 
 

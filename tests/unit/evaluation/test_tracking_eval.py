@@ -23,7 +23,7 @@ from mmbev.mesh.processes import Recorder, box_to_result, results_documents
 
 @pytest.fixture(scope="module")
 def export(tmp_path_factory):
-    from mmbev.model.evaluate import export_for_eval
+    from mmbev.training.evaluate import export_for_eval
     return export_for_eval("crossing", 2, 3.0, tmp_path_factory.mktemp("exports"))
 
 
@@ -177,9 +177,9 @@ def test_real_keyframe_perfect_tracks_in_the_devkit(tmp_path):
 
 
 def test_offline_tracks_follow_each_world_in_time_order_at_the_threshold():
-    """model.evaluate --tracking: each world's keyframe detections through the tracker in time order (frames given
+    """training.evaluate --tracking: each world's keyframe detections through the tracker in time order (frames given
     out of order), one tracker per world, boxes under the score threshold left out, the velocity the track's."""
-    from mmbev.model.evaluate import offline_tracks
+    from mmbev.training.evaluate import offline_tracks
 
     def entry(tok, x, score):
         return {"sample_token": tok, "translation": [x, 3.0, 0.8], "size": [1.9, 4.6, 1.7],

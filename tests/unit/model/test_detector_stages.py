@@ -74,8 +74,6 @@ def test_stages_decode_what_the_whole_model_decodes(fusion):
 
 def test_missing_cameras_are_masked_and_no_camera_decodes_lidar_only(fusion):
     rig = load_rig()
-    pts = _points(seed=1)
-    lidar = fusion.lidar_features(pts)
     none = fusion.camera_features({}, rig)
     assert not none.any(), "no camera -> an empty camera map"
     part = fusion.camera_features({"CAM_FRONT": _images(fusion, rig)["CAM_FRONT"]}, rig)
@@ -83,19 +81,28 @@ def test_missing_cameras_are_masked_and_no_camera_decodes_lidar_only(fusion):
     ego_front = part[:, part.shape[1] // 2:, :]  # +x half of the grid (x is the first BEV axis)
     ego_back = part[:, :part.shape[1] // 2, :]
     assert np.abs(ego_front).sum() > np.abs(ego_back).sum(), "CAM_FRONT lifts onto the front of the grid"
-    assert isinstance(fusion.decode(lidar, None), list)
+    # no camera at all decodes LiDAR-only: what an empty camera map gives, and a camera does change it
+    _, clustered = _clustered(fusion, seed=1, half_range=30)
+    alone = fusion.decode(clustered, None, score_threshold=0.05)
+    assert alone, "clustered points give boxes"
+    empty = fusion.decode(clustered, np.zeros_like(none), score_threshold=0.05)
+    assert [(b.class_name, b.score) for b in alone] == [(b.class_name, b.score) for b in empty]
+    assert [b.score for b in fusion.decode(clustered, part, score_threshold=0.05)] != [b.score for b in alone]
 
 
 def test_fusion_head_refuses_foreign_camera_features_and_counts_them(fusion):
-    lidar = fusion.lidar_features(_points(seed=2))
+    _, lidar = _clustered(fusion, seed=2, half_range=30)
     lf = Message("lidar_features", 1, "ego", {"bev": lidar}, {"frame": 7})
     bad = Message("camera_features", 1, "ego", {"bev": np.zeros((3, 8, 8), np.float16)}, {"frame": 7})
     counter = FrameCounter("test")
     dec, fused = learned_decoder(fusion, lf, bad, counter, context_cells=8)
     dc = DetectorConfig()
     dec.add_dense()
-    assert isinstance(dec.boxes(dc.score_threshold, dc.top_k), list)
+    boxes = dec.boxes(dc.score_threshold, dc.top_k)
     assert not fused and dec.fraction == 1.0 and counter.counts["bad_camera_features"] == 1
+    # the frame still decodes, LiDAR-only: the boxes the model gives without a camera
+    assert boxes and [(b.class_name, b.score) for b in boxes] == \
+        [(b.class_name, b.score) for b in fusion.decode(lidar, None, dc.score_threshold, dc.top_k)]
 
 
 def test_to_global_rotates_velocity_and_tracker_keeps_measured_velocity():
@@ -168,7 +175,8 @@ def test_decode_plan_keeps_low_scores_only_where_they_are_mandatory(fusion):
     the normal one; the mandatory set goes out first (on_mandatory) and is part of the frame's boxes."""
     from mmbev.config.schema import CriticalityConfig, DetectorConfig, PipelineConfig
     from mmbev.coordinator.coordination import mandatory_mask
-    from mmbev.model.detector import SparseDecoder, decode_plan
+    from mmbev.model.detector import SparseDecoder
+    from mmbev.stages.fusion.decode import decode_plan
     centers, lidar = _clustered(fusion, seed=7, half_range=35)
     every = fusion.decode(lidar, None, score_threshold=0.0, top_k=300)
     scores = np.sort([b.score for b in every])[::-1]
@@ -256,7 +264,8 @@ def test_with_the_lane_on_a_keyframe_decodes_the_grid_once(fusion):
     first and then the whole grid again (on_mandatory None); with the lane off it still goes mandatory first."""
     from mmbev.config.schema import CriticalityConfig, DetectorConfig, load_config
     from mmbev.coordinator.coordination import mandatory_first_decode
-    from mmbev.model.detector import SparseDecoder, decode_plan
+    from mmbev.model.detector import SparseDecoder
+    from mmbev.stages.fusion.decode import decode_plan
     _, lidar = _clustered(fusion, seed=5, half_range=30)
     plan = {"full_frame": True, "keyframe": True, "lidar_rois": [[10.0, 0.0, 6.0, 4.0, 0.0]],
             "lidar_roi_mandatory": [True]}

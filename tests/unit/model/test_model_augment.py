@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.geometry import BevGrid
 from mmbev.core.geometry import invert_transform, points_in_box, transform_points
 from mmbev.model.bevfusion import ModelConfig
-from mmbev.model.data import augment_sample
-from mmbev.model.train import FINAL_LR_FRACTION, Trainer
+from mmbev.training.data import augment_sample
+from mmbev.training.train import FINAL_LR_FRACTION, Trainer
 from mmbev.core.sensors import load_rig
 
 TINY = ModelConfig(grid=BevGrid(cell_m=1.0, range_m=24.0), image_height=32, image_width=64, depth_bins=8,
@@ -90,7 +90,7 @@ def test_resume_reproduces_an_augmented_scheduled_run(tmp_path):
 def test_photometric_augment_changes_appearance_not_geometry():
     """Camera appearance randomisation: same shape and dtype, brightness and colour balance moved, each camera its
     own white balance, the same draw for the same seed, and the geometry (where an edge is) unchanged."""
-    from mmbev.model.data import photometric_augment
+    from mmbev.training.data import photometric_augment
     rng = np.random.default_rng(0)
     imgs = np.full((6, 36, 64, 3), 120, np.uint8)
     imgs[:, :, 32:] = 200  # a vertical edge at x = 32
@@ -109,7 +109,7 @@ def test_photometric_augment_changes_appearance_not_geometry():
 
 def test_newest_sweeps_stay_within_min_and_max():
     """--min-sweeps 1 --max-sweeps 2 trains the lane's regime (one sweep, sometimes two) from 10-sweep samples."""
-    from mmbev.model.train import keep_newest_sweeps
+    from mmbev.training.train import keep_newest_sweeps
     dts = -0.05 * np.arange(10)
     pts = np.zeros((1000, 5), np.float32)
     pts[:, 4] = np.repeat(dts, 100)

@@ -6,7 +6,7 @@ import pytest
 from mmbev.core.classes import CLASS_INDEX
 from mmbev.config.schema import load_config
 from mmbev.core.geometry import quat_to_yaw, yaw_to_quat
-from mmbev.model.evaluate import ego_boxes_to_results, score_frames
+from mmbev.training.evaluate import ego_boxes_to_results, score_frames
 from mmbev.core.sensors import EgoPose, EgoState
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.geometry import BevGrid
 from mmbev.core.geometry import project_to_image, transform_points
 from mmbev.model.bevfusion import BEVFusion, LiftSplat, ModelConfig, bev_pool, bev_pool_reference
 from mmbev.core.sensors import load_rig

@@ -12,7 +12,7 @@ import torch
 
 from mmbev.core.classes import CLASS_INDEX
 from mmbev.model.bevfusion import ModelConfig
-from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.geometry import BevGrid
 
 DATA = Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "nuscenes-mini-1"
 LIDAR_CFG = ModelConfig(use_camera=False)
@@ -21,7 +21,7 @@ LIDAR_CFG = ModelConfig(use_camera=False)
 def _train(argv) -> int:
     import argparse
 
-    from mmbev.model.train import add_arguments, run
+    from mmbev.training.train import add_arguments, run
 
     p = argparse.ArgumentParser()
     add_arguments(p)
@@ -61,7 +61,7 @@ def test_peak_gap_lets_adjacent_same_class_objects_both_decode():
     car = b2[l2 == CLASS_INDEX["car"]][0]
     np.testing.assert_allclose(car[:2], [-20.0, 3.0], atol=1e-4)
     with pytest.raises(ValueError, match="peak_gap"):
-        from mmbev.model.train import Trainer
+        from mmbev.training.train import Trainer
         Trainer(LIDAR_CFG, lambda i: {}, 1, peak_gap=7)
 
 
@@ -71,9 +71,9 @@ def test_multi_sweep_sample_through_the_reader_matches_the_sim_compensation(tmp_
     sim path computes from the same world's sweeps (compensate_sweeps into the keyframe, then ego frame)."""
     from mmbev.core.geometry import transform_points
     from mmbev.core.sensors import LIDAR
-    from mmbev.model.data import lidar_stamps
-    from mmbev.model.evaluate import export_for_eval
-    from mmbev.model.realdata import sample_from_nuscenes
+    from mmbev.training.data import lidar_stamps
+    from mmbev.training.evaluate import export_for_eval
+    from mmbev.training.realdata import sample_from_nuscenes
     from mmbev.nuscenes_io.reader import NuScenesReader
     from mmbev.sim import World
     from mmbev.stages.sync.bundle import compensate_sweeps
@@ -126,9 +126,9 @@ def test_overfitting_the_real_keyframe_finds_95_percent_of_its_scored_objects(tm
     find about a third. It proves the real-data path (sample, targets, checkpoint), not generalisation."""
     if not DATA.is_dir():
         pytest.skip(f"real nuScenes keyframe not found at {DATA}")
-    from mmbev.model.evaluate import detect
-    from mmbev.model.realdata import open_dataset, recall_report, sample_from_nuscenes
-    from mmbev.model.train import load_model
+    from mmbev.training.evaluate import detect
+    from mmbev.training.realdata import open_dataset, recall_report, sample_from_nuscenes
+    from mmbev.training.train import load_model
     from mmbev.model.weights import default_weights_path, load_weights
 
     torch.set_num_threads(1)
@@ -166,12 +166,12 @@ def test_overfitting_the_real_keyframe_finds_95_percent_of_its_scored_objects(tm
 
 @pytest.mark.realdata
 def test_evaluate_scores_a_real_split(tmp_path):
-    """python -m mmbev.model.evaluate --dataset nuscenes:DATA --split mini_train: the real keyframe scored with the
+    """python -m mmbev.training.evaluate --dataset nuscenes:DATA --split mini_train: the real keyframe scored with the
     held-out worlds' tables and the devkit, agreeing with realdata's recall; a split with no scene: exit 2."""
     if not DATA.is_dir():
         pytest.skip(f"real nuScenes keyframe not found at {DATA}")
-    from mmbev.model.evaluate import detect, main
-    from mmbev.model.realdata import open_dataset, recall_report, sample_from_nuscenes
+    from mmbev.training.evaluate import detect, main
+    from mmbev.training.realdata import open_dataset, recall_report, sample_from_nuscenes
     from mmbev.model.weights import load_weights
 
     out = tmp_path / "eval"

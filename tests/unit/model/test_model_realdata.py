@@ -16,7 +16,7 @@ pytestmark = pytest.mark.realdata
 def real_sample():
     if not DATA.is_dir():
         pytest.skip(f"real nuScenes keyframe not found at {DATA}")
-    from mmbev.model.realdata import sample_from_nuscenes
+    from mmbev.training.realdata import sample_from_nuscenes
     from mmbev.model.weights import load_weights
     from mmbev.nuscenes_io.reader import NuScenesReader
 
@@ -51,8 +51,8 @@ def test_real_keyframe_becomes_a_model_sample(real_sample):
 
 
 def test_fusion_model_runs_end_to_end_on_the_real_frame(real_sample):
-    from mmbev.model.evaluate import detect
-    from mmbev.model.realdata import recall_report
+    from mmbev.training.evaluate import detect
+    from mmbev.training.realdata import recall_report
 
     _, model, cfg, sample, _ = real_sample
     torch.set_num_threads(2)

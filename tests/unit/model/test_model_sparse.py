@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.geometry import BevGrid
 from mmbev.core.geometry import project_to_image, transform_points
 from mmbev.model.bevfusion import BEVFusion, LiftSplat, ModelConfig
-from mmbev.model.sparse import (CropPlan, crop_image_transforms, paste_features, plan_camera_crops,
-                                roi_point_mask, rois_from_boxes, sample_points_roi)
+from mmbev.coordinator.crops import CropPlan, plan_camera_crops
+from mmbev.model.sparse import crop_image_transforms, paste_features, roi_point_mask, rois_from_boxes, sample_points_roi
 from mmbev.core.sensors import load_rig
 
 RIG = load_rig()

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.geometry import BevGrid
 from mmbev.core.classes import CLASS_INDEX
 from mmbev.model.targets import (REGRESSION_KEYS, boxes_to_array, circle_nms, decode, depth_bin_targets,
                                  detection_loss, encode_targets, gaussian_focal_loss, to_box3d)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.geometry import BevGrid
 from mmbev.model.bevfusion import ModelConfig
-from mmbev.model.data import SampleCache, SampleSpec, check_training_seed, collate, training_specs
-from mmbev.model.train import Trainer, load_model
+from mmbev.training.data import SampleCache, SampleSpec, check_training_seed, collate, training_specs
+from mmbev.training.train import Trainer, load_model
 
 TINY = ModelConfig(grid=BevGrid(cell_m=1.0, range_m=24.0), image_height=32, image_width=64, depth_bins=8,
                    depth_step_m=3.0, camera_channels=16, camera_bev_channels=8, lidar_channels=16, bev_channels=16)
@@ -81,7 +81,7 @@ def test_resume_gives_the_same_next_loss_as_an_uninterrupted_run(samples, tmp_pa
 
 
 def test_class_balanced_weights_give_every_class_about_the_same_share():
-    from mmbev.model.train import class_balanced_weights
+    from mmbev.training.train import class_balanced_weights
     # 8 samples of cars only, 2 with a car and a trailer (class 4), 1 empty
     labels = [[0, 0]] * 8 + [[0, 4]] * 2 + [[]]
     w = class_balanced_weights(labels, 10)

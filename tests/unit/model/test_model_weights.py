@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from mmbev.stages.camera.ipm import BevGrid
+from mmbev.core.geometry import BevGrid
 from mmbev.model.bevfusion import BEVFusion, ModelConfig
 from mmbev.model.targets import decode
-from mmbev.model.train import Trainer
+from mmbev.training.train import Trainer
 from mmbev.model.weights import (MAX_WEIGHTS_BYTES, WeightsError, default_weights_path, export_weights,
                                  load_weights)
 from mmbev.core.sensors import load_rig

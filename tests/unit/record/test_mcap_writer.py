@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
-from mmbev.record.mcap_writer import (DEFAULT_TOPICS, McapRecorder, decode_foxglove, decode_raw, expand_topics,
-                                      read_messages, recording_summary)
+from mmbev.record.mcap_writer import DEFAULT_TOPICS, McapRecorder, decode_foxglove, expand_topics
+from mmbev.transport.mcap_raw import decode_raw, read_messages, recording_summary
 from mmbev.transport import messages
 
 from conftest import T0, cfg, instant

@@ -9,7 +9,8 @@ import pytest
 
 from mmbev.cli import main as mmbev_main
 from mmbev.record import render
-from mmbev.record.mcap_writer import McapRecorder, decode_foxglove, read_messages, recording_summary
+from mmbev.record.mcap_writer import McapRecorder, decode_foxglove
+from mmbev.transport.mcap_raw import read_messages, recording_summary
 
 from conftest import T0, cfg, instant
 

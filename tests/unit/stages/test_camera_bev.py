@@ -2,7 +2,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mmbev.stages.camera.ipm import BevGrid, IpmEncoder
+from mmbev.core.geometry import BevGrid
+from mmbev.stages.camera.ipm import IpmEncoder
 from mmbev.core.geometry import project_to_image, transform_points
 from mmbev.core.sensors import load_rig
 

@@ -149,7 +149,7 @@ def test_nan_velocities_nan_centres_and_empty_frames_never_crash():
 
 def test_coasting_keeps_what_a_frame_did_not_look_at_and_drops_what_it_looked_at_and_missed():
     from mmbev.coordinator.coordination import outside_windows
-    from mmbev.stages.camera.ipm import BevGrid
+    from mmbev.core.geometry import BevGrid
     tr = Tracker(max_age_s=2.0)
     for k in range(5):  # a car moving +x at 10 m/s, a pedestrian standing, both seen for 0.4 s
         out = tr.update([_box(10 + 1.0 * k, 0.0), _box(-20.0, 5.0, "pedestrian")], k * 100_000_000)

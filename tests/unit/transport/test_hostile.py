@@ -32,7 +32,6 @@ VALUES = st.recursive(
     st.none() | st.booleans() | st.integers(-2 ** 63, 2 ** 64 - 1) | st.floats() | st.text(max_size=6)
     | st.binary(max_size=6), lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=4), c, max_size=3),
     max_leaves=8)
-TOTALS: dict = {}  # topic -> outcome counts (printed by the last test: the table of the issue note)
 
 
 def decoder_of(name):
@@ -103,7 +102,7 @@ class Consumers:
     def _plan(self, name, msg):
         from mmbev.coordinator.coordination import (camera_crops, lidar_keep_mask, mandatory_mask, plan_for_bundle,
                                                     plan_record, plan_windows, pose_matrix)
-        from mmbev.stages.camera.ipm import BevGrid
+        from mmbev.core.geometry import BevGrid
         plan = msg.meta
         self.sync.offer_plan(plan)
         self._sweep(self.valid["sensor/lidar/LIDAR_TOP"])
@@ -223,8 +222,9 @@ def test_hostile_payloads_are_rejected_with_a_reason_or_safe_to_use(name, consum
     # logged once per kind of error, not once per message
     dropped = [r for r in caplog.records if "dropped a message" in r.getMessage()]
     assert len(dropped) == len(sub.decode_errors)
-    TOTALS[name] = {"sent": outcomes["sent"], "rejected": rejected, "accepted": outcomes["accepted"],
-                    "reasons": dict(sub.decode_errors)}
+    assert rejected > 0, "the mutations never produced a payload the decoder refuses: the fuzz tests nothing"
+    # the issue note's table row (pytest -s shows it): topic | sent | rejected | accepted | crashes | reasons
+    print(f"\n{name} | {outcomes['sent']} | {rejected} | {outcomes['accepted']} | 0 | {dict(sub.decode_errors)}")
 
 
 def feed(sub, consumers, name, header, payload, outcomes):
@@ -375,12 +375,3 @@ def test_huge_declared_sizes_decode_under_a_small_address_space_limit():
                          env={**__import__("os").environ, "PYTHONPATH": env_path}, cwd=hp.__file__.rsplit("/", 2)[0])
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.count("rejected") == len(_huge_headers()), out.stdout + out.stderr[-2000:]
-
-
-def test_zz_report_the_per_topic_counts():
-    """The table of the issue note (run with -s to see it)."""
-    if not TOTALS:
-        pytest.skip("the fuzz did not run in this session")
-    print("\ntopic | sent | rejected | accepted | crashes | reasons")
-    for name, t in TOTALS.items():
-        print(f"{name} | {t['sent']} | {t['rejected']} | {t['accepted']} | 0 | {t['reasons']}")

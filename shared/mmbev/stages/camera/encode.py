@@ -19,7 +19,8 @@ import numpy as np
 
 from mmbev.coordinator.coordination import camera_crops, is_roi_frame
 from mmbev.core.health import InputHealth
-from mmbev.stages.camera.ipm import BevGrid, IpmEncoder
+from mmbev.core.geometry import BevGrid
+from mmbev.stages.camera.ipm import IpmEncoder
 from mmbev.stages.record import frame_meta
 from mmbev.transport import messages
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from mmbev.core.geometry import BevGrid, project_to_image, transform_points  # BevGrid: re-exported
+from mmbev.core.geometry import BevGrid, project_to_image, transform_points
 from mmbev.core.sensors import Rig
 
 FEATURES = ("intensity", "gradient", "coverage")

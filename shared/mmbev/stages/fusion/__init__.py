@@ -1,1 +1,2 @@
-"""Tracking of the fused detections (velocities from track history)."""
+"""The fusion head's stage: head.py (one frame's features joined and decoded, tracked, published), decode.py (the
+decode of one frame by its plan), tracking.py (tracks and their velocities)."""

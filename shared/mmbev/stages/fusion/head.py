@@ -22,9 +22,10 @@ from typing import Callable, Optional
 import numpy as np
 
 from mmbev.coordinator.coordination import mandatory_mask, outside_windows, plan_record
-from mmbev.core.geometry import boxes_to_global
+from mmbev.core.geometry import BevGrid, boxes_to_global
 from mmbev.core.health import InputHealth
-from mmbev.stages.camera.ipm import BevGrid, IpmEncoder
+from mmbev.stages.camera.ipm import IpmEncoder
+from mmbev.stages.fusion.decode import decode_plan
 from mmbev.stages.fusion.tracking import Tracker
 from mmbev.stages.record import frame_meta
 from mmbev.transport import messages
@@ -120,10 +121,6 @@ class FusionHead:
         # tracks outlive roi.coast_max_s, so an ROI frame can coast what it did not look at that long
         self.tracker = Tracker(max_age_s=max(1.0, cfg.roi.coast_max_s))
         self.cameras = CameraStore()
-        self.decode_plan = None
-        if detector is not None:  # torch only where the learned model runs
-            from mmbev.model.detector import decode_plan
-            self.decode_plan = decode_plan
 
     def lidar_shape(self) -> tuple:
         """(C, nx, ny) of the learned model's LiDAR BEV map: what feature/lidar must carry to be decoded here."""
@@ -200,7 +197,7 @@ class FusionHead:
                 nonlocal mandatory_latency_s
                 mandatory_latency_s = self._mandatory(mboxes, lf, plan, cfg, t0, lidar_only, health)
 
-            boxes = self.decode_plan(dec, plan, pc, cfg.detector, cfg.criticality, first if mandatory_first else None)
+            boxes = decode_plan(dec, plan, pc, cfg.detector, cfg.criticality, first if mandatory_first else None)
             decode_fraction = dec.fraction
         else:
             lidar_only = cf is None

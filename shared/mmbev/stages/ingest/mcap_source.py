@@ -10,7 +10,7 @@ recorded calibration. The ingest service, its Replay timeline (rate, loop, durat
   cameras and the LiDAR travel on different links). A reorder window of REORDER_NS sorts them without holding the
   file in memory; a message recorded twice (the same topic and stamp: an ingest restarted mid-recording) plays once.
 - A recording without a LiDAR channel or without a calibration is refused (ValueError, one line); a torn file (a
-  writer killed) plays what it holds (mcap_writer.read_messages stops at the torn record).
+  writer killed) plays what it holds (transport.mcap_raw.read_messages stops at the torn record).
 - A recorded message that does not decode is counted in `errors` ({"topic: reason": n}), logged once per topic and
   reason, and skipped: the replay goes on.
 
@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from mmbev.core.sensors import CameraFrame, LidarSweep, Rig, rig_from_dict
-from mmbev.record.mcap_writer import read_messages
+from mmbev.transport.mcap_raw import read_messages
 from mmbev.transport import messages, topics
 
 log = logging.getLogger("mmbev.ingest")

@@ -1,6 +1,6 @@
 """Train the fusion or LiDAR-only detector on synthetic worlds (training seeds 1000+, never the evaluation seeds).
 
-    python -m mmbev.model.train --model fusion --steps 2000 --out out/train-fusion     (later: mmbev train)
+    python -m mmbev.training.train --model fusion --steps 2000 --out out/train-fusion     (later: mmbev train)
     mmbev train --dataset nuscenes:DIR [--version v1.0-trainval] [--split train] --out out/train-nuscenes
 
 With --dataset, the samples are the split's real keyframes (realdata.sample_from_nuscenes: up to --sweeps LIDAR_TOP
@@ -32,7 +32,7 @@ import torch
 
 from mmbev.core.classes import CLASSES
 from mmbev.model.bevfusion import BEVFusion, ModelConfig
-from mmbev.model.data import SampleCache, augment_sample, collate, photometric_augment, training_specs
+from mmbev.training.data import SampleCache, augment_sample, collate, photometric_augment, training_specs
 from mmbev.model.targets import depth_loss, detection_loss
 from mmbev.model.weights import config_to_dict  # noqa: F401 - re-exported: train.config_to_dict
 
@@ -267,7 +267,7 @@ def keep_newest_sweeps(sample: dict, rng: np.random.Generator, min_sweeps: int, 
 
 def load_model(path: Path, device: str | torch.device = "cpu") -> BEVFusion:
     """A trained detector from a checkpoint, in eval mode."""
-    from mmbev.stages.camera.ipm import BevGrid
+    from mmbev.core.geometry import BevGrid
 
     state = torch.load(Path(path), map_location=device, weights_only=False)
     cfg_dict = dict(state["config"])
@@ -402,7 +402,7 @@ def _run(args) -> int:
     cfg = model_config(args.model)
     data_info = {}
     if args.dataset is not None:
-        from mmbev.model.realdata import NuScenesSampleCache, open_dataset, split_scenes, split_tokens
+        from mmbev.training.realdata import NuScenesSampleCache, open_dataset, split_scenes, split_tokens
 
         reader = open_dataset(args.dataset, args.version)  # DatasetError: one line, exit 2 (run)
         scenes = split_scenes(reader, args.split)
@@ -477,6 +477,6 @@ def _run(args) -> int:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m mmbev.model.train", description=HELP)
+    parser = argparse.ArgumentParser(prog="python -m mmbev.training.train", description=HELP)
     add_arguments(parser)
     raise SystemExit(run(parser.parse_args()))

@@ -1,4 +1,4 @@
-"""mmbev.model.runtime: the detector's dense subgraphs exported to ONNX and run by ONNX Runtime give what eager
+"""mmbev.model.backends: the detector's dense subgraphs exported to ONNX and run by ONNX Runtime give what eager
 PyTorch gives, on every path the mesh runs (dense, ROI crops at full and half resolution, the lane's spans, the
 sparse decode's windows); the device / precision / backend settings and their errors; fp16 autocast."""
 import json
@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from mmbev.core.sensors import load_rig
-from mmbev.model import runtime
+from mmbev.model import backends
 from mmbev.model.detector import Detector, SparseDecoder
-from mmbev.model.sparse import CropPlan
+from mmbev.coordinator.crops import CropPlan
 
 ort = pytest.importorskip("onnxruntime", reason="onnxruntime not installed (pip install 'mmbev[onnx]')")
 
@@ -55,11 +55,11 @@ def _reldiff(a, b):
 def test_export_writes_every_subgraph_with_a_manifest(pair):
     _, onnx, folder = pair
     assert onnx.backend["backend"] == "onnxruntime" and onnx.backend["provider"] == "CPUExecutionProvider"
-    assert sorted(onnx.model.engines) == sorted(runtime.SUBGRAPHS)
+    assert sorted(onnx.model.engines) == sorted(backends.SUBGRAPHS)
     (sub,) = [p for p in folder.iterdir() if p.is_dir()]
-    manifest = json.loads((sub / runtime.MANIFEST).read_text())
-    assert manifest["kind"] == "fusion" and manifest["opset"] == runtime.OPSET
-    for name in runtime.SUBGRAPHS:
+    manifest = json.loads((sub / backends.MANIFEST).read_text())
+    assert manifest["kind"] == "fusion" and manifest["opset"] == backends.OPSET
+    for name in backends.SUBGRAPHS:
         import onnx as onnx_lib
         onnx_lib.checker.check_model(str(sub / manifest["subgraphs"][name]["file"]))
         assert manifest["trt_profiles"][name]["min"] <= manifest["trt_profiles"][name]["max"]
@@ -69,7 +69,7 @@ def test_each_subgraph_matches_pytorch(pair):
     eager, onnx, _ = pair
     diffs = {}
     with torch.no_grad():
-        for name, (module, x, _, outs, _) in runtime.subgraph_specs(eager.model).items():
+        for name, (module, x, _, outs, _) in backends.subgraph_specs(eager.model).items():
             want = module(x)
             got = onnx.model.engines[name](x)
             if name == "head":
@@ -127,23 +127,23 @@ def test_lidar_model_exports_without_a_camera_subgraph(tmp_path):
 
 def test_device_and_precision_settings():
     cpu = torch.device("cpu")
-    assert runtime.resolve_device("cpu") == cpu
-    assert runtime.resolve_device("auto") == (torch.device("cuda:0") if torch.cuda.is_available() else cpu)
-    with pytest.raises(runtime.BackendError, match="use auto, cpu, cuda or cuda:N"):
-        runtime.resolve_device("gpu0")
+    assert backends.resolve_device("cpu") == cpu
+    assert backends.resolve_device("auto") == (torch.device("cuda:0") if torch.cuda.is_available() else cpu)
+    with pytest.raises(backends.BackendError, match="use auto, cpu, cuda or cuda:N"):
+        backends.resolve_device("gpu0")
     if not torch.cuda.is_available():
-        with pytest.raises(runtime.BackendError, match="sees no CUDA device"):
-            runtime.resolve_device("cuda:1")
-    assert runtime.resolve_precision("auto", cpu) == "fp32"
-    assert runtime.resolve_precision("auto", torch.device("cuda:0")) == "fp16"
-    with pytest.raises(runtime.BackendError, match="int8 needs detector.backend tensorrt"):
-        runtime.resolve_precision("int8", cpu, "onnxruntime")
+        with pytest.raises(backends.BackendError, match="sees no CUDA device"):
+            backends.resolve_device("cuda:1")
+    assert backends.resolve_precision("auto", cpu) == "fp32"
+    assert backends.resolve_precision("auto", torch.device("cuda:0")) == "fp16"
+    with pytest.raises(backends.BackendError, match="int8 needs detector.backend tensorrt"):
+        backends.resolve_precision("int8", cpu, "onnxruntime")
 
 
 def test_tensorrt_without_its_provider_says_so(tmp_path):
     if "TensorrtExecutionProvider" in ort.get_available_providers():
         pytest.skip("this onnxruntime has TensorRT")
-    with pytest.raises(runtime.BackendError, match="has no TensorrtExecutionProvider"):
+    with pytest.raises(backends.BackendError, match="has no TensorrtExecutionProvider"):
         Detector("lidar", threads=1, backend="tensorrt", engine_dir=str(tmp_path))
 
 
@@ -208,15 +208,15 @@ def test_the_onnx_command_exports_checks_calibrates_and_prints_trtexec(tmp_path,
 
 
 def test_fp16_emulation_rounds_like_half_precision():
-    """runtime.emulate_fp16 (the held-out accuracy check of fp16 on a CPU): a convolution's output is what fp16
+    """backends.emulate_fp16 (the held-out accuracy check of fp16 on a CPU): a convolution's output is what fp16
     weights and inputs give, and an activation beyond fp16's range overflows as it would on the GPU."""
     conv = torch.nn.Conv2d(3, 4, 3, padding=1)
     x = torch.randn(1, 3, 8, 8)
     want = torch.nn.functional.conv2d(x.half().float(), conv.weight.half().float(), conv.bias.half().float(),
                                       padding=1).half().float()
-    runtime.emulate_fp16(conv)
+    backends.emulate_fp16(conv)
     assert torch.equal(conv(x), want)
-    lin = runtime.emulate_fp16(torch.nn.Linear(2, 1))
+    lin = backends.emulate_fp16(torch.nn.Linear(2, 1))
     with torch.no_grad():
         lin.weight.fill_(1.0)
         lin.bias.zero_()

@@ -1,6 +1,6 @@
 """Offline accuracy of the trained detectors on held-out synthetic worlds (evaluation seeds, never trained on).
 
-    python -m mmbev.model.evaluate --seeds 0 1 2 --duration 2.0 --out out/model-eval
+    python -m mmbev.training.evaluate --seeds 0 1 2 --duration 2.0 --out out/model-eval
 
 For each (scenario, seed) world: its nuScenes export (export_for_eval: the writer on world.stream without camera
 files, `duration` seconds, so a keyframe every 0.5 s) gives the sample tokens and the devkit ground truth; the model input of each keyframe is
@@ -46,7 +46,7 @@ from mmbev.core.geometry import quat_to_rotmat, quat_to_yaw, rotmat_to_quat, yaw
 from mmbev.core.sensors import LIDAR, EgoPose
 from mmbev.core.tokens import sample_token
 from mmbev.model.bevfusion import BEVFusion, ModelConfig
-from mmbev.model.data import EVAL_SEEDS, SampleSpec, build_sample, collate, detect, lidar_stamps, make_world  # noqa: F401
+from mmbev.training.data import EVAL_SEEDS, SampleSpec, build_sample, collate, detect, lidar_stamps, make_world  # noqa: F401
 
 SCENARIOS = ("urban", "highway", "intersection", "parking", "closerange", "crossing")  # crossing: never in training
 RANGE_BUCKETS_M = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0))
@@ -314,7 +314,7 @@ def devkit_metrics(dataroot: Path, results: dict, use_camera: bool, cfg: Config,
 def real_frames(reader, tokens: Sequence[str], cfg: ModelConfig, n_sweeps: int) -> list[dict]:
     """The keyframes of a real nuScenes split as heldout_frames' dicts (realdata.sample_from_nuscenes: up to
     n_sweeps LIDAR_TOP sweeps; the ego state from the dataset's ego poses). "scenario" is the scene name."""
-    from mmbev.model.realdata import sample_from_nuscenes
+    from mmbev.training.realdata import sample_from_nuscenes
 
     frames = []
     for k, tok in enumerate(tokens):
@@ -429,7 +429,7 @@ def score_models(report: dict, models: dict, frames: list, args, cfg: Config, ti
     """Run each model on the frames and put its recall, operating points and (with dataroot) devkit metrics into
     report["models"]."""
     cpu = torch.device("cpu")
-    from mmbev.model import runtime
+    from mmbev.model import backends
     for label, (kind, model, precision) in models.items():
         t = time.perf_counter()
         # One pass, decoded down to DEVKIT_SCORE_FLOOR: the devkit ranks the low-score tail too (mAP integrates
@@ -438,7 +438,7 @@ def score_models(report: dict, models: dict, frames: list, args, cfg: Config, ti
         with Progress(f"{label} inference", total=len(frames), unit="frames") as bar:
             ranked = []
             for f in frames:
-                with runtime.autocast(cpu, precision):
+                with backends.autocast(cpu, precision):
                     ranked.append(detect(model, f["sample"], min(DEVKIT_SCORE_FLOOR, args.score_threshold)))
                 bar.update()
         timing[f"{label}_inference"] = round(time.perf_counter() - t, 1)
@@ -474,7 +474,7 @@ def score_models(report: dict, models: dict, frames: list, args, cfg: Config, ti
 def _evaluate_real(args, cfg: Config, reader, scenes: list, models: dict, model_cfg: ModelConfig) -> int:
     """evaluate's --dataset path: the split's real keyframes, scored like the held-out worlds; the devkit's
     mAP / NDS when the split is a nuScenes split (the devkit resolves only those), else skipped with a note."""
-    from mmbev.model.realdata import split_tokens
+    from mmbev.training.realdata import split_tokens
 
     timing: dict = {}
     tokens = split_tokens(reader, scenes)
@@ -503,7 +503,7 @@ def _evaluate_real(args, cfg: Config, reader, scenes: list, models: dict, model_
 def main(argv=None) -> int:
     from mmbev.model.weights import load_weights
 
-    p = argparse.ArgumentParser(prog="python -m mmbev.model.evaluate", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m mmbev.training.evaluate", description=__doc__.splitlines()[0])
     p.add_argument("--dataset", default=None, metavar="nuscenes:DIR",
                    help="score a real nuScenes-format dataset's split instead of held-out synthetic worlds")
     p.add_argument("--split", default="val", help="with --dataset: a nuScenes split (val, mini_val, ...), 'all' "
@@ -528,7 +528,7 @@ def main(argv=None) -> int:
     p.add_argument("--variants", nargs="+", default=["torch-fp32"],
                    help="how each model runs, side by side on the same frames: torch-fp32, torch-fp16 (autocast, "
                         "the GPU's half precision; ~200x slower on a CPU), torch-fp16emu (autocast's fp16 rounding "
-                        "emulated at fp32 speed, runtime.emulate_fp16), onnxruntime-fp32 (the exported subgraphs)")
+                        "emulated at fp32 speed, backends.emulate_fp16), onnxruntime-fp32 (the exported subgraphs)")
     args = p.parse_args(argv)
     if args.tracking and args.no_devkit:
         p.error("--tracking needs the exports and the devkit (drop --no-devkit)")
@@ -540,22 +540,22 @@ def main(argv=None) -> int:
     cfg = load_config()
     reader = scenes = None
     if args.dataset is not None:
-        from mmbev.model.realdata import open_dataset, split_scenes
+        from mmbev.training.realdata import open_dataset, split_scenes
         from mmbev.nuscenes_io.reader import DatasetError
 
         try:
             reader = open_dataset(args.dataset, args.version)
             scenes = split_scenes(reader, args.split)
         except DatasetError as e:
-            print(f"python -m mmbev.model.evaluate: {e}", file=sys.stderr)
+            print(f"python -m mmbev.training.evaluate: {e}", file=sys.stderr)
             return 2
     args.out.mkdir(parents=True, exist_ok=True)
     timing = {}
-    from mmbev.model import runtime
+    from mmbev.model import backends
     models = {}  # label -> (kind, model, precision)
     cpu = torch.device("cpu")
     if args.checkpoint is not None:
-        from mmbev.model.train import load_model
+        from mmbev.training.train import load_model
 
         model = load_model(args.checkpoint)
         kind = "fusion" if model.cfg.use_camera else "lidar"
@@ -566,10 +566,10 @@ def main(argv=None) -> int:
             backend, precision = variant.split("-")
             model = load_weights(k, path)[0]
             if precision == "fp16emu":
-                model, precision = runtime.emulate_fp16(model), "fp32"
+                model, precision = backends.emulate_fp16(model), "fp32"
             if backend != "torch":
-                wid = runtime.weights_id(path, k)
-                runtime.attach(model, backend, cpu, precision, runtime.engine_folder("", k, wid) / "eval", k, wid,
+                wid = backends.weights_id(path, k)
+                backends.attach(model, backend, cpu, precision, backends.engine_folder("", k, wid) / "eval", k, wid,
                                args.threads)
             models[k if len(args.variants) == 1 else f"{k} {variant}"] = (k, model, precision)
     model_cfg = next(iter(models.values()))[1].cfg

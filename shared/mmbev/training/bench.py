@@ -1,7 +1,7 @@
 """Per-stage CPU latency of the detector on one frame, dense vs ROI crop vs ROI crop at half resolution, measured
 side by side in one run (same process, same sample, interleaved repeats, median of each).
 
-    python -m mmbev.model.bench --threads 2 --repeats 5
+    python -m mmbev.training.bench --threads 2 --repeats 5
 
 The frame is a real world sample (urban, training seed 1000); the ROIs are the frame's ground-truth boxes within
 `--roi-range` metres ahead (standing in for the previous frame's mandatory detections), projected into each camera.
@@ -17,10 +17,11 @@ import numpy as np
 import torch
 
 from mmbev.model.bevfusion import BEVFusion
-from mmbev.model.data import SampleCache, collate, training_specs
-from mmbev.model.sparse import plan_camera_crops, rois_from_boxes, roi_point_mask
+from mmbev.training.data import SampleCache, collate, training_specs
+from mmbev.coordinator.crops import plan_camera_crops
+from mmbev.model.sparse import rois_from_boxes, roi_point_mask
 from mmbev.model.targets import decode
-from mmbev.model.train import Trainer, model_config
+from mmbev.training.train import Trainer, model_config
 
 
 def _timed(fn, times: list):
@@ -125,7 +126,7 @@ def plot_pillar_profile(rows: list[dict], path) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m mmbev.model.bench", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m mmbev.training.bench", description=__doc__.splitlines()[0])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--roi-range", type=float, default=25.0)

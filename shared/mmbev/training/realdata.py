@@ -1,6 +1,6 @@
 """Run the sim-trained detector on a real nuScenes keyframe (images + LiDAR through the real calibration path).
 
-    python -m mmbev.model.realdata ../shared/data/nuscenes-mini-1
+    python -m mmbev.training.realdata ../shared/data/nuscenes-mini-1
 
 A real keyframe becomes a model sample (the data.build_sample layout) like this:
 - LiDAR: the LIDAR_TOP keyframe sweep (x, y, z, intensity, ring; sensor frame) and, with n_sweeps > 1, the sweeps
@@ -29,7 +29,7 @@ from mmbev.core.classes import CLASSES
 from mmbev.core.geometry import transform_points
 from mmbev.core.sensors import LIDAR
 from mmbev.model.bevfusion import ModelConfig
-from mmbev.model.data import boxes_to_ego
+from mmbev.training.data import boxes_to_ego
 from mmbev.nuscenes_io.reader import DatasetError
 from mmbev.stages.sync.bundle import compensate_sweeps
 
@@ -174,7 +174,7 @@ class NuScenesSampleCache:
     def __init__(self, reader, cfg: ModelConfig, n_sweeps: int, root: Optional[Path] = None):
         import hashlib
 
-        from mmbev.model.data import DEFAULT_CACHE
+        from mmbev.training.data import DEFAULT_CACHE
 
         if n_sweeps < 1:
             raise ValueError("n_sweeps must be >= 1")
@@ -246,10 +246,10 @@ def main(argv=None) -> int:
     import torch
 
     from mmbev.nuscenes_io.reader import NuScenesReader
-    from mmbev.model.data import detect
+    from mmbev.training.data import detect
     from mmbev.model.weights import load_weights
 
-    p = argparse.ArgumentParser(prog="python -m mmbev.model.realdata", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m mmbev.training.realdata", description=__doc__.splitlines()[0])
     p.add_argument("dataroot", type=Path)
     p.add_argument("--score-threshold", type=float, default=0.1)
     p.add_argument("--threads", type=int, default=2)
