@@ -40,6 +40,7 @@ sim:
   render_ahead_s: 3.0
   render_nice: 10
   cache_dir: .cache/mmbev
+  seed: 7
 # How frames flow through the mesh (DESIGN sections 1.4 and 2).
 pipeline:
   mode: lockstep

@@ -10,7 +10,8 @@ import threading
 import pytest
 
 from mmbev.mesh.faults import FaultInjector
-from mmbev.mesh.processes import free_port, run_up
+from mmbev.mesh.processes import free_port
+from mmbev.mesh.run import UpOptions, run_up
 
 pytestmark = pytest.mark.slow
 
@@ -32,8 +33,9 @@ def test_a_stopped_then_killed_stage_is_replaced_by_its_spare_and_nothing_else_g
         threading.Thread(target=lambda: (inj.done.wait(), until.set()), daemon=True).start()
         inj.start()
 
-    summary = run_up("sim:urban", 11, None, None, 4.0, 1.0, None, str(tmp_path / "frames.jsonl"), free_port(),
-                     str(tmp_path / "logs"), loop=0, until=until, on_run=on_run, drain_timeout_s=30.0)
+    summary = run_up(UpOptions(source="sim:urban", seed=11, duration_s=4.0, frames_path=str(tmp_path / "frames.jsonl"),
+                               port=free_port(), log_dir=str(tmp_path / "logs"), loop=0, drain_timeout_s=30.0),
+                     until=until, on_run=on_run)
     inj = box["inj"]
     assert not inj.notes or len(inj.results) == 2, inj.notes
     stop, kill = inj.results

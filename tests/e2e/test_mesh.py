@@ -13,7 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from mmbev.mesh.processes import free_port, run_up
+from mmbev.mesh.processes import free_port
+
+from mmbev.mesh.run import UpOptions, run_up
 
 SCENE = "sim:urban"
 SEED = 11
@@ -36,9 +38,10 @@ def _frames(path):
 
 def _run(tmp_path, tag, **kw):
     results, frames = tmp_path / f"{tag}-results.json", tmp_path / f"{tag}-frames.jsonl"
-    summary = run_up(SCENE, SEED, kw.pop("mode", None), kw.pop("profile", None), DURATION_S, kw.pop("rate", 1.0),
-                     str(results), str(frames), free_port(), str(tmp_path / f"{tag}-logs"),
-                     tracking_results_path=str(tmp_path / f"{tag}-tracks.json"), **kw)
+    hooks = {k: kw.pop(k) for k in ("on_started", "on_run", "until") if k in kw}
+    summary = run_up(UpOptions(source=SCENE, seed=SEED, duration_s=DURATION_S, results_path=str(results),
+                               frames_path=str(frames), port=free_port(), log_dir=str(tmp_path / f"{tag}-logs"),
+                               tracking_results_path=str(tmp_path / f"{tag}-tracks.json"), **kw), **hooks)
     return summary, _frames(frames), json.loads(results.read_text())
 
 

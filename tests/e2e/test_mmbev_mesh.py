@@ -10,7 +10,9 @@ import os
 import numpy as np
 import pytest
 
-from mmbev.mesh.processes import free_port, run_up
+from mmbev.mesh.processes import free_port
+
+from mmbev.mesh.run import UpOptions, run_up
 
 SCENE, SEED, DURATION_S = "sim:urban", 11, 4.0
 REPLAY_RATE = 0.25
@@ -27,8 +29,9 @@ def mmbev_run(tmp_path_factory):
     os.environ.update(env)
     try:
         frames_path = tmp / "frames.jsonl"
-        summary = run_up(SCENE, SEED, None, "mmbev", DURATION_S, REPLAY_RATE, str(tmp / "results.json"),
-                         str(frames_path), free_port(), str(tmp / "logs"))
+        summary = run_up(UpOptions(source=SCENE, seed=SEED, profile="mmbev", duration_s=DURATION_S, rate=REPLAY_RATE,
+                                   results_path=str(tmp / "results.json"), frames_path=str(frames_path),
+                                   port=free_port(), log_dir=str(tmp / "logs")))
     finally:
         for k, v in old.items():
             if v is None:

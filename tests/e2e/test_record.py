@@ -11,7 +11,9 @@ import sys
 import pytest
 from mcap.reader import make_reader
 
-from mmbev.mesh.processes import free_port, run_up
+from mmbev.mesh.processes import free_port
+
+from mmbev.mesh.run import UpOptions, run_up
 from mmbev.record.mcap_writer import decode_foxglove
 from mmbev.transport.mcap_raw import decode_raw
 from mmbev.record import render
@@ -35,8 +37,8 @@ def recorded(tmp_path_factory):
              "plan"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     try:
-        summary = run_up(SCENE, SEED, None, None, DURATION_S, 1.0, None, None, port, str(tmp / "logs"),
-                         record_path=str(tmp / "run.mcap"), on_run=on_run)
+        summary = run_up(UpOptions(source=SCENE, seed=SEED, duration_s=DURATION_S, port=port, log_dir=str(tmp / "logs"),
+                                   record_path=str(tmp / "run.mcap")), on_run=on_run)
     finally:
         os.environ.pop("MMBEV_SIM__CACHE_DIR", None)
         proc = joined.get("proc")

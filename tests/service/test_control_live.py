@@ -145,7 +145,7 @@ def test_one_config_owner_the_control_plane_when_it_runs(mesh):
     """mmbev up's supervisor answers the config query only while no control plane is alive, and afterwards
     with the last version the control plane announced."""
     from mmbev.config.schema import load_config
-    from mmbev.mesh.processes import ConfigFallback
+    from mmbev.mesh.watch import ConfigFallback
     from mmbev.transport.runtime import open_session
     start, url = mesh
     with open_session(connect=[os.environ["MMBEV_ZENOH_CONNECT"]]) as session:

@@ -15,7 +15,9 @@ import time
 
 import pytest
 
-from mmbev.mesh.processes import free_port, observer_session
+from mmbev.mesh.processes import free_port
+
+from mmbev.mesh.watch import observer_session
 from mmbev.transport.runtime import open_session
 from service_procs import shmem_kb
 

@@ -162,7 +162,8 @@ def test_spares_load_before_the_source_and_each_process_cpu_is_metered(tmp_path)
     """mmbev up starts every hot spare before the source plays and waits until each says it is loaded
     (servicekit.standby writes <ready_dir>/<pid>.ready): processes.warm_spares; the run's CpuMeter reads each
     process's CPU from /proc."""
-    from mmbev.mesh.processes import CpuMeter, warm_spares
+    from mmbev.mesh.meters import CpuMeter
+    from mmbev.mesh.run import warm_spares
     c = Child("stage", [sys.executable, "-c", READY_CHILD, "0.6"], standby=True)
     sup = Supervisor([c], backoff_s=0.05, spare_delay_s=3600.0)
     sup.start()

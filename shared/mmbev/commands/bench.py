@@ -8,7 +8,7 @@
     the mesh; both sums are reported), split keyframe vs ROI frame, per stage; recall per criticality bucket
     (mmbev.evaluation.nuscenes.match_greedy, criticality.classify on the ground truth: all / geometry-critical /
     safety-critical / optional), on every processed frame.
-(b) The end-to-end mesh (mmbev.mesh.processes.run_up): dense sync vs scheduler-only vs mmbev on one short scene: frames per
+(b) The end-to-end mesh (mmbev.mesh.run.run_up): dense sync vs scheduler-only vs mmbev on one short scene: frames per
     scene, e2e mean / p95, the mandatory-set latency.
 Writes report.md, bench.json (headline keys at the top level) and PNG figures. Speed only as ratios of runs made
 side by side in this one invocation.
@@ -315,7 +315,8 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
     newest publications at each keyframe instant, evaluation.live_detections). Per profile: the median of each
     figure over its runs, recall pooled over them by bucket, and the runs themselves under "runs"."""
     from mmbev.config.schema import load_config
-    from mmbev.mesh.processes import free_port, run_up
+    from mmbev.mesh.processes import free_port
+    from mmbev.mesh.run import run_up, UpOptions
     from mmbev.stages.ingest.sources import open_source
     scenes = parse_mesh_scenes(scene, duration_s)
     sim = load_config().sim
@@ -339,8 +340,9 @@ def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profile
                          dur, prof, r + 1)
                 stem = out / f"mesh-{scenario}-{seed}-{prof}-{r}"
                 frames_path = Path(f"{stem}-frames.jsonl")
-                summary = run_up(f"sim:{scenario}", int(seed), None, prof, dur, 1.0, f"{stem}.json",
-                                 str(frames_path), free_port(), f"{stem}-logs", status_every_s=10.0)
+                summary = run_up(UpOptions(source=f"sim:{scenario}", seed=int(seed), profile=prof, duration_s=dur,
+                                           results_path=f"{stem}.json", frames_path=str(frames_path),
+                                           port=free_port(), log_dir=f"{stem}-logs", status_every_s=10.0))
                 frames = [json.loads(line) for line in open(frames_path) if line.strip()]
                 mand = [f["mandatory_latency_s"] for f in frames if f.get("mandatory_latency_s") is not None]
                 run = {k: summary.get(k) for k in MESH_KEYS}

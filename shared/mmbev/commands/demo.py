@@ -15,8 +15,9 @@ HELP = "run a 30 s synthetic scene through the whole mesh and summarise latency,
 
 
 def add_arguments(p) -> None:
+    from mmbev.config.schema import schema_default
     p.add_argument("--scenario", default="urban")
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seed", type=int, default=schema_default("sim.seed"))
     p.add_argument("--duration", type=float, default=30.0)
     p.add_argument("--mode", choices=("sync", "lockstep", "async"), default=None,
                    help="override the profile's scheduler (default: the config's, lockstep)")
@@ -107,13 +108,14 @@ def side_by_side(args, out: Path, summary: dict, baselines: list) -> list:
     """The demo's run beside the baseline profiles, each run on the same cached scene right after it: the live
     figures (frames out while playing, e2e, the lane, live recall by bucket, CPU per full frame)."""
     from mmbev.commands.bench import _live_recall
-    from mmbev.mesh.processes import run_up
+    from mmbev.mesh.run import run_up, UpOptions
     rows = [(args.profile or "mmbev (default)", summary, _live_recall(summary, str(out / "results.json")))]
     for prof in baselines:
         d = out / "baselines" / prof
         d.mkdir(parents=True, exist_ok=True)
-        s = run_up(f"sim:{args.scenario}", args.seed, None, prof, args.duration, 1.0, str(d / "results.json"),
-                   str(d / "frames.jsonl"), None, str(d / "logs"), status_every_s=0)
+        s = run_up(UpOptions(source=f"sim:{args.scenario}", seed=args.seed, profile=prof, duration_s=args.duration,
+                             results_path=str(d / "results.json"), frames_path=str(d / "frames.jsonl"),
+                             log_dir=str(d / "logs"), status_every_s=0))
         rows.append((prof, s, _live_recall(s, str(d / "results.json"))))
     lines = ["", f"## Side by side: the same {args.duration:g} s scene, run one after another", "",
              "| config | full frames out while playing | e2e mean / p95 (ms) | mandatory set: rate, p95 (ms) | "
@@ -179,7 +181,7 @@ def _num(v):
 def run(args) -> int:
     from mmbev.config.schema import ConfigError, load_config
     from mmbev.evaluation.nuscenes import EvaluationError, evaluate, recall_timeline
-    from mmbev.mesh.processes import run_up
+    from mmbev.mesh.run import run_up, UpOptions
     logging.basicConfig(level=logging.INFO, format="%(asctime)s demo %(levelname)s: %(message)s")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -193,9 +195,10 @@ def run(args) -> int:
             from mmbev.stages.ingest.sources import open_source
             log.info("rendering the scene into the cache first, so every configuration plays it alike")
             open_source(f"sim:{args.scenario}", args.seed, args.duration, cfg.sim.cache_dir, sim=cfg.sim).close()
-        summary = run_up(f"sim:{args.scenario}", args.seed, args.mode, args.profile, args.duration, 1.0,
-                         str(out / "results.json"), str(out / "frames.jsonl"), args.port, str(out / "logs"),
-                         status_every_s=args.status_every)
+        summary = run_up(UpOptions(source=f"sim:{args.scenario}", seed=args.seed, mode=args.mode, profile=args.profile,
+                                   duration_s=args.duration, results_path=str(out / "results.json"),
+                                   frames_path=str(out / "frames.jsonl"), port=args.port, log_dir=str(out / "logs"),
+                                   status_every_s=args.status_every))
         metrics = evaluate(summary["dataset"], out / "results.json", cfg)
     except (ConfigError, EvaluationError, ValueError) as e:
         print(f"mmbev demo: {e}", file=sys.stderr)

@@ -15,9 +15,10 @@ HELP = "kill, stop and restart every process of a running mesh in turn; the faul
 
 
 def add_arguments(p) -> None:
+    from mmbev.config.schema import schema_default
     from mmbev.mesh.faults import FAULTS, TARGETS
     p.add_argument("--scenario", default="urban")
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seed", type=int, default=schema_default("sim.seed"))
     p.add_argument("--profile", default=None)
     p.add_argument("--services", default=",".join(TARGETS), help="comma-separated, in order (default: all)")
     p.add_argument("--faults", default=",".join(FAULTS), help="comma-separated, applied to each service in turn")
@@ -30,7 +31,8 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from mmbev.config.schema import ConfigError
     from mmbev.mesh.faults import FAULTS, TARGETS, FaultInjector, report
-    from mmbev.mesh.processes import free_port, run_up
+    from mmbev.mesh.processes import free_port
+    from mmbev.mesh.run import run_up, UpOptions
     logging.basicConfig(level=logging.INFO, format="%(asctime)s faults %(levelname)s: %(message)s")
     services = [s for s in args.services.split(",") if s]
     faults = [f for f in args.faults.split(",") if f]
@@ -52,9 +54,9 @@ def run(args) -> int:
         inj.start()
 
     try:
-        summary = run_up(f"sim:{args.scenario}", args.seed, None, args.profile, 0.0, 1.0, None,
-                         str(out / "frames.jsonl"), args.port or free_port(), str(out / "logs"), loop=0, until=until,
-                         on_run=on_run)
+        summary = run_up(UpOptions(source=f"sim:{args.scenario}", seed=args.seed, profile=args.profile, loop=0,
+                                   frames_path=str(out / "frames.jsonl"), port=args.port or free_port(),
+                                   log_dir=str(out / "logs")), until=until, on_run=on_run)
     except (ConfigError, ValueError) as e:
         print(f"mmbev faults: {e}", file=sys.stderr)
         return 2

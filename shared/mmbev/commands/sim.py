@@ -10,8 +10,9 @@ HELP = "synthetic world: scene summary, --bench (sensor sets per second), --prev
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from mmbev.config.schema import schema_default
     parser.add_argument("--scenario", default="urban", help="scenario name (configs/scenarios) or a YAML path")
-    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--seed", type=int, default=schema_default("sim.seed"))
     parser.add_argument("--duration", type=float, default=None, help="seconds of scenario (default: its own)")
     parser.add_argument("--bench", action="store_true",
                         help="render the scenario as the live source does (JPEG images, keyframe truth) as fast as it "

@@ -14,9 +14,10 @@ HELP = "run the mesh on a looping scene for N minutes: memory, latency and error
 
 
 def add_arguments(p) -> None:
+    from mmbev.config.schema import schema_default
     p.add_argument("--minutes", type=float, default=30.0)
     p.add_argument("--scenario", default="urban")
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seed", type=int, default=schema_default("sim.seed"))
     p.add_argument("--profile", default=None)
     p.add_argument("--sample-s", type=float, default=10.0, help="memory and counter sampling period (s)")
     p.add_argument("--warmup-s", type=float, default=120.0, help="growth and drift are measured after this (s)")
@@ -26,7 +27,8 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from mmbev.config.schema import ConfigError
-    from mmbev.mesh.processes import free_port, run_up
+    from mmbev.mesh.processes import free_port
+    from mmbev.mesh.run import run_up, UpOptions
     from mmbev.mesh.soak import SoakSampler, figure, per_minute, summarise
     logging.basicConfig(level=logging.INFO, format="%(asctime)s soak %(levelname)s: %(message)s")
     if args.minutes <= 0:
@@ -44,9 +46,9 @@ def run(args) -> int:
         threading.Timer(args.minutes * 60.0, until.set).start()
 
     try:
-        summary = run_up(f"sim:{args.scenario}", args.seed, None, args.profile, 0.0, 1.0, None,
-                         str(out / "frames.jsonl"), args.port or free_port(), str(out / "logs"), loop=0, until=until, on_run=on_run,
-                         status_every_s=60.0)
+        summary = run_up(UpOptions(source=f"sim:{args.scenario}", seed=args.seed, profile=args.profile, loop=0,
+                                   frames_path=str(out / "frames.jsonl"), port=args.port or free_port(),
+                                   log_dir=str(out / "logs"), status_every_s=60.0), until=until, on_run=on_run)
     except (ConfigError, ValueError) as e:
         print(f"mmbev soak: {e}", file=sys.stderr)
         return 2

@@ -9,8 +9,9 @@ HELP = "start the whole mesh locally (synthetic urban by default), supervise it,
 
 
 def add_arguments(p) -> None:
+    from mmbev.config.schema import schema_default
     p.add_argument("--source", default="sim:urban", help="sim:SCENARIO | nuscenes:DIR | mcap:RUN.mcap")
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seed", type=int, default=schema_default("sim.seed"))
     p.add_argument("--mode", choices=("sync", "lockstep", "async"), default=None, help="override the profile's mode")
     p.add_argument("--profile", default=None, help="configs/profiles/NAME.yaml (e.g. dense)")
     p.add_argument("--config", default=None, help="config YAML (default configs/default.yaml)")
@@ -35,13 +36,14 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from mmbev.config.schema import ConfigError
-    from mmbev.mesh.processes import run_up
+    from mmbev.mesh.run import run_up, UpOptions
     logging.basicConfig(level=logging.INFO, format="%(asctime)s up %(levelname)s: %(message)s")
     try:
-        summary = run_up(args.source, args.seed, args.mode, args.profile, args.duration, args.rate, args.results,
-                         args.frames, args.port, args.log_dir, args.config, status_every_s=args.status_every,
-                         record_path=args.record, view_port=args.view,
-                         tracking_results_path=args.tracking_results, loop=args.loop)
+        summary = run_up(UpOptions(source=args.source, seed=args.seed, mode=args.mode, profile=args.profile,
+                                   config=args.config, duration_s=args.duration, rate=args.rate, loop=args.loop,
+                                   results_path=args.results, tracking_results_path=args.tracking_results,
+                                   frames_path=args.frames, port=args.port, log_dir=args.log_dir,
+                                   status_every_s=args.status_every, record_path=args.record, view_port=args.view))
     except (ConfigError, ValueError) as e:
         print(f"mmbev {getattr(args, 'command', 'up')}: {e}", file=sys.stderr)
         return 2

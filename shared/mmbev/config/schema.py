@@ -103,6 +103,8 @@ class SimConfig(_Section):
                              "pipeline it feeds instead of starving it (its clock slips instead)")
     cache_dir: str = Field(".cache/mmbev", description="Where the live source keeps what it rendered (a nuScenes "
                            "export per scenario, seed, duration and size) for repeat runs")
+    seed: int = Field(7, ge=0, le=2**31 - 1, description="The world's seed of every command that plays a world and is given no "
+                      "--seed (mmbev up, demo, sim, faults, soak)")
 
     def live(self) -> "SimConfig":
         """This config with the export size replaced by the live source's."""
@@ -497,6 +499,15 @@ class Config(_Section):
     transport: TransportConfig = Field(TransportConfig(), json_schema_extra=READ_ONLY)
     metrics: MetricsConfig = Field(MetricsConfig(), json_schema_extra=READ_ONLY)
     control: ControlConfig = Field(ControlConfig(), json_schema_extra=READ_ONLY)
+
+
+def schema_default(path: str):
+    """The schema's default of a dotted field ("pipeline.sweeps"): what a command's option defaults to, so no command
+    re-declares a value the schema owns."""
+    model, *names = Config, *path.split(".")
+    for name in names[:-1]:
+        model = model.model_fields[name].annotation
+    return model.model_fields[names[-1]].default
 
 
 def flagged_paths(flag: str, model: type = None, prefix: str = "") -> frozenset:

@@ -320,10 +320,12 @@ BOX_KEYS = ("sample_token", "translation", "size", "rotation", "velocity", "dete
             "attribute_name")
 
 
-def validate_results(data: Any, dataset_sample_tokens: set, max_boxes_per_sample: int = 500) -> None:
-    """Raise EvaluationError naming the first problem in a parsed detection-results document."""
-    from nuscenes.eval.detection.constants import ATTRIBUTE_NAMES, DETECTION_NAMES
-
+def validate_document(data: Any, dataset_sample_tokens: set, check_box, max_boxes_per_sample: int = 500,
+                      meta_required: bool = True) -> None:
+    """Raise EvaluationError naming the first problem in a parsed results document (detection or tracking): an object
+    with 'meta' (the META_KEYS flags: true or false; all of them when meta_required) and 'results' (sample token ->
+    list of at most max_boxes_per_sample boxes, every token the dataset's); check_box(where, token, box, sample_state)
+    checks each box (sample_state: a dict per sample, for checks across its boxes)."""
     if not isinstance(data, dict):
         raise EvaluationError(f"results must be a JSON object with 'meta' and 'results', got {type(data).__name__}")
     for key in ("meta", "results"):
@@ -334,7 +336,9 @@ def validate_results(data: Any, dataset_sample_tokens: set, max_boxes_per_sample
         raise EvaluationError(f"'meta' must be an object, got {type(meta).__name__}")
     for key in META_KEYS:
         if key not in meta:
-            raise EvaluationError(f"'meta' lacks '{key}' (it needs {list(META_KEYS)})")
+            if meta_required:
+                raise EvaluationError(f"'meta' lacks '{key}' (it needs {list(META_KEYS)})")
+            continue
         if not isinstance(meta[key], bool):
             raise EvaluationError(f"'meta.{key}' must be true or false, got {meta[key]!r}")
     results = data["results"]
@@ -349,20 +353,34 @@ def validate_results(data: Any, dataset_sample_tokens: set, max_boxes_per_sample
         if len(boxes) > max_boxes_per_sample:
             raise EvaluationError(f"results[{token!r}] has {len(boxes)} boxes; at most {max_boxes_per_sample} "
                                   "are allowed per sample")
+        state: dict = {}
         for i, box in enumerate(boxes):
             where = f"results[{token!r}][{i}]"
             if not isinstance(box, dict):
                 raise EvaluationError(f"{where} must be an object, got {type(box).__name__}")
-            check_box_geometry(where, box, token, BOX_KEYS)
-            if box["detection_name"] not in DETECTION_NAMES:
-                raise EvaluationError(f"{where}: unknown detection_name {box['detection_name']!r} "
-                                      f"(expected one of {sorted(DETECTION_NAMES)})")
-            score = box["detection_score"]
-            if not _is_number(score) or not math.isfinite(score):
-                raise EvaluationError(f"{where}: 'detection_score' must be a finite number, got {score!r}")
-            attribute = box["attribute_name"]
-            if not isinstance(attribute, str) or (attribute and attribute not in ATTRIBUTE_NAMES):
-                raise EvaluationError(f"{where}: unknown attribute_name {attribute!r}")
+            check_box(where, token, box, state)
+
+
+def check_score(where: str, key: str, score) -> None:
+    if not _is_number(score) or not math.isfinite(score):
+        raise EvaluationError(f"{where}: '{key}' must be a finite number, got {score!r}")
+
+
+def validate_results(data: Any, dataset_sample_tokens: set, max_boxes_per_sample: int = 500) -> None:
+    """Raise EvaluationError naming the first problem in a parsed detection-results document."""
+    from nuscenes.eval.detection.constants import ATTRIBUTE_NAMES, DETECTION_NAMES
+
+    def check_box(where, token, box, _):
+        check_box_geometry(where, box, token, BOX_KEYS)
+        if box["detection_name"] not in DETECTION_NAMES:
+            raise EvaluationError(f"{where}: unknown detection_name {box['detection_name']!r} "
+                                  f"(expected one of {sorted(DETECTION_NAMES)})")
+        check_score(where, "detection_score", box["detection_score"])
+        attribute = box["attribute_name"]
+        if not isinstance(attribute, str) or (attribute and attribute not in ATTRIBUTE_NAMES):
+            raise EvaluationError(f"{where}: unknown attribute_name {attribute!r}")
+
+    validate_document(data, dataset_sample_tokens, check_box, max_boxes_per_sample)
 
 
 def load_results(path, dataset_sample_tokens: set, split_tokens: Sequence[str]) -> dict:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import math
 import os
 import tempfile
 from pathlib import Path
@@ -26,8 +25,9 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
-from mmbev.evaluation.nuscenes import (META_KEYS, EvaluationError, _is_number, check_box_geometry, _json_safe,
-                                       _refuse_constant, default_eval_set, load_nuscenes, split_sample_tokens)
+from mmbev.evaluation.nuscenes import (META_KEYS, EvaluationError, _json_safe, _refuse_constant, check_box_geometry,
+                                       check_score, default_eval_set, load_nuscenes, split_sample_tokens,
+                                       validate_document)
 
 TRACKING_CONFIG = "tracking_nips_2019"
 TRACK_BOX_KEYS = ("sample_token", "translation", "size", "rotation", "velocity", "tracking_id", "tracking_name",
@@ -57,7 +57,7 @@ def tracking_id_of(box) -> Optional[str]:
 
 
 def tracking_entry(sample_token: str, detection_entry: Mapping, tracking_id: str) -> Optional[dict]:
-    """A detection-results box (mesh.processes.box_to_result, training.evaluate.ego_boxes_to_results) as a
+    """A detection-results box (mesh.results.box_to_result, training.evaluate.ego_boxes_to_results) as a
     tracking-results box; None for a class the tracking challenge does not track."""
     name = detection_entry["detection_name"]
     if name not in tracking_names():
@@ -112,51 +112,27 @@ def ground_truth_tracking_results(nusc, sample_tokens) -> dict:
 
 # ------------------------------------------------------------------------------------------------ validation
 def validate_tracking_results(data: Any, dataset_sample_tokens: set, max_boxes_per_sample: int = 500) -> None:
-    """Raise EvaluationError naming the first problem in a parsed tracking-results document."""
-    if not isinstance(data, dict):
-        raise EvaluationError(f"results must be a JSON object with 'meta' and 'results', got {type(data).__name__}")
-    for key in ("meta", "results"):
-        if key not in data:
-            raise EvaluationError(f"results file has no '{key}' key")
-    meta = data["meta"]
-    if not isinstance(meta, dict):
-        raise EvaluationError(f"'meta' must be an object, got {type(meta).__name__}")
-    for key in META_KEYS:
-        if key in meta and not isinstance(meta[key], bool):
-            raise EvaluationError(f"'meta.{key}' must be true or false, got {meta[key]!r}")
-    results = data["results"]
-    if not isinstance(results, dict):
-        raise EvaluationError(f"'results' must map sample tokens to box lists, got {type(results).__name__}")
-    unknown = [t for t in results if t not in dataset_sample_tokens]
-    if unknown:
-        raise EvaluationError(f"{len(unknown)} sample token(s) in results are not in the dataset, e.g. {unknown[0]!r}")
+    """Raise EvaluationError naming the first problem in a parsed tracking-results document (the envelope:
+    nuscenes.validate_document; 'meta' flags may be left out)."""
     names = set(tracking_names())
-    for token, boxes in results.items():
-        if not isinstance(boxes, list):
-            raise EvaluationError(f"results[{token!r}] must be a list of boxes, got {type(boxes).__name__}")
-        if len(boxes) > max_boxes_per_sample:
-            raise EvaluationError(f"results[{token!r}] has {len(boxes)} boxes; at most {max_boxes_per_sample} "
-                                  "are allowed per sample")
-        ids = set()
-        for i, box in enumerate(boxes):
-            where = f"results[{token!r}][{i}]"
-            if not isinstance(box, dict):
-                raise EvaluationError(f"{where} must be an object, got {type(box).__name__}")
-            if "tracking_id" not in box:
-                raise EvaluationError(f"{where} has no tracking_id: these are not tracking results (write them with "
-                                      "mmbev up --tracking-results or python -m mmbev.training.evaluate --tracking)")
-            check_box_geometry(where, box, token, TRACK_BOX_KEYS)
-            if not isinstance(box["tracking_id"], str) or not box["tracking_id"]:
-                raise EvaluationError(f"{where}: 'tracking_id' must be a non-empty string, got {box['tracking_id']!r}")
-            if box["tracking_id"] in ids:
-                raise EvaluationError(f"{where}: tracking_id {box['tracking_id']!r} appears twice in the sample")
-            ids.add(box["tracking_id"])
-            if box["tracking_name"] not in names:
-                raise EvaluationError(f"{where}: unknown tracking_name {box['tracking_name']!r} "
-                                      f"(expected one of {sorted(names)})")
-            score = box["tracking_score"]
-            if not _is_number(score) or not math.isfinite(score):
-                raise EvaluationError(f"{where}: 'tracking_score' must be a finite number, got {score!r}")
+
+    def check_box(where, token, box, sample):
+        if "tracking_id" not in box:
+            raise EvaluationError(f"{where} has no tracking_id: these are not tracking results (write them with "
+                                  "mmbev up --tracking-results or python -m mmbev.training.evaluate --tracking)")
+        check_box_geometry(where, box, token, TRACK_BOX_KEYS)
+        if not isinstance(box["tracking_id"], str) or not box["tracking_id"]:
+            raise EvaluationError(f"{where}: 'tracking_id' must be a non-empty string, got {box['tracking_id']!r}")
+        ids = sample.setdefault("ids", set())
+        if box["tracking_id"] in ids:
+            raise EvaluationError(f"{where}: tracking_id {box['tracking_id']!r} appears twice in the sample")
+        ids.add(box["tracking_id"])
+        if box["tracking_name"] not in names:
+            raise EvaluationError(f"{where}: unknown tracking_name {box['tracking_name']!r} "
+                                  f"(expected one of {sorted(names)})")
+        check_score(where, "tracking_score", box["tracking_score"])
+
+    validate_document(data, dataset_sample_tokens, check_box, max_boxes_per_sample, meta_required=False)
 
 
 def read_tracking_results(path) -> dict:

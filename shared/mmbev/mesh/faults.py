@@ -11,7 +11,7 @@ whether any other process exited or was restarted, how long until full detection
 the recovery point (the restart, or the SIGCONT), the longest gap of full frames and of the mandatory lane around
 the fault, the frames lost against the rate before it, and what GET /v1/status said meanwhile.
 
-`analyse` is pure (instants in, figures out); `FaultInjector` drives a RunHandle (mmbev.mesh.processes.run_up's
+`analyse` is pure (instants in, figures out); `FaultInjector` drives a RunHandle (mmbev.mesh.run.run_up's
 on_run hook) from its own thread and only touches processes and HTTP.
 """
 from __future__ import annotations

@@ -65,9 +65,10 @@ def summarise(runs: list) -> dict:
 
 
 def main(argv=None) -> int:
+    from mmbev.config.schema import schema_default
     p = argparse.ArgumentParser(prog="python -m mmbev.mesh.record_bench", description=__doc__.splitlines()[0])
     p.add_argument("--source", default="sim:urban")
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seed", type=int, default=schema_default("sim.seed"))
     p.add_argument("--duration", type=float, default=10.0, help="seconds of scene per run")
     p.add_argument("--pairs", type=int, default=2, help="plain + recorded runs, alternated")
     p.add_argument("--out", type=Path, default=Path("out/record-overhead"))

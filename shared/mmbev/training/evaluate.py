@@ -501,6 +501,7 @@ def _evaluate_real(args, cfg: Config, reader, scenes: list, models: dict, model_
 
 
 def main(argv=None) -> int:
+    from mmbev.config.schema import schema_default
     from mmbev.model.weights import load_weights
 
     p = argparse.ArgumentParser(prog="python -m mmbev.training.evaluate", description=__doc__.splitlines()[0])
@@ -517,7 +518,8 @@ def main(argv=None) -> int:
     p.add_argument("--models", nargs="+", choices=("fusion", "lidar"), default=["fusion", "lidar"])
     p.add_argument("--weights-dir", type=Path, default=None, help="default: the shipped model/weights/")
     p.add_argument("--score-threshold", type=float, default=0.1)
-    p.add_argument("--sweeps", type=int, default=10, help="LiDAR sweeps per frame (fewer on a world's first frames)")
+    p.add_argument("--sweeps", type=int, default=schema_default("pipeline.sweeps"),
+                   help="LiDAR sweeps per frame (fewer on a world's first frames)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--exports", type=Path, default=DEFAULT_EXPORTS, help="where the worlds' exports are cached")
     p.add_argument("--out", type=Path, default=Path("out/model-eval"))

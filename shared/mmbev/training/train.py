@@ -278,6 +278,7 @@ def load_model(path: Path, device: str | torch.device = "cpu") -> BEVFusion:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from mmbev.config.schema import schema_default
     p.add_argument("--model", choices=("fusion", "lidar"), default="fusion")
     p.add_argument("--dataset", default=None, metavar="nuscenes:DIR",
                    help="train on a real nuScenes-format dataset instead of synthetic worlds (--scenarios, --seeds, "
@@ -291,7 +292,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, default=10, help="training worlds per scenario (seeds 1000, 1001, ...)")
     p.add_argument("--frames-per-scene", type=int, default=8, help="sweeps taken from each world")
     p.add_argument("--sweep-step", type=int, default=20, help="sweeps between two samples of a world (20 = 1 s)")
-    p.add_argument("--sweeps", type=int, default=10, help="LiDAR sweeps per sample (ego-motion compensated)")
+    p.add_argument("--sweeps", type=int, default=schema_default("pipeline.sweeps"),
+                   help="LiDAR sweeps per sample (ego-motion compensated)")
     p.add_argument("--min-sweeps", type=int, default=2,
                    help="train on the newest k sweeps, k uniform in [min, --sweeps] (0: always all)")
     p.add_argument("--max-sweeps", type=int, default=0,

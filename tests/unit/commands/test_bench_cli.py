@@ -49,14 +49,15 @@ def test_quick_bench_writes_report_json_and_figures(tmp_path):
 def test_mesh_table_takes_the_median_of_its_runs_and_keeps_each_run(monkeypatch, tmp_path):
     """--mesh-repeats: the table's figures are medians over the interleaved runs (a loaded 2-core machine varies
     from run to run), every run stays in the JSON, and the runs alternate between configurations."""
-    import mmbev.mesh.processes as mesh_mod
+    import mmbev.mesh.run as mesh_mod
     calls = []
     e2e = {"dense": [9.0, 30.0, 12.0], "mmbev": [0.5, 0.4, 2.0]}
 
-    def fake_run_up(source, seed, mode, profile, duration_s, rate, results, frames_path, port, log_dir, **_):
+    def fake_run_up(opts, **_):
+        profile = opts.profile
         k = sum(1 for c in calls if c == profile)
         calls.append(profile)
-        with open(frames_path, "w") as f:
+        with open(opts.frames_path, "w") as f:
             f.write(json.dumps({"mandatory_latency_s": e2e[profile][k] / 2}) + "\n")
         return {"frames": 10 + k, "frames_live": 5 + k, "e2e_mean_s": e2e[profile][k], "e2e_p95_s": 2 * e2e[profile][k],
                 "roi_frames": k, "lidar_only_frames": 0, "restarts": {"sync": 0, "fusion_head": k}}

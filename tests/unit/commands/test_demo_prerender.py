@@ -28,11 +28,11 @@ def test_the_scene_is_cached_before_the_first_run_when_there_are_baselines(tmp_p
         calls.append(("render", spec, seed, duration_s, stream))
         return FakeSource()
 
-    def fake_run_up(source, seed, *a, **kw):
-        calls.append(("run", source, seed))
+    def fake_run_up(opts, **kw):
+        calls.append(("run", opts.source, opts.seed))
         raise ValueError("stop here")  # demo.run reports it and returns 2
 
-    import mmbev.mesh.processes as processes
+    import mmbev.mesh.run as processes
     import mmbev.stages.ingest.sources as sources
     monkeypatch.setattr(sources, "open_source", fake_open_source)
     monkeypatch.setattr(processes, "run_up", fake_run_up)

@@ -18,7 +18,7 @@ from mmbev.core.sensors import Box3D
 from mmbev.evaluation.nuscenes import EvaluationError, load_nuscenes, split_sample_tokens
 from mmbev.evaluation.tracking import (evaluate_tracking, ground_truth_tracking_results, track_boxes,
                                        tracking_document, validate_tracking_results)
-from mmbev.mesh.processes import Recorder, box_to_result, results_documents
+from mmbev.mesh.results import box_to_result, Recorder, results_documents
 
 
 @pytest.fixture(scope="module")

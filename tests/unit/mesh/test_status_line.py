@@ -2,7 +2,7 @@
 import time
 from types import SimpleNamespace
 
-from mmbev.mesh.processes import live_status_line
+from mmbev.mesh.watch import live_status_line
 
 
 def _recorder(n_frames, n_lane):

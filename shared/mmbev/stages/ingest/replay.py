@@ -58,8 +58,9 @@ class Replay:
     @staticmethod
     def add_arguments(p) -> None:
         """The replay's command-line options (`mmbev service ingest`)."""
+        from mmbev.config.schema import schema_default
         p.add_argument("--source", default="sim:urban", help="sim:SCENARIO | nuscenes:DIR | mcap:RUN.mcap")
-        p.add_argument("--seed", type=int, default=7)
+        p.add_argument("--seed", type=int, default=schema_default("sim.seed"))
         p.add_argument("--duration", type=float, default=0.0, help="seconds of source time; 0 = until the source ends")
         p.add_argument("--rate", type=float, default=1.0, help="replay speed factor (2 = twice real time)")
         p.add_argument("--wait-for", default=",".join(s for s in topics.SERVICES if s not in ("ingest", "control")),
