@@ -1,6 +1,7 @@
 """What every service (and `mmbev up`) accepts off the wire: one decoder per input topic (DECODERS), each the
 message type's own check (transport.messages) plus the schema of the metadata its consumers read — the per-frame
-record (frame id, stamps, ego pose, stage timings, wall stamps), the coordinator's plan, a status record, the rig.
+record (transport.records.FrameRecord: frame id, stamps, ego pose, stage timings, wall stamps), the coordinator's
+plan, a status record, the rig.
 
 A message that fails raises messages.DecodeError(reason, detail): the subscriber counts it per reason (its
 `decode_errors`, on status/<service> and in the metrics), logs the first of each reason once, and drops it. So a
@@ -18,7 +19,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from mmbev.transport import messages
+from mmbev.transport import messages, records
 from mmbev.transport.messages import (MAX_COORD_M, MAX_SPEED_MPS, QUAT_NORM, STAMP_MAX_NS, DecodeError, Message,
                                       _short)
 
@@ -117,57 +118,17 @@ def _str_to(check):
     return run
 
 
-def _walls(where, name, v):
-    if not isinstance(v, list) or len(v) != 3:
-        _fail("garbage", where, name, v, "not [arrival, pickup, publish]")
-    for x in v:
-        _count(where, name, x)
-
-
-def _pair(where, name, v):
-    if not isinstance(v, list) or len(v) != 2:
-        _fail("garbage", where, name, v, "not two ints")
-    for x in v:
-        _count(where, name, x)
-
-
-def _plan_field(where, name, v):
-    if v is not None:
-        check_plan(v, f"{where} plan")
-
-
-# The per-frame record (stages.record.frame_meta and what each stage adds): field -> check, applied where present.
-FRAME_FIELDS: dict = {
-    "frame": _count, "sweeps": _count_or_none, "sample_index": _count_or_none, "plan_id": _count_or_none,
-    "lidar_points": _count_or_none, "lidar_points_kept": _count_or_none, "windows": _count_or_none,
-    "coasted": _count_or_none, "lidar_roi_count": _count_or_none, "mandatory_roi_count": _count_or_none,
-    "camera_roi_count": _count_or_none, "crop_downsample": _count_or_none, "mandatory_objects_followed": _count_or_none,
-    "exposure_wall_ns": _count, "bundle_wall_ns": _count, "output_wall_ns": _count, "ingest_wall_ns": _count,
-    "full_frame_stamp_ns": _count,
-    "keyframe": _bool, "lidar_only": _bool, "inputs_valid": _bool, "mandatory": _bool, "plan_keyframe": _bool,
-    "plan_full_frame": _bool,
-    "sample_token": _str, "lane": _str, "detector": _str,
-    "t": _vec3, "q": _quat,
-    "resolution": _number_or_none, "slop_s": _number_or_none, "roi_point_fraction": _number_or_none,
-    "camera_pixels_fraction": _number_or_none, "decode_fraction": _number_or_none, "e2e_latency_s": _number_or_none,
-    "mandatory_latency_s": _number_or_none, "camera_age_s": _number_or_none, "coasted_age_max_s": _number_or_none,
-    "lidar_cell_fraction": _number_or_none, "coasted_tracks": _str_to(_number_or_none),
-    "cameras": _str_to(_count), "stage_s": _str_to(_number_or_none), "walls": _str_to(_walls),
-    "missing_cameras": _strs, "cameras_used": _strs, "roi_cameras": _strs, "invalid_inputs": _strs,
-    "crop_hw": _pair, "plan": _plan_field,
-}
-
-
 def check_frame_record(msg: Message, required: tuple = ()) -> Message:
-    """msg.meta as a per-frame record: the `required` fields present, every FRAME_FIELDS field it has well typed."""
+    """msg.meta as a per-frame record: the `required` fields present, every field it has as transport.records'
+    FrameRecord types it, and its plan (if any) a plan (check_plan)."""
     where = f"{msg.message_type} record"
     meta = msg.meta
     for name in required:
         if name not in meta:
             raise DecodeError("garbage", f"{where} lacks {name!r}")
-    for name, check in FRAME_FIELDS.items():
-        if name in meta:
-            check(where, name, meta[name])
+    records.check(meta, where)
+    if meta.get("plan") is not None:
+        check_plan(meta["plan"], f"{where} plan")
     return msg
 
 

@@ -1,14 +1,16 @@
 """The per-frame record each stage carries forward to the next (frame id, stamps, ego pose, stage timings and
-wall stamps), in every message's meta."""
+wall stamps), in every message's meta; its fields are transport.records.FrameRecord's."""
 from __future__ import annotations
+
+from mmbev.transport.records import FrameRecord
+
+CARRIED = FrameRecord.carried()  # what a stage copies forward from its input's record
 
 
 def frame_meta(src: dict, **extra) -> dict:
     """Copy the per-frame fields a downstream stage must keep (frame id, stamps, keyframe, sample token, ego pose,
     stage timings so far) and add `extra`; stage timings merge instead of replacing."""
-    keep = ("frame", "exposure_wall_ns", "keyframe", "sample_index", "sample_token", "t", "q", "sweeps",
-            "resolution", "cameras", "missing_cameras", "stage_s", "bundle_wall_ns", "plan", "slop_s", "walls")
-    out = {k: src[k] for k in keep if k in src}
+    out = {k: src[k] for k in CARRIED if k in src}
     stage = dict(out.get("stage_s", {}))
     stage.update(extra.pop("stage_s", {}))
     out["stage_s"] = stage

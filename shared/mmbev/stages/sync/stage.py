@@ -27,6 +27,7 @@ from mmbev.coordinator.coordination import parse_plan, plan_for_bundle, pose_mat
 from mmbev.core.health import InputHealth
 from mmbev.stages.sync.bundle import CameraBuffer, SweepBuffer, assemble_bundle
 from mmbev.transport import messages
+from mmbev.transport.records import FrameRecord
 
 LOCKSTEP_TIMEOUT_S = 5.0  # lockstep: a frame the fusion head never answers (lost, crashed stage) releases the next
 
@@ -262,21 +263,21 @@ class SyncStage:
         arrays = {"points": bundle.points}
         for ch, f in bundle.cameras.items():
             arrays[f"jpeg/{ch}" if f.jpeg is not None else f"image/{ch}"] = f.jpeg if f.jpeg is not None else f.image
-        meta = {
-            "frame": frame, "exposure_wall_ns": int(meta_in.get("exposure_wall_ns", sweep.stamp_ns)),
-            "keyframe": bool(sweep.is_key_frame), "sample_index": sweep.sample_index,
-            "sample_token": meta_in.get("sample_token", ""),
-            "t": [float(v) for v in sweep.ego_pose.translation], "q": [float(v) for v in sweep.ego_pose.rotation],
-            "sweeps": bundle.sweeps, "far_sweeps": bundle.far_sweeps, "cameras": {ch: int(f.stamp_ns) for ch, f in bundle.cameras.items()},
-            "missing_cameras": list(bundle.missing_cameras),
-            "resolution": float((bundle_plan or {}).get("resolution_scale", 1.0)) / pc.image_reduce,
-            "plan": bundle_plan, "slop_s": slop_s, "bundle_wall_ns": time.time_ns(),
-            "stage_s": {"sync": (time.time_ns() - t_start) * 1e-9},
-        }
-        walls[2] = meta["bundle_wall_ns"]
-        meta["walls"] = {"sync": walls}
+        walls[2] = time.time_ns()
+        stage_walls = {"sync": walls}
         if isinstance(meta_in.get("ingest_wall_ns"), int):  # when ingest published the sweep
-            meta["walls"]["ingest"] = [int(meta_in["ingest_wall_ns"])] * 3
+            stage_walls["ingest"] = [int(meta_in["ingest_wall_ns"])] * 3
+        meta = FrameRecord.build(
+            frame=frame, exposure_wall_ns=int(meta_in.get("exposure_wall_ns", sweep.stamp_ns)),
+            keyframe=bool(sweep.is_key_frame), sample_index=sweep.sample_index,
+            sample_token=meta_in.get("sample_token", ""),
+            t=[float(v) for v in sweep.ego_pose.translation], q=[float(v) for v in sweep.ego_pose.rotation],
+            sweeps=bundle.sweeps, far_sweeps=bundle.far_sweeps,
+            cameras={ch: int(f.stamp_ns) for ch, f in bundle.cameras.items()},
+            missing_cameras=list(bundle.missing_cameras),
+            resolution=float((bundle_plan or {}).get("resolution_scale", 1.0)) / pc.image_reduce,
+            plan=bundle_plan, slop_s=slop_s, bundle_wall_ns=walls[2],
+            stage_s={"sync": (walls[2] - t_start) * 1e-9}, walls=stage_walls)
         if bundle.missing_cameras:
             self.counter.count("missing_camera", f"frame {frame}: no frame within {slop_s}s from "
                                                  f"{', '.join(bundle.missing_cameras)}")
