@@ -85,7 +85,7 @@ def plans() -> tuple:
 
 
 def record(frame=3, plan=True) -> dict:
-    """A per-frame record as the stages carry it (stages.record.frame_meta)."""
+    """A per-frame record as the stages carry it (transport.records.frame_meta)."""
     now = time.time_ns()
     meta = {"frame": frame, "exposure_wall_ns": now, "keyframe": False, "sample_index": None, "sample_token": "tok",
             "t": [411.3, 1180.9, 0.0], "q": [0.57, -0.0, 0.01, 0.82], "sweeps": 3, "resolution": 0.25,

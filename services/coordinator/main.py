@@ -26,7 +26,7 @@ def main(args, node=None) -> int:
     counter = servicekit.FrameCounter("coordinator")
     with servicekit.open_node("coordinator", cfg, node, announce=True) as node:
         servicekit.lower_priority(cfg, "coordinator")  # plans are for the full frame: optional work
-        live = servicekit.LiveConfig.attach(node, cfg)
+        live = servicekit.attach_live_config(node, cfg)
         status = servicekit.StatusReporter(node, "coordinator", live=live)
         det_sub, truth_sub, lane_sub, ego_sub = (inputs.subscriber(node, n) for n in (
             "detections", "truth", "detections/mandatory", "sensor/ego"))

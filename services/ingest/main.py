@@ -34,7 +34,7 @@ def main(args, node=None) -> int:
                EgoState: (node.publisher(topics.topic("sensor/ego")), messages.encode_ego_state),
                GroundTruth: (node.publisher(topics.topic("truth")), messages.encode_ground_truth)}
         cams = {ch: node.publisher(topics.camera_topic(ch)) for ch in source.rig.cameras}
-        status = servicekit.StatusReporter(node, "ingest", live=servicekit.LiveConfig.attach(node, cfg))
+        status = servicekit.StatusReporter(node, "ingest", live=servicekit.attach_live_config(node, cfg))
         node.publisher(topics.topic("calibration")).put(messages.Message(
             "calibration", servicekit.now_ns(), "ego", meta={"rig": rig_to_dict(source.rig)}))
         servicekit.wait_for_services(node, {s for s in args.wait_for.split(",") if s}, args.wait_timeout_s)

@@ -37,7 +37,7 @@ def _live_merge(base: dict, incoming: dict, live: frozenset, prefix: str = "") -
 class LiveConfig:
     """The config a running service reads every loop: the control plane's changes applied without a restart.
 
-        live = servicekit.LiveConfig.attach(node, cfg)   # subscribes to config/update, fetches the version
+        live = servicekit.attach_live_config(node, cfg)  # subscribes to config/update, fetches the version
         while node.ok():
             cfg = live.poll()                      # one Config for this whole iteration: swapped, never mutated
 

@@ -138,7 +138,7 @@ class CoordinatorCore:
         self.scan_part = 0  # the rolling scan's next stripe (keyframe.rolling_parts)
 
     def configure(self, cfg) -> bool:
-        """Take the config in force now (servicekit.LiveConfig.poll() of this frame): everything built from the old
+        """Take the config in force now (config.live.LiveConfig.poll() of this frame): everything built from the old
         one (ROI thresholds, the planner's knobs and sync window, the keyframe policy) follows it at the next plan.
         What was learnt (latency model, detection cache, keyframe phase) is kept. True when something changed."""
         if cfg is self.cfg or cfg == self.cfg:

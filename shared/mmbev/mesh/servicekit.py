@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Any, Optional
 
 from mmbev import __version__
-from mmbev.config.live import LiveConfig as _PureLiveConfig
+from mmbev.config.live import LiveConfig
 from mmbev.config.schema import Config, load_config
 
 log = logging.getLogger("mmbev.service")
@@ -130,29 +130,25 @@ class FrameCounter:
             log.warning("%s: %s: %s (further ones are only counted)", self.name, what, detail)
 
 
-class LiveConfig(_PureLiveConfig):
-    """config.live.LiveConfig attached to a node (see there)."""
-
-    @classmethod
-    def attach(cls, node, cfg: Config, fetch_timeout_s: float = 0.5, fetch_window_s: float = 2.0) -> "LiveConfig":
-        """Subscribe to config/update first (so nothing is missed), then fetch the current version (latest value
-        of `config`, answered by the control plane) so a restarted service starts with it. A session that has
-        just opened may not reach the answering queryable yet, so the fetch is retried for fetch_window_s (the
-        periodic announcement catches a service up later in any case)."""
-        from mmbev.transport import topics
-        # Each update carries the whole config, so only the newest matters: a ring of one (never backs up into
-        # zenoh, even in a process that polls rarely) instead of the table's FIFO.
-        live = cls(cfg, node.subscriber(topics.topic("config/update")), node.service)
-        deadline = time.monotonic() + fetch_window_s
-        while True:
-            current = node.get_latest(topics.topic("config"), timeout=fetch_timeout_s)
-            if current is not None:
-                live.offer(current.meta)
-                break
-            if time.monotonic() >= deadline or not node.ok():
-                break
-            time.sleep(0.2)
-        return live
+def attach_live_config(node, cfg: Config, fetch_timeout_s: float = 0.5, fetch_window_s: float = 2.0) -> LiveConfig:
+    """A config.live.LiveConfig wired to a node: subscribe to config/update first (so nothing is missed), then fetch
+    the current version (latest value of `config`, answered by the control plane) so a restarted service starts
+    with it. A session that has just opened may not reach the answering queryable yet, so the fetch is retried for
+    fetch_window_s (the periodic announcement catches a service up later in any case)."""
+    from mmbev.transport import topics
+    # Each update carries the whole config, so only the newest matters: a ring of one (never backs up into zenoh,
+    # even in a process that polls rarely) instead of the table's FIFO.
+    live = LiveConfig(cfg, node.subscriber(topics.topic("config/update")), node.service)
+    deadline = time.monotonic() + fetch_window_s
+    while True:
+        current = node.get_latest(topics.topic("config"), timeout=fetch_timeout_s)
+        if current is not None:
+            live.offer(current.meta)
+            break
+        if time.monotonic() >= deadline or not node.ok():
+            break
+        time.sleep(0.2)
+    return live
 
 
 class HeapTrimmer:
@@ -541,6 +537,6 @@ def pipeline_stage(name: str, args, model: bool = False, model_name: Optional[st
     detector = load_detector(cfg, name, model_name) if model else None
     with open_node(name, cfg, node) as node:
         lower_priority(cfg, name)  # after the session opened: its network threads keep the normal priority
-        live = LiveConfig.attach(node, cfg)
+        live = attach_live_config(node, cfg)
         status = StatusReporter(node, name, live=live, trim_s=cfg.detector.memory_trim_s if model else 0.0)
         yield Stage(cfg, counter, detector, node, live, status, wait_for_rig(node))

@@ -3,7 +3,7 @@ timings and wall stamps, what each stage adds), typed once.
 
 FrameRecord is the one definition:
 - the producer builds the record with it (sync's bundle: FrameRecord.build);
-- each stage carries the fields marked `carried` forward (stages.record.frame_meta reads them from here);
+- each stage carries the fields marked `carried` forward (frame_meta, below);
 - every consumer's decoder checks what a record holds against it (mesh.inputs.check_frame_record: check());
 - the recorder and the tests read the same fields.
 
@@ -53,7 +53,7 @@ Walls = Annotated[list[Count], _length(3)]  # a stage's [arrival, pickup, publis
 Pair = Annotated[list[Count], _length(2)]
 Names = list[StrictStr]
 
-CARRIED = {"carried": True}  # a field every stage copies forward (stages.record.frame_meta)
+CARRIED = {"carried": True}  # a field every stage copies forward (frame_meta)
 
 
 class FrameRecord(BaseModel):
@@ -132,6 +132,7 @@ class FrameRecord(BaseModel):
         return fields
 
 
+_CARRIED_FIELDS = FrameRecord.carried()
 _RANGE = {"greater_than", "greater_than_equal", "less_than", "less_than_equal", "value_error"}
 
 
@@ -147,3 +148,17 @@ def check(meta: dict, where: str) -> dict:
         name = ".".join(str(x) for x in e["loc"])
         raise DecodeError(reason, f"{where} {name!r} = {_short(e.get('input'))}: {e['msg']}") from None
     return meta
+
+
+def frame_meta(src: dict, **extra) -> dict:
+    """Copy the per-frame fields a downstream stage must keep (frame id, stamps, keyframe, sample token, ego pose,
+    stage timings so far) and add `extra`; stage timings merge instead of replacing."""
+    out = {k: src[k] for k in _CARRIED_FIELDS if k in src}
+    stage = dict(out.get("stage_s", {}))
+    stage.update(extra.pop("stage_s", {}))
+    out["stage_s"] = stage
+    walls = dict(out.get("walls", {}))  # stage -> [arrival, pickup, publish] wall ns (timing.breakdown)
+    walls.update(extra.pop("walls", {}))
+    out["walls"] = walls
+    out.update(extra)
+    return out

@@ -6,7 +6,7 @@ import pytest
 
 import hostile_payloads as hp
 from mmbev.mesh.inputs import check_frame_record
-from mmbev.stages.record import frame_meta
+from mmbev.transport.records import frame_meta
 from mmbev.transport.messages import DecodeError, Message
 from mmbev.transport.records import FrameRecord, check
 

@@ -21,7 +21,7 @@ from mmbev.coordinator.coordination import camera_crops, is_roi_frame
 from mmbev.core.health import InputHealth
 from mmbev.core.geometry import BevGrid
 from mmbev.stages.camera.ipm import IpmEncoder
-from mmbev.stages.record import frame_meta
+from mmbev.transport.records import frame_meta
 from mmbev.transport import messages
 
 _READ = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,

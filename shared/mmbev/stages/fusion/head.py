@@ -27,7 +27,7 @@ from mmbev.core.health import InputHealth
 from mmbev.stages.camera.ipm import IpmEncoder
 from mmbev.stages.fusion.decode import decode_plan
 from mmbev.stages.fusion.tracking import Tracker
-from mmbev.stages.record import frame_meta
+from mmbev.transport.records import frame_meta
 from mmbev.transport import messages
 from mmbev.transport.messages import Detections
 

@@ -23,7 +23,7 @@ from typing import Optional
 
 from mmbev.coordinator.coordination import lidar_keep_mask, mandatory_first_decode, plan_spans, span_point_mask
 from mmbev.core.health import InputHealth
-from mmbev.stages.record import frame_meta
+from mmbev.transport.records import frame_meta
 from mmbev.stages.lidar.proposer import propose
 from mmbev.transport import messages
 
