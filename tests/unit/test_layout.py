@@ -113,6 +113,27 @@ def test_logger_names_are_not_imports(tmp_path):
     assert imports_of(probe) == set()
 
 
+PURE = ("core", "config", "coordinator", "sim", "nuscenes_io", "model", "stages", "evaluation", "training")
+SHELL_MODULES = ("zenoh", "fastapi", "uvicorn", "mmbev.transport.runtime", "mmbev.transport.router")
+
+
+def test_the_pure_core_imports_no_transport_shell():
+    """Geometry, criticality, ROIs, sync, voxelisation, the model and the metrics: no Zenoh, no FastAPI, anywhere in
+    the file (the services and mesh wire them to the network)."""
+    bad = []
+    for f in library_files():
+        if own_layer(f) not in PURE:
+            continue
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = ([node.module] if isinstance(node, ast.ImportFrom) and node.module else
+                     [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            names += [f"{node.module}.{a.name}" for a in getattr(node, "names", []) if isinstance(node, ast.ImportFrom)
+                      and node.module]
+            bad += [f"{f.relative_to(PKG)} imports {n}" for n in names
+                    if any(n == m or n.startswith(m + ".") for m in SHELL_MODULES)]
+    assert bad == []
+
+
 def test_every_service_is_a_short_loop_with_an_injectable_node():
     for main in sorted(SERVICES.glob("*/main.py")):
         lines = main.read_text().splitlines()
