@@ -24,7 +24,7 @@ class FakeSubscriber:
             return None
         self.received += 1
         msg = self.items.pop(0)
-        self.last_header, self.last_arrival_wall_ns = {"m": msg.meta}, time.time_ns()
+        self.last_header, self.last_arrival_wall_ns = {"m": getattr(msg, "meta", {})}, time.time_ns()
         return msg
 
 
@@ -110,3 +110,30 @@ def test_a_stage_waiting_for_the_calibration_asks_about_once_a_second_not_in_a_b
     node = Unanswered()
     assert servicekit.wait_for_rig(node) is None
     assert node.asked <= 2 and node.waited >= 0.9 * servicekit.RIG_RETRY_S
+
+
+def test_the_coordinator_loop_plans_the_next_frame_from_detections_on_an_injected_node(monkeypatch):
+    """ego state and detections in, the frame's criticality and the next frame's plan out: a standing car 8 m ahead of
+    an ego at 10 m/s is geometry- and safety-critical, and the plan puts a mandatory LiDAR ROI on it."""
+    from mmbev.core.sensors import Box3D, EgoPose, EgoState
+    from services.coordinator.main import main
+    monkeypatch.setenv("MMBEV_LANE__OPTIONAL_NICE", "0")  # the test process keeps its priority
+    now = time.time_ns()
+    car = Box3D("car", np.array([8.0, 0.0, 0.8]), np.array([1.9, 4.5, 1.6]), 0.0, np.zeros(2), score=0.9, track_id=1)
+    det = messages.Detections(1_000_000_000, [car], "global",
+                              {"frame": 0, "exposure_wall_ns": now, "t": [0.0, 0.0, 0.0], "q": [1.0, 0.0, 0.0, 0.0],
+                               "stage_s": {}, "walls": {}, "output_wall_ns": now})
+    ego = EgoState(990_000_000, EgoPose(990_000_000, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])),
+                   np.array([10.0, 0.0, 0.0]), 10.0, 0.0, 0.0)
+    calib = messages.Message("calibration", 1, "ego", meta={"rig": rig_to_dict(load_rig())})
+    node = FakeNode("coordinator", {"sensor/ego": [ego], "detections": [det]}, {"calibration": calib})
+    args = argparse.Namespace(config=None, profile=None, mode=None, robot=None)
+    assert main(args, node=node) == 0
+    (crit,) = node.pubs["criticality"].sent
+    assert crit.meta["frame"] == 0 and crit.meta["objects"] == 1 and crit.meta["inputs_valid"], crit.meta
+    # standing car, ego at 10 m/s: in the braking cone and about 0.6 s from contact
+    assert crit.meta["geometry"] == crit.meta["safety"] == crit.meta["mandatory"] == 1, crit.meta
+    assert 0 < crit.meta["min_ttc_s"] < 1.0 and crit.meta["ego_speed_mps"] == 10.0
+    (plan,) = node.pubs["plan"].sent
+    assert plan.meta["source_frame"] == 0
+    assert any(plan.meta["lidar_roi_mandatory"]), plan.meta
