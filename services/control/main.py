@@ -1,5 +1,5 @@
-"""control: the HTTP control plane (FastAPI, app.py; uvicorn on control.host:control.port) and the owner of the
-run's versioned config on Zenoh (plane.py: each version on config/update and as the latest value of `config`)."""
+"""control: the HTTP control plane (FastAPI, mmbev.control; uvicorn on control.host:control.port) and the owner of
+the run's versioned config on Zenoh (plane.py: each version on config/update and as the latest value of `config`)."""
 from __future__ import annotations
 
 import logging
@@ -18,7 +18,9 @@ def add_arguments(p) -> None:
 
 def main(args, node=None) -> int:
     import uvicorn  # FastAPI only in this process, not in every `mmbev service`
-    from .app import create_app, jsonable, startup_token
+    from mmbev.control.app import create_app
+    from mmbev.control.auth import startup_token
+    from mmbev.control.problems import jsonable
     from .plane import Announcer, ZenohMesh, open_history, restored_store
     cfg = servicekit.service_config(args)
     cc = cfg.control

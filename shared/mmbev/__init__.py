@@ -20,6 +20,7 @@ LAYERS = (
     ("evaluation", "nuScenes metrics and criticality-bucketed recall, live scoring, tracking metrics, misses"),
     ("mesh", "the process table, supervisor, service shell and its metrics, wire decoders, faults, soak"),
     ("record", "Foxglove forms, the MCAP recorder, the live recorder and viewer, renders"),
+    ("control", "the control plane's HTTP API (FastAPI routers over the config store and a view of the mesh)"),
     ("training", "training, offline evaluation and the network's benchmark"),
     ("services", "services/<process>/main.py: each process's loop, wired to Zenoh"),
     ("commands", "one module per `mmbev` subcommand"),

@@ -84,7 +84,7 @@ def test_workstation_compose_runs_the_whole_mesh_from_one_image():
 def test_without_a_token_file_the_control_plane_is_read_only_never_the_example_token(tmp_path):
     """No MMBEV_CONTROL_TOKEN_FILE: no token file configured (read-only control plane), and the secret is not the
     example file, whose placeholder the control plane refuses anyway. With one: that file, read from the secret."""
-    from services.control.app import PLACEHOLDER_TOKENS, load_token
+    from mmbev.control.auth import PLACEHOLDER_TOKENS, load_token
     model = _render("docker-compose.yml")
     control = model["services"]["control"]
     assert control["environment"]["MMBEV_CONTROL__TOKEN_FILE"] == ""

@@ -160,7 +160,7 @@ class Consumers:
         self.scorer.feed(time.time_ns(), None, [det], [], [])
 
     def _criticality(self, name, msg):
-        from services.control.app import jsonable
+        from mmbev.control.problems import jsonable
         jsonable(msg.meta)
 
     def _config(self, name, msg):
@@ -177,7 +177,7 @@ class Consumers:
 
     def _status(self, name, msg):
         from mmbev.mesh.supervisor import StallWatch
-        from services.control.app import jsonable
+        from mmbev.control.problems import jsonable
         meta = msg.meta
         primary = (meta.get("inputs") or {}).get("bundle")
         StallWatch().observe("sync", meta.get("counters") or {}, int((primary or {}).get("received") or 0), 1.0)

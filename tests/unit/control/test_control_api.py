@@ -22,8 +22,9 @@ import schemathesis
 from mmbev.config.schema import Config, ConfigError, load_config
 from mmbev.config.sqlite_backend import SqliteBackend
 from mmbev.config.store import ConfigStore
-from services.control.app import (PLACEHOLDER_TOKENS, PROBLEM_JSON, PROBLEMS, TOKEN_ENV, create_app, jsonable,
-                                  load_token)
+from mmbev.control.app import create_app
+from mmbev.control.auth import PLACEHOLDER_TOKENS, load_token
+from mmbev.control.problems import PROBLEM_JSON, PROBLEMS, TOKEN_ENV, jsonable
 
 REPO = Path(__file__).resolve().parents[3]
 
