@@ -383,24 +383,34 @@ def validate_results(data: Any, dataset_sample_tokens: set, max_boxes_per_sample
     validate_document(data, dataset_sample_tokens, check_box, max_boxes_per_sample)
 
 
-def load_results(path, dataset_sample_tokens: set, split_tokens: Sequence[str]) -> dict:
-    """Parse and validate a results file; every split sample must be present (the devkit requires it)."""
+def read_results_json(path) -> Any:
+    """A results file parsed (detection or tracking); NaN / Infinity are not JSON and are refused at parse time
+    rather than let reach the metrics. EvaluationError when it cannot be read or parsed."""
     p = Path(path)
     try:
         text = p.read_text()
     except OSError as e:
         raise EvaluationError(f"cannot read results file {p}: {e}") from e
     try:
-        # NaN / Infinity are not JSON; refuse them at parse time rather than let them reach the metrics.
-        data = json.loads(text, parse_constant=_refuse_constant)
+        return json.loads(text, parse_constant=_refuse_constant)
     except json.JSONDecodeError as e:
         raise EvaluationError(f"results file {p} is not valid JSON: {e}") from e
-    validate_results(data, dataset_sample_tokens)
+
+
+def require_split(data: dict, split_tokens: Sequence[str], found: str = "detected") -> dict:
+    """Every split sample must be in a results document (the devkit requires it), [] where nothing was found."""
     missing = [t for t in split_tokens if t not in data["results"]]
     if missing:
         raise EvaluationError(f"results lack {len(missing)} of the split's {len(split_tokens)} samples, "
-                              f"e.g. {missing[0]!r} (list every sample, with [] where nothing was detected)")
+                              f"e.g. {missing[0]!r} (list every sample, with [] where nothing was {found})")
     return data
+
+
+def load_results(path, dataset_sample_tokens: set, split_tokens: Sequence[str]) -> dict:
+    """Parse and validate a results file; every split sample must be present (the devkit requires it)."""
+    data = read_results_json(path)
+    validate_results(data, dataset_sample_tokens)
+    return require_split(data, split_tokens)
 
 
 def _refuse_constant(name: str):

@@ -25,9 +25,9 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
-from mmbev.evaluation.nuscenes import (META_KEYS, EvaluationError, _json_safe, _refuse_constant, check_box_geometry,
-                                       check_score, default_eval_set, load_nuscenes, split_sample_tokens,
-                                       validate_document)
+from mmbev.evaluation.nuscenes import (META_KEYS, EvaluationError, _json_safe, check_box_geometry,
+                                       check_score, default_eval_set, load_nuscenes, read_results_json, require_split,
+                                       split_sample_tokens, validate_document)
 
 TRACKING_CONFIG = "tracking_nips_2019"
 TRACK_BOX_KEYS = ("sample_token", "translation", "size", "rotation", "velocity", "tracking_id", "tracking_name",
@@ -139,14 +139,7 @@ def read_tracking_results(path) -> dict:
     """Parse a tracking-results file and check it is one (an object whose boxes carry tracking ids) before any
     dataset is loaded: a detection-results file is refused at once. Full validation: validate_tracking_results."""
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as e:
-        raise EvaluationError(f"cannot read results file {p}: {e}") from e
-    try:
-        data = json.loads(text, parse_constant=_refuse_constant)
-    except json.JSONDecodeError as e:
-        raise EvaluationError(f"results file {p} is not valid JSON: {e}") from e
+    data = read_results_json(p)
     if isinstance(data, dict) and isinstance(data.get("results"), dict):
         for token, boxes in data["results"].items():
             for i, box in enumerate(boxes if isinstance(boxes, list) else []):
@@ -161,11 +154,7 @@ def load_tracking_results(path, dataset_sample_tokens: set, split_tokens: Sequen
     """Parse and validate a tracking-results file; every split sample must be present (the devkit requires it)."""
     data = read_tracking_results(path)
     validate_tracking_results(data, dataset_sample_tokens)
-    missing = [t for t in split_tokens if t not in data["results"]]
-    if missing:
-        raise EvaluationError(f"results lack {len(missing)} of the split's {len(split_tokens)} samples, "
-                              f"e.g. {missing[0]!r} (list every sample, with [] where nothing was tracked)")
-    return data
+    return require_split(data, split_tokens, "tracked")
 
 
 # ------------------------------------------------------------------------------------------------- metrics
