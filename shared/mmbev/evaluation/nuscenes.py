@@ -575,19 +575,25 @@ def detection_metrics(nusc, results_doc: Mapping, eval_set: str, split_tokens: S
     if not has_gt:
         raise EvaluationError(f"split {eval_set!r} has no ground-truth boxes of the ten classes; "
                               "nuScenes metrics are undefined")
-    with tempfile.TemporaryDirectory(prefix="mmbev-eval-") as tmp:
+    return run_devkit_eval(split_doc, "detection", lambda result_path, out: DetectionEval(
+        nusc, config=detection_cfg, result_path=result_path, eval_set=eval_set, output_dir=out,
+        verbose=False).main(plot_examples=0, render_curves=False))
+
+
+def run_devkit_eval(split_doc: Mapping, what: str, evaluate) -> dict:
+    """evaluate(result_path, output_dir) -> the devkit's summary, run on split_doc written to a temporary results
+    file with the devkit's prints captured (it prints its summary and tqdm bars regardless of verbose). The results
+    are validated before, so a failure here is a dataset or a case the devkit cannot score: EvaluationError."""
+    with tempfile.TemporaryDirectory(prefix=f"mmbev-{what}-") as tmp:
         result_path = os.path.join(tmp, "results.json")
         with open(result_path, "w") as f:
             json.dump(split_doc, f)
         captured = io.StringIO()
         try:
-            # The devkit prints its summary and tqdm bars regardless of verbose; keep our output clean.
             with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
-                evaluator = DetectionEval(nusc, config=detection_cfg, result_path=result_path, eval_set=eval_set,
-                                          output_dir=os.path.join(tmp, "out"), verbose=False)
-                summary = evaluator.main(plot_examples=0, render_curves=False)
-        except Exception as e:  # results are validated above, so this is a dataset the devkit cannot score
-            raise EvaluationError(f"the devkit's detection eval failed: {type(e).__name__}: {e}") from e
+                summary = evaluate(result_path, os.path.join(tmp, "out"))
+        except Exception as e:  # noqa: BLE001 - whatever the devkit raises, said with its type
+            raise EvaluationError(f"the devkit's {what} eval failed: {type(e).__name__}: {e}") from e
     summary.pop("meta", None)
     return summary
 

@@ -15,11 +15,6 @@ The numbers reported are the devkit's, not recomputed here. Pure: no transport.
 """
 from __future__ import annotations
 
-import contextlib
-import io
-import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
@@ -27,7 +22,7 @@ import numpy as np
 
 from mmbev.evaluation.nuscenes import (META_KEYS, EvaluationError, _json_safe, check_box_geometry,
                                        check_score, default_eval_set, load_nuscenes, read_results_json, require_split,
-                                       split_sample_tokens, validate_document)
+                                       run_devkit_eval, split_sample_tokens, validate_document)
 
 TRACKING_CONFIG = "tracking_nips_2019"
 TRACK_BOX_KEYS = ("sample_token", "translation", "size", "rotation", "velocity", "tracking_id", "tracking_name",
@@ -171,20 +166,9 @@ def tracking_metrics(nusc, results_doc: Mapping, eval_set: str, split_tokens: Se
                               "tracking metrics are undefined")
     split_doc = {"meta": {k: bool(results_doc["meta"].get(k, False)) for k in META_KEYS},
                  "results": {t: results_doc["results"][t] for t in split_tokens}}
-    with tempfile.TemporaryDirectory(prefix="mmbev-track-") as tmp:
-        result_path = os.path.join(tmp, "results.json")
-        with open(result_path, "w") as f:
-            json.dump(split_doc, f)
-        captured = io.StringIO()
-        try:
-            with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
-                evaluator = TrackingEval(tracking_config(), result_path, eval_set, os.path.join(tmp, "out"),
-                                         nusc.version, nusc.dataroot, verbose=False)
-                summary = evaluator.main(render_curves=False)
-        except Exception as e:  # results are validated above: a dataset or a case the devkit cannot score
-            raise EvaluationError(f"the devkit's tracking eval failed: {type(e).__name__}: {e}") from e
-    summary.pop("meta", None)
-    return summary
+    return run_devkit_eval(split_doc, "tracking", lambda result_path, out: TrackingEval(
+        tracking_config(), result_path, eval_set, out, nusc.version, nusc.dataroot,
+        verbose=False).main(render_curves=False))
 
 
 def _tracking_class(category_name: str) -> Optional[str]:
