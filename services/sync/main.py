@@ -26,7 +26,7 @@ def main(args, node=None) -> int:
         frame_ids = inputs.decode_frame_header  # all the pacer reads of what the later stages publish
         subs = {k: sub(t, decoder=frame_ids) for k, t in Pacer.TOPICS} if mode != "sync" else {}
         pacer = Pacer(subs, lockstep, pc.pace_jit, 0.5 / st.cfg.sim.lidar_hz, pc.pace_overlap, counter)
-        stage, bundle_pub = SyncStage(st.rig, cam_subs, counter), n.publisher(topics.topic("bundle"), mode)
+        stage, bundle_pub = SyncStage(st.rig, cam_subs, counter, mode == "sync"), n.publisher(topics.topic("bundle"), mode)
         every = [lidar_sub, *cam_subs.values(), plan_sub, *([det_sub] if det_sub else []), *subs.values()]
         beat = lambda: st.status.maybe_publish(counter.counts, every)  # noqa: E731
         n.announce()  # alive once subscribed: ingest starts streaming when every stage is alive

@@ -21,6 +21,7 @@ SCENE = "sim:urban"
 SEED = 11
 DURATION_S = 4.0
 pytestmark = pytest.mark.slow
+ONE_THRESHOLD = ("MMBEV_DETECTOR__MANDATORY_SCORE_THRESHOLD", "0.2")  # = detector.score_threshold
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +52,14 @@ def both_modes(cache_dir, tmp_path_factory):
     # Real time: the lockstep dense baseline cannot keep up on a small CPU, so its backlog (and latency) must grow,
     # while freshest-wins skips stale bundles and keeps latency bounded. (Faster replay starves the 2-core CI
     # machine so much that the async run has only a handful of frames to fit a trend to.)
-    sync = _run(tmp, "sync", profile="dense", mode="sync", rate=1.0)
+    # One threshold for every box in the sync run: which boxes pass then cannot hang on the ego speed the coordinator
+    # happened to have (the newest it received, seconds ahead of a backlogged sync frame), so the in-process chain
+    # must reproduce its boxes exactly (test_the_in_process_chain_gives_the_processes_boxes_on_the_same_frames).
+    os.environ[ONE_THRESHOLD[0]] = ONE_THRESHOLD[1]
+    try:
+        sync = _run(tmp, "sync", profile="dense", mode="sync", rate=1.0)
+    finally:
+        os.environ.pop(ONE_THRESHOLD[0], None)
     # freshest-wins at half speed: enough frames on a loaded 2-core machine to fit its (flat) latency trend
     asyn = _run(tmp, "async", profile="scheduler-only", rate=0.5)
     return tmp, sync, asyn
@@ -317,3 +325,37 @@ def test_the_mesh_on_the_onnxruntime_backend_gives_the_torch_backends_detections
             assert not missing, (token, missing[:3])
             compared += len(sure)
     assert compared > 0
+
+
+def test_the_in_process_chain_gives_the_processes_boxes_on_the_same_frames(both_modes, cache_dir):
+    """One pipeline, run two ways: the services' stage steps chained in this process (mesh.chain, every message
+    through the wire codec) give, frame for frame, the boxes the real processes published in the sync run."""
+    from mmbev.config.schema import load_config
+    from mmbev.mesh.chain import InProcessChain, run_chain
+    from mmbev.mesh.results import box_to_result
+    from mmbev.stages.ingest import Replay, open_source
+    _, (s_sum, s_frames, s_results), _ = both_modes
+    cfg = load_config(profile="dense", overrides={"pipeline": {"mode": "sync"}},
+                      environ={**os.environ, ONE_THRESHOLD[0]: ONE_THRESHOLD[1]})
+    assert cfg.detector.mandatory_score_threshold == cfg.detector.score_threshold
+    source = open_source(SCENE, SEED, DURATION_S, cfg.sim.cache_dir, sim=cfg.sim)
+    replay = Replay(source, DURATION_S, 1, 1.0, cfg.pipeline.image_encoding == "raw")
+    chain = InProcessChain(cfg, source.rig)
+    fused = {f["frame"] for f in s_frames if not f["lidar_only"]}  # the mesh decoded these with camera features
+    compared = 0
+    for det in run_chain(chain, replay):
+        token = det.meta.get("sample_token")
+        if not det.meta.get("keyframe") or not token or det.meta["frame"] not in fused:
+            continue
+        mine = sorted((box_to_result(token, b) for b in det.boxes), key=lambda r: -r["detection_score"])
+        theirs = sorted(s_results["results"][token], key=lambda r: -r["detection_score"])
+        assert [r["detection_name"] for r in mine] == [r["detection_name"] for r in theirs], token
+        # the same boxes up to float rounding (the services' BLAS runs on one thread, this process's may not): mm in
+        # position, hundredths of a m/s in the tracked velocity (a difference of positions over 50 ms)
+        for a, b in zip(mine, theirs):
+            for key, tol in (("translation", 1e-3), ("size", 1e-3), ("rotation", 1e-4), ("velocity", 1e-2)):
+                assert np.allclose(a[key], b[key], atol=tol), (token, key, a[key], b[key])
+            assert abs(a["detection_score"] - b["detection_score"]) < 1e-4
+        compared += 1
+    source.close()
+    assert chain.frames == s_sum["frames"] and compared >= 3, (chain.frames, s_sum["frames"], compared)

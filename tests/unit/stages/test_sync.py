@@ -85,3 +85,33 @@ def test_range_split_bundle_keeps_the_near_field_of_the_newest_sweeps_and_the_fa
     assert rows == [(False, 0), (False, 1), (True, 0), (True, 1), (True, 2), (True, 3)]
     plain = assemble_bundle(0, buf, CameraBuffer(), LIDAR, 2, [], 0.05)
     assert plain.sweeps == 2 and len(plain.points) == 4  # no far split: the newest two sweeps, both points each
+
+
+def test_the_sync_baseline_waits_for_the_cameras_of_a_bundles_window_but_not_forever():
+    """A bundle's window is complete once each camera has sent a frame past it (each camera's frames come in
+    order); until then the sync baseline's intake waits, at most its timeout (a camera that stopped)."""
+    import threading
+    import time as _time
+    from mmbev.stages.sync.stage import CameraIntake
+
+    class Feed:
+        def __init__(self, frames):
+            self.frames = list(frames)
+
+        def poll(self):
+            return self.frames.pop(0) if self.frames else None
+
+    img = np.zeros((2, 2, 3), np.uint8)
+    frame = lambda ch, t: CameraFrame(ch, t, img, _pose(t, 0, 0, 0))  # noqa: E731
+    front, back = Feed([frame("CAM_FRONT", 100), frame("CAM_FRONT", 300)]), Feed([frame("CAM_BACK", 90)])
+    intake = CameraIntake({"CAM_FRONT": front, "CAM_BACK": back}, keep=4)
+    late = threading.Timer(0.05, lambda: back.frames.append(frame("CAM_BACK", 250)))  # published after a while
+    late.start()
+    assert intake.await_window(["CAM_FRONT", "CAM_BACK"], 200, timeout_s=5.0)
+    late.join()
+    assert intake.buffer.nearest("CAM_BACK", 200, 200).stamp_ns == 90  # the window's frames are in, not the later
+    assert intake.buffer.nearest("CAM_FRONT", 200, 200).stamp_ns == 100
+    t0 = _time.monotonic()
+    stopped = CameraIntake({"CAM_FRONT": Feed([frame("CAM_FRONT", 100)])}, keep=4)
+    assert not stopped.await_window(["CAM_FRONT"], 200, timeout_s=0.2)
+    assert _time.monotonic() - t0 >= 0.2

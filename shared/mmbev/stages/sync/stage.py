@@ -32,6 +32,9 @@ from mmbev.transport.records import FrameRecord
 LOCKSTEP_TIMEOUT_S = 5.0  # lockstep: a frame the fusion head never answers (lost, crashed stage) releases the next
 
 
+WINDOW_WAIT_S = 0.1  # sync baseline: beyond slop_s, how long a bundle waits for its window's camera frames
+
+
 class CameraIntake:
     """Moves camera frames from their subscribers into a CameraBuffer up to a stamp; a frame newer than the stamp
     stays held for the next bundle (so the FIFO order of the sync baseline is kept)."""
@@ -40,6 +43,19 @@ class CameraIntake:
         self.subs = subscribers
         self.buffer = CameraBuffer(keep)  # frames kept per camera
         self._held: dict = {}
+
+    def complete(self, channels) -> bool:
+        """Whether each of `channels` has delivered a frame past the window (held): its window is all in."""
+        return all(ch in self._held for ch in channels if ch in self.subs)
+
+    def await_window(self, channels, stamp_ns: int, timeout_s: float) -> bool:
+        """Fill up to stamp_ns until every channel's window is complete or timeout_s passed (a camera that stopped,
+        the end of the source); whether it was complete."""
+        deadline = time.monotonic() + timeout_s
+        while not self.complete(channels) and time.monotonic() < deadline:
+            time.sleep(0.005)
+            self.fill_until(stamp_ns)
+        return self.complete(channels)
 
     def fill_until(self, stamp_ns: int) -> None:
         for ch, sub in self.subs.items():
@@ -208,8 +224,11 @@ class Pacer:
 class SyncStage:
     """Sweeps in, bundles out; plans offered as they arrive (offer_plan), a keyframe plan kept until it applies."""
 
-    def __init__(self, rig, cam_subs: dict, counter):
+    def __init__(self, rig, cam_subs: dict, counter, await_cameras: bool = False):
+        """await_cameras (the sync baseline's service): a bundle waits until the camera frames of its window have
+        arrived (at most slop_s + WINDOW_WAIT_S), so the first one is not built before its cameras are published."""
         self.rig, self.counter = rig, counter
+        self.await_cameras = await_cameras
         self.lidar_cal = rig["LIDAR_TOP"]
         self.intake = CameraIntake(cam_subs, keep=8)
         self.sweeps = SweepBuffer(capacity=20)
@@ -256,6 +275,10 @@ class SyncStage:
         wanted = [c for c in use_plan.get("cameras", self.rig.cameras) if c in self.rig.cameras]
         slop_s = min(float(use_plan.get("slop_s", pc.slop_s)), pc.slop_s) if pc.roi and use_plan else pc.slop_s
         self.intake.fill_until(sweep.stamp_ns + int(slop_s * 1e9))
+        if self.await_cameras and not self.intake.await_window(wanted, sweep.stamp_ns + int(slop_s * 1e9),
+                                                               slop_s + WINDOW_WAIT_S):
+            self.counter.count("camera_window_incomplete", f"frame {frame}: a camera sent nothing past the window "
+                                                           f"within {slop_s + WINDOW_WAIT_S:.2f} s")
         far_sweeps = min(int(use_plan.get("far_sweeps", n_sweeps)), pc.sweeps)  # range-split sweeps (planner)
         bundle = assemble_bundle(frame, self.sweeps, self.intake.buffer, self.lidar_cal, n_sweeps, wanted, slop_s,
                                  far_sweeps, float(use_plan.get("far_range_m", 0.0)))
