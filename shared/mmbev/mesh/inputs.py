@@ -97,9 +97,8 @@ def _vec3(where, name, v):
 
 def _quat(where, name, v):
     _numbers(where, name, v, 4, QUAT_NORM[1])
-    norm = math.sqrt(sum(float(x) ** 2 for x in v))
-    if not QUAT_NORM[0] <= norm <= QUAT_NORM[1]:
-        _fail("range", where, name, v, f"norm {norm:.3g}, not a rotation quaternion")
+    if (why := messages.rotation_norm_error(v)) is not None:
+        _fail("range", where, name, v, why)
 
 
 def _strs(where, name, v):

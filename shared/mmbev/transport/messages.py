@@ -303,11 +303,15 @@ def _stamp(msg: Message, name: str, value) -> int:
     return value
 
 
-def check_quaternion(msg: Message, name: str, q: np.ndarray) -> np.ndarray:
+def rotation_norm_error(q) -> Optional[str]:
+    """Why four numbers are no rotation quaternion (their norm outside QUAT_NORM), or None when they are one."""
     norm = math.sqrt(sum(float(v) * float(v) for v in q))
-    if not QUAT_NORM[0] <= norm <= QUAT_NORM[1]:
-        raise DecodeError("range", f"{msg.message_type} {name} {_short(list(q))} has norm {norm:.3g}, not a "
-                                   f"rotation quaternion")
+    return None if QUAT_NORM[0] <= norm <= QUAT_NORM[1] else f"norm {norm:.3g}, not a rotation quaternion"
+
+
+def check_quaternion(msg: Message, name: str, q: np.ndarray) -> np.ndarray:
+    if (why := rotation_norm_error(q)) is not None:
+        raise DecodeError("range", f"{msg.message_type} {name} {_short(list(q))} has {why}")
     return q
 
 

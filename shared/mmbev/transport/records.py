@@ -16,21 +16,19 @@ Pure: pydantic and this package's bounds; no zenoh.
 """
 from __future__ import annotations
 
-import math
 from typing import Annotated, Optional
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictStr, ValidationError
 from pydantic_core import PydanticCustomError
 
-from mmbev.transport.messages import MAX_COORD_M, QUAT_NORM, STAMP_MAX_NS, DecodeError, _short
+from mmbev.transport.messages import MAX_COORD_M, QUAT_NORM, STAMP_MAX_NS, DecodeError, _short, rotation_norm_error
 
 MAX_NUMBER = 1e9  # any other number of a record (seconds, fractions, scales): finite and below this
 
 
 def _rotation(q: list) -> list:
-    norm = math.sqrt(sum(float(x) ** 2 for x in q))
-    if not QUAT_NORM[0] <= norm <= QUAT_NORM[1]:
-        raise ValueError(f"norm {norm:.3g}, not a rotation quaternion")
+    if (why := rotation_norm_error(q)) is not None:
+        raise ValueError(why)
     return q
 
 
