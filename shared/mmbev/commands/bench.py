@@ -1,13 +1,10 @@
 """`mmbev bench --out DIR`: all nine configurations side by side on the same held-out synthetic scenes, one run.
 
-(a) Offline, per frame, through the same Detector stages the services run (lidar_features, camera_features with the
-    plan's crop plan, decode) and the same coordination core (mmbev.coordinator.coordination.CoordinatorCore: cache of tracked
-    detections, keyframes, ROIs, budget planner fed with the stage times it measures). Every configuration sees the
-    same rendered frames (evaluation seeds 0..99 only; 10 compensated sweeps rendered once, each plan takes its
-    newest k). Per-frame inference latency = lidar + camera + decode on one thread (the encoders run in parallel in
-    the mesh; both sums are reported), split keyframe vs ROI frame, per stage; recall per criticality bucket
-    (mmbev.evaluation.nuscenes.match_greedy, criticality.classify on the ground truth: all / geometry-critical /
-    safety-critical / optional), on every processed frame.
+(a) Offline (commands/bench_offline.py): every configuration through the in-process chain (mesh.chain: the
+    services' own stage steps, every message through the wire codec) on the same held-out scenes (evaluation seeds
+    0..99 only), one frame after another with no time pressure: per-frame inference latency from the stages' own
+    seconds (lidar + camera + decode on one thread; the encoders run in parallel in the mesh, both sums are
+    reported), split keyframe vs ROI frame, per stage; recall per criticality bucket on every processed frame.
 (b) The end-to-end mesh (mmbev.mesh.run.run_up): dense sync vs scheduler-only vs mmbev on one short scene: frames per
     scene, e2e mean / p95, the mandatory-set latency.
 Writes report.md, bench.json (headline keys at the top level) and PNG figures. Speed only as ratios of runs made
@@ -22,7 +19,7 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
-from mmbev.coordinator.criticality import BUCKETS as CRITICALITY_BUCKETS
+from mmbev.commands.bench_offline import BUCKETS, FIRST_SWEEP, aggregate, bench_config, load_scene, run_offline
 
 HELP = "all nine configurations side by side: per-frame latency and recall by criticality, e2e mesh table"
 log = logging.getLogger("mmbev.bench")
@@ -30,13 +27,11 @@ PROFILES = ("dense", "scheduler-only", "roi", "roi-lowres", "roi-adapt-lowres", 
             "lidar-mmbev")
 ROI_FUSION = ("roi", "roi-lowres", "roi-adapt-lowres", "mmbev", "mmbev-lowres")
 MESH_PROFILES = ("dense", "scheduler-only", "mmbev", "lidar-mmbev")
-BUCKETS = tuple(b for b in CRITICALITY_BUCKETS if b != "mandatory")  # the report's columns
 # The four scenes from their start, plus two windows of the crossing scene where pedestrians step out and a car
 # cuts in: the only place safety-critical objects are frequent enough to compare configurations on them.
 BREAKDOWN_SEGMENTS = ("ingest.late",) + tuple(f"{s}.{p}" for s in ("sync", "lidar_encoder", "fusion_head")
                                                for p in ("transport", "queue", "compute"))
 DEFAULT_SCENES = "urban:3,intersection:5,highway:7,parking:9,crossing:1@20,crossing:2@130"
-FIRST_SWEEP = 9  # the first sweep with 10 sweeps of history
 
 
 def parse_scenes(text: str) -> list:
@@ -77,181 +72,6 @@ def add_arguments(p) -> None:
     p.add_argument("--mesh-repeats", type=int, default=3,
                    help="runs of each mesh configuration, interleaved; the table shows their medians")
     p.add_argument("--profiles", default=",".join(PROFILES))
-
-
-# ------------------------------------------------------------------------------------------------ offline
-def render_frames(scenario: str, seed: int, n_frames: int, step: int, mcfg, first: int = FIRST_SWEEP):
-    from mmbev.training.data import EVAL_SEEDS, SampleSpec, build_sample, lidar_stamps, make_world
-    if int(seed) not in EVAL_SEEDS:
-        raise ValueError(f"seed {seed} is not an evaluation seed (0..99): the bench never runs on training scenes")
-    world = make_world(scenario, seed, mcfg)
-    stamps = lidar_stamps(world)
-    frames = []
-    for i in range(first, min(len(stamps), first + n_frames * step), step):
-        s = build_sample(world, SampleSpec(scenario, int(seed), i, 10), mcfg)
-        frames.append({"scenario": scenario, "seed": int(seed), "stamp_ns": int(stamps[i]), "sample": s,
-                       "ego_state": world.ego_state(int(stamps[i]))})
-    return world.rig, frames
-
-
-def run_config(profile: str, rig, frames: list, detectors: dict) -> list:
-    """One configuration over one scene's frames: per-frame records (timings, plan, matches per bucket)."""
-    from mmbev.config.schema import load_config
-    from mmbev.model.detector import SparseDecoder
-    from mmbev.stages.fusion.decode import decode_plan
-    from mmbev.coordinator.coordination import (CoordinatorCore, camera_crops, fast_points_in_rois, is_roi_frame,
-                                                lidar_keep_mask, mandatory_first_decode, outside_windows,
-                                                plan_spans, pose_matrix, select_sweeps, span_point_mask)
-    from dataclasses import replace
-    from mmbev.evaluation.nuscenes import match_greedy
-    from mmbev.training.evaluate import frame_ground_truth
-    from mmbev.core.geometry import boxes_to_global as to_global
-    from mmbev.stages.fusion.tracking import Tracker
-
-    cfg = load_config(profile=profile, environ={})
-    det = detectors[cfg.detector.model]
-    core = CoordinatorCore(cfg, rig)
-    tracker = Tracker(max_age_s=max(1.0, cfg.roi.coast_max_s))
-    net_hw = (det.cfg.image_height, det.cfg.image_width)
-    out = []
-    for k, fr in enumerate(frames):
-        s, ego = fr["sample"], fr["ego_state"]
-        pose = pose_matrix(ego.pose.translation, ego.pose.rotation)
-        step = core.plan(fr["stamp_ns"], pose, ego.velocity, float(ego.speed), source_frame=k - 1)
-        plan = step.meta
-        pts = select_sweeps(s["points"], step.plan.sweeps, step.plan.far_sweeps, step.plan.far_range_m)
-        first = mandatory_first_decode(cfg)
-        spans = (plan_spans(plan, det.cfg.grid, cfg.pipeline.decode_context_cells, first)
-                 if cfg.pipeline.roi and cfg.pipeline.sparse_decode else None)
-        t0 = time.perf_counter()
-        if spans is not None:  # as the LiDAR encoder runs an ROI frame decoded on windows: its spans only
-            keep = span_point_mask(pts, spans, det.cfg.grid)
-            roi_frac = float(keep.mean()) if len(keep) else 0.0
-            lidar = det.lidar_features_spans(pts, spans, keep)
-        else:
-            keep, roi_frac = lidar_keep_mask(pts, plan, np.random.default_rng(k))
-            lidar = det.lidar_features(pts[keep])
-        t1 = time.perf_counter()
-        camera, cam_frac = None, 0.0
-        if det.uses_camera and not step.plan.lidar_only and step.plan.cameras:
-            images = {ch: s["images"][i][:, :, ::-1] for i, ch in enumerate(rig.cameras) if ch in step.plan.cameras}
-            crops = camera_crops(plan, rig, list(images), net_hw, det.cfg.feature_stride) \
-                if not step.plan.full_frame else None
-            if crops is not None:
-                camera = det.camera_features({c: images[c] for c in crops.rig.cameras}, crops.rig,
-                                             crop_plan=crops.crop_plan)
-                cam_frac = crops.pixels_fraction
-            else:
-                camera = det.camera_features(images, rig)
-                cam_frac = len(images) / len(rig.cameras)
-        t2 = time.perf_counter()
-        # the decode as fusion_head runs it: mandatory windows first, then the rest into the same map
-        dec = SparseDecoder(det, lidar, camera, cfg.pipeline.decode_context_cells)
-        mand_at = []
-        boxes = decode_plan(dec, plan, cfg.pipeline, cfg.detector, cfg.criticality,
-                            (lambda _: mand_at.append(time.perf_counter())) if first else None)
-        decode_fraction = dec.fraction
-        t3 = time.perf_counter()
-        t_mand = mand_at[0] if mand_at else t3  # without mandatory ROIs the set is out with the whole frame
-        tracked = tracker.update(to_global(boxes, ego.pose.translation, ego.pose.rotation), fr["stamp_ns"])
-        coasted = []
-        if not dec.dense and dec.windows and cfg.roi.coast_max_s > 0:  # as the fusion head: the shed ones coast
-            coasted = tracker.coasting(fr["stamp_ns"], outside_windows(dec.windows, det.cfg.grid,
-                                                                       ego.pose.translation, ego.pose.rotation),
-                                       cfg.roi.coast_max_s, cfg.roi.miss_coast_s)
-            tracked = tracked + coasted
-            g2e = np.linalg.inv(pose)
-            boxes = boxes + [replace(b, center=(g2e[:3, :3] @ np.asarray(b.center, float) + g2e[:3, 3]))
-                             for b in coasted]
-        stage_s = {"lidar_encoder": t1 - t0, "fusion": t3 - t2}
-        if camera is not None:
-            stage_s["camera_encoder"] = t2 - t1
-        ages = list(tracker.ages_s(coasted, fr["stamp_ns"]).values())
-        core.observe({"plan_id": plan["plan_id"], "sweeps": step.plan.sweeps, "lidar_points": int(len(pts)),
-                      "coasted_age_max_s": max(ages) if ages else None,
-                      "roi_point_fraction": roi_frac, "stage_s": stage_s, "lidar_only": camera is None})
-        core.update_cache(tracked, fr["stamp_ns"])
-        gt = frame_ground_truth(fr, cfg)
-        pred_xy = np.array([b.center[:2] for b in boxes], dtype=float).reshape(-1, 2)
-        matched = match_greedy(gt["boxes"][:, :2], gt["names"], pred_xy, [b.class_name for b in boxes],
-                               np.array([b.score for b in boxes], dtype=float), cfg.eval.match_distance_m)
-        # class-agnostic too: for the mandatory set, an obstacle found under the wrong class is still found
-        matched_any = match_greedy(gt["boxes"][:, :2], ["object"] * len(gt["names"]), pred_xy,
-                                   ["object"] * len(boxes), np.array([b.score for b in boxes], dtype=float),
-                                   cfg.eval.match_distance_m)
-        crit = gt["criticality"]
-        # the selector's own guarantee, apart from the detector: is the object inside the frame's LiDAR ROIs?
-        in_rois = (fast_points_in_rois(gt["boxes"][:, :2], np.asarray(plan.get("lidar_rois") or [], float)
-                                       .reshape(-1, 5)) if is_roi_frame(plan) else np.ones(len(matched), bool))
-        masks = {"all": np.ones(len(matched), bool), "geometry_critical": crit.geometry_critical,
-                 "safety_critical": crit.safety_critical, "optional": ~crit.mandatory}
-        out.append({
-            "profile": profile, "scene": fr["scene"], "frame": k,
-            "kind": "keyframe" if step.plan.keyframe else ("full" if step.plan.full_frame else "roi"),
-            "sweeps": step.plan.sweeps, "resolution": step.plan.resolution_scale, "lidar_only": camera is None,
-            "lidar_ms": (t1 - t0) * 1e3, "camera_ms": (t2 - t1) * 1e3, "decode_ms": (t3 - t2) * 1e3,
-            "total_ms": (t3 - t0) * 1e3, "critical_path_ms": (max(t1 - t0, t2 - t1) + (t3 - t2)) * 1e3,
-            # the mandatory set is out after the encoders + the mandatory windows' decode when the plan has
-            # mandatory ROIs, else with the whole frame
-            "mandatory_path_ms": (max(t1 - t0, t2 - t1) + (t_mand - t2)) * 1e3,
-            "mandatory_decode_ms": (t_mand - t2) * 1e3, "decode_fraction": decode_fraction,
-            "points_kept": int(keep.sum()), "points": int(len(pts)), "camera_pixels_fraction": cam_frac,
-            "lidar_rois": len(step.plan.lidar_rois), "mandatory_rois": int(sum(step.plan.lidar_roi_mandatory)),
-            "matched": {b: [int(matched[masks[b]].sum()), int(masks[b].sum())] for b in BUCKETS},
-            "matched_any_class": {b: int(matched_any[masks[b]].sum()) for b in BUCKETS},
-            "in_rois": {b: int(in_rois[masks[b]].sum()) for b in BUCKETS},
-            "mandatory_misses": _misses(gt, crit.mandatory & ~matched, boxes, pred_xy),
-        })
-    return out
-
-
-def _misses(gt: dict, missed: np.ndarray, boxes: list, pred_xy: np.ndarray) -> list:
-    """Each missed mandatory object with the nearest box the frame output (class, score, distance): a wrong
-    class at the right place reads differently from nothing there."""
-    out = []
-    for j in np.flatnonzero(missed):
-        g = gt["boxes"][j]
-        rec = {"class": gt["names"][j], "xy": [round(float(g[0]), 1), round(float(g[1]), 1)],
-               "speed_mps": round(float(np.hypot(*np.nan_to_num(g[7:9]))), 1), "nearest": None}
-        if len(pred_xy):
-            d = np.hypot(*(pred_xy - g[:2]).T)
-            i = int(np.argmin(d))
-            rec["nearest"] = [boxes[i].class_name, round(float(boxes[i].score), 2), round(float(d[i]), 1)]
-        out.append(rec)
-    return out
-
-
-def aggregate(records: list) -> dict:
-    out = {}
-    for prof in dict.fromkeys(r["profile"] for r in records):
-        rs = [r for r in records if r["profile"] == prof]
-        rec = {}
-        for b in BUCKETS:
-            m = sum(r["matched"][b][0] for r in rs)
-            n = sum(r["matched"][b][1] for r in rs)
-            m_any = sum(r["matched_any_class"][b] for r in rs)
-            in_rois = sum(r["in_rois"][b] for r in rs)
-            rec[b] = {"recall": m / n if n else None, "matched": m, "objects": n,
-                      "recall_any_class": m_any / n if n else None, "matched_any_class": m_any,
-                      "roi_coverage": in_rois / n if n else None, "in_rois": in_rois}
-        kinds = {}
-        for kind in ("keyframe", "full", "roi"):
-            ks = [r for r in rs if r["kind"] == kind]
-            if ks:
-                kinds[kind] = {"frames": len(ks), **{f"{k}_mean": float(np.mean([r[k] for r in ks]))
-                                                     for k in ("total_ms", "critical_path_ms", "lidar_ms",
-                                                               "camera_ms", "decode_ms", "mandatory_path_ms",
-                                                               "decode_fraction")}}
-        out[prof] = {"frames": len(rs), "recall": rec, "by_kind": kinds,
-                     "total_ms_mean": float(np.mean([r["total_ms"] for r in rs])),
-                     "total_ms_p95": float(np.percentile([r["total_ms"] for r in rs], 95)),
-                     "critical_path_ms_mean": float(np.mean([r["critical_path_ms"] for r in rs])),
-                     "mandatory_path_ms_mean": float(np.mean([r["mandatory_path_ms"] for r in rs])),
-                     "stage_ms_mean": {k: float(np.mean([r[k] for r in rs])) for k in ("lidar_ms", "camera_ms",
-                                                                                        "decode_ms")},
-                     "lidar_only_frames": int(sum(r["lidar_only"] for r in rs)),
-                     "sweeps_mean": float(np.mean([r["sweeps"] for r in rs]))}
-    return out
 
 
 # ------------------------------------------------------------------------------------------------ mesh
@@ -684,8 +504,8 @@ def _mesh_bars(plt, path: Path, mesh: dict, left: tuple, right: tuple, ylabel: s
 
 def run(args) -> int:
     import torch
+    from mmbev.config.schema import load_config
     from mmbev.model.detector import Detector
-    from mmbev.model.bevfusion import ModelConfig
     if args.mesh_repeats < 1:  # refused before minutes of offline work, not after
         raise SystemExit("--mesh-repeats must be at least 1")
     torch.set_num_threads(1)
@@ -701,16 +521,17 @@ def run(args) -> int:
     detectors = {} if args.mesh_only else {"fusion": Detector("fusion", threads=1),
                                            "lidar": Detector("lidar", threads=1)}
     records = []
+    for p in profiles:
+        bench_config(p)  # an unknown profile is refused before minutes of offline work, not after
+    base = load_config()  # the cache folder and the sim's live size, as the mesh part renders them
     for scenario, seed, first in ([] if args.mesh_only else scenes):
-        rig, frames = render_frames(scenario, seed, n_frames, args.step, ModelConfig(), first)
-        for fr in frames:
-            fr["scene"] = f"{scenario}:{seed}@{first}"
+        scene = load_scene(scenario, seed, n_frames, args.step, first, base)
         for d in detectors.values():
-            d.warm_up(rig)
+            d.warm_up(scene.rig)
         for p in profiles:
             t = time.time()
-            records += run_config(p, rig, frames, detectors)
-            log.info("%s:%s@%s %s: %d frames in %.1f s", scenario, seed, first, p, len(frames), time.time() - t)
+            records += run_offline(p, scene, detectors, args.step)
+            log.info("%s %s: %d frames in %.1f s", scene.name, p, len(scene.frame_stamps), time.time() - t)
     agg = aggregate(records)
 
     def write_json(mesh: dict) -> dict:

@@ -12,6 +12,7 @@ from typing import Any, Literal, Mapping, Optional, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from mmbev.core.geometry import BevGrid
 from mmbev.core.sensors import CONFIG_DIR
 
 DEFAULT_CONFIG = CONFIG_DIR / "default.yaml"
@@ -480,6 +481,51 @@ class WatchdogConfig(_Section):
         if self.silent_s < 2 * self.heartbeat_s:
             raise ValueError(f"silent_s ({self.silent_s}) must be at least twice heartbeat_s ({self.heartbeat_s})")
         return self
+
+
+class NetworkConfig(BaseModel):
+    """The learned network's shape (model.bevfusion.BEVFusion): what a weights file records beside its tensors
+    (model.weights) and training sets (`mmbev train`). Not a section of Config: a running detector takes it from its
+    weights file, since tensors trained for one shape do not load into another. Defaults: the shipped weights."""
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    grid: BevGrid = Field(BevGrid(cell_m=0.8, range_m=51.2), description="The BEV grid both branches pool into")
+    z_min_m: float = Field(-2.0, allow_inf_nan=False, description="Lowest ego-frame height kept by both branches (m)")
+    z_max_m: float = Field(6.0, allow_inf_nan=False, description="Highest ego-frame height kept (m)")
+    image_height: int = Field(144, ge=16, le=4096, description="Network input height (px)")
+    image_width: int = Field(256, ge=16, le=4096, description="Network input width (px)")
+    feature_stride: Literal[8, 16] = Field(8, description="Image-feature stride of the camera backbone")
+    depth_min_m: float = Field(1.0, gt=0, le=100, description="Nearest depth bin's start (m)")
+    depth_step_m: float = Field(1.6, gt=0, le=100, description="Depth bin width (m)")
+    depth_bins: int = Field(32, ge=2, le=512, description="Depth bins of the lift")
+    camera_channels: int = Field(64, ge=1, le=4096, description="Camera neck output channels")
+    camera_bev_channels: int = Field(32, ge=1, le=4096, description="Camera BEV map channels")
+    lidar_channels: int = Field(32, ge=1, le=4096, description="LiDAR BEV map channels")
+    bev_channels: int = Field(64, ge=1, le=4096, description="Fused BEV channels")
+    pillar_pool: Literal["max", "mean"] = Field("max", description="How a pillar pools its points")
+    use_camera: bool = Field(True, description="False: the LiDAR-only detector (same LiDAR branch, the fuser sees "
+                                               "LiDAR only)")
+
+    @model_validator(mode="after")
+    def _shape(self):
+        unit = 2 * self.feature_stride  # the half-resolution crop path needs twice the stride
+        if self.image_height % unit or self.image_width % unit:
+            raise ValueError(f"image size {self.image_width}x{self.image_height} must be a multiple of {unit}")
+        if self.z_max_m <= self.z_min_m:
+            raise ValueError("z_max_m must exceed z_min_m")
+        return self
+
+    @property
+    def feature_hw(self) -> tuple:
+        return self.image_height // self.feature_stride, self.image_width // self.feature_stride
+
+    def depth_bin_centers(self):
+        import numpy as np
+        return self.depth_min_m + (np.arange(self.depth_bins) + 0.5) * self.depth_step_m
+
+    def replace(self, **changes) -> "NetworkConfig":
+        """A copy with `changes`, checked as a new one is."""
+        return NetworkConfig(**{**self.model_dump(), "grid": self.grid, **changes})
 
 
 class Config(_Section):

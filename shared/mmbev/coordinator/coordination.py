@@ -34,6 +34,7 @@ from mmbev.coordinator.planner import SWEEP_PERIOD_S, BudgetPlanner, KeyframeSch
 from mmbev.coordinator.roi import (SCAN_ROI_INDEX, DecodeBudget, LidarRoi, ObjectCache, RoiSet, bev_footprints, braking_cone_rois, camera_roi_change, full_frame_rois,
                   lidar_roi_change, points_in_lidar_rois, roi_windows, select_rois, transform_lidar_rois)
 from mmbev.core.sensors import Rig
+from mmbev.transport.records import check_plan
 
 
 
@@ -101,7 +102,7 @@ def pose_tq(m: np.ndarray) -> tuple:
     return [float(v) for v in m[:3, 3]], [float(v) for v in rotmat_to_quat(m[:3, :3])]
 
 
-# The learned model's BEV grid (mmbev.model.bevfusion.ModelConfig.grid of the shipped weights): the cells the
+# The learned model's BEV grid (mmbev.model.bevfusion.NetworkConfig.grid of the shipped weights): the cells the
 # decode budget counts. The coordinator loads no model; CoordinatorCore.decode_grid takes another where one runs.
 MODEL_BEV_GRID = BevGrid(cell_m=0.8, range_m=51.2)
 
@@ -248,6 +249,7 @@ class CoordinatorCore:
             after = self._finish(self.planner.plan(rid, rois, keyframe=False, commit=False, **context), rois,
                                  f"after keyframe plan {pid}: its ROI plan until the next plan")
             meta["then"] = self._meta(after, rid, source_frame, target_stamp_ns, ego_to_global, v_ego, speed, rois)
+        check_plan(meta, "the coordinator's new plan")  # the one contract its readers check it against
         return CoordinatorStep(plan, meta, rois)
 
     def _finish(self, plan: Plan, rois: RoiSet, key_reason: str) -> Plan:

@@ -5,15 +5,21 @@ with every message through the wire codec between steps (encoded, then decoded w
 service receives it) and no Zenoh.
 
 So one pipeline runs two ways: the services drive these steps over the network, this chain drives the same steps
-with function calls, for tests and offline checks (tests/e2e/test_chain.py: the same boxes as the processes on the
-same frames). Timing (walls, stage seconds) is real but not the mesh's; the boxes do not depend on it in sync mode.
+with function calls, for tests and the bench's offline part (tests/e2e/test_mesh.py: the same boxes as the processes
+on the same frames; commands/bench_offline.py: every configuration on the same frames, timed per stage). Timing
+(walls, stage seconds) is real but not the mesh's; the boxes do not depend on it in sync mode.
+
+An offline run may process every k-th sweep only (run_chain's `select`): the sweeps between only extend sync's sweep
+history (as they would in a mesh that keeps up), and the coordinator plans for the next processed sweep
+(frame_period_ns).
 """
 from __future__ import annotations
 
 import collections
 import time
-from typing import Iterator, Optional
+from typing import Callable, Iterator, Optional
 
+from mmbev.coordinator.coordination import mandatory_first_decode
 from mmbev.coordinator.stage import CoordinatorStage
 from mmbev.core.sensors import CameraFrame, EgoState, LidarSweep
 from mmbev.mesh import inputs, servicekit
@@ -46,8 +52,12 @@ class InProcessChain:
     """step(sweep, meta) per LiDAR sweep -> that frame's detections (as the coordinator receives them) or None;
     camera frames and ego states are fed before the sweeps they precede (feed)."""
 
-    def __init__(self, cfg, rig, detectors: Optional[dict] = None):
-        """detectors: {service: Detector or None} (default: each stage's own, loaded as the services load it)."""
+    def __init__(self, cfg, rig, detectors: Optional[dict] = None, frame_period_ns: Optional[int] = None):
+        """detectors: {service: Detector or None} (default: each stage's own, loaded as the services load it).
+        frame_period_ns: the time between processed frames the coordinator plans for (default one LiDAR period:
+        every sweep a frame). With pipeline.mandatory_first (the lane off), the fusion head's mandatory set of the
+        last frame is kept in `last_mandatory`; the plan the last bundle ran under (moved into its ego frame) in
+        `last_plan`."""
         if cfg.pipeline.mode != "sync":
             raise ValueError(f"the in-process chain runs the sync baseline's order; pipeline.mode is "
                              f"{cfg.pipeline.mode!r}")
@@ -61,10 +71,18 @@ class InProcessChain:
         cam_det = det["camera_encoder"]
         self.camera = (CameraEncoder(cfg, rig, cam_det, self.counter)
                        if cam_det is None or cam_det.uses_camera else None)
-        self.head = FusionHead(cfg, rig, det["fusion_head"], self.counter)
+        self.last_plan: Optional[dict] = None
+        self.last_mandatory: Optional[messages.Detections] = None
+        send = self._mandatory if mandatory_first_decode(cfg) else None
+        self.head = FusionHead(cfg, rig, det["fusion_head"], self.counter, send_mandatory=send)
         self.coordinator = CoordinatorStage(cfg, self.counter)
+        if frame_period_ns is not None:
+            self.coordinator.period_ns = int(frame_period_ns)
         self.coordinator.set_rig(cfg, rig)
         self.frames = 0
+
+    def _mandatory(self, det: messages.Detections) -> None:
+        self.last_mandatory = _wire("detections/mandatory", messages.encode_detections(det))
 
     def feed(self, msg, meta: dict) -> None:
         """A camera frame or an ego state, through the wire as ingest publishes it."""
@@ -74,6 +92,14 @@ class InProcessChain:
             self.cam_feeds[msg.channel].items.append(_wire(topic, enc))
         elif isinstance(msg, EgoState):
             self.coordinator.ego = _wire("sensor/ego", messages.encode_ego_state(msg, meta))
+
+    def skip(self, sweep: LidarSweep, meta: dict) -> None:
+        """A sweep that is not a frame of this run: into sync's sweep history (the next frames' earlier sweeps), and
+        the camera frames up to it into sync's camera buffer."""
+        received = _wire(topics.lidar_topic().name, messages.encode_lidar_sweep(sweep, meta))
+        if not self.sync.sweeps.push(received):
+            self.counter.count("out_of_order_sweep", f"sweep stamp {sweep.stamp_ns} not after the previous one")
+        self.sync.intake.fill_until(received.stamp_ns)
 
     def step(self, sweep: LidarSweep, meta: dict) -> Optional[messages.Detections]:
         """One LiDAR sweep through sync, both encoders, the fusion head and the coordinator (its plan offered to
@@ -89,6 +115,7 @@ class InProcessChain:
         bundle_msg = self.sync.bundle(received, header["m"], bool(header["ok"]), use_plan, pc, [t_start, t_start, 0],
                                       t_start)
         bundle = _wire("bundle", messages.encode_message(bundle_msg))
+        self.last_plan, self.last_mandatory = bundle.meta.get("plan"), None
         now = time.time_ns()
         lf = _wire("feature/lidar", messages.encode_message(self.lidar.encode(bundle, cfg, [now, now, 0])))
         if self.camera is not None:
@@ -106,16 +133,24 @@ class InProcessChain:
         return det
 
 
-def run_chain(chain: InProcessChain, stream: Iterator) -> Iterator[messages.Detections]:
+def run_chain(chain: InProcessChain, stream: Iterator,
+              select: Optional[Callable[[LidarSweep], bool]] = None) -> Iterator[messages.Detections]:
     """Every frame's detections of a (msg, exposure_wall_ns, extra meta) stream (stages.ingest.Replay's), in order.
     A sweep is stepped once every message up to its stamp + pipeline.slop_s has been fed: the camera frames a bundle
-    may take, as the sync baseline has them (its FIFOs hold everything the source sent while it worked)."""
+    may take, as the sync baseline has them (its FIFOs hold everything the source sent while it worked).
+    select(sweep): whether a sweep is a frame (default: every one); the others only extend the history (skip)."""
     slop_ns = int(chain.cfg.pipeline.slop_s * 1e9)
     pending: collections.deque = collections.deque()  # sweeps waiting for the cameras of their window
+
+    def advance(sweep, meta):
+        if select is None or select(sweep):
+            return chain.step(sweep, meta)
+        chain.skip(sweep, meta)
+        return None
     for msg, exposure, extra in stream:
         meta = {"exposure_wall_ns": int(exposure), "ingest_wall_ns": time.time_ns(), **extra}
         while pending and msg.stamp_ns > pending[0][0].stamp_ns + slop_ns:
-            det = chain.step(*pending.popleft())
+            det = advance(*pending.popleft())
             if det is not None:
                 yield det
         if isinstance(msg, LidarSweep):
@@ -123,6 +158,6 @@ def run_chain(chain: InProcessChain, stream: Iterator) -> Iterator[messages.Dete
         else:
             chain.feed(msg, meta)
     while pending:
-        det = chain.step(*pending.popleft())
+        det = advance(*pending.popleft())
         if det is not None:
             yield det

@@ -21,58 +21,17 @@ scaled by 0.16), features at stride 8 (32x18), 32 depth bins of 1.6 m from 1 m, 
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mmbev.core.geometry import BevGrid
+from mmbev.config.schema import NetworkConfig
 from mmbev.core.classes import CLASSES
 
 HEAD_CHANNELS = {"heatmap": len(CLASSES), "offset": 2, "z": 1, "size": 3, "rot": 2, "vel": 2}
 POINT_FEATURES = 5  # x, y, z, intensity, dt
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    grid: BevGrid = field(default_factory=lambda: BevGrid(cell_m=0.8, range_m=51.2))
-    z_min_m: float = -2.0  # ego-frame height band kept by both branches
-    z_max_m: float = 6.0
-    image_height: int = 144
-    image_width: int = 256
-    feature_stride: int = 8
-    depth_min_m: float = 1.0
-    depth_step_m: float = 1.6
-    depth_bins: int = 32
-    camera_channels: int = 64  # neck output
-    camera_bev_channels: int = 32
-    lidar_channels: int = 32
-    bev_channels: int = 64
-    pillar_pool: str = "max"  # "max" | "mean"
-    use_camera: bool = True  # False: the LiDAR-only detector (same LiDAR branch, fuser sees LiDAR only)
-
-    def __post_init__(self):
-        unit = 2 * self.feature_stride  # the half-resolution crop path needs twice the stride
-        if self.feature_stride not in (8, 16):
-            raise ValueError(f"feature_stride must be 8 or 16, got {self.feature_stride}")
-        if self.image_height % unit or self.image_width % unit:
-            raise ValueError(f"image size {self.image_width}x{self.image_height} must be a multiple of {unit}")
-        if self.depth_bins < 2 or self.depth_step_m <= 0 or self.depth_min_m <= 0:
-            raise ValueError("need depth_bins >= 2, depth_step_m > 0 and depth_min_m > 0")
-        if self.z_max_m <= self.z_min_m:
-            raise ValueError("z_max_m must exceed z_min_m")
-        if self.pillar_pool not in ("max", "mean"):
-            raise ValueError(f"pillar_pool must be 'max' or 'mean', got {self.pillar_pool!r}")
-
-    @property
-    def feature_hw(self) -> tuple[int, int]:
-        return self.image_height // self.feature_stride, self.image_width // self.feature_stride
-
-    def depth_bin_centers(self) -> np.ndarray:
-        return self.depth_min_m + (np.arange(self.depth_bins) + 0.5) * self.depth_step_m
 
 
 def conv_bn(c_in: int, c_out: int, kernel: int = 3, stride: int = 1) -> nn.Sequential:
@@ -191,7 +150,7 @@ class LiftSplat(nn.Module):
     """LSS view transform: frustum points of every feature cell and depth bin, lifted to the ego frame with each
     camera's calibration and image transform, weighted by depth probability x context, sum-pooled into BEV."""
 
-    def __init__(self, cfg: ModelConfig):
+    def __init__(self, cfg: NetworkConfig):
         super().__init__()
         self.cfg = cfg
         self.register_buffer("depth_values", torch.tensor(cfg.depth_bin_centers(), dtype=torch.float32),
@@ -293,7 +252,7 @@ class PillarEncoder(nn.Module):
     the pillar centre, one PFN layer (linear + BN + ReLU), then scatter-max (or mean) per pillar, scattered to
     the dense BEV grid. Points outside the grid or the z band are dropped."""
 
-    def __init__(self, cfg: ModelConfig):
+    def __init__(self, cfg: NetworkConfig):
         super().__init__()
         self.cfg = cfg
         self.pfn = nn.Sequential(nn.Linear(POINT_FEATURES + 5, cfg.lidar_channels, bias=False),
@@ -420,7 +379,7 @@ class BEVFusion(nn.Module):
     forward(batch, crop_plan=None) -> {"heatmap", "offset", "z", "size", "rot", "vel": (B, c, nx, ny),
     "depth_logits": (B, N, D, h, w) or None, "camera_mask": (B, N, h, w) or None}."""
 
-    def __init__(self, cfg: ModelConfig = ModelConfig()):
+    def __init__(self, cfg: NetworkConfig = NetworkConfig()):
         super().__init__()
         self.cfg = cfg
         self.pillars = PillarEncoder(cfg)

@@ -4,22 +4,20 @@
     ... --average-with shared/mmbev/model/weights/fusion.pt   (the mean of the fine-tune and the weights it started from)
 
 A weights file is a plain torch.save dict, loadable with weights_only=True (no pickled code):
-    {"format": WEIGHTS_FORMAT, "kind": "fusion" | "lidar", "config": ModelConfig as a dict (config_to_dict),
+    {"format": WEIGHTS_FORMAT, "kind": "fusion" | "lidar", "config": NetworkConfig as a dict (config_to_dict),
      "state_dict": the model's tensors (floating point ones stored as fp16, restored to fp32 on load)}
 Training provenance (command, commit, steps, data, time, losses) sits beside it in <kind>.json and in README.md.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 from typing import Optional
 
 import torch
 
-from mmbev.core.geometry import BevGrid
-from mmbev.model.bevfusion import BEVFusion, ModelConfig
+from mmbev.model.bevfusion import BEVFusion, NetworkConfig
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 WEIGHTS_FORMAT = "mmbev-detector-weights/1"
@@ -37,16 +35,14 @@ def default_weights_path(kind: str) -> Path:
     return WEIGHTS_DIR / f"{kind}.pt"
 
 
-def config_to_dict(cfg: ModelConfig) -> dict:
-    d = dataclasses.asdict(cfg)
-    d["grid"] = {"cell_m": cfg.grid.cell_m, "range_m": cfg.grid.range_m}
-    return d
+def config_to_dict(cfg: NetworkConfig) -> dict:
+    """The network's shape as a weights file records it (plain numbers, the grid as {cell_m, range_m})."""
+    return cfg.model_dump()
 
 
-def config_from_dict(d: dict) -> ModelConfig:
-    d = dict(d)
-    d["grid"] = BevGrid(**d["grid"])
-    return ModelConfig(**d)
+def config_from_dict(d: dict) -> NetworkConfig:
+    """A weights file's recorded shape, checked against config.schema.NetworkConfig."""
+    return NetworkConfig.model_validate(d)
 
 
 def export_weights(checkpoint: Path, kind: str, out_path: Optional[Path] = None, half: bool = True,
@@ -84,8 +80,8 @@ def export_weights(checkpoint: Path, kind: str, out_path: Optional[Path] = None,
 
 
 def load_weights(kind: str, path: Optional[Path] = None, device: str | torch.device = "cpu"
-                 ) -> tuple[BEVFusion, ModelConfig]:
-    """The shipped (or given) detector in eval mode, fp32, on device, with its ModelConfig.
+                 ) -> tuple[BEVFusion, NetworkConfig]:
+    """The shipped (or given) detector in eval mode, fp32, on device, with its NetworkConfig.
     kind: "fusion" or "lidar". path: default model/weights/<kind>.pt. Raises WeightsError when the file is
     missing, of another format, or of the other kind."""
     path = Path(path) if path is not None else default_weights_path(kind)

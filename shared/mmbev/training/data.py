@@ -30,7 +30,7 @@ from mmbev.config.schema import SimConfig
 from mmbev.core.geometry import global_to_ego_motion, quat_to_yaw, transform_points
 from mmbev.core.sensors import LIDAR
 from mmbev.stages.sync.bundle import compensate_sweeps
-from mmbev.model.bevfusion import ModelConfig
+from mmbev.model.bevfusion import NetworkConfig
 from mmbev.model.targets import depth_bin_targets, encode_targets
 
 TRAIN_SEED_START = 1000
@@ -102,14 +102,14 @@ def lidar_stamps(world) -> list[int]:
     return [t for t, ch in world.schedule() if ch == LIDAR]
 
 
-def make_world(scenario: str, seed: int, cfg: ModelConfig):
+def make_world(scenario: str, seed: int, cfg: NetworkConfig):
     from mmbev.sim import World  # the world is heavy; import it only when samples are built
 
     sim = SimConfig(image_width=cfg.image_width * RENDER_FACTOR, image_height=cfg.image_height * RENDER_FACTOR)
     return World(scenario, seed, sim=sim)
 
 
-def build_sample(world, spec: SampleSpec, cfg: ModelConfig) -> dict:
+def build_sample(world, spec: SampleSpec, cfg: NetworkConfig) -> dict:
     """Render one training sample (see the module docstring). `world` must render at RENDER_FACTOR x the network
     size (make_world)."""
     stamps = lidar_stamps(world)
@@ -156,7 +156,7 @@ class SampleCache:
     its stamp), the sweep count and the network size, so epochs do not re-render and a cached sample needs no
     world. Worlds are built lazily, at most `max_worlds` kept."""
 
-    def __init__(self, cfg: ModelConfig, root: Optional[Path] = None, max_worlds: int = 4):
+    def __init__(self, cfg: NetworkConfig, root: Optional[Path] = None, max_worlds: int = 4):
         self.cfg = cfg
         self.root = Path(root) if root is not None else DEFAULT_CACHE
         self.max_worlds = max_worlds
@@ -198,7 +198,7 @@ class SampleCache:
         return sample
 
 
-def collate(samples: Sequence[dict], cfg: ModelConfig, device: torch.device | str = "cpu",
+def collate(samples: Sequence[dict], cfg: NetworkConfig, device: torch.device | str = "cpu",
             offset_radius: int = 0, peak_gap: int = 0) -> tuple[dict, dict]:
     """Samples -> (model batch, targets), tensors on device. offset_radius: encode_targets' centre-offset
     targets around each centre (0: none); peak_gap: encode_targets' peak_gap (0: peaks at the centre cells)."""

@@ -45,7 +45,7 @@ from mmbev.coordinator.criticality import classify
 from mmbev.core.geometry import quat_to_rotmat, quat_to_yaw, rotmat_to_quat, yaw_to_quat
 from mmbev.core.sensors import LIDAR, EgoPose
 from mmbev.core.tokens import sample_token
-from mmbev.model.bevfusion import BEVFusion, ModelConfig
+from mmbev.model.bevfusion import BEVFusion, NetworkConfig
 from mmbev.training.data import EVAL_SEEDS, SampleSpec, build_sample, collate, detect, lidar_stamps, make_world  # noqa: F401
 
 SCENARIOS = ("urban", "highway", "intersection", "parking", "closerange", "crossing")  # crossing: never in training
@@ -98,7 +98,7 @@ def export_sample_tokens(dataroot: Path, version: str = "v1.0-mmbev") -> set:
     return {row["token"] for row in json.loads((Path(dataroot) / version / "sample.json").read_text())}
 
 
-def heldout_frames(scenario: str, seed: int, duration_s: float, cfg: ModelConfig, n_sweeps: int = 5,
+def heldout_frames(scenario: str, seed: int, duration_s: float, cfg: NetworkConfig, n_sweeps: int = 5,
                    only_tokens: Optional[set] = None) -> list[dict]:
     """Every keyframe of one evaluation world as {"token", "sample", "ego_state", ...} (model input + GT);
     with only_tokens, just the keyframes whose sample token is in it (the samples of the world's export)."""
@@ -311,7 +311,7 @@ def devkit_metrics(dataroot: Path, results: dict, use_camera: bool, cfg: Config,
     return evaluate(dataroot, out_path, cfg, eval_set=eval_set, version=version)
 
 
-def real_frames(reader, tokens: Sequence[str], cfg: ModelConfig, n_sweeps: int) -> list[dict]:
+def real_frames(reader, tokens: Sequence[str], cfg: NetworkConfig, n_sweeps: int) -> list[dict]:
     """The keyframes of a real nuScenes split as heldout_frames' dicts (realdata.sample_from_nuscenes: up to
     n_sweeps LIDAR_TOP sweeps; the ego state from the dataset's ego poses). "scenario" is the scene name."""
     from mmbev.training.realdata import sample_from_nuscenes
@@ -471,7 +471,7 @@ def score_models(report: dict, models: dict, frames: list, args, cfg: Config, ti
         report["models"][label] = entry
 
 
-def _evaluate_real(args, cfg: Config, reader, scenes: list, models: dict, model_cfg: ModelConfig) -> int:
+def _evaluate_real(args, cfg: Config, reader, scenes: list, models: dict, model_cfg: NetworkConfig) -> int:
     """evaluate's --dataset path: the split's real keyframes, scored like the held-out worlds; the devkit's
     mAP / NDS when the split is a nuScenes split (the devkit resolves only those), else skipped with a note."""
     from mmbev.training.realdata import split_tokens

@@ -28,7 +28,7 @@ import numpy as np
 from mmbev.core.classes import CLASSES
 from mmbev.core.geometry import transform_points
 from mmbev.core.sensors import LIDAR
-from mmbev.model.bevfusion import ModelConfig
+from mmbev.model.bevfusion import NetworkConfig
 from mmbev.training.data import boxes_to_ego
 from mmbev.nuscenes_io.reader import DatasetError
 from mmbev.stages.sync.bundle import compensate_sweeps
@@ -40,7 +40,7 @@ def area_resize_transform(src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> n
     return np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
 
 
-def sample_from_nuscenes(reader, sample_token: str, cfg: ModelConfig, n_sweeps: int = 1,
+def sample_from_nuscenes(reader, sample_token: str, cfg: NetworkConfig, n_sweeps: int = 1,
                          depth: bool = False) -> tuple[dict, object]:
     """(model sample, the LIDAR_TOP ego pose) of one keyframe of a NuScenesReader dataset.
 
@@ -171,7 +171,7 @@ class NuScenesSampleCache:
     root/nuscenes-<version>-<hash of the dataroot>/<sample token>-s<sweeps>-<W>x<H>.npz (-s<sweeps>-lidar.npz for a
     LiDAR-only cfg, whose samples hold no images)."""
 
-    def __init__(self, reader, cfg: ModelConfig, n_sweeps: int, root: Optional[Path] = None):
+    def __init__(self, reader, cfg: NetworkConfig, n_sweeps: int, root: Optional[Path] = None):
         import hashlib
 
         from mmbev.training.data import DEFAULT_CACHE

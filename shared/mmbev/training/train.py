@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from mmbev.core.classes import CLASSES
-from mmbev.model.bevfusion import BEVFusion, ModelConfig
+from mmbev.model.bevfusion import BEVFusion, NetworkConfig
 from mmbev.training.data import SampleCache, augment_sample, collate, photometric_augment, training_specs
 from mmbev.model.targets import depth_loss, detection_loss
 from mmbev.model.weights import config_to_dict  # noqa: F401 - re-exported: train.config_to_dict
@@ -46,10 +46,10 @@ WARMUP_STEPS = 50
 FINAL_LR_FRACTION = 0.05  # the cosine schedule ends at this fraction of the peak learning rate
 
 
-def model_config(kind: str, **overrides) -> ModelConfig:
+def model_config(kind: str, **overrides) -> NetworkConfig:
     if kind not in ("fusion", "lidar"):
         raise ValueError(f"model must be 'fusion' or 'lidar', got {kind!r}")
-    return ModelConfig(use_camera=(kind == "fusion"), **overrides)
+    return NetworkConfig(use_camera=(kind == "fusion"), **overrides)
 
 
 def pick_device(name: str) -> torch.device:
@@ -61,7 +61,7 @@ def pick_device(name: str) -> torch.device:
 class Trainer:
     """One model, one optimizer, a deterministic sample order; step() trains on the next batch."""
 
-    def __init__(self, cfg: ModelConfig, get_sample: Callable[[int], dict], num_samples: int, seed: int = 0,
+    def __init__(self, cfg: NetworkConfig, get_sample: Callable[[int], dict], num_samples: int, seed: int = 0,
                  batch_size: int = 2, lr: float = 2e-3, device: str | torch.device = "cpu", grad_clip: float = 35.0,
                  augment: bool = False, total_steps: int | None = None, camera_dropout: float = 0.0,
                  min_sweeps: int = 0, velocity_weight: float = 0.2, sample_weights=None, offset_radius: int = 0,
@@ -272,7 +272,7 @@ def load_model(path: Path, device: str | torch.device = "cpu") -> BEVFusion:
     state = torch.load(Path(path), map_location=device, weights_only=False)
     cfg_dict = dict(state["config"])
     cfg_dict["grid"] = BevGrid(**cfg_dict["grid"])
-    model = BEVFusion(ModelConfig(**cfg_dict)).to(device)
+    model = BEVFusion(NetworkConfig(**cfg_dict)).to(device)
     model.load_state_dict(state["model"])
     return model.eval()
 

@@ -1,5 +1,5 @@
-"""`mmbev bench --quick`: one scene window through two configurations, the report, JSON and figures it writes,
-and the scene-list parser."""
+"""`mmbev bench --quick`: one scene window through two configurations (the in-process chain of the services' stage
+steps), the report, JSON and figures it writes, and the scene-list parser."""
 import argparse
 import json
 from types import SimpleNamespace
@@ -31,7 +31,9 @@ def test_quick_bench_writes_report_json_and_figures(tmp_path):
     assert {f["scene"] for f in frames} == {"crossing:2@130"}
     dense, mm = frames[:4], frames[4:]
     assert all(f["kind"] == "full" for f in dense)
-    assert mm[0]["kind"] == "keyframe" and any(f["kind"] == "roi" for f in mm)  # cache filled -> ROI frames
+    # as in the services: the first frame runs before any plan (a full pass), the coordinator's first plan is a
+    # keyframe, and once its cache holds detections the frames are ROI frames
+    assert [f["kind"] for f in mm[:2]] == ["full", "keyframe"] and any(f["kind"] == "roi" for f in mm[2:])
     # both configurations are scored on the same ground truth
     assert [f["matched"]["all"][1] for f in dense] == [f["matched"]["all"][1] for f in mm]
     # the selector never leaves a mandatory object of the previous frames' cache outside the ROIs: in this window

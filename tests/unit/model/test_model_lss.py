@@ -1,6 +1,5 @@
 """The LSS view transform: fast scatter pooling against its plain reference, and frustum geometry with the real
 nuScenes rig calibration."""
-import dataclasses
 
 import numpy as np
 import pytest
@@ -8,7 +7,7 @@ import torch
 
 from mmbev.core.geometry import BevGrid
 from mmbev.core.geometry import project_to_image, transform_points
-from mmbev.model.bevfusion import BEVFusion, LiftSplat, ModelConfig, bev_pool, bev_pool_reference
+from mmbev.model.bevfusion import BEVFusion, LiftSplat, NetworkConfig, bev_pool, bev_pool_reference
 from mmbev.core.sensors import load_rig
 
 RIG = load_rig()
@@ -40,7 +39,7 @@ def test_fast_pooling_matches_reference_in_values_and_gradients():
 
 
 def test_view_transform_with_reference_pool_matches_fast_pool():
-    cfg = ModelConfig(grid=BevGrid(cell_m=2.0, range_m=40.0), image_height=32, image_width=64, depth_bins=6,
+    cfg = NetworkConfig(grid=BevGrid(cell_m=2.0, range_m=40.0), image_height=32, image_width=64, depth_bins=6,
                       depth_step_m=5.0)
     vt = LiftSplat(cfg)
     c2e, k, _ = _camera_tensors(["CAM_FRONT", "CAM_BACK"])
@@ -55,7 +54,7 @@ def test_view_transform_with_reference_pool_matches_fast_pool():
     assert torch.allclose(fast, ref, atol=1e-5) and torch.allclose(grad_fast, grad_ref, atol=1e-5)
 
 
-def _lift_one_cell(channel, row, col, depth_bin, cfg=ModelConfig()):
+def _lift_one_cell(channel, row, col, depth_bin, cfg=NetworkConfig()):
     """Camera BEV of a canvas where only feature cell (row, col) holds a feature, certain of depth_bin."""
     vt = LiftSplat(cfg)
     h, w = cfg.feature_hw
@@ -66,7 +65,7 @@ def _lift_one_cell(channel, row, col, depth_bin, cfg=ModelConfig()):
     return bev[0, 0]
 
 
-def _expected_cell(channel, row, col, depth_bin, cfg=ModelConfig()):
+def _expected_cell(channel, row, col, depth_bin, cfg=NetworkConfig()):
     """The same pixel lifted by hand: feature cell centre -> input pixel -> original pixel -> ray -> ego."""
     s = cfg.feature_stride
     u_in, v_in = col * s + (s - 1) / 2, row * s + (s - 1) / 2
@@ -79,7 +78,7 @@ def _expected_cell(channel, row, col, depth_bin, cfg=ModelConfig()):
 
 
 def test_a_pixel_at_known_depth_lifts_to_its_bev_cell_with_the_real_rig():
-    cfg = ModelConfig()
+    cfg = NetworkConfig()
     for channel, row, col, depth_bin in [("CAM_FRONT", 10, 20, 10), ("CAM_BACK", 9, 5, 6),
                                          ("CAM_FRONT_LEFT", 11, 16, 3)]:
         cell, ego, (u, v) = _expected_cell(channel, row, col, depth_bin)
@@ -99,7 +98,7 @@ def test_a_pixel_at_known_depth_lifts_to_its_bev_cell_with_the_real_rig():
 def test_an_ego_point_lifts_back_near_itself():
     """Forward check with independent inputs: a point in front of the car, projected into CAM_FRONT; the feature
     cell that holds its pixel, lifted at its depth bin, lands within a cell of it."""
-    cfg = ModelConfig()
+    cfg = NetworkConfig()
     point = np.array([[22.0, -3.0, 0.8]])
     cam = RIG["CAM_FRONT"]
     uv, depth = project_to_image(transform_points(cam.ego_to_sensor, point), cam.intrinsic)
@@ -112,7 +111,7 @@ def test_an_ego_point_lifts_back_near_itself():
 
 
 def test_fusion_and_lidar_only_models_run_end_to_end():
-    cfg = ModelConfig(grid=BevGrid(cell_m=1.0, range_m=16.0), image_height=32, image_width=64, depth_bins=8,
+    cfg = NetworkConfig(grid=BevGrid(cell_m=1.0, range_m=16.0), image_height=32, image_width=64, depth_bins=8,
                       depth_step_m=2.0)
     c2e, k, _ = _camera_tensors(list(RIG.cameras))
     s = torch.tensor([[64 / 1600, 0, 0], [0, 32 / 900, 0], [0, 0, 1]]).float().expand(1, 6, 3, 3)
@@ -120,7 +119,7 @@ def test_fusion_and_lidar_only_models_run_end_to_end():
     batch = {"points": [pts], "images": torch.randint(0, 255, (1, 6, 3, 32, 64), dtype=torch.uint8),
              "cam_to_ego": c2e, "intrinsic": k, "image_transform": s}
     for use_camera in (True, False):
-        m = BEVFusion(dataclasses.replace(cfg, use_camera=use_camera)).eval()
+        m = BEVFusion(cfg.replace(use_camera=use_camera)).eval()
         with torch.no_grad():
             out = m(batch)
         assert out["heatmap"].shape == (1, 10, 32, 32) and out["vel"].shape == (1, 2, 32, 32)

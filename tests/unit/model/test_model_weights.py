@@ -1,24 +1,23 @@
 """The shipped detector weights: they load, run on a small input with finite outputs, stay small; export from a
 checkpoint round-trips; a missing or wrong file is refused with a clear error."""
-import dataclasses
 
 import numpy as np
 import pytest
 import torch
 
 from mmbev.core.geometry import BevGrid
-from mmbev.model.bevfusion import BEVFusion, ModelConfig
+from mmbev.model.bevfusion import BEVFusion, NetworkConfig
 from mmbev.model.targets import decode
 from mmbev.training.train import Trainer
 from mmbev.model.weights import (MAX_WEIGHTS_BYTES, WeightsError, default_weights_path, export_weights,
                                  load_weights)
 from mmbev.core.sensors import load_rig
 
-TINY = ModelConfig(grid=BevGrid(cell_m=1.0, range_m=24.0), image_height=32, image_width=64, depth_bins=8,
+TINY = NetworkConfig(grid=BevGrid(cell_m=1.0, range_m=24.0), image_height=32, image_width=64, depth_bins=8,
                    depth_step_m=3.0, camera_channels=16, camera_bev_channels=8, lidar_channels=16, bev_channels=16)
 
 
-def small_batch(cfg: ModelConfig, n_points: int = 3000, seed: int = 0) -> dict:
+def small_batch(cfg: NetworkConfig, n_points: int = 3000, seed: int = 0) -> dict:
     """A frame shaped like a real one: ego-frame points around the car, the real rig's cameras at the network
     size (image transform = the 1600x900 -> network resize)."""
     rng = np.random.default_rng(seed)
@@ -78,7 +77,7 @@ def test_missing_or_wrong_weights_are_refused(tmp_path):
 
 def test_export_round_trips_a_checkpoint_in_fp16(tmp_path):
     torch.manual_seed(0)
-    cfg = dataclasses.replace(TINY, use_camera=False)
+    cfg = TINY.replace(use_camera=False)
     batch = small_batch(cfg, 500)
     trainer = Trainer(cfg, lambda i: None, 1)
     trainer.save(tmp_path / "ckpt.pt")
@@ -102,7 +101,7 @@ def test_export_round_trips_a_checkpoint_in_fp16(tmp_path):
 def test_export_can_average_a_fine_tune_with_the_weights_it_started_from(tmp_path):
     """--average-with: the exported tensors are the mean of the checkpoint's and the given weights' (a weight-space
     ensemble); a file of another config or kind is refused with the reason."""
-    cfg = dataclasses.replace(TINY, use_camera=False)
+    cfg = TINY.replace(use_camera=False)
     Trainer(cfg, lambda i: None, 1, seed=0).save(tmp_path / "a.pt")
     Trainer(cfg, lambda i: None, 1, seed=1).save(tmp_path / "b.pt")
     wa = export_weights(tmp_path / "a.pt", "lidar", tmp_path / "wa.pt", half=False)
@@ -112,7 +111,7 @@ def test_export_can_average_a_fine_tune_with_the_weights_it_started_from(tmp_pat
     sm = torch.load(mean, weights_only=True)["state_dict"]
     k = next(k for k, v in sm.items() if v.is_floating_point() and v.numel() > 1 and not torch.equal(sa[k], sb[k]))
     assert torch.allclose(sm[k], (sa[k] + sb[k]) / 2)
-    other = dataclasses.replace(cfg, lidar_channels=cfg.lidar_channels * 2)
+    other = cfg.replace(lidar_channels=cfg.lidar_channels * 2)
     Trainer(other, lambda i: None, 1).save(tmp_path / "c.pt")
     with pytest.raises(WeightsError, match="another configuration"):
         export_weights(tmp_path / "c.pt", "lidar", tmp_path / "bad.pt", average_with=wa)
@@ -121,3 +120,22 @@ def test_export_can_average_a_fine_tune_with_the_weights_it_started_from(tmp_pat
         export_weights(tmp_path / "b.pt", "lidar", tmp_path / "bad.pt", average_with=tmp_path / "foreign.pt")
     with pytest.raises(WeightsError, match="cannot read weights file"):  # a checkpoint is not a weights file
         export_weights(tmp_path / "b.pt", "lidar", tmp_path / "bad.pt", average_with=tmp_path / "a.pt")
+
+
+def test_the_network_shape_is_the_schemas_and_each_weights_file_records_a_valid_one():
+    """config.schema.NetworkConfig is the one definition of the network's shape: a bad value is refused with the
+    field named, a weights file's recorded shape is checked against it, and it round-trips through the file."""
+    import pydantic
+    from mmbev.model.weights import config_from_dict, config_to_dict
+    for bad, field in (({"feature_stride": 12}, "feature_stride"), ({"depth_bins": 1}, "depth_bins"),
+                       ({"pillar_pool": "sum"}, "pillar_pool"), ({"image_width": 250}, "multiple of 16"),
+                       ({"z_min_m": 7.0}, "z_max_m must exceed"), ({"unknown_knob": 1}, "unknown_knob")):
+        with pytest.raises(pydantic.ValidationError, match=field):
+            NetworkConfig(**bad)
+    assert config_from_dict(config_to_dict(TINY)) == TINY
+    for kind in ("fusion", "lidar"):
+        recorded = torch.load(default_weights_path(kind), weights_only=True, map_location="cpu")["config"]
+        cfg = config_from_dict(recorded)
+        assert cfg.use_camera == (kind == "fusion") and cfg.grid.size == 128
+    with pytest.raises(pydantic.ValidationError):
+        config_from_dict({**config_to_dict(TINY), "depth_step_m": -1.0})

@@ -6,7 +6,7 @@ import torch
 
 from mmbev.core.geometry import BevGrid
 from mmbev.core.geometry import project_to_image, transform_points
-from mmbev.model.bevfusion import BEVFusion, LiftSplat, ModelConfig
+from mmbev.model.bevfusion import BEVFusion, LiftSplat, NetworkConfig
 from mmbev.coordinator.crops import CropPlan, plan_camera_crops
 from mmbev.model.sparse import crop_image_transforms, paste_features, roi_point_mask, rois_from_boxes, sample_points_roi
 from mmbev.core.sensors import load_rig
@@ -59,7 +59,7 @@ def test_features_are_pasted_at_offset_over_stride_and_the_mask_marks_them():
 
 
 def test_crop_transform_keeps_the_geometry_exact():
-    cfg = ModelConfig()
+    cfg = NetworkConfig()
     vt = LiftSplat(cfg)
     plan = CropPlan(shape_hw=(48, 96), offsets_xy=np.array([[32, 48]] * 6), has_roi=np.ones(6, bool))
     crop_t = crop_image_transforms(T, plan)
@@ -85,7 +85,7 @@ def test_crop_transform_keeps_the_geometry_exact():
 
 def _tiny_model():
     torch.manual_seed(0)
-    cfg = ModelConfig(grid=BevGrid(cell_m=2.0, range_m=32.0), image_height=48, image_width=96, depth_bins=8,
+    cfg = NetworkConfig(grid=BevGrid(cell_m=2.0, range_m=32.0), image_height=48, image_width=96, depth_bins=8,
                       depth_step_m=4.0)
     s = np.array([[96 / 1600, 0, 0], [0, 48 / 900, 0], [0, 0, 1]])
     batch = {"points": [torch.zeros(0, 5)], "images": torch.randint(0, 255, (1, 6, 3, 48, 96), dtype=torch.uint8),

@@ -1,6 +1,5 @@
 """Training augmentation (y-mirror + global rotation) keeps LiDAR, boxes and camera geometry consistent; the
 learning-rate schedule; resume reproduces an augmented, scheduled run."""
-import dataclasses
 
 import numpy as np
 import pytest
@@ -8,12 +7,12 @@ import torch
 
 from mmbev.core.geometry import BevGrid
 from mmbev.core.geometry import invert_transform, points_in_box, transform_points
-from mmbev.model.bevfusion import ModelConfig
+from mmbev.model.bevfusion import NetworkConfig
 from mmbev.training.data import augment_sample
 from mmbev.training.train import FINAL_LR_FRACTION, Trainer
 from mmbev.core.sensors import load_rig
 
-TINY = ModelConfig(grid=BevGrid(cell_m=1.0, range_m=24.0), image_height=32, image_width=64, depth_bins=8,
+TINY = NetworkConfig(grid=BevGrid(cell_m=1.0, range_m=24.0), image_height=32, image_width=64, depth_bins=8,
                    depth_step_m=3.0, camera_channels=16, camera_bev_channels=8, lidar_channels=16, bev_channels=16)
 
 
@@ -59,7 +58,7 @@ def test_augmentation_moves_everything_together(flip, angle):
 
 
 def test_learning_rate_warms_up_then_follows_a_cosine():
-    t = Trainer(dataclasses.replace(TINY, use_camera=False), lambda i: None, 1, lr=1e-3, total_steps=200)
+    t = Trainer(TINY.replace(use_camera=False), lambda i: None, 1, lr=1e-3, total_steps=200)
     f = [t._lr_factor(k) for k in range(0, 260, 10)]
     assert f[0] < 0.1 and np.isclose(t._lr_factor(19), 1.0)  # warmup = total // 10 here
     assert all(b <= a + 1e-12 for a, b in zip(f[2:], f[3:]))

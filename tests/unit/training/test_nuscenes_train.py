@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from mmbev.core.classes import CLASS_INDEX
-from mmbev.model.bevfusion import ModelConfig
+from mmbev.model.bevfusion import NetworkConfig
 from mmbev.core.geometry import BevGrid
 
 DATA = Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "nuscenes-mini-1"
-LIDAR_CFG = ModelConfig(use_camera=False)
+LIDAR_CFG = NetworkConfig(use_camera=False)
 
 
 def _train(argv) -> int:

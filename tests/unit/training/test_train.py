@@ -1,17 +1,16 @@
 """Training on world samples: the seed split, the sample cache, loss going down on a tiny set, and checkpoint
 resume reproducing an uninterrupted run."""
-import dataclasses
 
 import numpy as np
 import pytest
 import torch
 
 from mmbev.core.geometry import BevGrid
-from mmbev.model.bevfusion import ModelConfig
+from mmbev.model.bevfusion import NetworkConfig
 from mmbev.training.data import SampleCache, SampleSpec, check_training_seed, collate, training_specs
 from mmbev.training.train import Trainer, load_model
 
-TINY = ModelConfig(grid=BevGrid(cell_m=1.0, range_m=24.0), image_height=32, image_width=64, depth_bins=8,
+TINY = NetworkConfig(grid=BevGrid(cell_m=1.0, range_m=24.0), image_height=32, image_width=64, depth_bins=8,
                    depth_step_m=3.0, camera_channels=16, camera_bev_channels=8, lidar_channels=16, bev_channels=16)
 
 
@@ -52,7 +51,7 @@ def test_samples_are_ego_frame_and_cached(samples):
 
 @pytest.mark.parametrize("use_camera", [True, False])
 def test_loss_goes_down_on_a_tiny_set(samples, use_camera):
-    cfg = dataclasses.replace(TINY, use_camera=use_camera)
+    cfg = TINY.replace(use_camera=use_camera)
     data = samples[0]
     torch.set_num_threads(2)
     trainer = Trainer(cfg, lambda i: data[i], len(data), seed=0, batch_size=2, lr=3e-3)
@@ -75,7 +74,7 @@ def test_resume_gives_the_same_next_loss_as_an_uninterrupted_run(samples, tmp_pa
     assert np.allclose(got, expected, rtol=1e-5, atol=1e-6), (got, expected)
     model = load_model(tmp_path / "ckpt.pt")
     assert not model.training and model.cfg == TINY
-    other = dataclasses.replace(TINY, bev_channels=8)
+    other = TINY.replace(bev_channels=8)
     with pytest.raises(ValueError, match="another model config"):
         Trainer(other, lambda i: data[i], len(data)).load(tmp_path / "ckpt.pt")
 
