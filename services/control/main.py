@@ -7,7 +7,7 @@ import os
 import threading
 import time
 
-from mmbev.mesh import servicekit
+from mmbev.mesh import counters, heartbeat, servicekit
 
 log = logging.getLogger("mmbev.control")
 
@@ -31,9 +31,9 @@ def main(args, node=None) -> int:
         store.add_listener(announce)
         announce(store.current, store.store_id)
         app = create_app(store, ZenohMesh(node, cc.query_timeout_s), token, cc.require_if_match)
-        if servicekit.metrics() is not None:  # Prometheus scrapes the control plane on its own HTTP port
+        if counters.metrics() is not None:  # Prometheus scrapes the control plane on its own HTTP port
             from prometheus_client import make_asgi_app
-            app.mount("/metrics", make_asgi_app(registry=servicekit.metrics().registry))
+            app.mount("/metrics", make_asgi_app(registry=counters.metrics().registry))
         server = uvicorn.Server(uvicorn.Config(app, host=cc.host, port=cc.port, log_level="warning",
                                                access_log=False, lifespan="off"))
         (http := threading.Thread(target=server.run, name="http", daemon=True)).start()
@@ -45,7 +45,7 @@ def main(args, node=None) -> int:
             return 1 if node.ok() else 0
         log.info("control plane on http://%s:%d (OpenAPI at /docs), config version %d", cc.host, cc.port,
                  store.current.version)
-        status, next_announce = servicekit.StatusReporter(node, "control"), time.monotonic() + cc.announce_period_s
+        status, next_announce = heartbeat.StatusReporter(node, "control"), time.monotonic() + cc.announce_period_s
         while node.ok() and http.is_alive():
             node.wait(0.2)
             status.maybe_publish({"config_version": store.current.version, "store": store.store_id})

@@ -8,7 +8,7 @@ import time
 from mmbev.coordinator.stage import CoordinatorStage
 from mmbev.core.sensors import rig_from_dict
 from mmbev.evaluation.live import LiveScorer
-from mmbev.mesh import inputs, servicekit
+from mmbev.mesh import counters, heartbeat, inputs, resources, servicekit
 from mmbev.transport import topics
 
 
@@ -23,11 +23,11 @@ def _exposure(sub) -> int:
 
 def main(args, node=None) -> int:
     cfg = servicekit.service_config(args)
-    counter = servicekit.FrameCounter("coordinator")
+    counter = counters.FrameCounter("coordinator")
     with servicekit.open_node("coordinator", cfg, node, announce=True) as node:
-        servicekit.lower_priority(cfg, "coordinator")  # plans are for the full frame: optional work
+        resources.lower_priority(cfg, "coordinator")  # plans are for the full frame: optional work
         live = servicekit.attach_live_config(node, cfg)
-        status = servicekit.StatusReporter(node, "coordinator", live=live)
+        status = heartbeat.StatusReporter(node, "coordinator", live=live)
         det_sub, truth_sub, lane_sub, ego_sub = (inputs.subscriber(node, n) for n in (
             "detections", "truth", "detections/mandatory", "sensor/ego"))
         crit_pub, plan_pub = node.publisher(topics.topic("criticality")), node.publisher(topics.topic("plan"))
@@ -40,7 +40,7 @@ def main(args, node=None) -> int:
             stage.ego = scorer.feed(time.time_ns(), det, iter(lane_sub.poll, None), iter(ego_sub.poll, None),
                                     ((t, _exposure(truth_sub)) for t in iter(truth_sub.poll, None))) or stage.ego
             for _, objects, matched, _ in scorer.due(time.time_ns()):
-                servicekit.observe_recall(objects, matched)
+                counters.observe_recall(objects, matched)
             if det is None:
                 continue
             cfg = live.poll()  # thresholds as of this frame (the control plane may have changed them)
@@ -53,6 +53,6 @@ def main(args, node=None) -> int:
             crit_pub.put(crit)
             if plan is not None:
                 plan_pub.put(plan)
-                servicekit.observe_coordinator(crit.meta, plan.meta, det.meta.get("mandatory_latency_s"))
+                counters.observe_coordinator(crit.meta, plan.meta, det.meta.get("mandatory_latency_s"))
                 counter.count("frames")
     return 0

@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 from mmbev.coordinator.coordination import lane_active, mandatory_first_decode
-from mmbev.mesh import inputs, servicekit
+from mmbev.mesh import counters, inputs, servicekit
 from mmbev.stages.fusion.head import FusionHead
 from mmbev.transport import topics
 
@@ -44,6 +44,6 @@ def main(args, node=None) -> int:
             det = head.fuse(lf, cfg, time.perf_counter() - t_wait, walls)
             if det is not None:
                 out.put(det)
-                servicekit.observe_frame(det.meta)
+                counters.observe_frame(det.meta)
                 st.counter.count("frames")
     return 0

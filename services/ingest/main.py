@@ -8,7 +8,7 @@ import logging
 import time
 from mmbev.config.schema import ConfigError
 from mmbev.core.sensors import CameraFrame, EgoState, GroundTruth, LidarSweep, rig_to_dict
-from mmbev.mesh import servicekit
+from mmbev.mesh import heartbeat, resources, servicekit
 from mmbev.stages.ingest import Replay, open_source
 from mmbev.transport import messages, topics
 
@@ -28,13 +28,13 @@ def main(args, node=None) -> int:
     except ValueError as err:  # a source that does not exist or cannot be read: a usage error, exit 2
         raise ConfigError(f"ingest: {err}") from None
     source.start()  # a sim scene not cached yet: render workers start (and render ahead) while the stages load
-    servicekit.raise_priority(cfg, "ingest")  # the replay stands in for the sensor drivers (workers keep theirs)
+    resources.raise_priority(cfg, "ingest")  # the replay stands in for the sensor drivers (workers keep theirs)
     with servicekit.open_node("ingest", cfg, node, announce=True) as node:
         out = {LidarSweep: (node.publisher(topics.lidar_topic()), messages.encode_lidar_sweep),
                EgoState: (node.publisher(topics.topic("sensor/ego")), messages.encode_ego_state),
                GroundTruth: (node.publisher(topics.topic("truth")), messages.encode_ground_truth)}
         cams = {ch: node.publisher(topics.camera_topic(ch)) for ch in source.rig.cameras}
-        status = servicekit.StatusReporter(node, "ingest", live=servicekit.attach_live_config(node, cfg))
+        status = heartbeat.StatusReporter(node, "ingest", live=servicekit.attach_live_config(node, cfg))
         node.publisher(topics.topic("calibration")).put(messages.Message(
             "calibration", servicekit.now_ns(), "ego", meta={"rig": rig_to_dict(source.rig)}))
         servicekit.wait_for_services(node, {s for s in args.wait_for.split(",") if s}, args.wait_timeout_s)

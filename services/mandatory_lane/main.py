@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import time
 
-from mmbev.mesh import inputs, servicekit
+from mmbev.mesh import counters, inputs, servicekit
 from mmbev.stages.lane.stage import LaneStage
 from mmbev.transport import topics
 
@@ -54,6 +54,6 @@ def main(args, node=None) -> int:
                             ego, st.live.poll())
             if det is not None:
                 out.put(det)
-                servicekit.observe_mandatory(det.meta)
+                counters.observe_mandatory(det.meta)
                 st.counter.count("frames")
     return 0

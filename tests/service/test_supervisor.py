@@ -160,7 +160,7 @@ time.sleep(60)
 
 def test_spares_load_before_the_source_and_each_process_cpu_is_metered(tmp_path):
     """mmbev up starts every hot spare before the source plays and waits until each says it is loaded
-    (servicekit.standby writes <ready_dir>/<pid>.ready): processes.warm_spares; the run's CpuMeter reads each
+    (detectors.standby writes <ready_dir>/<pid>.ready): processes.warm_spares; the run's CpuMeter reads each
     process's CPU from /proc."""
     from mmbev.mesh.meters import CpuMeter
     from mmbev.mesh.run import warm_spares

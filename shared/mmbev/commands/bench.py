@@ -105,7 +105,8 @@ def parse_mesh_scenes(text: str, default_duration_s: float) -> list:
 def _live_recall(summary: dict, results_path: str) -> dict:
     """The live results (what the mesh had published at each keyframe instant) scored by bucket."""
     from mmbev.config.schema import load_config
-    from mmbev.evaluation.nuscenes import EvaluationError, evaluate, recall_timeline
+    from mmbev.evaluation.dataset import EvaluationError
+    from mmbev.evaluation.nuscenes import evaluate, recall_timeline
     try:
         metrics = evaluate(summary["dataset"], results_path, load_config())
     except (EvaluationError, ValueError, KeyError, OSError) as err:
@@ -132,7 +133,7 @@ def _pooled(recalls: list, bucket: str) -> dict:
 def run_mesh(out: Path, scene: str, duration_s: float, repeats: int = 1, profiles=MESH_PROFILES) -> dict:
     """Each profile's mesh run on each scene `repeats` times, the profiles interleaved (dense, scheduler-only,
     mmbev, lidar-mmbev, dense, ...) so a slow spell of the machine hits them alike. Every run is scored live (the
-    newest publications at each keyframe instant, evaluation.live_detections). Per profile: the median of each
+    newest publications at each keyframe instant, evaluation.publications.live_detections). Per profile: the median of each
     figure over its runs, recall pooled over them by bucket, and the runs themselves under "runs"."""
     from mmbev.config.schema import load_config
     from mmbev.mesh.processes import free_port

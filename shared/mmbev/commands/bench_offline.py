@@ -9,7 +9,7 @@ A scene is the sim source the mesh plays (rendered once into the cache at its li
 frame; its frames are every `step`-th sweep from `first` (the sweeps between only extend sync's sweep history).
 Per-frame inference latency = the stage seconds the steps record themselves (lidar_encoder, camera_encoder, fusion;
 one thread, in sequence; the encoders run in parallel in the mesh, so `critical_path_ms` = max(lidar, camera) +
-decode), split keyframe vs ROI frame; recall per criticality bucket (evaluation.nuscenes.match_greedy,
+decode), split keyframe vs ROI frame; recall per criticality bucket (evaluation.matching.match_greedy,
 criticality.classify on the ground truth: all / geometry-critical / safety-critical / optional), on every frame.
 """
 from __future__ import annotations
@@ -85,7 +85,7 @@ def bench_config(profile: str):
 def run_offline(profile: str, scene: Scene, detectors: dict, step: int) -> list:
     """One configuration over one scene: a record per frame (stage times, the plan, matches per bucket)."""
     from mmbev.coordinator.coordination import fast_points_in_rois, is_roi_frame, pose_matrix
-    from mmbev.evaluation.nuscenes import match_greedy
+    from mmbev.evaluation.matching import match_greedy
     from mmbev.mesh.chain import InProcessChain, run_chain
     cfg = bench_config(profile)
     det_model = detectors[cfg.detector.model]

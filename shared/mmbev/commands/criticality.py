@@ -12,7 +12,7 @@ import numpy as np
 from mmbev.core.classes import CLASSES
 from mmbev.config.schema import ConfigError, CriticalityConfig, load_config
 from mmbev.coordinator.criticality import mandatory_fractions
-from mmbev.evaluation.nuscenes import EgoPoseIndex, EvaluationError, load_nuscenes, load_velocity_sidecar, sample_objects
+from mmbev.evaluation.dataset import EgoPoseIndex, EvaluationError, load_nuscenes, load_velocity_sidecar, sample_objects
 
 HELP = "mandatory (geometry- or safety-critical) fraction of a dataset's ground truth, overall and per class"
 

@@ -180,7 +180,8 @@ def _num(v):
 
 def run(args) -> int:
     from mmbev.config.schema import ConfigError, load_config
-    from mmbev.evaluation.nuscenes import EvaluationError, evaluate, recall_timeline
+    from mmbev.evaluation.dataset import EvaluationError
+    from mmbev.evaluation.nuscenes import evaluate, recall_timeline
     from mmbev.mesh.run import run_up, UpOptions
     logging.basicConfig(level=logging.INFO, format="%(asctime)s demo %(levelname)s: %(message)s")
     out = Path(args.out)

@@ -9,7 +9,9 @@ import time
 from pathlib import Path
 
 from mmbev.config.schema import ConfigError, load_config
-from mmbev.evaluation.nuscenes import BUCKETS, EvaluationError, evaluate
+from mmbev.coordinator.criticality import BUCKETS
+from mmbev.evaluation.dataset import EvaluationError
+from mmbev.evaluation.nuscenes import evaluate
 
 HELP = ("nuScenes mAP/NDS (devkit) and criticality-bucketed recall of a detection-results JSON; --tracking: the "
         "devkit's AMOTA/AMOTP/MOTA/ID switches of a tracking-results JSON")
@@ -86,7 +88,7 @@ def run_tracking(args: argparse.Namespace) -> int:
     from mmbev.evaluation.tracking import evaluate_tracking, ground_truth_tracking_results
     try:
         if args.write_gt_results:
-            from mmbev.evaluation.nuscenes import default_eval_set, load_nuscenes, split_sample_tokens
+            from mmbev.evaluation.dataset import default_eval_set, load_nuscenes, split_sample_tokens
             nusc = load_nuscenes(args.dataset, args.nusc_version)
             split = args.eval_set or default_eval_set(nusc.version, args.dataset)
             args.write_gt_results.parent.mkdir(parents=True, exist_ok=True)
@@ -118,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args.config)
         if args.write_gt_results:
-            from mmbev.evaluation.nuscenes import default_eval_set, ground_truth_results, load_nuscenes, split_sample_tokens
+            from mmbev.evaluation.dataset import default_eval_set, load_nuscenes, split_sample_tokens
+            from mmbev.evaluation.nuscenes import ground_truth_results
             nusc = load_nuscenes(args.dataset, args.nusc_version)
             split = args.eval_set or default_eval_set(nusc.version, args.dataset)
             args.write_gt_results.parent.mkdir(parents=True, exist_ok=True)

@@ -21,7 +21,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from mmbev.mesh import servicekit
+    from mmbev.mesh import counters, detectors, servicekit
     from mmbev.config.schema import ConfigError
     servicekit.setup_logging(args.name)
     from mmbev.mesh.supervisor import STACK_SIGNAL
@@ -29,9 +29,9 @@ def run(args) -> int:
     module = importlib.import_module(SERVICE_MODULES[args.name])
     try:
         cfg = servicekit.service_config(args)
-        if getattr(args, "standby", False) and not servicekit.standby(args.name, cfg):
+        if getattr(args, "standby", False) and not detectors.standby(args.name, cfg):
             return 0  # a spare told to stop before it was needed
-        servicekit.start_metrics(args.name, cfg)
+        counters.start_metrics(args.name, cfg)
         return int(module.main(args) or 0)
     except ConfigError as e:
         print(f"mmbev service {args.name}: {e}", file=sys.stderr)

@@ -417,7 +417,7 @@ class MetricsPortsConfig(_Section):
     fusion_head: Optional[int] = _metrics_port("fusion_head")
     coordinator: Optional[int] = _metrics_port("coordinator")
     mandatory_lane: Optional[int] = _metrics_port("mandatory_lane")
-    # The control plane serves its /metrics on its own HTTP port (mount servicekit.metrics().registry there).
+    # The control plane serves its /metrics on its own HTTP port (mount counters.metrics().registry there).
     control: Optional[int] = Field(0, ge=0, le=65535, description="A /metrics server of the control plane's own (0: "
                                                                    "none, its HTTP port serves /metrics)")
 

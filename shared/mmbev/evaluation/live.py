@@ -2,10 +2,10 @@
 
 score_frame scores one set of boxes against the truth of one sweep. LiveScorer is what the coordinator's recall
 metrics count: at each ground-truth keyframe's exposure instant, the newest full frame and the newest mandatory set
-the mesh had *published by then* (evaluation.live_detections: moved by v*dt to the keyframe's stamp, merged), so
+the mesh had *published by then* (evaluation.publications.live_detections: moved by v*dt to the keyframe's stamp, merged), so
 the metric is what a planner had at that instant, whatever frames freshest-wins skipped.
 
-Pure (numpy): the same greedy centre-distance matching (evaluation.match_greedy), the same scored set (the ten
+Pure (numpy): the same greedy centre-distance matching (evaluation.matching.match_greedy), the same scored set (the ten
 classes within eval.max_range_m of the ego, at least one LiDAR point where the source counts them), and the
 criticality of the *true* objects from their true velocities relative to the ego (DESIGN section 1).
 """
@@ -18,7 +18,8 @@ import numpy as np
 
 from mmbev.config.schema import Config
 from mmbev.coordinator.criticality import BUCKETS, classify
-from mmbev.evaluation.nuscenes import Publication, live_detections, match_greedy
+from mmbev.evaluation.publications import Publication, live_detections
+from mmbev.evaluation.matching import match_greedy
 from mmbev.core.geometry import quat_to_rotmat
 
 

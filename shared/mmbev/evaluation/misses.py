@@ -1,5 +1,5 @@
 """Every mandatory object a live run missed, named: at each keyframe instant, the geometry- or safety-critical truths
-that what the mesh had published by then (evaluation.live_detections: the newest full frame and mandatory set,
+that what the mesh had published by then (evaluation.publications.live_detections: the newest full frame and mandatory set,
 moved by v*dt, merged) did not match -- each with its class, ego-frame position, TTC and bucket, what the lane and
 the full frame had nearest (class, distance, age), and why:
 
@@ -26,8 +26,9 @@ import numpy as np
 from mmbev.config.schema import Config
 from mmbev.coordinator.roi import points_in_lidar_rois
 from mmbev.core.geometry import make_transform
-from mmbev.evaluation.nuscenes import (EgoPoseIndex, Publication, _newest_published, carry_boxes, live_detections,
-                                       match_greedy, sample_objects)
+from mmbev.evaluation.dataset import EgoPoseIndex, sample_objects
+from mmbev.evaluation.publications import Publication, newest_published, carry_boxes, live_detections
+from mmbev.evaluation.matching import match_greedy
 
 LATE_S = 1.0  # a threat's first publication is looked for up to this long after its first safety-critical keyframe
 OFF_M = 5.0  # a same-class box this close (beyond the match distance) is a box too far off, not a missed object
@@ -47,7 +48,7 @@ def _nearest(boxes: Sequence, xy: np.ndarray, cls: Optional[str] = None):
 
 
 def _by_output(pubs: Sequence[Publication]) -> tuple:
-    """Publications in output order and their output instants: what _newest_published looks through."""
+    """Publications in output order and their output instants: what newest_published looks through."""
     ordered = sorted(pubs, key=lambda p: p.output_wall_ns)
     return ordered, np.array([p.output_wall_ns for p in ordered], dtype=np.int64)
 
@@ -100,8 +101,8 @@ def live_misses(nusc, keyframes: Sequence[tuple], full: Sequence[Publication], m
         hit = match_greedy(objs.centers_global[idx, :2], [objs.class_names[i] for i in idx], pred_xy,
                            [b.class_name for b in boxes], np.array([b.score for b in boxes]),
                            cfg.eval.match_distance_m)
-        lane_pub = _newest_published(*lane_stream, instant, stamp, max_age)
-        full_pub = _newest_published(*full_stream, instant, stamp, max_age)
+        lane_pub = newest_published(*lane_stream, instant, stamp, max_age)
+        full_pub = newest_published(*full_stream, instant, stamp, max_age)
         for k, i in enumerate(idx):
             inst = nusc.get("sample_annotation", objs.annotation_tokens[i])["instance_token"]
             if crit.safety_critical[i] and inst not in first_threat:

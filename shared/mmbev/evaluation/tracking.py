@@ -20,9 +20,10 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
-from mmbev.evaluation.nuscenes import (META_KEYS, EvaluationError, _json_safe, check_box_geometry,
-                                       check_score, default_eval_set, load_nuscenes, read_results_json, require_split,
-                                       run_devkit_eval, split_sample_tokens, validate_document)
+from mmbev.evaluation.documents import (META_KEYS, check_box_geometry, check_score, read_results_json, require_split,
+                                        validate_document)
+from mmbev.evaluation.dataset import EvaluationError, default_eval_set, load_nuscenes, split_sample_tokens
+from mmbev.evaluation.nuscenes import json_safe, run_devkit_eval
 
 TRACKING_CONFIG = "tracking_nips_2019"
 TRACK_BOX_KEYS = ("sample_token", "translation", "size", "rotation", "velocity", "tracking_id", "tracking_name",
@@ -108,7 +109,7 @@ def ground_truth_tracking_results(nusc, sample_tokens) -> dict:
 # ------------------------------------------------------------------------------------------------ validation
 def validate_tracking_results(data: Any, dataset_sample_tokens: set, max_boxes_per_sample: int = 500) -> None:
     """Raise EvaluationError naming the first problem in a parsed tracking-results document (the envelope:
-    nuscenes.validate_document; 'meta' flags may be left out)."""
+    documents.validate_document; 'meta' flags may be left out)."""
     names = set(tracking_names())
 
     def check_box(where, token, box, sample):
@@ -185,7 +186,7 @@ def summarize_tracking_metrics(summary: Mapping) -> dict:
     for name in tracking_names():
         per_class[name] = {m: labels.get(m, {}).get(name) for m in CLASS_METRICS}
         per_class[name]["gt"] = labels.get("gt", {}).get(name)
-    return _json_safe({"overall": {k: summary.get(k) for k in overall}, "per_class": per_class,
+    return json_safe({"overall": {k: summary.get(k) for k in overall}, "per_class": per_class,
                        "devkit_summary": dict(summary)})
 
 
@@ -207,7 +208,7 @@ def evaluate_tracking(dataroot, results_path, eval_set: Optional[str] = None, ve
     scenes = {nusc.get("sample", t)["scene_token"] for t in split_tokens}
     metrics = summarize_tracking_metrics(tracking_metrics(nusc, doc, eval_set, split_tokens))
     in_split = set(split_tokens)
-    return _json_safe({
+    return json_safe({
         "dataset": str(dataroot), "version": nusc.version, "eval_set": eval_set, "samples": len(split_tokens),
         "scenes": len(scenes), "results_samples_outside_split": len([t for t in doc["results"] if t not in in_split]),
         "tracking_config": TRACKING_CONFIG, "tracking": metrics,

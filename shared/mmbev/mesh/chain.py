@@ -22,7 +22,8 @@ from typing import Callable, Iterator, Optional
 from mmbev.coordinator.coordination import mandatory_first_decode
 from mmbev.coordinator.stage import CoordinatorStage
 from mmbev.core.sensors import CameraFrame, EgoState, LidarSweep
-from mmbev.mesh import inputs, servicekit
+from mmbev.mesh import counters, inputs
+from mmbev.mesh.detectors import load_detector
 from mmbev.stages.camera.encode import CameraEncoder
 from mmbev.stages.fusion.head import FusionHead
 from mmbev.stages.lidar.encode import LidarEncoder
@@ -62,9 +63,9 @@ class InProcessChain:
             raise ValueError(f"the in-process chain runs the sync baseline's order; pipeline.mode is "
                              f"{cfg.pipeline.mode!r}")
         self.cfg, self.rig = cfg, rig
-        self.counter = servicekit.FrameCounter("chain")
+        self.counter = counters.FrameCounter("chain")
         det = detectors if detectors is not None else {
-            s: servicekit.load_detector(cfg, s) for s in ("lidar_encoder", "camera_encoder", "fusion_head")}
+            s: load_detector(cfg, s) for s in ("lidar_encoder", "camera_encoder", "fusion_head")}
         self.cam_feeds = {ch: _Feed() for ch in rig.cameras}
         self.sync = SyncStage(rig, self.cam_feeds, self.counter)
         self.lidar = LidarEncoder(rig, det["lidar_encoder"], self.counter)

@@ -150,10 +150,10 @@ class Recorder:
         return any(not f["lidar_only"] for f in self.frames)
 
     def live_results_document(self, max_age_s: float) -> tuple[dict, dict, dict]:
-        """The live score's results document (evaluation.live_detections): at each keyframe's exposure instant, the
+        """The live score's results document (evaluation.publications.live_detections): at each keyframe's exposure instant, the
         newest full frame and mandatory set published by then, moved by v*dt, merged; the same boxes as a
         tracking-results document; the coverage."""
-        from mmbev.evaluation.nuscenes import live_detections
+        from mmbev.evaluation.publications import live_detections
         kf = [(tok, stamp, self.keyframe_wall_ns.get(tok, 0)) for tok, stamp in self.keyframes]
         boxes, coverage = live_detections(kf, self.full_pubs, self.lane_pubs, max_age_s)
         return (*results_documents(boxes, self.used_camera()), coverage)
@@ -163,7 +163,7 @@ class Recorder:
         tracking-results document, and how each was covered (evaluation.keyframe_detections). A keyframe whose own
         frame freshest-wins skipped is scored from what the system knew then: the latest processed frame at most
         carry_max_age_s older, moved by v * dt; with none, an empty list, and the score says so."""
-        from mmbev.evaluation.nuscenes import keyframe_detections
+        from mmbev.evaluation.publications import keyframe_detections
         boxes, coverage = keyframe_detections(self.keyframes, self.processed, carry_max_age_s)
         if coverage.own < len(self.keyframes):
             log.info("keyframes: %d processed themselves, %d carried from an earlier frame, %d with nothing",
@@ -241,7 +241,7 @@ def live_misses_of(recorder, dataroot: str, cfg) -> Optional[dict]:
     """Every mandatory instance the live run missed, named with its cause (evaluation.misses); None when the
     dataset cannot be read (logged)."""
     from mmbev.evaluation.misses import live_misses
-    from mmbev.evaluation.nuscenes import EvaluationError, load_nuscenes, load_velocity_sidecar
+    from mmbev.evaluation.dataset import EvaluationError, load_nuscenes, load_velocity_sidecar
     try:
         nusc = load_nuscenes(dataroot)
         kf = [(tok, stamp, recorder.keyframe_wall_ns.get(tok, 0)) for tok, stamp in recorder.keyframes]

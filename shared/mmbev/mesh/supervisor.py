@@ -67,7 +67,7 @@ class Supervisor:
         # own start or a restarted stage's warm-up), and spares start spare_stagger_s apart
         self.spare_delay_s, self.spare_stagger_s = spare_delay_s, spare_stagger_s
         self._next_spare = 0.0
-        # each spare writes <ready_dir>/<pid>.ready once its model is loaded (servicekit.standby), so a run can
+        # each spare writes <ready_dir>/<pid>.ready once its model is loaded (detectors.standby), so a run can
         # hold its source until every spare is warm (spares_ready)
         self.ready_dir = tempfile.mkdtemp(prefix="mmbev-spares-")
         self.env = dict(os.environ if env is None else env)

@@ -11,7 +11,7 @@ service that just started would). Both models see the same inputs.
 Reported per model (fusion and LiDAR-only side by side):
 - recall of the scored ground truth (the ten classes, BEV range <= 50 m, >= 1 LiDAR point in the keyframe sweep),
   a match = a detection of the same class with its BEV centre within eval.match_distance_m (greedy by score,
-  mmbev.evaluation.nuscenes.match_greedy): all / geometry-critical / safety-critical / mandatory / optional
+  mmbev.evaluation.matching.match_greedy): all / geometry-critical / safety-critical / mandatory / optional
   (mmbev.coordinator.criticality.classify with the ego speed of world.ego_state and the ground truth's object velocities,
   relative velocity = object - ego, ego axes), per class, per range bucket (0-20, 20-35, 35-50 m), per scenario;
   and the precision of the detections at the same score threshold;
@@ -45,8 +45,8 @@ from mmbev.coordinator.criticality import classify
 from mmbev.core.geometry import quat_to_rotmat, quat_to_yaw, rotmat_to_quat, yaw_to_quat
 from mmbev.core.sensors import LIDAR, EgoPose
 from mmbev.core.tokens import sample_token
-from mmbev.model.bevfusion import BEVFusion, NetworkConfig
-from mmbev.training.data import EVAL_SEEDS, SampleSpec, build_sample, collate, detect, lidar_stamps, make_world  # noqa: F401
+from mmbev.model.bevfusion import NetworkConfig
+from mmbev.training.data import EVAL_SEEDS, SampleSpec, build_sample, detect, lidar_stamps, make_world  # noqa: F401
 
 SCENARIOS = ("urban", "highway", "intersection", "parking", "closerange", "crossing")  # crossing: never in training
 RANGE_BUCKETS_M = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0))
@@ -148,7 +148,7 @@ def _summary(matched: np.ndarray, mask: np.ndarray) -> dict:
 
 def score_frames(frames: Sequence[dict], detections: Sequence[tuple], cfg: Config) -> dict:
     """Recall per bucket / class / range / scenario and precision, over frames with their detections."""
-    from mmbev.evaluation.nuscenes import match_greedy
+    from mmbev.evaluation.matching import match_greedy
 
     rows = {"matched": [], "geometry_critical": [], "safety_critical": [], "range_m": [], "names": [],
             "scenario": []}

@@ -217,7 +217,7 @@ def recall_report(sample: dict, detections: tuple, match_distance_m: float = 2.0
                   max_range_m: float = 50.0) -> dict:
     """Recall (class + BEV centre distance) of the sample's GT within max_range_m, overall and per class, and the
     false positives: detections within max_range_m that match no GT box of their class (per class)."""
-    from mmbev.evaluation.nuscenes import match_greedy_pairs
+    from mmbev.evaluation.matching import match_greedy_pairs
 
     boxes, scores, labels = detections
     gt, gl = np.asarray(sample["boxes"]).reshape(-1, 9), np.asarray(sample["labels"])

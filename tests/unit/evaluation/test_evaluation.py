@@ -13,9 +13,11 @@ import pytest
 from mmbev.commands import criticality as criticality_cli
 from mmbev.commands import eval as evaluation_cli
 from mmbev.config.schema import load_config
-from mmbev.evaluation.nuscenes import (EgoPoseIndex, EvaluationError, detect_version, evaluate,
-                              fit_velocity, ground_truth_results, load_nuscenes, load_results, load_velocity_sidecar, match_greedy,
-                              sample_objects, split_sample_tokens)
+from mmbev.evaluation.dataset import (EgoPoseIndex, EvaluationError, detect_version, fit_velocity, load_nuscenes,
+                                      load_velocity_sidecar, sample_objects, split_sample_tokens)
+from mmbev.evaluation.nuscenes import evaluate, ground_truth_results
+from mmbev.evaluation.documents import load_results
+from mmbev.evaluation.matching import match_greedy
 from mmbev.core.geometry import points_in_box, yaw_to_quat
 
 SHARED_SAMPLE = Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "nuscenes-mini-1"
@@ -393,7 +395,7 @@ def _moving_box(x, vx):
 
 
 def test_skipped_keyframes_are_scored_from_the_latest_earlier_frame_moved_by_velocity():
-    from mmbev.evaluation.nuscenes import keyframe_detections
+    from mmbev.evaluation.publications import keyframe_detections
     s = 1_000_000_000
     processed = [(1 * s, "kf1", [_moving_box(10.0, 5.0)]),  # keyframe processed itself
                  (int(1.9 * s), "", [_moving_box(20.0, 5.0)])]  # a non-keyframe frame

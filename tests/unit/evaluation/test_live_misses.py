@@ -11,8 +11,9 @@ import pytest
 from mmbev.config.schema import load_config
 from mmbev.core.sensors import Box3D
 from mmbev.evaluation.misses import live_misses
-from mmbev.evaluation.nuscenes import (EgoPoseIndex, Publication, detection_class, load_nuscenes,
-                                       load_velocity_sidecar, sample_objects)
+from mmbev.evaluation.dataset import EgoPoseIndex, load_nuscenes, load_velocity_sidecar, sample_objects
+from mmbev.evaluation.publications import Publication
+from mmbev.core.classes import detection_class
 
 SEC = 1_000_000_000
 

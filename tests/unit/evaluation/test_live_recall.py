@@ -42,7 +42,7 @@ def _ego(stamp_ns, x=0.0, vx=0.0):
 
 
 def test_live_scorer_scores_what_was_published_by_the_keyframe_instant():
-    from mmbev.evaluation.nuscenes import Publication
+    from mmbev.evaluation.publications import Publication
     from mmbev.evaluation.live import LiveScorer
     from mmbev.core.sensors import GroundTruth
     cfg = load_config(environ={})
@@ -73,7 +73,7 @@ def test_live_scorer_scores_what_was_published_by_the_keyframe_instant():
 
 
 def test_live_scorer_merges_the_mandatory_lane_and_skips_truth_without_ego():
-    from mmbev.evaluation.nuscenes import Publication
+    from mmbev.evaluation.publications import Publication
     from mmbev.evaluation.live import LiveScorer
     from mmbev.core.sensors import GroundTruth
     cfg = load_config(environ={})

@@ -6,7 +6,6 @@ results say use_camera false. One small export of the held-out crossing scene (3
 import json
 import subprocess
 import sys
-from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -15,7 +14,7 @@ import pytest
 from mmbev.commands import eval as evaluation_cli
 from mmbev.core.geometry import quat_to_yaw
 from mmbev.core.sensors import Box3D
-from mmbev.evaluation.nuscenes import EvaluationError, load_nuscenes, split_sample_tokens
+from mmbev.evaluation.dataset import EvaluationError, load_nuscenes, split_sample_tokens
 from mmbev.evaluation.tracking import (evaluate_tracking, ground_truth_tracking_results, track_boxes,
                                        tracking_document, validate_tracking_results)
 from mmbev.mesh.results import box_to_result, Recorder, results_documents

@@ -4,7 +4,7 @@ import time
 
 import pytest
 
-from mmbev.mesh.servicekit import HeapTrimmer
+from mmbev.mesh.resources import HeapTrimmer
 
 
 def _rss_mb() -> float:

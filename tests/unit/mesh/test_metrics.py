@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from mmbev.mesh import servicekit
+from mmbev.mesh import counters
 from mmbev.config.schema import load_config
 from mmbev.mesh.metrics import MAX_STAGES, ServiceMetrics, metrics_port
 from mmbev.transport.topics import SERVICES
@@ -75,8 +75,8 @@ def test_stage_and_event_labels_stay_bounded():
 
 def test_frame_counter_outcomes_map_to_their_families(monkeypatch):
     m = ServiceMetrics("fusion_head", info=INFO)
-    monkeypatch.setattr(servicekit, "_metrics", m)
-    c = servicekit.FrameCounter("fusion_head")
+    monkeypatch.setattr(counters, "_metrics", m)
+    c = counters.FrameCounter("fusion_head")
     for what in ["frames", "frames", "lidar_only", "bad_lidar_features"]:
         c.count(what)
     s = _samples(m)

@@ -1,4 +1,4 @@
-"""CPU priorities with the mandatory lane on (servicekit.raise_priority / lower_priority): who asks for what, the
+"""CPU priorities with the mandatory lane on (resources.raise_priority / lower_priority): who asks for what, the
 fallbacks when the OS refuses, and that niceness lowered after the session opened stays off the threads already
 running (Linux keeps it per thread) — Zenoh's network threads must keep the normal priority."""
 from __future__ import annotations
@@ -10,7 +10,7 @@ import textwrap
 
 import pytest
 
-from mmbev.mesh import servicekit
+from mmbev.mesh import resources
 from mmbev.config.schema import load_config
 
 
@@ -36,18 +36,18 @@ def _fake_os(monkeypatch, allow_fifo: bool, allow_nice: bool):
 def test_lane_and_ingest_take_fifo_where_allowed_then_nice_then_normal(monkeypatch):
     cfg = load_config(environ={})
     calls = _fake_os(monkeypatch, allow_fifo=True, allow_nice=True)
-    assert servicekit.raise_priority(cfg, "mandatory_lane") == "SCHED_FIFO 10"
-    assert servicekit.raise_priority(cfg, "ingest") == "SCHED_FIFO 11"  # the sensor side, one above
-    assert servicekit.raise_priority(cfg, "fusion_head") == "normal" and len(calls) == 2  # not asked at all
+    assert resources.raise_priority(cfg, "mandatory_lane") == "SCHED_FIFO 10"
+    assert resources.raise_priority(cfg, "ingest") == "SCHED_FIFO 11"  # the sensor side, one above
+    assert resources.raise_priority(cfg, "fusion_head") == "normal" and len(calls) == 2  # not asked at all
     calls = _fake_os(monkeypatch, allow_fifo=False, allow_nice=True)
-    assert servicekit.raise_priority(cfg, "mandatory_lane") == "nice -10"
+    assert resources.raise_priority(cfg, "mandatory_lane") == "nice -10"
     calls = _fake_os(monkeypatch, allow_fifo=False, allow_nice=False)
-    assert servicekit.raise_priority(cfg, "mandatory_lane") == "normal" and len(calls) == 2
+    assert resources.raise_priority(cfg, "mandatory_lane") == "normal" and len(calls) == 2
     cfg.lane.realtime_priority = 0
     calls = _fake_os(monkeypatch, allow_fifo=True, allow_nice=True)
-    assert servicekit.raise_priority(cfg, "mandatory_lane") == "normal" and calls == []
+    assert resources.raise_priority(cfg, "mandatory_lane") == "normal" and calls == []
     cfg.lane.realtime_priority, cfg.lane.enabled = 10, False  # the baselines: nobody is raised
-    assert servicekit.raise_priority(cfg, "mandatory_lane") == "normal" and calls == []
+    assert resources.raise_priority(cfg, "mandatory_lane") == "normal" and calls == []
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice is Linux behaviour")
@@ -56,7 +56,7 @@ def test_lowered_after_the_session_opened_the_running_threads_keep_their_priorit
     run at lane.optional_nice. Run in a child process: nice cannot be raised back."""
     script = textwrap.dedent('''
         import os, threading, time
-        from mmbev.mesh import servicekit
+        from mmbev.mesh import resources
         from mmbev.config.schema import load_config
         def nice_of(tid):
             with open(f"/proc/self/task/{tid}/stat") as f:
@@ -66,7 +66,7 @@ def test_lowered_after_the_session_opened_the_running_threads_keep_their_priorit
         def network():
             tids["net"] = threading.get_native_id(); ready.set(); stop.wait()
         threading.Thread(target=network, daemon=True).start(); ready.wait()
-        level = servicekit.lower_priority(load_config(environ={}), "fusion_head")
+        level = resources.lower_priority(load_config(environ={}), "fusion_head")
         later = threading.Thread(target=lambda: (tids.__setitem__("later", threading.get_native_id()), stop.wait()),
                                  daemon=True)
         later.start(); time.sleep(0.1)

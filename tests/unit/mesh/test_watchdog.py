@@ -4,13 +4,12 @@ figures out)."""
 from __future__ import annotations
 
 import threading
-import time
 
 import pytest
 
 from mmbev.config.schema import Config, ConfigError, load_config
 from mmbev.mesh.faults import analyse, report, status_line
-from mmbev.mesh.servicekit import StatusReporter
+from mmbev.mesh.heartbeat import StatusReporter
 from mmbev.mesh.soak import per_minute, summarise
 from mmbev.mesh.supervisor import StallWatch
 

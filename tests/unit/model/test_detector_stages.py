@@ -10,7 +10,7 @@ from mmbev.model.detector import Detector
 from mmbev.core.geometry import yaw_to_quat
 from mmbev.model.targets import decode
 from mmbev.core.sensors import Box3D, load_rig
-from mmbev.mesh.servicekit import FrameCounter
+from mmbev.mesh.counters import FrameCounter
 from mmbev.stages.fusion.tracking import Tracker
 from mmbev.transport.messages import Message
 from mmbev.core.geometry import boxes_to_global as to_global

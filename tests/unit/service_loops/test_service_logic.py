@@ -5,7 +5,7 @@ import pytest
 
 from mmbev.core.geometry import yaw_to_quat
 from mmbev.core.sensors import Box3D
-from mmbev.mesh.servicekit import FrameCounter
+from mmbev.mesh.counters import FrameCounter
 from mmbev.transport.records import frame_meta
 from mmbev.transport import messages
 from mmbev.stages.camera.encode import bundle_images

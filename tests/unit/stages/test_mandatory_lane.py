@@ -1,13 +1,13 @@
 """The mandatory lane's pure core (mmbev.stages.lane.lane): which region it decodes, that its windowed LiDAR branch and
 decode give the dense model's boxes there, and that its tracks carry velocities; the live scoring that reads it
-(evaluation.live_detections) and the stall watch that guards the mesh (supervisor.StallWatch)."""
+(evaluation.publications.live_detections) and the stall watch that guards the mesh (supervisor.StallWatch)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from mmbev.config.schema import load_config
-from mmbev.evaluation.nuscenes import Publication, live_detections
+from mmbev.evaluation.publications import Publication, live_detections
 from mmbev.core.geometry import yaw_to_quat
 from mmbev.coordinator.roi import ObjectCache, points_in_lidar_rois
 from mmbev.core.sensors import Box3D

@@ -46,7 +46,7 @@ def test_the_table_names_who_publishes_each_topic_as_the_services_code_does():
     assert code, "no publisher found under services/"
     for t in topics.TOPICS.values():
         assert t.publishers and set(t.publishers) <= set(topics.SERVICES) | {"up", "router"}, t
-        if t.group == "status":  # servicekit.StatusReporter: every service publishes its own status
+        if t.group == "status":  # heartbeat.StatusReporter: every service publishes its own status
             assert t.publishers == (t.name.split("/", 1)[1],), t
             continue
         assert set(t.publishers) - {"up"} == code.get(t.name, set()), (t.name, t.publishers, code.get(t.name))

@@ -56,7 +56,7 @@ class Consumers:
         from mmbev.config.live import LiveConfig
         from mmbev.coordinator.stage import CoordinatorStage
         from mmbev.evaluation.live import LiveScorer
-        from mmbev.mesh.servicekit import FrameCounter
+        from mmbev.mesh.counters import FrameCounter
         from mmbev.stages.camera.encode import CameraEncoder
         from mmbev.stages.fusion.head import FusionHead
         from mmbev.stages.lidar.encode import LidarEncoder
