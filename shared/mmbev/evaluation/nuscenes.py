@@ -20,6 +20,7 @@ from mmbev.evaluation.dataset import (EgoPoseIndex, EvaluationError, default_eva
                                       load_velocity_sidecar, split_sample_tokens)
 from mmbev.evaluation.documents import load_results
 from mmbev.evaluation.matching import bucketed_recall
+from mmbev.transport.documents import meta_flags
 
 DETECTION_CONFIG = "detection_cvpr_2019"
 
@@ -189,5 +190,4 @@ def ground_truth_results(nusc, sample_tokens, keep=None, score: float = 1.0) -> 
                           "velocity": [0.0, 0.0] if np.isnan(velocity).any() else [float(v) for v in velocity],
                           "detection_name": name, "detection_score": float(score), "attribute_name": attribute})
         results[token] = boxes
-    return {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
-                     "use_external": False}, "results": results}
+    return {"meta": meta_flags(False), "results": results}

@@ -20,14 +20,12 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
-from mmbev.evaluation.documents import (META_KEYS, check_box_geometry, check_score, read_results_json, require_split,
-                                        validate_document)
+from mmbev.evaluation.documents import read_results_json, require_split, validate_document
 from mmbev.evaluation.dataset import EvaluationError, default_eval_set, load_nuscenes, split_sample_tokens
 from mmbev.evaluation.nuscenes import json_safe, run_devkit_eval
+from mmbev.transport.documents import META_KEYS, TrackingDocument, meta_flags
 
 TRACKING_CONFIG = "tracking_nips_2019"
-TRACK_BOX_KEYS = ("sample_token", "translation", "size", "rotation", "velocity", "tracking_id", "tracking_name",
-                  "tracking_score")
 # the per-class figures `mmbev eval --tracking` prints (devkit label_metrics keys)
 CLASS_METRICS = ("amota", "amotp", "mota", "motp", "recall", "ids", "frag", "tp", "fp", "fn")
 
@@ -80,7 +78,9 @@ def tracking_document(entries: Mapping[str, Sequence[tuple]], meta: Mapping) -> 
                 seen.add(tid)
                 out.append(entry)
         results[token] = out
-    return {"meta": dict(meta), "results": results}
+    doc = {"meta": dict(meta), "results": results}
+    TrackingDocument.model_validate(doc)  # the writer checks what every reader checks
+    return doc
 
 
 def ground_truth_tracking_results(nusc, sample_tokens) -> dict:
@@ -102,8 +102,7 @@ def ground_truth_tracking_results(nusc, sample_tokens) -> dict:
                           "velocity": [0.0, 0.0] if np.isnan(velocity).any() else [float(v) for v in velocity],
                           "tracking_id": ann["instance_token"], "tracking_name": name, "tracking_score": 1.0})
         results[token] = boxes
-    return {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
-                     "use_external": False}, "results": results}
+    return {"meta": meta_flags(False), "results": results}
 
 
 # ------------------------------------------------------------------------------------------------ validation
@@ -112,13 +111,15 @@ def validate_tracking_results(data: Any, dataset_sample_tokens: set, max_boxes_p
     documents.validate_document; 'meta' flags may be left out)."""
     names = set(tracking_names())
 
-    def check_box(where, token, box, sample):
-        if "tracking_id" not in box:
-            raise EvaluationError(f"{where} has no tracking_id: these are not tracking results (write them with "
-                                  "mmbev up --tracking-results or python -m mmbev.training.evaluate --tracking)")
-        check_box_geometry(where, box, token, TRACK_BOX_KEYS)
-        if not isinstance(box["tracking_id"], str) or not box["tracking_id"]:
-            raise EvaluationError(f"{where}: 'tracking_id' must be a non-empty string, got {box['tracking_id']!r}")
+    if isinstance(data, dict) and isinstance(data.get("results"), dict):
+        for token, boxes in data["results"].items():
+            for i, box in enumerate(boxes if isinstance(boxes, list) else []):
+                if isinstance(box, dict) and "tracking_id" not in box:
+                    raise EvaluationError(f"results[{token!r}][{i}] has no tracking_id: these are not tracking "
+                                          "results (write them with mmbev up --tracking-results or python -m "
+                                          "mmbev.training.evaluate --tracking)")
+
+    def check_box(where, box, sample):
         ids = sample.setdefault("ids", set())
         if box["tracking_id"] in ids:
             raise EvaluationError(f"{where}: tracking_id {box['tracking_id']!r} appears twice in the sample")
@@ -126,9 +127,8 @@ def validate_tracking_results(data: Any, dataset_sample_tokens: set, max_boxes_p
         if box["tracking_name"] not in names:
             raise EvaluationError(f"{where}: unknown tracking_name {box['tracking_name']!r} "
                                   f"(expected one of {sorted(names)})")
-        check_score(where, "tracking_score", box["tracking_score"])
 
-    validate_document(data, dataset_sample_tokens, check_box, max_boxes_per_sample, meta_required=False)
+    validate_document(data, dataset_sample_tokens, TrackingDocument, check_box, max_boxes_per_sample)
 
 
 def read_tracking_results(path) -> dict:

@@ -16,6 +16,7 @@ from mmbev.core.geometry import yaw_to_quat
 from mmbev.evaluation.live import publication_of
 from mmbev.mesh import inputs
 from mmbev.mesh.processes import up_queue
+from mmbev.transport.documents import DetectionDocument, meta_flags
 
 log = logging.getLogger("mmbev.up")
 
@@ -172,8 +173,9 @@ class Recorder:
 
 
 def _results_doc(results: dict, use_camera: bool) -> dict:
-    return {"meta": {"use_camera": bool(use_camera), "use_lidar": True, "use_radar": False, "use_map": False,
-                     "use_external": False}, "results": results}
+    doc = {"meta": meta_flags(use_camera), "results": results}
+    DetectionDocument.model_validate(doc)  # the writer checks what every reader checks (transport.documents)
+    return doc
 
 
 def results_documents(boxes: dict, use_camera: bool) -> tuple[dict, dict]:
