@@ -114,7 +114,7 @@ sync_group:
   slop_min_s: 0.025
   max_displacement_m: 0.5
   ttc_fraction: 0.05
-# The mandatory lane (services/mandatory_lane, mmbev.stages.lane.lane): the braking cone and the objects mandatory now, decoded from the newest LiDAR sweep alone at sensor rate, beside the full frame.
+# The mandatory lane (services/mandatory_lane, mmbev.stages.lane.mandatory): the braking cone and the objects mandatory now, decoded from the newest LiDAR sweep alone at sensor rate, beside the full frame.
 lane:
   enabled: true
   rate_hz: 10.0

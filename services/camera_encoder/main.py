@@ -1,12 +1,12 @@
-"""camera_encoder: camera BEV features of each bundle (mmbev.stages.camera.encode: the learned camera branch on the
+"""camera_encoder: camera BEV features of each bundle (mmbev.stages.camera.step: the learned camera branch on the
 plan's shared-shape crops, or the classical IPM); with the LiDAR-only model there is nothing to encode and it idles."""
 from __future__ import annotations
 
 import logging
 import time
 
-from mmbev.mesh import inputs, servicekit
-from mmbev.stages.camera.encode import CameraEncoder
+from mmbev.mesh import decoders, servicekit
+from mmbev.stages.camera.step import CameraEncoder
 from mmbev.transport import topics
 
 log = logging.getLogger("mmbev.camera_encoder")
@@ -27,7 +27,7 @@ def main(args, node=None) -> int:
                 st.node.wait(0.5)
             return 0
         encoder = CameraEncoder(st.cfg, st.rig, st.detector, st.counter)
-        bundles = inputs.subscriber(st.node, "bundle", st.cfg.pipeline.mode)
+        bundles = decoders.subscriber(st.node, "bundle", st.cfg.pipeline.mode)
         out = st.node.publisher(topics.topic("feature/camera"))
         st.node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         while st.node.ok():

@@ -11,7 +11,7 @@ from typing import Optional
 
 from mmbev.config.sqlite_backend import SqliteBackend, history_file
 from mmbev.config.store import ConfigStore, Version, restore_config
-from mmbev.mesh import inputs
+from mmbev.mesh import decoders
 from mmbev.transport import messages, topics
 from mmbev.transport.runtime import Node
 
@@ -35,12 +35,12 @@ class ZenohMesh:
         return set(self._watcher.alive)
 
     def status(self, service: str):
-        msg = self._node.get_latest(topics.status_topic(service), self._timeout, inputs.decode_status)
+        msg = self._node.get_latest(topics.status_topic(service), self._timeout, decoders.decode_status)
         # the publish instant rides along, so /v1/status can tell a stalled service (alive, but silent)
         return dict(msg.meta, published_wall_ns=msg.stamp_ns) if msg is not None else None
 
     def latest(self, name: str):
-        msg = self._node.get_latest(topics.topic(name), self._timeout, inputs.decoder(name))
+        msg = self._node.get_latest(topics.topic(name), self._timeout, decoders.decoder(name))
         if msg is None:
             return None
         if isinstance(msg, messages.Detections):

@@ -1,14 +1,14 @@
-"""coordinator: the criticality of each frame's detections and the next frame's plan (mmbev.coordinator.stage);
+"""coordinator: the criticality of each frame's detections and the next frame's plan (mmbev.coordinator.step);
 live recall of what the mesh publishes against ground truth (mmbev.evaluation.live). The mandatory detections
 themselves leave from the mandatory lane (or the fusion head), as soon as they are decoded."""
 from __future__ import annotations
 
 import time
 
-from mmbev.coordinator.stage import CoordinatorStage
+from mmbev.coordinator.step import CoordinatorStage
 from mmbev.core.sensors import rig_from_dict
 from mmbev.evaluation.live import LiveScorer
-from mmbev.mesh import counters, heartbeat, inputs, resources, servicekit
+from mmbev.mesh import counters, decoders, heartbeat, resources, servicekit
 from mmbev.transport import topics
 
 
@@ -28,7 +28,7 @@ def main(args, node=None) -> int:
         resources.lower_priority(cfg, "coordinator")  # plans are for the full frame: optional work
         live = servicekit.attach_live_config(node, cfg)
         status = heartbeat.StatusReporter(node, "coordinator", live=live)
-        det_sub, truth_sub, lane_sub, ego_sub = (inputs.subscriber(node, n) for n in (
+        det_sub, truth_sub, lane_sub, ego_sub = (decoders.subscriber(node, n) for n in (
             "detections", "truth", "detections/mandatory", "sensor/ego"))
         crit_pub, plan_pub = node.publisher(topics.topic("criticality")), node.publisher(topics.topic("plan"))
         stage, scorer, next_calib_try = CoordinatorStage(cfg, counter), LiveScorer(cfg), 0.0
@@ -45,7 +45,7 @@ def main(args, node=None) -> int:
                 continue
             cfg = live.poll()  # thresholds as of this frame (the control plane may have changed them)
             if stage.core is None and time.monotonic() >= next_calib_try:  # camera ROIs need the rig
-                calib = node.get_latest(topics.topic("calibration"), 0.5, inputs.decode_calibration)
+                calib = node.get_latest(topics.topic("calibration"), 0.5, decoders.decode_calibration)
                 next_calib_try = time.monotonic() + 1.0
                 if calib is not None:
                     stage.set_rig(cfg, rig_from_dict(calib.meta["rig"]))

@@ -1,4 +1,4 @@
-"""fusion_head: joins each frame's LiDAR and camera features and decodes its boxes (mmbev.stages.fusion.head):
+"""fusion_head: joins each frame's LiDAR and camera features and decodes its boxes (mmbev.stages.fusion.step):
 waits for the frame's camera features up to pipeline.camera_deadline_s, else decodes LiDAR-only; boxes leave in
 the global frame with tracked velocities and the frame's latency record. With the mandatory lane off, the frame's
 mandatory set leaves first on detections/mandatory (pipeline.mandatory_first)."""
@@ -7,8 +7,8 @@ from __future__ import annotations
 import time
 
 from mmbev.coordinator.coordination import lane_active, mandatory_first_decode
-from mmbev.mesh import counters, inputs, servicekit
-from mmbev.stages.fusion.head import FusionHead
+from mmbev.mesh import counters, decoders, servicekit
+from mmbev.stages.fusion.step import FusionHead
 from mmbev.transport import topics
 
 
@@ -26,8 +26,8 @@ def main(args, node=None) -> int:
         mandatory = n.publisher(topics.topic("detections/mandatory")) if not lane_active(cfg) else None
         head = FusionHead(cfg, st.rig, st.detector, st.counter,
                           mandatory.put if mandatory is not None and mandatory_first_decode(cfg) else None)
-        lidar_sub = inputs.subscriber(n, "feature/lidar", cfg.pipeline.mode)
-        cam_sub = inputs.subscriber(n, "feature/camera", cfg.pipeline.mode)
+        lidar_sub = decoders.subscriber(n, "feature/lidar", cfg.pipeline.mode)
+        cam_sub = decoders.subscriber(n, "feature/camera", cfg.pipeline.mode)
         out = n.publisher(topics.topic("detections"))
         n.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         beat = lambda: st.status.maybe_publish(st.counter.counts, [lidar_sub, cam_sub])  # noqa: E731

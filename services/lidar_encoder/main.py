@@ -1,11 +1,11 @@
-"""lidar_encoder: BEV features of each bundle's points (mmbev.stages.lidar.encode: the learned LiDAR branch, or
+"""lidar_encoder: BEV features of each bundle's points (mmbev.stages.lidar.step: the learned LiDAR branch, or
 the classical occupancy grid and proposer), with ROI-aware voxelization under the bundle's plan."""
 from __future__ import annotations
 
 import time
 
-from mmbev.mesh import inputs, servicekit
-from mmbev.stages.lidar.encode import LidarEncoder
+from mmbev.mesh import decoders, servicekit
+from mmbev.stages.lidar.step import LidarEncoder
 from mmbev.transport import topics
 
 
@@ -18,7 +18,7 @@ def main(args, node=None) -> int:
         if st.rig is None:
             return 0
         encoder = LidarEncoder(st.rig, st.detector, st.counter)
-        bundles = inputs.subscriber(st.node, "bundle", st.cfg.pipeline.mode)
+        bundles = decoders.subscriber(st.node, "bundle", st.cfg.pipeline.mode)
         out = st.node.publisher(topics.topic("feature/lidar"))
         st.node.announce()  # alive once subscribed: ingest starts streaming when every stage is alive
         while st.node.ok():

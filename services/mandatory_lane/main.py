@@ -1,4 +1,4 @@
-"""mandatory_lane: the mandatory set at sensor rate, beside the full frame (mmbev.stages.lane.lane). Takes the newest
+"""mandatory_lane: the mandatory set at sensor rate, beside the full frame (mmbev.stages.lane.mandatory). Takes the newest
 LiDAR sweep straight from ingest (freshest wins, at most lane.rate_hz), decodes the braking cone and the objects
 mandatory at that instant (the newest full frame's, moved by v*dt, and its own tracks) with the LiDAR-only model on
 those windows only, and publishes them on detections/mandatory at Zenoh's top priority. It never waits for the full
@@ -10,8 +10,8 @@ from __future__ import annotations
 import logging
 import time
 
-from mmbev.mesh import counters, inputs, servicekit
-from mmbev.stages.lane.stage import LaneStage
+from mmbev.mesh import counters, decoders, servicekit
+from mmbev.stages.lane.step import LaneStage
 from mmbev.transport import topics
 
 log = logging.getLogger("mmbev.mandatory_lane")
@@ -36,7 +36,7 @@ def main(args, node=None) -> int:
                 st.node.wait(0.5)
             return 0
         lane = LaneStage(st.detector, st.rig, st.counter)
-        sweeps, ego_sub, full_sub = (inputs.subscriber(st.node, n)
+        sweeps, ego_sub, full_sub = (decoders.subscriber(st.node, n)
                                      for n in ("sensor/lidar/LIDAR_TOP", "sensor/ego", "detections"))
         out = st.node.publisher(topics.topic("detections/mandatory"))
         st.node.announce()

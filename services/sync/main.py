@@ -1,11 +1,11 @@
 """sync: each LiDAR sweep (past sweeps compensated into it) bundled with the nearest image of every planned camera,
-under the coordinator's latest plan (mmbev.stages.sync.stage: async, lockstep and sync modes)."""
+under the coordinator's latest plan (mmbev.stages.sync.step: async, lockstep and sync modes)."""
 from __future__ import annotations
 
 import time
 
-from mmbev.mesh import inputs, servicekit
-from mmbev.stages.sync.stage import LOCKSTEP_TIMEOUT_S, Pacer, SyncStage, await_frame, await_plan
+from mmbev.mesh import decoders, servicekit
+from mmbev.stages.sync.step import LOCKSTEP_TIMEOUT_S, Pacer, SyncStage, await_frame, await_plan
 from mmbev.transport import topics
 
 
@@ -19,11 +19,11 @@ def main(args, node=None) -> int:
             return 0
         n, pc, counter, mode = st.node, st.cfg.pipeline, st.counter, st.cfg.pipeline.mode
         lockstep = mode == "lockstep"
-        sub = lambda name, **kw: inputs.subscriber(n, name, mode, backlog=pc.sync_backlog, **kw)  # noqa: E731
+        sub = lambda name, **kw: decoders.subscriber(n, name, mode, backlog=pc.sync_backlog, **kw)  # noqa: E731
         lidar_sub, plan_sub = sub(topics.lidar_topic().name), sub("plan")
         cam_subs = {ch: sub(topics.camera_topic(ch).name) for ch in st.rig.cameras}
         det_sub = sub("detections") if mode == "sync" else None
-        frame_ids = inputs.decode_frame_header  # all the pacer reads of what the later stages publish
+        frame_ids = decoders.decode_frame_header  # all the pacer reads of what the later stages publish
         subs = {k: sub(t, decoder=frame_ids) for k, t in Pacer.TOPICS} if mode != "sync" else {}
         pacer = Pacer(subs, lockstep, pc.pace_jit, 0.5 / st.cfg.sim.lidar_hz, pc.pace_overlap, counter)
         stage, bundle_pub = SyncStage(st.rig, cam_subs, counter, mode == "sync"), n.publisher(topics.topic("bundle"), mode)

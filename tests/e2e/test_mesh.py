@@ -139,10 +139,10 @@ def test_camera_encoder_killed_then_restarted(cache_dir, tmp_path, monkeypatch):
     monkeypatch.setenv("MMBEV_LANE__OPTIONAL_POLICY", "nice")  # (the default; kept explicit for this test)
     events = {}
 
-    def chaos(sup, recorder):
+    def chaos(sup, collector):
         def run():
             deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and sum(not f["lidar_only"] for f in recorder.frames) < 5:
+            while time.monotonic() < deadline and sum(not f["lidar_only"] for f in collector.frames) < 5:
                 time.sleep(0.05)
             events["killed_at"] = time.time_ns()
             os.kill(sup.pid("camera_encoder"), signal.SIGKILL)
@@ -165,19 +165,19 @@ def test_mandatory_lane_publishes_while_a_full_frame_is_held_and_the_stall_is_ca
     Counts of outputs between events, no wall-clock thresholds."""
     events = {}
 
-    def hold(sup, recorder):
+    def hold(sup, collector):
         def run():
             deadline = time.monotonic() + 120
-            while time.monotonic() < deadline and len(recorder.frames) < 2:
+            while time.monotonic() < deadline and len(collector.frames) < 2:
                 time.sleep(0.05)
-            events["frames_before"] = len(recorder.frames)
-            events["lane_before"] = len(recorder.lane_records)
+            events["frames_before"] = len(collector.frames)
+            events["lane_before"] = len(collector.lane_records)
             os.kill(sup.pid("fusion_head"), signal.SIGSTOP)
             events["stopped"] = True
-            while time.monotonic() < deadline and len(recorder.lane_records) < events["lane_before"] + 5:
+            while time.monotonic() < deadline and len(collector.lane_records) < events["lane_before"] + 5:
                 time.sleep(0.05)
-            events["lane_during"] = len(recorder.lane_records) - events["lane_before"]
-            events["frames_during"] = len(recorder.frames) - events["frames_before"]
+            events["lane_during"] = len(collector.lane_records) - events["lane_before"]
+            events["frames_during"] = len(collector.frames) - events["frames_before"]
             # left stopped: the supervisor's stall watch has to find it
         threading.Thread(target=run, daemon=True).start()
 
@@ -203,7 +203,7 @@ def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
     from mmbev.transport.runtime import open_session
     injected = {}
 
-    def inject(sup, recorder):
+    def inject(sup, collector):
         endpoint = sup.env["MMBEV_ZENOH_CONNECT"]
 
         def run():
@@ -212,7 +212,7 @@ def test_malformed_messages_are_counted_and_dropped(cache_dir, tmp_path):
             # machine that takes seconds, and a lost start-up message can hold the lockstep baseline's first
             # frame a few more.
             deadline = time.monotonic() + 90.0
-            while not recorder.frames and time.monotonic() < deadline:
+            while not collector.frames and time.monotonic() < deadline:
                 time.sleep(0.1)
             with open_session(connect=[endpoint]) as s:
                 time.sleep(1.5)  # let gossip link this peer to the services (the router does not relay)

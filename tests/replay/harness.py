@@ -164,7 +164,7 @@ class ServiceReplay:
         """The service's first status record after the last input: AssertionError when it refused an input
         (decode_errors: a replay input its decoder rejects would only show as a slow or skipped frame) or waited
         one out (a counter named *timeout*). Returns its inputs."""
-        from mmbev.mesh import inputs as decoders
+        from mmbev.mesh import decoders
         after, deadline = time.time_ns(), time.monotonic() + timeout_s
         key = topics.status_topic(self.service).key(self.robot)
         while time.monotonic() < deadline:

@@ -5,7 +5,7 @@ payload on their status record.
 Each stage runs under its own robot id (so none feeds another; the test process is the only publisher of its
 inputs): sync ("hx1", sync mode: every sensor topic a FIFO), both encoders ("hx2", sync mode), the fusion head
 ("hx3", sync mode) and the coordinator ("hx4"), classical detector (no model to load). The payloads are those of
-tests/hostile_payloads.py that the topic's decoder (mmbev.mesh.inputs, the one the service subscribes with)
+tests/hostile_payloads.py that the topic's decoder (mmbev.mesh.decoders, the one the service subscribes with)
 rejects, so the test knows each one's reason. They go in rounds: per round 10 hostile payloads on each input topic
 of a stage, then one valid message that the stage must turn into its output (a bundle, features, detections, a
 criticality record) before the next round starts — 100 rounds, so every stage shows 100 times that it still works
@@ -33,7 +33,7 @@ import pytest
 
 import hostile_payloads as hp
 from mmbev.core.sensors import LidarSweep, rig_to_dict
-from mmbev.mesh import inputs
+from mmbev.mesh import decoders
 from mmbev.mesh.processes import free_port
 from mmbev.core.geometry import BevGrid
 from mmbev.transport import messages as m
@@ -62,7 +62,7 @@ STAGES = {
 def hostile(name: str, n: int, seed: int) -> list:
     """n payloads for topic `name` that its decoder rejects, with the reason each is rejected for."""
     rng = np.random.default_rng(seed)
-    decode = inputs.decoder(name) or m.CODECS[topics.topic(name).payload].decode
+    decode = decoders.decoder(name) or m.CODECS[topics.topic(name).payload].decode
     out = []
     while len(out) < n:
         header, payload = hp.mutate(rng, name)
@@ -205,7 +205,7 @@ def _status(node, robot, service, timeout=1.0):
     for reply in node.session.get(topics.status_topic(service).key(robot), timeout=timeout):
         if reply.ok is not None:
             s = reply.ok
-            msg = inputs.decode_status(s.attachment.to_bytes() if s.attachment is not None else b"",
+            msg = decoders.decode_status(s.attachment.to_bytes() if s.attachment is not None else b"",
                                        s.payload.to_bytes())
             if best is None or msg.stamp_ns > best.stamp_ns:
                 best = msg

@@ -16,7 +16,7 @@ import pytest
 from mmbev.config.schema import load_config
 from mmbev.coordinator.criticality import classify
 from mmbev.core.geometry import quat_to_rotmat
-from mmbev.mesh import inputs
+from mmbev.mesh import decoders
 from mmbev.mesh.processes import free_port
 from mmbev.sim.world import World
 from mmbev.transport import topics
@@ -60,7 +60,7 @@ def test_a_threat_no_full_frame_saw_is_published_by_the_lane_as_mandatory(tmp_pa
         router.wait_line("mmbev router listening", 30)
         with Node("coordinator", connect=[endpoint], handle_signals=False) as node:  # a listener (none runs)
             mand = node.subscriber(topics.topic("detections/mandatory"), queue="fifo", depth=400,
-                                   decoder=inputs.decode_detections)
+                                   decoder=decoders.decode_detections)
             full = node.subscriber(topics.topic("detections"), queue="fifo", depth=50)
             procs.append(Proc(["-m", "mmbev.cli", "service", "mandatory_lane"], env))
             ingest = Proc(["-m", "mmbev.cli", "service", "ingest", "--source", f"sim:{SCENARIO}", "--seed",

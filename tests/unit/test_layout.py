@@ -97,7 +97,7 @@ def test_no_import_runs_back_up_the_layers():
     "from mmbev.transport import topics\n",
     "def f():\n    from mmbev.model.detector import Detector\n",  # function-local
     "import importlib\nM = importlib.import_module(f'services.{1}.main')\n",  # by string
-    "NAME = 'mmbev.stages.sync.stage'\n",
+    "NAME = 'mmbev.stages.sync.step'\n",
 ])
 def test_a_back_import_added_to_core_fails(tmp_path, body):
     """The check sees what the old allow-list could not: function-local imports and modules named by strings."""

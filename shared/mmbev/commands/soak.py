@@ -54,7 +54,7 @@ def run(args) -> int:
         return 2
     sampler = box["sampler"]
     sampler.stop()
-    rec = box["handle"].recorder
+    rec = box["handle"].collector
     minutes = int(args.minutes + 0.999)
     rows = per_minute(list(rec.frames), list(rec.lane_records), sampler.t0_ns, minutes)
     result = summarise(sampler.samples, rows, args.warmup_s)

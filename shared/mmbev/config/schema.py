@@ -303,7 +303,7 @@ class SyncGroupConfig(_Section):
 
 
 class LaneConfig(_Section):
-    """The mandatory lane (services/mandatory_lane, mmbev.stages.lane.lane): the braking cone and the objects
+    """The mandatory lane (services/mandatory_lane, mmbev.stages.lane.mandatory): the braking cone and the objects
     mandatory now, decoded from the newest LiDAR sweep alone at sensor rate, beside the full frame."""
     enabled: bool = Field(
         True, description="Run the lane: detections/mandatory comes from it at rate_hz (the fusion head then "

@@ -464,7 +464,7 @@ def mandatory_first_decode(cfg) -> bool:
 
 
 def plan_record(plan: Optional[Mapping]) -> dict:
-    """The plan fields a frame record carries (mesh Recorder, bench)."""
+    """The plan fields a frame record carries (mesh.results.RunCollector, the bench)."""
     if not plan:
         return {"plan_id": None, "plan_keyframe": False, "plan_full_frame": True, "lidar_roi_count": 0,
                 "mandatory_roi_count": 0, "camera_roi_count": 0, "roi_cameras": []}

@@ -1,5 +1,5 @@
 """The pipeline in one process: the services' own stage steps (stages.sync.SyncStage, stages.lidar.LidarEncoder,
-stages.camera.CameraEncoder, stages.fusion.FusionHead, coordinator.stage.CoordinatorStage), called in the order the
+stages.camera.CameraEncoder, stages.fusion.FusionHead, coordinator.step.CoordinatorStage), called in the order the
 sync baseline runs them (pipeline.mode "sync": every sweep a frame, each frame's plan made from the frame before),
 with every message through the wire codec between steps (encoded, then decoded with the topic's decoder, as a
 service receives it) and no Zenoh.
@@ -20,14 +20,14 @@ import time
 from typing import Callable, Iterator, Optional
 
 from mmbev.coordinator.coordination import mandatory_first_decode
-from mmbev.coordinator.stage import CoordinatorStage
+from mmbev.coordinator.step import CoordinatorStage
 from mmbev.core.sensors import CameraFrame, EgoState, LidarSweep
-from mmbev.mesh import counters, inputs
+from mmbev.mesh import counters, decoders
 from mmbev.mesh.detectors import load_detector
-from mmbev.stages.camera.encode import CameraEncoder
-from mmbev.stages.fusion.head import FusionHead
-from mmbev.stages.lidar.encode import LidarEncoder
-from mmbev.stages.sync.stage import SyncStage
+from mmbev.stages.camera.step import CameraEncoder
+from mmbev.stages.fusion.step import FusionHead
+from mmbev.stages.lidar.step import LidarEncoder
+from mmbev.stages.sync.step import SyncStage
 from mmbev.transport import messages, topics
 
 
@@ -43,7 +43,7 @@ class _Feed:
 
 def _wire(topic: str, encoded: messages.Encoded):
     """What a subscriber of `topic` gets for this encoded message: its topic's decoder's output."""
-    decode = inputs.decoder(topic)
+    decode = decoders.decoder(topic)
     if decode is None:
         return messages.decode_message(encoded.header, encoded.payload)
     return decode(encoded.header, encoded.payload)

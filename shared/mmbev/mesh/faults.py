@@ -6,7 +6,7 @@ Faults:
 - stop: SIGSTOP for stop_s, then SIGCONT (a hung process); the stall watch should restart it before the SIGCONT.
 - restart: an operator's restart (SIGTERM, then start again: Supervisor.restart(graceful=True)).
 
-For each fault, from the recorder's arrival instants (what a subscriber to detections saw) and the supervisor:
+For each fault, from the run collector's arrival instants (what a subscriber to detections saw) and the supervisor:
 whether any other process exited or was restarted, how long until full detections (and fused ones) came back after
 the recovery point (the restart, or the SIGCONT), the longest gap of full frames and of the mandatory lane around
 the fault, the frames lost against the rate before it, and what GET /v1/status said meanwhile.
@@ -136,15 +136,15 @@ class FaultInjector:
     def start(self) -> None:
         self._thread.start()
 
-    # ---- what the recorder saw
+    # ---- what the run's collector saw
     def _full(self):
-        frames = list(self.h.recorder.frames)
+        frames = list(self.h.collector.frames)
         return ([f["arrival_wall_ns"] for f in frames], [f["arrival_wall_ns"] for f in frames if not f["lidar_only"]])
 
     def _own(self, service: str, since_ns: Optional[int]) -> Optional[list]:
         """Arrivals of full frames whose `service` step was published after since_ns (None: not a full-frame
         stage, or nothing to compare with)."""
-        frames = list(self.h.recorder.frames)
+        frames = list(self.h.collector.frames)
         if not any(service in (f.get("walls") or {}) for f in frames[-50:]):
             return None
         if since_ns is None:
@@ -153,7 +153,7 @@ class FaultInjector:
                 if len((f.get("walls") or {}).get(service) or ()) == 3 and f["walls"][service][2] >= since_ns]
 
     def _lane(self):
-        return [r["arrival_wall_ns"] for r in list(self.h.recorder.lane_records)]
+        return [r["arrival_wall_ns"] for r in list(self.h.collector.lane_records)]
 
     def _steady(self, timeout_s: float) -> bool:
         """Full detections, fused ones (with a camera model) and lane outputs (with a lane) arrived lately: the

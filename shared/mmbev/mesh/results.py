@@ -1,4 +1,4 @@
-"""A run's results: the Recorder (detections, the mandatory set, ground truth and the source's end, as `mmbev up`
+"""A run's results: the RunCollector (detections, the mandatory set, ground truth and the source's end, as `mmbev up`
 receives them), the nuScenes results documents (live, and by each keyframe's own frame), the frame and lane
 summaries, and the live misses named.
 """
@@ -14,7 +14,7 @@ import numpy as np
 from mmbev.core.classes import default_attribute
 from mmbev.core.geometry import yaw_to_quat
 from mmbev.evaluation.live import publication_of
-from mmbev.mesh import inputs
+from mmbev.mesh import decoders
 from mmbev.mesh.processes import up_queue
 from mmbev.transport.documents import DetectionDocument, meta_flags
 
@@ -36,19 +36,19 @@ def box_to_result(sample_token: str, box) -> dict:
     }
 
 
-class Recorder:
+class RunCollector:
     """Subscribes to detections (FIFO: every frame counts) and ground truth; writes results and frame records."""
 
     def __init__(self, session, robot: str):
         from mmbev.transport import topics
         from mmbev.transport.runtime import TopicSubscriber
         self.det_sub = TopicSubscriber(session, topics.topic("detections"), robot, **up_queue("detections"),
-                                       decoder=inputs.decode_detections)
+                                       decoder=decoders.decode_detections)
         self.mandatory_sub = TopicSubscriber(session, topics.topic("detections/mandatory"), robot,
-                                             **up_queue("detections/mandatory"), decoder=inputs.decode_detections)
+                                             **up_queue("detections/mandatory"), decoder=decoders.decode_detections)
         self.truth_sub = TopicSubscriber(session, topics.topic("truth"), robot, **up_queue("truth"))
         self.source_sub = TopicSubscriber(session, topics.status_topic("ingest"), robot, **up_queue("status/ingest"),
-                                          decoder=inputs.decode_status)
+                                          decoder=decoders.decode_status)
         self.source_end: Optional[dict] = None  # ingest's end-of-source counters, once it has published them
         self.frames: list = []
         self.processed: list = []  # (sensor stamp ns, sample token or "", global boxes) per processed frame
@@ -64,7 +64,7 @@ class Recorder:
         self.lane_records: list = []  # one dict per mandatory-lane output: stamps, latency, stages, objects
         self.lane_regions: dict = {}  # lane output stamp -> its pose, decoded region rows, first_seen_ns (misses)
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
+        self._thread = threading.Thread(target=self._loop, name="run-collector", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
@@ -239,15 +239,15 @@ def summarize(frames: list, mandatory_latency: Optional[dict] = None) -> dict:
     return out
 
 
-def live_misses_of(recorder, dataroot: str, cfg) -> Optional[dict]:
+def live_misses_of(collector, dataroot: str, cfg) -> Optional[dict]:
     """Every mandatory instance the live run missed, named with its cause (evaluation.misses); None when the
     dataset cannot be read (logged)."""
     from mmbev.evaluation.misses import live_misses
     from mmbev.evaluation.dataset import EvaluationError, load_nuscenes, load_velocity_sidecar
     try:
         nusc = load_nuscenes(dataroot)
-        kf = [(tok, stamp, recorder.keyframe_wall_ns.get(tok, 0)) for tok, stamp in recorder.keyframes]
-        return live_misses(nusc, kf, recorder.full_pubs, recorder.lane_pubs, cfg, recorder.lane_regions,
+        kf = [(tok, stamp, collector.keyframe_wall_ns.get(tok, 0)) for tok, stamp in collector.keyframes]
+        return live_misses(nusc, kf, collector.full_pubs, collector.lane_pubs, cfg, collector.lane_regions,
                            load_velocity_sidecar(dataroot))
     except (EvaluationError, OSError, ValueError, KeyError) as err:
         log.warning("naming the live misses failed: %s", err)

@@ -21,7 +21,7 @@ from mmbev.config.schema import schema_default
 from mmbev.mesh.supervisor import Child, Supervisor, python_argv
 from mmbev.mesh.meters import CpuMeter, MemoryPeaks, cpu_summary
 from mmbev.mesh.processes import PROCESSES, RECORDER_NICE, free_port, port_free, python_argv_module
-from mmbev.mesh.results import Recorder, lane_summary, live_misses_of, summarize
+from mmbev.mesh.results import RunCollector, lane_summary, live_misses_of, summarize
 from mmbev.mesh.watch import ConfigFallback, StatusWatch, live_status_line, observer_session
 
 log = logging.getLogger("mmbev.up")
@@ -29,9 +29,10 @@ log = logging.getLogger("mmbev.up")
 
 @dataclass
 class RunHandle:
-    """What run_up's on_run hook gets: the supervisor, the recorder, the stall watch, the control plane's URL."""
+    """What run_up's on_run hook gets: the supervisor, the run's collector (mesh.results.RunCollector), the stall
+    watch, the control plane's URL."""
     sup: object
-    recorder: object
+    collector: object
     stall_watch: object
     control_url: str
     cfg: object
@@ -125,7 +126,7 @@ def _children(opts: UpOptions, cfg, endpoint: str, record_summary: Optional[str]
 
 def run_up(opts: UpOptions, on_started=None, on_run=None, until: Optional[threading.Event] = None) -> dict:
     """Run the mesh until the source ends (or opts.duration_s of source time), drain, stop; return the summary.
-    on_started(sup, recorder) and on_run(RunHandle): called once everything is started (the fault suite and the soak
+    on_started(sup, collector) and on_run(RunHandle): called once everything is started (the fault suite and the soak
     drive the run from on_run); until: an event that ends the run early (no drain). summary["recording"] says what
     a recording holds. The results documents: see _write_outputs."""
     from mmbev.config.schema import load_config
@@ -152,7 +153,7 @@ def run_up(opts: UpOptions, on_started=None, on_run=None, until: Optional[thread
                      spare_delay_s=cfg.watchdog.standby_delay_s)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    session = recorder = config_owner = stall_watch = memory = None
+    session = collector = config_owner = stall_watch = memory = None
     try:
         # The control plane first; then the source (a sim scene not cached yet: its world is built here once and
         # kept for ingest's render workers, seconds the control plane does not wait for); then the pipeline.
@@ -166,26 +167,26 @@ def run_up(opts: UpOptions, on_started=None, on_run=None, until: Optional[thread
         warm_spares(sup, SPARE_WAIT_S)
         sup.start()
         session = observer_session(cfg.transport.zenoh_profile, endpoint)
-        recorder = Recorder(session, cfg.robot)
-        recorder.start()
+        collector = RunCollector(session, cfg.robot)
+        collector.start()
         # The control plane owns the run's config; until it is alive (and whenever it is not), the supervisor
         # answers the config as a latest value: the one it loaded, then the last version the control plane announced.
         config_owner = ConfigFallback(session, cfg)
         stall_watch = StatusWatch(session, cfg.robot, sup, watchdog=cfg.watchdog)
         if on_started:
-            on_started(sup, recorder)
+            on_started(sup, collector)
         if on_run:
-            on_run(RunHandle(sup, recorder, stall_watch, control_url, cfg))
+            on_run(RunHandle(sup, collector, stall_watch, control_url, cfg))
         memory = MemoryPeaks(sup)
         memory.start()
         cpu = CpuMeter(sup)
-        slow_steps = _supervise(opts, cfg, sup, recorder, config_owner, stall_watch, cpu, stop, until)
+        slow_steps = _supervise(opts, cfg, sup, collector, config_owner, stall_watch, cpu, stop, until)
     finally:
         if memory is not None:
             memory.stop()
         alive_at_end = sup.alive()
         codes = sup.stop()
-        for part in (recorder and recorder.stop, config_owner and config_owner.close,
+        for part in (collector and collector.stop, config_owner and config_owner.close,
                      stall_watch and stall_watch.close, session and session.close):
             if part:
                 part()
@@ -196,24 +197,24 @@ def run_up(opts: UpOptions, on_started=None, on_run=None, until: Optional[thread
         if record_summary is not None:
             Path(record_summary).unlink(missing_ok=True)
         raise ConfigError(f"a service refused its configuration: {sup.fatal}")
-    summary = summarize(recorder.frames, recorder.mandatory_latency_s)
-    end_wall = (recorder.source_end or {}).get("end_wall_ns")
+    summary = summarize(collector.frames, collector.mandatory_latency_s)
+    end_wall = (collector.source_end or {}).get("end_wall_ns")
     # frames out while the scene was still playing: what a consumer gets live, not after the drive is over
-    summary["frames_live"] = (sum(1 for f in recorder.frames if f["arrival_wall_ns"] <= end_wall)
+    summary["frames_live"] = (sum(1 for f in collector.frames if f["arrival_wall_ns"] <= end_wall)
                               if isinstance(end_wall, int) else None)
-    summary.update(cpu_summary(cpu, recorder.frames, end_wall))
+    summary.update(cpu_summary(cpu, collector.frames, end_wall))
     # a scene rendered as it played: how far its clock slipped behind real time (0 when it kept up or was cached)
     summary["source_streamed"] = src.streaming
-    summary["source_clock_slip_s"] = (recorder.source_end or {}).get("clock_slip_s")
-    summary["source_errors"] = (recorder.source_end or {}).get("source_errors", {})  # a recording's skipped messages
+    summary["source_clock_slip_s"] = (collector.source_end or {}).get("clock_slip_s")
+    summary["source_errors"] = (collector.source_end or {}).get("source_errors", {})  # a recording's skipped messages
     # Live runs are scored the way a planner sees them; the sync baseline (every bundle, no time pressure) by each
     # keyframe's own frame, which is how offline accuracy is checked. Both documents are written.
     live_scored = cfg.pipeline.mode != "sync"
-    coverage, live_coverage = _write_outputs(opts, cfg, recorder, live_scored)
-    summary.update(lane_summary(recorder.lane_records, opts.duration_s))
+    coverage, live_coverage = _write_outputs(opts, cfg, collector, live_scored)
+    summary.update(lane_summary(collector.lane_records, opts.duration_s))
     summary.update(scoring="live" if live_scored else "frames", live_coverage=live_coverage,
                    lane_enabled=bool(cfg.lane.enabled and cfg.detector.kind == "learned"))
-    summary.update(mode=cfg.pipeline.mode, source=opts.source, seed=opts.seed, keyframes=len(recorder.keyframes),
+    summary.update(mode=cfg.pipeline.mode, source=opts.source, seed=opts.seed, keyframes=len(collector.keyframes),
                    keyframes_processed=coverage["own"], keyframe_coverage=coverage,
                    restarts={c.name: c.restarts for c in sup.children.values()}, exit_codes=codes,
                    standby_takeovers={c.name: c.takeovers for c in sup.children.values() if c.standby},
@@ -227,14 +228,14 @@ def run_up(opts: UpOptions, on_started=None, on_run=None, until: Optional[thread
                    peak_pss_mb={n: round(v / 2**20, 1) for n, v in memory.pss.items()},
                    peak_pss_total_mb=round(memory.total / 2**20, 1))
     if live_scored and src.dataroot:
-        summary["live_misses"] = live_misses_of(recorder, str(src.dataroot), cfg)
+        summary["live_misses"] = live_misses_of(collector, str(src.dataroot), cfg)
     if record_summary is not None:
         summary["recording"] = _recording_summary(record_summary, opts.record_path, codes.get("recorder"))
-    summary["use_camera"] = recorder.used_camera()
+    summary["use_camera"] = collector.used_camera()
     return summary
 
 
-def _supervise(opts: UpOptions, cfg, sup, recorder, config_owner, stall_watch, cpu, stop, until) -> dict:
+def _supervise(opts: UpOptions, cfg, sup, collector, config_owner, stall_watch, cpu, stop, until) -> dict:
     """run_up's loop, from the source's start to the end of the drain (or a stop, or a fatal refusal): the supervisor,
     the config fallback and the stall watch polled, the status line logged. Returns the loop's slow steps
     ({step: the longest it took, s}, over a second: the watch was blind meanwhile)."""
@@ -244,7 +245,7 @@ def _supervise(opts: UpOptions, cfg, sup, recorder, config_owner, stall_watch, c
     slow_steps: dict = {}
     while not stop.is_set() and not (until is not None and until.is_set()):
         t_step = time.monotonic()
-        cpu.poll(force=not source_done and recorder.source_end is not None)
+        cpu.poll(force=not source_done and collector.source_end is not None)
         sup.poll()
         t_step = _timed(slow_steps, "supervisor.poll", t_step)
         if sup.fatal:  # a service refused its configuration: the run cannot be what was asked for
@@ -255,19 +256,19 @@ def _supervise(opts: UpOptions, cfg, sup, recorder, config_owner, stall_watch, c
         t_step = _timed(slow_steps, "stall_watch.poll", t_step)
         if opts.status_every_s > 0 and time.monotonic() >= next_status + opts.status_every_s:
             next_status = time.monotonic()
-            log.info("%s", live_status_line(recorder, stall_watch.latest, next_status - started))
+            log.info("%s", live_status_line(collector, stall_watch.latest, next_status - started))
         # (a clean exit, not one the supervisor made restarting it: it leaves no process behind)
         # (the end of the running ingest's source: one stopped to be restarted also says "done" as it goes)
-        ended = (recorder.source_end is not None and not ingest.restarting
-                 and recorder.source_end.get("pid") in (None, sup.pid("ingest")))
+        ended = (collector.source_end is not None and not ingest.restarting
+                 and collector.source_end.get("pid") in (None, sup.pid("ingest")))
         if not source_done and (ended or (ingest.exit_codes and ingest.exit_codes[-1] == 0 and ingest.proc is None)):
             source_done, done_at = True, time.monotonic()
         if source_done:
             # Drain. The sync baseline owes one frame per sweep and may work through a long backlog: wait for all of
             # them (or for output to stall). Async owes nothing: stop once output has ceased.
-            owed = (recorder.source_end or {}).get("lidar_sweeps") if cfg.pipeline.mode == "sync" else None
-            idle = time.monotonic() - max(recorder.last_detection_wall, done_at)
-            if owed is not None and len(recorder.frames) >= owed:
+            owed = (collector.source_end or {}).get("lidar_sweeps") if cfg.pipeline.mode == "sync" else None
+            idle = time.monotonic() - max(collector.last_detection_wall, done_at)
+            if owed is not None and len(collector.frames) >= owed:
                 break
             if idle > (15.0 if owed is not None else 3.0) or time.monotonic() - done_at > opts.drain_timeout_s:
                 break
@@ -275,12 +276,12 @@ def _supervise(opts: UpOptions, cfg, sup, recorder, config_owner, stall_watch, c
     return slow_steps
 
 
-def _write_outputs(opts: UpOptions, cfg, recorder, live_scored: bool) -> tuple[dict, dict]:
+def _write_outputs(opts: UpOptions, cfg, collector, live_scored: bool) -> tuple[dict, dict]:
     """The results documents (opts.results_path: the live one, or the frames one for the sync baseline, the other
     beside it as .frames.json / .live.json; opts.tracking_results_path the same two in tracking format) and the frame
     records (opts.frames_path, and .lane.jsonl). Returns (keyframe coverage, live coverage)."""
-    frames_doc, frames_tracks, coverage = recorder.results_document(cfg.eval.carry_max_age_s)
-    live_doc, live_tracks, live_coverage = recorder.live_results_document(cfg.eval.live_max_age_s)
+    frames_doc, frames_tracks, coverage = collector.results_document(cfg.eval.carry_max_age_s)
+    live_doc, live_tracks, live_coverage = collector.live_results_document(cfg.eval.live_max_age_s)
     other_suffix = ".frames.json" if live_scored else ".live.json"
     for path, (live, frames) in ((opts.results_path, (live_doc, frames_doc)),
                                  (opts.tracking_results_path, (live_tracks, frames_tracks))):
@@ -291,10 +292,10 @@ def _write_outputs(opts: UpOptions, cfg, recorder, live_scored: bool) -> tuple[d
     if opts.frames_path:
         Path(opts.frames_path).parent.mkdir(parents=True, exist_ok=True)
         with open(opts.frames_path, "w") as f:
-            for fr in recorder.frames:
+            for fr in collector.frames:
                 f.write(json.dumps(fr) + "\n")
         with open(Path(opts.frames_path).with_suffix(".lane.jsonl"), "w") as f:
-            for rec in recorder.lane_records:
+            for rec in collector.lane_records:
                 f.write(json.dumps(rec) + "\n")
     return coverage, live_coverage
 

@@ -91,7 +91,7 @@ def wait_for_rig(node):
     or None when the node is stopped first."""
     from mmbev.core.sensors import rig_from_dict
     from mmbev.transport import topics
-    from mmbev.mesh.inputs import decode_calibration
+    from mmbev.mesh.decoders import decode_calibration
     while node.ok():
         t0 = time.monotonic()
         calib = node.get_latest(topics.topic("calibration"), timeout=RIG_RETRY_S, decoder=decode_calibration)

@@ -2,7 +2,7 @@
 
 Every sample_s: each process's RSS and PSS (Supervisor.memory_bytes) and, from the services' status heartbeats,
 their input counters (received, skipped by freshest-wins, decode errors) and their own error counters. Per minute:
-full-frame and mandatory-lane latency percentiles and rates from the recorder's records. `summarise` is pure: the
+full-frame and mandatory-lane latency percentiles and rates from the run collector's records. `summarise` is pure: the
 growth of each process's RSS from the end of the warm-up to the end, and the drift of e2e p95 between the first and
 the last minutes after warm-up.
 """

@@ -10,7 +10,7 @@ from typing import Optional
 
 import numpy as np
 
-from mmbev.mesh import inputs
+from mmbev.mesh import decoders
 from mmbev.mesh.supervisor import StallWatch
 from mmbev.mesh.processes import HEARTBEAT_ONLY, PIPELINE_EDGES, PRIMARY_INPUT, up_queue
 
@@ -18,7 +18,7 @@ log = logging.getLogger("mmbev.up")
 
 
 def observer_session(profile, endpoint: str):
-    """The supervisor's own zenoh session (recorder, config fallback, stall watch), without shared memory.
+    """The supervisor's own zenoh session (run collector, config fallback, stall watch), without shared memory.
 
     Zenoh maps a peer's SHM pool (transport.shared_memory, 256 MiB in the workstation profile) into every process
     that receives a buffer from it, and keeps it mapped for the life of the process, after the peer is gone. A
@@ -42,7 +42,7 @@ class StatusWatch:
         self.watch = watch or (StallWatch(wd.silent_s, wd.stuck_s, wd.grace_s, edges=PIPELINE_EDGES) if wd else
                                StallWatch(edges=PIPELINE_EDGES))
         self.subs = {name: TopicSubscriber(session, topics.status_topic(name), robot, **up_queue(f"status/{name}"),
-                                           decoder=inputs.decode_status)
+                                           decoder=decoders.decode_status)
                      for name in (*PRIMARY_INPUT, *HEARTBEAT_ONLY, "ingest")}
         self.stalls: list = []  # {"service", "reason", "at_s", "restarted"}
         self.held: list = []  # silent stages found running (starved, not hung): not restarted then
@@ -124,12 +124,12 @@ def _p50_p95(values) -> str:
     return f"{1e3 * np.percentile(v, 50):.0f}/{1e3 * np.percentile(v, 95):.0f} ms"
 
 
-def live_status_line(recorder, latest: dict, elapsed_s: float, window_s: float = 5.0) -> str:
+def live_status_line(collector, latest: dict, elapsed_s: float, window_s: float = 5.0) -> str:
     """The one-line live status `mmbev up` prints every few seconds: full frames out (LiDAR-only among them) and
     their end-to-end p50/p95, the mandatory lane's rate over the last window and its latency p50/p95, live recall
     per bucket as the coordinator scores it (when the source has truth), and a streaming source's clock slip."""
-    frames = list(recorder.frames)
-    lane = list(recorder.lane_records)
+    frames = list(collector.frames)
+    lane = list(collector.lane_records)
     now = time.time_ns()
     recent = [r for r in lane if now - int(r.get("arrival_wall_ns") or 0) <= window_s * 1e9]
     if not (latest.get("ingest") or {}).get("messages"):

@@ -1,6 +1,6 @@
 """Project messages -> Foxglove messages (foxglove-sdk's protobuf schemas), so a standard viewer shows a run. Pure:
 no zenoh; each input is the (header, payload) pair as it travels (messages.Encoded), checked by the topic's own
-decoder (mmbev.mesh.inputs), so what fails there raises messages.DecodeError and the caller counts it.
+decoder (mmbev.mesh.decoders), so what fails there raises messages.DecodeError and the caller counts it.
 
 Frames (Foxglove's transform tree, on FOXGLOVE_TF): "world" (the global frame) -> "ego" from every sensor/ego state;
 "ego" -> each sensor channel ("LIDAR_TOP", "CAM_FRONT", ...) from the calibration (the rig). Every scene entity is
@@ -36,10 +36,10 @@ from foxglove.messages import (Color, CompressedImage, CubePrimitive, FrameTrans
                                SceneEntityDeletionType, SceneUpdate, TextPrimitive, Timestamp, Vector3)
 
 from mmbev.coordinator.criticality import braking_range_m, classify, cone_half_angle_rad
-from mmbev.coordinator.stage import ego_frame_motion
+from mmbev.coordinator.step import ego_frame_motion
 from mmbev.core.geometry import invert_transform, make_transform, quat_to_yaw, transform_points, wrap_angle
 from mmbev.core.sensors import Rig, rig_from_dict
-from mmbev.mesh import inputs
+from mmbev.mesh import decoders
 from mmbev.transport import messages
 
 log = logging.getLogger("mmbev.record")
@@ -306,7 +306,7 @@ class FoxgloveConverter:
             out = [Converted(FOXGLOVE_TF, _transform(p.stamp_ns, WORLD, EGO, p.translation, p.rotation), p.stamp_ns)]
             return out + self._rig_once(p.stamp_ns)
         if name == "calibration":
-            msg = inputs.decode_calibration(header, payload)
+            msg = decoders.decode_calibration(header, payload)
             self.rig = rig_from_dict(msg.meta["rig"])
             self._rig_sent = False
             return self._rig_once(self.ego.stamp_ns if self.ego is not None else msg.stamp_ns)
@@ -316,11 +316,11 @@ class FoxgloveConverter:
             self.mandatory_ids = {i for i in ids if isinstance(i, str)} if isinstance(ids, list) else set()
             return []
         if name in ("detections", "detections/mandatory"):
-            return [self._detections(name, inputs.decode_detections(header, payload))]
+            return [self._detections(name, decoders.decode_detections(header, payload))]
         if name == "truth":
             return self._truth(messages.decode_ground_truth(header, payload))
         if name == "plan":
-            msg = inputs.decode_plan(header, payload)
+            msg = decoders.decode_plan(header, payload)
             return [Converted("/plan", plan_scene(msg.meta, msg.stamp_ns, self.criticality_cfg), msg.stamp_ns)]
         return []
 

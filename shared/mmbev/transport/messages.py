@@ -327,9 +327,12 @@ def _pose_from_meta(msg: Message) -> EgoPose:
 
 
 def _optional_int(msg: Message, name: str) -> Optional[int]:
+    """An optional index of the metadata (None, or an int64 >= 0)."""
     value = msg.meta.get(name)
     if value is not None and (not isinstance(value, int) or isinstance(value, bool)):
         raise DecodeError("garbage", f"{msg.message_type} metadata {name!r} = {_short(value)} is not an int")
+    if value is not None and not 0 <= value <= STAMP_MAX_NS:  # an index (a sample's): what the frame record takes
+        raise DecodeError("range", f"{msg.message_type} metadata {name!r} = {_short(value)} is not an int64 >= 0")
     return value
 
 
@@ -701,8 +704,8 @@ def unpack_blob(blob: Union[bytes, bytearray, memoryview]) -> tuple[bytes, memor
 def decode_bundle(header, payload) -> Message:
     """A sync bundle, checked for what both encoders rely on: (N, 5) float32 finite points and the frame's id,
     exposure instant and ego pose. DecodeError otherwise (the subscriber counts and drops it). Its images are the
-    camera encoder's to check, one by one (stages.camera.encode.bundle_images: a bad one is counted and left out,
-    the frame goes on); mmbev.mesh.inputs.decode_bundle checks the rest of the frame record (the plan among it)."""
+    camera encoder's to check, one by one (stages.camera.step.bundle_images: a bad one is counted and left out,
+    the frame goes on); mmbev.mesh.decoders.decode_bundle checks the rest of the frame record (the plan among it)."""
     msg = decode_message(header, payload, "bundle")
     pts = msg.arrays.get("points")
     if pts is None or pts.ndim != 2 or pts.shape[1] != 5 or pts.dtype != np.float32:

@@ -5,7 +5,7 @@ frame id, stamps, ego pose, the plan, stage timings and wall stamps, what each s
 FrameRecord is the one definition:
 - the producer builds the record with it (sync's bundle: FrameRecord.build);
 - each stage carries the fields marked `carried` forward (frame_meta, below);
-- every consumer's decoder checks what a record holds against it (mesh.inputs.check_frame_record: check());
+- every consumer's decoder checks what a record holds against it (mesh.decoders.check_frame_record: check());
 - the recorder and the tests read the same fields.
 
 A field a record does not hold is left to the reader's default (`meta.get`); one it holds must have its type (None

@@ -613,7 +613,7 @@ class Node:
 
     def get_latest(self, topic: Topic, timeout: float = 1.0, decoder: Optional[Callable] = None):
         """Fetch a queryable topic's latest value (late joiners); None when nobody answers within timeout.
-        decoder(header, payload) replaces the codec's decode (mmbev.mesh.inputs: the topic's full check). A reply
+        decoder(header, payload) replaces the codec's decode (mmbev.mesh.decoders: the topic's full check). A reply
         that does not decode is counted in `query_errors` ({"topic: reason": n}, on the status record), logged
         once per topic and reason, and skipped."""
         if not topic.queryable:

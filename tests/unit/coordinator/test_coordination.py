@@ -302,7 +302,7 @@ def test_a_keyframe_plan_carries_the_roi_plan_of_the_same_instant_with_its_own_i
 def test_sync_runs_a_keyframe_plan_once_then_its_roi_plan_until_a_newer_plan():
     from types import SimpleNamespace
     from mmbev.mesh.counters import FrameCounter
-    from mmbev.stages.sync.stage import SyncStage
+    from mmbev.stages.sync.step import SyncStage
     core = core_for()
     step(core, 0, [])
     boxes = [box("car", 15.0, 0.0, 8.0), box("pedestrian", 25.0, 8.0)]

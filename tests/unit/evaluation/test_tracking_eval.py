@@ -17,7 +17,7 @@ from mmbev.core.sensors import Box3D
 from mmbev.evaluation.dataset import EvaluationError, load_nuscenes, split_sample_tokens
 from mmbev.evaluation.tracking import (evaluate_tracking, ground_truth_tracking_results, track_boxes,
                                        tracking_document, validate_tracking_results)
-from mmbev.mesh.results import box_to_result, Recorder, results_documents
+from mmbev.mesh.results import box_to_result, RunCollector, results_documents
 
 
 @pytest.fixture(scope="module")
@@ -85,10 +85,10 @@ def test_use_camera_is_false_for_a_lidar_only_run():
     """meta.use_camera follows the frames: a run whose full frames were all LiDAR-only (the lidar profiles, or a
     camera encoder that never answered) writes False; one fused frame makes it True."""
     lidar_only = SimpleNamespace(frames=[{"lidar_only": True}, {"lidar_only": True}])
-    assert Recorder.used_camera(lidar_only) is False
-    assert Recorder.used_camera(SimpleNamespace(frames=[])) is False
-    assert Recorder.used_camera(SimpleNamespace(frames=[{"lidar_only": True}, {"lidar_only": False}])) is True
-    det, trk = results_documents({"s": [_car(1, 1, 0)]}, Recorder.used_camera(lidar_only))
+    assert RunCollector.used_camera(lidar_only) is False
+    assert RunCollector.used_camera(SimpleNamespace(frames=[])) is False
+    assert RunCollector.used_camera(SimpleNamespace(frames=[{"lidar_only": True}, {"lidar_only": False}])) is True
+    det, trk = results_documents({"s": [_car(1, 1, 0)]}, RunCollector.used_camera(lidar_only))
     assert det["meta"]["use_camera"] is False and trk["meta"]["use_camera"] is False
 
 

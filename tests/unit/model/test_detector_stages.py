@@ -14,7 +14,7 @@ from mmbev.mesh.counters import FrameCounter
 from mmbev.stages.fusion.tracking import Tracker
 from mmbev.transport.messages import Message
 from mmbev.core.geometry import boxes_to_global as to_global
-from mmbev.stages.fusion.head import learned_decoder
+from mmbev.stages.fusion.step import learned_decoder
 
 
 @pytest.fixture(scope="module")
@@ -222,7 +222,7 @@ def test_an_roi_frame_encodes_lidar_on_its_decode_spans_only_and_decodes_what_th
     from mmbev.config.schema import load_config
     from mmbev.coordinator.coordination import plan_spans, plan_windows
     from mmbev.model.detector import SparseDecoder
-    from mmbev.stages.lidar.encode import LidarEncoder
+    from mmbev.stages.lidar.step import LidarEncoder
     cfg = load_config(environ={})
     rig = load_rig()
     ctx = cfg.pipeline.decode_context_cells

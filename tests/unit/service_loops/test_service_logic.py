@@ -8,11 +8,11 @@ from mmbev.core.sensors import Box3D
 from mmbev.mesh.counters import FrameCounter
 from mmbev.transport.records import frame_meta
 from mmbev.transport import messages
-from mmbev.stages.camera.encode import bundle_images
-from mmbev.coordinator.stage import ego_frame_motion
+from mmbev.stages.camera.step import bundle_images
+from mmbev.coordinator.step import ego_frame_motion
 from mmbev.core.geometry import boxes_to_global as to_global
-from mmbev.stages.fusion.head import fuse_scores
-from mmbev.stages.lidar.encode import occupancy
+from mmbev.stages.fusion.step import fuse_scores
+from mmbev.stages.lidar.step import occupancy
 from mmbev.transport.messages import decode_bundle as bundle_decoder
 from mmbev.transport.messages import decode_camera_header as _camera_decoder
 
@@ -86,7 +86,7 @@ def test_frame_meta_keeps_frame_fields_and_merges_stage_timings():
 
 
 def test_the_camera_encoder_reads_any_source_size_at_its_working_width():
-    from mmbev.stages.camera.encode import decode_factor
+    from mmbev.stages.camera.step import decode_factor
     assert decode_factor(1600, 4) == 4  # nuScenes' cameras: decoded at 1/4 (400 px)
     assert decode_factor(400, 4) == 1  # the live source renders 400 px: read whole
     assert decode_factor(800, 4) == 2

@@ -1,4 +1,4 @@
-"""The mandatory lane's pure core (mmbev.stages.lane.lane): which region it decodes, that its windowed LiDAR branch and
+"""The mandatory lane's pure core (mmbev.stages.lane.mandatory): which region it decodes, that its windowed LiDAR branch and
 decode give the dense model's boxes there, and that its tracks carry velocities; the live scoring that reads it
 (evaluation.publications.live_detections) and the stall watch that guards the mesh (supervisor.StallWatch)."""
 from __future__ import annotations
@@ -41,7 +41,7 @@ def _clusters(centres, seed=0):
 
 
 def test_region_is_the_cone_plus_the_objects_mandatory_now(lidar_model):
-    from mmbev.stages.lane.lane import MandatoryLane
+    from mmbev.stages.lane.mandatory import MandatoryLane
     cfg = _cfg()
     lane = MandatoryLane(lidar_model)
     pose = np.eye(4)
@@ -65,7 +65,7 @@ def test_region_is_the_cone_plus_the_objects_mandatory_now(lidar_model):
 
 
 def test_lane_decodes_what_the_dense_model_finds_in_the_region(lidar_model):
-    from mmbev.stages.lane.lane import MandatoryLane
+    from mmbev.stages.lane.mandatory import MandatoryLane
     cfg = _cfg(context_cells=14)  # the receptive field: exact inside the windows
     lane = MandatoryLane(lidar_model)
     pts = _clusters([(6.0, 0.0), (12.0, 4.0), (30.0, 25.0), (-15.0, 3.0), (0.0, -30.0)])
@@ -84,7 +84,7 @@ def test_lane_decodes_what_the_dense_model_finds_in_the_region(lidar_model):
 
 
 def test_lane_tracks_give_velocities_and_take_the_full_frames_as_prior(lidar_model):
-    from mmbev.stages.lane.lane import MandatoryLane
+    from mmbev.stages.lane.mandatory import MandatoryLane
     cfg = _cfg(context_cells=6)
     lane = MandatoryLane(lidar_model)
     q = yaw_to_quat(0.0)
@@ -108,7 +108,7 @@ def test_lane_tracks_give_velocities_and_take_the_full_frames_as_prior(lidar_mod
 
 
 def test_sweep_points_ego_moves_points_and_zeroes_dt():
-    from mmbev.stages.lane.lane import sweep_points_ego
+    from mmbev.stages.lane.mandatory import sweep_points_ego
     t = np.eye(4)
     t[:3, 3] = [1.0, 0.0, 1.8]
     pts = np.array([[1.0, 2.0, 3.0, 40.0, 7.0]], np.float32)  # x, y, z, intensity, ring
@@ -227,7 +227,7 @@ def test_latency_breakdown_adds_up_to_the_frames_e2e():
 def test_a_decoded_box_beside_the_cone_leaves_when_its_own_motion_makes_it_mandatory():
     """The lane keeps boxes in its region, and also the ones its decoded windows hold that are mandatory by their
     tracked motion: a car crossing towards the path from beside the cone (TTC), not one driving away."""
-    from mmbev.stages.lane.lane import MandatoryLane
+    from mmbev.stages.lane.mandatory import MandatoryLane
     from mmbev.coordinator.roi import braking_cone_rois
     cfg = load_config(environ={})
     q, v_ego = [1.0, 0.0, 0.0, 0.0], np.array([8.0, 0.0, 0.0])
@@ -280,7 +280,7 @@ def test_a_corridor_object_no_full_frame_saw_is_published_and_gets_its_own_veloc
     at their first observation neither is mandatory (motion unknown: standing still, beside the path); from the
     second on the lane's own sweeps give their velocities, and the one closing in on the ego is published as
     mandatory, with the stamp the lane first saw it. No full frame was ever observed."""
-    from mmbev.stages.lane.lane import MandatoryLane
+    from mmbev.stages.lane.mandatory import MandatoryLane
     cfg = _cfg(context_cells=14)
     lane = MandatoryLane(lidar_model)
     out = []
@@ -348,7 +348,7 @@ def test_a_car_closing_from_behind_at_highway_speed_is_published_though_its_band
     third gives its velocity and the lane publishes it; with the default quarter each visit starts a new track
     (no velocity: standing still, beside the path) and it is never published. No full frame was ever observed."""
     from mmbev.stages.fusion.tracking import Tracker
-    from mmbev.stages.lane.lane import MandatoryLane
+    from mmbev.stages.lane.mandatory import MandatoryLane
     cfg = _cfg(context_cells=4)
     assert cfg.lane.corridor_revisit_steps == 3
     lane = MandatoryLane(lidar_model, tracker=Tracker(unmeasured_gate_fraction=gate_fraction))

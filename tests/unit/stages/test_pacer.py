@@ -1,8 +1,8 @@
-"""The async pacer (mmbev.stages.sync.stage.Pacer) on a fake clock: freshest-wins release, and just in time."""
+"""The async pacer (mmbev.stages.sync.step.Pacer) on a fake clock: freshest-wins release, and just in time."""
 import pytest
 
-from mmbev.stages.sync import stage as sync_stage
-from mmbev.stages.sync.stage import Pacer
+from mmbev.stages.sync import step as sync_stage
+from mmbev.stages.sync.step import Pacer
 
 
 class FakeTopic:

@@ -92,7 +92,7 @@ def test_the_sync_baseline_waits_for_the_cameras_of_a_bundles_window_but_not_for
     order); until then the sync baseline's intake waits, at most its timeout (a camera that stopped)."""
     import threading
     import time as _time
-    from mmbev.stages.sync.stage import CameraIntake
+    from mmbev.stages.sync.step import CameraIntake
 
     class Feed:
         def __init__(self, frames):

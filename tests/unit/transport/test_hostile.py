@@ -1,6 +1,6 @@
 """Hostile inputs at volume, pure level: >= 1000 generated payloads at every input topic (tests/hostile_payloads.py:
 garbage bytes, truncated headers and payloads, wrong types, shapes and dtypes, sizes off, NaN/inf and huge values,
-huge declared sizes, deep nesting, broken metadata), through the decoder its subscribers use (mmbev.mesh.inputs)
+huge declared sizes, deep nesting, broken metadata), through the decoder its subscribers use (mmbev.mesh.decoders)
 and the subscriber's own counting (TopicSubscriber._decode). Each payload is either rejected with a DecodeError of
 a known reason — counted per reason, logged once per reason — or accepted, and then the stage code that reads the
 topic runs on it without raising. Plus: declared sizes are checked against the bytes present before anything is
@@ -23,7 +23,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import hostile_payloads as hp
-from mmbev.mesh import inputs
+from mmbev.mesh import decoders
 from mmbev.transport import messages as m
 from mmbev.transport import runtime, topics
 
@@ -35,7 +35,7 @@ VALUES = st.recursive(
 
 
 def decoder_of(name):
-    return inputs.decoder(name) or m.CODECS[topics.topic(name).payload].decode
+    return decoders.decoder(name) or m.CODECS[topics.topic(name).payload].decode
 
 
 def counting_subscriber(name):
@@ -54,13 +54,13 @@ class Consumers:
 
     def __init__(self):
         from mmbev.config.live import LiveConfig
-        from mmbev.coordinator.stage import CoordinatorStage
+        from mmbev.coordinator.step import CoordinatorStage
         from mmbev.evaluation.live import LiveScorer
         from mmbev.mesh.counters import FrameCounter
-        from mmbev.stages.camera.encode import CameraEncoder
-        from mmbev.stages.fusion.head import FusionHead
-        from mmbev.stages.lidar.encode import LidarEncoder
-        from mmbev.stages.sync.stage import SyncStage
+        from mmbev.stages.camera.step import CameraEncoder
+        from mmbev.stages.fusion.step import FusionHead
+        from mmbev.stages.lidar.step import LidarEncoder
+        from mmbev.stages.sync.step import SyncStage
         self.cfg, self.rig = hp.cfg(), hp.rig()
         self.counter = FrameCounter("hostile")
         self.live = LiveConfig(self.cfg, service="hostile")
@@ -89,7 +89,7 @@ class Consumers:
 
     def _sweep(self, sweep):
         from dataclasses import replace
-        from mmbev.stages.lane.lane import sweep_points_ego
+        from mmbev.stages.lane.mandatory import sweep_points_ego
         from mmbev.stages.sync.bundle import compensate_sweeps
         sweep_points_ego(sweep.points, self.rig["LIDAR_TOP"].sensor_to_ego)
         self.stamp += 50_000_000
@@ -136,7 +136,7 @@ class Consumers:
         self.scorer.due(time.time_ns() + 10 ** 9)
 
     def _bundle(self, name, b):
-        from mmbev.stages.camera.encode import bundle_images
+        from mmbev.stages.camera.step import bundle_images
         self.lidar_encoder.encode(b, self.cfg, self._walls())
         bundle_images(b, 4, self.counter)
         self.camera_encoder.encode(b, self.cfg, self._walls())
@@ -255,13 +255,13 @@ def CONSUMERS():  # noqa: N802 -- one instance for the hypothesis test (fixtures
     return Consumers()
 
 
-@pytest.mark.parametrize("name", [t for _, t in __import__("mmbev.stages.sync.stage", fromlist=["Pacer"]).Pacer.TOPICS])
+@pytest.mark.parametrize("name", [t for _, t in __import__("mmbev.stages.sync.step", fromlist=["Pacer"]).Pacer.TOPICS])
 def test_the_pacers_header_only_reads_are_safe(name):
     """sync's pacer reads only the headers of feature/lidar, feature/camera and detections (their frame ids):
-    inputs.decode_frame_header, then Pacer._drain on whatever it accepts."""
-    from mmbev.stages.sync.stage import Pacer
+    decoders.decode_frame_header, then Pacer._drain on whatever it accepts."""
+    from mmbev.stages.sync.step import Pacer
     sub = counting_subscriber(name)
-    sub._decode_fn = inputs.decode_frame_header
+    sub._decode_fn = decoders.decode_frame_header
     got = []
     stub = type("Sub", (), {"poll": staticmethod(lambda: got.pop() if got else None)})()
     idle = type("Sub", (), {"poll": staticmethod(lambda: None)})()
@@ -290,6 +290,9 @@ def test_malformed_frames_are_rejected_with_the_reason_that_fits():
     zero_q = {**h, "m": {**h["m"], "rotation": [0.0, 0.0, 0.0, 0.0]}}
     assert reason("sensor/lidar/LIDAR_TOP", msgpack.packb(zero_q), lidar[1]) == "range"
     assert reason("sensor/lidar/LIDAR_TOP", msgpack.packb({**h, "s": -1}), lidar[1]) == "range"
+    # a negative sample index: once accepted here, it made sync's frame record raise (found by the fuzz above)
+    bad_index = {**h, "m": {**h["m"], "sample_index": -514364373965856316}}
+    assert reason("sensor/lidar/LIDAR_TOP", msgpack.packb(bad_index), lidar[1]) == "range"
     wrap = {**h, "a": [["points", "<f4", [2 ** 32, 2 ** 32]]]}  # int64 product wraps to 0 == an empty payload
     assert reason("sensor/lidar/LIDAR_TOP", msgpack.packb(wrap), b"") in ("array_size", "shape")
     bundle = hp.samples("bundle")[0]

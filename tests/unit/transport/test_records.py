@@ -5,7 +5,7 @@ import math
 import pytest
 
 import hostile_payloads as hp
-from mmbev.mesh.inputs import check_frame_record
+from mmbev.mesh.decoders import check_frame_record
 from mmbev.transport.records import frame_meta
 from mmbev.transport.messages import DecodeError, Message
 from mmbev.transport.records import FrameRecord, check

@@ -1,5 +1,5 @@
 """The mandatory lane's turn on one sweep (services/mandatory_lane runs it): the freshest-wins rate gate, the
-decode of the braking cone and the objects mandatory now (stages.lane.lane.MandatoryLane), and the
+decode of the braking cone and the objects mandatory now (stages.lane.mandatory.MandatoryLane), and the
 detections/mandatory record with its latency split and health."""
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Optional
 import numpy as np
 
 from mmbev.core.health import InputHealth
-from mmbev.stages.lane.lane import MandatoryLane, sweep_points_ego
+from mmbev.stages.lane.mandatory import MandatoryLane, sweep_points_ego
 from mmbev.transport.messages import Detections
 
 
