@@ -88,14 +88,7 @@ def run_tracking(args: argparse.Namespace) -> int:
     from mmbev.evaluation.tracking import evaluate_tracking, ground_truth_tracking_results
     try:
         if args.write_gt_results:
-            from mmbev.evaluation.dataset import default_eval_set, load_nuscenes, split_sample_tokens
-            nusc = load_nuscenes(args.dataset, args.nusc_version)
-            split = args.eval_set or default_eval_set(nusc.version, args.dataset)
-            args.write_gt_results.parent.mkdir(parents=True, exist_ok=True)
-            args.write_gt_results.write_text(json.dumps(ground_truth_tracking_results(
-                nusc, split_sample_tokens(nusc, split))))
-            print(f"wrote the ground truth of split {split} as tracking results: {args.write_gt_results}")
-            args.results = args.results or args.write_gt_results
+            _write_ground_truth(args, ground_truth_tracking_results, "tracking results")
         if args.results is None:
             raise EvaluationError("pass --results FILE (or --write-gt-results FILE for the self-check)")
         started = time.monotonic()
@@ -107,10 +100,7 @@ def run_tracking(args: argparse.Namespace) -> int:
         print(f"mmbev eval: {e}", file=sys.stderr)
         return 2
     print_tracking_report(report)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=2))
-        print(f"wrote {args.out}")
+    _write_report(args, report)
     return 0
 
 
@@ -120,14 +110,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args.config)
         if args.write_gt_results:
-            from mmbev.evaluation.dataset import default_eval_set, load_nuscenes, split_sample_tokens
             from mmbev.evaluation.nuscenes import ground_truth_results
-            nusc = load_nuscenes(args.dataset, args.nusc_version)
-            split = args.eval_set or default_eval_set(nusc.version, args.dataset)
-            args.write_gt_results.parent.mkdir(parents=True, exist_ok=True)
-            args.write_gt_results.write_text(json.dumps(ground_truth_results(nusc, split_sample_tokens(nusc, split))))
-            print(f"wrote the ground truth of split {split} as results: {args.write_gt_results}")
-            args.results = args.results or args.write_gt_results
+            _write_ground_truth(args, ground_truth_results, "results")
         if args.results is None:
             raise EvaluationError("pass --results FILE (or --write-gt-results FILE for the self-check)")
         started = time.monotonic()
@@ -138,8 +122,22 @@ def run(args: argparse.Namespace) -> int:
         print(f"mmbev eval: {e}", file=sys.stderr)
         return 2
     print_report(report)
+    _write_report(args, report)
+    return 0
+
+
+def _write_ground_truth(args, document_of, what: str) -> None:
+    """--write-gt-results: the split's ground truth as a results document (the metrics' self-check), then scored."""
+    from mmbev.evaluation.dataset import load_split
+    nusc, split, tokens = load_split(args.dataset, args.nusc_version, args.eval_set)
+    args.write_gt_results.parent.mkdir(parents=True, exist_ok=True)
+    args.write_gt_results.write_text(json.dumps(document_of(nusc, tokens)))
+    print(f"wrote the ground truth of split {split} as {what}: {args.write_gt_results}")
+    args.results = args.results or args.write_gt_results
+
+
+def _write_report(args, report: dict) -> None:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(report, indent=2))
         print(f"wrote {args.out}")
-    return 0

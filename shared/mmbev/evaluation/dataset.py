@@ -283,3 +283,11 @@ def split_sample_tokens(nusc, eval_set: str) -> list:
                               f"{' ...' if len(have) > 10 else ''}"
                               + (f"; nuScenes splits that do: {holding}" if holding else ""))
     return tokens
+
+
+def load_split(dataroot, version: Optional[str], eval_set: Optional[str]) -> tuple:
+    """(the devkit's NuScenes, the split evaluated -- eval_set or the version's default --, its sample tokens)."""
+    nusc = load_nuscenes(dataroot, version)
+    eval_set = eval_set or default_eval_set(nusc.version, dataroot)
+    return nusc, eval_set, split_sample_tokens(nusc, eval_set)
+

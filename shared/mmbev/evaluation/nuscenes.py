@@ -16,8 +16,7 @@ import numpy as np
 from mmbev.core.classes import detection_class
 from mmbev.config.schema import Config
 from mmbev.coordinator.criticality import BUCKETS
-from mmbev.evaluation.dataset import (EgoPoseIndex, EvaluationError, default_eval_set, load_nuscenes,
-                                      load_velocity_sidecar, split_sample_tokens)
+from mmbev.evaluation.dataset import EgoPoseIndex, EvaluationError, load_split, load_velocity_sidecar
 from mmbev.evaluation.documents import load_results
 from mmbev.evaluation.matching import bucketed_recall
 from mmbev.transport.documents import meta_flags
@@ -122,9 +121,7 @@ def evaluate(dataroot, results_path, cfg: Config, eval_set: Optional[str] = None
         if progress is not None:
             progress(k, 4, what)
     phase(1, f"loading the dataset {dataroot}")
-    nusc = load_nuscenes(dataroot, version)
-    eval_set = eval_set or default_eval_set(nusc.version, dataroot)
-    split_tokens = split_sample_tokens(nusc, eval_set)
+    nusc, eval_set, split_tokens = load_split(dataroot, version, eval_set)
     phase(2, f"reading the results {results_path}")
     results_doc = load_results(results_path, {s["token"] for s in nusc.sample}, split_tokens)
     phase(3, f"the devkit's detection metrics over {len(split_tokens)} samples")
@@ -144,9 +141,7 @@ def recall_timeline(dataroot, results_path, cfg: Config, eval_set: Optional[str]
     """Recall by criticality bucket keyframe by keyframe, in time order (bucketed_recall of each sample alone), and
     pooled two ways: over every keyframe (strict: a keyframe before the mesh published anything counts as missed)
     and from the first keyframe whose results hold any box on ("from_first_output")."""
-    nusc = load_nuscenes(dataroot)
-    eval_set = eval_set or default_eval_set(nusc.version, dataroot)
-    tokens = split_sample_tokens(nusc, eval_set)
+    nusc, eval_set, tokens = load_split(dataroot, None, eval_set)
     doc = load_results(results_path, {s["token"] for s in nusc.sample}, tokens)
     results, sidecar, ego_index = doc["results"], load_velocity_sidecar(dataroot), EgoPoseIndex(nusc)
     tokens = sorted(tokens, key=lambda t: nusc.get("sample", t)["timestamp"])

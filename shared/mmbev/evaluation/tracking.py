@@ -21,7 +21,7 @@ from typing import Any, Mapping, Optional, Sequence
 import numpy as np
 
 from mmbev.evaluation.documents import read_results_json, require_split, validate_document
-from mmbev.evaluation.dataset import EvaluationError, default_eval_set, load_nuscenes, split_sample_tokens
+from mmbev.evaluation.dataset import EvaluationError, load_split
 from mmbev.evaluation.nuscenes import json_safe, run_devkit_eval
 from mmbev.transport.documents import META_KEYS, TrackingDocument, meta_flags
 
@@ -199,9 +199,7 @@ def evaluate_tracking(dataroot, results_path, eval_set: Optional[str] = None, ve
             progress(k, 3, what)
     read_tracking_results(results_path)  # not tracking results at all: said before the dataset loads
     phase(1, f"loading the dataset {dataroot}")
-    nusc = load_nuscenes(dataroot, version)
-    eval_set = eval_set or default_eval_set(nusc.version, dataroot)
-    split_tokens = split_sample_tokens(nusc, eval_set)
+    nusc, eval_set, split_tokens = load_split(dataroot, version, eval_set)
     phase(2, f"reading the tracking results {results_path}")
     doc = load_tracking_results(results_path, {s["token"] for s in nusc.sample}, split_tokens)
     phase(3, f"the devkit's tracking metrics over {len(split_tokens)} samples")

@@ -9,26 +9,20 @@ and a velocity (2, finite; the devkit reads only x and y), and its class and sco
 and score (tracking). The meta flags are booleans; a detection document lists all five, a tracking one may leave
 them out. Fields beyond these pass through (the devkit ignores them).
 
-Pure: pydantic only.
+Pure: pydantic, and the list-shape rule of transport.records.
 """
 from __future__ import annotations
 
 import math
 from typing import Annotated, Optional
 
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictStr
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictBool, StrictStr
 from pydantic_core import PydanticCustomError
+
+from mmbev.transport.records import list_of
 
 META_KEYS = ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")
 MIN_QUAT_NORM = 1e-6
-
-
-def _length(n: int):
-    def check(v):
-        if isinstance(v, list) and len(v) != n:
-            raise PydanticCustomError("shape", "not a list of {n} numbers", {"n": n})
-        return v
-    return BeforeValidator(check)
 
 
 def _quaternion(q: list) -> list:
@@ -38,10 +32,10 @@ def _quaternion(q: list) -> list:
 
 
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-Vec3 = Annotated[list[Finite], _length(3)]
-Size = Annotated[list[Annotated[Finite, Field(ge=0)]], _length(3)]
-Quat = Annotated[list[Finite], _length(4), AfterValidator(_quaternion)]
-Velocity = Annotated[list[Finite], _length(2)]
+Vec3 = Annotated[list[Finite], list_of(3)]
+Size = Annotated[list[Annotated[Finite, Field(ge=0)]], list_of(3)]
+Quat = Annotated[list[Finite], list_of(4), AfterValidator(_quaternion)]
+Velocity = Annotated[list[Finite], list_of(2)]
 
 
 class _Box(BaseModel):

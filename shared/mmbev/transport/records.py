@@ -40,8 +40,9 @@ def _rotation(q: list) -> list:
     return q
 
 
-def _length(n: int):
-    """A list's length before its items: a pose of the wrong shape is garbage, whatever its values."""
+def list_of(n: int):
+    """A list's length checked before its items: a pose (or a box) of the wrong shape is garbage, whatever its
+    values (transport.documents uses it too)."""
     def check(v):
         if isinstance(v, list) and len(v) != n:
             raise PydanticCustomError("shape", "not a list of {n}", {"n": n})
@@ -52,17 +53,17 @@ def _length(n: int):
 Count = Annotated[int, Field(strict=True, ge=0, le=STAMP_MAX_NS)]  # an id, a stamp (ns), a number of things
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_NUMBER, le=MAX_NUMBER)]
 Coord = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_COORD_M, le=MAX_COORD_M)]
-Vec3 = Annotated[list[Coord], _length(3)]
+Vec3 = Annotated[list[Coord], list_of(3)]
 Quat = Annotated[list[Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-QUAT_NORM[1], le=QUAT_NORM[1])]],
-                 _length(4), AfterValidator(_rotation)]
-Walls = Annotated[list[Count], _length(3)]  # a stage's [arrival, pickup, publish] wall ns
-Pair = Annotated[list[Count], _length(2)]
+                 list_of(4), AfterValidator(_rotation)]
+Walls = Annotated[list[Count], list_of(3)]  # a stage's [arrival, pickup, publish] wall ns
+Pair = Annotated[list[Count], list_of(2)]
 Names = list[StrictStr]
 FrameRef = Annotated[int, Field(strict=True, ge=-1, le=STAMP_MAX_NS)]  # a frame id, or -1 for none
 Speed = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
 Pixel = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_PIXELS_COORD, le=MAX_PIXELS_COORD)]
-LidarRoi = Annotated[list[Coord], _length(5)]  # (cx, cy, length, width, yaw), ego frame
-CameraRoi = Annotated[list[Pixel], _length(4)]  # (u0, v0, u1, v1), full-resolution pixels
+LidarRoi = Annotated[list[Coord], list_of(5)]  # (cx, cy, length, width, yaw), ego frame
+CameraRoi = Annotated[list[Pixel], list_of(4)]  # (u0, v0, u1, v1), full-resolution pixels
 PerCamera = Field(max_length=MAX_ROIS)
 
 

@@ -280,7 +280,7 @@ def _malformed_cases(doc, token):
         (edit(lambda d: d["meta"].pop("use_lidar")), "use_lidar"),
         (edit(lambda d: d.__setitem__("results", [])), "must map sample tokens"),
         (edit(lambda d: box(d).pop("size")), "lacks 'size'"),
-        (edit(lambda d: box(d).__setitem__("translation", [1.0, 2.0])), ".translation: not a list of 3 numbers"),
+        (edit(lambda d: box(d).__setitem__("translation", [1.0, 2.0])), ".translation: not a list of 3"),
         (edit(lambda d: box(d).__setitem__("translation", ["a", 0, 0])), ".translation[0]: input should be a valid number"),
         (edit(lambda d: box(d).__setitem__("detection_name", "spaceship")), "unknown detection_name 'spaceship'"),
         (edit(lambda d: box(d).__setitem__("detection_score", "high")), "detection_score"),
