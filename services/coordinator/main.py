@@ -37,8 +37,10 @@ def main(args, node=None) -> int:
             status.maybe_publish({**counter.counts, "live_recall": scorer.totals}, [det_sub, ego_sub, truth_sub, lane_sub])
             det = det_sub.recv(timeout=0.5)
             scorer.cfg = live.config
-            stage.ego = scorer.feed(time.time_ns(), det, iter(lane_sub.poll, None), iter(ego_sub.poll, None),
-                                    ((t, _exposure(truth_sub)) for t in iter(truth_sub.poll, None))) or stage.ego
+            egos = list(iter(ego_sub.poll, None))
+            stage.add_egos(egos)
+            scorer.feed(time.time_ns(), det, iter(lane_sub.poll, None), egos,
+                        ((t, _exposure(truth_sub)) for t in iter(truth_sub.poll, None)))
             for _, objects, matched, _ in scorer.due(time.time_ns()):
                 counters.observe_recall(objects, matched)
             if det is None:

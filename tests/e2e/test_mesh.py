@@ -21,7 +21,6 @@ SCENE = "sim:urban"
 SEED = 11
 DURATION_S = 4.0
 pytestmark = pytest.mark.slow
-ONE_THRESHOLD = ("MMBEV_DETECTOR__MANDATORY_SCORE_THRESHOLD", "0.2")  # = detector.score_threshold
 
 
 @pytest.fixture(scope="module")
@@ -52,14 +51,10 @@ def both_modes(cache_dir, tmp_path_factory):
     # Real time: the lockstep dense baseline cannot keep up on a small CPU, so its backlog (and latency) must grow,
     # while freshest-wins skips stale bundles and keeps latency bounded. (Faster replay starves the 2-core CI
     # machine so much that the async run has only a handful of frames to fit a trend to.)
-    # One threshold for every box in the sync run: which boxes pass then cannot hang on the ego speed the coordinator
-    # happened to have (the newest it received, seconds ahead of a backlogged sync frame), so the in-process chain
-    # must reproduce its boxes exactly (test_the_in_process_chain_gives_the_processes_boxes_on_the_same_frames).
-    os.environ[ONE_THRESHOLD[0]] = ONE_THRESHOLD[1]
-    try:
-        sync = _run(tmp, "sync", profile="dense", mode="sync", rate=1.0)
-    finally:
-        os.environ.pop(ONE_THRESHOLD[0], None)
+    # Every sync frame is judged with the ego at its own stamp (coordinator.step), so the mandatory threshold a box
+    # passes does not hang on how far behind the backlogged sync run was: the in-process chain must reproduce its
+    # boxes exactly (test_the_in_process_chain_gives_the_processes_boxes_on_the_same_frames).
+    sync = _run(tmp, "sync", profile="dense", mode="sync", rate=1.0)
     # freshest-wins at half speed: enough frames on a loaded 2-core machine to fit its (flat) latency trend
     asyn = _run(tmp, "async", profile="scheduler-only", rate=0.5)
     return tmp, sync, asyn
@@ -335,9 +330,8 @@ def test_the_in_process_chain_gives_the_processes_boxes_on_the_same_frames(both_
     from mmbev.mesh.results import box_to_result
     from mmbev.stages.ingest import Replay, open_source
     _, (s_sum, s_frames, s_results), _ = both_modes
-    cfg = load_config(profile="dense", overrides={"pipeline": {"mode": "sync"}},
-                      environ={**os.environ, ONE_THRESHOLD[0]: ONE_THRESHOLD[1]})
-    assert cfg.detector.mandatory_score_threshold == cfg.detector.score_threshold
+    cfg = load_config(profile="dense", overrides={"pipeline": {"mode": "sync"}}, environ=os.environ)
+    assert cfg.detector.mandatory_score_threshold < cfg.detector.score_threshold  # both thresholds in play
     source = open_source(SCENE, SEED, DURATION_S, cfg.sim.cache_dir, sim=cfg.sim)
     replay = Replay(source, DURATION_S, 1, 1.0, cfg.pipeline.image_encoding == "raw")
     chain = InProcessChain(cfg, source.rig)

@@ -1,10 +1,16 @@
 """The coordinator's turn on one frame of detections (services/coordinator runs it): their criticality against
 the ego's motion (the criticality record), the stage latencies of the frame's meta into the budget planner, and
 the next frame's plan from the CoordinatorCore (ROIs ranked by criticality, sweeps, resolution, cameras,
-LiDAR-only, slop window). Both records carry the health of the detections they were computed from."""
+LiDAR-only, slop window). Both records carry the health of the detections they were computed from.
+
+The ego motion a frame is judged with is the ego's at the frame's own stamp (the newest ego state at or before it,
+from the history of every one received), not the newest: in the sync baseline a backlogged frame is seconds old,
+and its criticality, cone and mandatory threshold must not depend on how far behind it ran."""
 from __future__ import annotations
 
+import bisect
 import logging
+from collections import deque
 from typing import Optional
 
 import numpy as np
@@ -16,6 +22,7 @@ from mmbev.core.health import InputHealth
 from mmbev.transport import messages
 
 log = logging.getLogger("mmbev.coordinator")
+EGO_KEEP_S = 30.0  # the ego history: a sync-mode backlog this old still finds its frame's ego
 
 
 def ego_frame_motion(boxes: list, t, q, ego_velocity_global: np.ndarray):
@@ -26,21 +33,24 @@ def ego_frame_motion(boxes: list, t, q, ego_velocity_global: np.ndarray):
     return p[:, :2], v_rel
 
 
-def next_frame_target(det, ego, period_ns: int, mode: str):
-    """(stamp, ego pose, ego velocity) the next frame's plan is for. Lockstep (sync) mode: the next sweep after
-    this frame. Freshest-wins: the sweep after the newest ego state (the frame sync bundles next is the newest).
-    The pose is extrapolated at the ego's velocity and yaw rate from the newest known pose."""
+def next_frame_target(det, frame_ego, newest, period_ns: int, mode: str):
+    """(stamp, ego pose, ego velocity, ego speed) the next frame's plan is for. Lockstep (sync) mode: the next sweep
+    after this frame, from the ego at this frame (frame_ego). Freshest-wins: the sweep after the newest ego state
+    (the frame sync bundles next is the newest), from it. The pose is extrapolated at that ego's velocity and yaw
+    rate."""
     pose = pose_matrix(det.meta["t"], det.meta["q"])
+    ego = newest if newest is not None and mode != "sync" and newest.stamp_ns > det.stamp_ns else frame_ego
     if ego is None:
-        return det.stamp_ns + period_ns, pose, np.zeros(3)
+        return det.stamp_ns + period_ns, pose, np.zeros(3), 0.0
     v = np.asarray(ego.velocity, dtype=float)
-    if mode == "sync" or ego.stamp_ns <= det.stamp_ns:
+    if ego is frame_ego:
         target = det.stamp_ns + period_ns
         base, base_stamp = pose, det.stamp_ns
     else:
         target = ego.stamp_ns + period_ns // 2
         base, base_stamp = pose_matrix(ego.pose.translation, ego.pose.rotation), ego.stamp_ns
-    return target, predict_pose(base, v, float(ego.yaw_rate), (target - base_stamp) * 1e-9), v
+    return (target, predict_pose(base, v, float(ego.yaw_rate), (target - base_stamp) * 1e-9), v,
+            max(float(ego.speed), 0.0))
 
 
 class CoordinatorStage:
@@ -50,14 +60,39 @@ class CoordinatorStage:
         self.counter = counter
         self.core: Optional[CoordinatorCore] = None
         self.period_ns = int(1e9 / cfg.sim.lidar_hz)
-        self.ego = None  # the newest ego state
+        self.egos: deque = deque()  # every ego state received, in stamp order, EGO_KEEP_S back
+        self._stamps: deque = deque()
+
+    def add_egos(self, egos) -> None:
+        """Ego states as received (one not after the newest is dropped: ingest sends them in stamp order)."""
+        for ego in egos:
+            if ego is None or (self.egos and ego.stamp_ns <= self.egos[-1].stamp_ns):
+                continue
+            self.egos.append(ego)
+            self._stamps.append(int(ego.stamp_ns))
+            while self._stamps[-1] - self._stamps[0] > EGO_KEEP_S * 1e9:
+                self.egos.popleft()
+                self._stamps.popleft()
+
+    @property
+    def ego(self):
+        """The newest ego state received (None: none yet)."""
+        return self.egos[-1] if self.egos else None
+
+    def ego_at(self, stamp_ns: int):
+        """The newest ego state at or before stamp_ns (the oldest kept, for a stamp before all of them; None: none
+        yet)."""
+        if not self.egos:
+            return None
+        i = bisect.bisect_right(self._stamps, int(stamp_ns)) - 1
+        return self.egos[max(i, 0)]
 
     def set_rig(self, cfg, rig) -> None:
         self.core = CoordinatorCore(cfg, rig)
 
     def criticality(self, det, cfg, config_version) -> tuple:
-        """(record dict, health) of one frame's detections."""
-        ego = self.ego
+        """(record dict, health) of one frame's detections, judged with the ego's motion at the frame's stamp."""
+        ego = self.ego_at(det.stamp_ns)
         v_ego = np.asarray(ego.velocity, dtype=float) if ego is not None else np.zeros(3)
         speed = float(ego.speed) if ego is not None else 0.0
         frame = det.meta.get("frame", -1)
@@ -94,8 +129,8 @@ class CoordinatorStage:
         try:
             core.observe(det.meta)
             core.update_cache(det.boxes, det.stamp_ns)
-            step = core.plan(*next_frame_target(det, self.ego, self.period_ns, cfg.pipeline.mode),
-                             record["ego_speed_mps"], source_frame=frame)
+            step = core.plan(*next_frame_target(det, self.ego_at(det.stamp_ns), self.ego, self.period_ns,
+                                                cfg.pipeline.mode), source_frame=frame)
         except ValueError as err:  # a malformed frame record or box: counted, logged once, no plan from it
             self.counter.count("bad_detections", f"frame {frame}: {err}")
             return crit, None

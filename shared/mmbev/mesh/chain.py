@@ -92,7 +92,7 @@ class InProcessChain:
             enc = messages.encode_camera_frame(msg, self.cfg.pipeline.image_encoding, meta=meta)
             self.cam_feeds[msg.channel].items.append(_wire(topic, enc))
         elif isinstance(msg, EgoState):
-            self.coordinator.ego = _wire("sensor/ego", messages.encode_ego_state(msg, meta))
+            self.coordinator.add_egos([_wire("sensor/ego", messages.encode_ego_state(msg, meta))])
 
     def skip(self, sweep: LidarSweep, meta: dict) -> None:
         """A sweep that is not a frame of this run: into sync's sweep history (the next frames' earlier sweeps), and

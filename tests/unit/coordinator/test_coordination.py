@@ -366,3 +366,36 @@ def test_span_point_mask_keeps_exactly_the_points_whose_cell_is_in_a_span():
     got = span_point_mask(pts, spans, g)
     assert want.any() and (~want).any() and np.array_equal(got, want)
     assert not span_point_mask(pts, [], g).any()
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_a_frame_is_judged_with_the_ego_at_its_own_stamp_not_the_newest(mode):
+    """A backlogged sync frame is seconds older than the newest ego state: its criticality record and its plan use
+    the ego at the frame's stamp, so they do not depend on how far behind the frame ran. Freshest-wins plans for the
+    frame after the newest ego state, from it."""
+    from mmbev.coordinator.step import CoordinatorStage
+    from mmbev.core.sensors import EgoPose, EgoState
+    from mmbev.mesh.counters import FrameCounter
+    from mmbev.transport.messages import Detections
+    cfg = load_config(overrides={"pipeline": {"mode": mode}}, environ={})
+    stage = CoordinatorStage(cfg, FrameCounter("coordinator"))
+    stage.set_rig(cfg, RIG)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+
+    def ego(t_s):  # accelerating along x: speed = 2 + t
+        x, v = 2.0 * t_s + 0.5 * t_s ** 2, 2.0 + t_s
+        return EgoState(int(t_s * NS), EgoPose(int(t_s * NS), np.array([x, 0.0, 0.0]), q), np.array([v, 0, 0]), v,
+                        0.0, 1.0)
+    stage.add_egos([ego(k * 0.02) for k in range(151)])  # 0 .. 3 s at 50 Hz
+    stage.add_egos([ego(1.0)])  # not after the newest: dropped
+    assert stage.ego.stamp_ns == 3 * NS and len(stage.egos) == 151
+    det = Detections(int(0.5 * NS) + 5, [box("car", 12.0, 0.0)], "global",
+                     {"frame": 7, "t": [1.125, 0.0, 0.0], "q": q.tolist(), "exposure_wall_ns": 1})
+    crit, plan = stage.step(det, cfg, 1)
+    assert crit.meta["ego_speed_mps"] == pytest.approx(2.5)  # the ego at 0.5 s, not the newest (5 m/s)
+    if mode == "sync":
+        assert plan.meta["ego_speed_mps"] == pytest.approx(2.5)
+        assert plan.meta["target_stamp_ns"] == det.stamp_ns + stage.period_ns
+    else:
+        assert plan.meta["ego_speed_mps"] == pytest.approx(5.0)
+        assert plan.meta["target_stamp_ns"] == 3 * NS + stage.period_ns // 2

@@ -121,7 +121,9 @@ class Consumers:
         if name.startswith("sensor/lidar/"):
             self._sweep(obj)
         elif name == "sensor/ego":
-            self.coordinator.ego = obj
+            self.coordinator.egos.clear()  # alone in the history: the frame below is judged with it, whatever its stamp
+            self.coordinator._stamps.clear()
+            self.coordinator.add_egos([obj])
             self.scorer.add_ego(obj)
             self.coordinator.step(self.valid["detections"], self.cfg, 1)
         else:  # a camera frame: sync buffers it and may bundle it
