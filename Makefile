@@ -2,7 +2,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup test demo up bench-threats bench-sim bench-transport bench-record export-urban criticality replay-refs replay-test clean
+.PHONY: setup test demo up images compose-up compose-down bench-threats bench-sim bench-transport bench-record export-urban criticality replay-refs replay-test clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -18,6 +18,20 @@ test: setup
 # same scene under the two baselines it replaces (dense lockstep, scheduler-only), side by side in out/demo/summary.md.
 demo: setup
 	$(BIN)/mmbev demo --out out/demo --baselines dense,scheduler-only
+
+# The images of the compose stack (deploy/build-images.sh; LOCAL_BASE=1: on a Debian base made here, no registry).
+images:
+	sh deploy/build-images.sh $(if $(LOCAL_BASE),--local-base,)
+
+# The workstation stack under Docker Compose, on the CPU, with Prometheus (docker-compose.yml; README: Deploy).
+# Docker's own `docker compose` where it is installed, else the Compose v2 binary that `make setup` puts in the venv
+COMPOSE ?= $(shell docker compose version >/dev/null 2>&1 && echo "docker compose" || echo "$(BIN)/docker-compose")
+COMPOSE_FILES := -f docker-compose.yml -f deploy/docker-compose.cpu.yml $(if $(LOCAL_BASE),-f deploy/docker-compose.local.yml,)
+compose-up: setup images
+	$(COMPOSE) $(COMPOSE_FILES) --profile monitoring up -d
+
+compose-down:
+	$(COMPOSE) $(COMPOSE_FILES) --profile monitoring down -v
 
 up: setup
 	$(BIN)/mmbev up --source sim:urban --seed 7 --results out/up/results.json --frames out/up/frames.jsonl

@@ -24,9 +24,19 @@ x-mmbev: &mmbev
   network_mode: host
   ipc: host
   init: true
-  restart: unless-stopped
+  # The watchdog service restarts a crashed or hung container and leaves one stopped on a config error (exit 2):
+  # a Docker restart policy cannot tell those apart, so none is set here.
+  restart: "no"
   stop_signal: SIGTERM
   stop_grace_period: 15s
+  # Work, not liveness: the service's heartbeat file fresh, its loop turning, its counters moving while its inputs
+  # arrive (mmbev.mesh.health: the stall watch's rules and the watchdog config section).
+  healthcheck: &heartbeat-health
+    test: ["CMD", "python3", "-m", "mmbev.mesh.health"]
+    interval: 5s
+    timeout: 5s
+    retries: 2
+    start_period: 120s
   volumes:
     - mmbev-cache:/var/cache/mmbev
     # The two-host layout's TLS files (configs/zenoh/orin.json5 and laptop.json5 name them; deploy/make-certs.sh
@@ -70,52 +80,31 @@ services:
   coordinator:
     <<: *mmbev
     command: ["service", "coordinator"]
-    healthcheck: &metrics-health
-      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9465/metrics', timeout=2)"]
-      interval: 10s
-      timeout: 3s
-      retries: 5
-      start_period: 60s
 
   # The mandatory lane runs on the CPU beside the GPU stages: a small window of the LiDAR-only model per sweep.
   mandatory_lane:
     <<: *mmbev
     command: ["service", "mandatory_lane"]
     cap_add: [SYS_NICE]  # lane.realtime_priority: SCHED_FIFO, so the full frame never delays a mandatory decode
-    healthcheck:
-      <<: *metrics-health
-      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9466/metrics', timeout=2)"]
 
   fusion_head:
     <<: *mmbev
     command: ["service", "fusion_head"]
     deploy: *gpu
-    healthcheck:
-      <<: *metrics-health
-      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9464/metrics', timeout=2)"]
 
   lidar_encoder:
     <<: *mmbev
     command: ["service", "lidar_encoder"]
     deploy: *gpu
-    healthcheck:
-      <<: *metrics-health
-      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9463/metrics', timeout=2)"]
 
   camera_encoder:
     <<: *mmbev
     command: ["service", "camera_encoder"]
     deploy: *gpu
-    healthcheck:
-      <<: *metrics-health
-      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9462/metrics', timeout=2)"]
 
   sync:
     <<: *mmbev
     command: ["service", "sync"]
-    healthcheck:
-      <<: *metrics-health
-      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9461/metrics', timeout=2)"]
 
   ingest:
     <<: *mmbev
@@ -123,15 +112,13 @@ services:
     command: ["service", "ingest", "--source", "${MMBEV_SOURCE:-sim:urban}", "--seed", "${MMBEV_SEED:-7}",
               "--linger-s", "86400"]
     cap_add: [SYS_NICE]  # lane.realtime_priority: the sensor side publishes on time on a busy machine
-    restart: on-failure
     depends_on:
       router:
         condition: service_healthy
-      sync:
-        condition: service_healthy
+      sync:  # started, not healthy: sync heartbeats once the calibration (from ingest) is in; ingest itself waits
+        condition: service_started  # for every stage's liveliness before it streams (--wait-for)
     healthcheck:
-      <<: *metrics-health
-      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9460/metrics', timeout=2)"]
+      <<: *heartbeat-health
       start_period: 600s  # the first synthetic render takes minutes
 
   control:
@@ -145,7 +132,8 @@ services:
     command: ["service", "control"]
     environment:
       <<: *mmbev-env
-      MMBEV_CONTROL__TOKEN_FILE: ${MMBEV_CONTROL_TOKEN_FILE:+/run/secrets/mmbev_control_token}
+      # the secret is /dev/null when no MMBEV_CONTROL_TOKEN_FILE is given: a character device reads as no token
+      MMBEV_CONTROL__TOKEN_FILE: /run/secrets/mmbev_control_token
       MMBEV_CONTROL__DATA_DIR: /var/lib/mmbev
     volumes:  # (a list replaces the anchor's: the cache and certificate mounts are repeated here)
       - mmbev-cache:/var/cache/mmbev
@@ -153,9 +141,31 @@ services:
       - mmbev-control:/var/lib/mmbev
     secrets:
       - mmbev_control_token
+
+  # The stall watch of the stack (mmbev.mesh.compose_watch): restarts an unhealthy (hung, stuck, idle) or crashed
+  # container of this project, leaves one stopped on a configuration error. It reads the Docker Engine API, so it
+  # alone mounts the engine's socket (and runs as root to open it); it depends on what it watches, so `down` stops
+  # it first and it never restarts what is being taken down.
+  watchdog:
+    <<: *mmbev
+    entrypoint: ["python3", "-m", "mmbev.mesh.compose_watch"]
+    command: ["--project", "${COMPOSE_PROJECT_NAME:-mmbev}", "--period-s", "2"]
+    user: "0"
+    restart: unless-stopped
+    volumes:
+      - /var/run/docker.sock:/var/run/docker.sock
     healthcheck:
-      <<: *metrics-health
-      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8470/metrics', timeout=2)"]
+      disable: true
+    depends_on:
+      router: {condition: service_started}
+      coordinator: {condition: service_started}
+      mandatory_lane: {condition: service_started}
+      fusion_head: {condition: service_started}
+      lidar_encoder: {condition: service_started}
+      camera_encoder: {condition: service_started}
+      sync: {condition: service_started}
+      ingest: {condition: service_started}
+      control: {condition: service_started}
 
   prometheus:
     image: prom/prometheus:v2.53.0
@@ -199,7 +209,8 @@ services:
 
 secrets:
   mmbev_control_token:
-    # no MMBEV_CONTROL_TOKEN_FILE: an empty secret nobody reads (the control plane is read-only)
+    # no MMBEV_CONTROL_TOKEN_FILE: /dev/null, which the control plane reads as no token (read-only). A token file
+    # must be readable by the image's user, uid 10001 (README: Deploy).
     file: ${MMBEV_CONTROL_TOKEN_FILE:-/dev/null}
 
 volumes:

@@ -4,8 +4,10 @@
 #
 #   deploy/make-certs.sh [-c CLIENT]... [-d DAYS] OUT_DIR [SAN]...
 #
-#   OUT_DIR  the certificate folder (created, mode 700). An existing ca.pem + ca.key there is reused, so running the
-#            script again only issues new certificates from the same CA; the leaf files it names are overwritten.
+#   OUT_DIR  the certificate folder (created): what compose mounts into the containers, so never the CA's key. The
+#            CA's private key goes to OUT_DIR.ca/ca.key beside it (MMBEV_CA_DIR overrides), never mounted. An
+#            existing ca.pem + CA key is reused, so running the script again only issues new certificates from the
+#            same CA; the leaf files it names are overwritten.
 #   SAN      the router's names exactly as the laptop dials them in its tls/ endpoint (the laptop checks the router
 #            certificate against that name: transport.link.tls.verify_name_on_connect), e.g. DNS:orin.local
 #            IP:192.168.1.20. Default: DNS:orin.local.
@@ -14,9 +16,9 @@
 #            services (ingest, sync, coordinator, control); any other name, even from this CA, is denied everything.
 #   -d DAYS  validity of every certificate issued (default 365).
 #
-# Files (PEM; keys are PKCS#8 EC P-256, mode 600):
+# Files (PEM; keys are PKCS#8 EC P-256, mode 600, owned by uid 10001 -- the images' user -- when run as root):
 #   ca.pem              the CA certificate: copy to both hosts
-#   ca.key              the CA private key: only for issuing, keep it OFF both hosts in a real deployment
+#   ../OUT_DIR.ca/ca.key  the CA private key: only for issuing, keep it OFF both hosts in a real deployment
 #   router.pem/.key     the Orin router's listening certificate (CN mmbev-router, the SANs above): Orin only
 #   NAME.pem/.key       a client certificate (CN mmbev-NAME): the laptop only
 #
@@ -26,7 +28,7 @@
 # This is a test CA: for production, issue the same files from your own PKI (same names, CN mmbev-laptop).
 set -eu
 
-usage() { sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//' >&2; exit 2; }
+usage() { sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//' >&2; exit 2; }
 
 clients=""
 days=365
@@ -61,15 +63,22 @@ command -v openssl >/dev/null || { echo "make-certs: openssl not found" >&2; exi
 
 umask 077
 mkdir -p "$out"
+cadir="${MMBEV_CA_DIR:-${out%/}.ca}"
+mkdir -p "$cadir"
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 
 newkey() { openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$1" 2>/dev/null; }
 
-if [ -f "$out/ca.pem" ] && [ -f "$out/ca.key" ]; then
+if [ -f "$out/ca.key" ] && [ ! -f "$cadir/ca.key" ]; then  # an older layout kept the CA key in the mounted folder
+    mv "$out/ca.key" "$cadir/ca.key"
+    echo "moved the CA key out of the mounted folder: $cadir/ca.key"
+fi
+rm -f "$out/ca.key"
+if [ -f "$out/ca.pem" ] && [ -f "$cadir/ca.key" ]; then
     echo "reusing the CA in $out/ca.pem"
 else
-    newkey "$out/ca.key"
+    newkey "$cadir/ca.key"
     cat > "$tmp/ca.cnf" <<EOF
 [req]
 distinguished_name = dn
@@ -82,7 +91,7 @@ basicConstraints = critical, CA:TRUE, pathlen:0
 keyUsage = critical, keyCertSign, cRLSign
 subjectKeyIdentifier = hash
 EOF
-    openssl req -x509 -new -config "$tmp/ca.cnf" -key "$out/ca.key" -sha256 -days "$days" -out "$out/ca.pem"
+    openssl req -x509 -new -config "$tmp/ca.cnf" -key "$cadir/ca.key" -sha256 -days "$days" -out "$out/ca.pem"
     echo "made the CA $out/ca.pem"
 fi
 
@@ -98,7 +107,7 @@ issue() {
         echo "authorityKeyIdentifier = keyid, issuer"
         if [ -n "${4:-}" ]; then echo "subjectAltName = $4"; fi
     } > "$tmp/$1.ext"
-    openssl x509 -req -in "$tmp/$1.csr" -CA "$out/ca.pem" -CAkey "$out/ca.key" -set_serial "0x$(openssl rand -hex 16)" \
+    openssl x509 -req -in "$tmp/$1.csr" -CA "$out/ca.pem" -CAkey "$cadir/ca.key" -set_serial "0x$(openssl rand -hex 16)" \
         -sha256 -days "$days" -extfile "$tmp/$1.ext" -out "$out/$1.pem" 2>/dev/null
     openssl verify -CAfile "$out/ca.pem" "$out/$1.pem" >/dev/null
     echo "issued $out/$1.pem (CN $2${4:+, $4})"
@@ -110,3 +119,11 @@ for name in $clients; do
 done
 chmod 600 "$out"/*.key
 chmod 644 "$out"/*.pem
+chmod 755 "$out"
+# the images run as uid 10001: give it the keys (as root), or say how
+if [ "$(id -u)" = 0 ]; then
+    chown 10001 "$out"/*.key
+else
+    echo "note: the containers run as uid 10001 and cannot read these keys; before docker compose up:" >&2
+    echo "  sudo chown 10001 $out/*.key" >&2
+fi

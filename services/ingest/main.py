@@ -53,8 +53,7 @@ def main(args, node=None) -> int:
                 pub.put_encoded(encode(msg, meta))
             sent += 1
         log.info("source finished: %d messages, %d sweeps, clock slip %.1fs", sent, sweeps.published, replay.slipped_s)
-        status.maybe_publish({"done": True, "messages": sent, "lidar_sweeps": sweeps.published,  # what mmbev up awaits
-                              "end_wall_ns": time.time_ns(), **replay.status}, force=True)
-        source.close()
-        node.wait(args.linger_s)  # samples still queued downstream may live in this process's shared memory
+        source.close()  # then "done" (what mmbev up awaits), and stay while samples queued downstream may live in shm
+        status.linger(node, args.linger_s, {"done": True, "messages": sent, "lidar_sweeps": sweeps.published,
+                                            "end_wall_ns": time.time_ns(), **replay.status})
     return 0

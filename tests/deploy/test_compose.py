@@ -24,7 +24,8 @@ GPU_SERVICES = {"camera_encoder", "lidar_encoder", "fusion_head"}
 
 
 def _tool(name):
-    return shutil.which(name) or (str(BIN / name) if (BIN / name).exists() else None)
+    """The project's pinned tool (.[test] installs it beside this Python) before whatever else is on PATH."""
+    return str(BIN / name) if (BIN / name).exists() else shutil.which(name)
 
 
 COMPOSE = _tool("docker-compose")
@@ -60,24 +61,29 @@ def test_workstation_compose_runs_the_whole_mesh_from_one_image():
     model = _render("docker-compose.yml")
     services = model["services"]
     mesh = set(SERVICES)
-    assert set(services) == mesh | {"router"}, "prometheus/grafana belong to the monitoring profile only"
-    images = {services[s]["image"] for s in mesh | {"router"}}
+    assert set(services) == mesh | {"router", "watchdog"}, "prometheus/grafana belong to the monitoring profile only"
+    images = {services[s]["image"] for s in mesh | {"router", "watchdog"}}
     assert images == {"mmbev:latest"}
-    control_port = load_config(environ={}).model_dump().get("control", {}).get("port", 8470)
-    ports = dict(_metrics_ports(), control=control_port)
     for name in mesh:
         s = services[name]
         assert s["command"][:2] == ["service", name]
         assert s["network_mode"] == "host" and s["ipc"] == "host"
         assert s["depends_on"]["router"]["condition"] == "service_healthy"
-        health = " ".join(s["healthcheck"]["test"])
-        assert f"127.0.0.1:{ports[name]}/metrics" in health, f"{name} healthcheck probes the wrong port: {health}"
+        # work, not liveness: the heartbeat check (mesh.health), and no Docker restart loop (the watchdog restarts)
+        assert s["healthcheck"]["test"] == ["CMD", "python3", "-m", "mmbev.mesh.health"], name
+        assert s["restart"] == "no", name
         gpus = (s.get("deploy") or {}).get("resources", {}).get("reservations", {}).get("devices", [])
         assert bool(gpus) == (name in GPU_SERVICES), name
         if gpus:
             assert gpus[0]["driver"] == "nvidia" and "gpu" in gpus[0]["capabilities"]
-    assert services["ingest"]["depends_on"]["sync"]["condition"] == "service_healthy"
+    assert services["ingest"]["depends_on"]["sync"]["condition"] == "service_started"
     assert services["router"]["entrypoint"][-1] == "mmbev.transport.router"
+    # the watchdog alone holds the engine's socket, and depends on everything it watches (so `down` stops it first)
+    watchdog = services["watchdog"]
+    assert watchdog["entrypoint"][-1] == "mmbev.mesh.compose_watch" and watchdog["restart"] == "unless-stopped"
+    assert set(watchdog["depends_on"]) == mesh | {"router"}
+    sockets = {name for name, s in services.items() for v in s.get("volumes", []) if v["source"].endswith("docker.sock")}
+    assert sockets == {"watchdog"}
 
 
 @needs_compose
@@ -87,17 +93,16 @@ def test_without_a_token_file_the_control_plane_is_read_only_never_the_example_t
     from mmbev.control.auth import PLACEHOLDER_TOKENS, load_token
     model = _render("docker-compose.yml")
     control = model["services"]["control"]
-    assert control["environment"]["MMBEV_CONTROL__TOKEN_FILE"] == ""
+    assert control["environment"]["MMBEV_CONTROL__TOKEN_FILE"] == "/run/secrets/mmbev_control_token"
     secret = model["secrets"]["mmbev_control_token"]["file"]
     assert "control-token.example" not in secret and Path(secret) == Path("/dev/null")
-    assert load_token(control["environment"]["MMBEV_CONTROL__TOKEN_FILE"], {}) is None  # read-only
+    assert load_token(secret, {}) is None  # what the secret mounts: a character device, read as no token
     example = (REPO / "deploy/control-token.example").read_text().split()[0]
     assert example in PLACEHOLDER_TOKENS
     token = tmp_path / "token"
     token.write_text("a-real-secret-0123456789\n")
     model = _render("docker-compose.yml", env={"MMBEV_CONTROL_TOKEN_FILE": str(token)})
     control = model["services"]["control"]
-    assert control["environment"]["MMBEV_CONTROL__TOKEN_FILE"] == "/run/secrets/mmbev_control_token"
     assert [s["source"] for s in control["secrets"]] == ["mmbev_control_token"]
     assert model["secrets"]["mmbev_control_token"]["file"] == str(token)
 
@@ -199,17 +204,21 @@ def test_hadolint_is_a_real_check():
     assert r.returncode != 0 and "DL3007" in r.stdout  # `latest` tag
 
 
-def test_install_script_keeps_every_pin_but_torch():
-    """deploy/install.sh's KEEP_BASE_TORCH path installs the pinned dependencies minus torch."""
+def test_install_script_installs_every_pin_and_keeps_a_base_torch():
+    """deploy/install.sh's dependency phase installs the pinned dependencies of mmbev[onnx]; its KEEP_BASE_TORCH
+    path the same minus torch."""
     script = (REPO / "deploy/install.sh").read_text()
     program = script.split("<<'PY'", 1)[1].split("\nPY\n", 1)[0].split("\n", 1)[1]
-    out = subprocess.run([sys.executable, "-c", program], cwd=REPO, capture_output=True, text=True, timeout=30)
-    assert out.returncode == 0, out.stderr
-    reqs = out.stdout.splitlines()  # one requirement a line: a pin may carry a marker (python_version, with spaces)
     try:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10 (the Jetson image): tomllib is 3.11+, pytest brings tomli there
         import tomli as tomllib
-    pinned = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
-    assert reqs == [d for d in pinned if not d.startswith("torch==")]
-    assert reqs and all("==" in r for r in reqs)
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    pinned = project["dependencies"]
+    for keep_base_torch, want in (("0", pinned + project["optional-dependencies"]["onnx"]),
+                                  ("1", [d for d in pinned if not d.startswith("torch==")])):
+        out = subprocess.run([sys.executable, "-c", program, keep_base_torch], cwd=REPO, capture_output=True,
+                             text=True, timeout=30)
+        assert out.returncode == 0, out.stderr
+        reqs = out.stdout.splitlines()  # one requirement a line: a pin may carry a marker (python_version)
+        assert reqs == want and all("==" in r for r in reqs)

@@ -125,7 +125,7 @@ def test_the_jetson_install_gets_the_310_pins():
     torch; the onnx and ml-dtypes it pins beside JetPack's onnxruntime-gpu are the onnx extra's."""
     script = (ROOT / "deploy/install.sh").read_text()
     program = script.split("<<'PY'", 1)[1].split("\nPY\n", 1)[0].split("\n", 1)[1]
-    out = subprocess.run([sys.executable, "-c", program], cwd=ROOT, capture_output=True, text=True, timeout=30)
+    out = subprocess.run([sys.executable, "-c", program, "1"], cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     jetson = next(e for e in ENVIRONMENTS if e["python_version"] == "3.10" and e["platform_machine"] == "aarch64")
     reqs = [Requirement(line) for line in out.stdout.splitlines()]

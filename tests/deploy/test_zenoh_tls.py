@@ -106,8 +106,12 @@ def _put_all(session, payload: bytes) -> list:
 @needs_openssl
 def test_make_certs_issues_a_chain_the_ca_verifies(tmp_path, certs):
     good = certs.good
-    for name in ("ca", "router", "laptop", "intruder"):
+    for name in ("router", "laptop", "intruder"):
         assert (good / f"{name}.pem").is_file() and (good / f"{name}.key").stat().st_mode & 0o077 == 0, name
+    # the CA's private key never sits in the folder compose mounts into the containers: it is beside it
+    ca_key = good.parent / f"{good.name}.ca" / "ca.key"
+    assert (good / "ca.pem").is_file() and not (good / "ca.key").exists()
+    assert ca_key.is_file() and ca_key.stat().st_mode & 0o077 == 0
     text = subprocess.run(["openssl", "x509", "-in", str(good / "router.pem"), "-noout", "-subject", "-ext",
                            "subjectAltName,extendedKeyUsage"], capture_output=True, text=True, check=True).stdout
     assert "CN = mmbev-router" in text and "IP Address:127.0.0.1" in text and "Server Authentication" in text
@@ -121,6 +125,7 @@ def test_make_certs_issues_a_chain_the_ca_verifies(tmp_path, certs):
     ca_before = (good / "ca.pem").read_bytes()
     again = tmp_path / "again"
     shutil.copytree(good, again)
+    shutil.copytree(good.parent / f"{good.name}.ca", tmp_path / "again.ca")
     r = subprocess.run(["sh", str(MAKE_CERTS), "-c", "viewer", str(again), "DNS:orin.local"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0 and "reusing the CA" in r.stdout, r.stderr

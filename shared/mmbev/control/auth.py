@@ -24,7 +24,10 @@ REALM = "mmbev"
 def load_token(token_file: str, environ: Mapping[str, str]) -> Optional[str]:
     """The write token: the first line of `token_file`, else the MMBEV_CONTROL_TOKEN secret, else None (read-only:
     writes refused). A configured but unreadable, empty, short or published (the shipped placeholder) token is a
-    ConfigError: never silently open, never open with a token everyone knows."""
+    ConfigError: never silently open, never open with a token everyone knows. A token file that is a character
+    device (/dev/null: docker-compose.yml's secret when no MMBEV_CONTROL_TOKEN_FILE is given) means no token."""
+    if token_file and Path(token_file).is_char_device():
+        return None
     if token_file:
         try:
             text = Path(token_file).read_text()

@@ -10,6 +10,7 @@ from typing import Optional
 from mmbev import __version__
 from mmbev.config.live import LiveConfig
 from mmbev.mesh import counters as process_counters
+from mmbev.mesh.health import HEALTH_ENV, HealthWriter
 from mmbev.mesh.resources import HeapTrimmer
 
 log = logging.getLogger("mmbev.service")
@@ -43,6 +44,9 @@ class StatusReporter:
         self._tick = time.monotonic()
         self._thread: Optional[threading.Thread] = None
         self.heap = HeapTrimmer(trim_s)  # a model stage's (detector.memory_trim_s): see HeapTrimmer
+        # in a container: the heartbeat also goes to a file its healthcheck reads (mesh.health)
+        health_path = os.environ.get(HEALTH_ENV)
+        self._health = HealthWriter(health_path, service) if health_path else None
 
     def maybe_publish(self, counters: dict, subscribers=(), force: bool = False) -> None:
         """The loop's turn: hand over its counters (published by the heartbeat; now when force) and its inputs
@@ -63,6 +67,16 @@ class StatusReporter:
             self._publish()  # the first status goes out at once: the watch's grace starts here
             self._thread = threading.Thread(target=self._beat, name=f"{self._service}-heartbeat", daemon=True)
             self._thread.start()
+
+    def linger(self, node, seconds: float, counters: dict) -> None:
+        """Publish `counters` at once, then wait `seconds` (or until the node stops) with the loop's turn going on: a
+        process whose work is done and that waits (ingest after its source ends) is idle, not stuck."""
+        self.maybe_publish(counters, force=True)
+        end = time.monotonic() + float(seconds)
+        while node.ok() and (left := end - time.monotonic()) > 0:
+            if node.wait(min(1.0, left)):
+                return
+            self.maybe_publish(counters)
 
     def _beat(self) -> None:
         ok = getattr(self._node, "ok", lambda: True)
@@ -93,6 +107,8 @@ class StatusReporter:
                                          "alive": s.alive, "last_frame": _last_frame(s)}
                           for s in subscribers}
         self._pub.put(messages.Message("status", time.time_ns(), self._service, meta=meta))
+        if self._health is not None:
+            self._health.write(meta)
 
 
 def _last_frame(sub) -> Optional[int]:

@@ -86,14 +86,17 @@ def attach_live_config(node, cfg: Config, fetch_timeout_s: float = 0.5, fetch_wi
 RIG_RETRY_S = 1.0  # how often a stage asks for the calibration until a source answers
 
 
-def wait_for_rig(node):
+def wait_for_rig(node, beat=None):
     """The sensor rig from the calibration topic's latest value (asked again every second until a source answers),
-    or None when the node is stopped first."""
+    or None when the node is stopped first. beat(): the status heartbeat, every ask (a stage waiting for its source
+    is alive and turning, not hung)."""
     from mmbev.core.sensors import rig_from_dict
     from mmbev.transport import topics
     from mmbev.mesh.decoders import decode_calibration
     while node.ok():
         t0 = time.monotonic()
+        if beat is not None:
+            beat()
         calib = node.get_latest(topics.topic("calibration"), timeout=RIG_RETRY_S, decoder=decode_calibration)
         if calib is not None:  # a reply that is not a rig was counted and dropped (Node.query_errors)
             return rig_from_dict(calib.meta["rig"])
@@ -172,4 +175,5 @@ def pipeline_stage(name: str, args, model: bool = False, model_name: Optional[st
         lower_priority(cfg, name)  # after the session opened: its network threads keep the normal priority
         live = attach_live_config(node, cfg)
         status = StatusReporter(node, name, live=live, trim_s=cfg.detector.memory_trim_s if model else 0.0)
-        yield Stage(cfg, counter, detector, node, live, status, wait_for_rig(node))
+        yield Stage(cfg, counter, detector, node, live, status,
+                    wait_for_rig(node, beat=lambda: status.maybe_publish(counter.counts)))

@@ -317,6 +317,12 @@ def test_token_from_file_or_secret(tmp_path):
         load_token(str(tmp_path / "missing"), {})
     with pytest.raises(ConfigError):
         load_token("", {TOKEN_ENV: ""})
+    # compose's secret without a token file is /dev/null: a character device is no token (read-only), while an
+    # empty regular file is still a mistake said at start
+    assert load_token("/dev/null", {}) is None
+    f.write_text("")
+    with pytest.raises(ConfigError):
+        load_token(str(f), {})
 
 
 def test_the_shipped_placeholder_token_is_refused(tmp_path):
