@@ -86,6 +86,10 @@ services:
     <<: *mmbev
     command: ["service", "mandatory_lane"]
     cap_add: [SYS_NICE]  # lane.realtime_priority: SCHED_FIFO, so the full frame never delays a mandatory decode
+    # cap_add reaches root only (the image runs as uid 10001): the lane runs as root in its container so that it
+    # can take the priority it needs (SCHED_FIFO where the engine grants real-time time, else nice -10). As uid
+    # 10001 it ran at normal priority and its p95 latency was 4x that of `mmbev up` (README: Run on one workstation).
+    user: "0"
 
   fusion_head:
     <<: *mmbev
@@ -112,6 +116,7 @@ services:
     command: ["service", "ingest", "--source", "${MMBEV_SOURCE:-sim:urban}", "--seed", "${MMBEV_SEED:-7}",
               "--linger-s", "86400"]
     cap_add: [SYS_NICE]  # lane.realtime_priority: the sensor side publishes on time on a busy machine
+    user: "0"  # as the lane: the priority cap_add grants reaches root only
     depends_on:
       router:
         condition: service_healthy

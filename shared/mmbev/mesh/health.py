@@ -11,7 +11,9 @@ none of them judged in the first watchdog.grace_s after the process started (its
 A process that serves /metrics but does no work is unhealthy, not alive.
 
 The writer is the heartbeat's (mesh.heartbeat.StatusReporter, when MMBEV_HEALTH_FILE names the file): an atomic
-replace every heartbeat_s. The check exits 0 (healthy) or 1 with the reason on stdout.
+replace every heartbeat_s, with the watchdog times of the config the service runs. The check exits 0 (healthy) or
+1 with the reason on stdout, and imports nothing but the standard library: every container runs it every few
+seconds, and a check that loaded the config schema cost the 2-core machine a third of a core.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ import time
 from typing import Optional
 
 HEALTH_ENV = "MMBEV_HEALTH_FILE"
+DEFAULT_LIMITS = {"silent_s": 2.5, "stuck_s": 10.0, "grace_s": 10.0}  # the schema's watchdog defaults (a unit test)
 
 
 def _inputs_received(service: str, meta: dict) -> int:
@@ -41,8 +44,11 @@ class HealthWriter:
     """Writes one service's heartbeat to `path` (atomically), with when its counters last moved and whether its
     inputs moved since."""
 
-    def __init__(self, path: str, service: str):
+    def __init__(self, path: str, service: str, watchdog=None):
+        """watchdog: the config's watchdog section (its times go into the file for the check)."""
         self.path, self.service = path, service
+        self.limits = {k: float(getattr(watchdog, k)) for k in ("silent_s", "stuck_s", "grace_s")} if watchdog \
+            else dict(DEFAULT_LIMITS)
         self.started_wall = time.time()
         self._work: Optional[tuple] = None
         self._work_wall = self.started_wall
@@ -55,7 +61,7 @@ class HealthWriter:
             self._work, self._work_wall, self._inputs_at_work = work, now, received
         doc = {"service": self.service, "pid": os.getpid(), "wall": now, "started_wall": self.started_wall,
                "loop_age_s": meta.get("loop_age_s"), "work_age_s": round(now - self._work_wall, 3),
-               "inputs_since_work": received - self._inputs_at_work}
+               "inputs_since_work": received - self._inputs_at_work, **self.limits}
         tmp = f"{self.path}.tmp"
         try:
             with open(tmp, "w") as f:
@@ -65,10 +71,17 @@ class HealthWriter:
             pass
 
 
-def judge(doc: Optional[dict], now: float, watchdog) -> Optional[str]:
-    """None when healthy, else why not (watchdog: the config's watchdog section)."""
+class _Limits:
+    def __init__(self, doc: dict):
+        for k, v in DEFAULT_LIMITS.items():
+            setattr(self, k, float(doc.get(k, v)))
+
+
+def judge(doc: Optional[dict], now: float, watchdog=None) -> Optional[str]:
+    """None when healthy, else why not (watchdog: times to judge by; default: the ones the file carries)."""
     if doc is None:
         return "no heartbeat file yet"
+    watchdog = watchdog or _Limits(doc)
     age = now - float(doc.get("wall", 0.0))
     if age > watchdog.silent_s:
         return f"silent: the last heartbeat is {age:.1f} s old (watchdog.silent_s {watchdog.silent_s:g})"
@@ -92,17 +105,11 @@ def read(path: str) -> Optional[dict]:
 
 
 def main(argv=None) -> int:
-    from mmbev.config.schema import ConfigError, load_config
     path = os.environ.get(HEALTH_ENV)
     if not path:
         print(f"{HEALTH_ENV} is not set: this process writes no heartbeat file")
         return 1
-    try:
-        watchdog = load_config().watchdog
-    except ConfigError as err:
-        print(f"config error: {err}")
-        return 1
-    why = judge(read(path), time.time(), watchdog)
+    why = judge(read(path), time.time())
     print(why or "healthy")
     return 0 if why is None else 1
 

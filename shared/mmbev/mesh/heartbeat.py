@@ -46,7 +46,8 @@ class StatusReporter:
         self.heap = HeapTrimmer(trim_s)  # a model stage's (detector.memory_trim_s): see HeapTrimmer
         # in a container: the heartbeat also goes to a file its healthcheck reads (mesh.health)
         health_path = os.environ.get(HEALTH_ENV)
-        self._health = HealthWriter(health_path, service) if health_path else None
+        self._health = HealthWriter(health_path, service,
+                                    live.config.watchdog if live is not None else None) if health_path else None
 
     def maybe_publish(self, counters: dict, subscribers=(), force: bool = False) -> None:
         """The loop's turn: hand over its counters (published by the heartbeat; now when force) and its inputs

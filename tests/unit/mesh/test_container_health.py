@@ -18,6 +18,17 @@ def _beat(writer, counters, received):
                   "inputs": {"feature/lidar": {"received": received}, "feature/camera": {"received": 7 * received}}})
 
 
+def test_the_checks_defaults_are_the_schemas_and_the_file_carries_the_services_own():
+    from mmbev.mesh.health import DEFAULT_LIMITS
+    assert DEFAULT_LIMITS == {k: getattr(WD, k) for k in DEFAULT_LIMITS}
+    strict = WD.model_copy(update={"stuck_s": 3.0})
+    w = HealthWriter("/dev/null", "sync", strict)
+    assert w.limits["stuck_s"] == 3.0
+    doc = {"wall": 100.0, "started_wall": 0.0, "loop_age_s": 4.0, **w.limits}
+    assert judge(doc, 100.0).startswith("stuck")  # judged by the file's own times
+    assert judge({**doc, "stuck_s": 10.0}, 100.0) is None
+
+
 def test_the_heartbeat_file_tells_silent_stuck_and_idle_apart(tmp_path, monkeypatch):
     path = str(tmp_path / "health.json")
     clock = [1000.0]
