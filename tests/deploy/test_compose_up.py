@@ -25,6 +25,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from deploy_mesh import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = str(Path(sys.executable).parent / "docker-compose")  # Compose v2, pinned in .[test] (compose-go)
@@ -85,13 +86,9 @@ def _http(method, path, body=None, headers=None, timeout=5):
 
 
 def _wait(what, fn, timeout_s, period_s=2.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        got = fn()
-        if got:
-            return got
-        time.sleep(period_s)
-    raise AssertionError(f"{what}: not within {timeout_s:.0f} s")
+    got = wait_until(fn, timeout_s, period_s)
+    assert got, f"{what}: not within {timeout_s:.0f} s"
+    return got
 
 
 def _container(service) -> str:
