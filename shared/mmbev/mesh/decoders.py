@@ -32,11 +32,6 @@ def check_frame_record(msg: Message, required: tuple = ()) -> Message:
     return msg
 
 
-def check_plan(plan, where: str = "plan") -> dict:
-    """A plan as transport.records' PlanRecord types it (its fields, the rules across them, its follow-up)."""
-    return records.check_plan(plan, where)
-
-
 # ------------------------------------------------------------------------------------------------ decoders
 def decode_bundle(header, payload) -> Message:
     """The encoders' bundle: messages.decode_bundle, then its frame record (the plan among it)."""
@@ -91,7 +86,7 @@ def decode_detections(header, payload) -> messages.Detections:
 
 def decode_plan(header, payload) -> Message:
     msg = messages.decode_message(header, payload, "plan")
-    check_plan(msg.meta)
+    records.check_plan(msg.meta)  # PlanRecord: its fields, the rules across them, its follow-up
     return msg
 
 
